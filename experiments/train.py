@@ -1,0 +1,68 @@
+"""Train the driving agent with PPO: ``python -m experiments.train --help``.
+
+The shipped policy was made with:
+    python -m experiments.train --run-dir runs/ship --export jaxguard/assets/policy.msgpack
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+from pathlib import Path
+
+from jaxguard import cli, envs, ppo
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.train",
+        description="Train the PPO driving agent (actor 2×256 tanh, separate critic) on "
+        "highway-fast-v0 with 40-step episodes. Writes RUN_DIR/{best,last}.msgpack policies "
+        "(+ .json configs), a resumable train_state.msgpack and log.jsonl. The best policy is "
+        "the greedy evaluation with the lowest crash rate among those at least "
+        "--select-min-speed fast.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS))
+    p.add_argument("--run-dir", type=Path, default=Path("runs/ppo"),
+                   help="output folder of the run")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --run-dir from its last checkpoint")
+    p.add_argument("--export", type=Path, default=None,
+                   help="after training, copy the best policy to this .msgpack path (+ .json)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        cfg = cli.dataclass_from_args(ppo.PPOConfig, args).validate()
+    except ValueError as e:
+        parser.error(str(e))
+    if args.export is not None and args.export.suffix != ".msgpack":
+        parser.error(f"--export must end in .msgpack, got {str(args.export)!r}")
+    try:
+        _, history = ppo.train(cfg, args.run_dir, resume=args.resume,
+                               progress=not args.no_progress)
+    except (FileExistsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    best = args.run_dir / "best.msgpack"
+    if not best.exists():
+        best = args.run_dir / "last.msgpack"
+    last = history[-1] if history else {}
+    print(f"trained {last.get('steps', 0)} steps in {last.get('wall_s', 0):.0f} s; "
+          f"policy: {best}")
+    if args.export is not None:
+        args.export.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(best, args.export)
+        shutil.copyfile(best.with_suffix(".json"), args.export.with_suffix(".json"))
+        print(f"exported {best} -> {args.export}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,197 @@
+"""The driving agent's networks, its checkpoint format and the ``Policy`` handle.
+
+The actor is the paper's MLP: two hidden layers of 256 tanh units whose post-activation outputs
+are the hidden states z1 and z2 that the detectors watch; the critic is a separate MLP of the
+same shape. A checkpoint is two files side by side: ``NAME.msgpack`` (flax serialization bytes of
+the parameters, never a pickle) and ``NAME.json`` (the config that built them).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import envs
+
+FORMAT = "jaxguard-policy/1"
+SHIPPED_POLICY = Path(__file__).parent / "assets" / "policy.msgpack"
+OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]
+
+
+class Actor(nn.Module):
+    """obs (..., 20) -> (logits (..., A), z1 (..., H), z2 (..., H))."""
+
+    hidden: int = 256
+    num_actions: int = envs.NUM_ACTIONS
+
+    @nn.compact
+    def __call__(self, x):
+        init = nn.initializers.orthogonal
+        z1 = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)), name="dense1")(x))
+        z2 = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)), name="dense2")(z1))
+        # A small last layer keeps the initial policy near uniform (PureJaxRL, CleanRL).
+        logits = nn.Dense(self.num_actions, kernel_init=init(0.01), name="logits")(z2)
+        return logits, z1, z2
+
+
+class Critic(nn.Module):
+    """obs (..., 20) -> value (...)."""
+
+    hidden: int = 256
+
+    @nn.compact
+    def __call__(self, x):
+        init = nn.initializers.orthogonal
+        h = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)))(x))
+        h = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)))(h))
+        return nn.Dense(1, kernel_init=init(1.0))(h)[..., 0]
+
+
+def flatten_obs(obs: jax.Array) -> jax.Array:
+    """obs (..., 5, 4) -> (..., 20)."""
+    return obs.reshape(*obs.shape[:-2], OBS_DIM)
+
+
+def init_params(key: jax.Array, hidden: int = 256) -> dict[str, Any]:
+    """Fresh ``{"actor": ..., "critic": ...}`` parameters."""
+    k_actor, k_critic = jax.random.split(key)
+    dummy = jnp.zeros((1, OBS_DIM), jnp.float32)
+    return {
+        "actor": Actor(hidden).init(k_actor, dummy)["params"],
+        "critic": Critic(hidden).init(k_critic, dummy)["params"],
+    }
+
+
+def _check_obs(obs) -> None:
+    shape = tuple(obs.shape)
+    if len(shape) < 2 or shape[-2:] != envs.OBS_SHAPE:
+        raise ValueError(
+            f"observation must have shape (..., {envs.OBS_SHAPE[0]}, {envs.OBS_SHAPE[1]}), "
+            f"got {shape}"
+        )
+
+
+@dataclass(frozen=True)
+class Policy:
+    """A trained actor(-critic) with the paper's views of it.
+
+    ``logits``, ``act``, ``hidden`` and ``value`` are JAX-traceable: they can sit inside ``jit``,
+    ``grad`` and ``vmap`` (an attack differentiates through ``logits``).
+    """
+
+    params: dict[str, Any]
+    config: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def hidden_size(self) -> int:
+        return int(self.config.get("hidden", 256))
+
+    @property
+    def env_config(self) -> dict[str, Any]:
+        """``{"id": env_id, "config": highway-env config}`` of the env it was trained on."""
+        return self.config.get("env", envs.env_config())
+
+    def _actor(self, obs):
+        _check_obs(obs)
+        x = flatten_obs(jnp.asarray(obs, jnp.float32))
+        return Actor(self.hidden_size).apply({"params": self.params["actor"]}, x)
+
+    def logits(self, obs: jax.Array) -> jax.Array:
+        """obs (..., 5, 4) -> action logits (..., 5)."""
+        return self._actor(obs)[0]
+
+    def act(self, obs: jax.Array) -> jax.Array:
+        """obs (..., 5, 4) -> greedy action ids (...,) int32."""
+        return jnp.argmax(self.logits(obs), axis=-1).astype(jnp.int32)
+
+    def hidden(self, obs: jax.Array) -> jax.Array:
+        """obs (..., 5, 4) -> z1 ‖ z2 (..., 2 * hidden), the post-tanh activations."""
+        _, z1, z2 = self._actor(obs)
+        return jnp.concatenate([z1, z2], axis=-1)
+
+    def value(self, obs: jax.Array) -> jax.Array:
+        """obs (..., 5, 4) -> critic value (...)."""
+        _check_obs(obs)
+        x = flatten_obs(jnp.asarray(obs, jnp.float32))
+        return Critic(self.hidden_size).apply({"params": self.params["critic"]}, x)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
+    p = Path(path)
+    if p.suffix == ".json":
+        p = p.with_suffix(".msgpack")
+    elif p.suffix != ".msgpack":
+        p = p.with_name(p.name + ".msgpack")
+    return p, p.with_suffix(".json")
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def save_policy(path: str | os.PathLike, params: dict[str, Any], config: dict[str, Any]) -> Path:
+    """Write ``path`` (.msgpack, parameters) and its .json config atomically; return the .msgpack path."""
+    bin_path, json_path = _paths(path)
+    bin_path.parent.mkdir(parents=True, exist_ok=True)
+    config = {"format": FORMAT, "hidden": 256, "env": envs.env_config(), **config}
+    params = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
+    _atomic_write(bin_path, flax.serialization.to_bytes(params))
+    _atomic_write(json_path, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
+    return bin_path
+
+
+def load_policy(path: str | os.PathLike | None = None) -> Policy:
+    """Load a policy checkpoint (None: the shipped policy). Raises a clear error when the
+    files are missing, unreadable, or hold parameters of the wrong structure."""
+    bin_path, json_path = _paths(SHIPPED_POLICY if path is None else path)
+    for p in (bin_path, json_path):
+        if not p.is_file():
+            raise FileNotFoundError(
+                f"policy checkpoint {str(p)!r} not found: a checkpoint is NAME.msgpack "
+                "(flax serialization bytes) plus NAME.json (its config)"
+            )
+    try:
+        config = json.loads(json_path.read_text())
+        if not isinstance(config, dict):
+            raise ValueError("top level is not an object")
+    except (ValueError, UnicodeDecodeError) as e:
+        raise ValueError(f"policy config {str(json_path)!r} is not valid JSON: {e}") from None
+    if config.get("format") != FORMAT:
+        raise ValueError(
+            f"policy config {str(json_path)!r} has format {config.get('format')!r}, "
+            f"expected {FORMAT!r}"
+        )
+    template = jax.tree_util.tree_map(
+        np.asarray, init_params(jax.random.PRNGKey(0), int(config.get("hidden", 256)))
+    )
+    try:
+        raw = flax.serialization.msgpack_restore(bin_path.read_bytes())
+        params = flax.serialization.from_state_dict(template, raw)
+        shapes_ok = jax.tree_util.tree_all(
+            jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), template, params)
+        )
+        if not shapes_ok:
+            raise ValueError("parameter shapes differ from the config's network")
+    except Exception as e:  # msgpack and flax raise many types for corrupt bytes
+        raise ValueError(
+            f"policy checkpoint {str(bin_path)!r} is corrupt or not a jaxguard policy: {e}"
+        ) from None
+    params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
+    return Policy(params=params, config=config)

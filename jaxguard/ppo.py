@@ -1,0 +1,442 @@
+"""Proximal Policy Optimization in JAX for a host-stepped vector env.
+
+The rollout is a Python loop over ``VecEnv.step`` (highway-env is Python and envpool is C++, so
+neither runs inside ``jit``) with one jitted ``policy_step`` per env step. Everything after the
+rollout, GAE and all epochs × minibatches, is a single jitted ``update``.
+
+Two vector-env details matter for correctness (SPEC §2):
+* NEXT_STEP autoreset: the step after an episode ends is a reset step whose action is ignored
+  and whose reward is 0. It is stored with ``valid = 0`` and masked out of every loss and
+  statistic. Its observation is the previous episode's final observation, which is exactly what
+  the truncation bootstrap needs.
+* Truncation is not termination: at a 40-step time limit the return is bootstrapped with
+  V(final observation); only a crash (``terminated``) cuts the value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tqdm.auto import tqdm
+
+from jaxguard import envs, rollouts
+from jaxguard import policy as policy_lib
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters; each field is a flag of ``python -m experiments.train``."""
+
+    backend: str = "envpool"
+    """simulator backend to train on: envpool (fast C++ port) or highway-env (reference)"""
+    total_steps: int = 3_000_000
+    """environment steps to train for (all slots together)"""
+    num_envs: int = 32
+    """parallel env slots"""
+    num_steps: int = 64
+    """rollout length per slot and update (batch = num_envs × num_steps)"""
+    epochs: int = 10
+    """passes over each batch"""
+    minibatches: int = 4
+    """minibatches per epoch"""
+    lr: float = 5e-4
+    """Adam learning rate"""
+    anneal_lr: bool = True
+    """decay the learning rate linearly to 0 over training"""
+    gamma: float = 0.95
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """GAE λ"""
+    clip_eps: float = 0.2
+    """PPO ratio clip"""
+    ent_coef: float = 0.01
+    """entropy bonus weight"""
+    vf_coef: float = 0.5
+    """value loss weight"""
+    max_grad_norm: float = 0.5
+    """global gradient-norm clip"""
+    hidden: int = 256
+    """hidden units per layer (the paper: 256)"""
+    seed: int = 0
+    """seed of the network init, the action sampling and the env slots"""
+    eval_every: int = 10
+    """greedy evaluation every this many updates (0: never)"""
+    eval_episodes: int = 512
+    """episodes per greedy evaluation (on fixed seeds, the same every time)"""
+    select_min_speed: float = 23.5
+    """best checkpoint = lowest eval crash rate among evals with mean speed >= this (m/s)"""
+
+    @property
+    def batch_size(self) -> int:
+        return self.num_envs * self.num_steps
+
+    @property
+    def num_updates(self) -> int:
+        return max(1, self.total_steps // self.batch_size)
+
+    def validate(self) -> PPOConfig:
+        envs.check_backend(self.backend)
+        positive = ("total_steps", "num_envs", "num_steps", "epochs", "minibatches", "hidden")
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.batch_size % self.minibatches:
+            raise ValueError(
+                f"num_envs × num_steps = {self.batch_size} must be divisible by "
+                f"minibatches = {self.minibatches}"
+            )
+        for name in ("gamma", "gae_lambda"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        for name in ("lr", "clip_eps", "max_grad_norm"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        for name in ("ent_coef", "vf_coef", "eval_every", "eval_episodes", "seed"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        return self
+
+
+class Batch(NamedTuple):
+    """One rollout, time-major: every field (T, N, ...)."""
+
+    obs: jax.Array  # (T, N, 5, 4)
+    action: jax.Array  # (T, N) int32
+    logp: jax.Array  # (T, N) log-prob of the action under the sampling policy
+    value: jax.Array  # (T, N) V(obs_t)
+    reward: jax.Array  # (T, N)
+    terminated: jax.Array  # (T, N) float: the episode ended in a crash at this step
+    done: jax.Array  # (T, N) float: terminated or truncated at this step
+    valid: jax.Array  # (T, N) float: 0 on NEXT_STEP reset steps (action ignored)
+
+
+# --------------------------------------------------------------------------- pure pieces
+
+
+def actor_critic(params, obs, hidden: int = 256):
+    """obs (..., 5, 4) -> (logits (..., A), value (...))."""
+    x = policy_lib.flatten_obs(obs)
+    logits, _, _ = policy_lib.Actor(hidden).apply({"params": params["actor"]}, x)
+    value = policy_lib.Critic(hidden).apply({"params": params["critic"]}, x)
+    return logits, value
+
+
+def sample_action(params, obs, key, hidden: int = 256):
+    """Sample from the policy: (action (N,), log-prob (N,), value (N,))."""
+    logits, value = actor_critic(params, obs, hidden)
+    action = jax.random.categorical(key, logits)
+    logp = jnp.take_along_axis(jax.nn.log_softmax(logits), action[..., None], -1)[..., 0]
+    return action.astype(jnp.int32), logp, value
+
+
+def compute_gae(reward, value, next_value, terminated, done, gamma: float, gae_lambda: float):
+    """Generalised advantage estimates, time-major (T, N) arrays, by a reverse ``lax.scan``.
+
+    ``next_value[t]`` is V(obs_{t+1}); at a time limit that is V(final observation), so the
+    bootstrap is right. A crash zeroes the bootstrap; any episode end stops the recursion.
+    """
+    delta = reward + gamma * (1.0 - terminated) * next_value - value
+
+    def step(carry, xs):
+        d, dn = xs
+        adv = d + gamma * gae_lambda * (1.0 - dn) * carry
+        return adv, adv
+
+    _, adv = jax.lax.scan(step, jnp.zeros_like(value[0]), (delta, done), reverse=True)
+    return adv, adv + value
+
+
+def compute_gae_loop(reward, value, next_value, terminated, done, gamma, gae_lambda):
+    """Plain NumPy loop version of ``compute_gae`` (the test reference)."""
+    reward, value, next_value = map(np.asarray, (reward, value, next_value))
+    terminated, done = np.asarray(terminated), np.asarray(done)
+    adv = np.zeros_like(value)
+    last = np.zeros_like(value[0])
+    for t in reversed(range(len(reward))):
+        delta = reward[t] + gamma * (1 - terminated[t]) * next_value[t] - value[t]
+        last = delta + gamma * gae_lambda * (1 - done[t]) * last
+        adv[t] = last
+    return adv, adv + value
+
+
+def _wmean(x, w):
+    return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
+
+
+def ppo_loss(params, mb, cfg: PPOConfig):
+    """Clipped surrogate + value loss − entropy bonus on a flat minibatch, masked by ``valid``."""
+    obs, action, old_logp, adv, ret, w = mb
+    logits, value = actor_critic(params, obs, cfg.hidden)
+    logp_all = jax.nn.log_softmax(logits)
+    logp = jnp.take_along_axis(logp_all, action[:, None], -1)[:, 0]
+    ratio = jnp.exp(logp - old_logp)
+    mu = _wmean(adv, w)
+    sd = jnp.sqrt(_wmean((adv - mu) ** 2, w))
+    adv = (adv - mu) / (sd + 1e-8)
+    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv)
+    v_loss = 0.5 * (value - ret) ** 2
+    entropy = -(jnp.exp(logp_all) * logp_all).sum(-1)
+    loss = _wmean(pg, w) + cfg.vf_coef * _wmean(v_loss, w) - cfg.ent_coef * _wmean(entropy, w)
+    stats = {
+        "pg_loss": _wmean(pg, w),
+        "v_loss": _wmean(v_loss, w),
+        "entropy": _wmean(entropy, w),
+        "approx_kl": _wmean((ratio - 1) - (logp - old_logp), w),
+        "clip_frac": _wmean((jnp.abs(ratio - 1) > cfg.clip_eps).astype(jnp.float32), w),
+    }
+    return loss, stats
+
+
+def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
+    lr = cfg.lr
+    if cfg.anneal_lr:
+        steps = cfg.num_updates * cfg.epochs * cfg.minibatches
+        lr = optax.linear_schedule(cfg.lr, 0.0, steps)
+    return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
+
+
+def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
+    """Build the jitted ``update(params, opt_state, batch, last_value, key)``."""
+
+    def update(params, opt_state, batch: Batch, last_value, key):
+        next_value = jnp.concatenate([batch.value[1:], last_value[None]], 0)
+        adv, ret = compute_gae(batch.reward, batch.value, next_value, batch.terminated,
+                               batch.done, cfg.gamma, cfg.gae_lambda)
+        n = cfg.batch_size
+        flat = (
+            batch.obs.reshape(n, *envs.OBS_SHAPE),
+            batch.action.reshape(n),
+            batch.logp.reshape(n),
+            adv.reshape(n),
+            ret.reshape(n),
+            batch.valid.reshape(n),
+        )
+        grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+
+        def epoch(carry, k):
+            params, opt_state = carry
+            perm = jax.random.permutation(k, n)
+            mbs = jax.tree_util.tree_map(
+                lambda x: x[perm].reshape(cfg.minibatches, n // cfg.minibatches, *x.shape[1:]),
+                flat,
+            )
+
+            def minibatch(carry, mb):
+                params, opt_state = carry
+                (_, stats), grads = grad_fn(params, mb, cfg)
+                updates, opt_state = tx.update(grads, opt_state, params)
+                return (optax.apply_updates(params, updates), opt_state), stats
+
+            return jax.lax.scan(minibatch, (params, opt_state), mbs)
+
+        (params, opt_state), stats = jax.lax.scan(
+            epoch, (params, opt_state), jax.random.split(key, cfg.epochs)
+        )
+        stats = jax.tree_util.tree_map(jnp.mean, stats)
+        stats["explained_var"] = 1 - _wmean((ret - batch.value) ** 2, batch.valid) / (
+            _wmean((ret - _wmean(ret, batch.valid)) ** 2, batch.valid) + 1e-8
+        )
+        return params, opt_state, stats
+
+    return jax.jit(update)
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def _state_dict(params, opt_state, key, update_idx, best):
+    return {
+        "params": params,
+        "opt_state": opt_state,
+        "key": jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key,
+        "update": np.int64(update_idx),
+        "best_score": np.float64(best),
+    }
+
+
+def save_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key, update_idx, best):
+    """Resumable training state: flax bytes (+ the JSON config beside it)."""
+    data = flax.serialization.to_bytes(_state_dict(params, opt_state, key, update_idx, best))
+    policy_lib._atomic_write(run_dir / "train_state.msgpack", data)
+    policy_lib._atomic_write(
+        run_dir / "config.json", (json.dumps(dataclasses.asdict(cfg), indent=2) + "\n").encode()
+    )
+
+
+def load_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key):
+    template = _state_dict(params, opt_state, key, 0, np.inf)
+    path = run_dir / "train_state.msgpack"
+    try:
+        st = flax.serialization.from_bytes(template, path.read_bytes())
+    except Exception as e:
+        raise ValueError(f"training checkpoint {str(path)!r} is corrupt: {e}") from None
+    return st["params"], st["opt_state"], jnp.asarray(st["key"]), int(st["update"]), float(
+        st["best_score"])
+
+
+def selection_score(summary: dict[str, Any], min_speed: float) -> float:
+    """Lower is better: the crash rate if fast enough, else 1 + the speed shortfall."""
+    if summary["mean_speed"] >= min_speed:
+        return float(summary["crash_rate"])
+    return 1.0 + float(min_speed - summary["mean_speed"])
+
+
+# --------------------------------------------------------------------------- the driver
+
+
+def train(
+    cfg: PPOConfig,
+    run_dir: str | os.PathLike | None = None,
+    *,
+    env=None,
+    eval_env_fn=None,
+    resume: bool = False,
+    progress: bool = True,
+):
+    """Train PPO; return ``(params, history)``.
+
+    ``env`` defaults to ``cfg.num_envs`` slots of ``cfg.backend`` (any object with the
+    ``VecEnv`` interface works: the tests pass probe envs). With ``run_dir`` it writes
+    ``last.msgpack``/``best.msgpack`` policies, ``train_state.msgpack`` (resumable with
+    ``resume=True``) and ``log.jsonl``. ``eval_env_fn()`` builds the greedy-evaluation env.
+    """
+    cfg.validate()
+    run_dir = Path(run_dir) if run_dir is not None else None
+    key = jax.random.PRNGKey(cfg.seed)
+    key, k_init = jax.random.split(key)
+    params = policy_lib.init_params(k_init, cfg.hidden)
+    tx = make_optimizer(cfg)
+    opt_state = tx.init(params)
+    start, best = 0, math.inf
+    if run_dir is not None:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        if (run_dir / "train_state.msgpack").exists():
+            if not resume:
+                raise FileExistsError(
+                    f"{str(run_dir)!r} already holds a training run: pass --resume to continue "
+                    "it, or choose another --run-dir"
+                )
+            old = json.loads((run_dir / "config.json").read_text())
+            if old != dataclasses.asdict(cfg):
+                diff = {k: (old.get(k), v) for k, v in dataclasses.asdict(cfg).items()
+                        if old.get(k) != v}
+                raise ValueError(f"--resume with a changed config (old, new): {diff}")
+            params, opt_state, key, start, best = load_train_state(
+                run_dir, cfg, params, opt_state, key)
+    own_env = env is None
+    if own_env:
+        # A resumed run draws fresh episodes: the slot seeds move on with the update index.
+        base = cfg.seed * 1_000_003 + start * cfg.num_envs
+        env = envs.make_vec_env(cfg.backend, cfg.num_envs, base % (2**31 - cfg.num_envs))
+    if eval_env_fn is None and cfg.eval_every and env.__class__ is envs.VecEnv:
+        n_eval = min(64, cfg.eval_episodes) or 1
+        per = max(1, cfg.eval_episodes // n_eval)
+        # Fixed evaluation seeds, far from the training seeds, identical at every evaluation.
+        eval_env_fn = lambda: (envs.make_vec_env(cfg.backend, n_eval, 2**30), per)
+
+    update = make_update(cfg, tx)
+    step_fn = jax.jit(lambda p, o, k: sample_action(p, o, k, cfg.hidden))
+    value_fn = jax.jit(lambda p, o: actor_critic(p, o, cfg.hidden)[1])
+    greedy = jax.jit(lambda p, o: jnp.argmax(actor_critic(p, o, cfg.hidden)[0], -1))
+
+    n, T = env.num_envs, cfg.num_steps
+    obs = env.reset()
+    resetting = np.zeros(n, bool)
+    ep_ret, ep_len = np.zeros(n), np.zeros(n, np.int64)
+    recent = deque(maxlen=200)  # (return, length, crashed) of the last finished episodes
+    history = []
+    log = open(run_dir / "log.jsonl", "a") if run_dir is not None else None
+    bar = tqdm(total=cfg.num_updates * cfg.batch_size, initial=start * cfg.batch_size,
+               disable=not progress, unit="step", unit_scale=True, desc="ppo")
+    t0 = time.time()
+    buf = {k: np.zeros((T, n) + s, d) for k, s, d in [
+        ("obs", envs.OBS_SHAPE, np.float32), ("action", (), np.int32), ("logp", (), np.float32),
+        ("value", (), np.float32), ("reward", (), np.float32), ("terminated", (), np.float32),
+        ("done", (), np.float32), ("valid", (), np.float32)]}
+    try:
+        for u in range(start, cfg.num_updates):
+            for t in range(T):
+                key, k = jax.random.split(key)
+                action, logp, value = jax.device_get(step_fn(params, obs, k))
+                next_obs, reward, term, trunc, info = env.step(action)
+                term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
+                live = ~resetting
+                buf["obs"][t], buf["action"][t], buf["logp"][t] = obs, action, logp
+                buf["value"][t], buf["reward"][t] = value, reward * live
+                buf["terminated"][t] = term & live
+                buf["done"][t] = (term | trunc) & live
+                buf["valid"][t] = live
+                ep_ret += reward * live
+                ep_len += live
+                for i in np.flatnonzero(live & (term | trunc)):
+                    recent.append((ep_ret[i], ep_len[i], bool(term[i])))
+                ep_ret[resetting], ep_len[resetting] = 0.0, 0
+                resetting = live & (term | trunc)
+                obs = next_obs
+            last_value = value_fn(params, obs)
+            key, k = jax.random.split(key)
+            batch = Batch(**{f: jnp.asarray(buf[f]) for f in Batch._fields})
+            params, opt_state, stats = update(params, opt_state, batch, last_value, k)
+            stats = {k_: float(v) for k_, v in stats.items()}
+            bar.update(cfg.batch_size)
+            row = {"update": u + 1, "steps": (u + 1) * cfg.batch_size,
+                   "wall_s": round(time.time() - t0, 2), **stats}
+            if recent:
+                r = np.array(recent, np.float64)
+                row.update(ep_return=r[:, 0].mean(), ep_length=r[:, 1].mean(),
+                           crash_rate=r[:, 2].mean())
+            last_update = u + 1 == cfg.num_updates
+            if eval_env_fn is not None and cfg.eval_every and (
+                    (u + 1) % cfg.eval_every == 0 or last_update):
+                eval_env, per = eval_env_fn()
+                with eval_env:
+                    rec = rollouts.run_episodes(
+                        eval_env, lambda o, _t, p=params: np.asarray(greedy(p, o)), per,
+                        keep_reset_obs=False)
+                s = rollouts.summarize(rec)
+                score = selection_score(s, cfg.select_min_speed)
+                row.update(eval_crash_rate=s["crash_rate"], eval_speed=s["mean_speed"],
+                           eval_return=s["return"], eval_score=score)
+                if score < best:
+                    best = score
+                    row["best"] = True
+                    if run_dir is not None:
+                        policy_lib.save_policy(run_dir / "best.msgpack", params, _meta(cfg, row))
+            bar.set_postfix_str(
+                f"sps {(u + 1 - start) * cfg.batch_size / max(row['wall_s'], 1e-9):.0f} "
+                f"ret {row.get('ep_return', 0):.1f} len {row.get('ep_length', 0):.1f} "
+                f"crash {100 * row.get('crash_rate', 0):.0f}%"
+                + (f" | eval crash {100 * row['eval_crash_rate']:.1f}% "
+                   f"v {row['eval_speed']:.1f}" if "eval_score" in row else ""))
+            history.append(row)
+            if log is not None:
+                log.write(json.dumps(row) + "\n")
+                log.flush()
+                if (u + 1) % max(cfg.eval_every, 10) == 0 or last_update:
+                    policy_lib.save_policy(run_dir / "last.msgpack", params, _meta(cfg, row))
+                    save_train_state(run_dir, cfg, params, opt_state, key, u + 1, best)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+        if own_env:
+            env.close()
+    return params, history
+
+
+def _meta(cfg: PPOConfig, row: dict[str, Any]) -> dict[str, Any]:
+    return {"hidden": cfg.hidden, "ppo": dataclasses.asdict(cfg),
+            "trained_steps": row["steps"], "eval": {k: row[k] for k in row if k.startswith("eval")}}

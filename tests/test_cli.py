@@ -1,0 +1,40 @@
+import pytest
+
+from experiments import evaluate, parity, train
+
+
+def _fails(main, argv, capsys, *needles):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+
+
+def test_evaluate_bad_input(capsys, tmp_path):
+    _fails(evaluate.main, ["--backend", "carla"], capsys, "invalid choice: 'carla'")
+    _fails(evaluate.main, ["--episodes", "0"], capsys, "--episodes must be >= 1, got 0")
+    _fails(evaluate.main, ["--policy", str(tmp_path / "x.msgpack")], capsys, "not found")
+    _fails(evaluate.main, ["--policy", "fastest"], capsys, "fastest")
+
+
+def test_train_bad_input(capsys, tmp_path):
+    _fails(train.main, ["--gamma", "2", "--run-dir", str(tmp_path)], capsys,
+           "gamma must lie in [0, 1], got 2.0")
+    _fails(train.main, ["--minibatches", "3", "--run-dir", str(tmp_path)], capsys, "divisible")
+    _fails(train.main, ["--backend", "x"], capsys, "invalid choice")
+    assert not any(tmp_path.iterdir())  # nothing written before the error
+
+
+def test_parity_bad_input(capsys):
+    _fails(parity.main, ["--policies", "slower,fast"], capsys, "unknown ['fast']")
+    _fails(parity.main, ["--highway-episodes", "0"], capsys, "--highway-episodes must be >= 1")
+
+
+@pytest.mark.parametrize("mod", [evaluate, parity, train])
+def test_help_documents_every_flag(mod):
+    parser = mod.build_parser()
+    for action in parser._actions:
+        if action.option_strings and action.dest != "help":
+            assert action.help and len(action.help) > 5, action.dest

@@ -1,0 +1,145 @@
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from probe_envs import ProbeEnv, sign_obs, step_obs, zeros_obs
+
+from jaxguard import policy as policy_lib
+from jaxguard import ppo
+
+PROBE = ppo.PPOConfig(num_envs=16, num_steps=16, epochs=4, minibatches=2, lr=1e-3,
+                      anneal_lr=False, total_steps=16 * 16 * 80, eval_every=0, seed=0)
+
+
+def _value(params, obs):
+    return np.asarray(ppo.actor_critic(params, jnp.asarray(obs))[1])
+
+
+def test_gae_scan_matches_loop():
+    rng = np.random.default_rng(0)
+    T, N = 37, 5
+    reward = rng.normal(size=(T, N)).astype(np.float32)
+    value = rng.normal(size=(T, N)).astype(np.float32)
+    next_value = rng.normal(size=(T, N)).astype(np.float32)
+    done = (rng.random((T, N)) < 0.2).astype(np.float32)
+    terminated = done * (rng.random((T, N)) < 0.5)
+    a1, r1 = ppo.compute_gae(reward, value, next_value, terminated, done, 0.9, 0.8)
+    a2, r2 = ppo.compute_gae_loop(reward, value, next_value, terminated, done, 0.9, 0.8)
+    np.testing.assert_allclose(np.asarray(a1), a2, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r1), r2, rtol=1e-5, atol=1e-5)
+
+
+def test_gae_bootstraps_truncation_but_not_termination():
+    # One step, reward 1, V(next) = 10: truncation bootstraps, a crash does not.
+    one = np.ones((1, 1), np.float32)
+    zero = np.zeros((1, 1), np.float32)
+    adv_trunc, _ = ppo.compute_gae(one, zero, 10 * one, zero, one, 0.5, 0.9)
+    adv_term, _ = ppo.compute_gae(one, zero, 10 * one, one, one, 0.5, 0.9)
+    assert float(adv_trunc[0, 0]) == pytest.approx(1 + 0.5 * 10)
+    assert float(adv_term[0, 0]) == pytest.approx(1.0)
+
+
+def test_constant_reward_value_is_one_over_one_minus_gamma():
+    # Reward 1 forever, cut by 5-step time limits: only a correct truncation bootstrap
+    # gives V = 1 / (1 - γ) = 5 (without it V would average about 3).
+    env = ProbeEnv(16, zeros_obs, lambda o, a, t: np.ones(len(a)), horizon=5, terminate=False)
+    cfg = dataclasses.replace(PROBE, gamma=0.8, total_steps=16 * 16 * 150)
+    params, _ = ppo.train(cfg, env=env, progress=False)
+    v = _value(params, np.zeros((1, 5, 4), np.float32))[0]
+    assert v == pytest.approx(5.0, abs=0.35)
+
+
+def test_observation_dependent_reward():
+    env = ProbeEnv(16, sign_obs, lambda o, a, t: o[:, 0, 0], horizon=1)
+    params, _ = ppo.train(PROBE, env=env, progress=False)
+    obs = np.zeros((2, 5, 4), np.float32)
+    obs[:, 0, 0] = [1.0, -1.0]
+    np.testing.assert_allclose(_value(params, obs), [1.0, -1.0], atol=0.15)
+
+
+def test_two_step_discounting():
+    # Reward 1 only at the end of a 2-step episode: V(first) = γ, V(second) = 1.
+    env = ProbeEnv(16, step_obs, lambda o, a, t: (np.asarray(t) == 1).astype(float), horizon=2)
+    cfg = dataclasses.replace(PROBE, gamma=0.5)
+    params, _ = ppo.train(cfg, env=env, progress=False)
+    obs = np.zeros((2, 5, 4), np.float32)
+    obs[:, 0, 0] = [1.0, -1.0]
+    np.testing.assert_allclose(_value(params, obs), [0.5, 1.0], atol=0.12)
+
+
+def test_action_dependent_reward_learns_the_best_action():
+    env = ProbeEnv(16, sign_obs, lambda o, a, t: (a == 3).astype(float), horizon=1)
+    params, _ = ppo.train(PROBE, env=env, progress=False)
+    obs = np.zeros((2, 5, 4), np.float32)
+    obs[:, 0, 0] = [1.0, -1.0]
+    logits, value = ppo.actor_critic(params, jnp.asarray(obs))
+    assert np.all(np.asarray(jnp.argmax(logits, -1)) == 3)
+    assert np.all(np.asarray(value) > 0.8)
+
+
+def test_action_and_observation_dependent_reward():
+    # Reward 1 for LANE_LEFT (0) when obs = +1 and for LANE_RIGHT (2) when obs = -1.
+    def reward(o, a, t):
+        return np.where(o[:, 0, 0] > 0, a == 0, a == 2).astype(float)
+
+    env = ProbeEnv(16, sign_obs, reward, horizon=1)
+    params, _ = ppo.train(PROBE, env=env, progress=False)
+    obs = np.zeros((2, 5, 4), np.float32)
+    obs[:, 0, 0] = [1.0, -1.0]
+    logits, _ = ppo.actor_critic(params, jnp.asarray(obs))
+    assert list(np.asarray(jnp.argmax(logits, -1))) == [0, 2]
+
+
+def test_update_compiles_once():
+    cfg = dataclasses.replace(PROBE, num_envs=4, num_steps=8)
+    tx = ppo.make_optimizer(cfg)
+    params = policy_lib.init_params(jax.random.PRNGKey(0))
+    opt_state = tx.init(params)
+    update = ppo.make_update(cfg, tx)
+    T, N = cfg.num_steps, cfg.num_envs
+    z = jnp.zeros((T, N))
+    batch = ppo.Batch(jnp.zeros((T, N, 5, 4)), jnp.zeros((T, N), jnp.int32), z, z, z, z, z,
+                      jnp.ones((T, N)))
+    for i in range(3):
+        params, opt_state, _ = update(params, opt_state, batch, jnp.zeros(N),
+                                      jax.random.PRNGKey(i))
+    assert update._cache_size() == 1  # one compilation for three calls of the same shape
+
+
+def test_train_smoke_on_envpool_checkpoints_and_resume(tmp_path):
+    cfg = ppo.PPOConfig(num_envs=8, num_steps=16, epochs=2, minibatches=2,
+                        total_steps=8 * 16 * 10, eval_every=5, eval_episodes=16)
+    params, hist = ppo.train(cfg, tmp_path / "run", progress=False)
+    assert len(hist) == 10 and all(np.isfinite(h["v_loss"]) for h in hist)
+    assert "eval_crash_rate" in hist[4] and "eval_crash_rate" in hist[9]
+    for name in ("best.msgpack", "best.json", "last.msgpack", "train_state.msgpack", "log.jsonl"):
+        assert (tmp_path / "run" / name).exists()
+    pol = policy_lib.load_policy(tmp_path / "run" / "last.msgpack")
+    np.testing.assert_allclose(
+        np.asarray(pol.logits(jnp.zeros((3, 5, 4)))),
+        np.asarray(ppo.actor_critic(params, jnp.zeros((3, 5, 4)))[0]), rtol=1e-6)
+    # Starting again without --resume is refused; with resume the run is already complete.
+    with pytest.raises(FileExistsError, match="resume"):
+        ppo.train(cfg, tmp_path / "run", progress=False)
+    longer = dataclasses.replace(cfg, total_steps=8 * 16 * 12)
+    with pytest.raises(ValueError, match="changed config"):
+        ppo.train(longer, tmp_path / "run", resume=True, progress=False)
+    _, hist2 = ppo.train(cfg, tmp_path / "run", resume=True, progress=False)
+    assert hist2 == []
+    state = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert state["total_steps"] == cfg.total_steps
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("backend", "carla", "unknown backend 'carla'"),
+    ("num_envs", 0, "num_envs must be >= 1"),
+    ("minibatches", 3, "divisible"),
+    ("gamma", 1.5, "gamma must lie in"),
+    ("lr", 0.0, "lr must be > 0"),
+])
+def test_config_validation(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(ppo.PPOConfig(), **{field: value}).validate()
