@@ -19,9 +19,11 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m experiments.train",
         description="Train the PPO driving agent (actor 2×256 tanh, separate critic) on "
         "highway-fast-v0 with 40-step episodes. Writes RUN_DIR/{best,last}.msgpack policies "
-        "(+ .json configs), a resumable train_state.msgpack and log.jsonl. The best policy is "
-        "the greedy evaluation with the lowest crash rate among those at least "
-        "--select-min-speed fast.",
+        "(+ .json configs), every evaluated policy in RUN_DIR/evals/, a resumable "
+        "train_state.msgpack and log.jsonl. The best policy is the fastest greedy evaluation "
+        "with mean speed >= --select-min-speed and crash rate <= --select-max-crash (or the "
+        "nearest to both). Speed on 2 cores: about 3k env-steps/s on envpool (3M steps: about "
+        "17 minutes), about 40 on highway-env.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS))

@@ -77,7 +77,9 @@ class PPOConfig:
     eval_episodes: int = 512
     """episodes per greedy evaluation (on fixed seeds, the same every time)"""
     select_min_speed: float = 23.5
-    """best checkpoint = lowest eval crash rate among evals with mean speed >= this (m/s)"""
+    """best checkpoint: the fastest greedy evaluation with mean speed >= this (m/s) and ..."""
+    select_max_crash: float = 0.06
+    """... crash rate <= this; if none qualifies, the one closest to both (see selection_score)"""
 
     @property
     def batch_size(self) -> int:
@@ -104,6 +106,8 @@ class PPOConfig:
         for name in ("lr", "clip_eps", "max_grad_norm"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+        if not 0.0 <= self.select_max_crash <= 1.0:
+            raise ValueError(f"select_max_crash must lie in [0, 1], got {self.select_max_crash}")
         for name in ("ent_coef", "vf_coef", "eval_every", "eval_episodes", "seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -287,11 +291,12 @@ def load_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key):
         st["best_score"])
 
 
-def selection_score(summary: dict[str, Any], min_speed: float) -> float:
-    """Lower is better: the crash rate if fast enough, else 1 + the speed shortfall."""
-    if summary["mean_speed"] >= min_speed:
-        return float(summary["crash_rate"])
-    return 1.0 + float(min_speed - summary["mean_speed"])
+def selection_score(summary: dict[str, Any], min_speed: float, max_crash: float) -> float:
+    """Lower is better. The violation of the two targets, one crash-rate point over weighing
+    as much as 0.1 m/s under; among evaluations that meet both, the fastest."""
+    violation = 10.0 * max(0.0, summary["crash_rate"] - max_crash) + max(
+        0.0, min_speed - summary["mean_speed"])
+    return float(violation - 1e-3 * summary["mean_speed"])
 
 
 # --------------------------------------------------------------------------- the driver
@@ -407,9 +412,12 @@ def train(
                         eval_env, lambda o, _t, p=params: np.asarray(greedy(p, o)), per,
                         keep_reset_obs=False)
                 s = rollouts.summarize(rec)
-                score = selection_score(s, cfg.select_min_speed)
+                score = selection_score(s, cfg.select_min_speed, cfg.select_max_crash)
                 row.update(eval_crash_rate=s["crash_rate"], eval_speed=s["mean_speed"],
                            eval_return=s["return"], eval_score=score)
+                if run_dir is not None:
+                    policy_lib.save_policy(run_dir / "evals" / f"step{row['steps']:09d}.msgpack",
+                                           params, _meta(cfg, row))
                 if score < best:
                     best = score
                     row["best"] = True

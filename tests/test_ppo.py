@@ -115,6 +115,7 @@ def test_train_smoke_on_envpool_checkpoints_and_resume(tmp_path):
     params, hist = ppo.train(cfg, tmp_path / "run", progress=False)
     assert len(hist) == 10 and all(np.isfinite(h["v_loss"]) for h in hist)
     assert "eval_crash_rate" in hist[4] and "eval_crash_rate" in hist[9]
+    assert len(list((tmp_path / "run" / "evals").glob("*.msgpack"))) == 2
     for name in ("best.msgpack", "best.json", "last.msgpack", "train_state.msgpack", "log.jsonl"):
         assert (tmp_path / "run" / name).exists()
     pol = policy_lib.load_policy(tmp_path / "run" / "last.msgpack")
@@ -143,3 +144,13 @@ def test_train_smoke_on_envpool_checkpoints_and_resume(tmp_path):
 def test_config_validation(field, value, match):
     with pytest.raises(ValueError, match=match):
         dataclasses.replace(ppo.PPOConfig(), **{field: value}).validate()
+
+
+def test_selection_prefers_the_fastest_safe_policy():
+    def score(crash, speed):
+        return ppo.selection_score({"crash_rate": crash, "mean_speed": speed}, 23.5, 0.06)
+
+    assert score(0.05, 24.0) < score(0.02, 23.6)  # both meet the targets: faster wins
+    assert score(0.05, 23.6) < score(0.01, 22.0)  # meeting both beats missing one
+    assert score(0.05, 22.0) < score(0.20, 22.5)  # 14 crash points over outweigh 0.5 m/s
+    assert score(0.05, 21.0) < score(0.05, 20.0)
