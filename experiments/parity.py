@@ -37,12 +37,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--highway-envs", type=int, default=8, help="highway-env slots")
     p.add_argument("--seed", type=int, default=0, help="first slot seed (both backends)")
     p.add_argument("--out", type=Path, default=Path("experiments/results/parity"),
-                   help="output folder")
+                   help="output folder; finished runs are cached in OUT/cache and reused")
     return p
 
 
-def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, progress=True):
-    """The study as a dict (what parity.json holds)."""
+def _cache_key(name, agent_spec, backend, n, slots, seed) -> str:
+    tag = name
+    if name == "agent":
+        import hashlib
+
+        from jaxguard import policy as policy_lib
+
+        path = policy_lib.SHIPPED_POLICY if agent_spec == "shipped" else Path(agent_spec)
+        tag = "agent-" + hashlib.sha256(Path(path).with_suffix(".msgpack").read_bytes()).hexdigest()[:12]
+    return f"{tag}_{backend}_n{n}_slots{slots}_seed{seed}.npz"
+
+
+def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, progress=True,
+        cache_dir: Path | None = None):
+    """The study as a dict (what parity.json holds). With ``cache_dir``, each finished
+    (policy, backend) run is kept there as .npz and reused by a later call, so a killed
+    study loses only the run in progress."""
     out = {"meta": {"episodes": {"envpool": episodes, "highway-env": highway_episodes},
                     "seed": seed, "agent": agent_spec, "wall_s": {}},
            "policies": {}, "reset_obs": None}
@@ -51,11 +66,26 @@ def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, 
         rec = {}
         for backend, n, slots in (("envpool", episodes, 64),
                                   ("highway-env", highway_episodes, highway_envs)):
-            act, _ = make_actor(agent_spec if name == "agent" else name, seed)
-            t0 = time.time()
-            rec[backend] = rollouts.collect(backend, act, n, seed=seed, num_envs=slots,
-                                            progress=f"{name} on {backend}" if progress else False)
-            out["meta"]["wall_s"][f"{name}/{backend}"] = round(time.time() - t0, 1)
+            cached = None
+            if cache_dir is not None:
+                cached = cache_dir / _cache_key(name, agent_spec, backend, n, slots, seed)
+            if cached is not None and cached.exists():
+                with np.load(cached, allow_pickle=False) as z:
+                    rec[backend] = {k: z[k] for k in z.files if k != "wall_s"}
+                    out["meta"]["wall_s"][f"{name}/{backend}"] = float(z["wall_s"])
+            else:
+                act, _ = make_actor(agent_spec if name == "agent" else name, seed)
+                t0 = time.time()
+                rec[backend] = rollouts.collect(
+                    backend, act, n, seed=seed, num_envs=slots,
+                    progress=f"{name} on {backend}" if progress else False)
+                wall = round(time.time() - t0, 1)
+                out["meta"]["wall_s"][f"{name}/{backend}"] = wall
+                if cached is not None:
+                    cache_dir.mkdir(parents=True, exist_ok=True)
+                    tmp = cached.with_name(cached.stem + ".tmp.npz")
+                    np.savez(tmp, wall_s=wall, **rec[backend])
+                    tmp.replace(cached)
             resets[backend].append(rec[backend])
         cmp = parity.compare_episodes(rec["envpool"], rec["highway-env"])
         cmp["summary"] = {b: rollouts.summarize(rec[b]) for b in rec}
@@ -145,7 +175,7 @@ def main(argv=None) -> int:
     except OSError as e:
         parser.error(f"--out {str(args.out)!r} cannot be created: {e}")
     res = run(policies, args.policy, args.episodes, args.highway_episodes, args.seed,
-              args.highway_envs)
+              args.highway_envs, cache_dir=args.out / "cache")
     tmp = args.out / "parity.json.tmp"
     tmp.write_text(json.dumps(res, indent=2) + "\n")
     tmp.replace(args.out / "parity.json")

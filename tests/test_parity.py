@@ -28,3 +28,13 @@ def test_small_parity_study(tmp_path):
     assert (tmp_path / "parity.png").stat().st_size > 10_000
     json.dumps(res)  # serialisable as written by the CLI
     assert np.isfinite(slower["return"]["diff"])
+
+
+def test_parity_runs_are_cached_and_reused(tmp_path):
+    a = parity_cli.run(["idle"], "shipped", episodes=64, highway_episodes=2, seed=1,
+                       highway_envs=2, progress=False, cache_dir=tmp_path)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["idle_envpool_n64_slots64_seed1.npz", "idle_highway-env_n2_slots2_seed1.npz"]
+    b = parity_cli.run(["idle"], "shipped", episodes=64, highway_episodes=2, seed=1,
+                       highway_envs=2, progress=False, cache_dir=tmp_path)
+    assert a == b
