@@ -32,8 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="comma-separated, from: " + ", ".join(POLICIES))
     p.add_argument("--policy", default="shipped", help="checkpoint used as 'agent'")
     p.add_argument("--episodes", type=int, default=1000, help="episodes per policy on envpool")
-    p.add_argument("--highway-episodes", type=int, default=1000,
-                   help="episodes per policy on highway-env")
+    p.add_argument("--highway-episodes", default="1000",
+                   help="episodes per policy on highway-env: one number, or per policy as "
+                   "'slower=500,idle=1000,...' (policies not named get 1000)")
     p.add_argument("--highway-envs", type=int, default=8, help="highway-env slots")
     p.add_argument("--seed", type=int, default=0, help="first slot seed (both backends)")
     p.add_argument("--out", type=Path, default=Path("experiments/results/parity"),
@@ -58,6 +59,8 @@ def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, 
     """The study as a dict (what parity.json holds). With ``cache_dir``, each finished
     (policy, backend) run is kept there as .npz and reused by a later call, so a killed
     study loses only the run in progress."""
+    if isinstance(highway_episodes, int):
+        highway_episodes = {name: highway_episodes for name in policies}
     out = {"meta": {"episodes": {"envpool": episodes, "highway-env": highway_episodes},
                     "seed": seed, "agent": agent_spec, "wall_s": {}},
            "policies": {}, "reset_obs": None}
@@ -65,7 +68,7 @@ def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, 
     for name in policies:
         rec = {}
         for backend, n, slots in (("envpool", episodes, 64),
-                                  ("highway-env", highway_episodes, highway_envs)):
+                                  ("highway-env", highway_episodes[name], highway_envs)):
             cached = None
             if cache_dir is not None:
                 cached = cache_dir / _cache_key(name, agent_spec, backend, n, slots, seed)
@@ -98,8 +101,8 @@ def run(policies, agent_spec, episodes, highway_episodes, seed, highway_envs=8, 
 def write_markdown(res, path: Path) -> None:
     m = res["meta"]
     lines = ["# Backend parity: envpool HighwayFast-v0 vs highway-env highway-fast-v0", "",
-             (f"Same slot seeds from {m['seed']}; envpool {m['episodes']['envpool']} and "
-              f"highway-env {m['episodes']['highway-env']} episodes per policy; agent = "
+             (f"Same slot seeds from {m['seed']}; envpool {m['episodes']['envpool']} episodes "
+              f"per policy, highway-env {m['episodes']['highway-env']}; agent = "
               f"`{m['agent']}`. Differences are envpool − highway-env with 95 % intervals "
               "(crash rate: Newcombe; means: Welch). ✓ = the interval contains 0."), "",
              "| policy | statistic | envpool | highway-env | difference [95 % CI] | |",
@@ -155,6 +158,23 @@ def plot(res, path: Path) -> None:
     plt.close(fig)
 
 
+def parse_counts(text: str, policies) -> dict[str, int]:
+    """'1000' or 'slower=500,idle=1000' -> {policy: episodes} (unnamed policies: 1000)."""
+    if "=" not in text:
+        counts = {p: int(text) for p in policies}
+    else:
+        counts = {p: 1000 for p in policies}
+        for item in text.split(","):
+            name, _, n = item.partition("=")
+            if name.strip() not in policies:
+                raise ValueError(f"policy {name.strip()!r} is not in --policies")
+            counts[name.strip()] = int(n)
+    bad = {p: n for p, n in counts.items() if n < 1}
+    if bad:
+        raise ValueError(f"episode counts must be >= 1, got {bad}")
+    return counts
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -162,7 +182,11 @@ def main(argv=None) -> int:
     bad = [p for p in policies if p not in POLICIES]
     if bad or not policies:
         parser.error(f"--policies: unknown {bad or policies!r}; expected from {', '.join(POLICIES)}")
-    for name in ("episodes", "highway_episodes", "highway_envs"):
+    try:
+        highway_episodes = parse_counts(args.highway_episodes, policies)
+    except ValueError as e:
+        parser.error(f"--highway-episodes {args.highway_episodes!r}: {e}")
+    for name in ("episodes", "highway_envs"):
         if getattr(args, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if "agent" in policies:
@@ -174,7 +198,7 @@ def main(argv=None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         parser.error(f"--out {str(args.out)!r} cannot be created: {e}")
-    res = run(policies, args.policy, args.episodes, args.highway_episodes, args.seed,
+    res = run(policies, args.policy, args.episodes, highway_episodes, args.seed,
               args.highway_envs, cache_dir=args.out / "cache")
     tmp = args.out / "parity.json.tmp"
     tmp.write_text(json.dumps(res, indent=2) + "\n")

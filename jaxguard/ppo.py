@@ -59,7 +59,7 @@ class PPOConfig:
     gamma: float = 0.95
     """discount factor"""
     gae_lambda: float = 0.95
-    """GAE λ"""
+    """λ of generalised advantage estimation (bias-variance trade-off)"""
     clip_eps: float = 0.2
     """PPO ratio clip"""
     ent_coef: float = 0.01

@@ -29,7 +29,8 @@ def test_train_bad_input(capsys, tmp_path):
 
 def test_parity_bad_input(capsys):
     _fails(parity.main, ["--policies", "slower,fast"], capsys, "unknown ['fast']")
-    _fails(parity.main, ["--highway-episodes", "0"], capsys, "--highway-episodes must be >= 1")
+    _fails(parity.main, ["--highway-episodes", "0"], capsys, "counts must be >= 1")
+    _fails(parity.main, ["--highway-episodes", "fast=3"], capsys, "not in --policies")
 
 
 @pytest.mark.parametrize("mod", [evaluate, parity, train])
