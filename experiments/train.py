@@ -33,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="continue the run in --run-dir from its last checkpoint")
     p.add_argument("--export", type=Path, default=None,
                    help="after training, copy the best policy to this .msgpack path (+ .json)")
+    p.add_argument("--export-which", choices=("best", "last"), default="best",
+                   help="which policy --export copies: the selected best or the final one")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -52,7 +54,7 @@ def main(argv=None) -> int:
     except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    best = args.run_dir / "best.msgpack"
+    best = args.run_dir / f"{args.export_which}.msgpack"
     if not best.exists():
         best = args.run_dir / "last.msgpack"
     last = history[-1] if history else {}
