@@ -37,12 +37,12 @@ def test_highway_backend_is_the_plain_gym_env():
             o, r, te, tr, info = env.step(np.array([a]))
             o_ref, r_ref, te_ref, tr_ref, info_ref = ref.step(a)
             np.testing.assert_array_equal(o[0], o_ref)
-            assert r[0] == pytest.approx(r_ref) and te[0] == te_ref
+            assert r[0] == pytest.approx(r_ref) and te[0] == te_ref and tr[0] == tr_ref
             assert info["speed"][0] == pytest.approx(info_ref["speed"])
 
 
 def test_idle_crashes_and_crash_flags(idle_records):
-    backend, rec = idle_records
+    _backend, rec = idle_records
     assert len(rec["crashed"]) == 8
     # Always IDLE crashes ~99 % of the time (SPEC baselines), well before the 40-step limit.
     assert rec["crashed"].mean() >= 0.75

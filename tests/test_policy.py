@@ -61,7 +61,7 @@ def test_wrong_observation_shape(pol):
 
 
 def test_missing_and_corrupt_checkpoints(pol, tmp_path):
-    _, params, path = pol
+    _, _params, path = pol
     with pytest.raises(FileNotFoundError, match="nope.msgpack"):
         jaxguard.load_policy(tmp_path / "nope.msgpack")
     bad = tmp_path / "bad.msgpack"
