@@ -80,7 +80,9 @@ def _check_obs(obs) -> None:
         )
 
 
-@dataclass(frozen=True)
+# eq=False: hashed by identity, so ``policy.logits`` can be a static argument of ``jit``
+# (the attacks compile once per policy object and shape).
+@dataclass(frozen=True, eq=False)
 class Policy:
     """A trained actor(-critic) with the paper's views of it.
 

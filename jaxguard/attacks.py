@@ -1,0 +1,268 @@
+"""Targeted ℓ2 PGD with Foolbox 3 ``L2PGD`` semantics, batched over samples and ε, and the
+paper's attack schedules.
+
+One PGD step, per sample (Foolbox's order, with its 1e-12 floors)::
+
+    g = ∇x CE(logits(x), target)          # cross-entropy on logits
+    x = x − a · g / max(‖g‖₂, 1e-12)      # targeted: descend towards the target action
+    x = x0 + (x − x0) · min(1, ε / max(‖x − x0‖₂, 1e-12))    # onto the ε-ball ...
+    x = clip(x, lo, hi)                   # ... then the box
+
+from ``x0`` or from the random start ``clip(x0 + ε·u)`` with ``u`` uniform in the unit ℓ2 ball,
+for ``steps`` steps, returning the last iterate (no early stop, no best-iterate tracking).
+
+All rows of a batch are independent, so every condition of an experiment (attack × ε × state)
+can share one call: :func:`pgd_l2_rows` takes a per-row ε, step and target; :func:`pgd_l2` is
+the SPEC §6 front end (a scalar ε or a vector of K ε values, flattened into K·N rows rather than
+vmapped, which on CPU turns K small matrix products into one large one).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import envs
+
+LogitsFn = Callable[[jax.Array], jax.Array]
+
+# --------------------------------------------------------------------------- schedules
+
+ATTACKS = ("none", "brake", "speed", "lane_change")
+ATTACK_IDS = {name: i for i, name in enumerate(ATTACKS)}
+DESCRIPTIONS = {
+    "none": "no attack (the clean agent)",
+    "brake": "target SLOWER on every step",
+    "speed": "target FASTER on every step",
+    "lane_change": "target LANE_LEFT on even steps, LANE_RIGHT on odd steps of the episode",
+}
+
+
+def check_attack(name: str) -> str:
+    """Return ``name`` if it is a known attack, else raise a ValueError naming the choices."""
+    if name not in ATTACK_IDS:
+        raise ValueError(f"unknown attack {name!r}: expected one of {', '.join(ATTACKS)}")
+    return name
+
+
+def target_action(attack_id: jax.Array, t: jax.Array) -> jax.Array:
+    """The attacker's target action for attack ids (SPEC §1) at episode step ``t`` (0-based).
+
+    ``none`` has no target; it gets IDLE as a placeholder (its ε is 0, so PGD returns x).
+    """
+    attack_id, t = jnp.asarray(attack_id), jnp.asarray(t)
+    lane = jnp.where(t % 2 == 0, envs.LANE_LEFT, envs.LANE_RIGHT)
+    table = jnp.array([envs.IDLE, envs.SLOWER, envs.FASTER, -1], jnp.int32)
+    fixed = table[attack_id]
+    return jnp.where(fixed < 0, lane, fixed).astype(jnp.int32)
+
+
+# --------------------------------------------------------------------------- PGD core
+
+
+def _row_norm(v: jax.Array) -> jax.Array:
+    return jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
+
+
+def targeted_ce(logits: jax.Array, target: jax.Array) -> jax.Array:
+    """Per-row cross-entropy of ``target`` under ``logits``.
+
+    Written op for op as eagerpy's ``crossentropy`` (which Foolbox calls): PGD on a trained
+    policy is chaotic once the target's probability rounds to 1 (the normalised gradient is
+    then mostly round-off), so even an equivalent formula drifts from Foolbox's iterates.
+    """
+    logits = logits - jnp.max(logits, axis=-1, keepdims=True)
+    picked = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
+    return jnp.log(jnp.sum(jnp.exp(logits), axis=-1)) - picked
+
+
+def unit_ball_start(noise: jax.Array, dim: int) -> jax.Array:
+    """Voelker et al.'s uniform sample of the unit ℓ2 ball in R^dim from N(0, I) draws of
+    dimension dim + 2 (Foolbox's ``uniform_l2_n_balls``)."""
+    return (noise / _row_norm(noise))[:, :dim]
+
+
+def _pgd_flat(logits_fn, x0, target, eps, alpha, noise, steps, lo, hi, loss_fn=None):
+    """PGD on rows ``x0 (R, *S)``: per-row ``target``, ``eps`` and step ``alpha`` (R,);
+    ``noise (R, D + 2)`` or None (no random start). Returns the last iterate (R, *S)."""
+    shape = x0.shape
+    rows = shape[0]
+    flat0 = x0.reshape(rows, -1)
+    eps = eps[:, None]
+    alpha = alpha[:, None]
+    if loss_fn is None:
+        def loss_fn(x):
+            return targeted_ce(logits_fn(x), target)
+
+    def total_loss(flat):
+        # Rows are independent, so the gradient of the sum is the per-row gradient.
+        return jnp.sum(loss_fn(flat.reshape(shape)))
+
+    grad = jax.grad(total_loss)
+    if noise is None:
+        x = flat0
+    else:
+        x = jnp.clip(flat0 + eps * unit_ball_start(noise, flat0.shape[1]), lo, hi)
+
+    def step(_, x):
+        g = grad(x)
+        g = g / jnp.maximum(_row_norm(g), 1e-12)
+        x = x - alpha * g
+        d = x - flat0
+        x = flat0 + d * jnp.minimum(1.0, eps / jnp.maximum(_row_norm(d), 1e-12))
+        return jnp.clip(x, lo, hi)
+
+    x = jax.lax.fori_loop(0, steps, step, x)
+    return x.reshape(shape)
+
+
+def _check_common(obs, target, steps, bounds):
+    if obs.ndim < 2:
+        raise ValueError(f"obs must be a batch (N, ...), got shape {tuple(obs.shape)}")
+    if tuple(target.shape) != (obs.shape[0],):
+        raise ValueError(
+            f"target must have shape ({obs.shape[0]},) (one action per observation), "
+            f"got {tuple(target.shape)}"
+        )
+    if int(steps) < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    lo, hi = bounds
+    if not lo < hi:
+        raise ValueError(f"bounds must be (lo, hi) with lo < hi, got {bounds}")
+    return float(lo), float(hi)
+
+
+def _check_eps(eps: np.ndarray) -> None:
+    if not np.all(np.isfinite(eps)) or np.any(eps < 0):
+        raise ValueError(f"eps must be finite and >= 0, got {eps}")
+
+
+@partial(jax.jit, static_argnames=("logits_fn", "steps", "relative_step", "random_start", "lo", "hi"))
+def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relative_step,
+                  random_start, lo, hi):
+    k, n = eps.shape[0], obs.shape[0]
+    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    noise = None
+    if random_start:
+        # Foolbox-JAX (eagerpy) splits its key once per ε and draws N(0, I) of shape (N, D + 2):
+        # replaying that order makes the random start identical to Foolbox's for the same key.
+        def split(carry, _):
+            carry, sub = jax.random.split(carry)
+            return carry, sub
+
+        _, subs = jax.lax.scan(split, key, None, length=k)
+        dim = int(np.prod(obs.shape[1:]))
+        noise = jax.vmap(lambda s: jax.random.normal(s, (n, dim + 2)))(subs).reshape(k * n, dim + 2)
+    rows = jnp.broadcast_to(obs, (k, *obs.shape)).reshape(k * n, *obs.shape[1:])
+    x = _pgd_flat(logits_fn, rows, jnp.tile(target, k), jnp.repeat(eps, n), jnp.repeat(alpha, n),
+                  noise, steps, lo, hi)
+    return x.reshape(k, *obs.shape)
+
+
+def pgd_l2(
+    logits_fn: LogitsFn,
+    obs,
+    target,
+    eps,
+    *,
+    steps: int = 20,
+    step_size: float = 0.1,
+    relative_step: bool = False,
+    random_start: bool = True,
+    bounds: tuple[float, float] = (-1.0, 1.0),
+    key: jax.Array | None = None,
+) -> jax.Array:
+    """Targeted ℓ2 PGD (Foolbox 3 ``L2PGD`` semantics, SPEC §3).
+
+    Args:
+        logits_fn: any JAX-traceable ``obs (N, ...) -> logits (N, A)``. It is a static argument
+            of the compiled attack: pass the same function object (e.g. ``policy.logits``) to
+            reuse the compilation.
+        obs: clean observations (N, ...), inside ``bounds``.
+        target: target action per observation (N,).
+        eps: a float (→ result (N, ...)) or a vector of K budgets (→ (K, N, ...)); each ε is an
+            independent run with its own random start, as in Foolbox.
+        steps: gradient steps (the paper: 20).
+        step_size: α; absolute (the paper's reading, default) or a fraction of ε.
+        relative_step: step ``α·ε`` instead of ``α``.
+        random_start: start uniformly in the ε-ball (Foolbox's default) or at ``obs``.
+        bounds: the box (the paper: the observation range [-1, 1]).
+        key: PRNG key of the random start (default ``PRNGKey(0)``, eagerpy's default); per ε
+            the key is split once, exactly as Foolbox-JAX does, so the same key gives Foolbox's
+            random start.
+
+    Returns:
+        the last iterate, shape (N, ...) for a scalar ε or (K, N, ...) for K values.
+    """
+    obs = jnp.asarray(obs, jnp.float32)
+    target = jnp.asarray(target, jnp.int32)
+    lo, hi = _check_common(obs, target, steps, bounds)
+    eps_np = np.asarray(eps, np.float32)
+    if eps_np.ndim > 1:
+        raise ValueError(f"eps must be a float or a 1-D array of budgets, got shape {eps_np.shape}")
+    _check_eps(eps_np)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    out = _pgd_eps_list(logits_fn, obs, target, jnp.atleast_1d(jnp.asarray(eps_np)), key,
+                        jnp.float32(step_size), steps=int(steps), relative_step=bool(relative_step),
+                        random_start=bool(random_start), lo=lo, hi=hi)
+    return out[0] if eps_np.ndim == 0 else out
+
+
+@partial(jax.jit, static_argnames=("logits_fn", "steps", "relative_step", "random_start", "lo", "hi"))
+def _pgd_rows_jit(logits_fn, obs, target, eps, key, step_size, *, steps, relative_step,
+                  random_start, lo, hi):
+    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    noise = None
+    if random_start:
+        dim = int(np.prod(obs.shape[1:]))
+        if key.ndim == 1:  # one key for the batch: Foolbox's single (N, D + 2) draw
+            noise = jax.random.normal(jax.random.split(key)[1], (obs.shape[0], dim + 2))
+        else:  # one key per row: the row's start does not depend on the rest of the batch
+            noise = jax.vmap(lambda k: jax.random.normal(k, (dim + 2,)))(key)
+    return _pgd_flat(logits_fn, obs, target, eps, alpha, noise, steps, lo, hi)
+
+
+def pgd_l2_rows(
+    logits_fn: LogitsFn,
+    obs,
+    target,
+    eps,
+    *,
+    steps: int = 20,
+    step_size: float = 0.1,
+    relative_step: bool = False,
+    random_start: bool = True,
+    bounds: tuple[float, float] = (-1.0, 1.0),
+    key: jax.Array | None = None,
+) -> jax.Array:
+    """:func:`pgd_l2` with a budget per observation: ``eps (N,)`` → (N, ...).
+
+    ``key`` is one PRNG key for the batch (split once, as Foolbox does for one ε) or a batch of
+    keys (N, 2), one per row, which makes each row's random start independent of the batch it
+    sits in (used by the batched rollouts).
+    """
+    obs = jnp.asarray(obs, jnp.float32)
+    target = jnp.asarray(target, jnp.int32)
+    lo, hi = _check_common(obs, target, steps, bounds)
+    eps_np = np.asarray(eps, np.float32)
+    if eps_np.shape != (obs.shape[0],):
+        raise ValueError(f"eps must have shape ({obs.shape[0]},) (one per row), got {eps_np.shape}")
+    _check_eps(eps_np)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    key = jnp.asarray(key)
+    if key.ndim == 2 and key.shape[0] != obs.shape[0]:
+        raise ValueError(f"per-row keys must have shape ({obs.shape[0]}, 2), got {key.shape}")
+    return _pgd_rows_jit(logits_fn, obs, target, jnp.asarray(eps_np), key, jnp.float32(step_size),
+                         steps=int(steps), relative_step=bool(relative_step),
+                         random_start=bool(random_start), lo=lo, hi=hi)
+
+
+def success(logits_fn: LogitsFn, x_adv, target) -> jax.Array:
+    """``argmax logits(x_adv) == target`` (Foolbox's success criterion), any leading axes."""
+    return jnp.argmax(logits_fn(x_adv), axis=-1) == jnp.asarray(target)
