@@ -80,6 +80,9 @@ class PPOConfig:
     """best checkpoint: the fastest greedy evaluation with mean speed >= this (m/s) and ..."""
     select_max_crash: float = 0.06
     """... crash rate <= this; if none qualifies, the one closest to both (see selection_score)"""
+    init_from: str = ""
+    """start from this policy checkpoint's actor and critic instead of a fresh init (fine-tuning,
+    e.g. a discount curriculum: a fast low-γ policy refined with a higher γ); empty: fresh"""
 
     @property
     def batch_size(self) -> int:
@@ -323,6 +326,14 @@ def train(
     key = jax.random.PRNGKey(cfg.seed)
     key, k_init = jax.random.split(key)
     params = policy_lib.init_params(k_init, cfg.hidden)
+    if cfg.init_from:
+        start_pol = policy_lib.load_policy(cfg.init_from)
+        if "critic" not in start_pol.params or start_pol.hidden_size != cfg.hidden:
+            raise ValueError(
+                f"init_from {cfg.init_from!r} must hold an actor and a critic of hidden size "
+                f"{cfg.hidden}, got hidden {start_pol.hidden_size} and parts "
+                f"{sorted(start_pol.params)}")
+        params = jax.tree_util.tree_map(jnp.asarray, start_pol.params)
     tx = make_optimizer(cfg)
     opt_state = tx.init(params)
     start, best = 0, math.inf
