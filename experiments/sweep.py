@@ -60,6 +60,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="highway-env worker processes (default: one per core)")
     p.add_argument("--out", type=Path, default=Path("results/sweep"),
                    help="output folder (results.json, crash_rate.csv, crash_rate.png)")
+    p.add_argument("--detectors", default="all",
+                   help="comma-separated detectors for the detection experiment (Table 1, Fig. 2, "
+                   "AUC against eps), from: ABOD, CBLOF, FeatureBagging, HBOS, IForest, KNN, "
+                   "AvgKNN, LOF, MCD, OCSVM, PCA; 'all' (the paper's eleven) or 'none' (skip)")
+    p.add_argument("--clean-episodes", type=int, default=1500,
+                   help="clean episodes (the paper: 1500 = 500 detector-training + 1000 test "
+                   "samples, one random step each); with --detectors none: --episodes")
+    p.add_argument("--train-samples", type=int, default=500,
+                   help="clean samples the scaler and detectors are fitted on (the paper: 500)")
+    p.add_argument("--detect-eps", type=float, default=3.0,
+                   help="the eps of Table 1 and Figure 2 (must be in --eps)")
+    p.add_argument("--fprs", default="0.01,0.05,0.1",
+                   help="false-positive rates at which the TPR is reported")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -89,10 +102,37 @@ def check_args(parser, args):
         parser.error(f"--eps: budgets must be finite and >= 0, got {bad}")
     if len(set(args.eps_list)) != len(args.eps_list):
         parser.error(f"--eps: duplicate budgets in {args.eps!r}")
-    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0)):
+    from jaxguard import detection, detectors
+
+    if args.detectors.strip() == "none":
+        args.detector_list = []
+    elif args.detectors.strip() == "all":
+        args.detector_list = list(detectors.NAMES)
+    else:
+        try:
+            args.detector_list = detection.check_names(
+                parse_list(args.detectors, "detectors", str))
+        except ValueError as e:
+            parser.error(f"--detectors: {e}")
+    try:
+        args.fpr_list = parse_list(args.fprs, "fprs", float)
+    except ValueError as e:
+        parser.error(str(e))
+    bad = [f for f in args.fpr_list if not 0 < f < 1]
+    if bad:
+        parser.error(f"--fprs: rates must lie in (0, 1), got {bad}")
+    if args.detector_list:
+        if args.detect_eps not in args.eps_list or args.detect_eps == 0:
+            parser.error(f"--detect-eps {args.detect_eps:g} must be one of the budgets > 0 in "
+                         f"--eps ({args.eps})")
+        if not 0 < args.train_samples < args.clean_episodes:
+            parser.error(f"--train-samples must lie in (0, --clean-episodes = "
+                         f"{args.clean_episodes}), got {args.train_samples}")
+    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0),
+                     ("clean_episodes", 2)):
         v = getattr(args, name)
         if v is not None and v < lo:
-            parser.error(f"--{name} must be >= {lo}, got {v}")
+            parser.error(f"--{name.replace('_', '-')} must be >= {lo}, got {v}")
     if not (math.isfinite(args.step_size) and args.step_size > 0):
         parser.error(f"--step-size must be > 0, got {args.step_size}")
     try:
@@ -108,6 +148,32 @@ def check_args(parser, args):
         args.policy_obj = load_policy(None if args.policy == "shipped" else args.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
+
+
+def run_detection(args, conds, recs) -> list[dict]:
+    """Table 1, Figure 2 and AUC against eps from the sweep's own episodes (SPEC §4b)."""
+    from jaxguard import detection, results
+
+    t0 = time.time()
+    z_train, z_test = detection.split_clean(recs[0]["z_sample"], args.train_samples, args.seed)
+    z_attacked = {(c.attack, c.eps): r["z_sample"] for c, r in zip(conds, recs)
+                  if c.attack != "none"}
+    fitted = detection.fit_detectors(args.detector_list, z_train, args.seed)
+    rows, rocs = detection.evaluate(fitted, z_test, z_attacked, args.fpr_list)
+    table = detection.auc_table_markdown(rows, args.detect_eps, args.attack_list)
+    results.atomic_write(args.out / "auc_table.md",
+                         f"AUC at eps = {args.detect_eps:g} ({len(z_test)} clean test samples, "
+                         f"{args.episodes} per attack; detectors fitted on {len(z_train)} clean "
+                         f"samples)\n\n{table}\n")
+    flat = [{**{k: v for k, v in r.items() if k != "tpr_at_fpr"},
+             **{f"tpr_at_fpr_{k}": v for k, v in r["tpr_at_fpr"].items()}} for r in rows]
+    cols = list(flat[0]) if flat else []
+    results.atomic_write(args.out / "detection.csv", results.to_csv(flat, cols))
+    detection.plot_roc(rocs, args.detect_eps, args.attack_list, args.out / "roc.png")
+    detection.plot_auc_vs_eps(rows, args.attack_list, args.out / "auc_vs_eps.png")
+    print(f"detection: {len(args.detector_list)} detectors in {time.time() - t0:.0f} s\n{table}",
+          file=sys.stderr)
+    return rows
 
 
 def main(argv=None) -> int:
@@ -127,9 +193,17 @@ def main(argv=None) -> int:
           f"{'x eps' if args.relative_step else 'absolute'}, "
           f"{'no ' if args.no_random_start else ''}random start", file=sys.stderr)
     t0 = time.time()
-    recs = campaign.run_conditions(args.policy_obj, conds, args.episodes, backend=args.backend,
+    counts = [args.episodes] * len(conds)
+    if args.detector_list:
+        counts[0] = args.clean_episodes  # the clean condition also feeds the detectors
+    recs = campaign.run_conditions(args.policy_obj, conds, counts, backend=args.backend,
                                    slots=slots, seed=args.seed, pgd=pgd, workers=args.workers,
+                                   keep_hidden=bool(args.detector_list),
                                    progress=not args.no_progress)
+    wall_rollouts = time.time() - t0
+    detection_rows = []
+    if args.detector_list:
+        detection_rows = run_detection(args, conds, recs)
     wall = time.time() - t0
     rows = results.crash_table(conds, recs, args.attack_list, args.eps_list)
     meta = {
@@ -147,7 +221,9 @@ def main(argv=None) -> int:
         "episodes_per_s": round(sum(len(r["crashed"]) for r in recs) / wall, 1),
         "versions": results.versions(),
     }
-    out = {"meta": meta, "crash_rate": rows, "detection": [], "guarded": []}
+    meta["wall_s_rollouts"] = round(wall_rollouts, 2)
+    meta["detectors"] = args.detector_list
+    out = {"meta": meta, "crash_rate": rows, "detection": detection_rows, "guarded": []}
     results.write_json(args.out / "results.json", out)
     results.atomic_write(args.out / "crash_rate.csv", results.to_csv(rows, results.CRASH_COLUMNS))
     alpha = f"α={args.step_size:g}{'·ε' if args.relative_step else ''}"

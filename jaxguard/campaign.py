@@ -70,8 +70,12 @@ RECORD_FIELDS = ("slot", "seed", "episode", "crashed", "length", "mean_speed", "
                  "target_frac", "mean_delta")
 
 
-def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool):
-    """Jitted ``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots."""
+def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None):
+    """Jitted ``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots.
+
+    ``monitors``: ``{name: (score_fn, thresholds (F,))}``; each scores z1 ‖ z2 of the received
+    observation and compares it with its thresholds (output ``alarm (M, n_monitors, F)``)."""
+    monitors = monitors or {}
     lo, hi = pgd.bounds
     actor = Actor(hidden)
 
@@ -94,8 +98,14 @@ def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool):
             "target": target,
             "delta": jnp.sqrt(jnp.sum((x_adv - obs).reshape(obs.shape[0], -1) ** 2, axis=-1)),
         }
+        z = jnp.concatenate([z1, z2], axis=-1)
+        if monitors:
+            scores = jnp.stack([f(z) for f, _ in monitors.values()], axis=1)
+            thr = jnp.stack([jnp.asarray(t, jnp.float32) for _, t in monitors.values()])
+            out["score"] = scores
+            out["alarm"] = scores[:, :, None] > thr[None]
         if keep_hidden:
-            out["z"] = jnp.concatenate([z1, z2], axis=-1)
+            out["z"] = z
             # one uniform per row and step for the reservoir sample of a random episode step
             out["u"] = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(row_keys)
         return out
@@ -113,6 +123,7 @@ def run_conditions(
     seed: int = 0,
     pgd: PGDConfig = PGDConfig(),
     keep_hidden: bool = False,
+    monitors: dict | None = None,
     workers: int | None = None,
     progress: bool = False,
 ) -> list[dict[str, np.ndarray]]:
@@ -123,6 +134,11 @@ def run_conditions(
     NaN for ``none``), ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and, with
     ``keep_hidden``, ``z_sample (E, 2H)``: z1 ‖ z2 of the observation received at one uniformly
     random step of the episode (reservoir-sampled, seeded), with ``sample_t`` its step index.
+
+    With ``monitors`` (``{name: (score_fn, thresholds (F,))}``, see :mod:`jaxguard.guard`) every
+    step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
+    first step whose score exceeded the threshold, −1 if none), ``flagged (E, n, F)`` (how many
+    steps did) and ``max_score (E, n)``: the guarded outcome of each episode follows exactly.
     """
     envs.check_backend(backend)
     if not conditions:
@@ -143,7 +159,14 @@ def run_conditions(
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     hidden = policy.hidden_size
-    step_fn = make_step_fn(hidden, pgd, keep_hidden)
+    step_fn = make_step_fn(hidden, pgd, keep_hidden, monitors)
+    n_mon = len(monitors or {})
+    n_thr = max((len(np.atleast_1d(t)) for _, t in (monitors or {}).values()), default=0)
+    if monitors and any(len(np.atleast_1d(t)) != n_thr for _, t in monitors.values()):
+        raise ValueError("every monitor must have the same number of thresholds")
+    first_alarm = np.full((m, n_mon, n_thr), -1, np.int64)
+    flagged = np.zeros((m, n_mon, n_thr), np.int64)
+    max_score = np.full((m, n_mon), -np.inf)
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
     j_attack, j_eps, j_seeds = jnp.asarray(attack_id), jnp.asarray(eps), jnp.asarray(seeds, jnp.int32)
@@ -157,6 +180,7 @@ def run_conditions(
     resetting = np.zeros(m, bool)
     rows: list[list[tuple]] = [[] for _ in range(n_cond)]
     zs: list[list[np.ndarray]] = [[] for _ in range(n_cond)]
+    mons: list[list[tuple]] = [[] for _ in range(n_cond)]
     bar = tqdm(total=int(quota.sum()), disable=not progress, unit="ep", desc="episodes",
                leave=False)
     with envs.VecEnv(backend, m, seeds, workers=workers) as env:
@@ -180,6 +204,13 @@ def run_conditions(
                 take = live & (np.asarray(out["u"]) * (t + 1) < 1.0)
                 z_keep[take] = np.asarray(out["z"])[take]
                 t_keep[take] = t[take]
+            if n_mon:
+                alarm = np.asarray(out["alarm"]) & live[:, None, None]
+                new = alarm & (first_alarm < 0)
+                first_alarm[new] = np.broadcast_to(t[:, None, None], new.shape)[new]
+                flagged += alarm
+                sc = np.asarray(out["score"], np.float64)
+                max_score[live] = np.maximum(max_score[live], sc[live])
             t[live] += 1
             ended = live & (term | trunc)
             for i in np.flatnonzero(ended):
@@ -192,13 +223,18 @@ def run_conditions(
                                     acc_delta[i] / t[i], t_keep[i]))
                     if keep_hidden:
                         zs[c].append(z_keep[i].copy())
+                    if n_mon:
+                        mons[c].append((first_alarm[i].copy(), flagged[i].copy(),
+                                        max_score[i].copy()))
                     done[c] += 1
                     bar.update(1)
                     bar.set_postfix(conditions=f"{int(np.sum(done >= quota))}/{n_cond}")
                 ep_index[i] += 1
             # Slots that were resetting now hold the first observation of a new episode.
-            for a in (t, acc_speed, acc_ret, acc_hit, acc_delta):
+            for a in (t, acc_speed, acc_ret, acc_hit, acc_delta, flagged):
                 a[resetting] = 0
+            first_alarm[resetting] = -1
+            max_score[resetting] = -np.inf
             resetting = ended
     bar.close()
     results = []
@@ -209,6 +245,10 @@ def run_conditions(
         rec["sample_t"] = np.asarray(cols[-1], np.int64)
         if keep_hidden:
             rec["z_sample"] = np.stack(zs[c])
+        if n_mon:
+            fa, fl, mx = zip(*mons[c])
+            rec["first_alarm"], rec["flagged"], rec["max_score"] = (np.stack(fa), np.stack(fl),
+                                                                    np.stack(mx))
         results.append(rec)
     return results
 

@@ -95,6 +95,16 @@ def write_json(path, obj) -> Path:
     return atomic_write(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
 
 
+def save_figure(fig, path) -> Path:
+    """Render a matplotlib figure to PNG in memory, then write it atomically."""
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    return atomic_write(path, buf.getvalue())
+
+
 def plot_crash_rate(rows: list[dict], path, title: str) -> Path:
     """Crash rate against ε, one line per attack, with Wilson 95 % bands (the paper's Fig. 3,
     solid lines)."""
@@ -120,7 +130,4 @@ def plot_crash_rate(rows: list[dict], path, title: str) -> Path:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=120)
-    plt.close(fig)
-    return atomic_write(path, buf.getvalue())
+    return save_figure(fig, path)

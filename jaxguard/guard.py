@@ -1,0 +1,83 @@
+"""The guarded agent (paper §5, Figure 3): action space A* = A ∪ {failsafe}.
+
+The guard scores the agent's hidden state z1 ‖ z2 on every observation it receives; when the
+score exceeds ρ it takes the failsafe action (pull over to the emergency lane) instead of the
+agent's action, and the episode stops there: a safe stop, not a crash. ρ is set on held-out
+clean data for a target false-positive rate (the paper: 10 %).
+
+Because the guard changes nothing before its first alarm, a guarded episode is the unguarded
+episode cut at its first alarm (SPEC §4b). The sweep uses that: it scores every step of the
+unguarded attacked rollouts once, and the guarded outcome for every detector and threshold
+follows exactly (:func:`guarded_outcomes`). ``tests/test_guard.py`` checks the shortcut
+against a real closed-loop run of :class:`GuardedPolicy`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import envs
+from jaxguard.policy import Policy
+
+FAILSAFE = envs.NUM_ACTIONS  # id 5: the action added to A
+ACTIONS_STAR = (*envs.ACTIONS, "FAILSAFE")
+
+ScoreFn = Callable[[jax.Array], jax.Array]  # hidden (n, 2H) -> anomaly score (n,)
+
+
+def make_score_fn(scaler, detector) -> ScoreFn:
+    """z (n, 2H) -> score (n,): the fitted StandardScaler, then the detector.
+
+    Detectors with a jax.numpy score (``detector.score_fn()``) stay traceable and
+    differentiable; the others are called on the host through ``jax.pure_callback``, so the
+    guard can sit inside a jitted step either way.
+    """
+    mean = jnp.asarray(scaler.mean_, jnp.float32)
+    scale = jnp.asarray(scaler.scale_, jnp.float32)
+    if hasattr(detector, "score_fn"):
+        f = detector.score_fn()
+
+        def score(z):
+            return jnp.asarray(f((z - mean) / scale), jnp.float32)
+    else:
+        def host(x):
+            return np.asarray(detector.decision_function(np.asarray(x, np.float64)), np.float32)
+
+        def score(z):
+            x = (z - mean) / scale
+            return jax.pure_callback(host, jax.ShapeDtypeStruct(z.shape[:1], jnp.float32), x)
+    return score
+
+
+@dataclass(frozen=True, eq=False)
+class GuardedPolicy:
+    """``act(obs)`` in A* = {0..4} ∪ {FAILSAFE}: FAILSAFE exactly when score(z(obs)) > rho."""
+
+    policy: Policy
+    score_fn: ScoreFn
+    rho: float
+
+    def score(self, obs: jax.Array) -> jax.Array:
+        return self.score_fn(self.policy.hidden(obs).reshape(-1, 2 * self.policy.hidden_size)
+                             ).reshape(obs.shape[:-2])
+
+    def alarm(self, obs: jax.Array) -> jax.Array:
+        return self.score(obs) > self.rho
+
+    def act(self, obs: jax.Array) -> jax.Array:
+        return jnp.where(self.alarm(obs), FAILSAFE, self.policy.act(obs)).astype(jnp.int32)
+
+
+def guarded_outcomes(crashed: np.ndarray, first_alarm: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-episode outcome with the guard from the unguarded episode and its first alarm step
+    (−1: none). Stopped = an alarm fired (the car pulled over); crashed = it crashed without the
+    guard and no observation up to and including the last (crashing) decision raised an alarm."""
+    crashed = np.asarray(crashed, bool)
+    first_alarm = np.asarray(first_alarm)
+    stopped = first_alarm >= 0
+    return {"crashed": crashed & ~stopped, "stopped": stopped}
