@@ -1,15 +1,16 @@
-"""The ε-sweep: ``python -m experiments.sweep --help``.
+"""The paper's whole protocol in one command: ``python -m experiments.sweep --help``.
 
-Crash rate of the agent under each targeted ℓ2 PGD attack at each budget ε, all conditions
-batched in one vector env, written as results.json (SPEC §5), crash_rate.csv and crash_rate.png.
+Crash-rate sweep (attack × ε), detection experiment (Table 1, Figure 2, AUC against ε) and the
+guarded agent's closed-loop sweep (Figure 3 and the costs of the guard), on the shipped policy by
+default; writes results.json (SPEC §5), CSVs, PNG figures and REPORT.md into --out, resumably.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
-import time
 from pathlib import Path
 
 from jaxguard import attacks, envs
@@ -22,15 +23,23 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m experiments.sweep",
         description=(
-            "Crash rate of the driving agent under targeted l2 PGD (Foolbox L2PGD semantics) for "
-            "each attack x eps, with 95 %% Wilson intervals. Attacks: "
+            "The paper's protocol on a driving policy. (1) Crash rate under targeted l2 PGD "
+            "(Foolbox L2PGD semantics) for each attack x eps, 95 %% Wilson intervals. Attacks: "
             + "; ".join(f"{k}: {v}" for k, v in attacks.DESCRIPTIONS.items() if k != "none")
-            + ". Every condition runs in one vector env with one jitted attack-and-act call per "
-            "step; slots are seeded SEED, SEED+1, ... in every condition (common random numbers), "
-            "and an attack at eps 0 is the clean run itself. Speed on 2 cores: the paper-scale "
-            "sweep (3 attacks x 7 eps x 1000 episodes) takes about 1-2 minutes on envpool; on "
-            "highway-env expect about 40 env-steps/s, i.e. roughly 1 minute per 2 episodes of "
-            "every condition (--episodes 50: about 25 minutes)."),
+            + ". (2) Detection: detectors fitted on clean hidden states z1||z2 (one random step "
+            "per clean episode), scored on clean test and attacked samples: AUC (Table 1), ROC "
+            "(Figure 2), TPR at fixed FPRs, AUC against eps. (3) The guarded agent: an alarm "
+            "(score > rho at a per-step FPR) stops the episode safely; crash rate with and "
+            "without the guard (Figure 3), clean stop rate, steps to first alarm. All conditions "
+            "of a stage run in one vector env with one jitted attack-and-act call per step; "
+            "slots are seeded SEED, SEED+1, ... in every condition (common random numbers), and "
+            "an attack at eps 0 is the clean run itself. Finished stages are cached in OUT/cache: "
+            "a killed sweep started again with the same --out resumes; another configuration in "
+            "an existing --out is refused. Time on 2 cores: the default paper-scale protocol "
+            "takes a few minutes on envpool; --quick under a minute; highway-env runs about 40 "
+            "env-steps/s, i.e. about 10 minutes per 10 episodes per condition of the default "
+            "grid (--backend highway-env --episodes 20 --clean-episodes 120 --train-samples 40: "
+            "about 40 minutes)."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped",
                    help="policy checkpoint (.msgpack with its .json) or 'shipped'")
@@ -73,6 +82,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the eps of Table 1 and Figure 2 (must be in --eps)")
     p.add_argument("--fprs", default="0.01,0.05,0.1",
                    help="false-positive rates at which the TPR is reported")
+    p.add_argument("--guard-detectors", default="OCSVM",
+                   help="detectors guarding the agent in the closed-loop sweep (Figure 3; the "
+                   "paper: OCSVM), comma-separated, 'all' or 'none'")
+    p.add_argument("--guard-fprs", default="0.001,0.01,0.1",
+                   help="per-step false-positive rates that set the guard's threshold rho on "
+                   "clean test data (the paper: 0.1)")
+    p.add_argument("--compare", type=Path, default=None,
+                   help="results.json of the same sweep on the other backend: REPORT.md shows "
+                   "both crash-rate tables side by side")
+    p.add_argument("--quick", action="store_true",
+                   help="a small run in under a minute: --episodes 40, --clean-episodes 160, "
+                   "--train-samples 60, --eps 0,1.5,3.0 (flags given explicitly win)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -114,20 +135,40 @@ def check_args(parser, args):
                 parse_list(args.detectors, "detectors", str))
         except ValueError as e:
             parser.error(f"--detectors: {e}")
-    try:
-        args.fpr_list = parse_list(args.fprs, "fprs", float)
-    except ValueError as e:
-        parser.error(str(e))
-    bad = [f for f in args.fpr_list if not 0 < f < 1]
-    if bad:
-        parser.error(f"--fprs: rates must lie in (0, 1), got {bad}")
+    g = args.guard_detectors.strip()
+    if g == "none":
+        args.guard_list = []
+    elif g == "all":
+        args.guard_list = list(detectors.NAMES)
+    else:
+        try:
+            args.guard_list = detection.check_names(parse_list(g, "guard-detectors", str))
+        except ValueError as e:
+            parser.error(f"--guard-detectors: {e}")
+    for flag, attr in (("fprs", "fpr_list"), ("guard-fprs", "guard_fpr_list")):
+        try:
+            vals = parse_list(getattr(args, flag.replace("-", "_")), flag, float)
+        except ValueError as e:
+            parser.error(str(e))
+        bad = [f for f in vals if not 0 < f < 1]
+        if bad:
+            parser.error(f"--{flag}: rates must lie in (0, 1), got {bad}")
+        setattr(args, attr, vals)
+    args.compare_res = None
+    if args.compare is not None:
+        try:
+            args.compare_res = json.loads(args.compare.read_text())
+            args.compare_res["crash_rate"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            parser.error(f"--compare {str(args.compare)!r} is not a readable results.json: {e}")
+    if args.detector_list or args.guard_list:
+        if not 0 < args.train_samples < args.clean_episodes:
+            parser.error(f"--train-samples must lie in (0, --clean-episodes = "
+                         f"{args.clean_episodes}), got {args.train_samples}")
     if args.detector_list:
         if args.detect_eps not in args.eps_list or args.detect_eps == 0:
             parser.error(f"--detect-eps {args.detect_eps:g} must be one of the budgets > 0 in "
                          f"--eps ({args.eps})")
-        if not 0 < args.train_samples < args.clean_episodes:
-            parser.error(f"--train-samples must lie in (0, --clean-episodes = "
-                         f"{args.clean_episodes}), got {args.train_samples}")
     for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0),
                      ("clean_episodes", 2)):
         v = getattr(args, name)
@@ -144,98 +185,61 @@ def check_args(parser, args):
         parser.error(f"--out {str(args.out)!r} is not a writable folder: {e}")
     from jaxguard import load_policy
 
+    from jaxguard.policy import SHIPPED_POLICY
+
     try:
         args.policy_obj = load_policy(None if args.policy == "shipped" else args.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
+    from jaxguard.protocol import file_sha256
+
+    args.policy_sha256 = file_sha256(SHIPPED_POLICY if args.policy == "shipped" else
+                                     Path(args.policy).with_suffix(".msgpack"))
 
 
-def run_detection(args, conds, recs) -> list[dict]:
-    """Table 1, Figure 2 and AUC against eps from the sweep's own episodes (SPEC §4b)."""
-    from jaxguard import detection, results
-
-    t0 = time.time()
-    z_train, z_test = detection.split_clean(recs[0]["z_sample"], args.train_samples, args.seed)
-    z_attacked = {(c.attack, c.eps): r["z_sample"] for c, r in zip(conds, recs)
-                  if c.attack != "none"}
-    fitted = detection.fit_detectors(args.detector_list, z_train, args.seed)
-    rows, rocs = detection.evaluate(fitted, z_test, z_attacked, args.fpr_list)
-    table = detection.auc_table_markdown(rows, args.detect_eps, args.attack_list)
-    results.atomic_write(args.out / "auc_table.md",
-                         f"AUC at eps = {args.detect_eps:g} ({len(z_test)} clean test samples, "
-                         f"{args.episodes} per attack; detectors fitted on {len(z_train)} clean "
-                         f"samples)\n\n{table}\n")
-    flat = [{**{k: v for k, v in r.items() if k != "tpr_at_fpr"},
-             **{f"tpr_at_fpr_{k}": v for k, v in r["tpr_at_fpr"].items()}} for r in rows]
-    cols = list(flat[0]) if flat else []
-    results.atomic_write(args.out / "detection.csv", results.to_csv(flat, cols))
-    detection.plot_roc(rocs, args.detect_eps, args.attack_list, args.out / "roc.png")
-    detection.plot_auc_vs_eps(rows, args.attack_list, args.out / "auc_vs_eps.png")
-    print(f"detection: {len(args.detector_list)} detectors in {time.time() - t0:.0f} s\n{table}",
-          file=sys.stderr)
-    return rows
+QUICK = {"episodes": 40, "clean_episodes": 160, "train_samples": 60, "eps": "0,1.5,3.0"}
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.quick:
+        for k, v in QUICK.items():
+            if getattr(args, k) == parser.get_default(k):
+                setattr(args, k, v)
     check_args(parser, args)
 
-    from jaxguard import campaign, results
+    from jaxguard import protocol
 
-    pgd = campaign.PGDConfig(steps=args.steps, step_size=args.step_size,
-                             relative_step=args.relative_step,
-                             random_start=not args.no_random_start)
-    conds = campaign.sweep_conditions(args.attack_list, args.eps_list)
-    slots = args.slots or campaign.default_slots(args.backend, len(conds), args.episodes)
-    print(f"{len(conds)} conditions x {args.episodes} episodes on {args.backend} "
-          f"({slots} slots each), PGD {args.steps} steps, alpha {args.step_size:g} "
-          f"{'x eps' if args.relative_step else 'absolute'}, "
-          f"{'no ' if args.no_random_start else ''}random start", file=sys.stderr)
-    t0 = time.time()
-    counts = [args.episodes] * len(conds)
-    if args.detector_list:
-        counts[0] = args.clean_episodes  # the clean condition also feeds the detectors
-    recs = campaign.run_conditions(args.policy_obj, conds, counts, backend=args.backend,
-                                   slots=slots, seed=args.seed, pgd=pgd, workers=args.workers,
-                                   keep_hidden=bool(args.detector_list),
-                                   progress=not args.no_progress)
-    wall_rollouts = time.time() - t0
-    detection_rows = []
-    if args.detector_list:
-        detection_rows = run_detection(args, conds, recs)
-    wall = time.time() - t0
-    rows = results.crash_table(conds, recs, args.attack_list, args.eps_list)
-    meta = {
-        "backend": args.backend,
-        "policy": args.policy,
-        "episodes": args.episodes,
-        "seed": args.seed,
-        "slots_per_condition": slots,
-        "eps": args.eps_list,
-        "attacks": args.attack_list,
-        "pgd": {"steps": args.steps, "step_size": args.step_size,
-                "relative_step": args.relative_step, "random_start": not args.no_random_start,
-                "bounds": list(pgd.bounds)},
-        "wall_s": round(wall, 2),
-        "episodes_per_s": round(sum(len(r["crashed"]) for r in recs) / wall, 1),
-        "versions": results.versions(),
-    }
-    meta["wall_s_rollouts"] = round(wall_rollouts, 2)
-    meta["detectors"] = args.detector_list
-    out = {"meta": meta, "crash_rate": rows, "detection": detection_rows, "guarded": []}
-    results.write_json(args.out / "results.json", out)
-    results.atomic_write(args.out / "crash_rate.csv", results.to_csv(rows, results.CRASH_COLUMNS))
-    alpha = f"α={args.step_size:g}{'·ε' if args.relative_step else ''}"
-    results.plot_crash_rate(rows, args.out / "crash_rate.png",
-                            f"{args.policy} on {args.backend}, {args.episodes} episodes, "
-                            f"PGD {args.steps} steps {alpha}, seed {args.seed}")
+    cfg = protocol.SweepConfig(
+        policy=args.policy, policy_sha256=args.policy_sha256, backend=args.backend,
+        episodes=args.episodes, clean_episodes=args.clean_episodes, eps=tuple(args.eps_list),
+        attacks=tuple(args.attack_list), steps=args.steps, step_size=args.step_size,
+        relative_step=args.relative_step, random_start=not args.no_random_start, seed=args.seed,
+        slots=args.slots or 0, detectors=tuple(args.detector_list),
+        train_samples=args.train_samples, detect_eps=args.detect_eps, fprs=tuple(args.fpr_list),
+        guard_detectors=tuple(args.guard_list), guard_fprs=tuple(args.guard_fpr_list),
+        workers=args.workers)
+    try:
+        res = protocol.run_protocol(cfg, args.policy_obj, args.out,
+                                    progress=not args.no_progress, compare=args.compare_res)
+    except protocol.ConfigMismatch as e:
+        parser.error(str(e))
+    rows = res["crash_rate"]
+    print(f"crash rate (%) on {args.backend}, {args.episodes} episodes per cell")
     print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in args.eps_list))
     for a in args.attack_list:
         cells = [r for r in rows if r["attack"] == a]
         print(f"{a:<12} " + " ".join(f"{100 * r['rate']:5.1f}%" for r in cells))
-    print(f"wrote {args.out}/results.json, crash_rate.csv, crash_rate.png in {wall:.0f} s "
-          f"({meta['episodes_per_s']} episodes/s)")
+    if res["detection"]:
+        print(f"AUC at eps {args.detect_eps:g}: " + ", ".join(
+            f"{r['detector']}/{r['attack']} {r['auc']:.3f}" for r in res["detection"]
+            if r["eps"] == args.detect_eps))
+    for r in res["guarded"]:
+        if r["attack"] == "none":
+            print(f"guard {r['detector']} at FPR {r['fpr']:g}: clean stop rate "
+                  f"{100 * r['stop_rate']:.1f} %")
+    print(f"wrote {args.out}/REPORT.md and results.json in {res['meta']['wall_s']:.0f} s")
     return 0
 
 

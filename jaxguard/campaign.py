@@ -3,8 +3,10 @@
 Each condition owns ``slots`` env slots, seeded ``seed, seed + 1, ...`` (the same seeds in every
 condition: common random numbers, so conditions differ only by the attack). At every step one
 jitted call attacks all slots' observations with their own target and ε (``pgd_l2`` rows),
-and the agent acts greedily on what it received. A condition's episodes are taken in the order
-they finish (ties by slot), up to its quota; the loop runs until every condition has its count.
+and the agent acts greedily on what it received. Which episodes count is fixed before any is run:
+slot j of a condition with N episodes over S slots keeps its first ``N // S + (j < N % S)``
+episodes. (Taking episodes in the order they finish would favour short, i.e. crashed, episodes
+at the end of a run, and bias the crash rate upwards.) Records are ordered by (slot, episode).
 
 A slot's trajectory depends only on its seed, its condition and the step count (the random start
 of row i at vector step s uses ``fold_in(fold_in(key, seed_i), s)``), so a condition gives the same
@@ -129,7 +131,7 @@ def run_conditions(
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
-    Records (one row per episode, in finishing order): ``slot, seed, episode, crashed, length,
+    Records (one row per episode, ordered by slot then episode): ``slot, seed, episode, crashed, length,
     mean_speed, return, target_frac`` (fraction of steps the agent took the attacker's target;
     NaN for ``none``), ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and, with
     ``keep_hidden``, ``z_sample (E, 2H)``: z1 ‖ z2 of the observation received at one uniformly
@@ -176,6 +178,8 @@ def run_conditions(
     z_keep = np.zeros((m, 2 * hidden), np.float32) if keep_hidden else None
     t_keep = np.zeros(m, np.int64)
     ep_index = np.zeros(m, np.int64)
+    # per-slot quotas, fixed in advance (see the module docstring)
+    slot_quota = quota[cond_of] // slots + (slot_in < quota[cond_of] % slots)
     done = np.zeros(n_cond, np.int64)
     resetting = np.zeros(m, bool)
     rows: list[list[tuple]] = [[] for _ in range(n_cond)]
@@ -186,7 +190,7 @@ def run_conditions(
     with envs.VecEnv(backend, m, seeds, workers=workers) as env:
         obs = env.reset()
         step = 0
-        while np.any(done < quota):
+        while np.any(ep_index < slot_quota):
             out = step_fn(params, jnp.asarray(obs), j_attack, jnp.asarray(t, jnp.int32), j_eps,
                           j_seeds, step, key)
             action = np.asarray(out["action"])
@@ -215,7 +219,7 @@ def run_conditions(
             ended = live & (term | trunc)
             for i in np.flatnonzero(ended):
                 c = cond_of[i]
-                if done[c] < quota[c]:
+                if ep_index[i] < slot_quota[i]:
                     is_none = conditions[c].attack == "none"
                     rows[c].append((slot_in[i], seeds[i], ep_index[i],
                                     bool(info["crashed"][i] or term[i]), t[i], acc_speed[i] / t[i],
@@ -239,6 +243,10 @@ def run_conditions(
     bar.close()
     results = []
     for c in range(n_cond):
+        order = sorted(range(len(rows[c])), key=lambda j: (rows[c][j][0], rows[c][j][2]))
+        rows[c] = [rows[c][j] for j in order]
+        zs[c] = [zs[c][j] for j in order] if keep_hidden else zs[c]
+        mons[c] = [mons[c][j] for j in order] if n_mon else mons[c]
         cols = list(zip(*rows[c]))
         rec = {name: np.asarray(col) for name, col in zip(RECORD_FIELDS, cols)}
         rec["crashed"] = rec["crashed"].astype(bool)

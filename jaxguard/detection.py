@@ -85,7 +85,6 @@ def evaluate(fitted, z_test_clean: np.ndarray, z_attacked: dict[tuple[str, float
                 "tpr_at_fpr": tpr_at_fpr(clean, s, fprs),
                 "n_clean": int(len(clean)),
                 "n_attacked": int(len(s)),
-                "fit_s": round(fitted[name][2], 3),
             })
     return rows, rocs
 
