@@ -2,8 +2,8 @@
 
 In one run, alternating so that machine load hits every contender alike:
 * PGD throughput (attacked observations × PGD steps per second) of ``jaxguard.attacks.pgd_l2``
-  against Foolbox 3 ``L2PGD`` on its JAX backend (``foolbox.JAXModel`` over the jitted policy)
-  and on PyTorch (the same weights in an equivalent ``torch.nn`` module, how the paper's stack
+  against Foolbox 3 ``L2PGD`` on its JAX backend (``foolbox.JAXModel`` over the jitted policy,
+  and over the plain policy function, which eagerpy runs op by op) and on PyTorch (the same weights in an equivalent ``torch.nn`` module, how the paper's stack
   ran; with and without frozen weights), on the same policy and batch (K ε × N real driving
   observations × 20 steps);
 * the machine's fp32 matmul roofline (best of JAX and torch on a large square product), and
@@ -36,6 +36,8 @@ def build_parser():
                    help="episodes per condition of the envpool sweep (0: skip)")
     p.add_argument("--highway-episodes", type=int, default=4,
                    help="episodes per condition of the highway-env sweep (0: skip)")
+    p.add_argument("--full-protocol", action="store_true",
+                   help="also time the whole default protocol (sweep + 11 detectors + guard)")
     p.add_argument("--no-torch", action="store_true", help="skip Foolbox-PyTorch")
     p.add_argument("--out", type=Path, default=Path("experiments/results/bench_attacks.json"))
     return p
@@ -60,6 +62,12 @@ def driving_batch(policy, n: int, seed: int = 0):
     clean = np.asarray(policy.act(keep))
     target = ((clean + rng.integers(1, 5, n)) % 5).astype(np.int32)
     return keep, target
+
+
+def detectors_names():
+    from jaxguard import detectors
+
+    return detectors.NAMES
 
 
 def torch_actor(policy, freeze: bool):
@@ -147,7 +155,16 @@ def main(argv=None) -> int:
                                   epsilons=EPS)
         clipped[-1].block_until_ready()
 
-    contenders = {"jaxguard": ours, "foolbox_jax": fb_jax}
+    # Foolbox-JAX twice: the model as a user writes it (``policy.logits``, run op by op by
+    # eagerpy) and the strongest setting, the model function itself jitted.
+    emodel = fb.JAXModel(policy.logits, bounds=(-1.0, 1.0))
+
+    def fb_jax_eager():
+        _, clipped, _ = fb_attack(emodel, jx, fb.criteria.TargetedMisclassification(jt),
+                                  epsilons=EPS)
+        clipped[-1].block_until_ready()
+
+    contenders = {"jaxguard": ours, "foolbox_jax": fb_jax, "foolbox_jax_eager": fb_jax_eager}
     if not args.no_torch:
         import torch
 
@@ -186,15 +203,27 @@ def main(argv=None) -> int:
                                          "fraction_of_roofline")}, indent=1), file=sys.stderr)
     out = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform()}, "pgd": pgd}
     if args.sweep_episodes:
-        conds = campaign.sweep_conditions(["brake", "speed", "lane_change"], EPS)
-        t0 = time.perf_counter()
-        recs = campaign.run_conditions(policy, conds, args.sweep_episodes, backend="envpool")
-        wall = time.perf_counter() - t0
-        n_ep = sum(len(r["crashed"]) for r in recs)
-        out["sweep_envpool"] = {"conditions": len(conds), "episodes_per_condition":
-                                args.sweep_episodes, "wall_s": wall, "episodes_per_s": n_ep / wall,
-                                "env_steps": int(sum(r["length"].sum() for r in recs))}
-        print(out["sweep_envpool"], file=sys.stderr)
+        import tempfile
+
+        from jaxguard import protocol
+        from jaxguard.policy import SHIPPED_POLICY
+
+        sha = protocol.file_sha256(SHIPPED_POLICY)
+        runs = {"sweep_envpool": dict(detectors=(), guard_detectors=())}
+        if args.full_protocol:
+            runs["protocol_envpool"] = dict(detectors=tuple(detectors_names()),
+                                            guard_detectors=("OCSVM",))
+        for label, kw in runs.items():
+            cfg = protocol.SweepConfig(policy_sha256=sha, episodes=args.sweep_episodes, **kw)
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                res = protocol.run_protocol(cfg, policy, Path(tmp), progress=False)
+                wall = time.perf_counter() - t0
+            n_ep = sum(r["episodes"] for r in res["crash_rate"] if r["same_as"] is None)
+            out[label] = {"episodes_per_condition": args.sweep_episodes, "wall_s": wall,
+                          "episodes_per_s": n_ep / wall,
+                          "stage_wall_s": res["meta"]["stage_wall_s"]}
+            print(label, out[label], file=sys.stderr)
     if args.highway_episodes:
         conds = campaign.sweep_conditions(["brake", "speed", "lane_change"], [3.0])
         t0 = time.perf_counter()

@@ -1,0 +1,335 @@
+"""jaxguard.detectors against PyOD 3.6.7 (a test-only reference), plus the estimator contract.
+
+Exact parity runs under x64 (PyOD computes in float64); float32, the default, is checked by rank.
+"""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import linalg, stats
+from sklearn.base import clone
+from sklearn.exceptions import NotFittedError
+from sklearn.metrics import roc_auc_score
+
+from jaxguard import detectors as D
+from jaxguard import metrics
+
+pyod = pytest.importorskip("pyod")
+from pyod.models.abod import ABOD
+from pyod.models.cblof import CBLOF
+from pyod.models.feature_bagging import FeatureBagging
+from pyod.models.hbos import HBOS
+from pyod.models.iforest import IForest
+from pyod.models.knn import KNN
+from pyod.models.lof import LOF
+from pyod.models.mcd import MCD
+from pyod.models.ocsvm import OCSVM
+from pyod.models.pca import PCA
+
+DETERMINISTIC = ("ABOD", "HBOS", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA")
+RANDOMISED = ("CBLOF", "FeatureBagging", "IForest")
+
+
+def pyod_make(name, seed=0):
+    return {
+        "ABOD": ABOD, "HBOS": HBOS, "KNN": KNN, "LOF": LOF, "OCSVM": OCSVM, "PCA": PCA,
+        "AvgKNN": lambda: KNN(method="mean"),
+        "MCD": lambda: MCD(random_state=seed),
+        "CBLOF": lambda: CBLOF(random_state=seed),
+        "FeatureBagging": lambda: FeatureBagging(random_state=seed),
+        "IForest": lambda: IForest(random_state=seed),
+    }[name]()
+
+
+@pytest.fixture
+def x64():
+    old = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    yield
+    jax.config.update("jax_enable_x64", old)
+
+
+def make_data(n, p, seed=0, n_test=300):
+    """Clean Gaussian training data with a few outliers; test set = clean + 10 % inflated."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(n, p))
+    X[: n // 30] += 4.0
+    T = rng.normal(size=(n_test, p))
+    T[: n_test // 10] *= 2.5
+    return X, T
+
+
+DATA = {"full": (300, 10), "wide": (200, 256)}  # n > p, and the paper's n <= p regime
+_cache: dict = {}
+
+
+def fitted_pyod(name, case):
+    key = (name, case)
+    if key not in _cache:
+        X, T = make_data(*DATA[case])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            ref = pyod_make(name).fit(X)
+        _cache[key] = (X, T, ref, ref.decision_scores_, ref.decision_function(T))
+    return _cache[key]
+
+
+def assert_close(ours, ref, rtol=1e-6):
+    # atol relative to the scale: IForest / OCSVM scores cross zero.
+    np.testing.assert_allclose(ours, ref, rtol=rtol, atol=rtol * np.max(np.abs(ref)))
+
+
+# --------------------------------------------------------------------------- PyOD parity
+
+
+@pytest.mark.parametrize("case", list(DATA))
+@pytest.mark.parametrize("name", DETERMINISTIC)
+def test_deterministic_match_pyod_x64(x64, name, case):
+    if name == "MCD" and case == "wide":
+        pytest.skip("PyOD's MCD takes ~1 min at 200 x 256: see test_mcd_closed_form_*")
+    X, T, ref, fit_ref, test_ref = fitted_pyod(name, case)
+    det = D.make(name).fit(X)
+    assert det.decision_scores_.dtype == np.float64
+    if name == "PCA" and case == "wide":
+        # The null component (λ ≈ 1e-34) is whichever null vector LAPACK returns, so only the
+        # well-defined components are compared exactly; the total is compared by rank.
+        k = X.shape[0] - 1
+        np.testing.assert_allclose(det.components_[:k], ref.components_[:k], atol=1e-8)
+        np.testing.assert_allclose(det.w_components_[:k], ref.w_components_[:k], rtol=1e-8)
+        Z = ref.scaler_.transform(T)
+        part_ref = np.sum(
+            linalg.norm(Z[:, None, :] - ref.components_[None, :k], axis=-1) / ref.w_components_[:k], 1
+        )
+        st = det.state_
+        part = D.PCA._pure({**st, "components": st["components"][:k], "w": st["w"][:k]}, jnp.asarray(T))
+        assert_close(np.asarray(part), part_ref)
+        assert stats.spearmanr(det.decision_scores_, fit_ref)[0] > 0.999
+        assert stats.spearmanr(det.decision_function(T), test_ref)[0] > 0.98
+        return
+    assert_close(det.decision_scores_, fit_ref)
+    assert_close(det.decision_function(T), test_ref)
+    assert det.threshold_ == pytest.approx(ref.threshold_, rel=1e-6, abs=1e-6 * abs(fit_ref).max())
+    np.testing.assert_array_equal(det.labels_, ref.labels_)
+    if name == "HBOS":
+        np.testing.assert_allclose(det.hist_, ref.hist_, rtol=1e-12)
+        np.testing.assert_allclose(det.bin_edges_, ref.bin_edges_, rtol=1e-12)
+
+
+def test_hbos_edge_rules_match_pyod(x64):
+    # A constant feature (a dead unit) and values on bin edges and just outside the range.
+    rng = np.random.default_rng(9)
+    X = rng.normal(size=(100, 4))
+    X[:, 1] = 0.0
+    X[:, 2] = np.round(X[:, 2] * 2) / 2  # many values exactly on edges
+    lo, hi = X.min(0), X.max(0)
+    w = (hi - lo) / 10
+    T = np.vstack([lo - 0.4 * w, lo - 0.6 * w, hi + 0.4 * w, hi + 0.6 * w, X[:5], np.full(4, 3.0)])
+    ref = HBOS().fit(X)
+    det = D.make("HBOS").fit(X)
+    assert_close(det.decision_scores_, ref.decision_scores_, rtol=1e-12)
+    assert_close(det.decision_function(T), ref.decision_function(T), rtol=1e-12)
+
+
+@pytest.mark.parametrize("case", list(DATA))
+@pytest.mark.parametrize("name", DETERMINISTIC)
+def test_deterministic_float32_ranks(name, case):
+    if name == "MCD" and case == "wide":
+        pytest.skip("covered by test_mcd_closed_form_float32")
+    X, T, _ref, fit_ref, test_ref = fitted_pyod(name, case)
+    det = D.make(name).fit(X)
+    assert det.dtype_ == jnp.float32
+    test_min = 0.98 if (name == "PCA" and case == "wide") else 0.999  # see the x64 test
+    assert stats.spearmanr(det.decision_scores_, fit_ref)[0] >= 0.999
+    assert stats.spearmanr(det.decision_function(T), test_ref)[0] >= test_min
+
+
+def _closed_form_mcd(X):
+    mu = X.mean(0)
+    S = (X - mu).T @ (X - mu) / len(X)
+    P = linalg.pinvh(D.mcd_consistency_factor(X.shape[1]) * S)
+    return lambda Y: np.einsum("ij,jk,ik->i", Y - mu, P, Y - mu)
+
+
+def test_mcd_closed_form_matches_pyod_small_wide(x64):
+    X, T = make_data(60, 80, seed=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = MCD(random_state=0).fit(X)
+    det = D.make("MCD").fit(X)
+    assert det.closed_form_
+    assert_close(det.decision_scores_, ref.decision_scores_)
+    assert_close(det.decision_function(T), ref.decision_function(T))
+    # p >= n − 1: every training point sits at (n − 1) / c (the hat matrix of centred data).
+    np.testing.assert_allclose(det.decision_scores_, 59 / D.mcd_consistency_factor(80), rtol=1e-8)
+
+
+def test_mcd_closed_form_wide(x64):
+    assert D.mcd_consistency_factor(512) == pytest.approx(1.003914, abs=1e-6)
+    X, T = make_data(*DATA["wide"])
+    det = D.make("MCD").fit(X)
+    ref = _closed_form_mcd(X)
+    assert_close(det.decision_scores_, ref(X))
+    assert_close(det.decision_function(T), ref(T))
+
+
+def test_mcd_closed_form_float32():
+    X, T = make_data(*DATA["wide"])
+    det = D.make("MCD").fit(X)
+    ref = _closed_form_mcd(X)
+    np.testing.assert_allclose(det.decision_scores_, ref(X), rtol=1e-3)
+    assert stats.spearmanr(det.decision_function(T), ref(T))[0] >= 0.999
+
+
+@pytest.mark.parametrize("case", list(DATA))
+def test_randomised_exact_given_pyod_pieces(x64, case):
+    X, T = make_data(*DATA[case])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cb, fb, ifo = CBLOF(random_state=1).fit(X), FeatureBagging(random_state=1).fit(X), IForest(random_state=1).fit(X)
+    ours = {
+        "CBLOF": D.CBLOF.from_fitted(X, cb.cluster_centers_, cb.cluster_labels_),
+        "FeatureBagging": D.FeatureBagging.from_fitted(X, fb.estimators_features_),
+        "IForest": D.IForest.from_fitted(X, ifo.detector_),
+    }
+    for name, ref in zip(RANDOMISED, (cb, fb, ifo)):
+        assert_close(ours[name].decision_scores_, ref.decision_scores_), name
+        assert_close(ours[name].decision_function(T), ref.decision_function(T)), name
+    # Drawing the pieces ourselves with the same seed reproduces PyOD's (same RNG calls).
+    assert all(
+        np.array_equal(a, b)
+        for a, b in zip(D.feature_bagging_subsets(X.shape[1], random_state=1), fb.estimators_features_)
+    )
+    for name, ref in zip(RANDOMISED, (cb, fb, ifo)):
+        assert_close(D.make(name, random_state=1).fit(X).decision_function(T), ref.decision_function(T))
+
+
+def test_randomised_auc_matches_pyod_across_seeds():
+    rng = np.random.default_rng(5)
+    p = 32
+    X = rng.normal(size=(400, p))
+    T = np.vstack([rng.normal(size=(300, p)), rng.normal(size=(300, p)) + 0.35])
+    y = np.r_[np.zeros(300), np.ones(300)]
+    for name in RANDOMISED:
+        a_ours, a_ref = [], []
+        for seed in (10, 11, 12):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                a_ref.append(roc_auc_score(y, pyod_make(name, seed).fit(X).decision_function(T)))
+            a_ours.append(roc_auc_score(y, D.make(name, random_state=seed + 100).fit(X).decision_function(T)))
+        se = np.sqrt(np.var(a_ours, ddof=1) / 3 + np.var(a_ref, ddof=1) / 3)
+        assert abs(np.mean(a_ours) - np.mean(a_ref)) <= max(0.02, 3 * se), (name, a_ours, a_ref)
+
+
+# --------------------------------------------------------------------------- thresholds
+
+
+def test_threshold_at_fpr_gives_the_rate():
+    rng = np.random.default_rng(1)
+    p = 16
+    det = D.make("KNN").fit(rng.normal(size=(500, p)))
+    thr = D.threshold_at_fpr(det.decision_function(rng.normal(size=(2000, p))), 0.1)
+    m = 20000
+    k = int(np.sum(det.decision_function(rng.normal(size=(m, p))) > thr))
+    # the threshold itself is estimated from 2000 scores: widen the binomial interval for that.
+    lo, hi = metrics.wilson_interval(k, m)
+    half = 1.96 * np.sqrt(0.1 * 0.9 * (1 / m + 1 / 2000))
+    assert abs(k / m - 0.1) <= half, (k / m, lo, hi)
+    assert D.threshold_at_fpr([0.0, 1.0, 2.0, 3.0, 4.0], 0.25) == pytest.approx(3.0)
+    for bad in (0.0, 1.0, -0.1, 1.5, "0.1"):
+        with pytest.raises(ValueError, match="fpr must be"):
+            D.threshold_at_fpr([1.0, 2.0], bad)
+    with pytest.raises(ValueError, match="non-empty 1-D"):
+        D.threshold_at_fpr(np.zeros((2, 2)), 0.1)
+
+
+# --------------------------------------------------------------------------- contract
+
+
+def test_names_and_make():
+    assert D.NAMES == (
+        "ABOD", "CBLOF", "FeatureBagging", "HBOS", "IForest", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA",
+    )
+    assert set(D.DIFFERENTIABLE) <= set(D.NAMES)
+    assert {"KNN", "AvgKNN", "PCA", "MCD", "OCSVM"} <= set(D.DIFFERENTIABLE)
+    with pytest.raises(ValueError, match=r"unknown detector 'knn'.*ABOD.*PCA"):
+        D.make("knn")
+    assert D.make("AvgKNN").get_params()["method"] == "mean"
+    det = clone(D.make("LOF", n_neighbors=7))
+    assert det.get_params()["n_neighbors"] == 7
+    assert det.set_params(n_neighbors=9).n_neighbors == 9
+
+
+@pytest.mark.parametrize("name", D.NAMES)
+def test_errors_and_determinism(name):
+    rng = np.random.default_rng(2)
+    X, T = rng.normal(size=(40, 6)), rng.normal(size=(10, 6))
+    det = D.make(name)
+    with pytest.raises(NotFittedError):
+        det.decision_function(T)
+    with pytest.raises(ValueError, match="2-D"):
+        det.fit(X[0])
+    bad = X.copy()
+    bad[3, 2] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        det.fit(bad)
+    assert det.fit(X) is det
+    s = det.decision_function(T)
+    assert s.shape == (10,) and np.isfinite(s).all()
+    assert det.decision_scores_.shape == (40,)
+    with pytest.raises(ValueError, match="5 features.*fitted on 6"):
+        det.decision_function(T[:, :5])
+    with pytest.raises(ValueError, match="2-D"):
+        det.decision_function(T[0])
+    np.testing.assert_array_equal(D.make(name).fit(X).decision_function(T), s)
+    assert set(np.unique(det.predict(T))) <= {0, 1}
+
+
+def test_random_state_changes_random_detectors():
+    rng = np.random.default_rng(4)
+    X, T = rng.normal(size=(300, 20)), rng.normal(size=(50, 20))
+    for name in RANDOMISED:
+        a = D.make(name, random_state=0).fit(X).decision_function(T)
+        b = D.make(name, random_state=1).fit(X).decision_function(T)
+        assert not np.allclose(a, b), name
+
+
+def test_bad_hyper_parameters():
+    X = np.random.default_rng(0).normal(size=(20, 4))
+    with pytest.raises(ValueError, match="contamination"):
+        D.make("KNN", contamination=0.7).fit(X)
+    with pytest.raises(ValueError, match="method"):
+        D.make("KNN", method="max").fit(X)
+    with pytest.raises(ValueError, match="n_neighbors=5 needs more than 5"):
+        D.make("KNN").fit(X[:5])
+    with pytest.raises(ValueError, match="cluster centres"):
+        D.CBLOF.from_fitted(X, np.zeros((8, 3)), np.zeros(20, int))
+    with pytest.raises(ValueError, match="feature subset 0"):
+        D.FeatureBagging.from_fitted(X, [np.array([0, 9])])
+
+
+# --------------------------------------------------------------------------- gradients
+
+
+@pytest.mark.parametrize("name", D.DIFFERENTIABLE)
+def test_score_fn_gradients_match_finite_differences(x64, name):
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(120, 8))
+    T = rng.normal(size=(6, 8)) * 1.3
+    det = D.make(name).fit(X)
+    f = det.score_fn()
+    np.testing.assert_allclose(np.asarray(jax.jit(f)(jnp.asarray(T))), det.decision_function(T), rtol=1e-12)
+    g = np.asarray(jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T)))
+    assert np.isfinite(g).all() and np.abs(g).max() > 0
+    h = 1e-6
+    for _ in range(3):
+        v = rng.normal(size=T.shape)
+        fd = (det.decision_function(T + h * v).sum() - det.decision_function(T - h * v).sum()) / (2 * h)
+        assert np.sum(g * v) == pytest.approx(fd, rel=1e-5, abs=1e-9 * max(1.0, abs(fd)))
+
+
+def test_non_differentiable_have_no_score_fn():
+    for name in set(D.NAMES) - set(D.DIFFERENTIABLE):
+        assert not hasattr(D.make(name), "score_fn")
