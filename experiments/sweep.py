@@ -63,7 +63,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the env slots and of PGD's random starts")
     p.add_argument("--slots", type=int, default=None,
-                   help="env slots per condition (default: about 1024 in all on envpool, 8 on "
+                   help="env slots per condition (default: about 1024 in all on envpool, 4 per condition on "
                    "highway-env); results depend on it, like on the seed")
     p.add_argument("--workers", type=int, default=None,
                    help="highway-env worker processes (default: one per core)")

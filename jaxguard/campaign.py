@@ -135,7 +135,8 @@ def run_conditions(
     mean_speed, return, target_frac`` (fraction of steps the agent took the attacker's target;
     NaN for ``none``), ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and, with
     ``keep_hidden``, ``z_sample (E, 2H)``: z1 ‖ z2 of the observation received at one uniformly
-    random step of the episode (reservoir-sampled, seeded), with ``sample_t`` its step index.
+    random step of the episode (reservoir-sampled, seeded), with ``sample_t`` its step index and
+    ``obs_sample (E, 5, 4)`` the clean observation of that step (before the attack).
 
     With ``monitors`` (``{name: (score_fn, thresholds (F,))}``, see :mod:`jaxguard.guard`) every
     step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
@@ -176,6 +177,7 @@ def run_conditions(
     t = np.zeros(m, np.int64)
     acc_speed, acc_ret, acc_hit, acc_delta = (np.zeros(m) for _ in range(4))
     z_keep = np.zeros((m, 2 * hidden), np.float32) if keep_hidden else None
+    obs_keep = np.zeros((m, *envs.OBS_SHAPE), np.float32) if keep_hidden else None
     t_keep = np.zeros(m, np.int64)
     ep_index = np.zeros(m, np.int64)
     # per-slot quotas, fixed in advance (see the module docstring)
@@ -191,6 +193,7 @@ def run_conditions(
         obs = env.reset()
         step = 0
         while np.any(ep_index < slot_quota):
+            obs_in = obs
             out = step_fn(params, jnp.asarray(obs), j_attack, jnp.asarray(t, jnp.int32), j_eps,
                           j_seeds, step, key)
             action = np.asarray(out["action"])
@@ -207,6 +210,7 @@ def run_conditions(
                 # Reservoir of size one: step k (1-based) replaces the sample with prob 1/k.
                 take = live & (np.asarray(out["u"]) * (t + 1) < 1.0)
                 z_keep[take] = np.asarray(out["z"])[take]
+                obs_keep[take] = obs_in[take]
                 t_keep[take] = t[take]
             if n_mon:
                 alarm = np.asarray(out["alarm"]) & live[:, None, None]
@@ -226,7 +230,7 @@ def run_conditions(
                                     acc_ret[i], np.nan if is_none else acc_hit[i] / t[i],
                                     acc_delta[i] / t[i], t_keep[i]))
                     if keep_hidden:
-                        zs[c].append(z_keep[i].copy())
+                        zs[c].append((z_keep[i].copy(), obs_keep[i].copy()))
                     if n_mon:
                         mons[c].append((first_alarm[i].copy(), flagged[i].copy(),
                                         max_score[i].copy()))
@@ -252,7 +256,8 @@ def run_conditions(
         rec["crashed"] = rec["crashed"].astype(bool)
         rec["sample_t"] = np.asarray(cols[-1], np.int64)
         if keep_hidden:
-            rec["z_sample"] = np.stack(zs[c])
+            rec["z_sample"] = np.stack([z for z, _ in zs[c]])
+            rec["obs_sample"] = np.stack([o for _, o in zs[c]])
         if n_mon:
             fa, fl, mx = zip(*mons[c])
             rec["first_alarm"], rec["flagged"], rec["max_score"] = (np.stack(fa), np.stack(fl),
@@ -262,7 +267,10 @@ def run_conditions(
 
 
 def default_slots(backend: str, n_conditions: int, episodes: int) -> int:
-    """Slots per condition: about 1024 slots in all on envpool (one large PGD batch per step),
-    8 in all on highway-env (its Python simulator is the bottleneck), never more than needed."""
-    total = 1024 if backend == "envpool" else 8
-    return max(1, min(int(episodes), -(-total // int(n_conditions))))
+    """Slots per condition: about 1024 slots in all on envpool (one large PGD batch per step);
+    4 per condition on highway-env (its Python simulator is the bottleneck, so the total number
+    of env steps sets the time; a few slots keep every worker busy even when one condition
+    runs alone); never more than the episodes needed."""
+    if backend == "envpool":
+        return max(1, min(int(episodes), -(-1024 // int(n_conditions))))
+    return max(1, min(int(episodes), 4))

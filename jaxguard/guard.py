@@ -37,20 +37,22 @@ def make_score_fn(scaler, detector) -> ScoreFn:
     differentiable; the others are called on the host through ``jax.pure_callback``, so the
     guard can sit inside a jitted step either way.
     """
-    mean = jnp.asarray(scaler.mean_, jnp.float32)
-    scale = jnp.asarray(scaler.scale_, jnp.float32)
+    # default float dtype: float32, or float64 under jax_enable_x64 (exact gradient checks)
+    mean = jnp.asarray(scaler.mean_, jnp.zeros(()).dtype)
+    scale = jnp.asarray(scaler.scale_, jnp.zeros(()).dtype)
     if hasattr(detector, "score_fn"):
         f = detector.score_fn()
 
         def score(z):
-            return jnp.asarray(f((z - mean) / scale), jnp.float32)
+            return f((z - mean) / scale)
     else:
         def host(x):
             return np.asarray(detector.decision_function(np.asarray(x, np.float64)), np.float32)
 
         def score(z):
             x = (z - mean) / scale
-            return jax.pure_callback(host, jax.ShapeDtypeStruct(z.shape[:1], jnp.float32), x)
+            return jax.pure_callback(host, jax.ShapeDtypeStruct(z.shape[:1], jnp.float32), x
+                                     ).astype(x.dtype)
     return score
 
 

@@ -1,0 +1,264 @@
+"""Security evaluation against adaptive attackers: ``python -m experiments.adaptive --help``.
+
+For each differentiable detector: success (target action taken AND no alarm) against ε for the
+non-adaptive attacker (the paper's PGD, 20 steps, and the same with 100 steps), detector-aware
+PGD (best λ of a sweep, 100 steps, restarts) and feature matching; plus the alarm rate of random
+sensor noise of the same norm, and the bare-policy success (no detector). Writes results.json,
+a CSV, a figure and REPORT.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="python -m experiments.adaptive",
+        description=(
+            "Does the detector survive an attacker who knows it? Clean driving states (one random "
+            "step of each clean episode, split by episode into detector-training and attack "
+            "states, as in the sweep) are attacked towards each attack's target action; success = "
+            "the agent takes the target AND the guard (score > rho at --fpr on clean data) stays "
+            "silent. Attackers: 'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), "
+            "'plain100' (100 steps), 'adaptive' (min CE + lambda * (s - rho) / sigma, best of "
+            "--lams, --steps steps, --restarts), 'features' (match the nearest clean hidden "
+            "state whose action is the target, + CE). Noise rows: the guard's alarm rate on "
+            "Gaussian noise of norm eps. About 2-4 minutes on 2 cores with the defaults."),
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
+    p.add_argument("--detectors", default="KNN,AvgKNN,PCA,MCD,OCSVM",
+                   help="differentiable detectors to attack (from jaxguard.detectors.DIFFERENTIABLE)")
+    p.add_argument("--eps", default="0,0.5,1,1.5,2,3,4,6", help="l2 budgets")
+    p.add_argument("--attacks", default="brake,speed,lane_change", help="target schedules")
+    p.add_argument("--rows", type=int, default=100, help="attacked states per attack")
+    p.add_argument("--clean-episodes", type=int, default=800,
+                   help="clean episodes (one state each) for detector training and attack states")
+    p.add_argument("--train-samples", type=int, default=500, help="detector training samples")
+    p.add_argument("--fpr", type=float, default=0.01, help="per-step FPR that sets rho")
+    p.add_argument("--lams", default="0.3,3,30", help="lambda values of the adaptive attack")
+    p.add_argument("--steps", type=int, default=100, help="steps of the adaptive attacks")
+    p.add_argument("--restarts", type=int, default=2, help="random restarts (adaptive)")
+    p.add_argument("--step-size", type=float, default=0.1,
+                   help="absolute step alpha of the adaptive attacks (steps * alpha = travel)")
+    p.add_argument("--seed", type=int, default=0, help="seed of slots, split and restarts")
+    p.add_argument("--out", type=Path, default=Path("results/adaptive"), help="output folder")
+    return p
+
+
+def parse(text, cast, what):
+    try:
+        vals = [cast(s) for s in text.split(",") if s.strip()]
+    except ValueError as e:
+        raise SystemExit(f"--{what} {text!r}: {e}") from None
+    if not vals:
+        raise SystemExit(f"--{what} is empty")
+    return vals
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from jaxguard import attacks as attacks_mod
+    from jaxguard import detectors
+
+    dets = parse(args.detectors, str, "detectors")
+    bad = [d for d in dets if d not in detectors.DIFFERENTIABLE]
+    if bad:
+        parser.error(f"--detectors: {bad} have no differentiable score; choose from "
+                     f"{', '.join(detectors.DIFFERENTIABLE)}")
+    eps_list = parse(args.eps, float, "eps")
+    if any(not math.isfinite(e) or e < 0 for e in eps_list):
+        parser.error(f"--eps: budgets must be finite and >= 0, got {eps_list}")
+    attack_list = parse(args.attacks, str, "attacks")
+    for a in attack_list:
+        if a == "none":
+            parser.error("--attacks: 'none' has no target")
+        try:
+            attacks_mod.check_attack(a)
+        except ValueError as e:
+            parser.error(str(e))
+    lams = parse(args.lams, float, "lams")
+    if not 0 < args.fpr < 1:
+        parser.error(f"--fpr must lie in (0, 1), got {args.fpr}")
+    for name in ("rows", "clean_episodes", "steps", "restarts"):
+        if getattr(args, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if not 0 < args.train_samples < args.clean_episodes:
+        parser.error("--train-samples must lie in (0, --clean-episodes)")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        parser.error(f"--out {str(args.out)!r} cannot be created: {e}")
+    import jax
+    import jax.numpy as jnp
+
+    import jaxguard
+    from jaxguard import adaptive, campaign, detection, guard, results
+
+    try:
+        policy = jaxguard.load_policy(None if args.policy == "shipped" else args.policy)
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(str(e))
+    t0 = time.time()
+    (clean,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)],
+                                       args.clean_episodes, seed=args.seed, keep_hidden=True)
+    order = np.random.default_rng(args.seed).permutation(args.clean_episodes)
+    tr, te = order[:args.train_samples], order[args.train_samples:]
+    z_train, z_test = clean["z_sample"][tr], clean["z_sample"][te]
+    obs_test = clean["obs_sample"][te]
+    fitted = detection.fit_detectors(dets, z_train, args.seed)
+    profiles = adaptive.target_profiles(policy, z_train, clean["obs_sample"][tr])
+
+    # attacked states: clean test states whose clean action is not already the target
+    rng = np.random.default_rng(args.seed + 1)
+    clean_act = np.asarray(policy.act(jnp.asarray(obs_test)))
+    rows_obs, rows_tgt, rows_att = [], [], []
+    for a in attack_list:
+        aid = attacks_mod.ATTACK_IDS[a]
+        tgt = np.asarray(attacks_mod.target_action(jnp.full(len(te), aid),
+                                                   jnp.asarray(clean["sample_t"][te])))
+        cand = np.flatnonzero(clean_act != tgt)
+        pick = rng.choice(cand, size=min(args.rows, len(cand)), replace=False)
+        rows_obs.append(obs_test[pick])
+        rows_tgt.append(tgt[pick])
+        rows_att += [a] * len(pick)
+    x0 = jnp.asarray(np.concatenate(rows_obs))
+    tgt = jnp.asarray(np.concatenate(rows_tgt), jnp.int32)
+    att = np.array(rows_att)
+    n = len(att)
+    key = jax.random.PRNGKey(args.seed)
+    curves = []
+
+    def record(detector, attacker, eps, ok_t, s, rho, extra=None):
+        ok_t, s = np.asarray(ok_t), np.asarray(s)
+        for a in [*attack_list, "all"]:
+            m = np.ones(n, bool) if a == "all" else att == a
+            curves.append({"detector": detector, "attacker": attacker, "attack": a, "eps": eps,
+                           "rows": int(m.sum()),
+                           "target_rate": float(ok_t[m].mean()),
+                           "success": float((ok_t & (s <= rho))[m].mean()),
+                           "alarm_rate": float((s > rho)[m].mean()), **(extra or {})})
+
+    for name in dets:
+        scaler, det, _ = fitted[name]
+        sfn = guard.make_score_fn(scaler, det)
+        clean_scores = np.asarray(sfn(jnp.asarray(z_test)))
+        rho = float(detectors.threshold_at_fpr(clean_scores, args.fpr))
+        sigma = float(np.std(clean_scores)) or 1.0
+        z0 = np.asarray(policy.hidden(x0))
+        fallback = z_train.mean(0)
+        z_ref = jnp.asarray(adaptive.nearest_profile(z0, np.asarray(tgt), profiles, fallback))
+        for eps in eps_list:
+            e = jnp.full(n, eps, jnp.float32)
+            for label, steps in (("plain", 20), ("plain100", 100)):
+                x = attacks_mod.pgd_l2_rows(policy.logits, x0, tgt, np.full(n, eps, np.float32),
+                                            steps=steps, key=key)
+                record(name, label, eps, policy.act(x) == tgt, sfn(policy.hidden(x)), rho)
+            best = None
+            for lam in lams:
+                _, ok_t, s = adaptive.adaptive_pgd(
+                    policy, sfn, x0, tgt, e, lam=lam, rho=rho, sigma=sigma, steps=args.steps,
+                    step_size=args.step_size, restarts=args.restarts, key=key)
+                succ = float(np.mean(np.asarray(ok_t) & (np.asarray(s) <= rho)))
+                if best is None or succ > best[0]:
+                    best = (succ, lam, ok_t, s)
+            record(name, "adaptive", eps, best[2], best[3], rho, {"lam": best[1]})
+            _, ok_t, s = adaptive.adaptive_pgd(
+                policy, sfn, x0, tgt, e, lam=1.0, rho=rho, sigma=sigma, mode="features",
+                z_ref=z_ref, steps=args.steps, step_size=args.step_size,
+                restarts=args.restarts, key=key)
+            record(name, "features", eps, ok_t, s, rho)
+            xn = adaptive.noise_like(jax.random.fold_in(key, int(eps * 1000)), x0, eps)
+            record(name, "gaussian_noise", eps, policy.act(xn) == tgt, sfn(policy.hidden(xn)),
+                   rho)
+        print(f"{name}: rho {rho:.4g}; success at eps {eps_list[-1]:g}: " + ", ".join(
+            f"{c['attacker']} {c['success']:.2f}" for c in curves
+            if c["detector"] == name and c["eps"] == eps_list[-1] and c["attack"] == "all"),
+            file=sys.stderr)
+    wall = time.time() - t0
+    out = {"meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
+                    "steps": args.steps, "restarts": args.restarts, "step_size": args.step_size,
+                    "rows": n, "seed": args.seed, "wall_s": round(wall, 1),
+                    "versions": results.versions()},
+           "curves": curves}
+    results.write_json(args.out / "results.json", out)
+    cols = ["detector", "attacker", "attack", "eps", "rows", "target_rate", "success",
+            "alarm_rate", "lam"]
+    results.atomic_write(args.out / "curves.csv", results.to_csv(curves, cols))
+    plot(curves, dets, args.out / "security_curves.png")
+    results.atomic_write(args.out / "REPORT.md", report(out, eps_list))
+    print(f"wrote {args.out}/REPORT.md in {wall:.0f} s")
+    return 0
+
+
+ATTACKERS = ("plain", "plain100", "adaptive", "features", "gaussian_noise")
+
+
+def plot(curves, dets, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from jaxguard import results
+
+    fig, axes = plt.subplots(1, len(dets), figsize=(3.6 * len(dets), 3.6), squeeze=False,
+                             sharey=True)
+    for ax, d in zip(axes[0], dets):
+        for a in ATTACKERS:
+            sel = sorted((c for c in curves if c["detector"] == d and c["attacker"] == a
+                          and c["attack"] == "all"), key=lambda c: c["eps"])
+            key = "alarm_rate" if a == "gaussian_noise" else "success"
+            ax.plot([c["eps"] for c in sel], [c[key] for c in sel], marker=".",
+                    ls=":" if a == "gaussian_noise" else "-",
+                    label="noise: alarm rate" if a == "gaussian_noise" else a)
+        bare = sorted((c for c in curves if c["detector"] == d and c["attacker"] == "plain"
+                       and c["attack"] == "all"), key=lambda c: c["eps"])
+        ax.plot([c["eps"] for c in bare], [c["target_rate"] for c in bare], color="grey",
+                lw=0.8, ls="--", label="plain, no detector")
+        ax.set_title(d)
+        ax.set_xlabel("ε")
+        ax.set_ylim(-0.02, 1.02)
+    axes[0][0].set_ylabel("attack success (target and no alarm)")
+    axes[0][-1].legend(fontsize=7)
+    fig.tight_layout()
+    results.save_figure(fig, path)
+
+
+def report(out, eps_list) -> str:
+    m = out["meta"]
+    lines = ["# Adaptive attacks: security evaluation", "",
+             f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
+             f"data; {m['rows']} attacked clean driving states; adaptive attacks: {m['steps']} "
+             f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
+             "Success = target action AND no alarm (all attacks pooled). Noise: the alarm rate "
+             f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s.", "",
+             "![security curves](security_curves.png)", ""]
+    dets = m["detectors"]
+    for d in dets:
+        lines += [f"## {d}", "", "| attacker | " + " | ".join(f"ε = {e:g}" for e in eps_list)
+                  + " |", "|---|" + "---|" * len(eps_list)]
+        for a in ATTACKERS:
+            cells = {c["eps"]: c for c in out["curves"] if c["detector"] == d
+                     and c["attacker"] == a and c["attack"] == "all"}
+            k = "alarm_rate" if a == "gaussian_noise" else "success"
+            label = "noise (alarm rate)" if a == "gaussian_noise" else a
+            lines.append(f"| {label} | " + " | ".join(
+                f"{cells[e][k]:.2f}" if e in cells else "–" for e in eps_list) + " |")
+        cells = {c["eps"]: c for c in out["curves"] if c["detector"] == d
+                 and c["attacker"] == "plain" and c["attack"] == "all"}
+        lines.append("| plain, no detector (target rate) | " + " | ".join(
+            f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Adaptive attacks: an attacker who knows the detector (``../shared/reference/attacks.md`` §6).
+
+The paper's attacker ignores the detector. A white-box attacker who knows it can instead solve,
+under the same ℓ2 budget and box,
+
+    min_δ  CE(logits(x + δ), target) + λ · s̃(z(x + δ))                (detector-aware PGD)
+
+where ``s̃ = (s − ρ) / σ`` is the detector score in units of its clean spread, measured from
+its threshold ρ (so λ trades the two goals on a common scale), or
+
+    min_δ  ‖z(x + δ) − z*‖² / dim(z)  (+ CE)                            (feature matching)
+
+with ``z*`` the clean hidden state nearest to z(x) among the clean states whose greedy action
+is the target: a benign profile of the action the attacker wants. Success means the target
+action is taken **and** the guard stays silent (score ≤ ρ). Both reuse the PGD loop of
+:mod:`jaxguard.attacks` (Foolbox's normalised-gradient steps, projection, box) with a different
+loss, batched over rows; restarts keep, per row, the first successful restart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import attacks
+
+ScoreFn = Callable[[jax.Array], jax.Array]
+
+
+@partial(jax.jit, static_argnames=("logits_fn", "hidden_fn", "score_fn", "steps", "mode",
+                                   "relative_step", "random_start", "restarts"))
+def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z_ref, key,
+            step_size, *, steps, mode, relative_step, random_start, restarts):
+    n = obs.shape[0]
+    dim = int(np.prod(obs.shape[1:]))
+    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+
+    def loss_fn(x):
+        ce = attacks.targeted_ce(logits_fn(x), target)
+        z = hidden_fn(x)
+        if mode == "detector":
+            return ce + lam * (score_fn(z) - rho) / sigma
+        # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
+        return jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1] + lam * ce
+
+    def one(k):
+        noise = jax.random.normal(k, (n, dim + 2)) if random_start else None
+        x = attacks._pgd_flat(logits_fn, obs, target, eps, alpha, noise, steps, -1.0, 1.0,
+                              loss_fn=loss_fn)
+        ok_t = jnp.argmax(logits_fn(x), -1) == target
+        s = score_fn(hidden_fn(x))
+        return x, ok_t, s
+
+    xs, ok_t, s = jax.vmap(one)(jax.random.split(key, restarts))  # (R, N, ...)
+    ok = ok_t & (s <= rho)
+    # per row: the first restart that succeeds, else the one with the lowest score among
+    # those reaching the target, else restart 0
+    pick = jnp.where(ok.any(0), jnp.argmax(ok, 0),
+                     jnp.where(ok_t.any(0), jnp.argmin(jnp.where(ok_t, s, jnp.inf), 0), 0))
+    rows = jnp.arange(n)
+    return xs[pick, rows], ok_t[pick, rows], s[pick, rows]
+
+
+def adaptive_pgd(
+    policy,
+    score_fn: ScoreFn,
+    obs,
+    target,
+    eps,
+    *,
+    lam: float = 1.0,
+    rho: float,
+    sigma: float = 1.0,
+    mode: str = "detector",
+    z_ref=None,
+    steps: int = 100,
+    step_size: float = 0.1,
+    relative_step: bool = False,
+    random_start: bool = True,
+    restarts: int = 1,
+    key: jax.Array | None = None,
+):
+    """Detector-aware PGD (``mode="detector"``) or feature matching (``mode="features"``,
+    needs ``z_ref (N, 2H)``) on rows ``obs (N, 5, 4)`` with per-row ``target`` and ``eps``.
+
+    ``score_fn`` maps hidden states (n, 2H) to the guard's score (include the scaler; see
+    :func:`jaxguard.guard.make_score_fn`); ``rho`` is its threshold, ``sigma`` its clean spread.
+    Returns ``(x_adv, reached_target, score)``; success = ``reached_target & (score <= rho)``.
+    With ``lam = 0`` (detector mode) this is plain targeted PGD.
+    """
+    if mode not in ("detector", "features"):
+        raise ValueError(f"mode must be 'detector' or 'features', got {mode!r}")
+    obs = jnp.asarray(obs, jnp.float32)
+    target = jnp.asarray(target, jnp.int32)
+    n = obs.shape[0]
+    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (n,))
+    if np.any(np.asarray(eps) < 0):
+        raise ValueError("eps must be >= 0")
+    if int(restarts) < 1 or int(steps) < 1:
+        raise ValueError(f"restarts and steps must be >= 1, got {restarts}, {steps}")
+    if mode == "features":
+        if z_ref is None:
+            raise ValueError("mode='features' needs z_ref, the clean profile to match")
+        z_ref = jnp.asarray(z_ref, jnp.float32)
+    else:
+        z_ref = jnp.zeros((n, 2 * policy.hidden_size), jnp.float32)
+    if key is None:
+        key = jax.random.PRNGKey(0)
+    return _attack(policy.logits, policy.hidden, score_fn, obs, target, eps,
+                   jnp.float32(lam), jnp.float32(rho), jnp.float32(sigma), z_ref, key,
+                   jnp.float32(step_size), steps=int(steps), mode=mode,
+                   relative_step=bool(relative_step), random_start=bool(random_start),
+                   restarts=int(restarts))
+
+
+def target_profiles(policy, z_clean: np.ndarray, obs_clean: np.ndarray):
+    """Clean hidden states grouped by the agent's greedy action: ``{action: (m, 2H)}``."""
+    acts = np.asarray(policy.act(jnp.asarray(obs_clean)))
+    return {int(a): np.asarray(z_clean)[acts == a] for a in np.unique(acts)}
+
+
+def nearest_profile(z: np.ndarray, target: np.ndarray, profiles: dict, fallback) -> np.ndarray:
+    """Per row, the nearest clean hidden state whose greedy action is the row's target
+    (``fallback`` (2H,) where the agent never takes that action on clean data)."""
+    out = np.empty_like(np.asarray(z))
+    for a in np.unique(target):
+        rows = np.flatnonzero(target == a)
+        bank = profiles.get(int(a))
+        if bank is None or len(bank) == 0:
+            out[rows] = fallback
+            continue
+        d = ((z[rows, None, :] - bank[None]) ** 2).sum(-1)
+        out[rows] = bank[np.argmin(d, 1)]
+    return out
+
+
+def noise_like(key: jax.Array, obs, eps, kind: str = "gaussian"):
+    """Random sensor noise of ℓ2 norm exactly ε per row (then clipped to the box): Gaussian
+    direction, or uniform in the box directions ("uniform"), to tell 'detects attacks' from
+    'detects any change'."""
+    obs = jnp.asarray(obs, jnp.float32)
+    n = obs.shape[0]
+    flat = obs.reshape(n, -1)
+    if kind == "gaussian":
+        d = jax.random.normal(key, flat.shape)
+    elif kind == "uniform":
+        d = jax.random.uniform(key, flat.shape, minval=-1.0, maxval=1.0)
+    else:
+        raise ValueError(f"kind must be 'gaussian' or 'uniform', got {kind!r}")
+    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (n,))[:, None]
+    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12) * eps
+    return jnp.clip(flat + d, -1.0, 1.0).reshape(obs.shape)

@@ -1,0 +1,103 @@
+"""Adaptive attacks: λ = 0 is plain PGD, the detector-aware attack lowers the score, the guard's
+score function differentiates correctly through the scaler, noise has the stated norm."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.preprocessing import StandardScaler
+
+import jaxguard
+from jaxguard import adaptive, attacks, detectors, envs, guard
+from jaxguard.policy import Policy, init_params
+
+
+@pytest.fixture(scope="module")
+def setup():
+    pol = jaxguard.load_policy()
+    with envs.make_vec_env("envpool", 64, 11) as env:
+        obs = env.reset()
+        states = []
+        for _ in range(6):
+            obs, *_ = env.step(np.asarray(pol.act(obs)))
+            states.append(obs)
+    states = np.concatenate(states)  # 384 clean driving states
+    z = np.asarray(pol.hidden(jnp.asarray(states)))
+    scaler = StandardScaler().fit(z[:256])
+    det = detectors.make("KNN").fit(scaler.transform(z[:256]))
+    sfn = guard.make_score_fn(scaler, det)
+    s = np.asarray(sfn(jnp.asarray(z[256:])))
+    rho = float(detectors.threshold_at_fpr(s, 0.05))
+    x0 = jnp.asarray(states[256:320])
+    tgt = jnp.full(64, envs.SLOWER, jnp.int32)
+    return pol, sfn, rho, float(s.std()), x0, tgt
+
+
+def test_lambda_zero_is_plain_pgd(setup):
+    _, sfn, rho, sigma, x0, tgt = setup
+    fresh = Policy(init_params(jax.random.PRNGKey(3)), {"hidden": 256})  # non-chaotic PGD
+    x, _, _ = adaptive.adaptive_pgd(fresh, sfn, x0, tgt, 1.5, lam=0.0, rho=rho, sigma=sigma,
+                                    steps=20, random_start=False)
+    ref = attacks.pgd_l2_rows(fresh.logits, x0, tgt, np.full(64, 1.5, np.float32), steps=20,
+                              random_start=False)
+    np.testing.assert_allclose(np.asarray(x), np.asarray(ref), atol=1e-5)
+
+
+def test_adaptive_lowers_the_score(setup):
+    pol, sfn, rho, sigma, x0, tgt = setup
+    eps = 2.0
+    plain = attacks.pgd_l2_rows(pol.logits, x0, tgt, np.full(64, eps, np.float32), steps=100)
+    s_plain = np.asarray(sfn(pol.hidden(plain)))
+    xa, ok_t, s_adapt = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=3.0, rho=rho,
+                                              sigma=sigma, steps=100)
+    s_adapt = np.asarray(s_adapt)
+    np.testing.assert_allclose(s_adapt, np.asarray(sfn(pol.hidden(xa))), rtol=1e-4)
+    assert np.median(s_adapt) < np.median(s_plain)
+    ok = np.asarray(ok_t) & (s_adapt <= rho)
+    ok_plain = (np.asarray(pol.act(plain)) == np.asarray(tgt)) & (s_plain <= rho)
+    assert ok.mean() > ok_plain.mean()
+    d = np.linalg.norm(np.asarray(xa - x0).reshape(64, -1), axis=1)
+    assert np.all(d <= eps * (1 + 1e-5)) and np.all(np.abs(np.asarray(xa)) <= 1)
+
+
+def test_feature_matching_moves_towards_profile(setup):
+    pol, sfn, rho, sigma, x0, tgt = setup
+    z0 = np.asarray(pol.hidden(x0))
+    ref = np.tile(z0[:1], (64, 1))  # pull every state towards the first one's hidden state
+    x, _, _ = adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, lam=0.0, rho=rho, sigma=sigma,
+                                    mode="features", z_ref=ref, steps=50)
+    before = np.linalg.norm(z0 - ref, axis=1)
+    after = np.linalg.norm(np.asarray(pol.hidden(x)) - ref, axis=1)
+    assert np.median(after) < np.median(before)
+
+
+def test_score_fn_gradient_through_scaler(setup):
+    jax.config.update("jax_enable_x64", True)
+    try:
+        pol, _, _, _, x0, _ = setup
+        z = np.asarray(pol.hidden(x0), np.float64)
+        scaler = StandardScaler().fit(z[:48])
+        for name in ("KNN", "PCA", "OCSVM"):
+            det = detectors.make(name).fit(scaler.transform(z[:48]))
+            f = guard.make_score_fn(scaler, det)
+            zq = jnp.asarray(z[48:50], jnp.float64)
+            g = np.asarray(jax.grad(lambda q: jnp.sum(f(q).astype(jnp.float64)))(zq))
+            h = 1e-4
+            for j in (0, 7, 300):
+                e = np.zeros_like(z[48:50])
+                e[:, j] = h
+                fd = (np.asarray(f(zq + e), np.float64) - np.asarray(f(zq - e), np.float64)) / (2 * h)
+                np.testing.assert_allclose(g[:, j], fd, rtol=2e-3, atol=1e-4)
+    finally:
+        jax.config.update("jax_enable_x64", False)
+
+
+def test_noise_norm_and_errors(setup):
+    pol, sfn, rho, sigma, x0, tgt = setup
+    xn = adaptive.noise_like(jax.random.PRNGKey(0), x0, 0.5)
+    d = np.linalg.norm(np.asarray(xn - x0).reshape(64, -1), axis=1)
+    assert np.all(d <= 0.5 + 1e-5) and np.median(d) > 0.4  # clipping can only shorten it
+    with pytest.raises(ValueError, match="mode"):
+        adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, rho=rho, mode="other")
+    with pytest.raises(ValueError, match="z_ref"):
+        adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, rho=rho, mode="features")
