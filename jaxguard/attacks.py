@@ -141,10 +141,17 @@ def _check_eps(eps: np.ndarray) -> None:
         raise ValueError(f"eps must be finite and >= 0, got {eps}")
 
 
-@partial(jax.jit, static_argnames=("logits_fn", "steps", "relative_step", "random_start", "lo", "hi"))
+@partial(jax.jit, static_argnames=("logits_fn", "steps", "relative_step", "random_start", "lo", "hi",
+                                   "live"))
 def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relative_step,
-                  random_start, lo, hi):
-    k, n = eps.shape[0], obs.shape[0]
+                  random_start, lo, hi, live):
+    # ``live``: indices of the ε > 0. At ε = 0 PGD returns x exactly (the random start adds
+    # 0·u and every projection scales the step by min(1, 0 / ‖d‖) = 0), so those runs are not
+    # computed: one less K-th of the work for the paper's grid, with identical results.
+    k_all, n = eps.shape[0], obs.shape[0]
+    live_idx = jnp.asarray(live, jnp.int32)
+    eps_all, eps = eps, eps[live_idx]
+    k = len(live)
     alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
     noise = None
     if random_start:
@@ -154,13 +161,15 @@ def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relativ
             carry, sub = jax.random.split(carry)
             return carry, sub
 
-        _, subs = jax.lax.scan(split, key, None, length=k)
+        _, subs = jax.lax.scan(split, key, None, length=k_all)
+        subs = subs[live_idx]
         dim = int(np.prod(obs.shape[1:]))
         noise = jax.vmap(lambda s: jax.random.normal(s, (n, dim + 2)))(subs).reshape(k * n, dim + 2)
     rows = jnp.broadcast_to(obs, (k, *obs.shape)).reshape(k * n, *obs.shape[1:])
     x = _pgd_flat(logits_fn, rows, jnp.tile(target, k), jnp.repeat(eps, n), jnp.repeat(alpha, n),
                   noise, steps, lo, hi)
-    return x.reshape(k, *obs.shape)
+    out = jnp.broadcast_to(obs, (k_all, *obs.shape))
+    return out.at[live_idx].set(x.reshape(k, *obs.shape)) if k else out
 
 
 def pgd_l2(
@@ -207,9 +216,10 @@ def pgd_l2(
     _check_eps(eps_np)
     if key is None:
         key = jax.random.PRNGKey(0)
+    live = tuple(int(i) for i in np.flatnonzero(np.atleast_1d(eps_np) > 0))
     out = _pgd_eps_list(logits_fn, obs, target, jnp.atleast_1d(jnp.asarray(eps_np)), key,
                         jnp.float32(step_size), steps=int(steps), relative_step=bool(relative_step),
-                        random_start=bool(random_start), lo=lo, hi=hi)
+                        random_start=bool(random_start), lo=lo, hi=hi, live=live)
     return out[0] if eps_np.ndim == 0 else out
 
 
