@@ -37,9 +37,9 @@ def build_parser() -> argparse.ArgumentParser:
             "a killed sweep started again with the same --out resumes; another configuration in "
             "an existing --out is refused. Time on 2 cores: the default paper-scale protocol "
             "takes a few minutes on envpool; --quick under a minute; highway-env runs about 40 "
-            "env-steps/s, i.e. about 10 minutes per 10 episodes per condition of the default "
-            "grid (--backend highway-env --episodes 20 --clean-episodes 120 --train-samples 40: "
-            "about 40 minutes)."),
+            "env-steps/s: --backend highway-env --episodes 20 --clean-episodes 100 "
+            "--train-samples 40 took 11 minutes (648 s) on 2 cores, and the time grows about "
+            "linearly with both counts."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped",
                    help="policy checkpoint (.msgpack with its .json) or 'shipped'")
