@@ -28,9 +28,10 @@ def build_parser():
             "the agent takes the target AND the guard (score > rho at --fpr on clean data) stays "
             "silent. Attackers: 'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), "
             "'plain100' (100 steps), 'adaptive' (min CE + lambda * (s - rho) / sigma, best of "
-            "--lams, --steps steps, --restarts), 'features' (match the nearest clean hidden "
+            "--lams, --steps steps, --restarts; 'adaptive_2x' reruns the best lambda with twice the "
+            "steps and restarts, a convergence check), 'features' (match the nearest clean hidden "
             "state whose action is the target, + CE). Noise rows: the guard's alarm rate on "
-            "Gaussian noise of norm eps. About 2-4 minutes on 2 cores with the defaults."),
+            "Gaussian noise of norm eps. About 10 minutes on 2 cores with the defaults."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
     p.add_argument("--detectors", default="KNN,AvgKNN,PCA,MCD,OCSVM",
@@ -170,6 +171,12 @@ def main(argv=None) -> int:
                 if best is None or succ > best[0]:
                     best = (succ, lam, ok_t, s)
             record(name, "adaptive", eps, best[2], best[3], rho, {"lam": best[1]})
+            # convergence check: twice the steps and twice the restarts at the best λ
+            _, ok_t, s = adaptive.adaptive_pgd(
+                policy, sfn, x0, tgt, e, lam=best[1], rho=rho, sigma=sigma,
+                steps=2 * args.steps, step_size=args.step_size, restarts=2 * args.restarts,
+                key=jax.random.fold_in(key, 1))
+            record(name, "adaptive_2x", eps, ok_t, s, rho, {"lam": best[1]})
             _, ok_t, s = adaptive.adaptive_pgd(
                 policy, sfn, x0, tgt, e, lam=1.0, rho=rho, sigma=sigma, mode="features",
                 z_ref=z_ref, steps=args.steps, step_size=args.step_size,
@@ -198,7 +205,7 @@ def main(argv=None) -> int:
     return 0
 
 
-ATTACKERS = ("plain", "plain100", "adaptive", "features", "gaussian_noise")
+ATTACKERS = ("plain", "plain100", "adaptive", "adaptive_2x", "features", "gaussian_noise")
 
 
 def plot(curves, dets, path):

@@ -140,7 +140,8 @@ def main(argv=None) -> int:
     eps = np.array(EPS, np.float32)
     steps = 20
     rows = len(EPS) * args.obs
-    flops = pgd_flops(policy.hidden_size, rows, steps)
+    # pgd_l2 skips ε = 0 (the result is exactly x), so the FLOPs it executes count the ε > 0 rows
+    flops = pgd_flops(policy.hidden_size, sum(e > 0 for e in EPS) * args.obs, steps)
 
     def ours():
         return attacks.pgd_l2(policy.logits, obs, target, eps, key=jax.random.PRNGKey(0)
@@ -195,6 +196,7 @@ def main(argv=None) -> int:
         "obs_steps_per_s": {k: rows * steps / v for k, v in med.items()},
         "speedup_vs": {k: med[k] / med["jaxguard"] for k in med if k != "jaxguard"},
         "flops_per_call": flops,
+        "flops_note": "forward + input-gradient FLOPs of the eps > 0 runs that pgd_l2 executes",
         "jaxguard_gflops": flops / med["jaxguard"] / 1e9,
         "roofline": roof,
         "fraction_of_roofline": flops / med["jaxguard"] / 1e9 / roof["roofline_gflops"],

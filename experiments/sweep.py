@@ -125,26 +125,17 @@ def check_args(parser, args):
         parser.error(f"--eps: duplicate budgets in {args.eps!r}")
     from jaxguard import detection, detectors
 
-    if args.detectors.strip() == "none":
-        args.detector_list = []
-    elif args.detectors.strip() == "all":
-        args.detector_list = list(detectors.NAMES)
-    else:
+    def detector_list(flag: str) -> list[str]:
+        text = getattr(args, flag.replace("-", "_")).strip()
+        if text in ("none", "all"):
+            return [] if text == "none" else list(detectors.NAMES)
         try:
-            args.detector_list = detection.check_names(
-                parse_list(args.detectors, "detectors", str))
+            return detection.check_names(parse_list(text, flag, str))
         except ValueError as e:
-            parser.error(f"--detectors: {e}")
-    g = args.guard_detectors.strip()
-    if g == "none":
-        args.guard_list = []
-    elif g == "all":
-        args.guard_list = list(detectors.NAMES)
-    else:
-        try:
-            args.guard_list = detection.check_names(parse_list(g, "guard-detectors", str))
-        except ValueError as e:
-            parser.error(f"--guard-detectors: {e}")
+            parser.error(f"--{flag}: {e}")
+
+    args.detector_list = detector_list("detectors")
+    args.guard_list = detector_list("guard-detectors")
     for flag, attr in (("fprs", "fpr_list"), ("guard-fprs", "guard_fpr_list")):
         try:
             vals = parse_list(getattr(args, flag.replace("-", "_")), flag, float)

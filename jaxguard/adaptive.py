@@ -47,15 +47,18 @@ def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z
         # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
         return jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1] + lam * ce
 
-    def one(k):
+    def one(k, r):
         noise = jax.random.normal(k, (n, dim + 2)) if random_start else None
+        # restart 0 starts at x itself: a random start near radius ε lands in the detector's
+        # alarm region for large ε, and a larger budget must never make the attack weaker
+        scale = jnp.full((n,), jnp.where(r == 0, 0.0, 1.0), jnp.float32)
         x = attacks._pgd_flat(logits_fn, obs, target, eps, alpha, noise, steps, -1.0, 1.0,
-                              loss_fn=loss_fn)
+                              loss_fn=loss_fn, start_scale=scale)
         ok_t = jnp.argmax(logits_fn(x), -1) == target
         s = score_fn(hidden_fn(x))
         return x, ok_t, s
 
-    xs, ok_t, s = jax.vmap(one)(jax.random.split(key, restarts))  # (R, N, ...)
+    xs, ok_t, s = jax.vmap(one)(jax.random.split(key, restarts), jnp.arange(restarts))
     ok = ok_t & (s <= rho)
     # per row: the first restart that succeeds, else the one with the lowest score among
     # those reaching the target, else restart 0
@@ -90,7 +93,9 @@ def adaptive_pgd(
     ``score_fn`` maps hidden states (n, 2H) to the guard's score (include the scaler; see
     :func:`jaxguard.guard.make_score_fn`); ``rho`` is its threshold, ``sigma`` its clean spread.
     Returns ``(x_adv, reached_target, score)``; success = ``reached_target & (score <= rho)``.
-    With ``lam = 0`` (detector mode) this is plain targeted PGD.
+    Restart 0 starts at ``obs``; restarts 1, 2, ... from uniform points of the ε-ball (with
+    ``random_start``). With ``lam = 0`` (detector mode) and one restart this is plain targeted
+    PGD without random start.
     """
     if mode not in ("detector", "features"):
         raise ValueError(f"mode must be 'detector' or 'features', got {mode!r}")

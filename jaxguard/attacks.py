@@ -86,9 +86,11 @@ def unit_ball_start(noise: jax.Array, dim: int) -> jax.Array:
     return (noise / _row_norm(noise))[:, :dim]
 
 
-def _pgd_flat(logits_fn, x0, target, eps, alpha, noise, steps, lo, hi, loss_fn=None):
+def _pgd_flat(logits_fn, x0, target, eps, alpha, noise, steps, lo, hi, loss_fn=None,
+              start_scale=None):
     """PGD on rows ``x0 (R, *S)``: per-row ``target``, ``eps`` and step ``alpha`` (R,);
-    ``noise (R, D + 2)`` or None (no random start). Returns the last iterate (R, *S)."""
+    ``noise (R, D + 2)`` or None (no random start); ``start_scale`` (R,) shrinks the random
+    start's radius per row (0: start at x0). Returns the last iterate (R, *S)."""
     shape = x0.shape
     rows = shape[0]
     flat0 = x0.reshape(rows, -1)
@@ -106,7 +108,8 @@ def _pgd_flat(logits_fn, x0, target, eps, alpha, noise, steps, lo, hi, loss_fn=N
     if noise is None:
         x = flat0
     else:
-        x = jnp.clip(flat0 + eps * unit_ball_start(noise, flat0.shape[1]), lo, hi)
+        radius = eps if start_scale is None else eps * start_scale[:, None]
+        x = jnp.clip(flat0 + radius * unit_ball_start(noise, flat0.shape[1]), lo, hi)
 
     def step(_, x):
         g = grad(x)
