@@ -211,10 +211,10 @@ def main(argv=None) -> int:
         from jaxguard.policy import SHIPPED_POLICY
 
         sha = protocol.file_sha256(SHIPPED_POLICY)
-        runs = {"sweep_envpool": dict(detectors=(), guard_detectors=())}
+        runs = {"sweep_envpool": {"detectors": (), "guard_detectors": ()}}
         if args.full_protocol:
-            runs["protocol_envpool"] = dict(detectors=tuple(detectors_names()),
-                                            guard_detectors=("OCSVM",))
+            runs["protocol_envpool"] = {"detectors": tuple(detectors_names()),
+                                            "guard_detectors": ("OCSVM",)}
         for label, kw in runs.items():
             cfg = protocol.SweepConfig(policy_sha256=sha, episodes=args.sweep_episodes, **kw)
             with tempfile.TemporaryDirectory() as tmp:

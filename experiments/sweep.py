@@ -156,10 +156,9 @@ def check_args(parser, args):
         if not 0 < args.train_samples < args.clean_episodes:
             parser.error(f"--train-samples must lie in (0, --clean-episodes = "
                          f"{args.clean_episodes}), got {args.train_samples}")
-    if args.detector_list:
-        if args.detect_eps not in args.eps_list or args.detect_eps == 0:
-            parser.error(f"--detect-eps {args.detect_eps:g} must be one of the budgets > 0 in "
-                         f"--eps ({args.eps})")
+    if args.detector_list and (args.detect_eps not in args.eps_list or args.detect_eps == 0):
+        parser.error(f"--detect-eps {args.detect_eps:g} must be one of the budgets > 0 in "
+                     f"--eps ({args.eps})")
     for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0),
                      ("clean_episodes", 2)):
         v = getattr(args, name)
@@ -175,7 +174,6 @@ def check_args(parser, args):
     except OSError as e:
         parser.error(f"--out {str(args.out)!r} is not a writable folder: {e}")
     from jaxguard import load_policy
-
     from jaxguard.policy import SHIPPED_POLICY
 
     try:

@@ -83,8 +83,8 @@ def evaluate(fitted, z_test_clean: np.ndarray, z_attacked: dict[tuple[str, float
                 "eps": float(eps),
                 "auc": float(roc_auc_score(y, allscores)),
                 "tpr_at_fpr": tpr_at_fpr(clean, s, fprs),
-                "n_clean": int(len(clean)),
-                "n_attacked": int(len(s)),
+                "n_clean": len(clean),
+                "n_attacked": len(s),
             })
     return rows, rocs
 

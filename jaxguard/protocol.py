@@ -153,8 +153,8 @@ def run_protocol(cfg: SweepConfig, policy, out: Path, *, progress: bool = True,
     cache = out / "cache"
     t_start = time.time()
     timings: dict[str, float] = {}
-    common = dict(backend=cfg.backend, slots=cfg.slots, seed=cfg.seed, pgd=cfg.pgd,
-                  workers=cfg.workers, progress=progress)
+    common = {"backend": cfg.backend, "slots": cfg.slots, "seed": cfg.seed, "pgd": cfg.pgd,
+              "workers": cfg.workers, "progress": progress}
     if resumed:
         _log(f"resuming {out}: finished stages are read from {cache}")
 
@@ -224,8 +224,8 @@ def run_protocol(cfg: SweepConfig, policy, out: Path, *, progress: bool = True,
         "resumed": resumed,
         "wall_s": round(time.time() - t_start, 2),
         "stage_wall_s": {k: round(v, 2) for k, v in timings.items()},
-        "train_samples": None if z_train is None else int(len(z_train)),
-        "test_clean_samples": None if z_test is None else int(len(z_test)),
+        "train_samples": None if z_train is None else len(z_train),
+        "test_clean_samples": None if z_test is None else len(z_test),
         "detector_fit_s": {n: round(v[2], 3) for n, v in fitted.items()},
         "versions": results.versions(),
     }

@@ -44,7 +44,7 @@ def versions() -> dict[str, str]:
 
 def crash_row(attack: str, eps: float, rec: dict[str, np.ndarray], same_as: str | None = None):
     """One ``crash_rate`` entry: the Wilson 95 % interval and the per-episode means."""
-    n = int(len(rec["crashed"]))
+    n = len(rec["crashed"])
     k = int(np.sum(rec["crashed"]))
     lo, hi = metrics.wilson_interval(k, n)
     tf = rec["target_frac"]
