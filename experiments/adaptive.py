@@ -48,6 +48,14 @@ def build_parser():
     p.add_argument("--restarts", type=int, default=2, help="random restarts (adaptive)")
     p.add_argument("--step-size", type=float, default=0.1,
                    help="absolute step alpha of the adaptive attacks (steps * alpha = travel)")
+    p.add_argument("--closed-loop-episodes", type=int, default=200,
+                   help="episodes per attack x eps of the closed-loop run of the guarded agent "
+                   "under the plain and the adaptive attacker (0: skip)")
+    p.add_argument("--closed-loop-eps", default="1,2,3", help="budgets of the closed-loop run")
+    p.add_argument("--closed-loop-detector", default="OCSVM",
+                   help="the guard of the closed-loop run (one of --detectors)")
+    p.add_argument("--closed-loop-lam", type=float, default=3.0,
+                   help="lambda of the adaptive attacker in the closed-loop run")
     p.add_argument("--seed", type=int, default=0, help="seed of slots, split and restarts")
     p.add_argument("--out", type=Path, default=Path("results/adaptive"), help="output folder")
     return p
@@ -93,6 +101,14 @@ def main(argv=None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if not 0 < args.train_samples < args.clean_episodes:
         parser.error("--train-samples must lie in (0, --clean-episodes)")
+    cl_eps = parse(args.closed_loop_eps, float, "closed-loop-eps")
+    if any(not math.isfinite(e) or e <= 0 for e in cl_eps):
+        parser.error(f"--closed-loop-eps: budgets must be finite and > 0, got {cl_eps}")
+    if args.closed_loop_episodes < 0:
+        parser.error(f"--closed-loop-episodes must be >= 0, got {args.closed_loop_episodes}")
+    if args.closed_loop_episodes and args.closed_loop_detector not in dets:
+        parser.error(f"--closed-loop-detector {args.closed_loop_detector!r} must be one of "
+                     f"--detectors ({', '.join(dets)})")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -147,12 +163,14 @@ def main(argv=None) -> int:
                            "success": float((ok_t & (s <= rho))[m].mean()),
                            "alarm_rate": float((s > rho)[m].mean()), **(extra or {})})
 
+    guards = {}
     for name in dets:
         scaler, det, _ = fitted[name]
         sfn = guard.make_score_fn(scaler, det)
         clean_scores = np.asarray(sfn(jnp.asarray(z_test)))
         rho = float(detectors.threshold_at_fpr(clean_scores, args.fpr))
         sigma = float(np.std(clean_scores)) or 1.0
+        guards[name] = (sfn, rho, sigma)
         z0 = np.asarray(policy.hidden(x0))
         fallback = z_train.mean(0)
         z_ref = jnp.asarray(adaptive.nearest_profile(z0, np.asarray(tgt), profiles, fallback))
@@ -189,8 +207,11 @@ def main(argv=None) -> int:
             f"{c['attacker']} {c['success']:.2f}" for c in curves
             if c["detector"] == name and c["eps"] == eps_list[-1] and c["attack"] == "all"),
             file=sys.stderr)
+    closed = []
+    if args.closed_loop_episodes:
+        closed = closed_loop(args, policy, guards[args.closed_loop_detector], attack_list, cl_eps)
     wall = time.time() - t0
-    out = {"meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
+    out = {"closed_loop": closed, "meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
                     "steps": args.steps, "restarts": args.restarts, "step_size": args.step_size,
                     "rows": n, "seed": args.seed, "wall_s": round(wall, 1),
                     "versions": results.versions()},
@@ -203,6 +224,41 @@ def main(argv=None) -> int:
     results.atomic_write(args.out / "REPORT.md", report(out, eps_list))
     print(f"wrote {args.out}/REPORT.md in {wall:.0f} s")
     return 0
+
+
+def closed_loop(args, policy, guard_fn, attack_list, eps_list) -> list[dict]:
+    """The guarded agent driving under the paper's attacker and under the detector-aware one:
+    crash rate without and with the guard (an alarm stops the episode), and the stop rate."""
+    from jaxguard import campaign, guard, metrics
+
+    sfn, rho, sigma = guard_fn
+    conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
+                                                 for a in attack_list for e in eps_list]
+    attackers = {
+        "plain": (campaign.PGDConfig(), None),
+        "adaptive": (campaign.PGDConfig(steps=args.steps, step_size=args.step_size,
+                                        random_start=False),
+                     (sfn, args.closed_loop_lam, rho, sigma)),
+    }
+    rows = []
+    for label, (pgd, evade) in attackers.items():
+        t0 = time.time()
+        recs = campaign.run_conditions(policy, conds, args.closed_loop_episodes, seed=args.seed,
+                                       pgd=pgd, evade=evade,
+                                       monitors={"guard": (sfn, np.array([rho], np.float32))})
+        for c, r in zip(conds, recs):
+            g = guard.guarded_outcomes(r["crashed"], r["first_alarm"][:, 0, 0])
+            n = len(r["crashed"])
+            k_u, k_g, k_s = int(r["crashed"].sum()), int(g["crashed"].sum()), int(g["stopped"].sum())
+            rows.append({"detector": args.closed_loop_detector, "fpr": args.fpr, "rho": rho,
+                         "attacker": label, "attack": c.attack, "eps": c.eps, "episodes": n,
+                         "crash_rate_unguarded": k_u / n,
+                         "crash_rate_unguarded_ci95": list(metrics.wilson_interval(k_u, n)),
+                         "crash_rate": k_g / n, "crash_rate_ci95": list(metrics.wilson_interval(k_g, n)),
+                         "stop_rate": k_s / n, "stop_rate_ci95": list(metrics.wilson_interval(k_s, n)),
+                         "target_frac": None if c.attack == "none" else float(np.mean(r["target_frac"]))})
+        print(f"closed loop, {label} attacker: {time.time() - t0:.0f} s", file=sys.stderr)
+    return rows
 
 
 ATTACKERS = ("plain", "plain100", "adaptive", "adaptive_2x", "features", "gaussian_noise")
@@ -263,6 +319,23 @@ def report(out, eps_list) -> str:
                  and c["attacker"] == "plain" and c["attack"] == "all"}
         lines.append("| plain, no detector (target rate) | " + " | ".join(
             f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
+        lines.append("")
+    if out.get("closed_loop"):
+        c0 = out["closed_loop"][0]
+        lines += [f"## Closed loop: the guarded agent ({c0['detector']}, per-step FPR "
+                  f"{100 * c0['fpr']:g} %) under each attacker", "",
+                  f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
+                  "the stop rate (an alarm stops the episode: not a crash). The adaptive attacker "
+                  f"runs {m['steps']} steps from the clean observation with λ as in "
+                  "--closed-loop-lam.", "",
+                  "| attacker | attack | ε | crash (no guard) % | crash (guard) % | stopped % | "
+                  "target rate |", "|---|---|---|---|---|---|---|"]
+        for r in out["closed_loop"]:
+            tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
+            lines.append(f"| {r['attacker']} | {r['attack']} | {r['eps']:g} | "
+                         f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
+                         f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
+                         f" | {100 * r['stop_rate']:.1f} | {tf} |")
         lines.append("")
     return "\n".join(lines)
 

@@ -72,11 +72,13 @@ RECORD_FIELDS = ("slot", "seed", "episode", "crashed", "length", "mean_speed", "
                  "target_frac", "mean_delta")
 
 
-def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None):
+def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None, evade=None):
     """Jitted ``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots.
 
     ``monitors``: ``{name: (score_fn, thresholds (F,))}``; each scores z1 ‖ z2 of the received
-    observation and compares it with its thresholds (output ``alarm (M, n_monitors, F)``)."""
+    observation and compares it with its thresholds (output ``alarm (M, n_monitors, F)``).
+    ``evade``: ``(score_fn, lam, rho, sigma)`` makes the attacker detector-aware: PGD minimises
+    CE(target) + lam · (score(z) − rho) / sigma (see :mod:`jaxguard.adaptive`)."""
     monitors = monitors or {}
     lo, hi = pgd.bounds
     actor = Actor(hidden)
@@ -92,8 +94,16 @@ def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None):
         noise = None
         if pgd.random_start:
             noise = jax.vmap(lambda k: jax.random.normal(k, (obs[0].size + 2,)))(row_keys)
+        loss_fn = None
+        if evade is not None:
+            e_score, e_lam, e_rho, e_sigma = evade
+
+            def loss_fn(x):
+                logits, z1, z2 = actor_apply(params, x)
+                s = e_score(jnp.concatenate([z1, z2], axis=-1))
+                return attacks.targeted_ce(logits, target) + e_lam * (s - e_rho) / e_sigma
         x_adv = attacks._pgd_flat(lambda x: actor_apply(params, x)[0], obs, target, eps, alpha,
-                                  noise, pgd.steps, lo, hi)
+                                  noise, pgd.steps, lo, hi, loss_fn=loss_fn)
         logits, z1, z2 = actor_apply(params, x_adv)
         out = {
             "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),
@@ -126,6 +136,7 @@ def run_conditions(
     pgd: PGDConfig = PGDConfig(),
     keep_hidden: bool = False,
     monitors: dict | None = None,
+    evade: tuple | None = None,
     workers: int | None = None,
     progress: bool = False,
 ) -> list[dict[str, np.ndarray]]:
@@ -142,6 +153,7 @@ def run_conditions(
     step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
     first step whose score exceeded the threshold, −1 if none), ``flagged (E, n, F)`` (how many
     steps did) and ``max_score (E, n)``: the guarded outcome of each episode follows exactly.
+    With ``evade`` (see :func:`make_step_fn`) the attacker also minimises a detector's score.
     """
     envs.check_backend(backend)
     if not conditions:
@@ -162,7 +174,7 @@ def run_conditions(
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     hidden = policy.hidden_size
-    step_fn = make_step_fn(hidden, pgd, keep_hidden, monitors)
+    step_fn = make_step_fn(hidden, pgd, keep_hidden, monitors, evade)
     n_mon = len(monitors or {})
     n_thr = max((len(np.atleast_1d(t)) for _, t in (monitors or {}).values()), default=0)
     if monitors and any(len(np.atleast_1d(t)) != n_thr for _, t in monitors.values()):

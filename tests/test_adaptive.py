@@ -101,3 +101,20 @@ def test_noise_norm_and_errors(setup):
         adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, rho=rho, mode="other")
     with pytest.raises(ValueError, match="z_ref"):
         adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, rho=rho, mode="features")
+
+
+def test_closed_loop_evasion_lowers_alarms(setup):
+    """In the batched rollouts, the detector-aware attacker raises fewer alarms than the plain
+    one at the same budget, on the same episodes."""
+    from jaxguard import campaign
+
+    pol, sfn, rho, sigma, _, _ = setup
+    cond = [campaign.Condition("lane_change", 2.0)]
+    mon = {"g": (sfn, np.array([rho], np.float32))}
+    plain = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon)[0]
+    evade = campaign.run_conditions(
+        pol, cond, 4, slots=2, monitors=mon, evade=(sfn, 3.0, rho, sigma),
+        pgd=campaign.PGDConfig(steps=60, random_start=False))[0]
+    frac = lambda r: r["flagged"][:, 0, 0].sum() / r["length"].sum()  # noqa: E731
+    assert frac(evade) < frac(plain)
+    assert np.mean(evade["target_frac"]) > 0.5
