@@ -31,11 +31,13 @@ def build_parser():
             "--lams, --steps steps, --restarts; 'adaptive_2x' reruns the best lambda with twice the "
             "steps and restarts, a convergence check), 'features' (match the nearest clean hidden "
             "state whose action is the target, + CE). Noise rows: the guard's alarm rate on "
-            "Gaussian noise of norm eps. About 10 minutes on 2 cores with the defaults."),
+            "Gaussian noise of norm eps. About 25 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 6)."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
-    p.add_argument("--detectors", default="KNN,AvgKNN,PCA,MCD,OCSVM",
-                   help="differentiable detectors to attack (from jaxguard.detectors.DIFFERENTIABLE)")
+    p.add_argument("--detectors", default="ABOD,CBLOF,FeatureBagging,KNN,AvgKNN,LOF,MCD,OCSVM,PCA",
+                   help="detectors to attack: those with a differentiable jax score "
+                   "(jaxguard.detectors.DIFFERENTIABLE; HBOS and IForest are step functions of "
+                   "the input, with no gradient, and are not attacked)")
     p.add_argument("--eps", default="0,0.5,1,1.5,2,3,4,6", help="l2 budgets")
     p.add_argument("--attacks", default="brake,speed,lane_change", help="target schedules")
     p.add_argument("--rows", type=int, default=100, help="attacked states per attack")
@@ -164,6 +166,7 @@ def main(argv=None) -> int:
                            "alarm_rate": float((s > rho)[m].mean()), **(extra or {})})
 
     guards = {}
+    bare_long: dict[float, float] = {}
     for name in dets:
         scaler, det, _ = fitted[name]
         sfn = guard.make_score_fn(scaler, det)
@@ -195,6 +198,13 @@ def main(argv=None) -> int:
                 steps=2 * args.steps, step_size=args.step_size, restarts=2 * args.restarts,
                 key=jax.random.fold_in(key, 1))
             record(name, "adaptive_2x", eps, ok_t, s, rho, {"lam": best[1]})
+            if name == dets[0]:
+                # sanity check on the bare policy (no detector): CE only, the long schedule
+                _, ok_t, _ = adaptive.adaptive_pgd(
+                    policy, sfn, x0, tgt, e, lam=0.0, rho=rho, sigma=sigma,
+                    steps=2 * args.steps, step_size=args.step_size, restarts=2 * args.restarts,
+                    key=jax.random.fold_in(key, 2))
+                bare_long[eps] = float(np.mean(np.asarray(ok_t)))
             _, ok_t, s = adaptive.adaptive_pgd(
                 policy, sfn, x0, tgt, e, lam=1.0, rho=rho, sigma=sigma, mode="features",
                 z_ref=z_ref, steps=args.steps, step_size=args.step_size,
@@ -211,7 +221,9 @@ def main(argv=None) -> int:
     if args.closed_loop_episodes:
         closed = closed_loop(args, policy, guards[args.closed_loop_detector], attack_list, cl_eps)
     wall = time.time() - t0
-    out = {"closed_loop": closed, "meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
+    out = {"closed_loop": closed, "bare_policy_long": [{"eps": e, "target_rate": v}
+                                                       for e, v in bare_long.items()],
+           "meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
                     "steps": args.steps, "restarts": args.restarts, "step_size": args.step_size,
                     "rows": n, "seed": args.seed, "wall_s": round(wall, 1),
                     "versions": results.versions()},
@@ -320,6 +332,12 @@ def report(out, eps_list) -> str:
         lines.append("| plain, no detector (target rate) | " + " | ".join(
             f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
         lines.append("")
+    if out.get("bare_policy_long"):
+        lines += ["## Sanity check: the bare policy", "",
+                  f"Target rate with no detector, CE only, {2 * m['steps']} steps and "
+                  f"{2 * m['restarts']} restarts (restart 0 from x): " + ", ".join(
+                      f"ε = {r['eps']:g}: {r['target_rate']:.2f}" for r in out["bare_policy_long"]),
+                  ""]
     if out.get("closed_loop"):
         c0 = out["closed_loop"][0]
         lines += [f"## Closed loop: the guarded agent ({c0['detector']}, per-step FPR "
