@@ -167,7 +167,12 @@ def main(argv=None) -> int:
 
     contenders = {"jaxguard": ours, "foolbox_jax": fb_jax, "foolbox_jax_eager": fb_jax_eager}
     if not args.no_torch:
-        import torch
+        try:
+            import torch
+        except ImportError:
+            raise SystemExit("torch is not installed: pip install -e '.[bench]' (torch==2.13.0, "
+                             "CPU), or pass --no-torch to skip the Foolbox-PyTorch contender"
+                             ) from None
 
         torch.set_num_threads(args.threads)
         tx, tt = torch.from_numpy(obs), torch.from_numpy(target).long()
