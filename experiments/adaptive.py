@@ -31,13 +31,15 @@ def build_parser():
             "--lams, --steps steps, --restarts; 'adaptive_2x' reruns the best lambda with twice the "
             "steps and restarts, a convergence check), 'features' (match the nearest clean hidden "
             "state whose action is the target, + CE). Noise rows: the guard's alarm rate on "
-            "Gaussian noise of norm eps. About 25 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 6)."),
+            "Gaussian noise of norm eps. About 20 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 6)."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
-    p.add_argument("--detectors", default="ABOD,CBLOF,FeatureBagging,KNN,AvgKNN,LOF,MCD,OCSVM,PCA",
-                   help="detectors to attack: those with a differentiable jax score "
-                   "(jaxguard.detectors.DIFFERENTIABLE; HBOS and IForest are step functions of "
-                   "the input, with no gradient, and are not attacked)")
+    p.add_argument("--detectors", default="ABOD,CBLOF,KNN,AvgKNN,MCD,OCSVM,PCA",
+                   help="detectors to attack: any with a differentiable jax score "
+                   "(jaxguard.detectors.DIFFERENTIABLE). FeatureBagging and LOF have one too but "
+                   "their gradient steps are slow (over 10 minutes each with the defaults), so "
+                   "they are left out unless named; HBOS and IForest are step functions of the "
+                   "input, with no gradient, and cannot be attacked this way")
     p.add_argument("--eps", default="0,0.5,1,1.5,2,3,4,6", help="l2 budgets")
     p.add_argument("--attacks", default="brake,speed,lane_change", help="target schedules")
     p.add_argument("--rows", type=int, default=100, help="attacked states per attack")
