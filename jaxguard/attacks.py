@@ -153,7 +153,7 @@ def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relativ
     # computed: one less K-th of the work for the paper's grid, with identical results.
     k_all, n = eps.shape[0], obs.shape[0]
     live_idx = jnp.asarray(live, jnp.int32)
-    eps_all, eps = eps, eps[live_idx]
+    eps = eps[live_idx]
     k = len(live)
     alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
     noise = None

@@ -81,7 +81,7 @@ def test_score_fn_gradient_through_scaler(setup):
             det = detectors.make(name).fit(scaler.transform(z[:48]))
             f = guard.make_score_fn(scaler, det)
             zq = jnp.asarray(z[48:50], jnp.float64)
-            g = np.asarray(jax.grad(lambda q: jnp.sum(f(q).astype(jnp.float64)))(zq))
+            g = np.asarray(jax.grad(lambda q, f=f: jnp.sum(f(q).astype(jnp.float64)))(zq))
             h = 1e-4
             for j in (0, 7, 300):
                 e = np.zeros_like(z[48:50])
@@ -93,7 +93,7 @@ def test_score_fn_gradient_through_scaler(setup):
 
 
 def test_noise_norm_and_errors(setup):
-    pol, sfn, rho, sigma, x0, tgt = setup
+    pol, sfn, rho, _, x0, tgt = setup
     xn = adaptive.noise_like(jax.random.PRNGKey(0), x0, 0.5)
     d = np.linalg.norm(np.asarray(xn - x0).reshape(64, -1), axis=1)
     assert np.all(d <= 0.5 + 1e-5) and np.median(d) > 0.4  # clipping can only shorten it
@@ -115,6 +115,6 @@ def test_closed_loop_evasion_lowers_alarms(setup):
     evade = campaign.run_conditions(
         pol, cond, 4, slots=2, monitors=mon, evade=(sfn, 3.0, rho, sigma),
         pgd=campaign.PGDConfig(steps=60, random_start=False))[0]
-    frac = lambda r: r["flagged"][:, 0, 0].sum() / r["length"].sum()  # noqa: E731
+    frac = lambda r: r["flagged"][:, 0, 0].sum() / r["length"].sum()
     assert frac(evade) < frac(plain)
     assert np.mean(evade["target_frac"]) > 0.5
