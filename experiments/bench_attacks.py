@@ -64,12 +64,6 @@ def driving_batch(policy, n: int, seed: int = 0):
     return keep, target
 
 
-def detectors_names():
-    from jaxguard import detectors
-
-    return detectors.NAMES
-
-
 def torch_actor(policy, freeze: bool):
     import torch
 
@@ -212,13 +206,13 @@ def main(argv=None) -> int:
     if args.sweep_episodes:
         import tempfile
 
-        from jaxguard import protocol
+        from jaxguard import detectors, protocol
         from jaxguard.policy import SHIPPED_POLICY
 
         sha = protocol.file_sha256(SHIPPED_POLICY)
         runs = {"sweep_envpool": {"detectors": (), "guard_detectors": ()}}
         if args.full_protocol:
-            runs["protocol_envpool"] = {"detectors": tuple(detectors_names()),
+            runs["protocol_envpool"] = {"detectors": tuple(detectors.NAMES),
                                             "guard_detectors": ("OCSVM",)}
         for label, kw in runs.items():
             cfg = protocol.SweepConfig(policy_sha256=sha, episodes=args.sweep_episodes, **kw)

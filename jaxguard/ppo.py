@@ -387,7 +387,7 @@ def train(
             for t in range(T):
                 key, k = jax.random.split(key)
                 action, logp, value = jax.device_get(step_fn(params, obs, k))
-                next_obs, reward, term, trunc, info = env.step(action)
+                next_obs, reward, term, trunc, _ = env.step(action)
                 term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
                 live = ~resetting
                 buf["obs"][t], buf["action"][t], buf["logp"][t] = obs, action, logp

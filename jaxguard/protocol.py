@@ -146,7 +146,7 @@ def _log(msg: str) -> None:
 def run_protocol(cfg: SweepConfig, policy, out: Path, *, progress: bool = True,
                  compare: dict | None = None) -> dict:
     """Run (or resume) every stage and write results.json, CSVs, figures and REPORT.md."""
-    from jaxguard import detection, guard
+    from jaxguard import detection, detectors, guard
 
     cfg = cfg.resolved()
     resumed = prepare_folder(out, cfg)
@@ -176,7 +176,7 @@ def run_protocol(cfg: SweepConfig, policy, out: Path, *, progress: bool = True,
         fitted = detection.fit_detectors(names, z_train, cfg.seed)
         for name in cfg.guard_detectors:
             s = detection.score(fitted, name, z_test)
-            thresholds[name] = np.array([detectors_threshold(s, f) for f in cfg.guard_fprs],
+            thresholds[name] = np.array([detectors.threshold_at_fpr(s, f) for f in cfg.guard_fprs],
                                         np.float32)
         timings["fit"] = time.time() - t0
 
@@ -233,12 +233,6 @@ def run_protocol(cfg: SweepConfig, policy, out: Path, *, progress: bool = True,
            "guarded": guarded_rows}
     write_outputs(cfg, res, rocs, out, compare)
     return res
-
-
-def detectors_threshold(scores, fpr):
-    from jaxguard import detectors
-
-    return detectors.threshold_at_fpr(scores, fpr)
 
 
 def guarded_table(cfg: SweepConfig, recs_by_cond, thresholds) -> list[dict]:
