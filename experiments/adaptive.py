@@ -27,14 +27,18 @@ def build_parser():
             "states, as in the sweep) are attacked towards each attack's target action; success = "
             "the agent takes the target AND the guard (score > rho at --fpr on clean data) stays "
             "silent. Attackers: 'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), "
-            "'plain100' (100 steps), 'adaptive' (min CE + lambda * (s - rho) / sigma, best of "
-            "--lams, --steps steps, --restarts; 'adaptive_2x' reruns the best lambda with twice the "
-            "steps and restarts, a convergence check), 'features' (match the nearest clean hidden "
-            "state whose action is the target, + CE). Noise rows: the guard's alarm rate on "
-            "Gaussian noise of norm eps. About 20 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 6)."),
+            "'plain100' (100 steps), 'adaptive_ce' (min CE + lambda * (s - rho) / sigma, last "
+            "iterate, the best single lambda of --lams), 'adaptive' (the hinge form of the same "
+            "loss, each row stops at its first success, every lambda of --lams tried per row: "
+            "the attacker to quote), 'features' (match the nearest clean hidden state whose "
+            "action is the target, + CE). Convergence: 'adaptive' at the most successful single "
+            "lambda with 1x, 2x and 4x the steps and restarts at --convergence-eps. Noise rows: "
+            "the guard's alarm rate on Gaussian noise of norm eps. Closed loop: the guarded agent "
+            "driving under the plain and the adaptive attacker, one run per guard. About 40 "
+            "minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."),
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
-    p.add_argument("--detectors", default="ABOD,CBLOF,KNN,AvgKNN,MCD,OCSVM,PCA",
+    p.add_argument("--detectors", default="ABOD,CBLOF,KNN,AvgKNN,LOF,MCD,OCSVM,PCA",
                    help="detectors to attack: any with a differentiable jax score "
                    "(jaxguard.detectors.DIFFERENTIABLE). FeatureBagging and LOF have one too but "
                    "their gradient steps are slow (over 10 minutes each with the defaults), so "
@@ -47,7 +51,7 @@ def build_parser():
                    help="clean episodes (one state each) for detector training and attack states")
     p.add_argument("--train-samples", type=int, default=500, help="detector training samples")
     p.add_argument("--fpr", type=float, default=0.01, help="per-step FPR that sets rho")
-    p.add_argument("--lams", default="0.3,3,30", help="lambda values of the adaptive attack")
+    p.add_argument("--lams", default="0.03,0.3,3", help="lambda values of the adaptive attack")
     p.add_argument("--steps", type=int, default=100, help="steps of the adaptive attacks")
     p.add_argument("--restarts", type=int, default=2, help="random restarts (adaptive)")
     p.add_argument("--step-size", type=float, default=0.1,
@@ -56,10 +60,14 @@ def build_parser():
                    help="episodes per attack x eps of the closed-loop run of the guarded agent "
                    "under the plain and the adaptive attacker (0: skip)")
     p.add_argument("--closed-loop-eps", default="1,2,3", help="budgets of the closed-loop run")
-    p.add_argument("--closed-loop-detector", default="OCSVM",
-                   help="the guard of the closed-loop run (one of --detectors)")
-    p.add_argument("--closed-loop-lam", type=float, default=3.0,
-                   help="lambda of the adaptive attacker in the closed-loop run")
+    p.add_argument("--closed-loop-detectors", default="all",
+                   help="guards of the closed-loop run, each one run of --closed-loop-episodes "
+                   "per attack x eps (comma list of --detectors, or 'all')")
+    p.add_argument("--closed-loop-lam", default="auto",
+                   help="lambda of the adaptive attacker in the closed-loop run: a number, or "
+                   "'auto' = per guard, the lambda that won the most rows in the open-loop run")
+    p.add_argument("--convergence-eps", default="1,3",
+                   help="budgets of the convergence check (empty: skip)")
     p.add_argument("--seed", type=int, default=0, help="seed of slots, split and restarts")
     p.add_argument("--out", type=Path, default=Path("results/adaptive"), help="output folder")
     return p
@@ -110,9 +118,24 @@ def main(argv=None) -> int:
         parser.error(f"--closed-loop-eps: budgets must be finite and > 0, got {cl_eps}")
     if args.closed_loop_episodes < 0:
         parser.error(f"--closed-loop-episodes must be >= 0, got {args.closed_loop_episodes}")
-    if args.closed_loop_episodes and args.closed_loop_detector not in dets:
-        parser.error(f"--closed-loop-detector {args.closed_loop_detector!r} must be one of "
-                     f"--detectors ({', '.join(dets)})")
+    cl_dets = dets if args.closed_loop_detectors == "all" else parse(
+        args.closed_loop_detectors, str, "closed-loop-detectors")
+    if args.closed_loop_episodes and any(d not in dets for d in cl_dets):
+        parser.error(f"--closed-loop-detectors {args.closed_loop_detectors!r}: each must be one "
+                     f"of --detectors ({', '.join(dets)})")
+    cl_lam = None
+    if args.closed_loop_lam != "auto":
+        try:
+            cl_lam = float(args.closed_loop_lam)
+        except ValueError:
+            parser.error(f"--closed-loop-lam must be a number or 'auto', got "
+                         f"{args.closed_loop_lam!r}")
+        if not math.isfinite(cl_lam) or cl_lam < 0:
+            parser.error(f"--closed-loop-lam must be finite and >= 0, got {cl_lam}")
+    conv_eps = [] if not args.convergence_eps.strip() else parse(
+        args.convergence_eps, float, "convergence-eps")
+    if any(not math.isfinite(e) or e <= 0 for e in conv_eps):
+        parser.error(f"--convergence-eps: budgets must be finite and > 0, got {conv_eps}")
     try:
         args.out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
@@ -167,7 +190,31 @@ def main(argv=None) -> int:
                            "success": float((ok_t & (s <= rho))[m].mean()),
                            "alarm_rate": float((s > rho)[m].mean()), **(extra or {})})
 
+    def strong(sfn, rho, sigma, e, steps, restarts, k, lam_set=None):
+        """Hinge loss + first success kept, each λ of lam_set tried: per row, the first λ
+        that succeeds (else the last λ's result). Returns reached-target, score, wins per λ."""
+        ok_t = s = None
+        won = np.zeros(n, bool)
+        wins = []
+        for lam in (lams if lam_set is None else lam_set):
+            _, t_l, s_l = adaptive.adaptive_pgd(
+                policy, sfn, x0, tgt, e, lam=lam, rho=rho, sigma=sigma, steps=steps,
+                step_size=args.step_size, restarts=restarts, loss="hinge", keep_best=True,
+                key=k)
+            t_l, s_l = np.asarray(t_l), np.asarray(s_l)
+            ok_l = t_l & (s_l <= rho)
+            new = ok_l & ~won
+            wins.append(int(new.sum()))
+            if ok_t is None:
+                ok_t, s = t_l.copy(), s_l.copy()
+            take = new | (~won & ~ok_l)  # rows not yet won carry the latest λ's result
+            ok_t[take], s[take] = t_l[take], s_l[take]
+            won |= ok_l
+        return ok_t, s, np.array(wins)
+
     guards = {}
+    convergence = []
+    lam_wins = {d: np.zeros(len(lams), np.int64) for d in dets}
     bare_long: dict[float, float] = {}
     for name in dets:
         scaler, det, _ = fitted[name]
@@ -185,6 +232,7 @@ def main(argv=None) -> int:
                 x = attacks_mod.pgd_l2_rows(policy.logits, x0, tgt, np.full(n, eps, np.float32),
                                             steps=steps, key=key)
                 record(name, label, eps, policy.act(x) == tgt, sfn(policy.hidden(x)), rho)
+            # the direct loss, last iterate, best single λ (the first adaptive form tried)
             best = None
             for lam in lams:
                 _, ok_t, s = adaptive.adaptive_pgd(
@@ -193,13 +241,12 @@ def main(argv=None) -> int:
                 succ = float(np.mean(np.asarray(ok_t) & (np.asarray(s) <= rho)))
                 if best is None or succ > best[0]:
                     best = (succ, lam, ok_t, s)
-            record(name, "adaptive", eps, best[2], best[3], rho, {"lam": best[1]})
-            # convergence check: twice the steps and twice the restarts at the best λ
-            _, ok_t, s = adaptive.adaptive_pgd(
-                policy, sfn, x0, tgt, e, lam=best[1], rho=rho, sigma=sigma,
-                steps=2 * args.steps, step_size=args.step_size, restarts=2 * args.restarts,
-                key=jax.random.fold_in(key, 1))
-            record(name, "adaptive_2x", eps, ok_t, s, rho, {"lam": best[1]})
+            record(name, "adaptive_ce", eps, best[2], best[3], rho, {"lam": best[1]})
+            # the attacker to quote: hinge loss, first success kept, every λ tried per row
+            ok_t, s, wins = strong(sfn, rho, sigma, e, args.steps, args.restarts, key)
+            record(name, "adaptive", eps, ok_t, s, rho,
+                   {"lam_wins": {f"{lam:g}": int(w) for lam, w in zip(lams, wins)}})
+            lam_wins[name] += wins
             if name == dets[0]:
                 # sanity check on the bare policy (no detector): CE only, the long schedule
                 _, ok_t, _ = adaptive.adaptive_pgd(
@@ -210,20 +257,34 @@ def main(argv=None) -> int:
             _, ok_t, s = adaptive.adaptive_pgd(
                 policy, sfn, x0, tgt, e, lam=1.0, rho=rho, sigma=sigma, mode="features",
                 z_ref=z_ref, steps=args.steps, step_size=args.step_size,
-                restarts=args.restarts, key=key)
+                restarts=args.restarts, keep_best=True, key=key)
             record(name, "features", eps, ok_t, s, rho)
             xn = adaptive.noise_like(jax.random.fold_in(key, int(eps * 1000)), x0, eps)
             record(name, "gaussian_noise", eps, policy.act(xn) == tgt, sfn(policy.hidden(xn)),
                    rho)
+        # convergence: the most successful single λ with 1×, 2×, 4× the steps and restarts
+        lam_c = lams[int(np.argmax(lam_wins[name]))]
+        for eps in conv_eps:
+            e = jnp.full(n, eps, jnp.float32)
+            for mult in (1, 2, 4):
+                ok_t, s, _ = strong(sfn, rho, sigma, e, mult * args.steps,
+                                    mult * args.restarts, jax.random.fold_in(key, 10 + mult),
+                                    lam_set=[lam_c])
+                convergence.append({"detector": name, "eps": eps, "lam": lam_c, "budget": mult,
+                                    "steps": mult * args.steps,
+                                    "restarts": mult * args.restarts,
+                                    "success": float(np.mean(ok_t & (s <= rho)))})
         print(f"{name}: rho {rho:.4g}; success at eps {eps_list[-1]:g}: " + ", ".join(
             f"{c['attacker']} {c['success']:.2f}" for c in curves
             if c["detector"] == name and c["eps"] == eps_list[-1] and c["attack"] == "all"),
             file=sys.stderr)
     closed = []
     if args.closed_loop_episodes:
-        closed = closed_loop(args, policy, guards[args.closed_loop_detector], attack_list, cl_eps)
+        for name in cl_dets:
+            lam = cl_lam if cl_lam is not None else lams[int(np.argmax(lam_wins[name]))]
+            closed += closed_loop(args, policy, name, guards[name], lam, attack_list, cl_eps)
     wall = time.time() - t0
-    out = {"closed_loop": closed, "bare_policy_long": [{"eps": e, "target_rate": v}
+    out = {"closed_loop": closed, "convergence": convergence, "bare_policy_long": [{"eps": e, "target_rate": v}
                                                        for e, v in bare_long.items()],
            "meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
                     "steps": args.steps, "restarts": args.restarts, "step_size": args.step_size,
@@ -240,10 +301,11 @@ def main(argv=None) -> int:
     return 0
 
 
-def closed_loop(args, policy, guard_fn, attack_list, eps_list) -> list[dict]:
-    """The guarded agent driving under the paper's attacker and under the detector-aware one:
-    crash rate without and with the guard (an alarm stops the episode), and the stop rate."""
-    from jaxguard import campaign, guard, metrics
+def closed_loop(args, policy, name, guard_fn, lam, attack_list, eps_list) -> list[dict]:
+    """The guarded agent driving under the paper's attacker and under the detector-aware one
+    (hinge loss, first success kept, ``lam``): crash rate without and with the guard (an alarm
+    stops the episode), and the stop rate."""
+    from jaxguard import adaptive, campaign, guard, metrics
 
     sfn, rho, sigma = guard_fn
     conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
@@ -252,7 +314,7 @@ def closed_loop(args, policy, guard_fn, attack_list, eps_list) -> list[dict]:
         "plain": (campaign.PGDConfig(), None),
         "adaptive": (campaign.PGDConfig(steps=args.steps, step_size=args.step_size,
                                         random_start=False),
-                     (sfn, args.closed_loop_lam, rho, sigma)),
+                     adaptive.Evasion(sfn, lam, rho, sigma)),
     }
     rows = []
     for label, (pgd, evade) in attackers.items():
@@ -264,18 +326,20 @@ def closed_loop(args, policy, guard_fn, attack_list, eps_list) -> list[dict]:
             g = guard.guarded_outcomes(r["crashed"], r["first_alarm"][:, 0, 0])
             n = len(r["crashed"])
             k_u, k_g, k_s = int(r["crashed"].sum()), int(g["crashed"].sum()), int(g["stopped"].sum())
-            rows.append({"detector": args.closed_loop_detector, "fpr": args.fpr, "rho": rho,
-                         "attacker": label, "attack": c.attack, "eps": c.eps, "episodes": n,
+            rows.append({"detector": name, "fpr": args.fpr, "rho": rho,
+                         "attacker": label, "lam": lam if evade is not None else None,
+                         "attack": c.attack, "eps": c.eps, "episodes": n,
                          "crash_rate_unguarded": k_u / n,
                          "crash_rate_unguarded_ci95": list(metrics.wilson_interval(k_u, n)),
                          "crash_rate": k_g / n, "crash_rate_ci95": list(metrics.wilson_interval(k_g, n)),
                          "stop_rate": k_s / n, "stop_rate_ci95": list(metrics.wilson_interval(k_s, n)),
                          "target_frac": None if c.attack == "none" else float(np.mean(r["target_frac"]))})
-        print(f"closed loop, {label} attacker: {time.time() - t0:.0f} s", file=sys.stderr)
+        print(f"closed loop, {name} guard, {label} attacker: {time.time() - t0:.0f} s",
+              file=sys.stderr)
     return rows
 
 
-ATTACKERS = ("plain", "plain100", "adaptive", "adaptive_2x", "features", "gaussian_noise")
+ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
 
 
 def plot(curves, dets, path):
@@ -315,7 +379,9 @@ def report(out, eps_list) -> str:
              f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
              f"data; {m['rows']} attacked clean driving states; adaptive attacks: {m['steps']} "
              f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
-             "Success = target action AND no alarm (all attacks pooled). Noise: the alarm rate "
+             "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
+             "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
+             "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
              f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s.", "",
              "![security curves](security_curves.png)", ""]
     dets = m["detectors"]
@@ -334,6 +400,19 @@ def report(out, eps_list) -> str:
         lines.append("| plain, no detector (target rate) | " + " | ".join(
             f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
         lines.append("")
+    if out.get("convergence"):
+        lines += ["## Convergence of the adaptive attack", "",
+                  "Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
+                  f"steps and restarts (1× = {m['steps']} steps, {m['restarts']} restarts). A "
+                  "converged attack gains nothing from the larger budgets.", "",
+                  "| detector | λ | ε | 1× | 2× | 4× |", "|---|---|---|---|---|---|"]
+        conv = out["convergence"]
+        for d in dets:
+            for e in sorted({c["eps"] for c in conv if c["detector"] == d}):
+                cs = {c["budget"]: c for c in conv if c["detector"] == d and c["eps"] == e}
+                lines.append(f"| {d} | {cs[1]['lam']:g} | {e:g} | " + " | ".join(
+                    f"{cs[b]['success']:.2f}" for b in (1, 2, 4)) + " |")
+        lines.append("")
     if out.get("bare_policy_long"):
         lines += ["## Sanity check: the bare policy", "",
                   f"Target rate with no detector, CE only, {2 * m['steps']} steps and "
@@ -342,17 +421,19 @@ def report(out, eps_list) -> str:
                   ""]
     if out.get("closed_loop"):
         c0 = out["closed_loop"][0]
-        lines += [f"## Closed loop: the guarded agent ({c0['detector']}, per-step FPR "
-                  f"{100 * c0['fpr']:g} %) under each attacker", "",
+        lines += [f"## Closed loop: the guarded agent (per-step FPR {100 * c0['fpr']:g} %) under "
+                  "each attacker", "",
                   f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
                   "the stop rate (an alarm stops the episode: not a crash). The adaptive attacker "
-                  f"runs {m['steps']} steps from the clean observation with λ as in "
-                  "--closed-loop-lam.", "",
-                  "| attacker | attack | ε | crash (no guard) % | crash (guard) % | stopped % | "
-                  "target rate |", "|---|---|---|---|---|---|---|"]
+                  f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
+                  "kept) at the λ shown.", "",
+                  "| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % | "
+                  "stopped % | target rate |", "|---|---|---|---|---|---|---|---|---|"]
         for r in out["closed_loop"]:
             tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
-            lines.append(f"| {r['attacker']} | {r['attack']} | {r['eps']:g} | "
+            lam = "–" if r.get("lam") is None else f"{r['lam']:g}"
+            lines.append(f"| {r['detector']} | {r['attacker']} | {lam} | {r['attack']} | "
+                         f"{r['eps']:g} | "
                          f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
                          f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
                          f" | {100 * r['stop_rate']:.1f} | {tf} |")

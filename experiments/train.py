@@ -30,7 +30,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--run-dir", type=Path, default=Path("runs/ppo"),
                    help="output folder of the run")
     p.add_argument("--resume", action="store_true",
-                   help="continue the run in --run-dir from its last checkpoint")
+                   help="continue the run in --run-dir from its last checkpoint (same flags; "
+                   "with --no-anneal-lr, --total-steps may grow to extend a finished run)")
     p.add_argument("--export", type=Path, default=None,
                    help="after training, copy the best policy to this .msgpack path (+ .json)")
     p.add_argument("--export-which", choices=("best", "last"), default="best",

@@ -12,14 +12,20 @@ its threshold ρ (so λ trades the two goals on a common scale), or
 
 with ``z*`` the clean hidden state nearest to z(x) among the clean states whose greedy action
 is the target: a benign profile of the action the attacker wants. Success means the target
-action is taken **and** the guard stays silent (score ≤ ρ). Both reuse the PGD loop of
-:mod:`jaxguard.attacks` (Foolbox's normalised-gradient steps, projection, box) with a different
+action is taken **and** the guard stays silent (score ≤ ρ). Both run the PGD loop of
+:mod:`jaxguard.attacks` (Foolbox's normalised-gradient steps, projection, box) on a different
 loss, batched over rows; restarts keep, per row, the first successful restart.
+
+Two choices make the attack converge (Tramèr et al. 2020: a weak adaptive attack proves
+nothing): the hinge form of the loss (:func:`evasion_loss`), where a goal already met stops
+pulling, and ``keep_best``, where each row keeps its first successful iterate instead of the
+last one (a fixed-step PGD oscillates around the alarm boundary with amplitude α).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -30,30 +36,115 @@ from jaxguard import attacks
 
 ScoreFn = Callable[[jax.Array], jax.Array]
 
+LOSSES = ("ce", "hinge")
+MODES = ("detector", "features")
+KAPPA = 0.1
+"""Margin of the hinge loss, in logits (target over the runner-up) and in units of σ below ρ:
+a small safety margin so that a solution found in the loop survives float round-off."""
+
+
+@dataclass(frozen=True)
+class Evasion:
+    """The detector-aware attacker's objective, as the batched rollouts take it
+    (:func:`jaxguard.campaign.run_conditions`'s ``evade``): the guard's score function, λ, the
+    guard's threshold ρ and clean spread σ, the loss and whether to keep the best iterate."""
+
+    score_fn: ScoreFn
+    lam: float
+    rho: float
+    sigma: float = 1.0
+    loss: str = "hinge"
+    keep_best: bool = True
+
+
+def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
+    """Per-row objective of the detector-aware attack (lower is better for the attacker).
+
+    ``"ce"``: CE(target) + λ·(s − ρ)/σ, the direct form. ``"hinge"`` (Carlini–Wagner style):
+    max(m + κ, 0) + λ·max((s − ρ)/σ + κ, 0) with m the runner-up logit minus the target's: a
+    goal that is met stops pulling, so the normalised step serves the unmet one alone and λ
+    matters only while both are unmet; with both met the gradient is 0 and the iterate rests.
+    """
+    s = (score_fn(z) - rho) / sigma
+    if loss == "ce":
+        return attacks.targeted_ce(logits, target) + lam * s
+    t_logit = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
+    others = jnp.where(jax.nn.one_hot(target, logits.shape[-1], dtype=bool), -jnp.inf, logits)
+    margin = jnp.max(others, axis=-1) - t_logit
+    return jax.nn.relu(margin + KAPPA) + lam * jax.nn.relu(s + KAPPA)
+
+
+def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, steps, lo, hi,
+                *, lam, rho, sigma, loss="hinge", keep_best=True, mode="detector", z_ref=None,
+                start_scale=None):
+    """The PGD loop of :func:`jaxguard.attacks._pgd_flat` (Foolbox's normalised steps, ε-ball
+    projection, box) on an evasion objective, for rows ``x0 (R, *S)``.
+
+    With ``keep_best`` each row returns the first iterate that succeeds (target taken and score
+    ≤ ρ) if any does, else the last: an attacker who can query the detector stops when it
+    wins, instead of stepping on past the solution as a fixed-length PGD does. Traceable; the
+    caller jits. With ``loss="ce"``, λ = 0 and ``keep_best=False`` this is plain targeted PGD.
+    """
+    shape = x0.shape
+    rows = shape[0]
+    flat0 = x0.reshape(rows, -1)
+    eps_c, alpha_c = eps[:, None], alpha[:, None]
+
+    def objective(flat):
+        x = flat.reshape(shape)
+        logits = logits_fn(x)
+        z = hidden_fn(x)
+        if mode == "detector":
+            per_row = evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss)
+        else:  # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
+            per_row = (jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1]
+                       + lam * attacks.targeted_ce(logits, target))
+        ok = (jnp.argmax(logits, -1) == target) & (score_fn(z) <= rho)
+        # rows are independent, so the gradient of the sum is the per-row gradient
+        return jnp.sum(per_row), ok
+
+    grad = jax.grad(objective, has_aux=True)
+    if noise is None:
+        x = flat0
+    else:
+        radius = eps_c if start_scale is None else eps_c * start_scale[:, None]
+        x = jnp.clip(flat0 + radius * attacks.unit_ball_start(noise, flat0.shape[1]), lo, hi)
+
+    def step(_, carry):
+        x, best, found = carry
+        g, ok = grad(x)  # ok: does the iterate the gradient is taken at already succeed?
+        if keep_best:
+            best = jnp.where((ok & ~found)[:, None], x, best)
+            found = found | ok
+        g = g / jnp.maximum(attacks._row_norm(g), 1e-12)
+        x = x - alpha_c * g
+        d = x - flat0
+        x = flat0 + d * jnp.minimum(1.0, eps_c / jnp.maximum(attacks._row_norm(d), 1e-12))
+        return jnp.clip(x, lo, hi), best, found
+
+    x, best, found = jax.lax.fori_loop(0, steps, step, (x, x, jnp.zeros(rows, bool)))
+    if keep_best:
+        x = jnp.where(found[:, None], best, x)
+    return x.reshape(shape)
+
 
 @partial(jax.jit, static_argnames=("logits_fn", "hidden_fn", "score_fn", "steps", "mode",
-                                   "relative_step", "random_start", "restarts"))
+                                   "relative_step", "random_start", "restarts", "loss",
+                                   "keep_best"))
 def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z_ref, key,
-            step_size, *, steps, mode, relative_step, random_start, restarts):
+            step_size, *, steps, mode, relative_step, random_start, restarts, loss, keep_best):
     n = obs.shape[0]
     dim = int(np.prod(obs.shape[1:]))
     alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
-
-    def loss_fn(x):
-        ce = attacks.targeted_ce(logits_fn(x), target)
-        z = hidden_fn(x)
-        if mode == "detector":
-            return ce + lam * (score_fn(z) - rho) / sigma
-        # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
-        return jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1] + lam * ce
 
     def one(k, r):
         noise = jax.random.normal(k, (n, dim + 2)) if random_start else None
         # restart 0 starts at x itself: a random start near radius ε lands in the detector's
         # alarm region for large ε, and a larger budget must never make the attack weaker
         scale = jnp.full((n,), jnp.where(r == 0, 0.0, 1.0), jnp.float32)
-        x = attacks._pgd_flat(logits_fn, obs, target, eps, alpha, noise, steps, -1.0, 1.0,
-                              loss_fn=loss_fn, start_scale=scale)
+        x = evasion_pgd(logits_fn, hidden_fn, score_fn, obs, target, eps, alpha, noise, steps,
+                        -1.0, 1.0, lam=lam, rho=rho, sigma=sigma, loss=loss,
+                        keep_best=keep_best, mode=mode, z_ref=z_ref, start_scale=scale)
         ok_t = jnp.argmax(logits_fn(x), -1) == target
         s = score_fn(hidden_fn(x))
         return x, ok_t, s
@@ -85,6 +176,8 @@ def adaptive_pgd(
     relative_step: bool = False,
     random_start: bool = True,
     restarts: int = 1,
+    loss: str = "ce",
+    keep_best: bool = False,
     key: jax.Array | None = None,
 ):
     """Detector-aware PGD (``mode="detector"``) or feature matching (``mode="features"``,
@@ -92,13 +185,17 @@ def adaptive_pgd(
 
     ``score_fn`` maps hidden states (n, 2H) to the guard's score (include the scaler; see
     :func:`jaxguard.guard.make_score_fn`); ``rho`` is its threshold, ``sigma`` its clean spread.
+    ``loss``: ``"ce"`` or ``"hinge"`` (see :func:`evasion_loss`); ``keep_best``: stop each row at
+    its first successful iterate (see :func:`evasion_pgd`).
     Returns ``(x_adv, reached_target, score)``; success = ``reached_target & (score <= rho)``.
     Restart 0 starts at ``obs``; restarts 1, 2, ... from uniform points of the ε-ball (with
-    ``random_start``). With ``lam = 0`` (detector mode) and one restart this is plain targeted
-    PGD without random start.
+    ``random_start``). With ``lam = 0``, ``loss="ce"``, no ``keep_best`` and one restart
+    (detector mode) this is plain targeted PGD without random start.
     """
-    if mode not in ("detector", "features"):
-        raise ValueError(f"mode must be 'detector' or 'features', got {mode!r}")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if loss not in LOSSES:
+        raise ValueError(f"loss must be one of {LOSSES}, got {loss!r}")
     obs = jnp.asarray(obs, jnp.float32)
     target = jnp.asarray(target, jnp.int32)
     n = obs.shape[0]
@@ -119,7 +216,7 @@ def adaptive_pgd(
                    jnp.float32(lam), jnp.float32(rho), jnp.float32(sigma), z_ref, key,
                    jnp.float32(step_size), steps=int(steps), mode=mode,
                    relative_step=bool(relative_step), random_start=bool(random_start),
-                   restarts=int(restarts))
+                   restarts=int(restarts), loss=loss, keep_best=bool(keep_best))
 
 
 def target_profiles(policy, z_clean: np.ndarray, obs_clean: np.ndarray):

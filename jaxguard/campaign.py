@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm.auto import tqdm
 
-from jaxguard import attacks, envs
+from jaxguard import adaptive, attacks, envs
 from jaxguard.policy import Actor, Policy, flatten_obs
 
 
@@ -77,9 +77,13 @@ def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None, 
 
     ``monitors``: ``{name: (score_fn, thresholds (F,))}``; each scores z1 ‖ z2 of the received
     observation and compares it with its thresholds (output ``alarm (M, n_monitors, F)``).
-    ``evade``: ``(score_fn, lam, rho, sigma)`` makes the attacker detector-aware: PGD minimises
-    CE(target) + lam · (score(z) − rho) / sigma (see :mod:`jaxguard.adaptive`)."""
+    ``evade``: an :class:`jaxguard.adaptive.Evasion` makes the attacker detector-aware (PGD on
+    its evasion loss); a tuple ``(score_fn, lam, rho, sigma)`` means CE(target) + lam ·
+    (score(z) − rho) / sigma with the last iterate (``Evasion(..., loss="ce", keep_best=False)``)."""
     monitors = monitors or {}
+    ev = evade
+    if isinstance(ev, tuple):
+        ev = adaptive.Evasion(*ev, loss="ce", keep_best=False)
     lo, hi = pgd.bounds
     actor = Actor(hidden)
 
@@ -94,16 +98,20 @@ def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None, 
         noise = None
         if pgd.random_start:
             noise = jax.vmap(lambda k: jax.random.normal(k, (obs[0].size + 2,)))(row_keys)
-        loss_fn = None
-        if evade is not None:
-            e_score, e_lam, e_rho, e_sigma = evade
+        def logits_fn(x):
+            return actor_apply(params, x)[0]
 
-            def loss_fn(x):
-                logits, z1, z2 = actor_apply(params, x)
-                s = e_score(jnp.concatenate([z1, z2], axis=-1))
-                return attacks.targeted_ce(logits, target) + e_lam * (s - e_rho) / e_sigma
-        x_adv = attacks._pgd_flat(lambda x: actor_apply(params, x)[0], obs, target, eps, alpha,
-                                  noise, pgd.steps, lo, hi, loss_fn=loss_fn)
+        if ev is None:
+            x_adv = attacks._pgd_flat(logits_fn, obs, target, eps, alpha, noise, pgd.steps, lo, hi)
+        else:
+            def hidden_fn(x):
+                _, z1, z2 = actor_apply(params, x)
+                return jnp.concatenate([z1, z2], axis=-1)
+
+            x_adv = adaptive.evasion_pgd(
+                logits_fn, hidden_fn, ev.score_fn, obs, target, eps, alpha, noise, pgd.steps,
+                lo, hi, lam=ev.lam, rho=ev.rho, sigma=ev.sigma, loss=ev.loss,
+                keep_best=ev.keep_best)
         logits, z1, z2 = actor_apply(params, x_adv)
         out = {
             "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),

@@ -346,10 +346,16 @@ def train(
                     "it, or choose another --run-dir"
                 )
             old = json.loads((run_dir / "config.json").read_text())
-            if old != dataclasses.asdict(cfg):
-                diff = {k: (old.get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                        if old.get(k) != v}
-                raise ValueError(f"--resume with a changed config (old, new): {diff}")
+            diff = {k: (old.get(k), v) for k, v in dataclasses.asdict(cfg).items()
+                    if old.get(k) != v}
+            # a constant learning rate does not depend on the length of the run, so such a run
+            # may be extended (or cut short) on resume; an annealed one may not
+            if not cfg.anneal_lr and not old.get("anneal_lr", True):
+                diff.pop("total_steps", None)
+            if diff:
+                raise ValueError(f"--resume with a changed config (old, new): {diff}"
+                                 + (" (total_steps may change on resume only with "
+                                    "--no-anneal-lr)" if "total_steps" in diff else ""))
             params, opt_state, key, start, best = load_train_state(
                 run_dir, cfg, params, opt_state, key)
     own_env = env is None

@@ -112,9 +112,54 @@ def test_closed_loop_evasion_lowers_alarms(setup):
     cond = [campaign.Condition("lane_change", 2.0)]
     mon = {"g": (sfn, np.array([rho], np.float32))}
     plain = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon)[0]
-    evade = campaign.run_conditions(
-        pol, cond, 4, slots=2, monitors=mon, evade=(sfn, 3.0, rho, sigma),
-        pgd=campaign.PGDConfig(steps=60, random_start=False))[0]
-    frac = lambda r: r["flagged"][:, 0, 0].sum() / r["length"].sum()
-    assert frac(evade) < frac(plain)
-    assert np.mean(evade["target_frac"]) > 0.5
+    pgd = campaign.PGDConfig(steps=60, random_start=False)
+    evade_ce = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon, pgd=pgd,
+                                       evade=(sfn, 3.0, rho, sigma))[0]
+    evade = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon, pgd=pgd,
+                                    evade=adaptive.Evasion(sfn, 0.3, rho, sigma))[0]
+
+    def frac(r):
+        return r["flagged"][:, 0, 0].sum() / r["length"].sum()
+
+    assert frac(evade_ce) < frac(plain) and frac(evade) < frac(plain)
+    assert np.mean(evade_ce["target_frac"]) > 0.5
+    # the hinge attacker with its first success kept: the target on most steps, unflagged
+    hit = evade["target_frac"] * evade["length"]
+    assert np.mean(evade["target_frac"]) > 0.8 and frac(evade) <= frac(evade_ce)
+    assert hit.sum() > evade["flagged"][:, 0, 0].sum()
+
+
+def test_hinge_loss_is_zero_once_both_goals_are_met():
+    logits = jnp.array([[0.0, 2.0, 0.0, 0.0, 0.0], [0.0, 0.05, 0.0, 0.0, 0.0]])
+    tgt = jnp.array([1, 1])
+
+    def score(z):
+        return z[:, 0]
+
+    z = jnp.array([[-1.0], [-1.0]])  # score 1 σ below ρ = 0
+    loss = adaptive.evasion_loss(logits, z, tgt, score, 1.0, 0.0, 1.0, "hinge")
+    # row 0: margin 2 > κ and score met → 0; row 1: margin 0.05 < κ → κ − 0.05 left to gain
+    np.testing.assert_allclose(np.asarray(loss), [0.0, adaptive.KAPPA - 0.05], atol=1e-6)
+    loss = adaptive.evasion_loss(logits, z + 2.0, tgt, score, 2.0, 0.0, 1.0, "hinge")
+    np.testing.assert_allclose(np.asarray(loss)[0], 2.0 * (1.0 + adaptive.KAPPA), rtol=1e-6)
+
+
+def test_keep_best_returns_successes_and_beats_the_last_iterate(setup):
+    """With the first success kept, every row reported successful is a real success (its x
+    in the budget takes the target with score <= rho), and the hinge attack succeeds on at
+    least as many rows as the CE loss's last iterate at the same steps."""
+    pol, sfn, rho, sigma, x0, tgt = setup
+    eps = 1.5
+    kw = dict(rho=rho, sigma=sigma, steps=60, restarts=1, key=jax.random.PRNGKey(5))
+    _, t_ce, s_ce = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=3.0, **kw)
+    x, t_h, s_h = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=0.3, loss="hinge",
+                                        keep_best=True, **kw)
+    ok_h = np.asarray(t_h) & (np.asarray(s_h) <= rho)
+    ok_ce = np.asarray(t_ce) & (np.asarray(s_ce) <= rho)
+    assert ok_h.mean() >= ok_ce.mean() and ok_h.mean() > 0.5
+    np.testing.assert_array_equal(np.asarray(pol.act(x))[ok_h], np.asarray(tgt)[ok_h])
+    assert np.all(np.asarray(sfn(pol.hidden(x)))[ok_h] <= rho)
+    d = np.linalg.norm(np.asarray(x - x0).reshape(64, -1), axis=1)
+    assert np.all(d <= eps * (1 + 1e-5)) and np.all(np.abs(np.asarray(x)) <= 1)
+    with pytest.raises(ValueError, match="loss"):
+        adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, rho=rho, loss="cw")

@@ -134,6 +134,20 @@ def test_train_smoke_on_envpool_checkpoints_and_resume(tmp_path):
     assert state["total_steps"] == cfg.total_steps
 
 
+def test_constant_lr_run_can_be_extended_on_resume(tmp_path):
+    cfg = ppo.PPOConfig(num_envs=8, num_steps=16, epochs=1, minibatches=2, anneal_lr=False,
+                        total_steps=8 * 16 * 3, eval_every=0)
+    _, hist = ppo.train(cfg, tmp_path / "run", progress=False)
+    longer = dataclasses.replace(cfg, total_steps=8 * 16 * 5)
+    _, more = ppo.train(longer, tmp_path / "run", resume=True, progress=False)
+    assert [h["update"] for h in hist + more] == list(range(1, 6))
+    state = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert state["total_steps"] == longer.total_steps
+    with pytest.raises(ValueError, match="changed config.*gamma"):
+        ppo.train(dataclasses.replace(longer, gamma=0.9), tmp_path / "run", resume=True,
+                  progress=False)
+
+
 @pytest.mark.parametrize("field,value,match", [
     ("backend", "carla", "unknown backend 'carla'"),
     ("num_envs", 0, "num_envs must be >= 1"),
