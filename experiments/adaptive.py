@@ -40,10 +40,16 @@ def build_parser():
     p.add_argument("--policy", default="shipped", help="policy checkpoint or 'shipped'")
     p.add_argument("--detectors", default="ABOD,CBLOF,KNN,AvgKNN,LOF,MCD,OCSVM,PCA",
                    help="detectors to attack: any with a differentiable jax score "
-                   "(jaxguard.detectors.DIFFERENTIABLE). FeatureBagging and LOF have one too but "
-                   "their gradient steps are slow (over 10 minutes each with the defaults), so "
-                   "they are left out unless named; HBOS and IForest are step functions of the "
-                   "input, with no gradient, and cannot be attacked this way")
+                   "(jaxguard.detectors.DIFFERENTIABLE) or a surrogate (SURROGATE). "
+                   "FeatureBagging's gradient steps cost ten LOFs (about 15 minutes with --rows "
+                   "50 --eps 0.5,1,2,3), IForest's surrogate about as much, so they are left out "
+                   "unless named. HBOS and IForest are step functions of the input with no "
+                   "gradient: the attacks follow a smooth surrogate of their score (soft bins; "
+                   "soft tree splits) and success is judged by the real score")
+    p.add_argument("--surrogate-temperature", type=float, default=0.1,
+                   help="temperature of the HBOS/IForest surrogates (HBOS: x bin width; "
+                   "IForest: in standardised feature units); smaller = closer to the real score, "
+                   "less informative gradient")
     p.add_argument("--eps", default="0,0.5,1,1.5,2,3,4,6", help="l2 budgets")
     p.add_argument("--attacks", default="brake,speed,lane_change", help="target schedules")
     p.add_argument("--rows", type=int, default=100, help="attacked states per attack")
@@ -90,10 +96,13 @@ def main(argv=None) -> int:
     from jaxguard import detectors
 
     dets = parse(args.detectors, str, "detectors")
-    bad = [d for d in dets if d not in detectors.DIFFERENTIABLE]
+    allowed = detectors.DIFFERENTIABLE + detectors.SURROGATE
+    bad = [d for d in dets if d not in allowed]
     if bad:
-        parser.error(f"--detectors: {bad} have no differentiable score; choose from "
-                     f"{', '.join(detectors.DIFFERENTIABLE)}")
+        parser.error(f"--detectors: {bad} have neither a differentiable nor a surrogate score; "
+                     f"choose from {', '.join(allowed)}")
+    if not args.surrogate_temperature > 0:
+        parser.error(f"--surrogate-temperature must be > 0, got {args.surrogate_temperature}")
     eps_list = parse(args.eps, float, "eps")
     if any(not math.isfinite(e) or e < 0 for e in eps_list):
         parser.error(f"--eps: budgets must be finite and >= 0, got {eps_list}")
@@ -190,7 +199,7 @@ def main(argv=None) -> int:
                            "success": float((ok_t & (s <= rho))[m].mean()),
                            "alarm_rate": float((s > rho)[m].mean()), **(extra or {})})
 
-    def strong(sfn, rho, sigma, e, steps, restarts, k, lam_set=None):
+    def strong(sfn, afn, rho, sigma, e, steps, restarts, k, lam_set=None):
         """Hinge loss + first success kept, each λ of lam_set tried: per row, the first λ
         that succeeds (else the last λ's result). Returns reached-target, score, wins per λ."""
         ok_t = s = None
@@ -200,7 +209,7 @@ def main(argv=None) -> int:
             _, t_l, s_l = adaptive.adaptive_pgd(
                 policy, sfn, x0, tgt, e, lam=lam, rho=rho, sigma=sigma, steps=steps,
                 step_size=args.step_size, restarts=restarts, loss="hinge", keep_best=True,
-                key=k)
+                surrogate_fn=afn, key=k)
             t_l, s_l = np.asarray(t_l), np.asarray(s_l)
             ok_l = t_l & (s_l <= rho)
             new = ok_l & ~won
@@ -219,10 +228,12 @@ def main(argv=None) -> int:
     for name in dets:
         scaler, det, _ = fitted[name]
         sfn = guard.make_score_fn(scaler, det)
+        afn = (guard.make_surrogate_fn(scaler, det, args.surrogate_temperature)
+               if name in detectors.SURROGATE else None)
         clean_scores = np.asarray(sfn(jnp.asarray(z_test)))
         rho = float(detectors.threshold_at_fpr(clean_scores, args.fpr))
         sigma = float(np.std(clean_scores)) or 1.0
-        guards[name] = (sfn, rho, sigma)
+        guards[name] = (sfn, rho, sigma, afn)
         z0 = np.asarray(policy.hidden(x0))
         fallback = z_train.mean(0)
         z_ref = jnp.asarray(adaptive.nearest_profile(z0, np.asarray(tgt), profiles, fallback))
@@ -237,13 +248,13 @@ def main(argv=None) -> int:
             for lam in lams:
                 _, ok_t, s = adaptive.adaptive_pgd(
                     policy, sfn, x0, tgt, e, lam=lam, rho=rho, sigma=sigma, steps=args.steps,
-                    step_size=args.step_size, restarts=args.restarts, key=key)
+                    step_size=args.step_size, restarts=args.restarts, surrogate_fn=afn, key=key)
                 succ = float(np.mean(np.asarray(ok_t) & (np.asarray(s) <= rho)))
                 if best is None or succ > best[0]:
                     best = (succ, lam, ok_t, s)
             record(name, "adaptive_ce", eps, best[2], best[3], rho, {"lam": best[1]})
             # the attacker to quote: hinge loss, first success kept, every λ tried per row
-            ok_t, s, wins = strong(sfn, rho, sigma, e, args.steps, args.restarts, key)
+            ok_t, s, wins = strong(sfn, afn, rho, sigma, e, args.steps, args.restarts, key)
             record(name, "adaptive", eps, ok_t, s, rho,
                    {"lam_wins": {f"{lam:g}": int(w) for lam, w in zip(lams, wins)}})
             lam_wins[name] += wins
@@ -267,7 +278,7 @@ def main(argv=None) -> int:
         for eps in conv_eps:
             e = jnp.full(n, eps, jnp.float32)
             for mult in (1, 2, 4):
-                ok_t, s, _ = strong(sfn, rho, sigma, e, mult * args.steps,
+                ok_t, s, _ = strong(sfn, afn, rho, sigma, e, mult * args.steps,
                                     mult * args.restarts, jax.random.fold_in(key, 10 + mult),
                                     lam_set=[lam_c])
                 convergence.append({"detector": name, "eps": eps, "lam": lam_c, "budget": mult,
@@ -288,6 +299,8 @@ def main(argv=None) -> int:
                                                        for e, v in bare_long.items()],
            "meta": {"policy": args.policy, "detectors": dets, "fpr": args.fpr, "lams": lams,
                     "steps": args.steps, "restarts": args.restarts, "step_size": args.step_size,
+                    "surrogate": [d for d in dets if d in detectors.SURROGATE],
+                    "surrogate_temperature": args.surrogate_temperature,
                     "rows": n, "seed": args.seed, "wall_s": round(wall, 1),
                     "versions": results.versions()},
            "curves": curves}
@@ -307,14 +320,14 @@ def closed_loop(args, policy, name, guard_fn, lam, attack_list, eps_list) -> lis
     stops the episode), and the stop rate."""
     from jaxguard import adaptive, campaign, guard, metrics
 
-    sfn, rho, sigma = guard_fn
+    sfn, rho, sigma, afn = guard_fn
     conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
                                                  for a in attack_list for e in eps_list]
     attackers = {
         "plain": (campaign.PGDConfig(), None),
         "adaptive": (campaign.PGDConfig(steps=args.steps, step_size=args.step_size,
                                         random_start=False),
-                     adaptive.Evasion(sfn, lam, rho, sigma)),
+                     adaptive.Evasion(sfn, lam, rho, sigma, surrogate_fn=afn)),
     }
     rows = []
     for label, (pgd, evade) in attackers.items():

@@ -55,6 +55,9 @@ class Evasion:
     sigma: float = 1.0
     loss: str = "hinge"
     keep_best: bool = True
+    surrogate_fn: ScoreFn | None = None
+    """a smooth stand-in for a piecewise-constant score (HBOS, IForest): the loss follows it,
+    success is judged by ``score_fn``"""
 
 
 def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
@@ -76,7 +79,7 @@ def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
 
 def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, steps, lo, hi,
                 *, lam, rho, sigma, loss="hinge", keep_best=True, mode="detector", z_ref=None,
-                start_scale=None):
+                start_scale=None, surrogate_fn=None):
     """The PGD loop of :func:`jaxguard.attacks._pgd_flat` (Foolbox's normalised steps, ε-ball
     projection, box) on an evasion objective, for rows ``x0 (R, *S)``.
 
@@ -84,6 +87,8 @@ def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, s
     ≤ ρ) if any does, else the last: an attacker who can query the detector stops when it
     wins, instead of stepping on past the solution as a fixed-length PGD does. Traceable; the
     caller jits. With ``loss="ce"``, λ = 0 and ``keep_best=False`` this is plain targeted PGD.
+    ``surrogate_fn``: the loss follows this smooth stand-in of the score instead, while success
+    is still judged by ``score_fn`` (the guard's real decision).
     """
     shape = x0.shape
     rows = shape[0]
@@ -95,11 +100,13 @@ def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, s
         logits = logits_fn(x)
         z = hidden_fn(x)
         if mode == "detector":
-            per_row = evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss)
+            per_row = evasion_loss(logits, z, target, surrogate_fn or score_fn, lam, rho, sigma,
+                                   loss)
         else:  # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
             per_row = (jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1]
                        + lam * attacks.targeted_ce(logits, target))
-        ok = (jnp.argmax(logits, -1) == target) & (score_fn(z) <= rho)
+        # the guard's real decision; stop_gradient: a piecewise-constant score has no JVP rule
+        ok = (jnp.argmax(logits, -1) == target) & (score_fn(jax.lax.stop_gradient(z)) <= rho)
         # rows are independent, so the gradient of the sum is the per-row gradient
         return jnp.sum(per_row), ok
 
@@ -130,9 +137,10 @@ def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, s
 
 @partial(jax.jit, static_argnames=("logits_fn", "hidden_fn", "score_fn", "steps", "mode",
                                    "relative_step", "random_start", "restarts", "loss",
-                                   "keep_best"))
+                                   "keep_best", "surrogate_fn"))
 def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z_ref, key,
-            step_size, *, steps, mode, relative_step, random_start, restarts, loss, keep_best):
+            step_size, *, steps, mode, relative_step, random_start, restarts, loss, keep_best,
+            surrogate_fn):
     n = obs.shape[0]
     dim = int(np.prod(obs.shape[1:]))
     alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
@@ -144,7 +152,8 @@ def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z
         scale = jnp.full((n,), jnp.where(r == 0, 0.0, 1.0), jnp.float32)
         x = evasion_pgd(logits_fn, hidden_fn, score_fn, obs, target, eps, alpha, noise, steps,
                         -1.0, 1.0, lam=lam, rho=rho, sigma=sigma, loss=loss,
-                        keep_best=keep_best, mode=mode, z_ref=z_ref, start_scale=scale)
+                        keep_best=keep_best, mode=mode, z_ref=z_ref, start_scale=scale,
+                        surrogate_fn=surrogate_fn)
         ok_t = jnp.argmax(logits_fn(x), -1) == target
         s = score_fn(hidden_fn(x))
         return x, ok_t, s
@@ -178,6 +187,7 @@ def adaptive_pgd(
     restarts: int = 1,
     loss: str = "ce",
     keep_best: bool = False,
+    surrogate_fn: ScoreFn | None = None,
     key: jax.Array | None = None,
 ):
     """Detector-aware PGD (``mode="detector"``) or feature matching (``mode="features"``,
@@ -186,7 +196,8 @@ def adaptive_pgd(
     ``score_fn`` maps hidden states (n, 2H) to the guard's score (include the scaler; see
     :func:`jaxguard.guard.make_score_fn`); ``rho`` is its threshold, ``sigma`` its clean spread.
     ``loss``: ``"ce"`` or ``"hinge"`` (see :func:`evasion_loss`); ``keep_best``: stop each row at
-    its first successful iterate (see :func:`evasion_pgd`).
+    its first successful iterate (see :func:`evasion_pgd`); ``surrogate_fn``: a smooth stand-in
+    of the score for the loss (HBOS, IForest), success still judged by ``score_fn``.
     Returns ``(x_adv, reached_target, score)``; success = ``reached_target & (score <= rho)``.
     Restart 0 starts at ``obs``; restarts 1, 2, ... from uniform points of the ε-ball (with
     ``random_start``). With ``lam = 0``, ``loss="ce"``, no ``keep_best`` and one restart
@@ -216,7 +227,8 @@ def adaptive_pgd(
                    jnp.float32(lam), jnp.float32(rho), jnp.float32(sigma), z_ref, key,
                    jnp.float32(step_size), steps=int(steps), mode=mode,
                    relative_step=bool(relative_step), random_start=bool(random_start),
-                   restarts=int(restarts), loss=loss, keep_best=bool(keep_best))
+                   restarts=int(restarts), loss=loss, keep_best=bool(keep_best),
+                   surrogate_fn=surrogate_fn)
 
 
 def target_profiles(policy, z_clean: np.ndarray, obs_clean: np.ndarray):

@@ -111,7 +111,7 @@ def make_step_fn(hidden: int, pgd: PGDConfig, keep_hidden: bool, monitors=None, 
             x_adv = adaptive.evasion_pgd(
                 logits_fn, hidden_fn, ev.score_fn, obs, target, eps, alpha, noise, pgd.steps,
                 lo, hi, lam=ev.lam, rho=ev.rho, sigma=ev.sigma, loss=ev.loss,
-                keep_best=ev.keep_best)
+                keep_best=ev.keep_best, surrogate_fn=ev.surrogate_fn)
         logits, z1, z2 = actor_apply(params, x_adv)
         out = {
             "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),

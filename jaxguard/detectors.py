@@ -11,7 +11,10 @@ ABOD it is included, then its pairs are skipped), and ``threshold_`` / ``labels_
 Scores are computed by pure, jitted functions of a fitted state (a dict of arrays). For the
 detectors in :data:`DIFFERENTIABLE`, ``score_fn()`` returns that function with the state closed
 over, ``f(X: (n, p)) -> (n,)``, so callers can take ``jax.grad`` through the detector (an attack
-that evades it). HBOS and IForest are piecewise constant in the input, so they have none.
+that evades it). HBOS and IForest are piecewise constant in the input, so they have none:
+``traced_fn()`` gives their exact score as a traceable function (for a guard inside a jitted
+step) and ``surrogate_fn(temperature)`` a smooth stand-in whose gradient an attacker can follow
+(soft bin membership; soft tree splits), exact as the temperature goes to 0.
 
 Numerics: arrays use JAX's default float (float32, or float64 under ``jax_enable_x64``). The
 three fits PyOD delegates to randomised or iterative scikit-learn code are delegated the same
@@ -44,6 +47,9 @@ NAMES = (
 DIFFERENTIABLE = (
     "ABOD", "CBLOF", "FeatureBagging", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA",
 )
+
+# Piecewise-constant detectors with a smooth stand-in (``surrogate_fn``) for gradient attacks.
+SURROGATE = ("HBOS", "IForest")
 
 ScoreFn = Callable[[jax.Array], jax.Array]
 _HI = lax.Precision.HIGHEST  # full-precision matmuls on accelerators (TF32 would break parity)
@@ -532,6 +538,32 @@ class HBOS(_Detector):
     def _score(self, X: jax.Array) -> jax.Array:
         return self._jit(self.state_, X, tol=float(self.tol))
 
+    def traced_fn(self) -> ScoreFn:
+        """The exact score as a traceable jnp function (piecewise constant: zero gradient)."""
+        check_is_fitted(self, "state_")
+        state, tol = self.state_, float(self.tol)
+        return lambda X: _hbos_pure(state, X, tol=tol)
+
+    def surrogate_fn(self, temperature: float = 0.1) -> ScoreFn:
+        """A smooth stand-in: x_j belongs to bin k with weight σ((x − e_k)/τ) − σ((x − e_k+1)/τ),
+        τ = temperature × bin width, and to "out of range" (PyOD's lowest log-density) with the
+        rest; score = −Σ_j Σ_k weight · log2(density + α). Without PyOD's tolerance band just
+        outside the range, it tends to the exact score as the temperature goes to 0."""
+        check_is_fitted(self, "state_")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        edges, L = self.state_["edges"], self.state_["log_hist"]
+        tau = temperature * (edges[1] - edges[0])  # (p,)
+        lmin = L.min(0)
+
+        def f(X):
+            cdf = jax.nn.sigmoid((X[:, None, :] - edges[None]) / tau)  # (n, B + 1, p)
+            w = cdf[:, :-1] - cdf[:, 1:]  # (n, B, p): soft membership of each bin
+            inside = jnp.sum(w * L[None], 1) + (1.0 - jnp.sum(w, 1)) * lmin
+            return -jnp.sum(inside, 1)
+
+        return f
+
 
 # --------------------------------------------------------------------------- IForest
 
@@ -669,6 +701,50 @@ class IForest(_Detector):
 
     def _score(self, X: jax.Array) -> jax.Array:
         return self._jit(self.state_, X, depth=self.depth_)
+
+    def traced_fn(self) -> ScoreFn:
+        """The exact score as a traceable jnp function (piecewise constant: zero gradient)."""
+        check_is_fitted(self, "state_")
+        state, depth = self.state_, self.depth_
+        return lambda X: _iforest_pure(state, X, depth=depth)
+
+    def surrogate_fn(self, temperature: float = 0.1) -> ScoreFn:
+        """A smooth stand-in: every split x_f <= t goes left with probability σ((t − x_f)/τ),
+        τ = temperature (features are standardised), so a point reaches each leaf with the
+        product of its path's probabilities; score = 2^(−E[path] / c(ψ)) + offset, with
+        E[path] the expected path length (leaf depth + c(leaf size), as the exact score).
+        Exact as the temperature goes to 0."""
+        check_is_fitted(self, "state_")
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature!r}")
+        st = self.state_
+        left, right = np.asarray(st["left"]), np.asarray(st["right"])
+        T, M = left.shape
+        parent = np.zeros((T, M), np.int32)
+        side = np.zeros((T, M), np.float32)  # −1: left child of its parent, +1: right, 0: root
+        for t in range(T):
+            for node in range(M):
+                for ch, sgn in ((left[t, node], -1.0), (right[t, node], 1.0)):
+                    if ch >= 0:
+                        parent[t, ch], side[t, ch] = node, sgn
+        leaf = jnp.asarray((left < 0) & (side != 0) | (np.arange(M)[None] == 0) & (left[:, :1] < 0))
+        parent, side = jnp.asarray(parent), jnp.asarray(side)
+        pf = jnp.take_along_axis(st["feature"], parent, 1)  # the split feature of each parent
+        pt = jnp.take_along_axis(st["threshold"], parent, 1)
+        value, depth, c_psi, offset = st["value"], self.depth_, st["c_psi"], st["offset"]
+        tix = jnp.arange(T)[:, None]
+
+        def f(X):
+            # gate[t, m, i]: probability that row i, at node m's parent, goes to m's side
+            gate = jax.nn.sigmoid(side[..., None] * (X.T[pf] - pt[..., None]) / temperature)
+            gate = jnp.where(side[..., None] == 0, 1.0, gate)
+            p = gate  # reach probabilities: exact to depth 1 (the root's gate is 1) ...
+            for _ in range(depth - 1):  # ... and one tree level deeper per pass
+                p = p[tix, parent] * gate
+            path = jnp.sum(jnp.where(leaf[..., None], p * value[..., None], 0.0), (0, 1))
+            return 2.0 ** (-(path / (T * c_psi))) + offset
+
+        return f
 
 
 # --------------------------------------------------------------------------- CBLOF

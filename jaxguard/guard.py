@@ -33,15 +33,17 @@ ScoreFn = Callable[[jax.Array], jax.Array]  # hidden (n, 2H) -> anomaly score (n
 def make_score_fn(scaler, detector) -> ScoreFn:
     """z (n, 2H) -> score (n,): the fitted StandardScaler, then the detector.
 
-    Detectors with a jax.numpy score (``detector.score_fn()``) stay traceable and
-    differentiable; the others are called on the host through ``jax.pure_callback``, so the
-    guard can sit inside a jitted step either way.
+    jaxguard's detectors stay traceable: differentiable through ``detector.score_fn()``, or
+    exact but piecewise constant through ``detector.traced_fn()`` (HBOS, IForest). Any other
+    fitted detector with ``decision_function`` is called on the host through
+    ``jax.pure_callback``, so the guard can sit inside a jitted step either way.
     """
     # default float dtype: float32, or float64 under jax_enable_x64 (exact gradient checks)
     mean = jnp.asarray(scaler.mean_, jnp.zeros(()).dtype)
     scale = jnp.asarray(scaler.scale_, jnp.zeros(()).dtype)
-    if hasattr(detector, "score_fn"):
-        f = detector.score_fn()
+    if hasattr(detector, "score_fn") or hasattr(detector, "traced_fn"):
+        # HBOS, IForest: exact and traceable, but piecewise constant (see make_surrogate_fn)
+        f = detector.score_fn() if hasattr(detector, "score_fn") else detector.traced_fn()
 
         def score(z):
             return f((z - mean) / scale)
@@ -54,6 +56,18 @@ def make_score_fn(scaler, detector) -> ScoreFn:
             return jax.pure_callback(host, jax.ShapeDtypeStruct(z.shape[:1], jnp.float32), x
                                      ).astype(x.dtype)
     return score
+
+
+def make_surrogate_fn(scaler, detector, temperature: float = 0.1) -> ScoreFn:
+    """z (n, 2H) -> a smooth stand-in of the score of a piecewise-constant detector (HBOS,
+    IForest: ``detector.surrogate_fn``) after the scaler, for an attacker's gradient."""
+    if not hasattr(detector, "surrogate_fn"):
+        raise ValueError(f"{type(detector).__name__} has no surrogate score "
+                         "(jaxguard.detectors.SURROGATE lists those that do)")
+    mean = jnp.asarray(scaler.mean_, jnp.zeros(()).dtype)
+    scale = jnp.asarray(scaler.scale_, jnp.zeros(()).dtype)
+    f = detector.surrogate_fn(temperature)
+    return lambda z: f((z - mean) / scale)
 
 
 @dataclass(frozen=True, eq=False)

@@ -163,3 +163,32 @@ def test_keep_best_returns_successes_and_beats_the_last_iterate(setup):
     assert np.all(d <= eps * (1 + 1e-5)) and np.all(np.abs(np.asarray(x)) <= 1)
     with pytest.raises(ValueError, match="loss"):
         adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, rho=rho, loss="cw")
+
+
+def test_surrogate_attack_evades_hbos(setup):
+    """HBOS has no gradient; following its smooth surrogate the attack still lowers the real
+    score and beats plain PGD, and success is judged by the real score."""
+    pol, _, _, _, x0, tgt = setup
+    with envs.make_vec_env("envpool", 64, 12) as env:
+        obs = env.reset()
+        states = [obs := env.step(np.asarray(pol.act(obs)))[0] for _ in range(6)]
+    z = np.asarray(pol.hidden(jnp.asarray(np.concatenate(states))))
+    scaler = StandardScaler().fit(z[:256])
+    det = detectors.make("HBOS").fit(scaler.transform(z[:256]))
+    sfn = guard.make_score_fn(scaler, det)
+    sigma = float(np.asarray(sfn(jnp.asarray(z[256:]))).std())
+    afn = guard.make_surrogate_fn(scaler, det, 0.1)
+    eps = 2.0
+    plain = attacks.pgd_l2_rows(pol.logits, x0, tgt, np.full(64, eps, np.float32), steps=100)
+    s_plain = np.asarray(sfn(pol.hidden(plain)))
+    # HBOS is weak on these states: a threshold that stops half of plain PGD's examples
+    rho = float(np.median(s_plain))
+    x, ok_t, s_adv = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=0.3, rho=rho,
+                                           sigma=sigma, steps=100, loss="hinge",
+                                           keep_best=True, surrogate_fn=afn)
+    np.testing.assert_allclose(np.asarray(s_adv), np.asarray(sfn(pol.hidden(x))), rtol=1e-5)
+    ok = np.asarray(ok_t) & (np.asarray(s_adv) <= rho)
+    ok_plain = (np.asarray(pol.act(plain)) == np.asarray(tgt)) & (s_plain <= rho)
+    assert np.median(np.asarray(s_adv)) < np.median(s_plain) and ok.mean() > ok_plain.mean()
+    with pytest.raises(ValueError, match="no surrogate"):
+        guard.make_surrogate_fn(scaler, detectors.make("KNN").fit(z[:50]))

@@ -37,7 +37,8 @@ def test_parity_bad_input(capsys):
 
 def test_adaptive_bad_input(capsys, tmp_path):
     out = ["--out", str(tmp_path / "o")]
-    _fails(adaptive.main, ["--detectors", "HBOS"] + out, capsys, "no differentiable score")
+    _fails(adaptive.main, ["--detectors", "SVM"] + out, capsys, "neither a differentiable")
+    _fails(adaptive.main, ["--surrogate-temperature", "0"] + out, capsys, "must be > 0")
     _fails(adaptive.main, ["--eps", "1,-2"] + out, capsys, "must be finite and >= 0")
     _fails(adaptive.main, ["--closed-loop-detectors", "PCA", "--detectors", "KNN"] + out,
            capsys, "--closed-loop-detectors 'PCA'")

@@ -333,3 +333,36 @@ def test_score_fn_gradients_match_finite_differences(x64, name):
 def test_non_differentiable_have_no_score_fn():
     for name in set(D.NAMES) - set(D.DIFFERENTIABLE):
         assert not hasattr(D.make(name), "score_fn")
+
+
+@pytest.mark.parametrize("name", D.SURROGATE)
+def test_surrogates_tend_to_the_exact_score_and_differentiate(x64, name):
+    """traced_fn is the exact score; the smooth surrogate approaches it as the temperature
+    falls, ranks like it, and its gradient matches finite differences (an attacker's handle)."""
+    rng = np.random.default_rng(8)
+    X = rng.normal(size=(300, 16))
+    T = rng.normal(size=(40, 16)) * 0.9  # mostly inside the training range
+    det = D.make(name).fit(X)
+    exact = det.decision_function(T)
+    np.testing.assert_allclose(np.asarray(jax.jit(det.traced_fn())(jnp.asarray(T))), exact,
+                               rtol=1e-12)
+    inside = np.all((T > X.min(0)) & (T < X.max(0)), axis=1)  # HBOS's tolerance band aside
+    errs = []
+    for temp in (0.3, 0.03, 0.003):
+        s = np.asarray(det.surrogate_fn(temp)(jnp.asarray(T)))
+        errs.append(np.median(np.abs(s - exact)[inside]))
+        if temp == 0.003:
+            assert stats.spearmanr(s, exact)[0] > 0.99
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 0.02 * np.std(exact)
+    f = det.surrogate_fn(0.1)
+    g = np.asarray(jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T)))
+    assert np.isfinite(g).all() and np.abs(g).max() > 0
+    h = 1e-6
+    for _ in range(3):
+        v = rng.normal(size=T.shape)
+        fd = (np.sum(f(jnp.asarray(T + h * v))) - np.sum(f(jnp.asarray(T - h * v)))) / (2 * h)
+        assert np.sum(g * v) == pytest.approx(float(fd), rel=1e-5)
+    with pytest.raises(ValueError, match="temperature"):
+        det.surrogate_fn(0.0)
+    assert not hasattr(D.make("KNN"), "surrogate_fn")
