@@ -389,13 +389,13 @@ def plot(curves, dets, path):
 def report(out, eps_list) -> str:
     m = out["meta"]
     lines = ["# Adaptive attacks: security evaluation", "",
-             f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
+             (f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
              f"data; {m['rows']} attacked clean driving states; adaptive attacks: {m['steps']} "
              f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
              "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
              "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
              "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
-             f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s.", "",
+             f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s."), "",
              "![security curves](security_curves.png)", ""]
     dets = m["detectors"]
     for d in dets:
@@ -415,9 +415,9 @@ def report(out, eps_list) -> str:
         lines.append("")
     if out.get("convergence"):
         lines += ["## Convergence of the adaptive attack", "",
-                  "Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
+                  ("Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
                   f"steps and restarts (1× = {m['steps']} steps, {m['restarts']} restarts). A "
-                  "converged attack gains nothing from the larger budgets.", "",
+                  "converged attack gains nothing from the larger budgets."), "",
                   "| detector | λ | ε | 1× | 2× | 4× |", "|---|---|---|---|---|---|"]
         conv = out["convergence"]
         for d in dets:
@@ -434,14 +434,14 @@ def report(out, eps_list) -> str:
                   ""]
     if out.get("closed_loop"):
         c0 = out["closed_loop"][0]
-        lines += [f"## Closed loop: the guarded agent (per-step FPR {100 * c0['fpr']:g} %) under "
-                  "each attacker", "",
-                  f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
+        lines += [(f"## Closed loop: the guarded agent (per-step FPR {100 * c0['fpr']:g} %) under "
+                  "each attacker"), "",
+                  (f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
                   "the stop rate (an alarm stops the episode: not a crash). The adaptive attacker "
                   f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
-                  "kept) at the λ shown.", "",
-                  "| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % | "
-                  "stopped % | target rate |", "|---|---|---|---|---|---|---|---|---|"]
+                  "kept) at the λ shown."), "",
+                  ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % | "
+                  "stopped % | target rate |"), "|---|---|---|---|---|---|---|---|---|"]
         for r in out["closed_loop"]:
             tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
             lam = "–" if r.get("lam") is None else f"{r['lam']:g}"

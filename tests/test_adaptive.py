@@ -150,7 +150,7 @@ def test_keep_best_returns_successes_and_beats_the_last_iterate(setup):
     least as many rows as the CE loss's last iterate at the same steps."""
     pol, sfn, rho, sigma, x0, tgt = setup
     eps = 1.5
-    kw = dict(rho=rho, sigma=sigma, steps=60, restarts=1, key=jax.random.PRNGKey(5))
+    kw = {"rho": rho, "sigma": sigma, "steps": 60, "restarts": 1, "key": jax.random.PRNGKey(5)}
     _, t_ce, s_ce = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=3.0, **kw)
     x, t_h, s_h = adaptive.adaptive_pgd(pol, sfn, x0, tgt, eps, lam=0.3, loss="hinge",
                                         keep_best=True, **kw)

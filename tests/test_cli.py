@@ -1,6 +1,6 @@
-import pytest
-
 import json
+
+import pytest
 
 from experiments import adaptive, evaluate, parity, train
 
