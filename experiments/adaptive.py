@@ -363,9 +363,13 @@ def plot(curves, dets, path):
 
     from jaxguard import results
 
-    fig, axes = plt.subplots(1, len(dets), figsize=(3.6 * len(dets), 3.6), squeeze=False,
+    ncols = min(4, len(dets))
+    nrows = -(-len(dets) // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(3.6 * ncols, 3.4 * nrows), squeeze=False,
                              sharey=True)
-    for ax, d in zip(axes[0], dets):
+    for ax in axes.flat[len(dets):]:
+        ax.set_visible(False)
+    for ax, d in zip(axes.flat, dets):
         for a in ATTACKERS:
             sel = sorted((c for c in curves if c["detector"] == d and c["attacker"] == a
                           and c["attack"] == "all"), key=lambda c: c["eps"])
@@ -380,8 +384,9 @@ def plot(curves, dets, path):
         ax.set_title(d)
         ax.set_xlabel("ε")
         ax.set_ylim(-0.02, 1.02)
-    axes[0][0].set_ylabel("attack success (target and no alarm)")
-    axes[0][-1].legend(fontsize=7)
+    for row in axes:
+        row[0].set_ylabel("success (target, no alarm)")
+    axes.flat[len(dets) - 1].legend(fontsize=7)
     fig.tight_layout()
     results.save_figure(fig, path)
 
