@@ -1,5 +1,7 @@
 """pgd_l2 against Foolbox 3 (on JAX via foolbox.JAXModel), its invariants, and the schedules."""
 
+from pathlib import Path
+
 import eagerpy as ep
 import foolbox as fb
 import jax
@@ -15,9 +17,16 @@ from jaxguard.policy import Policy, init_params
 EPS = np.array([0.0, 0.5, 1.0, 2.0, 3.0], np.float32)
 
 
+# A trained policy pinned for these comparisons (the policy shipped until 2026-12-13), so that
+# they do not move when the shipped policy is retrained: how soon PGD turns chaotic after the
+# target's softmax saturates depends on the weights (on the current shipped policy 20-step
+# iterates agree with Foolbox's to 1e-4 on 56-76 % of rows, 5-step ones on 99-100 %).
+PINNED = Path(__file__).parent / "data" / "policy_g095.msgpack"
+
+
 @pytest.fixture(scope="module")
 def shipped():
-    return jaxguard.load_policy()
+    return jaxguard.load_policy(PINNED)
 
 
 @pytest.fixture(scope="module")
