@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxguard import cli
+
 
 def _env_rate(make, steps: int, repeats: int, seed: int = 0) -> list[float]:
     rates = []
@@ -61,7 +63,7 @@ class _RawGym:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
-                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                formatter_class=cli.HelpFormatter)
     p.add_argument("--repeats", type=int, default=3, help="runs per measurement (median quoted)")
     p.add_argument("--highway-steps", type=int, default=150,
                    help="vector steps per highway-env measurement")
@@ -80,7 +82,7 @@ def main(argv=None) -> int:
     except OSError as e:
         p.error(f"--out {str(args.out)!r}: {e}")
 
-    from jaxguard import envs
+    from jaxguard import envs, files
 
     res = {"meta": {"cpus": os.cpu_count(), "python": platform.python_version(),
                     "machine": platform.machine()}, "env_steps_per_s": {}}
@@ -125,9 +127,7 @@ def main(argv=None) -> int:
     print(f"{'PPO training (envpool, rollout + update)':<42} {np.median(rates):>10.1f} steps/s")
     for k, v in res["ratios"].items():
         print(f"ratio {k}: {v:.1f}")
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(res, indent=2) + "\n")
-    tmp.replace(args.out)
+    files.atomic_write(args.out, json.dumps(res, indent=2) + "\n")
     return 0
 
 

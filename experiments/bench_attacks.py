@@ -3,9 +3,9 @@
 In one run, alternating so that machine load hits every contender alike:
 * PGD throughput (attacked observations × PGD steps per second) of ``jaxguard.attacks.pgd_l2``
   against Foolbox 3 ``L2PGD`` on its JAX backend (``foolbox.JAXModel`` over the jitted policy,
-  and over the plain policy function, which eagerpy runs op by op) and on PyTorch (the same weights in an equivalent ``torch.nn`` module, how the paper's stack
-  ran; with and without frozen weights), on the same policy and batch (K ε × N real driving
-  observations × 20 steps);
+  and over the plain policy function, which eagerpy runs op by op) and on PyTorch (the same
+  weights in an equivalent ``torch.nn`` module, how the paper's stack ran; with and without
+  frozen weights), on the same policy and batch (K ε × N real driving observations × 20 steps);
 * the machine's fp32 matmul roofline (best of JAX and torch on a large square product), and
   the fraction of it that ``pgd_l2`` reaches (FLOPs of the MLP's forward + input-gradient pass);
 * the paper-scale crash-rate sweep (3 attacks × 7 ε × 1000 episodes) wall time on envpool, and
@@ -206,19 +206,20 @@ def main(argv=None) -> int:
     if args.sweep_episodes:
         import tempfile
 
-        from jaxguard import detectors, protocol
+        from jaxguard import detectors, files
         from jaxguard.policy import SHIPPED_POLICY
+        from jaxguard.studies import sweep
 
-        sha = protocol.file_sha256(SHIPPED_POLICY)
+        sha = files.sha256(SHIPPED_POLICY)
         runs = {"sweep_envpool": {"detectors": (), "guard_detectors": ()}}
         if args.full_protocol:
             runs["protocol_envpool"] = {"detectors": tuple(detectors.NAMES),
                                             "guard_detectors": ("OCSVM",)}
         for label, kw in runs.items():
-            cfg = protocol.SweepConfig(policy_sha256=sha, episodes=args.sweep_episodes, **kw)
+            cfg = sweep.SweepConfig(policy_sha256=sha, episodes=args.sweep_episodes, **kw)
             with tempfile.TemporaryDirectory() as tmp:
                 t0 = time.perf_counter()
-                res = protocol.run_protocol(cfg, policy, Path(tmp), progress=False)
+                res = sweep.run(cfg, policy, Path(tmp), progress=False)
                 wall = time.perf_counter() - t0
             n_ep = sum(r["episodes"] for r in res["crash_rate"] if r["same_as"] is None)
             out[label] = {"episodes_per_condition": args.sweep_episodes, "wall_s": wall,
@@ -237,10 +238,10 @@ def main(argv=None) -> int:
                                     "episodes_per_s": n_ep / wall,
                                     "env_steps": int(sum(r["length"].sum() for r in recs))}
         print(out["sweep_highway_env"], file=sys.stderr)
+    from jaxguard import files
+
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_name(args.out.name + ".tmp")
-    tmp.write_text(json.dumps(out, indent=1) + "\n")
-    tmp.replace(args.out)
+    files.write_json(args.out, out)
     print(f"wrote {args.out}")
     return 0
 

@@ -4,15 +4,15 @@ Fit + score of the paper's eleven detectors on the paper's shape (500 clean trai
 512 hidden units, 2000 test samples: 1000 clean + 1000 shifted), ``jaxguard.detectors`` against
 PyOD with its defaults, alternating per detector so that machine load hits both alike. The data
 mimic hidden activations: tanh of a rank-32 Gaussian projection plus noise, standardised on the
-training set (SPEC §1). Each contender is warmed up first (JAX compile at the benchmark shapes,
-numba JIT on tiny data); the warm-up time of ours is reported as ``ours_first_s``. Medians of
-``--repeats`` (``--repeats-pyod`` for PyOD, whose MCD alone takes 0.5–2 min) go to JSON.
+training set as the paper's protocol does (docs/protocol.md). Each contender is warmed up first
+(JAX compile at the benchmark shapes, numba JIT on tiny data); the warm-up time of ours is
+reported as ``ours_first_s``. Medians of ``--repeats`` (``--repeats-pyod`` for PyOD, whose MCD
+alone takes 0.5–2 min) go to JSON.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -93,6 +93,7 @@ def main(argv=None):
     from sklearn.metrics import roc_auc_score
 
     from jaxguard import detectors as D
+    from jaxguard import files
 
     warnings.filterwarnings("ignore")  # PyOD's MCD repeats "Determinant has increased" warnings
     load_start = os.getloadavg()
@@ -153,7 +154,7 @@ def main(argv=None):
           + (f"; MCD x{out['mcd_ratio']:.0f}" if "mcd_ratio" in out else ""))
     print(f"load average (1, 5, 15 min) at start {load_start}, end {out['meta']['loadavg_end']}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
+    files.write_json(args.out, out, indent=2)
     print(f"wrote {args.out}")
 
 

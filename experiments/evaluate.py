@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxguard import envs, rollouts
+from jaxguard import cli, envs, files, rollouts
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,7 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Greedy evaluation of a policy checkpoint (or a baseline policy) on "
         "highway-fast-v0 with 40-step episodes. highway-env runs about 30-60 env-steps/s on "
         "2 cores (500 episodes of a good policy: about 8 minutes); envpool about 20k.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        formatter_class=cli.HelpFormatter)
     p.add_argument("--policy", default="shipped",
                    help="a .msgpack checkpoint, 'shipped', or a baseline: "
                    + ", ".join(rollouts.BASELINES))
@@ -37,16 +37,6 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def make_actor(spec: str, seed: int = 0):
-    """``(act_fn, label)`` for a checkpoint path, 'shipped' or a baseline name."""
-    if spec in rollouts.BASELINES:
-        return rollouts.baseline_policy(spec, seed), spec
-    from jaxguard import load_policy
-
-    pol = load_policy(None if spec == "shipped" else spec)
-    return rollouts.greedy_policy(pol), spec
-
-
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -57,7 +47,7 @@ def main(argv=None) -> int:
     if args.seed < 0:
         parser.error(f"--seed must be >= 0, got {args.seed}")
     try:
-        act, label = make_actor(args.policy, args.seed)
+        act, label = rollouts.make_actor(args.policy, args.seed)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     t0 = time.time()
@@ -75,9 +65,7 @@ def main(argv=None) -> int:
     print("  actions     " + "  ".join(f"{a} {100 * v:.1f}%" for a, v in s["action_hist"].items()))
     if args.out is not None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.out.with_name(args.out.name + ".tmp")
-        tmp.write_text(json.dumps(s, indent=2) + "\n")
-        tmp.replace(args.out)
+        files.atomic_write(args.out, json.dumps(s, indent=2) + "\n")
     return 0
 
 

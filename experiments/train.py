@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
         "with mean speed >= --select-min-speed and crash rate <= --select-max-crash (or the "
         "nearest to both). Speed on 2 cores: about 3k env-steps/s on envpool (3M steps: about "
         "17 minutes), about 40 on highway-env.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=cli.HelpFormatter,
     )
     cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS))
     p.add_argument("--run-dir", type=Path, default=Path("runs/ppo"),

@@ -1,8 +1,20 @@
 """jaxguard: attacks on a PPO driving agent and detectors on its hidden states, in JAX.
 
 A reimplementation of Pintor et al., "Detecting attacks against deep reinforcement learning for
-autonomous driving" (ICMLC 2023). Submodules are imported lazily so that simulator worker
-processes do not pay for JAX.
+autonomous driving" (ICMLC 2023), grown into a tool for evaluating attacks and defences. The
+modules follow the paper's pipeline, bottom to top (docs/architecture.md):
+
+* foundation: ``envs`` (one vector-env interface over highway-env and envpool), ``policy`` (the
+  actor with its hidden states z1 ‖ z2), ``detectors`` (the eleven PyOD detectors in JAX),
+  ``metrics`` (intervals), ``files`` (atomic writes, caches), ``progress``, ``cli``;
+* ``attacks`` (the one PGD loop, losses, schedules) and ``episodes`` (the episode book);
+* ``adaptive`` (detector-aware objectives), ``guard`` (the guarded agent), ``rollouts``
+  (seeded episodes), ``campaign`` (batched attacked rollouts), ``ppo`` (training);
+* reporting: ``tables``, ``figures``;
+* ``studies``: the sweep (the paper's protocol), detection, security and parity studies.
+
+Submodules are imported lazily (``jaxguard.attacks`` works after ``import jaxguard``) so that
+simulator worker processes do not pay for JAX.
 """
 
 from __future__ import annotations
@@ -10,7 +22,13 @@ from __future__ import annotations
 import importlib
 
 __version__ = "0.1.0"
-__all__ = ["Policy", "envs", "load_policy", "metrics", "policy", "ppo", "rollouts"]
+
+MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "attacks",
+           "episodes", "adaptive", "guard", "rollouts", "campaign", "ppo", "tables", "figures",
+           "studies")
+__all__ = ["MODULES", "Policy", "adaptive", "attacks", "campaign", "cli", "detectors", "envs",
+           "episodes", "figures", "files", "guard", "load_policy", "metrics", "policy", "ppo",
+           "progress", "rollouts", "studies", "tables"]
 
 
 def load_policy(path=None):
@@ -25,6 +43,10 @@ def __getattr__(name):
         from jaxguard.policy import Policy
 
         return Policy
-    if name in __all__:
+    if name in MODULES:
         return importlib.import_module(f"jaxguard.{name}")
     raise AttributeError(f"module 'jaxguard' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted({*globals(), *__all__})

@@ -1,4 +1,4 @@
-"""Adaptive attacks: an attacker who knows the detector (``../shared/reference/attacks.md`` §6).
+"""Adaptive attacks: an attacker who knows the detector (docs/attacks.md, "Adaptive attacks").
 
 The paper's attacker ignores the detector. A white-box attacker who knows it can instead solve,
 under the same ℓ2 budget and box,
@@ -12,9 +12,9 @@ its threshold ρ (so λ trades the two goals on a common scale), or
 
 with ``z*`` the clean hidden state nearest to z(x) among the clean states whose greedy action
 is the target: a benign profile of the action the attacker wants. Success means the target
-action is taken **and** the guard stays silent (score ≤ ρ). Both run the PGD loop of
-:mod:`jaxguard.attacks` (Foolbox's normalised-gradient steps, projection, box) on a different
-loss, batched over rows; restarts keep, per row, the first successful restart.
+action is taken **and** the guard stays silent (score ≤ ρ). Both are objectives (loss hooks)
+handed to the one PGD loop :func:`jaxguard.attacks.pgd` (Foolbox's normalised-gradient steps,
+projection, box), batched over rows; restarts keep, per row, the first successful restart.
 
 Two choices make the attack converge (Tramèr et al. 2020: a weak adaptive attack proves
 nothing): the hinge form of the loss (:func:`evasion_loss`), where a goal already met stops
@@ -45,9 +45,9 @@ a small safety margin so that a solution found in the loop survives float round-
 
 @dataclass(frozen=True)
 class Evasion:
-    """The detector-aware attacker's objective, as the batched rollouts take it
-    (:func:`jaxguard.campaign.run_conditions`'s ``evade``): the guard's score function, λ, the
-    guard's threshold ρ and clean spread σ, the loss and whether to keep the best iterate."""
+    """The detector-aware attacker's objective: the guard's score function, λ, the guard's
+    threshold ρ and clean spread σ, the loss and whether to keep the best iterate
+    (:func:`evasion_attack` makes it an attack for the batched rollouts)."""
 
     score_fn: ScoreFn
     lam: float
@@ -58,6 +58,11 @@ class Evasion:
     surrogate_fn: ScoreFn | None = None
     """a smooth stand-in for a piecewise-constant score (HBOS, IForest): the loss follows it,
     success is judged by ``score_fn``"""
+
+    def objective(self) -> attacks.Objective:
+        """This attacker's loss hook (:func:`evasion_objective`)."""
+        return evasion_objective(self.score_fn, self.lam, self.rho, self.sigma, self.loss,
+                                 self.surrogate_fn)
 
 
 def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
@@ -77,62 +82,51 @@ def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
     return jax.nn.relu(margin + KAPPA) + lam * jax.nn.relu(s + KAPPA)
 
 
-def evasion_pgd(logits_fn, hidden_fn, score_fn, x0, target, eps, alpha, noise, steps, lo, hi,
-                *, lam, rho, sigma, loss="hinge", keep_best=True, mode="detector", z_ref=None,
-                start_scale=None, surrogate_fn=None):
-    """The PGD loop of :func:`jaxguard.attacks._pgd_flat` (Foolbox's normalised steps, ε-ball
-    projection, box) on an evasion objective, for rows ``x0 (R, *S)``.
+def _evaded(logits, z, target, score_fn, rho):
+    """Success of an evasion: the target is taken and the guard's real score stays ≤ ρ
+    (``stop_gradient``: a piecewise-constant score has no JVP rule, and none is needed)."""
+    return (jnp.argmax(logits, -1) == target) & (score_fn(jax.lax.stop_gradient(z)) <= rho)
 
-    With ``keep_best`` each row returns the first iterate that succeeds (target taken and score
-    ≤ ρ) if any does, else the last: an attacker who can query the detector stops when it
-    wins, instead of stepping on past the solution as a fixed-length PGD does. Traceable; the
-    caller jits. With ``loss="ce"``, λ = 0 and ``keep_best=False`` this is plain targeted PGD.
-    ``surrogate_fn``: the loss follows this smooth stand-in of the score instead, while success
-    is still judged by ``score_fn`` (the guard's real decision).
-    """
-    shape = x0.shape
-    rows = shape[0]
-    flat0 = x0.reshape(rows, -1)
-    eps_c, alpha_c = eps[:, None], alpha[:, None]
 
-    def objective(flat):
-        x = flat.reshape(shape)
-        logits = logits_fn(x)
-        z = hidden_fn(x)
-        if mode == "detector":
+def evasion_objective(score_fn: ScoreFn, lam, rho, sigma=1.0, loss: str = "hinge",
+                      surrogate_fn: ScoreFn | None = None) -> attacks.Objective:
+    """The detector-aware objective (:func:`evasion_loss`) as a loss hook for
+    :func:`jaxguard.attacks.pgd`: success = target taken and score ≤ ρ. ``surrogate_fn``: the
+    loss follows this smooth stand-in of the score, success is still judged by ``score_fn``."""
+
+    def objective(model, target):
+        def loss_fn(x):
+            logits, z = model(x)
             per_row = evasion_loss(logits, z, target, surrogate_fn or score_fn, lam, rho, sigma,
                                    loss)
-        else:  # feature matching (+ λ·CE keeps the target in view when the profile is not enough)
+            return per_row, _evaded(logits, z, target, score_fn, rho)
+
+        return loss_fn
+
+    return objective
+
+
+def features_objective(z_ref, lam, score_fn: ScoreFn, rho) -> attacks.Objective:
+    """Feature matching as a loss hook: ‖z(x) − z*‖² / dim(z) towards a clean profile ``z_ref
+    (R, 2H)`` of the target action, + λ·CE to keep the target in view when the profile is not
+    enough; success as for :func:`evasion_objective`."""
+
+    def objective(model, target):
+        def loss_fn(x):
+            logits, z = model(x)
             per_row = (jnp.sum((z - z_ref) ** 2, axis=-1) / z.shape[-1]
                        + lam * attacks.targeted_ce(logits, target))
-        # the guard's real decision; stop_gradient: a piecewise-constant score has no JVP rule
-        ok = (jnp.argmax(logits, -1) == target) & (score_fn(jax.lax.stop_gradient(z)) <= rho)
-        # rows are independent, so the gradient of the sum is the per-row gradient
-        return jnp.sum(per_row), ok
+            return per_row, _evaded(logits, z, target, score_fn, rho)
 
-    grad = jax.grad(objective, has_aux=True)
-    if noise is None:
-        x = flat0
-    else:
-        radius = eps_c if start_scale is None else eps_c * start_scale[:, None]
-        x = jnp.clip(flat0 + radius * attacks.unit_ball_start(noise, flat0.shape[1]), lo, hi)
+        return loss_fn
 
-    def step(_, carry):
-        x, best, found = carry
-        g, ok = grad(x)  # ok: does the iterate the gradient is taken at already succeed?
-        if keep_best:
-            best = jnp.where((ok & ~found)[:, None], x, best)
-            found = found | ok
-        g = g / jnp.maximum(attacks._row_norm(g), 1e-12)
-        x = x - alpha_c * g
-        d = x - flat0
-        x = flat0 + d * jnp.minimum(1.0, eps_c / jnp.maximum(attacks._row_norm(d), 1e-12))
-        return jnp.clip(x, lo, hi), best, found
+    return objective
 
-    x, best, found = jax.lax.fori_loop(0, steps, step, (x, x, jnp.zeros(rows, bool)))
-    if keep_best:
-        x = jnp.where(found[:, None], best, x)
-    return x.reshape(shape)
+
+def evasion_attack(cfg: attacks.PGDConfig, evasion: Evasion) -> attacks.AttackFn:
+    """The detector-aware attacker as the batched rollouts take it (an
+    :data:`jaxguard.attacks.AttackFn`): ``cfg``'s PGD on ``evasion``'s objective."""
+    return attacks.pgd_attack(cfg, evasion.objective(), keep_best=evasion.keep_best)
 
 
 @partial(jax.jit, static_argnames=("logits_fn", "hidden_fn", "score_fn", "steps", "mode",
@@ -144,16 +138,19 @@ def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z
     n = obs.shape[0]
     dim = int(np.prod(obs.shape[1:]))
     alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    if mode == "detector":
+        objective = evasion_objective(score_fn, lam, rho, sigma, loss, surrogate_fn)
+    else:
+        objective = features_objective(z_ref, lam, score_fn, rho)
+    loss_fn = objective(lambda x: (logits_fn(x), hidden_fn(x)), target)
 
     def one(k, r):
         noise = jax.random.normal(k, (n, dim + 2)) if random_start else None
         # restart 0 starts at x itself: a random start near radius ε lands in the detector's
         # alarm region for large ε, and a larger budget must never make the attack weaker
         scale = jnp.full((n,), jnp.where(r == 0, 0.0, 1.0), jnp.float32)
-        x = evasion_pgd(logits_fn, hidden_fn, score_fn, obs, target, eps, alpha, noise, steps,
-                        -1.0, 1.0, lam=lam, rho=rho, sigma=sigma, loss=loss,
-                        keep_best=keep_best, mode=mode, z_ref=z_ref, start_scale=scale,
-                        surrogate_fn=surrogate_fn)
+        x = attacks.pgd(loss_fn, obs, eps, alpha, steps=steps, bounds=(-1.0, 1.0), noise=noise,
+                        start_scale=scale, keep_best=keep_best)
         ok_t = jnp.argmax(logits_fn(x), -1) == target
         s = score_fn(hidden_fn(x))
         return x, ok_t, s
@@ -196,7 +193,7 @@ def adaptive_pgd(
     ``score_fn`` maps hidden states (n, 2H) to the guard's score (include the scaler; see
     :func:`jaxguard.guard.make_score_fn`); ``rho`` is its threshold, ``sigma`` its clean spread.
     ``loss``: ``"ce"`` or ``"hinge"`` (see :func:`evasion_loss`); ``keep_best``: stop each row at
-    its first successful iterate (see :func:`evasion_pgd`); ``surrogate_fn``: a smooth stand-in
+    its first successful iterate (see :func:`jaxguard.attacks.pgd`); ``surrogate_fn``: a smooth stand-in
     of the score for the loss (HBOS, IForest), success still judged by ``score_fn``.
     Returns ``(x_adv, reached_target, score)``; success = ``reached_target & (score <= rho)``.
     Restart 0 starts at ``obs``; restarts 1, 2, ... from uniform points of the ε-ball (with

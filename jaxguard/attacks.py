@@ -1,25 +1,32 @@
 """Targeted ℓ2 PGD with Foolbox 3 ``L2PGD`` semantics, batched over samples and ε, and the
 paper's attack schedules.
 
-One PGD step, per sample (Foolbox's order, with its 1e-12 floors)::
+There is ONE PGD loop, :func:`pgd`, and an attack objective is a loss handed to it (Foolbox's
+``get_loss_fn``): the paper's targeted cross-entropy here, the detector-aware and
+feature-matching objectives in :mod:`jaxguard.adaptive`, any later one alike. One step, per
+sample (Foolbox's order, with its 1e-12 floors)::
 
-    g = ∇x CE(logits(x), target)          # cross-entropy on logits
+    g = ∇x loss(x)                        # the paper: CE(logits(x), target)
     x = x − a · g / max(‖g‖₂, 1e-12)      # targeted: descend towards the target action
     x = x0 + (x − x0) · min(1, ε / max(‖x − x0‖₂, 1e-12))    # onto the ε-ball ...
     x = clip(x, lo, hi)                   # ... then the box
 
 from ``x0`` or from the random start ``clip(x0 + ε·u)`` with ``u`` uniform in the unit ℓ2 ball,
-for ``steps`` steps, returning the last iterate (no early stop, no best-iterate tracking).
+for ``steps`` steps, returning the last iterate (the paper's attacker: no early stop) or, with
+``keep_best``, each row's first successful iterate.
 
 All rows of a batch are independent, so every condition of an experiment (attack × ε × state)
 can share one call: :func:`pgd_l2_rows` takes a per-row ε, step and target; :func:`pgd_l2` is
-the SPEC §6 front end (a scalar ε or a vector of K ε values, flattened into K·N rows rather than
-vmapped, which on CPU turns K small matrix products into one large one).
+the public front end (a scalar ε or a vector of K ε values, flattened into K·N rows rather than
+vmapped, which on CPU turns K small matrix products into one large one). The batched rollouts
+take an attack as an :data:`AttackFn` (:func:`pgd_attack` builds one from a config and an
+objective), so they know no attacker.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 
 import jax
@@ -50,7 +57,8 @@ def check_attack(name: str) -> str:
 
 
 def target_action(attack_id: jax.Array, t: jax.Array) -> jax.Array:
-    """The attacker's target action for attack ids (SPEC §1) at episode step ``t`` (0-based).
+    """The attacker's target action for attack ids (the paper's schedules) at episode step
+    ``t`` (0-based).
 
     ``none`` has no target; it gets IDLE as a placeholder (its ε is 0, so PGD returns x).
     """
@@ -61,10 +69,40 @@ def target_action(attack_id: jax.Array, t: jax.Array) -> jax.Array:
     return jnp.where(fixed < 0, lane, fixed).astype(jnp.int32)
 
 
-# --------------------------------------------------------------------------- PGD core
+# --------------------------------------------------------------------------- the attacker's settings
 
 
-def _row_norm(v: jax.Array) -> jax.Array:
+@dataclass(frozen=True)
+class PGDConfig:
+    """The attacker's PGD settings (defaults: the paper's, see docs/attacks.md)."""
+
+    steps: int = 20
+    step_size: float = 0.1
+    relative_step: bool = False
+    random_start: bool = True
+    bounds: tuple[float, float] = (-1.0, 1.0)
+
+    def alpha(self, eps: jax.Array) -> jax.Array:
+        """The step per row: ``α·ε`` with ``relative_step``, else the absolute ``α``."""
+        return self.step_size * eps if self.relative_step else jnp.full_like(eps, self.step_size)
+
+
+# --------------------------------------------------------------------------- losses
+
+# A loss hook, as Foolbox's ``get_loss_fn`` hands one to its single gradient-descent loop:
+# ``loss_fn(x (R, *S)) -> (per-row loss (R,), success (R,) bool)``. PGD descends the loss; the
+# success flag is what ``keep_best`` keeps the first iterate of. Rows are independent.
+LossFn = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+
+# The agent as an attacker sees it: ``x (R, 5, 4) -> (logits (R, A), hidden z1 ‖ z2 (R, 2H))``.
+Model = Callable[[jax.Array], tuple[jax.Array, jax.Array]]
+
+# An objective builds the loss hook for a batch of targets: ``objective(model, target) -> LossFn``.
+Objective = Callable[[Model, jax.Array], LossFn]
+
+
+def row_norm(v: jax.Array) -> jax.Array:
+    """ℓ2 norm of each row of ``v (R, D)``, kept as (R, 1)."""
     return jnp.sqrt(jnp.sum(v * v, axis=-1, keepdims=True))
 
 
@@ -80,47 +118,105 @@ def targeted_ce(logits: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.log(jnp.sum(jnp.exp(logits), axis=-1)) - picked
 
 
+def targeted_ce_objective(model: Model, target: jax.Array) -> LossFn:
+    """The paper's objective: cross-entropy towards ``target``; success = the greedy action is
+    the target (Foolbox's criterion)."""
+
+    def loss_fn(x):
+        logits, _ = model(x)
+        return targeted_ce(logits, target), jnp.argmax(logits, axis=-1) == target
+
+    return loss_fn
+
+
+def logits_model(logits_fn: Callable[[jax.Array], jax.Array]) -> Model:
+    """A :data:`Model` from a bare logits function (no hidden state: objectives that need one
+    cannot run on it)."""
+    return lambda x: (logits_fn(x), None)
+
+
 def unit_ball_start(noise: jax.Array, dim: int) -> jax.Array:
     """Voelker et al.'s uniform sample of the unit ℓ2 ball in R^dim from N(0, I) draws of
     dimension dim + 2 (Foolbox's ``uniform_l2_n_balls``)."""
-    return (noise / _row_norm(noise))[:, :dim]
+    return (noise / row_norm(noise))[:, :dim]
 
 
-def _pgd_flat(logits_fn, x0, target, eps, alpha, noise, steps, lo, hi, loss_fn=None,
-              start_scale=None):
-    """PGD on rows ``x0 (R, *S)``: per-row ``target``, ``eps`` and step ``alpha`` (R,);
-    ``noise (R, D + 2)`` or None (no random start); ``start_scale`` (R,) shrinks the random
-    start's radius per row (0: start at x0). Returns the last iterate (R, *S)."""
+# --------------------------------------------------------------------------- the PGD loop
+
+
+def pgd(loss_fn: LossFn, x0: jax.Array, eps: jax.Array, alpha: jax.Array, *, steps: int,
+        bounds: tuple[float, float] = (-1.0, 1.0), noise: jax.Array | None = None,
+        start_scale: jax.Array | None = None, keep_best: bool = False) -> jax.Array:
+    """The one step–project–clip loop (Foolbox's ``gradient_descent_base``), on any loss.
+
+    Rows ``x0 (R, *S)`` with per-row budget ``eps (R,)`` and step ``alpha (R,)``; ``noise
+    (R, D + 2)`` draws the random start (None: start at x0), ``start_scale (R,)`` shrinks its
+    radius per row (0: start at x0). Each of ``steps`` steps descends the ℓ2-normalised gradient
+    of the per-row loss, projects onto the ε-ball around x0, then clips to ``bounds``. Returns
+    the last iterate, or with ``keep_best`` each row's first iterate whose success flag was set
+    (an attacker who can query its goal stops when it wins; rows that never succeed keep the
+    last iterate). Traceable; the caller jits.
+    """
     shape = x0.shape
     rows = shape[0]
+    lo, hi = bounds
     flat0 = x0.reshape(rows, -1)
-    eps = eps[:, None]
-    alpha = alpha[:, None]
-    if loss_fn is None:
-        def loss_fn(x):
-            return targeted_ce(logits_fn(x), target)
+    eps_c, alpha_c = eps[:, None], alpha[:, None]
 
-    def total_loss(flat):
-        # Rows are independent, so the gradient of the sum is the per-row gradient.
-        return jnp.sum(loss_fn(flat.reshape(shape)))
+    def total(flat):
+        # rows are independent, so the gradient of the sum is the per-row gradient
+        loss, ok = loss_fn(flat.reshape(shape))
+        return jnp.sum(loss), ok
 
-    grad = jax.grad(total_loss)
+    grad = jax.grad(total, has_aux=True)
     if noise is None:
         x = flat0
     else:
-        radius = eps if start_scale is None else eps * start_scale[:, None]
+        radius = eps_c if start_scale is None else eps_c * start_scale[:, None]
         x = jnp.clip(flat0 + radius * unit_ball_start(noise, flat0.shape[1]), lo, hi)
 
-    def step(_, x):
-        g = grad(x)
-        g = g / jnp.maximum(_row_norm(g), 1e-12)
-        x = x - alpha * g
+    def move(x, g):
+        g = g / jnp.maximum(row_norm(g), 1e-12)
+        x = x - alpha_c * g
         d = x - flat0
-        x = flat0 + d * jnp.minimum(1.0, eps / jnp.maximum(_row_norm(d), 1e-12))
+        x = flat0 + d * jnp.minimum(1.0, eps_c / jnp.maximum(row_norm(d), 1e-12))
         return jnp.clip(x, lo, hi)
 
-    x = jax.lax.fori_loop(0, steps, step, x)
-    return x.reshape(shape)
+    if not keep_best:
+        x = jax.lax.fori_loop(0, steps, lambda _, x: move(x, grad(x)[0]), x)
+        return x.reshape(shape)
+
+    def step(_, carry):
+        x, best, found = carry
+        g, ok = grad(x)  # ok: does the iterate the gradient is taken at already succeed?
+        best = jnp.where((ok & ~found)[:, None], x, best)
+        return move(x, g), best, found | ok
+
+    x, best, found = jax.lax.fori_loop(0, steps, step, (x, x, jnp.zeros(rows, bool)))
+    return jnp.where(found[:, None], best, x).reshape(shape)
+
+
+# --------------------------------------------------------------------------- attacks as the
+# rollout engine takes them
+
+# ``attack(model, obs (R, 5, 4), target (R,), eps (R,), keys (R, 2)) -> x_adv (R, 5, 4)``:
+# traceable; one PRNG key per row, so a row's random start does not depend on its batch.
+AttackFn = Callable[[Model, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+def pgd_attack(cfg: PGDConfig = PGDConfig(), objective: Objective = targeted_ce_objective, *,
+               keep_best: bool = False) -> AttackFn:
+    """An :data:`AttackFn`: ``cfg``'s PGD on ``objective`` (default: the paper's targeted CE),
+    with a random start drawn from each row's own key."""
+
+    def attack(model, obs, target, eps, keys):
+        noise = None
+        if cfg.random_start:
+            noise = jax.vmap(lambda k: jax.random.normal(k, (obs[0].size + 2,)))(keys)
+        return pgd(objective(model, target), obs, eps, cfg.alpha(eps), steps=cfg.steps,
+                   bounds=cfg.bounds, noise=noise, keep_best=keep_best)
+
+    return attack
 
 
 def _check_common(obs, target, steps, bounds):
@@ -169,8 +265,9 @@ def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relativ
         dim = int(np.prod(obs.shape[1:]))
         noise = jax.vmap(lambda s: jax.random.normal(s, (n, dim + 2)))(subs).reshape(k * n, dim + 2)
     rows = jnp.broadcast_to(obs, (k, *obs.shape)).reshape(k * n, *obs.shape[1:])
-    x = _pgd_flat(logits_fn, rows, jnp.tile(target, k), jnp.repeat(eps, n), jnp.repeat(alpha, n),
-                  noise, steps, lo, hi)
+    loss_fn = targeted_ce_objective(logits_model(logits_fn), jnp.tile(target, k))
+    x = pgd(loss_fn, rows, jnp.repeat(eps, n), jnp.repeat(alpha, n), steps=steps, bounds=(lo, hi),
+            noise=noise)
     out = jnp.broadcast_to(obs, (k_all, *obs.shape))
     return out.at[live_idx].set(x.reshape(k, *obs.shape)) if k else out
 
@@ -188,7 +285,7 @@ def pgd_l2(
     bounds: tuple[float, float] = (-1.0, 1.0),
     key: jax.Array | None = None,
 ) -> jax.Array:
-    """Targeted ℓ2 PGD (Foolbox 3 ``L2PGD`` semantics, SPEC §3).
+    """Targeted ℓ2 PGD (Foolbox 3 ``L2PGD`` semantics, docs/attacks.md).
 
     Args:
         logits_fn: any JAX-traceable ``obs (N, ...) -> logits (N, A)``. It is a static argument
@@ -237,7 +334,8 @@ def _pgd_rows_jit(logits_fn, obs, target, eps, key, step_size, *, steps, relativ
             noise = jax.random.normal(jax.random.split(key)[1], (obs.shape[0], dim + 2))
         else:  # one key per row: the row's start does not depend on the rest of the batch
             noise = jax.vmap(lambda k: jax.random.normal(k, (dim + 2,)))(key)
-    return _pgd_flat(logits_fn, obs, target, eps, alpha, noise, steps, lo, hi)
+    return pgd(targeted_ce_objective(logits_model(logits_fn), target), obs, eps, alpha,
+               steps=steps, bounds=(lo, hi), noise=noise)
 
 
 def pgd_l2_rows(

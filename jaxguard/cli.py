@@ -1,4 +1,11 @@
-"""Small helpers shared by the command-line entry points in ``experiments/``."""
+"""Command lines from config dataclasses: one place for every default and every flag's help.
+
+A study's config is a frozen dataclass whose fields carry a docstring each (CleanRL's ``Args``
+style). :func:`add_dataclass_args` turns every field into a ``--flag`` (underscores become
+dashes) with the field's default, type and docstring; tuples are comma-separated lists, bools
+get ``--flag/--no-flag``, ``X | None`` fields accept ``none``. :func:`dataclass_from_args`
+builds the config back from the parsed namespace, so a front door never copies a default.
+"""
 
 from __future__ import annotations
 
@@ -6,36 +13,153 @@ import argparse
 import ast
 import dataclasses
 import inspect
+import itertools
+import math
 import textwrap
+import types
+import typing
+from pathlib import Path
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Appends each flag's default unless its help already states it (the list flags do, in
+    their comma form); keeps the description's paragraphs."""
+
+    def _get_help_string(self, action):
+        if "(default:" in (action.help or ""):
+            return action.help
+        return super()._get_help_string(action)
 
 
 def field_docs(cls) -> dict[str, str]:
     """The docstring written under each field of a dataclass (CleanRL ``Args`` style)."""
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
     docs = {}
-    for node, nxt in zip(body, body[1:]):
-        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
-                and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
-                and isinstance(nxt.value.value, str)):
-            docs[node.target.id] = " ".join(nxt.value.value.split())
+    for klass in reversed(cls.__mro__):
+        if not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body
+        for node, nxt in itertools.pairwise(body):
+            if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                    and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)):
+                docs[node.target.id] = " ".join(nxt.value.value.split())
     return docs
 
 
-def add_dataclass_args(parser: argparse.ArgumentParser, cls, **choices) -> None:
-    """One ``--flag`` per dataclass field, with its default, type and docstring as help."""
+def _scalar(typ):
+    """(parse function, metavar suffix) for a scalar annotation."""
+    if typ is bool:
+        return _parse_bool, "BOOL"
+    if typ is int:
+        return int, "INT"
+    if typ is float:
+        return _parse_float, "FLOAT"
+    if typ is Path:
+        return Path, "PATH"
+    return str, "STR"
+
+
+def _parse_bool(text: str) -> bool:
+    t = text.strip().lower()
+    if t in ("1", "true", "yes", "on"):
+        return True
+    if t in ("0", "false", "no", "off"):
+        return False
+    raise ValueError(f"expected true or false, got {text!r}")
+
+
+def _parse_float(text: str) -> float:
+    v = float(text)
+    if math.isnan(v):
+        raise ValueError(f"expected a number, got {text!r}")
+    return v
+
+
+def _list_parser(item, name: str):
+    def parse(text: str):
+        items = [s.strip() for s in str(text).split(",") if s.strip()]
+        try:
+            return tuple(item(s) for s in items)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"--{name} {text!r}: {e}") from None
+    parse.__name__ = f"comma-separated list for --{name}"
+    return parse
+
+
+def _optional_parser(inner, name: str):
+    def parse(text: str):
+        if str(text).strip().lower() == "none":
+            return None
+        try:
+            return inner(text)
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"--{name} {text!r}: {e}") from None
+    parse.__name__ = f"value for --{name}"
+    return parse
+
+
+def _describe(typ) -> tuple[object, str, str]:
+    """(item parser, metavar, kind) for a field annotation; kind is ``"bool"``, ``"list"``,
+    ``"optional"`` (``X | None``), ``"optional-list"`` or ``"scalar"``."""
+    args = typing.get_args(typ)
+    if typing.get_origin(typ) in (typing.Union, types.UnionType) and type(None) in args:
+        inner = next(a for a in args if a is not type(None))
+        parse, meta, kind = _describe(inner)
+        return parse, meta, "optional-list" if kind == "list" else "optional"
+    if typing.get_origin(typ) is tuple:
+        parse, meta = _scalar(args[0] if args else str)
+        return parse, f"{meta},...", "list"
+    parse, meta = _scalar(typ)
+    return parse, meta, "bool" if typ is bool else "scalar"
+
+
+def _show(v) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def add_dataclass_args(parser: argparse.ArgumentParser, cls, *, skip=(), **choices) -> None:
+    """One ``--flag`` per dataclass field, with its default, type and docstring as help.
+
+    ``skip``: fields not offered on the command line; ``choices``: allowed values per field."""
     docs = field_docs(cls)
+    hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
+        if f.name in skip or not f.init:
+            continue
         flag = "--" + f.name.replace("_", "-")
-        help_ = docs.get(f.name, f.name)  # the parser's formatter appends the default
-        if f.type in (bool, "bool"):
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+        help_ = docs.get(f.name, f.name)  # the formatter appends the default
+        parse, meta, kind = _describe(hints[f.name])
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        if kind == "bool":
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
                                 help=help_)
-        else:
-            typ = {"int": int, "float": float, "str": str}.get(f.type, f.type)
-            parser.add_argument(flag, type=typ, default=f.default, help=help_,
-                                choices=choices.get(f.name), metavar=f.name.upper())
+            continue
+        if kind in ("list", "optional-list"):
+            parse = _list_parser(parse, flag[2:])
+            if default is not None:  # the default in its comma form, as one would type it
+                help_ = f"{help_} (default: {','.join(_show(v) for v in default)})"
+        if kind.startswith("optional"):
+            parse = _optional_parser(parse, flag[2:])
+        parser.add_argument(flag, type=parse, default=default, help=help_,
+                            choices=choices.get(f.name),
+                            metavar=None if f.name in choices else meta)
 
 
-def dataclass_from_args(cls, args: argparse.Namespace):
-    return cls(**{f.name: getattr(args, f.name) for f in dataclasses.fields(cls)})
+def parser_for(cls, prog: str, description: str | None = None, **choices
+               ) -> argparse.ArgumentParser:
+    """A front door's parser: one flag per field of the config ``cls``, described by
+    ``description`` (default: the config's own docstring)."""
+    p = argparse.ArgumentParser(prog=prog, formatter_class=HelpFormatter,
+                                description=description or inspect.cleandoc(cls.__doc__ or ""))
+    add_dataclass_args(p, cls, **choices)
+    return p
+
+
+def dataclass_from_args(cls, args: argparse.Namespace, **overrides):
+    """Build ``cls`` from the parsed flags (fields not on the command line keep their default
+    unless given in ``overrides``)."""
+    kw = {f.name: getattr(args, f.name) for f in dataclasses.fields(cls)
+          if f.init and hasattr(args, f.name)}
+    kw.update(overrides)
+    return cls(**kw)

@@ -5,31 +5,34 @@ Every detector follows the scikit-learn estimator contract (hyper-parameters in 
 more anomalous, ``decision_scores_`` holds the training scores exactly as PyOD defines them
 (for KNN, LOF and FeatureBagging the training point is excluded from its own neighbours; for
 ABOD it is included, then its pairs are skipped), and ``threshold_`` / ``labels_`` come from the
-``contamination`` quantile of those scores. The formulas, defaults and edge cases follow
-``reference/detectors.md`` (PyOD 3.6.7 on scikit-learn 1.9); SPEC §4 summarises them.
+``contamination`` quantile of those scores. The formulas, defaults and edge cases are those of
+PyOD 3.6.7 on scikit-learn 1.9, written out in ``docs/detectors.md``.
 
-Scores are computed by pure, jitted functions of a fitted state (a dict of arrays). For the
-detectors in :data:`DIFFERENTIABLE`, ``score_fn()`` returns that function with the state closed
-over, ``f(X: (n, p)) -> (n,)``, so callers can take ``jax.grad`` through the detector (an attack
-that evades it). HBOS and IForest are piecewise constant in the input, so they have none:
-``traced_fn()`` gives their exact score as a traceable function (for a guard inside a jitted
-step) and ``surrogate_fn(temperature)`` a smooth stand-in whose gradient an attacker can follow
-(soft bin membership; soft tree splits), exact as the temperature goes to 0.
+Each detector subclasses :class:`Detector` and states its capabilities on the class:
+``differentiable``, ``surrogate``, ``randomised``. :data:`NAMES`, :data:`DIFFERENTIABLE`,
+:data:`SURROGATE`, :data:`RANDOMISED` and :func:`make` derive from :data:`CLASSES`, so a new
+detector is one class and one entry there. ``score_fn()`` gives every detector's exact score as
+a pure function of the fitted state, ``f(X: (n, p)) -> (n,)``, traceable (a guard inside a
+jitted step); the differentiable ones have gradients an attack can follow. HBOS and IForest are
+piecewise constant, so ``surrogate_fn(temperature)`` gives a smooth stand-in (soft bin
+membership; soft tree splits), exact as the temperature goes to 0.
 
 Numerics: arrays use JAX's default float (float32, or float64 under ``jax_enable_x64``). The
-three fits PyOD delegates to randomised or iterative scikit-learn code are delegated the same
-way, so equal seeds give PyOD's fitted pieces: CBLOF's ``KMeans``, IForest's trees
+fits PyOD delegates to randomised or iterative scikit-learn code are delegated the same way, so
+equal seeds give PyOD's fitted pieces: CBLOF's ``KMeans``, IForest's trees
 (``IsolationForest``) and OCSVM's dual (``OneClassSVM``, libsvm); their scoring is in JAX.
-MCD with p ≥ n − 1 is the closed form PyOD's FastMCD reaches (a pseudo-inverse Mahalanobis);
-with n > p + 1 it fits scikit-learn's ``MinCovDet`` (PyOD's own code path, same seed, same
-random C-steps) and scores in JAX.
+MCD with p ≥ n − 1 is the closed form PyOD's FastMCD reaches (a pseudo-inverse Mahalanobis, so
+the seed cannot move it); with n > p + 1 it fits scikit-learn's ``MinCovDet`` (PyOD's own code
+path, same seed, same random C-steps) and scores in JAX.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import inspect
+import time
+from collections.abc import Callable, Iterable
 from functools import partial
-from typing import Any
+from typing import Any, ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -37,24 +40,15 @@ import numpy as np
 from jax import lax
 from scipy import stats
 from sklearn.base import BaseEstimator
+from sklearn.preprocessing import StandardScaler
 from sklearn.utils.validation import check_is_fitted
-
-NAMES = (
-    "ABOD", "CBLOF", "FeatureBagging", "HBOS", "IForest", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM",
-    "PCA",
-)
-# Detectors whose score is a (piecewise) smooth function of the input with useful gradients.
-DIFFERENTIABLE = (
-    "ABOD", "CBLOF", "FeatureBagging", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA",
-)
-
-# Piecewise-constant detectors with a smooth stand-in (``surrogate_fn``) for gradient attacks.
-SURROGATE = ("HBOS", "IForest")
 
 ScoreFn = Callable[[jax.Array], jax.Array]
 _HI = lax.Precision.HIGHEST  # full-precision matmuls on accelerators (TF32 would break parity)
 
 # --------------------------------------------------------------------------- shared pieces
+
+
 
 
 def _float() -> jnp.dtype:
@@ -121,17 +115,57 @@ def threshold_at_fpr(clean_scores: Any, fpr: float) -> float:
     return float(np.quantile(s, 1.0 - float(fpr)))
 
 
-class _Detector(BaseEstimator):
-    """PyOD's BaseDetector contract on top of a pure score function of a fitted state."""
+class Detector(BaseEstimator):
+    """PyOD's BaseDetector contract on top of a pure score function of a fitted state.
 
-    _min_rows = 2
+    A subclass sets its flags, ``_pure(state, X, **static) -> (n,)`` (the score in jnp; its
+    keyword-only arguments, from ``_static()``, are static under jit) and ``_fit(X, **pieces)``,
+    which sets ``state_`` and ``decision_scores_`` in ``dtype_``; its keyword arguments are the
+    fitted pieces :meth:`from_fitted` can take from elsewhere.
+    """
 
-    def fit(self, X: Any, y: Any = None) -> _Detector:
+    name: ClassVar[str]  # the registry name: PyOD's class name (AvgKNN: KNN(method='mean'))
+    differentiable: ClassVar[bool] = False  # score_fn() has gradients an attacker can follow
+    surrogate: ClassVar[bool] = False  # piecewise constant, with a smooth surrogate_fn(temperature)
+    randomised: ClassVar[bool] = False  # the fit draws random numbers: takes random_state
+    _min_rows: ClassVar[int] = 2
+    _pure: ClassVar[Callable[..., jax.Array]]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        cls.name = cls.__dict__.get("name", cls.__name__)
+        if "_pure" in cls.__dict__:  # one jitted copy per score; statics from its signature
+            params = inspect.signature(cls._pure).parameters.values()
+            static = tuple(p.name for p in params if p.kind is p.KEYWORD_ONLY)
+            cls._jit = staticmethod(jax.jit(cls._pure, static_argnames=static))
+
+    def fit(self, X: Any, y: Any = None) -> Detector:
         """Fit on clean samples X (n, p); ``y`` is ignored (unsupervised)."""
-        X = _check_X(X, f"{type(self).__name__}.fit", min_rows=self._min_rows)
+        return self._fit_checked(X, "fit", {})
+
+    @classmethod
+    def from_fitted(cls, X: Any, *pieces: Any, **params: Any) -> Detector:
+        """Fit on X (n, p) with fitted pieces from elsewhere (e.g. PyOD's) instead of drawing them.
+
+        The pieces, positional or by name, are the keyword arguments of the class's ``_fit``:
+        CBLOF ``(cluster_centers, cluster_labels)`` (PyOD's ``cluster_centers_``,
+        ``cluster_labels_``), FeatureBagging ``(feature_subsets,)`` (``estimators_features_``),
+        IForest ``(forest,)`` (a fitted sklearn ``IsolationForest``, PyOD's ``detector_``). Other
+        keyword arguments are hyper-parameters.
+        """
+        names = tuple(inspect.signature(cls._fit).parameters)[2:]  # after self, X
+        missing = [k for k in names[len(pieces):] if k not in params]
+        if len(pieces) > len(names) or missing:
+            raise TypeError(f"{cls.__name__}.from_fitted(X, {', '.join(names)}, **params) got "
+                            f"{len(pieces)} piece(s) by position, missing {missing}")
+        given = dict(zip(names, pieces)) | {k: params.pop(k) for k in names[len(pieces):]}
+        return cls(**params)._fit_checked(X, "from_fitted", given)
+
+    def _fit_checked(self, X: Any, what: str, pieces: dict) -> Detector:
+        X = _check_X(X, f"{type(self).__name__}.{what}", min_rows=self._min_rows)
         self._check_params()
-        self.n_features_in_ = X.shape[1]
-        self._fit(X)
+        self.n_features_in_, self.dtype_ = X.shape[1], _float()
+        self._fit(X, **pieces)
         return self._finish()
 
     def _check_params(self) -> None:
@@ -139,7 +173,7 @@ class _Detector(BaseEstimator):
         if not (isinstance(c, (int, float)) and 0.0 < c <= 0.5):
             raise ValueError(f"contamination must be a float in (0, 0.5], got {c!r}")
 
-    def _finish(self) -> _Detector:
+    def _finish(self) -> Detector:
         # PyOD's _process_decision_scores: percentile with linear interpolation, strict '>'.
         s = np.asarray(self.decision_scores_, dtype=np.float64)
         self.decision_scores_ = s
@@ -150,8 +184,17 @@ class _Detector(BaseEstimator):
     def _to_jnp(self, X: np.ndarray) -> jax.Array:
         return jnp.asarray(X, dtype=self.dtype_)
 
-    def _score(self, X: jax.Array) -> jax.Array:  # pragma: no cover - every subclass defines it
-        raise NotImplementedError
+    def _static(self) -> dict:
+        return {}
+
+    def _score(self, X: jax.Array) -> jax.Array:
+        return type(self)._jit(self.state_, X, **self._static())
+
+    def score_fn(self) -> ScoreFn:
+        """The exact score ``f(X: (n, p) jnp array) -> (n,)``, pure and jax-traceable (jit,
+        vmap; grad where ``differentiable``, zero almost everywhere for HBOS and IForest)."""
+        check_is_fitted(self, "decision_scores_")
+        return partial(type(self)._pure, self.state_, **self._static())
 
     def decision_function(self, X: Any) -> np.ndarray:
         """Anomaly scores (n,) of new samples X (n, p); higher is more anomalous."""
@@ -162,21 +205,6 @@ class _Detector(BaseEstimator):
     def predict(self, X: Any) -> np.ndarray:
         """PyOD's labels: 1 where the score exceeds ``threshold_`` (from ``contamination``)."""
         return (self.decision_function(X) > self.threshold_).astype(int)
-
-
-class _Differentiable(_Detector):
-    """A detector whose score is a JAX function of the input with the fitted state closed over."""
-
-    def score_fn(self) -> ScoreFn:
-        """``f(X: (n, p) jnp array) -> (n,)``, jax-traceable (jit, grad, vmap) and pure."""
-        check_is_fitted(self, "decision_scores_")
-        return partial(type(self)._pure, self.state_, **self._static())
-
-    def _static(self) -> dict:
-        return {}
-
-    def _score(self, X: jax.Array) -> jax.Array:
-        return type(self)._jit(self.state_, X, **self._static())
 
 
 # --------------------------------------------------------------------------- KNN / AvgKNN
@@ -203,11 +231,11 @@ def _knn_fit(X: jax.Array, *, k: int, method: str) -> jax.Array:
     return _knn_reduce(dist, method)
 
 
-class KNN(_Differentiable):
+class KNN(Detector):
     """k-th nearest-neighbour distance (PyOD ``KNN``): 'largest' = d_k, 'mean', 'median' of d_1..d_k."""
 
+    differentiable = True
     _pure = staticmethod(_knn_pure)
-    _jit = staticmethod(jax.jit(_knn_pure, static_argnames=("k", "method")))
 
     def __init__(self, n_neighbors: int = 5, method: str = "largest", contamination: float = 0.1):
         self.n_neighbors = n_neighbors
@@ -227,8 +255,7 @@ class KNN(_Differentiable):
                 f"{type(self).__name__}: n_neighbors={self.n_neighbors} needs more than "
                 f"{self.n_neighbors} training samples, got {X.shape[0]}"
             )
-        Xj = jnp.asarray(X, dtype=_float())
-        self.dtype_ = Xj.dtype
+        Xj = self._to_jnp(X)
         self.state_ = {"X": Xj}
         self.decision_scores_ = _knn_fit(Xj, k=self.n_neighbors, method=self.method)
 
@@ -269,11 +296,11 @@ def _lof_k(n_neighbors: int, n: int) -> int:
     return max(1, min(n_neighbors, n - 1))
 
 
-class LOF(_Differentiable):
+class LOF(Detector):
     """Local outlier factor, k = 20 (PyOD ``LOF`` = sklearn ``LocalOutlierFactor(novelty=True)``)."""
 
+    differentiable = True
     _pure = staticmethod(_lof_pure)
-    _jit = staticmethod(jax.jit(_lof_pure, static_argnames=("k",)))
 
     def __init__(self, n_neighbors: int = 20, contamination: float = 0.1):
         self.n_neighbors = n_neighbors
@@ -286,8 +313,7 @@ class LOF(_Differentiable):
 
     def _fit(self, X: np.ndarray) -> None:
         self.n_neighbors_ = _lof_k(self.n_neighbors, X.shape[0])
-        Xj = jnp.asarray(X, dtype=_float())
-        self.dtype_ = Xj.dtype
+        Xj = self._to_jnp(X)
         self.state_, self.decision_scores_ = _lof_fit(Xj, k=self.n_neighbors_)
 
     def _static(self) -> dict:
@@ -335,15 +361,16 @@ def _fb_fit(X: jax.Array, masks: jax.Array, *, k: int):
     return jax.vmap(lambda m: _lof_fit_state(X * m, k))(masks)
 
 
-class FeatureBagging(_Differentiable):
+class FeatureBagging(Detector):
     """Average of 10 LOFs (k = 20) on random feature subsets of size in [p/2, p] (PyOD defaults).
 
     The subsets are drawn as PyOD draws them (:func:`feature_bagging_subsets`), so the same
     ``random_state`` gives PyOD's subsets; :meth:`from_fitted` takes subsets from elsewhere.
     """
 
+    differentiable = True
+    randomised = True
     _pure = staticmethod(_fb_pure)
-    _jit = staticmethod(jax.jit(_fb_pure, static_argnames=("k", "combination")))
 
     def __init__(
         self,
@@ -368,12 +395,14 @@ class FeatureBagging(_Differentiable):
         if not (isinstance(self.n_estimators, (int, np.integer)) and self.n_estimators >= 1):
             raise ValueError(f"n_estimators must be an int >= 1, got {self.n_estimators!r}")
 
-    def _fit(self, X: np.ndarray, subsets: list[np.ndarray] | None = None) -> None:
+    def _fit(self, X: np.ndarray, feature_subsets: list[np.ndarray] | None = None) -> None:
         p = X.shape[1]
         if p < 2:
             raise ValueError(f"FeatureBagging needs at least 2 features, got {p}")
-        if subsets is None:
-            subsets = feature_bagging_subsets(p, self.n_estimators, self.max_features, self.random_state)
+        if feature_subsets is None:
+            feature_subsets = feature_bagging_subsets(
+                p, self.n_estimators, self.max_features, self.random_state)
+        subsets = list(feature_subsets)
         masks = np.zeros((len(subsets), p))
         for i, f in enumerate(subsets):
             f = np.asarray(f)
@@ -382,24 +411,13 @@ class FeatureBagging(_Differentiable):
             masks[i, f] = 1.0
         self.estimators_features_ = [np.asarray(f) for f in subsets]
         self.n_neighbors_ = _lof_k(self.n_neighbors, X.shape[0])
-        Xj = jnp.asarray(X, dtype=_float())
-        self.dtype_ = Xj.dtype
+        Xj = self._to_jnp(X)
         mj = jnp.asarray(masks, dtype=self.dtype_)
         lof_state, lof_scores = _fb_fit(Xj, mj, k=self.n_neighbors_)
         self.state_ = {"lof": lof_state, "masks": mj}
         self.decision_scores_ = (
             jnp.mean(lof_scores, 0) if self.combination == "average" else jnp.max(lof_scores, 0)
         )
-
-    @classmethod
-    def from_fitted(cls, X: Any, feature_subsets: list, **params) -> FeatureBagging:
-        """Fit on X with given feature subsets (e.g. PyOD's ``estimators_features_``)."""
-        det = cls(**params)
-        X = _check_X(X, "FeatureBagging.from_fitted", min_rows=2)
-        det._check_params()
-        det.n_features_in_ = X.shape[1]
-        det._fit(X, subsets=list(feature_subsets))
-        return det._finish()
 
     def _static(self) -> dict:
         return {"k": self.n_neighbors_, "combination": self.combination}
@@ -428,15 +446,15 @@ def _abod_pure(state: dict, X: jax.Array, *, k: int) -> jax.Array:
     return -var
 
 
-class ABOD(_Differentiable):
+class ABOD(Detector):
     """Fast angle-based outlier factor over the 5 nearest training points (PyOD ``ABOD``).
 
     score = −Var_{(a, b)} ⟨a − x, b − x⟩ / (‖a − x‖² ‖b − x‖²) over neighbour pairs that do not
     contain x itself; training scores therefore use 6 pairs of 4 true neighbours (PyOD ≥ 2.0.7).
     """
 
+    differentiable = True
     _pure = staticmethod(_abod_pure)
-    _jit = staticmethod(jax.jit(_abod_pure, static_argnames=("k",)))
 
     def __init__(self, n_neighbors: int = 5, method: str = "fast", contamination: float = 0.1):
         self.n_neighbors = n_neighbors
@@ -452,8 +470,7 @@ class ABOD(_Differentiable):
 
     def _fit(self, X: np.ndarray) -> None:
         self.n_neighbors_ = min(self.n_neighbors, X.shape[0] - 1)  # PyOD clips to n − 1
-        Xj = jnp.asarray(X, dtype=_float())
-        self.dtype_ = Xj.dtype
+        Xj = self._to_jnp(X)
         self.state_ = {"X": Xj}
         self.decision_scores_ = self._score(Xj)
 
@@ -506,13 +523,14 @@ def _hbos_pure(state: dict, X: jax.Array, *, tol: float) -> jax.Array:
     return -jnp.sum(s, 1)
 
 
-class HBOS(_Detector):
+class HBOS(Detector):
     """Histogram-based outlier score, 10 equal-width bins per feature (PyOD ``HBOS``).
 
     score = −Σ_j log2(density_j(x_j) + α) with PyOD's out-of-range tolerance rule.
     """
 
-    _jit = staticmethod(jax.jit(_hbos_pure, static_argnames=("tol",)))
+    surrogate = True
+    _pure = staticmethod(_hbos_pure)
     _min_rows = 1
 
     def __init__(self, n_bins: int = 10, alpha: float = 0.1, tol: float = 0.5, contamination: float = 0.1):
@@ -527,22 +545,15 @@ class HBOS(_Detector):
             raise ValueError(f"n_bins must be an int >= 2 ('auto' is not implemented), got {self.n_bins!r}")
 
     def _fit(self, X: np.ndarray) -> None:
-        Xj = jnp.asarray(X, dtype=_float())
-        self.dtype_ = Xj.dtype
+        Xj = self._to_jnp(X)
         edges = jnp.asarray(_histogram_edges(np.asarray(Xj), int(self.n_bins)))
         edges, hist, L = _hbos_fit(Xj, edges, self.alpha, n_bins=int(self.n_bins))
         self.state_ = {"edges": edges, "log_hist": L}
         self.bin_edges_, self.hist_ = np.asarray(edges), np.asarray(hist)  # (n_bins [+ 1], p), as PyOD
         self.decision_scores_ = self._score(Xj)
 
-    def _score(self, X: jax.Array) -> jax.Array:
-        return self._jit(self.state_, X, tol=float(self.tol))
-
-    def traced_fn(self) -> ScoreFn:
-        """The exact score as a traceable jnp function (piecewise constant: zero gradient)."""
-        check_is_fitted(self, "state_")
-        state, tol = self.state_, float(self.tol)
-        return lambda X: _hbos_pure(state, X, tol=tol)
+    def _static(self) -> dict:
+        return {"tol": float(self.tol)}
 
     def surrogate_fn(self, temperature: float = 0.1) -> ScoreFn:
         """A smooth stand-in: x_j belongs to bin k with weight σ((x − e_k)/τ) − σ((x − e_k+1)/τ),
@@ -639,7 +650,7 @@ def _iforest_pure(state: dict, X: jax.Array, *, depth: int) -> jax.Array:
     return s + state["offset"]  # PyOD: −(score_samples − offset_)
 
 
-class IForest(_Detector):
+class IForest(Detector):
     """Isolation forest, 100 trees of 256 samples (PyOD ``IForest`` = sklearn ``IsolationForest``).
 
     The trees are grown by scikit-learn (same seed → PyOD's trees) and evaluated in JAX;
@@ -647,7 +658,9 @@ class IForest(_Detector):
     training ``score_samples`` as sklearn sets it. :meth:`from_fitted` takes a fitted forest.
     """
 
-    _jit = staticmethod(jax.jit(_iforest_pure, static_argnames=("depth",)))
+    surrogate = True
+    randomised = True
+    _pure = staticmethod(_iforest_pure)
 
     def __init__(
         self,
@@ -674,7 +687,9 @@ class IForest(_Detector):
                 contamination=self.contamination, max_features=self.max_features,
                 bootstrap=self.bootstrap, random_state=self.random_state,
             ).fit(X)
-        self.dtype_ = _float()
+        elif getattr(forest, "n_features_in_", X.shape[1]) != X.shape[1]:
+            raise ValueError(f"forest was fitted on {forest.n_features_in_} features, "
+                             f"X has {X.shape[1]}")
         state, self.depth_, c_psi = _forest_arrays(forest, X.shape[1], self.dtype_)
         state["c_psi"] = jnp.asarray(c_psi, self.dtype_)
         state["offset"] = jnp.asarray(0.0, self.dtype_)
@@ -687,26 +702,8 @@ class IForest(_Detector):
         self.estimators_ = forest.estimators_
         self.decision_scores_ = s + self.offset_
 
-    @classmethod
-    def from_fitted(cls, X: Any, forest, **params) -> IForest:
-        """Use the trees of a fitted sklearn ``IsolationForest`` (e.g. PyOD's ``detector_``) on X."""
-        det = cls(**params)
-        X = _check_X(X, "IForest.from_fitted", min_rows=2)
-        det._check_params()
-        if getattr(forest, "n_features_in_", X.shape[1]) != X.shape[1]:
-            raise ValueError(f"forest was fitted on {forest.n_features_in_} features, X has {X.shape[1]}")
-        det.n_features_in_ = X.shape[1]
-        det._fit(X, forest=forest)
-        return det._finish()
-
-    def _score(self, X: jax.Array) -> jax.Array:
-        return self._jit(self.state_, X, depth=self.depth_)
-
-    def traced_fn(self) -> ScoreFn:
-        """The exact score as a traceable jnp function (piecewise constant: zero gradient)."""
-        check_is_fitted(self, "state_")
-        state, depth = self.state_, self.depth_
-        return lambda X: _iforest_pure(state, X, depth=depth)
+    def _static(self) -> dict:
+        return {"depth": self.depth_}
 
     def surrogate_fn(self, temperature: float = 0.1) -> ScoreFn:
         """A smooth stand-in: every split x_f <= t goes left with probability σ((t − x_f)/τ),
@@ -785,7 +782,7 @@ def _split_clusters(sizes: np.ndarray, n: int, alpha: float, beta: float) -> np.
     return is_large
 
 
-class CBLOF(_Differentiable):
+class CBLOF(Detector):
     """Cluster-based local outlier factor, KMeans(8), α = 0.9, β = 5 (PyOD ``CBLOF``).
 
     score = distance to the own centre for a point of a large cluster, else to the nearest
@@ -793,8 +790,9 @@ class CBLOF(_Differentiable):
     centres and labels from elsewhere.
     """
 
+    differentiable = True
+    randomised = True
     _pure = staticmethod(_cblof_pure)
-    _jit = staticmethod(jax.jit(_cblof_pure))
 
     def __init__(
         self,
@@ -819,7 +817,8 @@ class CBLOF(_Differentiable):
         if not self.beta > 1:
             raise ValueError(f"beta must be > 1, got {self.beta!r}")
 
-    def _fit(self, X: np.ndarray, centers=None, labels=None) -> None:
+    def _fit(self, X: np.ndarray, cluster_centers=None, cluster_labels=None) -> None:
+        centers, labels = cluster_centers, cluster_labels
         if centers is None:
             from sklearn.cluster import KMeans
 
@@ -837,23 +836,12 @@ class CBLOF(_Differentiable):
         self.cluster_centers_, self.cluster_labels_, self.cluster_sizes_ = centers, labels, sizes
         is_large = _split_clusters(sizes, X.shape[0], self.alpha, self.beta)
         self.large_cluster_labels_ = np.flatnonzero(is_large)
-        self.dtype_ = _float()
         self.state_ = {
             "centers": jnp.asarray(centers, self.dtype_),
             "is_large": jnp.asarray(is_large),
             "weights": jnp.asarray(sizes if self.use_weights else np.ones_like(sizes), self.dtype_),
         }
         self.decision_scores_ = _cblof_pure(self.state_, self._to_jnp(X), jnp.asarray(labels))
-
-    @classmethod
-    def from_fitted(cls, X: Any, cluster_centers: Any, cluster_labels: Any, **params) -> CBLOF:
-        """Fit on X with given clusters (e.g. PyOD's ``cluster_centers_`` and ``cluster_labels_``)."""
-        det = cls(**params)
-        X = _check_X(X, "CBLOF.from_fitted", min_rows=2)
-        det._check_params()
-        det.n_features_in_ = X.shape[1]
-        det._fit(X, centers=cluster_centers, labels=cluster_labels)
-        return det._finish()
 
 
 # --------------------------------------------------------------------------- OCSVM
@@ -864,15 +852,15 @@ def _ocsvm_pure(state: dict, X: jax.Array) -> jax.Array:
     return state["rho"] - jnp.matmul(K, state["alpha"], precision=_HI)
 
 
-class OCSVM(_Differentiable):
+class OCSVM(Detector):
     """One-class SVM, RBF kernel, γ = 1/p ('auto'), ν = 0.5 (PyOD ``OCSVM``).
 
     Fitted by sklearn's ``OneClassSVM`` (libsvm); score = ρ − Σ_i α_i exp(−γ‖x − x_i‖²) over the
     support vectors, i.e. −``decision_function`` of sklearn.
     """
 
+    differentiable = True
     _pure = staticmethod(_ocsvm_pure)
-    _jit = staticmethod(jax.jit(_ocsvm_pure))
 
     def __init__(self, nu: float = 0.5, gamma: float | str = "auto", tol: float = 1e-3, contamination: float = 0.1):
         self.nu = nu
@@ -888,7 +876,6 @@ class OCSVM(_Differentiable):
         self.support_vectors_ = svm.support_vectors_
         self.dual_coef_ = svm.dual_coef_[0]
         self.rho_ = float(-svm.intercept_[0])
-        self.dtype_ = _float()
         self.state_ = {
             "sv": jnp.asarray(self.support_vectors_, self.dtype_),
             "alpha": jnp.asarray(self.dual_coef_, self.dtype_),
@@ -925,7 +912,7 @@ def mcd_consistency_factor(n_features: int, alpha: float = 0.975) -> float:
     return float(alpha / stats.chi2.cdf(stats.chi2.ppf(alpha, n_features), n_features + 2))
 
 
-class MCD(_Differentiable):
+class MCD(Detector):
     """Minimum covariance determinant, squared robust Mahalanobis distance (PyOD ``MCD``).
 
     With p ≥ n − 1 (500 hidden states of 512 units) PyOD's FastMCD keeps every point, so the
@@ -935,8 +922,9 @@ class MCD(_Differentiable):
     and only the scoring is JAX.
     """
 
+    differentiable = True
+    randomised = True
     _pure = staticmethod(_mcd_pure)
-    _jit = staticmethod(jax.jit(_mcd_pure))
 
     def __init__(self, support_fraction: float | None = None, contamination: float = 0.1, random_state: int | None = 0):
         self.support_fraction = support_fraction
@@ -945,7 +933,6 @@ class MCD(_Differentiable):
 
     def _fit(self, X: np.ndarray) -> None:
         n, p = X.shape
-        self.dtype_ = _float()
         Xj = self._to_jnp(X)
         self.closed_form_ = self.support_fraction is None and p >= n - 1
         if self.closed_form_:
@@ -1000,12 +987,12 @@ def _pca_fit(X: jax.Array, *, n_selected: int | None):
     return {"mean": mean, "scale": scale, "components": vt, "w": w}
 
 
-class PCA(_Differentiable):
+class PCA(Detector):
     """PCA outlier score on standardised data (PyOD ``PCA``): Σ_j ‖z − v_j‖ / w_j over all
     components, w the explained-variance ratio, sklearn ≥ 1.5's sign convention."""
 
+    differentiable = True
     _pure = staticmethod(_pca_pure)
-    _jit = staticmethod(jax.jit(_pca_pure))
 
     def __init__(self, n_selected_components: int | None = None, contamination: float = 0.1):
         self.n_selected_components = n_selected_components
@@ -1016,7 +1003,6 @@ class PCA(_Differentiable):
         k = self.n_selected_components
         if k is not None and not (isinstance(k, (int, np.integer)) and 1 <= k <= r):
             raise ValueError(f"n_selected_components must be None or an int in [1, {r}], got {k!r}")
-        self.dtype_ = _float()
         Xj = self._to_jnp(X)
         self.state_ = _pca_fit(Xj, n_selected=None if k is None else int(k))
         self.components_ = np.asarray(self.state_["components"])
@@ -1026,19 +1012,74 @@ class PCA(_Differentiable):
 
 # --------------------------------------------------------------------------- registry
 
-_CLASSES = {
-    "ABOD": ABOD, "CBLOF": CBLOF, "FeatureBagging": FeatureBagging, "HBOS": HBOS,
-    "IForest": IForest, "KNN": KNN, "AvgKNN": AvgKNN, "LOF": LOF, "MCD": MCD, "OCSVM": OCSVM,
-    "PCA": PCA,
-}
+CLASSES: tuple[type[Detector], ...] = (
+    ABOD, CBLOF, FeatureBagging, HBOS, IForest, KNN, AvgKNN, LOF, MCD, OCSVM, PCA,
+)
+"""The paper's eleven, in the order the reports list them; the name lists below derive from it."""
+NAMES: tuple[str, ...] = tuple(c.name for c in CLASSES)
+DIFFERENTIABLE: tuple[str, ...] = tuple(c.name for c in CLASSES if c.differentiable)
+SURROGATE: tuple[str, ...] = tuple(c.name for c in CLASSES if c.surrogate)
+RANDOMISED: tuple[str, ...] = tuple(c.name for c in CLASSES if c.randomised)
+# by name: the paper's eleven and any detector added with register() (the one mutable piece)
+_REGISTRY: dict[str, type[Detector]] = {c.name: c for c in CLASSES}
 
 
-def make(name: str, **kwargs) -> _Detector:
-    """A detector by its PyOD class name ("AvgKNN" for KNN with method='mean'), PyOD defaults.
+def register(cls: type[Detector]) -> type[Detector]:
+    """Make a :class:`Detector` subclass written elsewhere reachable by its ``name``.
 
-    Keyword arguments override hyper-parameters; the randomised detectors (CBLOF,
-    FeatureBagging, IForest, MCD) take ``random_state`` (default 0, deterministic).
+    After ``register`` (usable as a class decorator) :func:`make`, :func:`check_names` and
+    :func:`fit_detectors`, hence the studies' detector lists, accept ``cls.name``; its
+    capabilities are read off the class (``make(name).differentiable``). :data:`NAMES` and the
+    capability tuples stay the paper's eleven. :func:`unregister` removes it again.
     """
-    if name not in _CLASSES:
-        raise ValueError(f"unknown detector {name!r}: expected one of {', '.join(NAMES)}")
-    return _CLASSES[name](**kwargs)
+    if not (isinstance(cls, type) and issubclass(cls, Detector) and hasattr(cls, "_pure")):
+        raise TypeError(f"register takes a Detector subclass with a _pure score, got {cls!r}")
+    if _REGISTRY.setdefault(cls.name, cls) is not cls:
+        raise ValueError(f"detector name {cls.name!r} is taken by {_REGISTRY[cls.name]!r}")
+    return cls
+
+
+def unregister(name: str) -> None:
+    """Remove a detector added with :func:`register` (the paper's eleven stay)."""
+    if name in NAMES or name not in _REGISTRY:
+        raise ValueError(f"{name!r} is not a registered extra detector: have "
+                         f"{sorted(set(_REGISTRY) - set(NAMES))}")
+    del _REGISTRY[name]
+
+
+def make(name: str, **params: Any) -> Detector:
+    """A detector by name (:data:`NAMES`: PyOD's class names, "AvgKNN" for KNN with
+    method='mean'; or a :func:`register`-ed one) with PyOD's defaults; keyword arguments
+    override hyper-parameters (the :data:`RANDOMISED` ones take ``random_state``, default 0)."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown detector {name!r}: expected one of {', '.join(_REGISTRY)}")
+    cls = _REGISTRY[name]
+    bad = sorted(set(params) - set(cls._get_param_names()))
+    if bad:
+        raise ValueError(f"{name} has no hyper-parameter(s) {bad}: expected from "
+                         f"{', '.join(cls._get_param_names())}")
+    return cls(**params)
+
+
+def check_names(names: Iterable[str]) -> list[str]:
+    """``names`` as a list, each checked against the registry (an unknown one is an error)."""
+    names = list(names)
+    bad = [n for n in names if n not in _REGISTRY]
+    if bad:
+        raise ValueError(f"unknown detector(s) {bad}: expected from {', '.join(_REGISTRY)}")
+    return names
+
+
+def fit_detectors(names: Iterable[str], z_train: Any, seed: int = 0) -> dict[str, tuple]:
+    """``{name: (scaler, fitted detector, fit seconds)}`` on clean training samples z_train
+    (n, 2H): a StandardScaler fitted on z_train, then each detector (PyOD's defaults) on the
+    scaled samples, every :data:`RANDOMISED` one with ``random_state=seed``."""
+    names = check_names(names)
+    scaler = StandardScaler().fit(z_train)
+    x = scaler.transform(z_train)
+    out = {}
+    for name in names:
+        t0 = time.perf_counter()
+        seeded = {"random_state": seed} if _REGISTRY[name].randomised else {}
+        out[name] = (scaler, make(name, **seeded).fit(x), time.perf_counter() - t0)
+    return out

@@ -7,9 +7,12 @@
 
 Both follow gymnasium 1.x's NEXT_STEP autoreset: the step after an episode ends ignores the
 action and returns the first observation of the next episode (reward 0, not done). Callers mask
-that step (see ``jaxguard.rollouts``). Each slot i is seeded once with ``seeds[i]`` and its RNG
+that step (see ``jaxguard.episodes``). Each slot i is seeded once with ``seeds[i]`` and its RNG
 stream then carries on, so episode k of slot i is a function of (seeds[i], k) alone, on either
-backend, whatever the number of slots: the same seeds give the same episodes.
+backend, whatever the number of slots: the same seeds give the same episodes. The scene of
+episode k does not depend on what happened in episodes 0..k-1 either (their actions, their
+lengths, or whether :meth:`VecEnv.reset_slots` cut one short), which ``tests/test_envs.py``
+checks: conditions that drive differently still meet the same scenes.
 """
 
 from __future__ import annotations
@@ -29,7 +32,8 @@ ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 NUM_ACTIONS = len(ACTIONS)
 
-# The paper's observation (SPEC §1): Kinematics x, y, vx, vy of 5 vehicles, normalised, relative.
+# The paper's observation (docs/protocol.md): Kinematics x, y, vx, vy of 5 vehicles, normalised,
+# relative.
 HIGHWAY_CONFIG: dict[str, Any] = {
     "observation": {
         "type": "Kinematics",
@@ -82,6 +86,9 @@ def _worker(conn, n: int) -> None:
             if cmd == "reset":
                 obs, _ = env.reset(seed=arg)
                 conn.send(obs)
+            elif cmd == "reset_slots":
+                obs = env.reset(options={"reset_mask": arg})[0][arg] if arg.any() else None
+                conn.send(obs)
             elif cmd == "step":
                 obs, r, te, tr, info = env.step(arg)
                 conn.send((obs, r, te, tr, {"crashed": info["crashed"], "speed": info["speed"]}))
@@ -108,8 +115,8 @@ class _WorkerPool:
         self.conns, self.procs = [], []
         for w in range(workers):
             parent, child = ctx.Pipe()
-            proc = ctx.Process(target=_worker, args=(child, int(self.bounds[w + 1] - self.bounds[w])),
-                               daemon=True)
+            size = int(self.bounds[w + 1] - self.bounds[w])
+            proc = ctx.Process(target=_worker, args=(child, size), daemon=True)
             proc.start()
             child.close()
             self.conns.append(parent)
@@ -132,6 +139,11 @@ class _WorkerPool:
         for c, s in zip(self.conns, seeds):
             c.send(("reset", s))
         return np.concatenate(self._recv()), {}
+
+    def reset_slots(self, mask):
+        for c, m in zip(self.conns, self._chunks(mask)):
+            c.send(("reset_slots", m))
+        return np.concatenate([o for o in self._recv() if o is not None])
 
     def step(self, action):
         for c, a in zip(self.conns, self._chunks(action)):
@@ -180,7 +192,8 @@ class VecEnv:
                 f"seeds must be an int or {self.num_envs} ints, got shape {self.seeds.shape}"
             )
         if np.any(self.seeds < 0) or np.any(self.seeds >= 2**31):
-            raise ValueError(f"seeds must lie in [0, 2**31), got {self.seeds.min()}..{self.seeds.max()}")
+            raise ValueError(f"seeds must lie in [0, 2**31), got "
+                             f"{self.seeds.min()}..{self.seeds.max()}")
         if backend == "envpool":
             import envpool
 
@@ -193,8 +206,6 @@ class VecEnv:
                 num_threads=num_threads,
             )
         else:
-
-
             if workers is None:
                 workers = min(self.num_envs, os.cpu_count() or 1)
             if int(workers) < 1:
@@ -214,6 +225,33 @@ class VecEnv:
             seed = [int(s) for s in self.seeds] if not self._started else None
             obs, _ = self._env.reset(seed=seed)
         self._started = True
+        return self._obs(obs)
+
+    def reset_slots(self, mask: np.ndarray) -> np.ndarray:
+        """End the episodes of the slots in ``mask (N,)`` now and start their next ones; return
+        those slots' first observations ``(mask.sum(), 5, 4)``, in slot order.
+
+        This is how the guard's failsafe stops an episode (the car pulls over: nothing is left
+        to simulate). Slot i's next episode is the scene it would have met had its episode run
+        to the end, on either backend (see the module docstring): envpool's partial reset
+        (``reset(env_id)``) and gymnasium's ``reset(options={"reset_mask": ...})`` both draw it
+        from the slot's own RNG stream, which the steps in between do not touch.
+        """
+        mask = np.asarray(mask, bool)
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"mask must have shape ({self.num_envs},), got {mask.shape}")
+        if not self._started:
+            raise RuntimeError("reset_slots needs a started env: call reset() first")
+        if not mask.any():
+            return np.zeros((0, *OBS_SHAPE), np.float32)
+        if self.backend == "envpool":
+            ids = np.flatnonzero(mask).astype(np.int32)
+            obs, info = self._env.reset(env_id=ids)
+            obs = np.asarray(obs)[np.argsort(np.asarray(info["env_id"]))]
+        elif isinstance(self._env, _WorkerPool):
+            obs = self._env.reset_slots(mask)
+        else:
+            obs = self._env.reset(options={"reset_mask": mask})[0][mask]
         return self._obs(obs)
 
     def step(self, action: np.ndarray):
@@ -239,7 +277,7 @@ class VecEnv:
         obs = np.asarray(obs, dtype=np.float32)
         if self.backend == "envpool":
             obs = obs[..., 1:]  # drop `presence`
-        return obs.reshape(self.num_envs, *OBS_SHAPE)
+        return obs.reshape(-1, *OBS_SHAPE)
 
     def close(self) -> None:
         self._env.close()

@@ -6,10 +6,11 @@ agent's action, and the episode stops there: a safe stop, not a crash. ρ is set
 clean data for a target false-positive rate (the paper: 10 %).
 
 Because the guard changes nothing before its first alarm, a guarded episode is the unguarded
-episode cut at its first alarm (SPEC §4b). The sweep uses that: it scores every step of the
-unguarded attacked rollouts once, and the guarded outcome for every detector and threshold
-follows exactly (:func:`guarded_outcomes`). ``tests/test_guard.py`` checks the shortcut
-against a real closed-loop run of :class:`GuardedPolicy`.
+episode cut at its first alarm (``docs/protocol.md``, 'The guard shortcut'). The sweep uses
+that: it scores every step of the unguarded attacked rollouts once, and the guarded outcome for
+every detector and threshold follows exactly (:func:`guarded_outcomes`).
+``tests/test_guard.py`` checks the shortcut against a real closed-loop run of
+:class:`GuardedPolicy`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import envs
+from jaxguard.detectors import Detector
 from jaxguard.policy import Policy
 
 FAILSAFE = envs.NUM_ACTIONS  # id 5: the action added to A
@@ -30,24 +32,27 @@ ACTIONS_STAR = (*envs.ACTIONS, "FAILSAFE")
 ScoreFn = Callable[[jax.Array], jax.Array]  # hidden (n, 2H) -> anomaly score (n,)
 
 
-def make_score_fn(scaler, detector) -> ScoreFn:
-    """z (n, 2H) -> score (n,): the fitted StandardScaler, then the detector.
-
-    jaxguard's detectors stay traceable: differentiable through ``detector.score_fn()``, or
-    exact but piecewise constant through ``detector.traced_fn()`` (HBOS, IForest). Any other
-    fitted detector with ``decision_function`` is called on the host through
-    ``jax.pure_callback``, so the guard can sit inside a jitted step either way.
-    """
+def _scaler_arrays(scaler) -> tuple[jax.Array, jax.Array]:
     # default float dtype: float32, or float64 under jax_enable_x64 (exact gradient checks)
-    mean = jnp.asarray(scaler.mean_, jnp.zeros(()).dtype)
-    scale = jnp.asarray(scaler.scale_, jnp.zeros(()).dtype)
-    if hasattr(detector, "score_fn") or hasattr(detector, "traced_fn"):
-        # HBOS, IForest: exact and traceable, but piecewise constant (see make_surrogate_fn)
-        f = detector.score_fn() if hasattr(detector, "score_fn") else detector.traced_fn()
+    dtype = jnp.zeros(()).dtype
+    return jnp.asarray(scaler.mean_, dtype), jnp.asarray(scaler.scale_, dtype)
+
+
+def make_score_fn(scaler, detector) -> ScoreFn:
+    """z (n, 2H) -> score (n,): the fitted StandardScaler, then the detector, traceable.
+
+    A jaxguard :class:`~jaxguard.detectors.Detector` scores through its exact ``score_fn()``
+    (differentiable, or piecewise constant for HBOS and IForest: see :func:`make_surrogate_fn`).
+    Any other fitted detector with a ``decision_function`` (a PyOD model, say) is called on the
+    host through ``jax.pure_callback``, so the guard can sit inside a jitted step either way.
+    """
+    mean, scale = _scaler_arrays(scaler)
+    if isinstance(detector, Detector):
+        f = detector.score_fn()
 
         def score(z):
             return f((z - mean) / scale)
-    else:
+    elif callable(getattr(detector, "decision_function", None)):
         def host(x):
             return np.asarray(detector.decision_function(np.asarray(x, np.float64)), np.float32)
 
@@ -55,17 +60,19 @@ def make_score_fn(scaler, detector) -> ScoreFn:
             x = (z - mean) / scale
             return jax.pure_callback(host, jax.ShapeDtypeStruct(z.shape[:1], jnp.float32), x
                                      ).astype(x.dtype)
+    else:
+        raise TypeError(f"detector must be a jaxguard.detectors.Detector or have a "
+                        f"decision_function, got {type(detector).__name__}")
     return score
 
 
 def make_surrogate_fn(scaler, detector, temperature: float = 0.1) -> ScoreFn:
     """z (n, 2H) -> a smooth stand-in of the score of a piecewise-constant detector (HBOS,
     IForest: ``detector.surrogate_fn``) after the scaler, for an attacker's gradient."""
-    if not hasattr(detector, "surrogate_fn"):
+    if not (isinstance(detector, Detector) and detector.surrogate):
         raise ValueError(f"{type(detector).__name__} has no surrogate score "
                          "(jaxguard.detectors.SURROGATE lists those that do)")
-    mean = jnp.asarray(scaler.mean_, jnp.zeros(()).dtype)
-    scale = jnp.asarray(scaler.scale_, jnp.zeros(()).dtype)
+    mean, scale = _scaler_arrays(scaler)
     f = detector.surrogate_fn(temperature)
     return lambda z: f((z - mean) / scale)
 

@@ -20,7 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import envs
+from jaxguard import envs, files
 
 FORMAT = "jaxguard-policy/1"
 SHIPPED_POLICY = Path(__file__).parent / "assets" / "policy.msgpack"
@@ -139,23 +139,15 @@ def _paths(path: str | os.PathLike) -> tuple[Path, Path]:
     return p, p.with_suffix(".json")
 
 
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
 def save_policy(path: str | os.PathLike, params: dict[str, Any], config: dict[str, Any]) -> Path:
-    """Write ``path`` (.msgpack, parameters) and its .json config atomically; return the .msgpack path."""
+    """Write ``path`` (.msgpack, parameters) and its .json config atomically; return the
+    .msgpack path."""
     bin_path, json_path = _paths(path)
     bin_path.parent.mkdir(parents=True, exist_ok=True)
     config = {"format": FORMAT, "hidden": 256, "env": envs.env_config(), **config}
     params = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), params)
-    _atomic_write(bin_path, flax.serialization.to_bytes(params))
-    _atomic_write(json_path, (json.dumps(config, indent=2, sort_keys=True) + "\n").encode())
+    files.atomic_write(bin_path, flax.serialization.to_bytes(params))
+    files.atomic_write(json_path, json.dumps(config, indent=2, sort_keys=True) + "\n")
     return bin_path
 
 
@@ -171,10 +163,10 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
             )
     try:
         config = json.loads(json_path.read_text())
-        if not isinstance(config, dict):
-            raise ValueError("top level is not an object")
     except (ValueError, UnicodeDecodeError) as e:
         raise ValueError(f"policy config {str(json_path)!r} is not valid JSON: {e}") from None
+    if not isinstance(config, dict):  # a bad file, not a bad argument: hence ValueError
+        raise ValueError(f"policy config {str(json_path)!r} is not a JSON object")  # noqa: TRY004
     if config.get("format") != FORMAT:
         raise ValueError(
             f"policy config {str(json_path)!r} has format {config.get('format')!r}, "
@@ -191,7 +183,7 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
         )
         if not shapes_ok:
             raise ValueError("parameter shapes differ from the config's network")
-    except Exception as e:  # msgpack and flax raise many types for corrupt bytes
+    except Exception as e:  # noqa: BLE001 (msgpack and flax raise many types for bad bytes)
         raise ValueError(
             f"policy checkpoint {str(bin_path)!r} is corrupt or not a jaxguard policy: {e}"
         ) from None

@@ -4,17 +4,18 @@ The rollout is a Python loop over ``VecEnv.step`` (highway-env is Python and env
 neither runs inside ``jit``) with one jitted ``policy_step`` per env step. Everything after the
 rollout, GAE and all epochs × minibatches, is a single jitted ``update``.
 
-Two vector-env details matter for correctness (SPEC §2):
+Two vector-env details matter for correctness (docs/protocol.md):
 * NEXT_STEP autoreset: the step after an episode ends is a reset step whose action is ignored
-  and whose reward is 0. It is stored with ``valid = 0`` and masked out of every loss and
-  statistic. Its observation is the previous episode's final observation, which is exactly what
-  the truncation bootstrap needs.
+  and whose reward is 0 (:class:`jaxguard.episodes.Book` keeps track). It is stored with
+  ``valid = 0`` and masked out of every loss and statistic. Its observation is the previous
+  episode's final observation, which is exactly what the truncation bootstrap needs.
 * Truncation is not termination: at a 40-step time limit the return is bootstrapped with
   V(final observation); only a crash (``terminated``) cuts the value.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -30,10 +31,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from tqdm.auto import tqdm
 
-from jaxguard import envs, rollouts
+from jaxguard import envs, episodes, files, rollouts
 from jaxguard import policy as policy_lib
+from jaxguard import progress as progress_lib
 
 
 @dataclass(frozen=True)
@@ -166,19 +167,6 @@ def compute_gae(reward, value, next_value, terminated, done, gamma: float, gae_l
     return adv, adv + value
 
 
-def compute_gae_loop(reward, value, next_value, terminated, done, gamma, gae_lambda):
-    """Plain NumPy loop version of ``compute_gae`` (the test reference)."""
-    reward, value, next_value = map(np.asarray, (reward, value, next_value))
-    terminated, done = np.asarray(terminated), np.asarray(done)
-    adv = np.zeros_like(value)
-    last = np.zeros_like(value[0])
-    for t in reversed(range(len(reward))):
-        delta = reward[t] + gamma * (1 - terminated[t]) * next_value[t] - value[t]
-        last = delta + gamma * gae_lambda * (1 - done[t]) * last
-        adv[t] = last
-    return adv, adv + value
-
-
 def _wmean(x, w):
     return (x * w).sum() / jnp.maximum(w.sum(), 1.0)
 
@@ -216,7 +204,9 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
-    """Build the jitted ``update(params, opt_state, batch, last_value, key)``."""
+    """Build ``update(params, opt_state, batch, last_value, key) -> (params, opt_state, stats)``:
+    GAE, then ``cfg.epochs`` × ``cfg.minibatches`` clipped-PPO steps, as one pure function (the
+    caller jits it)."""
 
     def update(params, opt_state, batch: Batch, last_value, key):
         next_value = jnp.concatenate([batch.value[1:], last_value[None]], 0)
@@ -258,7 +248,7 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
         )
         return params, opt_state, stats
 
-    return jax.jit(update)
+    return update
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -277,10 +267,9 @@ def _state_dict(params, opt_state, key, update_idx, best):
 def save_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key, update_idx, best):
     """Resumable training state: flax bytes (+ the JSON config beside it)."""
     data = flax.serialization.to_bytes(_state_dict(params, opt_state, key, update_idx, best))
-    policy_lib._atomic_write(run_dir / "train_state.msgpack", data)
-    policy_lib._atomic_write(
-        run_dir / "config.json", (json.dumps(dataclasses.asdict(cfg), indent=2) + "\n").encode()
-    )
+    files.atomic_write(run_dir / "train_state.msgpack", data)
+    files.atomic_write(run_dir / "config.json",
+                       json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
 
 
 def load_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key):
@@ -288,7 +277,7 @@ def load_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key):
     path = run_dir / "train_state.msgpack"
     try:
         st = flax.serialization.from_bytes(template, path.read_bytes())
-    except Exception as e:
+    except Exception as e:  # noqa: BLE001 (msgpack and flax raise many types for bad bytes)
         raise ValueError(f"training checkpoint {str(path)!r} is corrupt: {e}") from None
     return st["params"], st["opt_state"], jnp.asarray(st["key"]), int(st["update"]), float(
         st["best_score"])
@@ -369,45 +358,28 @@ def train(
         # Fixed evaluation seeds, far from the training seeds, identical at every evaluation.
         eval_env_fn = lambda: (envs.make_vec_env(cfg.backend, n_eval, 2**30), per)
 
-    update = make_update(cfg, tx)
+    update = jax.jit(make_update(cfg, tx))
     step_fn = jax.jit(lambda p, o, k: sample_action(p, o, k, cfg.hidden))
     value_fn = jax.jit(lambda p, o: actor_critic(p, o, cfg.hidden)[1])
     greedy = jax.jit(lambda p, o: jnp.argmax(actor_critic(p, o, cfg.hidden)[0], -1))
 
-    n, T = env.num_envs, cfg.num_steps
-    obs = env.reset()
-    resetting = np.zeros(n, bool)
-    ep_ret, ep_len = np.zeros(n), np.zeros(n, np.int64)
+    book = episodes.Book(env.num_envs).track("return")  # streams the finished episodes
     recent = deque(maxlen=200)  # (return, length, crashed) of the last finished episodes
     history = []
-    log = open(run_dir / "log.jsonl", "a") if run_dir is not None else None
-    bar = tqdm(total=cfg.num_updates * cfg.batch_size, initial=start * cfg.batch_size,
-               disable=not progress, unit="step", unit_scale=True, desc="ppo")
     t0 = time.time()
-    buf = {k: np.zeros((T, n) + s, d) for k, s, d in [
-        ("obs", envs.OBS_SHAPE, np.float32), ("action", (), np.int32), ("logp", (), np.float32),
-        ("value", (), np.float32), ("reward", (), np.float32), ("terminated", (), np.float32),
-        ("done", (), np.float32), ("valid", (), np.float32)]}
-    try:
+    with contextlib.ExitStack() as stack:
+        if own_env:
+            stack.callback(env.close)
+        log = stack.enter_context(open(run_dir / "log.jsonl", "a")) if run_dir is not None else None
+        bar = stack.enter_context(progress_lib.bar(
+            cfg.num_updates * cfg.batch_size, initial=start * cfg.batch_size, desc="ppo",
+            unit="step", unit_scale=True, enabled=progress))
+        obs = env.reset()
         for u in range(start, cfg.num_updates):
-            for t in range(T):
-                key, k = jax.random.split(key)
-                action, logp, value = jax.device_get(step_fn(params, obs, k))
-                next_obs, reward, term, trunc, _ = env.step(action)
-                term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
-                live = ~resetting
-                buf["obs"][t], buf["action"][t], buf["logp"][t] = obs, action, logp
-                buf["value"][t], buf["reward"][t] = value, reward * live
-                buf["terminated"][t] = term & live
-                buf["done"][t] = (term | trunc) & live
-                buf["valid"][t] = live
-                ep_ret += reward * live
-                ep_len += live
-                for i in np.flatnonzero(live & (term | trunc)):
-                    recent.append((ep_ret[i], ep_len[i], bool(term[i])))
-                ep_ret[resetting], ep_len[resetting] = 0.0, 0
-                resetting = live & (term | trunc)
-                obs = next_obs
+            buf, obs, key, finished = rollout(env, book, obs, params, key, step_fn,
+                                              cfg.num_steps)
+            for rows in finished:
+                recent.extend(zip(rows["return"], rows["length"], rows["crashed"]))
             last_value = value_fn(params, obs)
             key, k = jax.random.split(key)
             batch = Batch(**{f: jnp.asarray(buf[f]) for f in Batch._fields})
@@ -423,12 +395,7 @@ def train(
             last_update = u + 1 == cfg.num_updates
             if eval_env_fn is not None and cfg.eval_every and (
                     (u + 1) % cfg.eval_every == 0 or last_update):
-                eval_env, per = eval_env_fn()
-                with eval_env:
-                    rec = rollouts.run_episodes(
-                        eval_env, lambda o, _t, p=params: np.asarray(greedy(p, o)), per,
-                        keep_reset_obs=False)
-                s = rollouts.summarize(rec)
+                s = evaluate(eval_env_fn, lambda o, p=params: np.asarray(greedy(p, o)))
                 score = selection_score(s, cfg.select_min_speed, cfg.select_max_crash)
                 row.update(eval_crash_rate=s["crash_rate"], eval_speed=s["mean_speed"],
                            eval_return=s["return"], eval_score=score)
@@ -440,12 +407,7 @@ def train(
                     row["best"] = True
                     if run_dir is not None:
                         policy_lib.save_policy(run_dir / "best.msgpack", params, _meta(cfg, row))
-            bar.set_postfix_str(
-                f"sps {(u + 1 - start) * cfg.batch_size / max(row['wall_s'], 1e-9):.0f} "
-                f"ret {row.get('ep_return', 0):.1f} len {row.get('ep_length', 0):.1f} "
-                f"crash {100 * row.get('crash_rate', 0):.0f}%"
-                + (f" | eval crash {100 * row['eval_crash_rate']:.1f}% "
-                   f"v {row['eval_speed']:.1f}" if "eval_score" in row else ""))
+            bar.set_postfix_str(_postfix(row, (u + 1 - start) * cfg.batch_size), refresh=False)
             history.append(row)
             if log is not None:
                 log.write(json.dumps(row) + "\n")
@@ -453,13 +415,58 @@ def train(
                 if (u + 1) % max(cfg.eval_every, 10) == 0 or last_update:
                     policy_lib.save_policy(run_dir / "last.msgpack", params, _meta(cfg, row))
                     save_train_state(run_dir, cfg, params, opt_state, key, u + 1, best)
-    finally:
-        bar.close()
-        if log is not None:
-            log.close()
-        if own_env:
-            env.close()
     return params, history
+
+
+# the rollout buffers of a Batch: (field, shape after (T, N), dtype)
+_BUFFERS = (("obs", envs.OBS_SHAPE, np.float32), ("action", (), np.int32),
+            ("logp", (), np.float32), ("value", (), np.float32), ("reward", (), np.float32),
+            ("terminated", (), np.float32), ("done", (), np.float32), ("valid", (), np.float32))
+
+
+def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int):
+    """``num_steps`` steps of every slot of ``env`` from ``obs``, sampling actions with
+    ``step_fn(params, obs, key) -> (action, logp, value)``.
+
+    Returns ``(buf, obs, key, finished)``: the time-major NumPy fields of a :class:`Batch`
+    (NEXT_STEP reset steps, which ``book`` tracks, get ``valid = 0`` and no reward or episode
+    end), the next observation, the advanced key, and per step the episodes that finished then
+    (the book's rows: ``return``, ``length``, ``crashed`` = terminated)."""
+    n = env.num_envs
+    buf = {f: np.zeros((num_steps, n, *shape), dtype) for f, shape, dtype in _BUFFERS}
+    finished = []
+    for t in range(num_steps):
+        key, k = jax.random.split(key)
+        action, logp, value = jax.device_get(step_fn(params, obs, k))
+        next_obs, reward, term, trunc, _ = env.step(action)
+        term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
+        live = book.live
+        buf["obs"][t], buf["action"][t], buf["logp"][t] = obs, action, logp
+        buf["value"][t], buf["reward"][t] = value, reward * live
+        buf["terminated"][t] = term & live
+        buf["done"][t] = (term | trunc) & live
+        buf["valid"][t] = live
+        book.add("return", reward)
+        finished.append(book.end_step(term | trunc, crashed=term))
+        obs = next_obs
+    return buf, obs, key, finished
+
+
+def evaluate(eval_env_fn, act) -> dict[str, Any]:
+    """The greedy evaluation: ``eval_env_fn() -> (env, episodes per slot)``, ``act(obs) ->
+    actions``; returns :func:`jaxguard.rollouts.summarize` of its episodes."""
+    eval_env, per = eval_env_fn()
+    with eval_env:
+        rec = rollouts.run_episodes(eval_env, lambda o, _t: act(o), per, keep_reset_obs=False)
+    return rollouts.summarize(rec)
+
+
+def _postfix(row: dict[str, Any], steps: int) -> str:
+    return (f"sps {steps / max(row['wall_s'], 1e-9):.0f} "
+            f"ret {row.get('ep_return', 0):.1f} len {row.get('ep_length', 0):.1f} "
+            f"crash {100 * row.get('crash_rate', 0):.0f}%"
+            + (f" | eval crash {100 * row['eval_crash_rate']:.1f}% v {row['eval_speed']:.1f}"
+               if "eval_score" in row else ""))
 
 
 def _meta(cfg: PPOConfig, row: dict[str, Any]) -> dict[str, Any]:

@@ -1,8 +1,18 @@
-"""Seeded episode collection over a ``VecEnv``, with per-episode records.
+"""Seeded episode collection over a ``VecEnv``, with per-episode records, guarded or not.
 
 Slot i runs its episodes 0, 1, 2, ... in order from its own seed, and the collector keeps the
-first ``episodes_per_slot`` of every slot. The records are therefore a function of the slot
-seeds and the policy alone, not of timing or of how many slots ran together.
+first ``episodes_per_slot`` of every slot (the bookkeeping is :class:`jaxguard.episodes.Book`'s).
+The records are therefore a function of the slot seeds and the policy alone, not of timing or
+of how many slots ran together.
+
+A guarded policy (paper Figure 3) acts in A* = A ∪ {failsafe}: with ``failsafe=True``,
+:data:`jaxguard.guard.FAILSAFE` ends the episode as a *stop* (not a crash) before that step, and
+the slot goes on with its next episode. The vector env steps all slots together, so a stopping
+slot takes one void step (its action ignored, its outcome discarded, like gymnasium's NEXT_STEP
+reset step) and is then restarted by :meth:`jaxguard.envs.VecEnv.reset_slots` (a partial reset,
+which both backends support), which starts the scene the slot would have met anyway. So episode
+k of a slot is the same scene guarded or not, and a closed-loop guarded run can be compared
+episode by episode with the unguarded one (``tests/test_guard.py``).
 """
 
 from __future__ import annotations
@@ -10,14 +20,18 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from tqdm.auto import tqdm
 
-from jaxguard import envs
+from jaxguard import envs, episodes
+from jaxguard import progress as progress_lib
+from jaxguard.guard import FAILSAFE
 
 # act(obs (N, 5, 4), t (N,) step index within the episode) -> action ids (N,)
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 RECORD_FIELDS = ("slot", "seed", "episode", "crashed", "length", "mean_speed", "return")
+
+# the action sent for a slot whose action the env ignores (it is stopping)
+_IGNORED = envs.IDLE
 
 
 def constant_policy(action: int) -> ActFn:
@@ -34,7 +48,8 @@ def random_policy(seed: int) -> ActFn:
 
 
 def greedy_policy(policy) -> ActFn:
-    """The policy's greedy action, jitted once."""
+    """The policy's greedy action (or a :class:`jaxguard.guard.GuardedPolicy`'s, in A*),
+    jitted once."""
     import jax
 
     act = jax.jit(policy.act)
@@ -46,6 +61,7 @@ def run_episodes(
     act: ActFn,
     episodes_per_slot: int,
     *,
+    failsafe: bool = False,
     progress: bool | str = False,
     keep_reset_obs: bool = True,
     keep_actions: bool = True,
@@ -55,65 +71,63 @@ def run_episodes(
     Returns a dict of arrays with one row per episode, ordered by (slot, episode):
     ``slot, seed, episode, crashed, length, mean_speed, return`` and, if asked,
     ``reset_obs (E, 5, 4)`` (each episode's first observation) and ``action_counts (E, 5)``.
+    With ``failsafe``, ``act`` may return :data:`jaxguard.guard.FAILSAFE`: the episode then
+    stops before that step (``length`` = the steps driven, ``stopped`` True, ``crashed``
+    False) and the slot starts its next episode.
     """
     if int(episodes_per_slot) < 1:
         raise ValueError(f"episodes_per_slot must be >= 1, got {episodes_per_slot}")
-    n, quota = env.num_envs, int(episodes_per_slot)
-    total = n * quota
+    n = env.num_envs
+    book = episodes.Book(n, int(episodes_per_slot))
+    book.track("return").track("speed")
+    book.track("action_counts", (envs.NUM_ACTIONS,), np.int64)
+    book.track("reset_obs", envs.OBS_SHAPE, np.float32)
+    one_hot = np.eye(envs.NUM_ACTIONS, dtype=np.int64)
+    ended_fields = {"stopped": False} if failsafe else {}
     obs = env.reset()
-    t = np.zeros(n, np.int64)
-    ep_ret = np.zeros(n)
-    ep_speed = np.zeros(n)
-    ep_counts = np.zeros((n, envs.NUM_ACTIONS), np.int64)
-    ep_reset = obs.copy()
-    done_count = np.zeros(n, np.int64)
-    resetting = np.zeros(n, bool)  # this step is the NEXT_STEP reset: its action is ignored
-    rows: list[tuple] = []
-    resets, counts = [], []
-    bar = tqdm(total=total, desc=progress if isinstance(progress, str) else "episodes",
-               disable=not progress, unit="ep", leave=False)
-    while done_count.min() < quota:
-        action = np.asarray(act(obs, t), np.int32)
+    book.put("reset_obs", obs, book.fresh)
+    bar = _episode_bar(n * int(episodes_per_slot), progress)
+    while not book.full:
+        action = np.asarray(act(obs, book.t), np.int32)
+        stop = np.zeros(n, bool)
+        if failsafe:
+            stop = book.live & (action == FAILSAFE)
+            bar.update(len(book.end_now(stop, crashed=False, stopped=True)["slot"]))
+            action = np.where(action == FAILSAFE, _IGNORED, action)
         obs, reward, term, trunc, info = env.step(action)
-        live = ~resetting
-        # Episode accumulators for the step that really happened.
-        ep_ret[live] += reward[live]
-        ep_speed[live] += info["speed"][live]
-        ep_counts[live, action[live]] += 1
-        t[live] += 1
-        ended = live & (term | trunc)
-        for i in np.flatnonzero(ended):
-            if done_count[i] < quota:
-                rows.append((i, env.seeds[i], done_count[i], bool(info["crashed"][i] or term[i]),
-                             t[i], ep_speed[i] / t[i], ep_ret[i]))
-                resets.append(ep_reset[i].copy())
-                counts.append(ep_counts[i].copy())
-                bar.update(1)
-            done_count[i] += 1
-        # Slots that were resetting now hold a fresh episode's first observation.
-        ep_reset[resetting] = obs[resetting]
-        t[resetting] = 0
-        ep_ret[resetting] = 0.0
-        ep_speed[resetting] = 0.0
-        ep_counts[resetting] = 0
-        resetting = ended
+        if stop.any():
+            # the failsafe's slots start their next episode (the step they just took is void)
+            obs[stop] = env.reset_slots(stop)
+        book.add("return", reward)
+        book.add("speed", info["speed"])
+        book.add("action_counts", one_hot[action])
+        rows = book.end_step(term | trunc, crashed=info["crashed"] | term, **ended_fields)
+        book.put("reset_obs", obs, book.fresh)
+        bar.update(len(rows["slot"]))
     bar.close()
-    order = np.lexsort((np.array([r[2] for r in rows]), np.array([r[0] for r in rows])))
-    cols = list(zip(*rows))
-    out = {
-        "slot": np.asarray(cols[0], np.int64)[order],
-        "seed": np.asarray(cols[1], np.int64)[order],
-        "episode": np.asarray(cols[2], np.int64)[order],
-        "crashed": np.asarray(cols[3], bool)[order],
-        "length": np.asarray(cols[4], np.int64)[order],
-        "mean_speed": np.asarray(cols[5], np.float64)[order],
-        "return": np.asarray(cols[6], np.float64)[order],
-    }
+    rec = book.records()
+    out = {"slot": rec["slot"], "seed": env.seeds[rec["slot"]], "episode": rec["episode"],
+           "crashed": rec["crashed"], "length": rec["length"],
+           "mean_speed": _per_step(rec["speed"], rec["length"]), "return": rec["return"]}
+    if failsafe:
+        out["stopped"] = rec["stopped"]
     if keep_reset_obs:
-        out["reset_obs"] = np.stack(resets)[order]
+        out["reset_obs"] = rec["reset_obs"]
     if keep_actions:
-        out["action_counts"] = np.stack(counts)[order]
+        out["action_counts"] = rec["action_counts"]
     return out
+
+
+def _per_step(total: np.ndarray, length: np.ndarray) -> np.ndarray:
+    """An episode total per step (NaN for an episode the failsafe stopped before its first)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(length > 0, total / length, np.nan)
+
+
+def _episode_bar(total: int, show: bool | str):
+    """A progress bar over episodes; ``show`` is a bool or the bar's label."""
+    return progress_lib.bar(total, desc=show if isinstance(show, str) else "episodes",
+                            unit="ep", enabled=bool(show))
 
 
 def summarize(records: dict[str, np.ndarray]) -> dict[str, float]:
@@ -146,8 +160,24 @@ def baseline_policy(name: str, seed: int = 0) -> ActFn:
     if name == "random":
         return random_policy(seed)
     if name not in BASELINES:
-        raise ValueError(f"unknown baseline policy {name!r}: expected one of {', '.join(BASELINES)}")
+        raise ValueError(f"unknown baseline policy {name!r}: expected one of "
+                         f"{', '.join(BASELINES)}")
     return constant_policy(envs.ACTIONS.index(name.upper()))
+
+
+def make_actor(spec: str, seed: int = 0) -> tuple[ActFn, str]:
+    """``(act_fn, label)`` for a policy checkpoint path, ``"shipped"`` or a baseline name
+    (:data:`BASELINES`; ``seed`` seeds the random one)."""
+    if spec in BASELINES:
+        return baseline_policy(spec, seed), spec
+    from jaxguard.policy import load_policy
+
+    try:
+        policy = load_policy(None if spec == "shipped" else spec)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{e}; the other choices: 'shipped', "
+                                f"{', '.join(BASELINES)}") from None
+    return greedy_policy(policy), spec
 
 
 def collect(

@@ -64,3 +64,51 @@ def step_obs(rng, n, t):
     obs = np.zeros((n, 5, 4), np.float32)
     obs[:, 0, 0] = np.where(np.asarray(t) == 0, 1.0, -1.0)
     return obs
+
+
+class TableEnv:
+    """Episode k of slot i lasts ``lengths[i][k % len(lengths[i])]`` steps and ends by a crash
+    (``terminated``) when that length is odd, else by the time limit. NEXT_STEP autoreset as in
+    gymnasium, except that the reset step is made *visible*: it pays reward 100 and speed 100,
+    so any bookkeeping that fails to mask it shows. A real step pays 1 and drives at speed t.
+    ``obs[:, 0, :3]`` = (slot, episode, step) of the observation; ``reset_slots`` starts the
+    masked slots' next episodes at once (the guard's failsafe)."""
+
+    def __init__(self, lengths):
+        self.lengths = [list(map(int, ls)) for ls in lengths]
+        self.num_envs = len(self.lengths)
+        self.seeds = np.arange(self.num_envs, dtype=np.int64)
+
+    def _len(self):
+        return np.array([ls[k % len(ls)] for ls, k in zip(self.lengths, self.ep)])
+
+    def _obs(self):
+        obs = np.zeros((self.num_envs, 5, 4), np.float32)
+        obs[:, 0, 0], obs[:, 0, 1], obs[:, 0, 2] = np.arange(self.num_envs), self.ep, self.t
+        return obs
+
+    def reset(self):
+        self.ep = np.zeros(self.num_envs, int)
+        self.t = np.zeros(self.num_envs, int)
+        self.pending = np.zeros(self.num_envs, bool)
+        return self._obs()
+
+    def step(self, action):
+        p = self.pending
+        self.t = np.where(p, 0, self.t + 1)
+        self.ep = self.ep + p
+        ended = ~p & (self.t >= self._len())
+        term = ended & (self._len() % 2 == 1)
+        reward = np.where(p, 100.0, 1.0).astype(np.float32)
+        speed = np.where(p, 100.0, self.t).astype(np.float32)
+        self.pending = ended
+        return self._obs(), reward, term, ended & ~term, {"crashed": term.copy(), "speed": speed}
+
+    def reset_slots(self, mask):
+        mask = np.asarray(mask, bool)
+        self.ep, self.t = self.ep + mask, np.where(mask, 0, self.t)
+        self.pending = self.pending & ~mask
+        return self._obs()[mask]
+
+    def close(self):
+        pass

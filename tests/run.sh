@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The test command of the README: install the package with its test-only references, run the suite.
+# The test command of the README: install the package with its test-only references, lint with
+# the repository's ruff config, run the suite. (.ci/run calls exactly this.)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python -m pip install --quiet --disable-pip-version-check -e ".[dev]"
+python -m ruff check .
 python -m pytest tests "$@"

@@ -112,11 +112,13 @@ def test_closed_loop_evasion_lowers_alarms(setup):
     cond = [campaign.Condition("lane_change", 2.0)]
     mon = {"g": (sfn, np.array([rho], np.float32))}
     plain = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon)[0]
-    pgd = campaign.PGDConfig(steps=60, random_start=False)
-    evade_ce = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon, pgd=pgd,
-                                       evade=(sfn, 3.0, rho, sigma))[0]
-    evade = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon, pgd=pgd,
-                                    evade=adaptive.Evasion(sfn, 0.3, rho, sigma))[0]
+    pgd = attacks.PGDConfig(steps=60, random_start=False)
+    ce = adaptive.Evasion(sfn, 3.0, rho, sigma, loss="ce", keep_best=False)
+    evade_ce = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon,
+                                       attack=adaptive.evasion_attack(pgd, ce))[0]
+    evade = campaign.run_conditions(
+        pol, cond, 4, slots=2, monitors=mon,
+        attack=adaptive.evasion_attack(pgd, adaptive.Evasion(sfn, 0.3, rho, sigma)))[0]
 
     def frac(r):
         return r["flagged"][:, 0, 0].sum() / r["length"].sum()

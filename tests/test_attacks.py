@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import chex
 import eagerpy as ep
 import foolbox as fb
 import jax
@@ -92,11 +93,23 @@ def test_trained_policy_matches_foolbox(shipped, batch, rel):
     np.testing.assert_allclose(np.asarray(ours1), ref1, atol=1e-6)
 
 
-def test_random_start_success_agrees_statistically(shipped, batch):
+@pytest.fixture(scope="module")
+def many(shipped):
+    """512 distinct driving states (independent scenes, so 512 independent trials each)."""
+    with envs.make_vec_env("envpool", 512, 1000) as env:
+        obs = env.reset()
+        for _ in range(4):
+            obs, *_ = env.step(np.asarray(shipped.act(obs)))
+    clean = np.asarray(shipped.act(obs))
+    target = (clean + np.random.default_rng(1).integers(1, 5, len(clean))) % 5
+    return jnp.asarray(obs), jnp.asarray(target, jnp.int32)
+
+
+def test_random_start_success_agrees_statistically(shipped, many):
     """Different random starts (ours from one key, Foolbox's from another): success rates are the
-    same within a 95 % interval for the difference of proportions."""
-    obs, target = batch
-    obs, target = jnp.tile(obs, (8, 1, 1)), jnp.tile(target, 8)  # 512 rows
+    same within a 95 % interval for the difference of proportions, over 512 distinct states."""
+    obs, target = many
+    assert len(np.unique(np.asarray(obs).reshape(len(obs), -1), axis=0)) == len(obs)
     eps = np.array([0.5, 1.0, 2.0], np.float32)
     _, ref_ok = foolbox_pgd(shipped, obs, target, eps, rel=False, random_start=True,
                             key=jax.random.PRNGKey(100))
@@ -121,7 +134,7 @@ def test_invariants(shipped, batch, rel):
     assert ok[0] == 0.0  # the targets differ from the clean actions
     # Success rises with ε at small budgets. Not monotone beyond: with 20 fixed normalised steps
     # the last iterate can oscillate around the target region, and in abs mode the random start
-    # near radius ε may be more than 20 × 0.1 away from it (SPEC §3's signature).
+    # near radius ε may be more than 20 × 0.1 away from it (docs/attacks.md).
     assert 0 < ok[1] < ok[2] and ok[-1] > 0.5
 
 
@@ -143,14 +156,18 @@ def test_scalar_eps_and_rows(fresh, batch):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
 
 
-def test_compiles_once_per_shape(shipped, batch):
+def test_compiles_once_per_shape(shipped, batch, monkeypatch):
+    """New budgets, targets, step sizes and keys of the same shapes reuse one compilation: the
+    PGD loop is traced once (chex counts the traces of the loop the front end jits)."""
     obs, target = batch
-    pgd_l2(shipped.logits, obs, target, EPS)
-    before = attacks._pgd_eps_list._cache_size()
-    for seed in range(3):
+    jax.clear_caches()
+    monkeypatch.setattr(attacks, "pgd", chex.assert_max_traces(attacks.pgd, n=1))
+    for seed in range(4):
         pgd_l2(shipped.logits, obs + 0.001 * seed, (target + seed) % 5, EPS * (1 + seed),
                step_size=0.1 + seed, key=jax.random.PRNGKey(seed))
-    assert attacks._pgd_eps_list._cache_size() == before
+    # a new shape is a new trace, which the counter catches: the check is live
+    with pytest.raises(AssertionError, match="traced > 1 times"):
+        pgd_l2(shipped.logits, obs[:8], target[:8], EPS)
 
 
 def test_deterministic_given_key(shipped, batch):

@@ -1,6 +1,7 @@
 """jaxguard.detectors against PyOD 3.6.7 (a test-only reference), plus the estimator contract.
 
 Exact parity runs under x64 (PyOD computes in float64); float32, the default, is checked by rank.
+PyOD is imported plainly: the test command installs it, so a missing reference fails the suite.
 """
 
 import warnings
@@ -9,15 +10,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy import linalg, stats
-from sklearn.base import clone
-from sklearn.exceptions import NotFittedError
-from sklearn.metrics import roc_auc_score
-
-from jaxguard import detectors as D
-from jaxguard import metrics
-
-pyod = pytest.importorskip("pyod")
 from pyod.models.abod import ABOD
 from pyod.models.cblof import CBLOF
 from pyod.models.feature_bagging import FeatureBagging
@@ -28,9 +20,18 @@ from pyod.models.lof import LOF
 from pyod.models.mcd import MCD
 from pyod.models.ocsvm import OCSVM
 from pyod.models.pca import PCA
+from scipy import linalg, stats
+from sklearn.base import clone
+from sklearn.ensemble import IsolationForest
+from sklearn.exceptions import NotFittedError
+from sklearn.metrics import roc_auc_score
+
+from jaxguard import detectors as D
+from jaxguard import metrics
 
 DETERMINISTIC = ("ABOD", "HBOS", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA")
-RANDOMISED = ("CBLOF", "FeatureBagging", "IForest")
+# Exact given PyOD's fitted pieces (from_fitted); MCD, also randomised, is exact by seed alone.
+FROM_PIECES = ("CBLOF", "FeatureBagging", "IForest")
 
 
 def pyod_make(name, seed=0):
@@ -85,11 +86,12 @@ def assert_close(ours, ref, rtol=1e-6):
 # --------------------------------------------------------------------------- PyOD parity
 
 
-@pytest.mark.parametrize("case", list(DATA))
-@pytest.mark.parametrize("name", DETERMINISTIC)
+# PyOD's MCD takes ~1 min at 200 x 256 (the wide case): test_mcd_closed_form_* cover it there
+CASES = [(n, c) for n in DETERMINISTIC for c in DATA if (n, c) != ("MCD", "wide")]
+
+
+@pytest.mark.parametrize(("name", "case"), CASES)
 def test_deterministic_match_pyod_x64(x64, name, case):
-    if name == "MCD" and case == "wide":
-        pytest.skip("PyOD's MCD takes ~1 min at 200 x 256: see test_mcd_closed_form_*")
     X, T, ref, fit_ref, test_ref = fitted_pyod(name, case)
     det = D.make(name).fit(X)
     assert det.decision_scores_.dtype == np.float64
@@ -133,11 +135,8 @@ def test_hbos_edge_rules_match_pyod(x64):
     assert_close(det.decision_function(T), ref.decision_function(T), rtol=1e-12)
 
 
-@pytest.mark.parametrize("case", list(DATA))
-@pytest.mark.parametrize("name", DETERMINISTIC)
+@pytest.mark.parametrize(("name", "case"), CASES)
 def test_deterministic_float32_ranks(name, case):
-    if name == "MCD" and case == "wide":
-        pytest.skip("covered by test_mcd_closed_form_float32")
     X, T, _ref, fit_ref, test_ref = fitted_pyod(name, case)
     det = D.make(name).fit(X)
     assert det.dtype_ == jnp.float32
@@ -194,7 +193,7 @@ def test_randomised_exact_given_pyod_pieces(x64, case):
         "FeatureBagging": D.FeatureBagging.from_fitted(X, fb.estimators_features_),
         "IForest": D.IForest.from_fitted(X, ifo.detector_),
     }
-    for name, ref in zip(RANDOMISED, (cb, fb, ifo)):
+    for name, ref in zip(FROM_PIECES, (cb, fb, ifo)):
         assert_close(ours[name].decision_scores_, ref.decision_scores_), name
         assert_close(ours[name].decision_function(T), ref.decision_function(T)), name
     # Drawing the pieces ourselves with the same seed reproduces PyOD's (same RNG calls).
@@ -202,7 +201,7 @@ def test_randomised_exact_given_pyod_pieces(x64, case):
         np.array_equal(a, b)
         for a, b in zip(D.feature_bagging_subsets(X.shape[1], random_state=1), fb.estimators_features_)
     )
-    for name, ref in zip(RANDOMISED, (cb, fb, ifo)):
+    for name, ref in zip(FROM_PIECES, (cb, fb, ifo)):
         assert_close(D.make(name, random_state=1).fit(X).decision_function(T), ref.decision_function(T))
 
 
@@ -212,7 +211,7 @@ def test_randomised_auc_matches_pyod_across_seeds():
     X = rng.normal(size=(400, p))
     T = np.vstack([rng.normal(size=(300, p)), rng.normal(size=(300, p)) + 0.35])
     y = np.r_[np.zeros(300), np.ones(300)]
-    for name in RANDOMISED:
+    for name in FROM_PIECES:
         a_ours, a_ref = [], []
         for seed in (10, 11, 12):
             with warnings.catch_warnings():
@@ -256,10 +255,116 @@ def test_names_and_make():
     assert {"KNN", "AvgKNN", "PCA", "MCD", "OCSVM"} <= set(D.DIFFERENTIABLE)
     with pytest.raises(ValueError, match=r"unknown detector 'knn'.*ABOD.*PCA"):
         D.make("knn")
+    with pytest.raises(ValueError) as err:
+        D.make("knn")
+    assert all(n in str(err.value) for n in D.NAMES)
+    with pytest.raises(ValueError, match=r"KNN has no hyper-parameter\(s\) \['k'\].*n_neighbors"):
+        D.make("KNN", k=3)
     assert D.make("AvgKNN").get_params()["method"] == "mean"
     det = clone(D.make("LOF", n_neighbors=7))
     assert det.get_params()["n_neighbors"] == 7
     assert det.set_params(n_neighbors=9).n_neighbors == 9
+
+
+def test_registry_is_derived_from_the_class_flags():
+    classes = D.CLASSES
+    assert tuple(c.name for c in classes) == D.NAMES
+    assert all(type(D.make(c.name)) is c for c in classes)
+    assert D.DIFFERENTIABLE == tuple(c.name for c in classes if c.differentiable)
+    assert D.SURROGATE == tuple(c.name for c in classes if c.surrogate)
+    assert D.RANDOMISED == tuple(c.name for c in classes if c.randomised)
+    # the values other code and the reports rely on
+    assert D.DIFFERENTIABLE == ("ABOD", "CBLOF", "FeatureBagging", "KNN", "AvgKNN", "LOF", "MCD",
+                                "OCSVM", "PCA")
+    assert D.SURROGATE == ("HBOS", "IForest")
+    assert D.RANDOMISED == ("CBLOF", "FeatureBagging", "IForest", "MCD")
+    for c in classes:  # each flag says what the class really offers
+        assert c.randomised == ("random_state" in c._get_param_names()), c.name
+        assert c.surrogate == callable(getattr(c, "surrogate_fn", None)), c.name
+        assert not (c.differentiable and c.surrogate), c.name
+
+
+def test_fit_detectors_scales_and_seeds_every_randomised_detector():
+    rng = np.random.default_rng(2)
+    z = 2.0 * rng.normal(size=(80, 6)) + 3.0  # n > p + 1, so MCD's fit is random too
+    T = 2.0 * rng.normal(size=(20, 6)) + 3.0
+    a, b = D.fit_detectors(D.NAMES, z, seed=0), D.fit_detectors(D.NAMES, z, seed=1)
+    assert list(a) == list(D.NAMES)
+    for name in D.NAMES:
+        scaler, det, seconds = a[name]
+        np.testing.assert_allclose(scaler.mean_, z.mean(0))
+        np.testing.assert_allclose(scaler.scale_, z.std(0))
+        assert seconds >= 0 and det.n_features_in_ == 6
+        x, t = scaler.transform(z), scaler.transform(T)
+        seeded = {"random_state": 1} if name in D.RANDOMISED else {}
+        np.testing.assert_array_equal(b[name][1].decision_function(t),
+                                      D.make(name, **seeded).fit(x).decision_function(t))
+        if name in D.RANDOMISED:
+            assert (det.random_state, b[name][1].random_state) == (0, 1), name
+            assert not np.allclose(det.decision_function(t), b[name][1].decision_function(t)), name
+        else:
+            np.testing.assert_array_equal(det.decision_function(t), b[name][1].decision_function(t))
+    with pytest.raises(ValueError, match=r"unknown detector\(s\) \['knn'\]: expected from ABOD"):
+        D.fit_detectors(["KNN", "knn"], z)
+    with pytest.raises(ValueError, match=r"unknown detector\(s\) \['knn', 'pca'\]"):
+        D.check_names(["knn", "MCD", "pca"])
+    assert D.check_names(("MCD", "KNN")) == ["MCD", "KNN"]
+
+
+class Centroid(D.Detector):
+    """A toy detector written outside jaxguard: distance to the training mean."""
+
+    differentiable = True
+    _pure = staticmethod(lambda state, X: jnp.sqrt(jnp.sum((X - state["mean"]) ** 2, 1)))
+
+    def __init__(self, contamination: float = 0.1):
+        self.contamination = contamination
+
+    def _fit(self, X):
+        self.state_ = {"mean": self._to_jnp(X.mean(0))}
+        self.decision_scores_ = self._score(self._to_jnp(X))
+
+
+def test_register_a_detector_written_elsewhere():
+    X = np.random.default_rng(0).normal(size=(50, 4))
+    with pytest.raises(ValueError, match="unknown detector 'Centroid'"):
+        D.make("Centroid")
+    assert D.register(Centroid) is Centroid
+    try:
+        assert D.register(Centroid) is Centroid  # idempotent
+        scaler, det, _ = D.fit_detectors(["KNN", "Centroid"], X, seed=3)["Centroid"]
+        assert type(det) is Centroid and det.differentiable and "Centroid" not in D.NAMES
+        np.testing.assert_allclose(det.decision_scores_,
+                                   np.linalg.norm(scaler.transform(X), axis=1), rtol=1e-5)
+        np.testing.assert_allclose(jax.jit(det.score_fn())(jnp.asarray(X[:3])),
+                                   det.decision_function(X[:3]), rtol=1e-6)
+        clash = type("KNN", (Centroid,), {})
+        with pytest.raises(ValueError, match="detector name 'KNN' is taken"):
+            D.register(clash)
+    finally:
+        D.unregister("Centroid")
+    with pytest.raises(ValueError, match="unknown detector 'Centroid'"):
+        D.make("Centroid")
+    with pytest.raises(ValueError, match="not a registered extra"):
+        D.unregister("KNN")
+    with pytest.raises(TypeError, match="Detector subclass"):
+        D.register(object)
+
+
+def test_from_fitted_pieces_by_position_or_name():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(60, 6))
+    subsets = [np.arange(3), np.arange(2, 6)]
+    a = D.FeatureBagging.from_fitted(X, subsets, n_neighbors=7)
+    b = D.FeatureBagging.from_fitted(X, feature_subsets=subsets, n_neighbors=7)
+    np.testing.assert_array_equal(a.decision_scores_, b.decision_scores_)
+    assert a.n_neighbors == 7 and len(a.estimators_features_) == 2
+    with pytest.raises(TypeError, match=r"CBLOF.from_fitted\(X, cluster_centers, cluster_labels"):
+        D.CBLOF.from_fitted(X, np.zeros((8, 6)))
+    with pytest.raises(TypeError, match="KNN.from_fitted"):
+        D.KNN.from_fitted(X, np.zeros(3))
+    with pytest.raises(ValueError, match="forest was fitted on 6 features, X has 5"):
+        D.IForest.from_fitted(X[:, :5], forest=IsolationForest(random_state=0).fit(X))
 
 
 @pytest.mark.parametrize("name", D.NAMES)
@@ -289,8 +394,8 @@ def test_errors_and_determinism(name):
 
 def test_random_state_changes_random_detectors():
     rng = np.random.default_rng(4)
-    X, T = rng.normal(size=(300, 20)), rng.normal(size=(50, 20))
-    for name in RANDOMISED:
+    X, T = rng.normal(size=(300, 20)), rng.normal(size=(50, 20))  # n > p + 1: MCD's C-steps
+    for name in D.RANDOMISED:
         a = D.make(name, random_state=0).fit(X).decision_function(T)
         b = D.make(name, random_state=1).fit(X).decision_function(T)
         assert not np.allclose(a, b), name
@@ -330,21 +435,31 @@ def test_score_fn_gradients_match_finite_differences(x64, name):
         assert np.sum(g * v) == pytest.approx(fd, rel=1e-5, abs=1e-9 * max(1.0, abs(fd)))
 
 
-def test_non_differentiable_have_no_score_fn():
-    for name in set(D.NAMES) - set(D.DIFFERENTIABLE):
-        assert not hasattr(D.make(name), "score_fn")
+@pytest.mark.parametrize("name", D.NAMES)
+def test_every_score_fn_is_the_exact_score_under_jit(x64, name):
+    rng = np.random.default_rng(7)
+    X, T = rng.normal(size=(120, 8)), rng.normal(size=(6, 8)) * 1.3
+    det = D.make(name).fit(X)
+    f = det.score_fn()
+    np.testing.assert_allclose(np.asarray(jax.jit(f)(jnp.asarray(T))), det.decision_function(T),
+                               rtol=1e-12, atol=1e-12)
+    if not det.differentiable:  # piecewise constant: traceable, but no gradient to follow
+        g = jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T))
+        assert not np.any(np.asarray(g))
+    with pytest.raises(NotFittedError):
+        D.make(name).score_fn()
 
 
 @pytest.mark.parametrize("name", D.SURROGATE)
 def test_surrogates_tend_to_the_exact_score_and_differentiate(x64, name):
-    """traced_fn is the exact score; the smooth surrogate approaches it as the temperature
+    """score_fn is the exact score; the smooth surrogate approaches it as the temperature
     falls, ranks like it, and its gradient matches finite differences (an attacker's handle)."""
     rng = np.random.default_rng(8)
     X = rng.normal(size=(300, 16))
     T = rng.normal(size=(40, 16)) * 0.9  # mostly inside the training range
     det = D.make(name).fit(X)
     exact = det.decision_function(T)
-    np.testing.assert_allclose(np.asarray(jax.jit(det.traced_fn())(jnp.asarray(T))), exact,
+    np.testing.assert_allclose(np.asarray(jax.jit(det.score_fn())(jnp.asarray(T))), exact,
                                rtol=1e-12)
     inside = np.all((T > X.min(0)) & (T < X.max(0)), axis=1)  # HBOS's tolerance band aside
     errs = []

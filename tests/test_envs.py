@@ -44,7 +44,7 @@ def test_highway_backend_is_the_plain_gym_env():
 def test_idle_crashes_and_crash_flags(idle_records):
     _backend, rec = idle_records
     assert len(rec["crashed"]) == 8
-    # Always IDLE crashes ~99 % of the time (SPEC baselines), well before the 40-step limit.
+    # Always IDLE crashes ~99 % of the time (docs/parity.md), well before the 40-step limit.
     assert rec["crashed"].mean() >= 0.75
     assert np.all(rec["length"][rec["crashed"]] <= envs.MAX_STEPS)
     assert np.all(rec["length"][~rec["crashed"]] == envs.MAX_STEPS)
@@ -73,6 +73,18 @@ def test_same_seeds_same_episodes_whatever_the_slot_count(backend):
     np.testing.assert_array_equal(a["reset_obs"][sel], b["reset_obs"])
 
 
+@pytest.mark.parametrize("backend", envs.BACKENDS)
+def test_a_scene_does_not_depend_on_the_episodes_before_it(backend):
+    # IDLE crashes early, SLOWER drives 40 steps: different actions, different lengths, and
+    # still the same scenes episode by episode (what common random numbers rest on)
+    runs = []
+    for action in (envs.IDLE, envs.SLOWER):
+        with envs.VecEnv(backend, 2, [5, 6], workers=1) as env:
+            runs.append(rollouts.run_episodes(env, rollouts.constant_policy(action), 3))
+    assert not np.array_equal(runs[0]["length"], runs[1]["length"])
+    np.testing.assert_array_equal(runs[0]["reset_obs"], runs[1]["reset_obs"])
+
+
 def test_highway_worker_pool_matches_single_process():
     pol = rollouts.constant_policy(envs.IDLE)
     with envs.make_vec_env("highway-env", 3, seed=0, workers=2) as env:
@@ -92,6 +104,33 @@ def test_next_step_reset_step_is_masked():
     assert np.all(rec["length"] >= 1)
     # Each later episode starts from a fresh scene (ego x back near 150 m / 200).
     assert np.all(rec["reset_obs"][:, 0, 0] < 0.8)
+
+
+@pytest.mark.parametrize("backend, workers", [("envpool", None), ("highway-env", 1),
+                                             ("highway-env", 2)])
+def test_reset_slots_starts_the_scene_the_episode_end_would(backend, workers):
+    # Slot 1 is cut short after 3 steps: its next episode is the one it meets when its first
+    # episode runs to the 40-step limit (then one NEXT_STEP reset step); slots 0 and 2 drive on.
+    seeds, slower = [5, 6, 7], np.full(3, envs.SLOWER)
+    with envs.VecEnv(backend, 3, seeds, workers=workers) as env:
+        env.reset()
+        for _ in range(envs.MAX_STEPS + 1):
+            natural_first, *_ = env.step(slower)
+        natural_next, *_ = env.step(slower)
+    with envs.VecEnv(backend, 3, seeds, workers=workers) as env:
+        env.reset()
+        for _ in range(3):
+            before, *_ = env.step(slower)
+        fresh = env.reset_slots(np.array([False, True, False]))
+        assert fresh.shape == (1, 5, 4)
+        np.testing.assert_array_equal(fresh[0], natural_first[1])
+        obs, reward, term, trunc, _ = env.step(slower)
+        np.testing.assert_array_equal(obs[1], natural_next[1])  # and it drives on from there
+        assert not (term | trunc).any() and np.all(reward > 0)  # a real step in every slot
+        assert not np.array_equal(obs[[0, 2]], before[[0, 2]])
+        assert env.reset_slots(np.zeros(3, bool)).shape == (0, 5, 4)
+        with pytest.raises(ValueError, match=r"mask must have shape \(3,\)"):
+            env.reset_slots(np.ones(2, bool))
 
 
 def test_bad_inputs():

@@ -1,5 +1,5 @@
 """The guarded agent: failsafe exactly above ρ, stops are not crashes, and the sweep's
-per-step alarm records equal a real closed-loop guarded run."""
+per-step alarm records give the outcomes of a real closed-loop guarded run."""
 
 import jax
 import jax.numpy as jnp
@@ -7,8 +7,9 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import campaign, envs, guard
+from jaxguard import campaign, envs, guard, rollouts
 from jaxguard.campaign import Condition
+from jaxguard.policy import Policy, init_params
 
 
 @pytest.fixture(scope="module")
@@ -43,39 +44,55 @@ def test_stop_is_not_a_crash():
     np.testing.assert_array_equal(out["stopped"], [False, True, True, False])
 
 
-def closed_loop_first_failsafe(policy, g, seeds, episodes):
-    """A real guarded run on the clean agent: the first FAILSAFE of each episode (the env is
-    then stepped on with the agent's action until the episode ends, as the sweep does)."""
-    first = {s: [] for s in seeds}
+def test_closed_loop_equals_the_shortcut():
+    """A real closed-loop guarded run, GuardedPolicy in the loop: FAILSAFE stops the episode
+    (a stop, not a crash) and the slot drives on with its next episode. Episode by episode on
+    the same seeds, its outcome is what guard.guarded_outcomes derives from the unguarded run
+    with every step scored (the sweep's shortcut), and its episodes are the same scenes."""
+    # an untrained agent crashes often, so every kind of episode occurs (see the asserts below)
+    pol = Policy(init_params(jax.random.PRNGKey(4)))
+
+    def score(z):
+        return z[:, 10] - z[:, 400]
+
+    z = pol.hidden(jax.random.uniform(jax.random.PRNGKey(1), (64, 5, 4), minval=-1, maxval=1))
+    rho = float(np.quantile(np.asarray(score(z)), 0.5))
+    seeds, per_slot = [7, 8, 9], 4
+    unguarded = campaign.run_conditions(pol, [Condition("none", 0.0)], len(seeds) * per_slot,
+                                        slots=len(seeds), seed=seeds[0],
+                                        monitors={"g": (score, np.array([rho], np.float32))})[0]
+    first_alarm = unguarded["first_alarm"][:, 0, 0]
+    shortcut = guard.guarded_outcomes(unguarded["crashed"], first_alarm)
+    g = guard.GuardedPolicy(pol, score, rho)
     with envs.VecEnv("envpool", len(seeds), seeds) as env:
-        obs = env.reset()
-        t = np.zeros(len(seeds), int)
-        fa = np.full(len(seeds), -1)
-        resetting = np.zeros(len(seeds), bool)
-        while min(len(v) for v in first.values()) < episodes:
-            a_star = np.asarray(g.act(obs))
-            fa = np.where((a_star == guard.FAILSAFE) & (fa < 0) & ~resetting, t, fa)
-            obs, _, term, trunc, _ = env.step(np.asarray(policy.act(obs)))
-            live = ~resetting
-            t[live] += 1
-            ended = live & (term | trunc)
-            for i in np.flatnonzero(ended):
-                first[seeds[i]].append(fa[i])
-            t[resetting] = 0
-            fa[resetting] = -1
-            resetting = ended
-    return first
+        closed = rollouts.run_episodes(env, rollouts.greedy_policy(g), per_slot, failsafe=True)
+
+    np.testing.assert_array_equal(closed["seed"], unguarded["seed"])
+    np.testing.assert_array_equal(closed["episode"], unguarded["episode"])
+    np.testing.assert_array_equal(closed["stopped"], shortcut["stopped"])
+    np.testing.assert_array_equal(closed["crashed"], shortcut["crashed"])
+    # a stop comes at the first alarm; an episode without one is the unguarded episode itself
+    np.testing.assert_array_equal(closed["length"],
+                                  np.where(shortcut["stopped"], first_alarm, unguarded["length"]))
+    free = ~shortcut["stopped"]
+    for key in ("return", "mean_speed"):
+        np.testing.assert_array_equal(closed[key][free], unguarded[key][free], err_msg=key)
+    # the test means something only if every kind of episode occurs: stops after some steps,
+    # stops of episodes that would have crashed, crashes the guard missed, quiet survivals,
+    # and an unstopped episode after a stop in the same slot (the stop kept the scene order)
+    stopped, crashed = shortcut["stopped"], unguarded["crashed"]
+    assert np.any(stopped & (first_alarm > 0)) and np.any(stopped & crashed)
+    assert np.any(~stopped & crashed) and np.any(~stopped & ~crashed)
+    by_slot = stopped.reshape(len(seeds), per_slot)
+    assert any(np.any(row[:k]) and not row[k] for row in by_slot for k in range(1, per_slot))
 
 
-def test_sweep_alarms_equal_closed_loop(policy):
-    seeds = [7, 8]
-    z = np.asarray(policy.hidden(jax.random.uniform(jax.random.PRNGKey(1), (64, 5, 4), minval=-1,
-                                                    maxval=1)))
-    rho = float(np.quantile(np.asarray(score_fn(jnp.asarray(z))), 0.3))
-    g = guard.GuardedPolicy(policy, score_fn, rho)
-    rec = campaign.run_conditions(policy, [Condition("none", 0.0)], 4, slots=2, seed=7,
-                                  monitors={"f": (score_fn, np.array([rho], np.float32))})[0]
-    loop = closed_loop_first_failsafe(policy, g, seeds, 4)
-    for slot, ep, fa in zip(rec["slot"], rec["episode"], rec["first_alarm"][:, 0, 0]):
-        assert loop[seeds[slot]][ep] == fa
-    assert np.any(rec["first_alarm"] >= 0)
+def test_failsafe_needs_a_guarded_loop(policy):
+    g = guard.GuardedPolicy(policy, score_fn, -np.inf)  # alarms on every observation
+    with envs.VecEnv("envpool", 2, [7, 8]) as env:
+        with pytest.raises(ValueError, match="action ids must lie in"):
+            rollouts.run_episodes(env, rollouts.greedy_policy(g), 1)
+        # in a guarded loop every episode stops at once, and the loop still ends
+        rec = rollouts.run_episodes(env, rollouts.greedy_policy(g), 3, failsafe=True)
+    assert np.all(rec["stopped"]) and not np.any(rec["crashed"]) and np.all(rec["length"] == 0)
+    assert np.all(np.isnan(rec["mean_speed"])) and np.all(rec["action_counts"] == 0)

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from jaxguard import metrics, parity
+from jaxguard import metrics
 
 
 def test_wilson_known_values():
@@ -31,13 +31,3 @@ def test_mean_intervals_cover():
         _, lo, hi = metrics.diff_means_ci(x, y)
         hits += lo <= 0 <= hi
     assert 0.92 <= hits / 400 <= 0.98
-
-
-def test_compare_episodes_flags_a_real_difference():
-    rng = np.random.default_rng(1)
-    a = {"crashed": rng.random(1000) < 0.05, "mean_speed": rng.normal(20, 1, 1000),
-         "length": rng.integers(30, 41, 1000), "return": rng.normal(25, 3, 1000)}
-    b = dict(a, crashed=rng.random(1000) < 0.15, mean_speed=a["mean_speed"] + 0.5)
-    c = parity.compare_episodes(a, b)
-    assert not c["crash_rate"]["agree"] and not c["mean_speed"]["agree"]
-    assert c["length"]["agree"] and c["return"]["agree"]

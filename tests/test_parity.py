@@ -1,13 +1,20 @@
+"""The backend parity study (jaxguard/studies/parity.py) and its command line."""
+
 import json
 
 import numpy as np
+import pytest
 
 from experiments import parity as parity_cli
+from jaxguard import figures
+from jaxguard.studies import parity
+from jaxguard.studies.parity import ParityConfig
 
 
 def test_small_parity_study(tmp_path):
-    res = parity_cli.run(["slower", "idle"], "shipped", episodes=128, highway_episodes=8,
-                         seed=0, highway_envs=4, progress=False)
+    cfg = ParityConfig(policies=("slower", "idle"), episodes=128, highway_episodes=8, seed=0,
+                       highway_envs=4)
+    res = parity.run(cfg, progress=False)
     slower, idle = res["policies"]["slower"], res["policies"]["idle"]
     assert slower["episodes"] == {"fast": 128, "ref": 8}
     # Always SLOWER settles at 20 m/s on both backends; IDLE crashes almost always on both.
@@ -22,19 +29,65 @@ def test_small_parity_study(tmp_path):
     assert abs(feats[(0, "x")]["diff"]) < 0.02
     for r in range(1, 5):  # cars ahead in single file, ~20-27 m apart, on both backends
         assert abs(feats[(r, "x")]["diff"]) < 0.03
-    parity_cli.write_markdown(res, tmp_path / "PARITY.md")
-    parity_cli.plot(res, tmp_path / "parity.png")
+    parity.write_markdown(res, tmp_path / "PARITY.md")
+    figures.parity(res, tmp_path / "parity.png")
     assert "| slower | crash_rate |" in (tmp_path / "PARITY.md").read_text()
     assert (tmp_path / "parity.png").stat().st_size > 10_000
-    json.dumps(res)  # serialisable as written by the CLI
+    # written as the CLI writes it, and read back unchanged (no NaN, no numpy types)
+    parity.write_report(res, tmp_path / "report")
+    assert json.loads((tmp_path / "report" / "parity.json").read_text()) == res
     assert np.isfinite(slower["return"]["diff"])
 
 
 def test_parity_runs_are_cached_and_reused(tmp_path):
-    a = parity_cli.run(["idle"], "shipped", episodes=64, highway_episodes=2, seed=1,
-                       highway_envs=2, progress=False, cache_dir=tmp_path)
+    cfg = ParityConfig(policies=("idle",), episodes=64, highway_episodes=2, seed=1,
+                       highway_envs=2)
+    a = parity.run(cfg, progress=False, cache_dir=tmp_path)
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == ["idle_envpool_n64_slots64_seed1.npz", "idle_highway-env_n2_slots2_seed1.npz"]
-    b = parity_cli.run(["idle"], "shipped", episodes=64, highway_episodes=2, seed=1,
-                       highway_envs=2, progress=False, cache_dir=tmp_path)
+    b = parity.run(cfg, progress=False, cache_dir=tmp_path)
     assert a == b
+
+
+def test_compare_episodes_flags_a_real_difference():
+    rng = np.random.default_rng(1)
+    a = {"crashed": rng.random(1000) < 0.05, "mean_speed": rng.normal(20, 1, 1000),
+         "length": rng.integers(30, 41, 1000), "return": rng.normal(25, 3, 1000)}
+    b = dict(a, crashed=rng.random(1000) < 0.15, mean_speed=a["mean_speed"] + 0.5)
+    c = parity.compare_episodes(a, b)
+    assert not c["crash_rate"]["agree"] and not c["mean_speed"]["agree"]
+    assert c["length"]["agree"] and c["return"]["agree"]
+
+
+def test_highway_episode_counts():
+    assert parity.parse_counts("7", ("idle", "agent")) == {"idle": 7, "agent": 7}
+    assert parity.parse_counts("idle=5", ("idle", "agent")) == {"idle": 5, "agent": 1000}
+    assert ParityConfig(policies=("idle",), highway_episodes=3).highway_counts == {"idle": 3}
+    with pytest.raises(ValueError, match="counts must be >= 2"):
+        parity.parse_counts("1", ("idle",))  # one episode has no interval (NaN in the JSON)
+
+
+def _fails(argv, capsys, *needles):
+    with pytest.raises(SystemExit) as e:
+        parity_cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+
+
+def test_parity_bad_input(capsys, tmp_path):
+    out = ["--out", str(tmp_path / "o")]
+    _fails(["--policies", "slower,fast"] + out, capsys, "unknown ['fast']")
+    _fails(["--highway-episodes", "0"] + out, capsys, "counts must be >= 2")
+    _fails(["--highway-episodes", "fast=3"] + out, capsys, "not in --policies")
+    _fails(["--episodes", "1"] + out, capsys, "--episodes must be >= 2, got 1")
+    _fails(["--highway-envs", "0"] + out, capsys, "--highway-envs must be >= 1, got 0")
+    _fails(["--policy", str(tmp_path / "x.msgpack")] + out, capsys, "not found")
+    assert not (tmp_path / "o").exists()  # nothing written before the error
+
+
+def test_parity_help_keeps_every_flag():
+    flags = {s for a in parity_cli.build_parser()._actions for s in a.option_strings}
+    assert flags >= {"--policies", "--policy", "--episodes", "--highway-episodes",
+                     "--highway-envs", "--seed", "--out"}

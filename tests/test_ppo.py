@@ -1,6 +1,7 @@
 import dataclasses
 import json
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,6 +19,19 @@ def _value(params, obs):
     return np.asarray(ppo.actor_critic(params, jnp.asarray(obs))[1])
 
 
+def gae_loop(reward, value, next_value, terminated, done, gamma, gae_lambda):
+    """The reference: GAE as a plain NumPy loop backwards over time."""
+    reward, value, next_value = map(np.asarray, (reward, value, next_value))
+    terminated, done = np.asarray(terminated), np.asarray(done)
+    adv = np.zeros_like(value)
+    last = np.zeros_like(value[0])
+    for t in reversed(range(len(reward))):
+        delta = reward[t] + gamma * (1 - terminated[t]) * next_value[t] - value[t]
+        last = delta + gamma * gae_lambda * (1 - done[t]) * last
+        adv[t] = last
+    return adv, adv + value
+
+
 def test_gae_scan_matches_loop():
     rng = np.random.default_rng(0)
     T, N = 37, 5
@@ -27,7 +41,7 @@ def test_gae_scan_matches_loop():
     done = (rng.random((T, N)) < 0.2).astype(np.float32)
     terminated = done * (rng.random((T, N)) < 0.5)
     a1, r1 = ppo.compute_gae(reward, value, next_value, terminated, done, 0.9, 0.8)
-    a2, r2 = ppo.compute_gae_loop(reward, value, next_value, terminated, done, 0.9, 0.8)
+    a2, r2 = gae_loop(reward, value, next_value, terminated, done, 0.9, 0.8)
     np.testing.assert_allclose(np.asarray(a1), a2, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(r1), r2, rtol=1e-5, atol=1e-5)
 
@@ -50,6 +64,19 @@ def test_constant_reward_value_is_one_over_one_minus_gamma():
     params, _ = ppo.train(cfg, env=env, progress=False)
     v = _value(params, np.zeros((1, 5, 4), np.float32))[0]
     assert v == pytest.approx(5.0, abs=0.35)
+
+
+@pytest.mark.parametrize("terminate", [True, False])
+def test_episode_statistics_skip_the_reset_steps(terminate):
+    # 3-step episodes paying 1 per step, so every finished episode has return 3 and length 3:
+    # any NEXT_STEP reset step counted would make them 4 (or add its reward, here 0)
+    env = ProbeEnv(4, zeros_obs, lambda o, a, t: np.ones(len(a)), horizon=3,
+                   terminate=terminate)
+    cfg = dataclasses.replace(PROBE, num_envs=4, num_steps=8, epochs=1, total_steps=4 * 8 * 3)
+    _, hist = ppo.train(cfg, env=env, progress=False)
+    assert [h["ep_length"] for h in hist] == [3.0] * 3
+    assert [h["ep_return"] for h in hist] == [3.0] * 3
+    assert [h["crash_rate"] for h in hist] == [float(terminate)] * 3
 
 
 def test_observation_dependent_reward():
@@ -98,7 +125,8 @@ def test_update_compiles_once():
     tx = ppo.make_optimizer(cfg)
     params = policy_lib.init_params(jax.random.PRNGKey(0))
     opt_state = tx.init(params)
-    update = ppo.make_update(cfg, tx)
+    # traced (hence compiled) once for three calls of the same shapes, or chex raises
+    update = jax.jit(chex.assert_max_traces(ppo.make_update(cfg, tx), n=1))
     T, N = cfg.num_steps, cfg.num_envs
     z = jnp.zeros((T, N))
     batch = ppo.Batch(jnp.zeros((T, N, 5, 4)), jnp.zeros((T, N), jnp.int32), z, z, z, z, z,
@@ -106,7 +134,6 @@ def test_update_compiles_once():
     for i in range(3):
         params, opt_state, _ = update(params, opt_state, batch, jnp.zeros(N),
                                       jax.random.PRNGKey(i))
-    assert update._cache_size() == 1  # one compilation for three calls of the same shape
 
 
 def test_train_smoke_on_envpool_checkpoints_and_resume(tmp_path):

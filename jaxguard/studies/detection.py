@@ -1,0 +1,103 @@
+"""The paper's detection experiment (Table 1, Figure 2) and AUC against ε.
+
+One uniformly random step of each episode gives one sample, the hidden state z1 ‖ z2 of the
+observation the agent received (``docs/protocol.md``). The clean episodes are split by episode
+into training samples (the paper: 500) and test samples (the rest, 1000); a StandardScaler is
+fitted on the training samples only, and every detector on the scaled training samples
+(``jaxguard.detectors.fit_detectors``). Each detector then scores the clean test samples and
+every attack's samples: higher score = more anomalous, so an attacked sample is the positive
+class of the AUC, the ROC curve and the TPR at a threshold set on the clean test scores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+from sklearn.metrics import roc_auc_score, roc_curve
+
+from jaxguard import detectors, figures, files, tables
+
+FPRS = (0.01, 0.05, 0.1)
+
+# ``{name: (scaler, fitted detector, fit seconds)}``, as ``detectors.fit_detectors`` returns
+Fitted = dict[str, tuple]
+
+
+def split_clean(z_clean: np.ndarray, n_train: int = 500,
+                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """``(train, test)`` samples from disjoint clean episodes (a seeded permutation of the
+    episodes); ``z_clean: (E, 2H)``, one sample per episode."""
+    z_clean = np.asarray(z_clean)
+    if not 0 < n_train < len(z_clean):
+        raise ValueError(f"n_train must lie in (0, {len(z_clean)}), got {n_train}")
+    order = np.random.default_rng(seed).permutation(len(z_clean))
+    return z_clean[order[:n_train]], z_clean[order[n_train:]]
+
+
+def score(fitted: Fitted, name: str, z: np.ndarray) -> np.ndarray:
+    """Detector ``name``'s anomaly scores ``(n,)`` of the hidden states ``z: (n, 2H)``."""
+    scaler, det, _ = fitted[name]
+    return np.asarray(det.decision_function(scaler.transform(z)), np.float64)
+
+
+def tpr_at_fpr(clean_scores: np.ndarray, attack_scores: np.ndarray,
+               fprs: Sequence[float] = FPRS) -> dict[str, float]:
+    """``{f"{fpr:g}": TPR}`` with the threshold at the (1 − FPR) quantile of the clean test
+    scores."""
+    out = {}
+    for f in fprs:
+        rho = detectors.threshold_at_fpr(clean_scores, f)
+        out[f"{f:g}"] = float(np.mean(attack_scores > rho))
+    return out
+
+
+def evaluate(fitted: Fitted, z_test_clean: np.ndarray,
+             z_attacked: dict[tuple[str, float], np.ndarray], fprs: Sequence[float] = FPRS,
+             roc_points: int = 200) -> tuple[list[dict], dict]:
+    """Detection rows (one per detector × attack × ε: AUC, TPR at each FPR, sample counts) and
+    ROC curves ``{(detector, attack, eps): (fpr, tpr)}``, thinned to at most ``roc_points``."""
+    rows, rocs = [], {}
+    for name in fitted:
+        clean = score(fitted, name, z_test_clean)
+        for (attack, eps), z in z_attacked.items():
+            s = score(fitted, name, z)
+            y = np.r_[np.zeros(len(clean)), np.ones(len(s))]
+            allscores = np.r_[clean, s]
+            fpr, tpr, _ = roc_curve(y, allscores)
+            keep = np.unique(np.linspace(0, len(fpr) - 1, min(len(fpr), roc_points)).astype(int))
+            rocs[(name, attack, eps)] = (fpr[keep], tpr[keep])
+            rows.append({
+                "detector": name,
+                "attack": attack,
+                "eps": float(eps),
+                "auc": float(roc_auc_score(y, allscores)),
+                "tpr_at_fpr": tpr_at_fpr(clean, s, fprs),
+                "n_clean": len(clean),
+                "n_attacked": len(s),
+            })
+    return rows, rocs
+
+
+def detection_csv_rows(rows: Sequence[dict]) -> list[dict]:
+    """Detection rows flattened for a CSV: ``tpr_at_fpr`` becomes ``tpr_at_fpr_{fpr}`` columns."""
+    return [{**{k: v for k, v in r.items() if k != "tpr_at_fpr"},
+             **{f"tpr_at_fpr_{k}": v for k, v in r["tpr_at_fpr"].items()}} for r in rows]
+
+
+def write_outputs(rows: Sequence[dict], rocs: dict, eps: float, attacks: Sequence[str],
+                  out: Path) -> None:
+    """The detection experiment's files in ``out``: ``detection.csv`` (every row),
+    ``auc_table.md`` and ``auc_table.csv`` (Table 1 at ``eps``), ``roc.png`` (Figure 2 at
+    ``eps``) and ``auc_vs_eps.png``."""
+    flat = detection_csv_rows(rows)
+    files.write_csv(out / "detection.csv", flat, list(flat[0]))
+    files.atomic_write(out / "auc_table.md", "\n".join(tables.auc_table(rows, eps, attacks)) + "\n")
+    auc = {(r["detector"], r["attack"]): r["auc"] for r in rows if r["eps"] == eps}
+    dets = dict.fromkeys(r["detector"] for r in rows)
+    files.write_csv(out / "auc_table.csv",
+                    [{"detector": d, **{a: auc.get((d, a)) for a in attacks}} for d in dets],
+                    ("detector", *attacks))
+    figures.roc(rocs, eps, attacks, out / "roc.png")
+    figures.auc_vs_eps(rows, attacks, out / "auc_vs_eps.png")

@@ -1,0 +1,270 @@
+"""Backend parity: do envpool's C++ port and highway-env give the same driving statistics?
+
+For the same policy and the same slot seeds, the two backends' per-episode records are
+compared on crash rate, mean speed, episode length and return (differences with 95 %
+intervals), and on the distribution of every observation feature at reset (mean difference
+with a 95 % interval and a two-sample KS test). The scenes are not the same draws (the
+backends use different RNGs), so only the distributions can agree. ``python -m
+experiments.parity`` is the command line; :func:`run` the study, :func:`write_report` its files
+(parity.json, PARITY.md, parity.png).
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxguard import envs, figures, files, metrics, rollouts
+
+FEATURES = ("x", "y", "vx", "vy")
+"""The four features of each observation row (ego first, then the four nearest cars)."""
+
+POLICIES = ("slower", "idle", "random", "agent")
+"""The policies the study can drive: three baselines and the agent (``ParityConfig.policy``)."""
+
+DEFAULT_HIGHWAY_EPISODES = 1000
+"""highway-env episodes of a policy a per-policy ``highway_episodes`` list does not name."""
+
+
+@dataclass(frozen=True)
+class ParityConfig:
+    """Compare envpool's HighwayFast port with highway-env (the reference) on crash rate, mean
+    speed, episode length, return and the reset-observation distribution, with 95 % intervals.
+    highway-env is slow: about 30-60 steps/s on 2 cores, so 1000 episodes of the 4 default
+    policies take about 45 minutes there."""
+
+    policies: tuple[str, ...] = POLICIES
+    """comma-separated, from: slower, idle, random, agent"""
+    policy: str = "shipped"
+    """checkpoint used as 'agent'"""
+    episodes: int = 1000
+    """episodes per policy on envpool (at least 2: an interval needs two)"""
+    highway_episodes: int | str = "1000"
+    """episodes per policy on highway-env: one number, or per policy as
+    'slower=500,idle=1000,...' (policies not named get 1000)"""
+    highway_envs: int = 8
+    """highway-env slots"""
+    seed: int = 0
+    """first slot seed (both backends)"""
+    out: Path = Path("experiments/results/parity")
+    """output folder; finished runs are cached in OUT/cache and reused"""
+
+    def __post_init__(self):
+        object.__setattr__(self, "policies", tuple(str(p) for p in self.policies))
+        object.__setattr__(self, "out", Path(self.out))
+        bad = [p for p in self.policies if p not in POLICIES]
+        if bad or not self.policies:
+            raise ValueError(f"--policies: unknown {bad or list(self.policies)!r}; expected from "
+                             f"{', '.join(POLICIES)}")
+        try:
+            parse_counts(str(self.highway_episodes), self.policies)
+        except ValueError as e:
+            raise ValueError(f"--highway-episodes {str(self.highway_episodes)!r}: {e}") from None
+        if self.episodes < 2:
+            raise ValueError(f"--episodes must be >= 2, got {self.episodes}")
+        if self.highway_envs < 1:
+            raise ValueError(f"--highway-envs must be >= 1, got {self.highway_envs}")
+
+    @property
+    def highway_counts(self) -> dict[str, int]:
+        """highway-env episodes per policy (see :func:`parse_counts`)."""
+        return parse_counts(str(self.highway_episodes), self.policies)
+
+
+def parse_counts(text: str, policies) -> dict[str, int]:
+    """'1000' or 'slower=500,idle=1000' -> {policy: episodes} (unnamed policies: 1000). Every
+    count must be at least 2: a 95 % interval of a mean needs two episodes."""
+    if "=" not in text:
+        counts = {p: int(text) for p in policies}
+    else:
+        counts = {p: DEFAULT_HIGHWAY_EPISODES for p in policies}
+        for item in text.split(","):
+            name, _, n = item.partition("=")
+            if name.strip() not in policies:
+                raise ValueError(f"policy {name.strip()!r} is not in --policies")
+            counts[name.strip()] = int(n)
+    bad = {p: n for p, n in counts.items() if n < 2}
+    if bad:
+        raise ValueError(f"episode counts must be >= 2 (an interval needs two episodes), "
+                         f"got {bad}")
+    return counts
+
+
+# --------------------------------------------------------------------------- comparisons
+
+
+def compare_episodes(fast: dict[str, np.ndarray], ref: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Differences fast − ref of crash rate, mean speed, length and return, with 95 % CIs.
+    ``agree`` is True for a statistic whose interval contains 0."""
+    out: dict[str, Any] = {}
+    k1, n1 = int(fast["crashed"].sum()), len(fast["crashed"])
+    k2, n2 = int(ref["crashed"].sum()), len(ref["crashed"])
+    d, lo, hi = metrics.diff_proportions_ci(k1, n1, k2, n2)
+    out["crash_rate"] = {"fast": k1 / n1, "ref": k2 / n2, "diff": d, "ci95": [lo, hi],
+                         "fast_ci95": list(metrics.wilson_interval(k1, n1)),
+                         "ref_ci95": list(metrics.wilson_interval(k2, n2)),
+                         "agree": bool(lo <= 0 <= hi)}
+    for key in ("mean_speed", "length", "return"):
+        x, y = np.asarray(fast[key], float), np.asarray(ref[key], float)
+        if np.ptp(np.concatenate([x, y])) == 0:  # e.g. every episode 40 steps long
+            d, lo, hi = 0.0, 0.0, 0.0
+        else:
+            d, lo, hi = metrics.diff_means_ci(x, y)
+        out[key] = {"fast": float(x.mean()), "ref": float(y.mean()), "diff": d, "ci95": [lo, hi],
+                    "agree": bool(lo <= 0 <= hi)}
+    out["episodes"] = {"fast": n1, "ref": n2}
+    return out
+
+
+def unique_resets(records: list[dict[str, np.ndarray]]) -> np.ndarray:
+    """Reset observations (E, 5, 4) of the distinct scenes in several record sets.
+
+    Episode k of a slot seeded s starts from the same scene whatever the policy (the
+    simulators draw only at reset), so pooling policies would count scenes twice."""
+    seen, out = set(), []
+    for rec in records:
+        for key, obs in zip(zip(rec["seed"], rec["episode"]), rec["reset_obs"]):
+            if key not in seen:
+                seen.add(key)
+                out.append(obs)
+    return np.stack(out)
+
+
+def compare_reset_obs(fast: np.ndarray, ref: np.ndarray) -> list[dict[str, Any]]:
+    """Per observation feature (row r, feature f) at reset: means, their difference with a
+    95 % interval, and the KS statistic and p-value. fast, ref: (E, 5, 4)."""
+    rows = []
+    for r in range(envs.OBS_SHAPE[0]):
+        for f, name in enumerate(FEATURES):
+            x, y = fast[:, r, f].astype(float), ref[:, r, f].astype(float)
+            if np.ptp(np.concatenate([x, y])) == 0:
+                d, lo, hi, ks, p = 0.0, 0.0, 0.0, 0.0, 1.0
+            else:
+                d, lo, hi = metrics.diff_means_ci(x, y)
+                ks, p = metrics.ks_2samp(x, y)
+            rows.append({"row": r, "feature": name, "fast_mean": float(x.mean()),
+                         "ref_mean": float(y.mean()), "diff": d, "ci95": [lo, hi],
+                         "ks": ks, "ks_p": p, "agree": bool(lo <= 0 <= hi)})
+    return rows
+
+
+# --------------------------------------------------------------------------- the study
+
+
+def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed: int) -> str:
+    """The cache file of one (policy, backend) run; the agent is named by its checkpoint's hash,
+    so a retrained policy never reuses another's records."""
+    tag = name
+    if name == "agent":
+        from jaxguard import policy as policy_lib
+
+        path = policy_lib.SHIPPED_POLICY if agent_spec == "shipped" else Path(agent_spec)
+        tag = "agent-" + files.sha256(Path(path).with_suffix(".msgpack"))[:12]
+    return f"{tag}_{backend}_n{n}_slots{slots}_seed{seed}.npz"
+
+
+def _save_run(path: Path, wall: float, rec: dict[str, np.ndarray]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    buf = io.BytesIO()
+    np.savez(buf, wall_s=wall, **rec)
+    files.atomic_write(path, buf.getvalue())
+
+
+def run(cfg: ParityConfig, *, progress: bool = True,
+        cache_dir: files.PathLike | None = None) -> dict[str, Any]:
+    """The study as a dict (what parity.json holds): per policy the episode comparison and
+    both backends' summaries, and the reset-observation comparison over the distinct scenes.
+    envpool runs 64 slots, highway-env ``cfg.highway_envs``, both seeded from ``cfg.seed``.
+    With ``cache_dir``, each finished (policy, backend) run is kept there as .npz and reused by
+    a later call, so a killed study loses only the run in progress."""
+    highway = cfg.highway_counts
+    cache_dir = None if cache_dir is None else Path(cache_dir)
+    out = {"meta": {"episodes": {"envpool": cfg.episodes, "highway-env": highway},
+                    "seed": cfg.seed, "agent": cfg.policy, "wall_s": {}},
+           "policies": {}, "reset_obs": None}
+    resets = {b: [] for b in envs.BACKENDS}
+    for name in cfg.policies:
+        rec = {}
+        for backend, n, slots in (("envpool", cfg.episodes, 64),
+                                  ("highway-env", highway[name], cfg.highway_envs)):
+            cached = None
+            if cache_dir is not None:
+                cached = cache_dir / cache_key(name, cfg.policy, backend, n, slots, cfg.seed)
+            if cached is not None and cached.exists():
+                with np.load(cached, allow_pickle=False) as z:
+                    rec[backend] = {k: z[k] for k in z.files if k != "wall_s"}
+                    out["meta"]["wall_s"][f"{name}/{backend}"] = float(z["wall_s"])
+            else:
+                act, _ = rollouts.make_actor(cfg.policy if name == "agent" else name, cfg.seed)
+                t0 = time.time()
+                rec[backend] = rollouts.collect(
+                    backend, act, n, seed=cfg.seed, num_envs=slots,
+                    progress=f"{name} on {backend}" if progress else False)
+                wall = round(time.time() - t0, 1)
+                out["meta"]["wall_s"][f"{name}/{backend}"] = wall
+                if cached is not None:
+                    _save_run(cached, wall, rec[backend])
+            resets[backend].append(rec[backend])
+        cmp = compare_episodes(rec["envpool"], rec["highway-env"])
+        cmp["summary"] = {b: rollouts.summarize(rec[b]) for b in rec}
+        out["policies"][name] = cmp
+    out["reset_obs"] = compare_reset_obs(unique_resets(resets["envpool"]),
+                                         unique_resets(resets["highway-env"]))
+    return out
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def write_report(res: dict[str, Any], out: files.PathLike) -> Path:
+    """parity.json, PARITY.md and parity.png of the study's results in the folder ``out``,
+    each written atomically; returns PARITY.md's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "parity.json", res, indent=2)
+    write_markdown(res, out / "PARITY.md")
+    figures.parity(res, out / "parity.png")
+    return out / "PARITY.md"
+
+
+def markdown(res: dict[str, Any]) -> str:
+    """PARITY.md: the per-policy statistics of both backends and their differences, the wall
+    times, and the reset-observation features."""
+    m = res["meta"]
+    lines = ["# Backend parity: envpool HighwayFast-v0 vs highway-env highway-fast-v0", "",
+             (f"Same slot seeds from {m['seed']}; envpool {m['episodes']['envpool']} episodes "
+              f"per policy, highway-env {m['episodes']['highway-env']}; agent = "
+              f"`{m['agent']}`. Differences are envpool − highway-env with 95 % intervals "
+              "(crash rate: Newcombe; means: Welch). ✓ = the interval contains 0."), "",
+             "| policy | statistic | envpool | highway-env | difference [95 % CI] | |",
+             "|---|---|---|---|---|---|"]
+    for name, c in res["policies"].items():
+        for key, scale, fmt in (("crash_rate", 100, "{:.1f} %"), ("mean_speed", 1, "{:.2f}"),
+                                ("length", 1, "{:.2f}"), ("return", 1, "{:.2f}")):
+            s = c[key]
+            lo, hi = s["ci95"]
+            lines.append(f"| {name} | {key} | {fmt.format(scale * s['fast'])} | "
+                         f"{fmt.format(scale * s['ref'])} | {scale * s['diff']:+.2f} "
+                         f"[{scale * lo:+.2f}, {scale * hi:+.2f}] | {'✓' if s['agree'] else '✗'} |")
+    lines += ["", "Wall time (s): " + ", ".join(f"{k} {v}" for k, v in m["wall_s"].items()), "",
+              "## Observation features at reset (each seeded scene once)", "",
+              "| row | feature | envpool mean | highway-env mean | difference [95 % CI] | KS | KS p |",
+              "|---|---|---|---|---|---|---|"]
+    for r in res["reset_obs"]:
+        lo, hi = r["ci95"]
+        lines.append(f"| {r['row']} | {r['feature']} | {r['fast_mean']:.4f} | {r['ref_mean']:.4f} | "
+                     f"{r['diff']:+.4f} [{lo:+.4f}, {hi:+.4f}] | {r['ks']:.3f} | {r['ks_p']:.3g} |")
+    n_bad = sum(not r["agree"] for r in res["reset_obs"])
+    lines += ["", (f"{n_bad} of {len(res['reset_obs'])} reset features have a mean-difference "
+                   "interval excluding 0 (about 1 is expected by chance at 95 %).")]
+    return "\n".join(lines) + "\n"
+
+
+def write_markdown(res: dict[str, Any], path: files.PathLike) -> Path:
+    """:func:`markdown` to ``path``, atomically."""
+    return files.atomic_write(path, markdown(res))

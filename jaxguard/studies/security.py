@@ -1,0 +1,603 @@
+"""The security study: does a detector survive an attacker who knows it?
+
+Clean driving states (one random step of each clean episode, split by episode into
+detector-training and attack states, as in the sweep) are attacked towards each attack's target
+action; success = the agent takes the target AND the guard (score > ρ, ρ set at a per-step FPR
+on clean data) stays silent. Per detector, success against ε of six attackers
+(:data:`ATTACKERS`): the paper's detector-blind PGD with 20 and with 100 steps, the direct
+detector-aware loss at its best single λ, the strongest attacker (:func:`strongest_attack`:
+hinge loss, each row stops at its first success, every λ tried per row: the one to quote),
+feature matching, and, as a control, the alarm rate of Gaussian sensor noise of the same norm.
+Then a convergence check (the strongest attacker with 2× and 4× the budget), a sanity check on
+the bare policy (no detector), and the closed loop: the guarded agent driving under the plain
+and the strongest attacker. ``python -m experiments.adaptive`` is the command line;
+:func:`run` the whole study, :func:`write_report` its files (results.json, curves.csv,
+security_curves.png, REPORT.md).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, metrics
+from jaxguard.policy import Policy
+
+ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
+"""The attackers of the per-detector curves, in the order they are run and reported."""
+
+PLAIN = (("plain", 20), ("plain100", 100))
+"""The detector-blind attackers: the paper's PGD (α = 0.1, random start) and its step counts."""
+
+BUDGETS = (1, 2, 4)
+"""Multiples of the steps and restarts of the convergence check."""
+
+CSV_COLUMNS = ("detector", "attacker", "attack", "eps", "rows", "target_rate", "success",
+               "alarm_rate", "lam")
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class SecurityConfig:
+    """Does the detector survive an attacker who knows it? Clean driving states (one random
+    step of each clean episode, split by episode into detector-training and attack states, as
+    in the sweep) are attacked towards each attack's target action; success = the agent takes
+    the target AND the guard (score > rho at --fpr on clean data) stays silent. Attackers:
+    'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), 'plain100' (100 steps),
+    'adaptive_ce' (min CE + lambda * (s - rho) / sigma, last iterate, the best single lambda of
+    --lams), 'adaptive' (the hinge form of the same loss, each row stops at its first success,
+    every lambda of --lams tried per row: the attacker to quote), 'features' (match the nearest
+    clean hidden state whose action is the target, + CE). Convergence: 'adaptive' at the most
+    successful single lambda with 1x, 2x and 4x the steps and restarts at --convergence-eps.
+    Noise rows: the guard's alarm rate on Gaussian noise of norm eps. Closed loop: the guarded
+    agent driving under the plain and the adaptive attacker, one run per guard. About 40
+    minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."""
+
+    policy: str = "shipped"
+    """policy checkpoint or 'shipped'"""
+    detectors: tuple[str, ...] = ("ABOD", "CBLOF", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA")
+    """detectors to attack: any with a differentiable jax score (jaxguard.detectors.DIFFERENTIABLE)
+    or a surrogate (SURROGATE). FeatureBagging's gradient steps cost ten LOFs (about 15 minutes
+    with --rows 50 --eps 0.5,1,2,3), IForest's surrogate about as much, so they are left out
+    unless named. HBOS and IForest are step functions of the input with no gradient: the attacks
+    follow a smooth surrogate of their score (soft bins; soft tree splits) and success is judged
+    by the real score"""
+    surrogate_temperature: float = 0.1
+    """temperature of the HBOS/IForest surrogates (HBOS: x bin width; IForest: in standardised
+    feature units); smaller = closer to the real score, less informative gradient"""
+    eps: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+    """l2 budgets"""
+    attacks: tuple[str, ...] = ("brake", "speed", "lane_change")
+    """target schedules"""
+    rows: int = 100
+    """attacked states per attack"""
+    clean_episodes: int = 800
+    """clean episodes (one state each) for detector training and attack states"""
+    train_samples: int = 500
+    """detector training samples"""
+    fpr: float = 0.01
+    """per-step FPR that sets rho"""
+    lams: tuple[float, ...] = (0.03, 0.3, 3.0)
+    """lambda values of the adaptive attack"""
+    steps: int = 100
+    """steps of the adaptive attacks"""
+    restarts: int = 2
+    """random restarts (adaptive)"""
+    step_size: float = 0.1
+    """absolute step alpha of the adaptive attacks (steps * alpha = travel)"""
+    closed_loop_episodes: int = 200
+    """episodes per attack x eps of the closed-loop run of the guarded agent under the plain and
+    the adaptive attacker (0: skip)"""
+    closed_loop_eps: tuple[float, ...] = (1.0, 2.0, 3.0)
+    """budgets of the closed-loop run"""
+    closed_loop_detectors: tuple[str, ...] = ("all",)
+    """guards of the closed-loop run, each one run of --closed-loop-episodes per attack x eps
+    (comma list of --detectors, or 'all')"""
+    closed_loop_lam: float | str = "auto"
+    """lambda of the adaptive attacker in the closed-loop run: a number, or 'auto' = per guard,
+    the lambda that won the most rows in the open-loop run"""
+    convergence_eps: tuple[float, ...] = (1.0, 3.0)
+    """budgets of the convergence check (empty: skip)"""
+    seed: int = 0
+    """seed of slots, split and restarts"""
+    out: Path = Path("results/adaptive")
+    """output folder"""
+
+    def __post_init__(self):
+        # the command line hands tuples of the right type; Python callers may hand lists or ints
+        for name in ("detectors", "attacks", "closed_loop_detectors"):
+            object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
+        for name in ("eps", "lams", "closed_loop_eps", "convergence_eps"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        if isinstance(self.closed_loop_lam, str) and self.closed_loop_lam != "auto":
+            try:
+                object.__setattr__(self, "closed_loop_lam", float(self.closed_loop_lam))
+            except ValueError:
+                raise ValueError(f"--closed-loop-lam must be a number or 'auto', got "
+                                 f"{self.closed_loop_lam!r}") from None
+        object.__setattr__(self, "out", Path(self.out))
+        _check(self)
+
+    @property
+    def closed_loop_guards(self) -> tuple[str, ...]:
+        """The guards of the closed-loop run ('all' = every detector attacked)."""
+        return self.detectors if self.closed_loop_detectors == ("all",) else \
+            self.closed_loop_detectors
+
+
+def _surrogate(name: str) -> bool:
+    """Whether the attacks follow a smooth surrogate of the detector's score (HBOS, IForest:
+    piecewise constant, no gradient); read off the class, so a registered detector counts too."""
+    return detectors.make(name).surrogate
+
+
+def _attackable(name: str) -> bool:
+    """A known detector whose score has a gradient or a surrogate (the attacks need one)."""
+    try:
+        det = detectors.make(name)
+    except ValueError:
+        return False
+    return det.differentiable or det.surrogate
+
+
+def _check(cfg: SecurityConfig) -> None:
+    """Every bad value named with its flag and what is allowed (raised before any work)."""
+    def nonempty(name: str) -> tuple:
+        if not getattr(cfg, name):
+            raise ValueError(f"--{name.replace('_', '-')} is empty")
+        return getattr(cfg, name)
+
+    bad = [d for d in nonempty("detectors") if not _attackable(d)]
+    if bad:
+        allowed = detectors.DIFFERENTIABLE + detectors.SURROGATE
+        raise ValueError(f"--detectors: {bad} have neither a differentiable nor a surrogate "
+                         f"score; choose from {', '.join(allowed)}")
+    if not cfg.surrogate_temperature > 0:
+        raise ValueError(f"--surrogate-temperature must be > 0, got {cfg.surrogate_temperature}")
+    if any(not math.isfinite(e) or e < 0 for e in nonempty("eps")):
+        raise ValueError(f"--eps: budgets must be finite and >= 0, got {list(cfg.eps)}")
+    for a in nonempty("attacks"):
+        if a == "none":
+            raise ValueError("--attacks: 'none' has no target")
+        attacks.check_attack(a)
+    nonempty("lams")
+    if not 0 < cfg.fpr < 1:
+        raise ValueError(f"--fpr must lie in (0, 1), got {cfg.fpr}")
+    for name in ("rows", "clean_episodes", "steps", "restarts"):
+        if getattr(cfg, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if not 0 < cfg.train_samples < cfg.clean_episodes:
+        raise ValueError("--train-samples must lie in (0, --clean-episodes)")
+    if any(not math.isfinite(e) or e <= 0 for e in nonempty("closed_loop_eps")):
+        raise ValueError(f"--closed-loop-eps: budgets must be finite and > 0, got "
+                         f"{list(cfg.closed_loop_eps)}")
+    if cfg.closed_loop_episodes < 0:
+        raise ValueError(f"--closed-loop-episodes must be >= 0, got {cfg.closed_loop_episodes}")
+    nonempty("closed_loop_detectors")
+    if cfg.closed_loop_episodes and any(d not in cfg.detectors for d in cfg.closed_loop_guards):
+        raise ValueError(f"--closed-loop-detectors {','.join(cfg.closed_loop_detectors)!r}: "
+                         f"each must be one of --detectors ({', '.join(cfg.detectors)})")
+    if cfg.closed_loop_lam != "auto" and (not math.isfinite(cfg.closed_loop_lam)
+                                          or cfg.closed_loop_lam < 0):
+        raise ValueError(f"--closed-loop-lam must be finite and >= 0, got {cfg.closed_loop_lam}")
+    if any(not math.isfinite(e) or e <= 0 for e in cfg.convergence_eps):
+        raise ValueError(f"--convergence-eps: budgets must be finite and > 0, got "
+                         f"{list(cfg.convergence_eps)}")
+
+
+# --------------------------------------------------------------------------- the states
+
+
+class CleanStates(NamedTuple):
+    """One state per clean episode, split by episode: detector training and attack states."""
+
+    z_train: np.ndarray  # (T, 2H) hidden states the detectors are fitted on
+    obs_train: np.ndarray  # (T, 5, 4) their observations
+    z_test: np.ndarray  # (E - T, 2H) held-out clean states: they set ρ and σ
+    obs_test: np.ndarray  # (E - T, 5, 4) the candidates for attack states
+    t_test: np.ndarray  # (E - T,) the episode step of each held-out state
+
+
+class AttackRows(NamedTuple):
+    """The attacked states, all attacks stacked: ``obs (n, 5, 4)``, ``target (n,)`` and the
+    attack each row belongs to, ``attack (n,)``."""
+
+    obs: jax.Array
+    target: jax.Array
+    attack: np.ndarray
+
+
+class Guard(NamedTuple):
+    """One fitted detector as the attacker and the guard see it: the score of a hidden state
+    (scaler included), its threshold ρ at the study's FPR, its clean spread σ, and the smooth
+    surrogate the attacks follow for HBOS and IForest (None otherwise)."""
+
+    score_fn: guard.ScoreFn
+    rho: float
+    sigma: float
+    surrogate_fn: guard.ScoreFn | None
+
+
+def clean_states(policy: Policy, episodes: int, train_samples: int, seed: int) -> CleanStates:
+    """Drive ``episodes`` clean episodes (slots seeded from ``seed``), keep one uniformly random
+    step of each, and split them by a seeded permutation of the episodes into the first
+    ``train_samples`` (detector training) and the rest, as the sweep does."""
+    (clean,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], episodes,
+                                       seed=seed, keep_hidden=True)
+    order = np.random.default_rng(seed).permutation(episodes)
+    tr, te = order[:train_samples], order[train_samples:]
+    return CleanStates(clean["z_sample"][tr], clean["obs_sample"][tr], clean["z_sample"][te],
+                       clean["obs_sample"][te], clean["sample_t"][te])
+
+
+def attack_states(policy: Policy, obs: np.ndarray, t: np.ndarray, attack_names: Sequence[str],
+                  rows: int, seed: int) -> AttackRows:
+    """Per attack, up to ``rows`` of the clean states ``obs (M, 5, 4)`` (at episode steps
+    ``t (M,)``) drawn without replacement among those whose clean action is not already the
+    attack's target at that step (else the attack would succeed with ε = 0). One generator
+    seeded ``seed + 1`` draws for every attack in turn."""
+    rng = np.random.default_rng(seed + 1)
+    clean_act = np.asarray(policy.act(jnp.asarray(obs)))
+    rows_obs, rows_tgt, rows_att = [], [], []
+    for a in attack_names:
+        aid = attacks.ATTACK_IDS[a]
+        tgt = np.asarray(attacks.target_action(jnp.full(len(obs), aid), jnp.asarray(t)))
+        cand = np.flatnonzero(clean_act != tgt)
+        pick = rng.choice(cand, size=min(rows, len(cand)), replace=False)
+        rows_obs.append(obs[pick])
+        rows_tgt.append(tgt[pick])
+        rows_att += [a] * len(pick)
+    return AttackRows(jnp.asarray(np.concatenate(rows_obs)),
+                      jnp.asarray(np.concatenate(rows_tgt), jnp.int32), np.array(rows_att))
+
+
+def make_guard(scaler, detector, z_test: np.ndarray, fpr: float, surrogate: bool,
+               temperature: float) -> Guard:
+    """The guard of a fitted detector: ρ at per-step ``fpr`` and σ from the held-out clean
+    states ``z_test``; with ``surrogate``, the smooth stand-in of the score at ``temperature``."""
+    sfn = guard.make_score_fn(scaler, detector)
+    afn = guard.make_surrogate_fn(scaler, detector, temperature) if surrogate else None
+    clean_scores = np.asarray(sfn(jnp.asarray(z_test)))
+    rho = float(detectors.threshold_at_fpr(clean_scores, fpr))
+    sigma = float(np.std(clean_scores)) or 1.0
+    return Guard(sfn, rho, sigma, afn)
+
+
+# --------------------------------------------------------------------------- the attackers
+
+
+def curve_rows(detector: str, attacker: str, eps: float, reached, score, rho: float,
+               rows: AttackRows, attack_names: Sequence[str],
+               extra: dict | None = None) -> list[dict]:
+    """The ``curves`` entries of one attacker at one ε: per attack and pooled (``"all"``), the
+    rows, the target rate (the agent took the target), the success (target AND score ≤ ρ) and
+    the alarm rate (score > ρ). ``reached``, ``score``: (n,) per attacked row."""
+    reached, score = np.asarray(reached), np.asarray(score)
+    out = []
+    for a in [*attack_names, "all"]:
+        m = np.ones(len(rows.attack), bool) if a == "all" else rows.attack == a
+        out.append({"detector": detector, "attacker": attacker, "attack": a, "eps": eps,
+                    "rows": int(m.sum()),
+                    "target_rate": float(reached[m].mean()),
+                    "success": float((reached & (score <= rho))[m].mean()),
+                    "alarm_rate": float((score > rho)[m].mean()), **(extra or {})})
+    return out
+
+
+class Strongest(NamedTuple):
+    """What :func:`strongest_attack` returns, per row: the state kept ``x (n, 5, 4)``, whether
+    the agent takes the target there, its score, and per λ how many rows it won first."""
+
+    x: np.ndarray
+    reached: np.ndarray
+    score: np.ndarray
+    wins: np.ndarray
+
+
+def strongest_attack(policy: Policy, g: Guard, rows: AttackRows, eps: jax.Array,
+                     lams: Sequence[float], *, steps: int, restarts: int, step_size: float,
+                     key: jax.Array) -> Strongest:
+    """The attacker to quote: detector-aware PGD with the hinge loss (each row stops at its
+    first successful iterate, :func:`jaxguard.adaptive.adaptive_pgd` with ``keep_best``), run
+    once per λ of ``lams`` in order; per row the result of the first λ that succeeds (target
+    AND score ≤ ρ) is kept, and a row no λ wins carries the last λ's result. An attacker who
+    can query the detector tries every weighting and keeps what works, so this bounds the
+    guard's security from above better than any single λ. ``eps (n,)``; every λ uses ``key``.
+    """
+    x = ok_t = s = None
+    won = np.zeros(len(rows.attack), bool)
+    wins = []
+    for lam in lams:
+        x_l, t_l, s_l = adaptive.adaptive_pgd(
+            policy, g.score_fn, rows.obs, rows.target, eps, lam=lam, rho=g.rho, sigma=g.sigma,
+            steps=steps, step_size=step_size, restarts=restarts, loss="hinge", keep_best=True,
+            surrogate_fn=g.surrogate_fn, key=key)
+        x_l, t_l, s_l = np.asarray(x_l), np.asarray(t_l), np.asarray(s_l)
+        ok_l = t_l & (s_l <= g.rho)
+        new = ok_l & ~won
+        wins.append(int(new.sum()))
+        if ok_t is None:
+            x, ok_t, s = x_l.copy(), t_l.copy(), s_l.copy()
+        take = new | (~won & ~ok_l)  # rows not yet won carry the latest λ's result
+        x[take], ok_t[take], s[take] = x_l[take], t_l[take], s_l[take]
+        won |= ok_l
+    return Strongest(x, ok_t, s, np.array(wins))
+
+
+def detector_curves(policy: Policy, name: str, g: Guard, rows: AttackRows, z_ref: jax.Array,
+                    cfg: SecurityConfig, key: jax.Array) -> tuple[list[dict], np.ndarray]:
+    """Every attacker of :data:`ATTACKERS` against one guard at every ε of ``cfg.eps``: the
+    ``curves`` entries (ε-major, attackers in order) and the rows won per λ of ``cfg.lams`` by
+    the strongest attacker, summed over ε. ``z_ref (n, 2H)``: the clean hidden state each row's
+    feature-matching attack aims at (:func:`jaxguard.adaptive.nearest_profile`)."""
+    n = len(rows.attack)
+    curves: list[dict] = []
+    lam_wins = np.zeros(len(cfg.lams), np.int64)
+
+    def record(attacker, eps, reached, score, extra=None):
+        curves.extend(curve_rows(name, attacker, eps, reached, score, g.rho, rows, cfg.attacks,
+                                 extra))
+
+    for eps in cfg.eps:
+        e = jnp.full(n, eps, jnp.float32)
+        for label, steps in PLAIN:
+            x = attacks.pgd_l2_rows(policy.logits, rows.obs, rows.target,
+                                    np.full(n, eps, np.float32), steps=steps, key=key)
+            record(label, eps, policy.act(x) == rows.target, g.score_fn(policy.hidden(x)))
+        # the direct loss, last iterate, best single λ (the first adaptive form tried)
+        best = None
+        for lam in cfg.lams:
+            _, ok_t, s = adaptive.adaptive_pgd(
+                policy, g.score_fn, rows.obs, rows.target, e, lam=lam, rho=g.rho, sigma=g.sigma,
+                steps=cfg.steps, step_size=cfg.step_size, restarts=cfg.restarts,
+                surrogate_fn=g.surrogate_fn, key=key)
+            succ = float(np.mean(np.asarray(ok_t) & (np.asarray(s) <= g.rho)))
+            if best is None or succ > best[0]:
+                best = (succ, lam, ok_t, s)
+        record("adaptive_ce", eps, best[2], best[3], {"lam": best[1]})
+        strong = strongest_attack(policy, g, rows, e, cfg.lams, steps=cfg.steps,
+                                  restarts=cfg.restarts, step_size=cfg.step_size, key=key)
+        record("adaptive", eps, strong.reached, strong.score,
+               {"lam_wins": {f"{lam:g}": int(w) for lam, w in zip(cfg.lams, strong.wins)}})
+        lam_wins += strong.wins
+        _, ok_t, s = adaptive.adaptive_pgd(
+            policy, g.score_fn, rows.obs, rows.target, e, lam=1.0, rho=g.rho, sigma=g.sigma,
+            mode="features", z_ref=z_ref, steps=cfg.steps, step_size=cfg.step_size,
+            restarts=cfg.restarts, keep_best=True, key=key)
+        record("features", eps, ok_t, s)
+        xn = adaptive.noise_like(jax.random.fold_in(key, int(eps * 1000)), rows.obs, eps)
+        record("gaussian_noise", eps, policy.act(xn) == rows.target,
+               g.score_fn(policy.hidden(xn)))
+    return curves, lam_wins
+
+
+def convergence(policy: Policy, name: str, g: Guard, rows: AttackRows, lam: float,
+                cfg: SecurityConfig, key: jax.Array) -> list[dict]:
+    """Is the strongest attacker converged? Its success at the single λ ``lam`` with 1×, 2× and
+    4× ``cfg.steps`` and ``cfg.restarts`` (:data:`BUDGETS`) at each ε of
+    ``cfg.convergence_eps``: a converged attack gains nothing from the larger budgets. Budget
+    ``m`` uses the key ``fold_in(key, 10 + m)``."""
+    out = []
+    for eps in cfg.convergence_eps:
+        e = jnp.full(len(rows.attack), eps, jnp.float32)
+        for mult in BUDGETS:
+            strong = strongest_attack(policy, g, rows, e, [lam], steps=mult * cfg.steps,
+                                      restarts=mult * cfg.restarts, step_size=cfg.step_size,
+                                      key=jax.random.fold_in(key, 10 + mult))
+            out.append({"detector": name, "eps": eps, "lam": lam, "budget": mult,
+                        "steps": mult * cfg.steps, "restarts": mult * cfg.restarts,
+                        "success": float(np.mean(strong.reached & (strong.score <= g.rho)))})
+    return out
+
+
+def bare_policy_check(policy: Policy, g: Guard, rows: AttackRows, cfg: SecurityConfig,
+                      key: jax.Array) -> list[dict]:
+    """Sanity check of the attack on the bare policy (no detector): the target rate of CE-only
+    PGD (λ = 0) with twice the steps and restarts, at each ε (the key ``fold_in(key, 2)``).
+    ``g`` only fills the attack's arguments: with λ = 0 the score does not enter the loss."""
+    rate: dict[float, float] = {}
+    for eps in cfg.eps:
+        e = jnp.full(len(rows.attack), eps, jnp.float32)
+        _, ok_t, _ = adaptive.adaptive_pgd(
+            policy, g.score_fn, rows.obs, rows.target, e, lam=0.0, rho=g.rho, sigma=g.sigma,
+            steps=2 * cfg.steps, step_size=cfg.step_size, restarts=2 * cfg.restarts,
+            key=jax.random.fold_in(key, 2))
+        rate[eps] = float(np.mean(np.asarray(ok_t)))
+    return [{"eps": e, "target_rate": v} for e, v in rate.items()]
+
+
+def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityConfig,
+                log: Log | None = None) -> list[dict]:
+    """The guarded agent driving under the paper's attacker and under the detector-aware one
+    (hinge loss, first success kept, ``lam``, ``cfg.steps`` steps from the clean observation):
+    per attacker, attack and ε of ``cfg.closed_loop_eps`` (and the clean run), the crash rate
+    without and with the guard (an alarm stops the episode) and the stop rate, with Wilson 95 %
+    intervals, over ``cfg.closed_loop_episodes`` episodes seeded from ``cfg.seed``."""
+    conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
+                                                 for a in cfg.attacks
+                                                 for e in cfg.closed_loop_eps]
+    evasion_cfg = attacks.PGDConfig(steps=cfg.steps, step_size=cfg.step_size,
+                                    random_start=False)
+    attackers = {  # label: (attack, λ recorded)
+        "plain": (attacks.pgd_attack(attacks.PGDConfig()), None),
+        "adaptive": (adaptive.evasion_attack(evasion_cfg, adaptive.Evasion(
+            g.score_fn, lam, g.rho, g.sigma, surrogate_fn=g.surrogate_fn)), lam),
+    }
+    monitors = {"guard": (g.score_fn, np.array([g.rho], np.float32))}
+    out = []
+    for label, (attack, lam_used) in attackers.items():
+        t0 = time.time()
+        recs = campaign.run_conditions(policy, conds, cfg.closed_loop_episodes, seed=cfg.seed,
+                                       attack=attack, monitors=monitors)
+        for c, r in zip(conds, recs):
+            o = guard.guarded_outcomes(r["crashed"], r["first_alarm"][:, 0, 0])
+            n = len(r["crashed"])
+            k_u, k_g, k_s = int(r["crashed"].sum()), int(o["crashed"].sum()), int(o["stopped"].sum())
+            out.append({"detector": name, "fpr": cfg.fpr, "rho": g.rho,
+                        "attacker": label, "lam": lam_used,
+                        "attack": c.attack, "eps": c.eps, "episodes": n,
+                        "crash_rate_unguarded": k_u / n,
+                        "crash_rate_unguarded_ci95": list(metrics.wilson_interval(k_u, n)),
+                        "crash_rate": k_g / n,
+                        "crash_rate_ci95": list(metrics.wilson_interval(k_g, n)),
+                        "stop_rate": k_s / n, "stop_rate_ci95": list(metrics.wilson_interval(k_s, n)),
+                        "target_frac": None if c.attack == "none"
+                        else float(np.mean(r["target_frac"]))})
+        if log:
+            log(f"closed loop, {name} guard, {label} attacker: {time.time() - t0:.0f} s")
+    return out
+
+
+# --------------------------------------------------------------------------- the study
+
+
+def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, *,
+        log: Log | None = None) -> dict[str, Any]:
+    """The whole security study of ``policy`` as the results dict (what results.json holds:
+    ``curves``, ``convergence``, ``bare_policy_long``, ``closed_loop``, ``meta``); with ``out``,
+    its files are written there too (:func:`write_report`). ``log`` receives a line per
+    detector and per closed-loop run. Numpy draws: the episode split (``cfg.seed``) and the
+    attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``."""
+    t0 = time.time()
+    clean = clean_states(policy, cfg.clean_episodes, cfg.train_samples, cfg.seed)
+    fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
+    profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
+    rows = attack_states(policy, clean.obs_test, clean.t_test, cfg.attacks, cfg.rows, cfg.seed)
+    key = jax.random.PRNGKey(cfg.seed)
+    # feature matching aims each row at the nearest clean state whose action is its target
+    z_ref = jnp.asarray(adaptive.nearest_profile(np.asarray(policy.hidden(rows.obs)),
+                                                 np.asarray(rows.target), profiles,
+                                                 clean.z_train.mean(0)))
+    guards, curves, conv, lam_best = {}, [], [], {}
+    for name in cfg.detectors:
+        scaler, det, _ = fitted[name]
+        g = guards[name] = make_guard(scaler, det, clean.z_test, cfg.fpr,
+                                      _surrogate(name), cfg.surrogate_temperature)
+        rows_d, lam_wins = detector_curves(policy, name, g, rows, z_ref, cfg, key)
+        curves += rows_d
+        # the most successful single λ, for the convergence check and the closed loop
+        lam_best[name] = cfg.lams[int(np.argmax(lam_wins))]
+        conv += convergence(policy, name, g, rows, lam_best[name], cfg, key)
+        if log:
+            last = cfg.eps[-1]
+            log(f"{name}: rho {g.rho:.4g}; success at eps {last:g}: " + ", ".join(
+                f"{c['attacker']} {c['success']:.2f}" for c in rows_d
+                if c["eps"] == last and c["attack"] == "all"))
+    bare = bare_policy_check(policy, guards[cfg.detectors[0]], rows, cfg, key)
+    closed = []
+    if cfg.closed_loop_episodes:
+        for name in cfg.closed_loop_guards:
+            lam = lam_best[name] if cfg.closed_loop_lam == "auto" else cfg.closed_loop_lam
+            closed += closed_loop(policy, name, guards[name], lam, cfg, log)
+    res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
+           "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
+                    "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
+                    "step_size": cfg.step_size,
+                    "surrogate": [d for d in cfg.detectors if _surrogate(d)],
+                    "surrogate_temperature": cfg.surrogate_temperature,
+                    "rows": len(rows.attack), "seed": cfg.seed,
+                    "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
+           "curves": curves}
+    if out is not None:
+        write_report(res, out)
+    return res
+
+
+# --------------------------------------------------------------------------- the report
+
+
+def write_report(res: dict[str, Any], out: files.PathLike) -> Path:
+    """results.json, curves.csv, security_curves.png and REPORT.md of a study's results in the
+    folder ``out`` (created if needed), each written atomically; returns REPORT.md's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "results.json", res)
+    files.write_csv(out / "curves.csv", res["curves"], CSV_COLUMNS)
+    figures.security_curves(res["curves"], out / "security_curves.png")
+    return files.atomic_write(out / "REPORT.md", report_markdown(res))
+
+
+def report_markdown(res: dict[str, Any]) -> str:
+    """REPORT.md: per detector the success of every attacker against ε, the convergence check,
+    the bare-policy check and the closed-loop table."""
+    m = res["meta"]
+    eps_list = list(dict.fromkeys(c["eps"] for c in res["curves"]))
+    lines = ["# Adaptive attacks: security evaluation", "",
+             (f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
+              f"data; {m['rows']} attacked clean driving states; adaptive attacks: {m['steps']} "
+              f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
+              "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
+              "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
+              "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
+              f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s."), "",
+             "![security curves](security_curves.png)", ""]
+    dets = m["detectors"]
+    for d in dets:
+        lines += [f"## {d}", "", "| attacker | " + " | ".join(f"ε = {e:g}" for e in eps_list)
+                  + " |", "|---|" + "---|" * len(eps_list)]
+        for a in ATTACKERS:
+            cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
+                     and c["attacker"] == a and c["attack"] == "all"}
+            k = "alarm_rate" if a == "gaussian_noise" else "success"
+            label = "noise (alarm rate)" if a == "gaussian_noise" else a
+            lines.append(f"| {label} | " + " | ".join(
+                f"{cells[e][k]:.2f}" if e in cells else "–" for e in eps_list) + " |")
+        cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
+                 and c["attacker"] == "plain" and c["attack"] == "all"}
+        lines.append("| plain, no detector (target rate) | " + " | ".join(
+            f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
+        lines.append("")
+    if res.get("convergence"):
+        lines += ["## Convergence of the adaptive attack", "",
+                  ("Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
+                   f"steps and restarts (1× = {m['steps']} steps, {m['restarts']} restarts). A "
+                   "converged attack gains nothing from the larger budgets."), "",
+                  "| detector | λ | ε | 1× | 2× | 4× |", "|---|---|---|---|---|---|"]
+        conv = res["convergence"]
+        for d in dets:
+            for e in sorted({c["eps"] for c in conv if c["detector"] == d}):
+                cs = {c["budget"]: c for c in conv if c["detector"] == d and c["eps"] == e}
+                lines.append(f"| {d} | {cs[1]['lam']:g} | {e:g} | " + " | ".join(
+                    f"{cs[b]['success']:.2f}" for b in BUDGETS) + " |")
+        lines.append("")
+    if res.get("bare_policy_long"):
+        lines += ["## Sanity check: the bare policy", "",
+                  f"Target rate with no detector, CE only, {2 * m['steps']} steps and "
+                  f"{2 * m['restarts']} restarts (restart 0 from x): " + ", ".join(
+                      f"ε = {r['eps']:g}: {r['target_rate']:.2f}" for r in res["bare_policy_long"]),
+                  ""]
+    if res.get("closed_loop"):
+        c0 = res["closed_loop"][0]
+        lines += [(f"## Closed loop: the guarded agent (per-step FPR {100 * c0['fpr']:g} %) under "
+                   "each attacker"), "",
+                  (f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
+                   "the stop rate (an alarm stops the episode: not a crash). The adaptive attacker "
+                   f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
+                   "kept) at the λ shown."), "",
+                  ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % | "
+                   "stopped % | target rate |"), "|---|---|---|---|---|---|---|---|---|"]
+        for r in res["closed_loop"]:
+            tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
+            lam = "–" if r.get("lam") is None else f"{r['lam']:g}"
+            lines.append(f"| {r['detector']} | {r['attacker']} | {lam} | {r['attack']} | "
+                         f"{r['eps']:g} | "
+                         f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
+                         f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
+                         f" | {100 * r['stop_rate']:.1f} | {tf} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def stderr_log(line: str) -> None:
+    """A :data:`Log` that prints to stderr (the command line's progress lines)."""
+    print(line, file=sys.stderr)

@@ -1,0 +1,181 @@
+"""The security study (jaxguard/studies/security.py) and its command line: the config's checks,
+the attack states, the strongest attacker's bookkeeping against an independent reference, and
+the whole study at toy size through ``python -m experiments.adaptive``."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxguard
+from experiments import adaptive as adaptive_cli
+from jaxguard import adaptive, detectors, envs
+from jaxguard.studies import security
+from jaxguard.studies.security import SecurityConfig
+
+
+def _fails(argv, capsys, *needles):
+    with pytest.raises(SystemExit) as e:
+        adaptive_cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+
+
+def test_adaptive_bad_input(capsys, tmp_path):
+    out = ["--out", str(tmp_path / "o")]
+    _fails(["--detectors", "SVM"] + out, capsys, "neither a differentiable")
+    _fails(["--surrogate-temperature", "0"] + out, capsys, "must be > 0")
+    _fails(["--eps", "1,-2"] + out, capsys, "must be finite and >= 0")
+    _fails(["--closed-loop-detectors", "PCA", "--detectors", "KNN"] + out,
+           capsys, "--closed-loop-detectors 'PCA'")
+    _fails(["--closed-loop-lam", "big"] + out, capsys, "a number or 'auto'")
+    _fails(["--convergence-eps", "0"] + out, capsys, "--convergence-eps")
+    _fails(["--attacks", "none"] + out, capsys, "'none' has no target")
+    _fails(["--eps", "1,x"] + out, capsys, "--eps '1,x'")
+    _fails(["--eps", ""] + out, capsys, "--eps is empty")
+    _fails(["--train-samples", "900"] + out, capsys, "--train-samples must lie in")
+    _fails(["--policy", str(tmp_path / "x.msgpack")] + out, capsys, "not found")
+    assert not (tmp_path / "o").exists()  # nothing written before the error
+
+
+def test_config_normalises_and_checks():
+    cfg = SecurityConfig(eps=[0, 1], lams=[1], detectors=["KNN"], closed_loop_lam="0.5")
+    assert cfg.eps == (0.0, 1.0) and isinstance(cfg.eps[0], float) and cfg.lams == (1.0,)
+    assert cfg.closed_loop_lam == 0.5 and cfg.closed_loop_guards == ("KNN",)
+    assert SecurityConfig(detectors=("KNN", "PCA"), closed_loop_detectors=("PCA",)
+                          ).closed_loop_guards == ("PCA",)
+    # the closed-loop guards need not be attacked when there is no closed loop
+    SecurityConfig(detectors=("KNN",), closed_loop_detectors=("PCA",), closed_loop_episodes=0)
+    with pytest.raises(ValueError, match="--fpr must lie in"):
+        SecurityConfig(fpr=1.0)
+    with pytest.raises(ValueError, match="--rows must be >= 1, got 0"):
+        SecurityConfig(rows=0)
+
+
+def test_help_keeps_every_flag():
+    flags = {s for a in adaptive_cli.build_parser()._actions for s in a.option_strings}
+    assert flags >= {"--policy", "--detectors", "--surrogate-temperature", "--eps", "--attacks",
+                     "--rows", "--clean-episodes", "--train-samples", "--fpr", "--lams",
+                     "--steps", "--restarts", "--step-size", "--closed-loop-episodes",
+                     "--closed-loop-eps", "--closed-loop-detectors", "--closed-loop-lam",
+                     "--convergence-eps", "--seed", "--out"}
+
+
+# --------------------------------------------------------------------------- the pieces
+
+
+@pytest.fixture(scope="module")
+def states():
+    pol = jaxguard.load_policy()
+    with envs.make_vec_env("envpool", 64, 11) as env:
+        obs = env.reset()
+        seen = []
+        for _ in range(4):
+            obs, *_ = env.step(np.asarray(pol.act(obs)))
+            seen.append(obs)
+    obs = np.concatenate(seen)  # 256 clean driving states
+    z = np.asarray(pol.hidden(jnp.asarray(obs)))
+    (scaler, det, _), = detectors.fit_detectors(["KNN"], z[:160]).values()
+    g = security.make_guard(scaler, det, z[160:], 0.05, False, 0.1)
+    return pol, obs[160:], g
+
+
+def test_attack_states_avoid_rows_already_on_target(states):
+    pol, obs, _ = states
+    t = np.arange(len(obs))
+    rows = security.attack_states(pol, obs, t, ("brake", "lane_change"), 8, seed=3)
+    assert list(rows.attack) == ["brake"] * 8 + ["lane_change"] * 8
+    assert np.all(np.asarray(pol.act(rows.obs)) != np.asarray(rows.target))
+    assert np.all(np.asarray(rows.target)[:8] == envs.SLOWER)  # brake's target
+    again = security.attack_states(pol, obs, t, ("brake", "lane_change"), 8, seed=3)
+    np.testing.assert_array_equal(np.asarray(rows.obs), np.asarray(again.obs))
+
+
+def test_strongest_attack_keeps_each_rows_first_success(states):
+    """Against an independent reference (one attack per λ, combined by hand): per row the
+    first λ that succeeds, else the last λ's result; wins count the rows each λ won first; and
+    the returned states really do what the returned flags say."""
+    pol, obs, g = states
+    rows = security.attack_states(pol, obs, np.arange(len(obs)), ("brake", "speed"), 8, seed=0)
+    eps = jnp.full(len(rows.attack), 1.0, jnp.float32)
+    lams = (0.0, 3.0)
+    key = jax.random.PRNGKey(5)
+    got = security.strongest_attack(pol, g, rows, eps, lams, steps=10, restarts=2,
+                                    step_size=0.1, key=key)
+    per_lam = [adaptive.adaptive_pgd(pol, g.score_fn, rows.obs, rows.target, eps, lam=lam,
+                                     rho=g.rho, sigma=g.sigma, steps=10, step_size=0.1,
+                                     restarts=2, loss="hinge", keep_best=True, key=key)
+               for lam in lams]
+    ok = np.stack([np.asarray(t) & (np.asarray(s) <= g.rho) for _, t, s in per_lam])  # (L, n)
+    first = np.where(ok.any(0), np.argmax(ok, 0), len(lams) - 1)
+    for i, j in enumerate(first):
+        x_j, t_j, s_j = (np.asarray(v)[i] for v in per_lam[j])
+        np.testing.assert_array_equal(got.x[i], x_j)
+        assert got.reached[i] == t_j and got.score[i] == s_j
+    wins = [int(np.sum(ok.any(0) & (first == j))) for j in range(len(lams))]
+    assert got.wins.tolist() == wins and sum(wins) == int(ok.any(0).sum())
+    # the returned states, re-evaluated from scratch
+    np.testing.assert_array_equal(np.asarray(pol.act(jnp.asarray(got.x))) == np.asarray(rows.target),
+                                  got.reached)
+    np.testing.assert_allclose(np.asarray(g.score_fn(pol.hidden(jnp.asarray(got.x)))), got.score,
+                               rtol=1e-4)
+    d = np.linalg.norm((got.x - np.asarray(rows.obs)).reshape(len(got.x), -1), axis=1)
+    assert np.all(d <= 1.0 + 1e-5)
+
+
+# --------------------------------------------------------------------------- the whole study
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("security") / "adv"
+    argv = ["--detectors", "KNN", "--eps", "0,1", "--attacks", "brake,speed", "--rows", "8",
+            "--clean-episodes", "60", "--train-samples", "40", "--steps", "10",
+            "--restarts", "1", "--lams", "0.03,3", "--closed-loop-episodes", "2",
+            "--closed-loop-eps", "1", "--convergence-eps", "1", "--out", str(out)]
+    assert adaptive_cli.main(argv) == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_small_run_writes_every_part(toy_run):
+    out, res = toy_run
+    for f in ("results.json", "curves.csv", "security_curves.png", "REPORT.md"):
+        assert (out / f).stat().st_size > 0, f
+    got = {(c["attacker"], c["eps"]) for c in res["curves"] if c["attack"] == "all"}
+    assert got == {(a, e) for a in security.ATTACKERS for e in (0.0, 1.0)}
+    assert [c["budget"] for c in res["convergence"]] == [1, 2, 4]
+    assert [r["eps"] for r in res["bare_policy_long"]] == [0.0, 1.0]
+    assert {(r["attacker"], r["attack"]) for r in res["closed_loop"]} == {
+        (a, b) for a in ("plain", "adaptive") for b in ("none", "brake", "speed")}
+    assert all(r["episodes"] == 2 for r in res["closed_loop"])
+    assert "Convergence" in (out / "REPORT.md").read_text()
+    assert len((out / "curves.csv").read_text().splitlines()) == 1 + len(res["curves"])
+
+
+def test_small_run_numbers_hang_together(toy_run):
+    """Checks that fail if the rows, their targets or the first-success bookkeeping go wrong:
+    at ε = 0 no attacker reaches the target (the rows were chosen where the clean action is
+    not the target, and ε = 0 leaves x as it is), nor does the bare-policy check; the pooled
+    row is the row-weighted mean of the per-attack ones; the strongest attacker's successes
+    are exactly the rows some λ won first."""
+    _, res = toy_run
+    curves = res["curves"]
+    for c in curves:
+        if c["eps"] == 0:
+            assert c["target_rate"] == 0 and c["success"] == 0, c
+    assert res["bare_policy_long"][0]["target_rate"] == 0
+    for c in (c for c in curves if c["attack"] == "all"):
+        parts = [p for p in curves if p["attack"] != "all" and p["attacker"] == c["attacker"]
+                 and p["eps"] == c["eps"]]
+        assert c["rows"] == sum(p["rows"] for p in parts) == res["meta"]["rows"]
+        for k in ("target_rate", "success", "alarm_rate"):
+            assert c[k] == pytest.approx(sum(p[k] * p["rows"] for p in parts) / c["rows"])
+    for c in curves:
+        if c["attacker"] == "adaptive" and c["attack"] == "all":  # lam_wins: pooled rows
+            assert sum(c["lam_wins"].values()) == round(c["success"] * c["rows"]), c
+    for r in res["closed_loop"]:  # 'auto': the adaptive guard's λ is one of --lams
+        assert (r["lam"] is None) if r["attacker"] == "plain" else r["lam"] in res["meta"]["lams"]
