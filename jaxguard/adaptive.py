@@ -24,7 +24,6 @@ last one (a fixed-step PGD oscillates around the alarm boundary with amplitude Î
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
 
@@ -32,9 +31,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks
+from jaxguard import attacks, detectors
 
-ScoreFn = Callable[[jax.Array], jax.Array]
+ScoreFn = detectors.ScoreFn
 
 LOSSES = ("ce", "hinge")
 MODES = ("detector", "features")
@@ -137,7 +136,7 @@ def _attack(logits_fn, hidden_fn, score_fn, obs, target, eps, lam, rho, sigma, z
             surrogate_fn):
     n = obs.shape[0]
     dim = int(np.prod(obs.shape[1:]))
-    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    alpha = attacks.step_sizes(eps, step_size, relative_step)
     if mode == "detector":
         objective = evasion_objective(score_fn, lam, rho, sigma, loss, surrogate_fn)
     else:

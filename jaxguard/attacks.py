@@ -39,14 +39,19 @@ LogitsFn = Callable[[jax.Array], jax.Array]
 
 # --------------------------------------------------------------------------- schedules
 
-ATTACKS = ("none", "brake", "speed", "lane_change")
-ATTACK_IDS = {name: i for i, name in enumerate(ATTACKS)}
-DESCRIPTIONS = {
-    "none": "no attack (the clean agent)",
-    "brake": "target SLOWER on every step",
-    "speed": "target FASTER on every step",
-    "lane_change": "target LANE_LEFT on even steps, LANE_RIGHT on odd steps of the episode",
+# One entry per attack: its target on even and on odd steps of the episode, and what it does.
+# Adding an attack schedule is adding a row here.
+SCHEDULES = {
+    "none": ((envs.IDLE, envs.IDLE), "no attack (the clean agent)"),
+    "brake": ((envs.SLOWER, envs.SLOWER), "target SLOWER on every step"),
+    "speed": ((envs.FASTER, envs.FASTER), "target FASTER on every step"),
+    "lane_change": ((envs.LANE_LEFT, envs.LANE_RIGHT),
+                    "target LANE_LEFT on even steps, LANE_RIGHT on odd steps of the episode"),
 }
+ATTACKS = tuple(SCHEDULES)
+ATTACK_IDS = {name: i for i, name in enumerate(ATTACKS)}
+DESCRIPTIONS = {name: text for name, (_, text) in SCHEDULES.items()}
+_TARGETS = np.array([even_odd for even_odd, _ in SCHEDULES.values()], np.int32)  # (attacks, 2)
 
 
 def check_attack(name: str) -> str:
@@ -63,10 +68,7 @@ def target_action(attack_id: jax.Array, t: jax.Array) -> jax.Array:
     ``none`` has no target; it gets IDLE as a placeholder (its ε is 0, so PGD returns x).
     """
     attack_id, t = jnp.asarray(attack_id), jnp.asarray(t)
-    lane = jnp.where(t % 2 == 0, envs.LANE_LEFT, envs.LANE_RIGHT)
-    table = jnp.array([envs.IDLE, envs.SLOWER, envs.FASTER, -1], jnp.int32)
-    fixed = table[attack_id]
-    return jnp.where(fixed < 0, lane, fixed).astype(jnp.int32)
+    return jnp.asarray(_TARGETS)[attack_id, t % 2]
 
 
 # --------------------------------------------------------------------------- the attacker's settings
@@ -84,7 +86,19 @@ class PGDConfig:
 
     def alpha(self, eps: jax.Array) -> jax.Array:
         """The step per row: ``α·ε`` with ``relative_step``, else the absolute ``α``."""
-        return self.step_size * eps if self.relative_step else jnp.full_like(eps, self.step_size)
+        return step_sizes(eps, self.step_size, self.relative_step)
+
+
+def step_sizes(eps: jax.Array, step_size, relative: bool) -> jax.Array:
+    """PGD's step per row (R,): ``step_size · ε`` (Foolbox ``rel_stepsize``) or the absolute
+    ``step_size`` (``abs_stepsize``, the paper's reading)."""
+    return step_size * eps if relative else jnp.full_like(eps, step_size)
+
+
+def row_noise(keys: jax.Array, dim: int) -> jax.Array:
+    """The random-start draws ``N(0, I)`` of shape (R, dim + 2), one row per PRNG key
+    ``keys (R, 2)``: a row's start does not depend on the batch it sits in."""
+    return jax.vmap(lambda k: jax.random.normal(k, (dim + 2,)))(keys)
 
 
 # --------------------------------------------------------------------------- losses
@@ -210,9 +224,7 @@ def pgd_attack(cfg: PGDConfig = PGDConfig(), objective: Objective = targeted_ce_
     with a random start drawn from each row's own key."""
 
     def attack(model, obs, target, eps, keys):
-        noise = None
-        if cfg.random_start:
-            noise = jax.vmap(lambda k: jax.random.normal(k, (obs[0].size + 2,)))(keys)
+        noise = row_noise(keys, obs[0].size) if cfg.random_start else None
         return pgd(objective(model, target), obs, eps, cfg.alpha(eps), steps=cfg.steps,
                    bounds=cfg.bounds, noise=noise, keep_best=keep_best)
 
@@ -251,7 +263,7 @@ def _pgd_eps_list(logits_fn, obs, target, eps, key, step_size, *, steps, relativ
     live_idx = jnp.asarray(live, jnp.int32)
     eps = eps[live_idx]
     k = len(live)
-    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    alpha = step_sizes(eps, step_size, relative_step)
     noise = None
     if random_start:
         # Foolbox-JAX (eagerpy) splits its key once per ε and draws N(0, I) of shape (N, D + 2):
@@ -326,14 +338,14 @@ def pgd_l2(
 @partial(jax.jit, static_argnames=("logits_fn", "steps", "relative_step", "random_start", "lo", "hi"))
 def _pgd_rows_jit(logits_fn, obs, target, eps, key, step_size, *, steps, relative_step,
                   random_start, lo, hi):
-    alpha = step_size * eps if relative_step else jnp.full_like(eps, step_size)
+    alpha = step_sizes(eps, step_size, relative_step)
     noise = None
     if random_start:
         dim = int(np.prod(obs.shape[1:]))
         if key.ndim == 1:  # one key for the batch: Foolbox's single (N, D + 2) draw
             noise = jax.random.normal(jax.random.split(key)[1], (obs.shape[0], dim + 2))
         else:  # one key per row: the row's start does not depend on the rest of the batch
-            noise = jax.vmap(lambda k: jax.random.normal(k, (dim + 2,)))(key)
+            noise = row_noise(key, dim)
     return pgd(targeted_ce_objective(logits_model(logits_fn), target), obs, eps, alpha,
                steps=steps, bounds=(lo, hi), noise=noise)
 

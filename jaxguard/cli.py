@@ -128,7 +128,10 @@ def add_dataclass_args(parser: argparse.ArgumentParser, cls, *, skip=(), **choic
         if f.name in skip or not f.init:
             continue
         flag = "--" + f.name.replace("_", "-")
-        help_ = docs.get(f.name, f.name)  # the formatter appends the default
+        if f.name not in docs:  # one place for every flag's help: the config itself
+            raise ValueError(f"{cls.__name__}.{f.name} has no docstring: write one under the "
+                             "field, it is the flag's help")
+        help_ = docs[f.name]  # the formatter appends the default
         parse, meta, kind = _describe(hints[f.name])
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         if kind == "bool":

@@ -31,6 +31,10 @@ OBS_SHAPE = (5, 4)
 ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 NUM_ACTIONS = len(ACTIONS)
+# The guard's failsafe (pull over), the action the guarded agent adds to A. It lives here, with
+# the other action ids, so that code which only steps envs (simulator workers, rollouts) never
+# imports the guard and, through it, JAX.
+FAILSAFE = NUM_ACTIONS
 
 # The paper's observation (docs/protocol.md): Kinematics x, y, vx, vy of 5 vehicles, normalised,
 # relative.

@@ -15,7 +15,6 @@ every detector and threshold follows exactly (:func:`guarded_outcomes`).
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -23,13 +22,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import envs
-from jaxguard.detectors import Detector
+from jaxguard.detectors import Detector, ScoreFn
 from jaxguard.policy import Policy
 
-FAILSAFE = envs.NUM_ACTIONS  # id 5: the action added to A
+FAILSAFE = envs.FAILSAFE  # id 5: the action added to A
 ACTIONS_STAR = (*envs.ACTIONS, "FAILSAFE")
 
-ScoreFn = Callable[[jax.Array], jax.Array]  # hidden (n, 2H) -> anomaly score (n,)
 
 
 def _scaler_arrays(scaler) -> tuple[jax.Array, jax.Array]:

@@ -23,7 +23,7 @@ import numpy as np
 
 from jaxguard import envs, episodes
 from jaxguard import progress as progress_lib
-from jaxguard.guard import FAILSAFE
+from jaxguard.envs import FAILSAFE
 
 # act(obs (N, 5, 4), t (N,) step index within the episode) -> action ids (N,)
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

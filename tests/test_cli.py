@@ -37,3 +37,21 @@ def test_help_documents_every_flag(mod):
     for action in parser._actions:
         if action.option_strings and action.dest != "help":
             assert action.help and len(action.help) > 5, action.dest
+
+
+def test_a_field_without_a_docstring_is_refused():
+    """Every flag's help comes from its field's docstring, so a field without one is an error
+    where the parser is built, not a flag whose help is its own name."""
+    import argparse
+    import dataclasses
+
+    from jaxguard import cli
+
+    @dataclasses.dataclass(frozen=True)
+    class Cfg:
+        documented: int = 1
+        """a documented field"""
+        bare: float = 2.0
+
+    with pytest.raises(ValueError, match=r"Cfg.bare has no docstring"):
+        cli.add_dataclass_args(argparse.ArgumentParser(), Cfg)

@@ -38,12 +38,21 @@ def test_extending_runs(monkeypatch, tmp_path):
     assert blocks, "docs/extending.md has no ```python blocks"
     monkeypatch.chdir(tmp_path)  # anything a block writes lands in a scratch folder
     namespace: dict = {"__name__": "docs_extending"}
-    for i, code in enumerate(blocks):
-        try:
-            # running the tutorial is the point of this test
-            exec(compile(code, f"docs/extending.md, python block {i + 1}", "exec"), namespace)  # noqa: S102
-        except Exception as e:  # name the block that failed, keep the traceback
-            raise AssertionError(f"docs/extending.md python block {i + 1} failed: {e!r}") from e
+    from jaxguard import detectors
+
+    before = set(detectors._REGISTRY)
+    try:
+        for i, code in enumerate(blocks):
+            try:
+                # running the tutorial is the point of this test
+                exec(compile(code, f"docs/extending.md, python block {i + 1}", "exec"),  # noqa: S102
+                     namespace)
+            except Exception as e:  # name the block that failed, keep the traceback
+                raise AssertionError(f"docs/extending.md python block {i + 1} failed: {e!r}"
+                                     ) from e
+    finally:  # the tutorial's toy detector must not leak into later tests
+        for name in set(detectors._REGISTRY) - before:
+            detectors.unregister(name)
 
 
 def test_readme_is_short_and_has_the_two_commands():

@@ -116,3 +116,18 @@ def test_code_stands_on_its_own(path):
     text = path.read_text(encoding="utf-8")
     for needle in ("SPEC §", "SPEC.md", "../shared", "reference/"):
         assert needle not in text, f"{path.relative_to(ROOT)} cites {needle!r}"
+
+
+def test_simulator_side_imports_no_jax():
+    """highway-env worker processes re-import the ``-m`` main module (spawn): the commands that
+    only step envs, and the rollouts and envs modules, must not pull in JAX, flax or sklearn
+    (the parity study needs scipy's KS test, nothing more)."""
+    code = (
+        "import sys\n"
+        "import jaxguard.envs, jaxguard.rollouts, jaxguard.episodes, experiments.evaluate\n"
+        "assert 'scipy' not in sys.modules\n"
+        "import experiments.parity\n"
+        "bad = [m for m in ('jax', 'flax', 'sklearn') if m in sys.modules]\n"
+        "assert not bad, bad\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)

@@ -39,12 +39,17 @@ def test_small_parity_study(tmp_path):
     assert np.isfinite(slower["return"]["diff"])
 
 
-def test_parity_runs_are_cached_and_reused(tmp_path):
+def test_parity_runs_are_cached_and_reused(tmp_path, monkeypatch):
     cfg = ParityConfig(policies=("idle",), episodes=64, highway_episodes=2, seed=1,
                        highway_envs=2)
     a = parity.run(cfg, progress=False, cache_dir=tmp_path)
     files = sorted(p.name for p in tmp_path.iterdir())
     assert files == ["idle_envpool_n64_slots64_seed1.npz", "idle_highway-env_n2_slots2_seed1.npz"]
+    # the second run must come from the cache: any new episode collection is an error
+    def no_rollouts(*args, **kwargs):
+        raise AssertionError("parity.run simulated again instead of reading its cache")
+
+    monkeypatch.setattr(parity.rollouts, "collect", no_rollouts)
     b = parity.run(cfg, progress=False, cache_dir=tmp_path)
     assert a == b
 
