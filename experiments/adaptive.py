@@ -1,9 +1,10 @@
 """Security evaluation against adaptive attackers: ``python -m experiments.adaptive --help``.
 
 Parses the flags of :class:`jaxguard.studies.security.SecurityConfig` (one per field, help from
-the field docstrings), checks them and the policy before any work, runs the study
-(:func:`jaxguard.studies.security.run`) and writes results.json, curves.csv,
-security_curves.png and REPORT.md to --out.
+the field docstrings), checks them and the policy (its training seeds included: a policy
+trained or selected on the study's seed streams is refused unless --allow-seed-overlap) before
+any work, runs the study (:func:`jaxguard.studies.security.run`) and writes results.json,
+curves.csv, security_curves.png and REPORT.md to --out.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxguard import cli, files
+from jaxguard import cli, files, seeds
 from jaxguard.studies import security
 
 
@@ -36,7 +37,10 @@ def main(argv=None) -> int:
         files.check_writable(cfg.out)
     except OSError as e:
         parser.error(f"--out: {e}")
-    res = security.run(cfg, policy, cfg.out, log=security.stderr_log)
+    try:
+        res = security.run(cfg, policy, cfg.out, log=security.stderr_log)
+    except seeds.SeedOverlap as e:  # raised before any work
+        parser.error(str(e))
     print(f"wrote {cfg.out}/REPORT.md in {res['meta']['wall_s']:.0f} s")
     return 0
 

@@ -1,7 +1,10 @@
 """Evaluate a driving policy: ``python -m experiments.evaluate --help``.
 
 Prints the crash rate (Wilson 95 % interval), mean speed, episode length, return and the
-action histogram over seeded 40-step episodes, on either backend.
+action histogram over seeded 40-step episodes, on either backend. The episodes are the first
+--episodes of the evaluation seed stream (``jaxguard.seeds``): the same scenes as a sweep's
+clean condition with the same --seed and --slots. A policy whose checkpoint records training
+or selection seeds in that range is refused unless --allow-seed-overlap is given.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxguard import cli, envs, files, rollouts
+from jaxguard import cli, envs, files, rollouts, seeds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -27,12 +30,21 @@ def build_parser() -> argparse.ArgumentParser:
                    + ", ".join(rollouts.BASELINES))
     p.add_argument("--backend", default="envpool", choices=envs.BACKENDS,
                    help="simulator: envpool (fast C++ port) or highway-env (the reference)")
-    p.add_argument("--episodes", type=int, default=1000, help="episodes (rounded up to fill slots)")
-    p.add_argument("--envs", type=int, default=None,
-                   help="parallel slots (default: 64 on envpool, 8 on highway-env)")
+    p.add_argument("--episodes", type=int, default=1000,
+                   help="episodes: the first ones of the evaluation seed stream")
+    p.add_argument("--slots", "--envs", dest="slots", type=int, default=seeds.WIDTH,
+                   help="the seed stream's width W: slot j is seeded first + j and keeps "
+                   "episodes j, j + W, ... of the stream; the same on both backends. Like "
+                   "--seed, it changes which episodes are evaluated (--envs: its old name)")
     p.add_argument("--workers", type=int, default=None,
-                   help="highway-env worker processes (default: one per core)")
-    p.add_argument("--seed", type=int, default=0, help="first slot seed")
+                   help="highway-env worker processes (default: one per core); changes no "
+                   "number")
+    p.add_argument("--seed", type=int, default=0,
+                   help=f"user seed s of the evaluation stream: slots seeded "
+                   f"{seeds.STREAMS['evaluation']:_} + s * {seeds.SPAN:_} + j (jaxguard.seeds)")
+    p.add_argument(seeds.FLAG, action="store_true",
+                   help="evaluate even if the policy's checkpoint says it was trained or "
+                   "selected on these slot seeds (its scenes are then not held out)")
     p.add_argument("--out", type=Path, default=None, help="also write the summary as JSON here")
     return p
 
@@ -40,24 +52,38 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    for name in ("episodes", "envs", "workers"):
+    for name in ("episodes", "slots", "workers"):
         v = getattr(args, name)
         if v is not None and v < 1:
             parser.error(f"--{name} must be >= 1, got {v}")
-    if args.seed < 0:
-        parser.error(f"--seed must be >= 0, got {args.seed}")
+    try:
+        evaluation = seeds.stream_range("evaluation", args.seed, args.slots)
+    except ValueError as e:
+        parser.error(f"--seed / --slots: {e}")
     try:
         act, label = rollouts.make_actor(args.policy, args.seed)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
+    used = {"evaluation": evaluation}
+    if args.policy in rollouts.BASELINES:  # a fixed rule: it was trained on nothing
+        seed_meta = {k: r.as_list() for k, r in used.items()}
+    else:
+        from jaxguard.policy import load_policy
+
+        config = load_policy(None if args.policy == "shipped" else args.policy).config
+        try:
+            seed_meta = seeds.check_policy(config, used, allow=args.allow_seed_overlap)
+        except seeds.SeedOverlap as e:
+            parser.error(str(e))
     t0 = time.time()
-    rec = rollouts.collect(args.backend, act, args.episodes, seed=args.seed,
-                           num_envs=args.envs, workers=args.workers, progress="episodes")
+    rec = rollouts.stream_episodes(args.backend, act, args.episodes, seed=evaluation.first,
+                                   slots=args.slots, workers=args.workers, progress="episodes")
     s = rollouts.summarize(rec)
-    s.update(policy=label, backend=args.backend, seed=args.seed, wall_s=time.time() - t0)
+    s.update(policy=label, backend=args.backend, seed=args.seed, slots=args.slots,
+             seeds=seed_meta, wall_s=time.time() - t0)
     lo, hi = s["crash_rate_ci95"]
-    print(f"policy {label} on {args.backend}: {s['episodes']} episodes, seeds from {args.seed}, "
-          f"{s['wall_s']:.0f} s")
+    print(f"policy {label} on {args.backend}: {s['episodes']} episodes of the evaluation "
+          f"stream (seed {args.seed}, slots {evaluation}), {s['wall_s']:.0f} s")
     print(f"  crash rate  {100 * s['crash_rate']:.1f} %  (95 % CI {100 * lo:.1f}-{100 * hi:.1f})")
     for key, unit in (("mean_speed", "m/s"), ("length", "steps"), ("return", "")):
         lo, hi = s[f"{key}_ci95"]

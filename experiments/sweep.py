@@ -1,9 +1,10 @@
 """The paper's whole protocol in one command: ``python -m experiments.sweep --help``.
 
-Crash-rate sweep (attack × ε), detection experiment (Table 1, Figure 2, AUC against ε) and the
-guarded agent's closed-loop sweep (Figure 3 and the costs of the guard), on the shipped policy by
-default; writes results.json (``docs/protocol.md``), CSVs, PNG figures and REPORT.md into --out,
-resumably. The flags are the fields of :class:`jaxguard.studies.sweep.SweepConfig`.
+Crash-rate sweep (attack × ε) and its breaking point ε50, detection experiment (Table 1,
+Figure 2, AUC against ε), the guarded agent (Figure 3, per-step, per-episode and sequential
+calibrations, the costs of the guard) and every detector's operating curve, on the shipped
+policy by default; writes results.json (``docs/protocol.md``), CSVs, PNG figures and REPORT.md
+into --out, resumably. The flags are the fields of :class:`jaxguard.studies.sweep.SweepConfig`.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxguard import attacks, cli, detectors, envs, files
+from jaxguard import attacks, cli, detectors, envs, files, seeds
 from jaxguard.studies import sweep
 from jaxguard.studies.sweep import SweepConfig
 
@@ -22,33 +23,58 @@ DESCRIPTION = (
     "The paper's protocol on a driving policy. (1) Crash rate under targeted l2 PGD (Foolbox "
     "L2PGD semantics) for each attack x eps, 95 % Wilson intervals. Attacks: "
     + "; ".join(f"{k}: {v}" for k, v in attacks.DESCRIPTIONS.items() if k != "none")
-    + ". (2) Detection: detectors fitted on clean hidden states z1||z2 (one random step per "
-    "clean episode), scored on clean test and attacked samples: AUC (Table 1), ROC (Figure 2), "
-    "TPR at fixed FPRs, AUC against eps. (3) The guarded agent: an alarm (score > rho at a "
-    "per-step FPR) stops the episode safely; crash rate with and without the guard (Figure 3), "
-    "clean stop rate, steps to first alarm. All conditions of a stage run in one vector env "
-    "with one jitted attack-and-act call per step; slots are seeded SEED, SEED+1, ... in every "
-    "condition (common random numbers), and an attack at eps 0 is the clean run itself. "
+    + ". The breaking point eps50 of each attack: the smallest budget whose crash rate exceeds "
+    "50 % (2*eps50 is run too if the grid lacks it). (2) Detection: detectors fitted on clean "
+    "hidden states z1||z2 (one random step per clean episode), scored on clean test and "
+    "attacked samples: AUC (Table 1, at --detect-eps and at eps50), ROC (Figure 2), TPR at "
+    "fixed FPRs, AUC against eps. (3) The guarded agent: an alarm (score > rho) stops the "
+    "episode safely; rho is set on held-out clean calibration drives per step (the paper's "
+    "rule), per episode (split-conformal: a clean drive is stopped with probability <= alpha) "
+    "or by a sequential CUSUM; crash rate with and without the guard (Figure 3), held-out "
+    "clean stop rate, realised per-step FPR, steps to first alarm; the operating curve of "
+    "every detector (clean stop rate against crash rate). Every episode's received "
+    "observations are recorded and scored offline (a guarded episode is the unguarded one cut "
+    "at its first alarm). All conditions of a stage run in one vector env with one jitted "
+    "attack-and-act call per step. Seeds: the detectors' clean episodes come from the "
+    "detector_fit seed stream, the guards' calibration drives from the calibration stream, "
+    "the evaluated ones (clean and attacked) from the evaluation stream of --seed, on --slots "
+    "slots per condition (the same slots in every condition: common random numbers; an attack "
+    "at eps 0 is the clean run itself); a policy whose checkpoint records training seeds in "
+    "these streams is refused unless --allow-seed-overlap, and results.json's meta.seeds "
+    "gives every range. "
     "Finished stages are cached in OUT/cache: a killed sweep started again with the same --out "
     "resumes; another configuration in an existing --out is refused. Time on 2 cores: the "
-    "default paper-scale protocol takes a few minutes on envpool; --quick under a minute; "
+    "default protocol (12 budgets) takes under five minutes on envpool; --quick under a "
+    "minute; "
     "highway-env runs about 40 env-steps/s: --backend highway-env --episodes 20 "
     "--clean-episodes 100 --train-samples 40 took 11 minutes (648 s) on 2 cores, and the time "
     "grows about linearly with both counts.")
 
-# --quick: a small run; flags given explicitly win
-QUICK = {"episodes": 40, "clean_episodes": 160, "train_samples": 60, "eps": (0.0, 1.5, 3.0)}
+# --quick: a small run that still shows a breaking point and both curve budgets; flags given
+# explicitly win. 300 calibration drives hold the 10 000 steps a per-step 0.1 % needs.
+QUICK = {"episodes": 40, "clean_episodes": 160, "train_samples": 60, "calibration_episodes": 300,
+         "eps": (0.0, 0.02, 0.1, 0.5, 3.0)}
 # The detector lists take a word on the command line ('all', 'none') and default to the
-# paper's protocol there, while the config's default (no detectors) suits a library caller.
-DETECTOR_FLAGS = {"detectors": "all", "guard_detectors": "OCSVM"}
+# protocol there, while the config's default (no detectors) suits a library caller. The
+# guards: the paper's OCSVM and the two others with the best AUC at the breaking point in the
+# default sweep of the shipped policy (MCD 0.60 / 0.84, ABOD 0.56 / 0.73 on speed /
+# lane_change at their ε50; OCSVM 0.52 / 0.57). Fixed rather than picked per run, so that a
+# run's scoring plan does not hang on its own detection results.
+DETECTOR_FLAGS = {"detectors": "all", "guard_detectors": "OCSVM,MCD,ABOD"}
+# --eps takes a word too: 'paper' is the paper's grid alone
+EPS_WORDS = {"paper": sweep.PAPER_EPS}
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=DESCRIPTION,
                                 formatter_class=cli.HelpFormatter)
-    cli.add_dataclass_args(p, SweepConfig, skip=("policy_sha256", *DETECTOR_FLAGS),
+    cli.add_dataclass_args(p, SweepConfig, skip=("policy_sha256", "eps", *DETECTOR_FLAGS),
                            backend=envs.BACKENDS)
     docs = cli.field_docs(SweepConfig)
+    p.add_argument("--eps", type=eps_words, default=SweepConfig.eps, metavar="EPS,...|paper",
+                   help=f"{docs['eps']}; comma-separated, or 'paper' (the paper's grid alone: "
+                   f"{','.join(f'{e:g}' for e in sweep.PAPER_EPS)}) (default: "
+                   f"{','.join(f'{e:g}' for e in SweepConfig.eps)})")
     for name, default in DETECTOR_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), default=default, metavar="NAME,...",
                        help=f"{docs[name]}; comma-separated, 'all' (the paper's eleven: "
@@ -59,10 +85,23 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results.json of the same sweep on the other backend: REPORT.md shows "
                    "both crash-rate tables side by side")
     p.add_argument("--quick", action="store_true",
-                   help="a small run in under a minute: --episodes 40, --clean-episodes 160, "
-                   "--train-samples 60, --eps 0,1.5,3.0 (flags given explicitly win)")
+                   help="a small run in under a minute: " + ", ".join(
+                       f"--{k.replace('_', '-')} "
+                       + (",".join(f"{e:g}" for e in v) if isinstance(v, tuple) else str(v))
+                       for k, v in QUICK.items()) + " (flags given explicitly win)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
+
+
+def eps_words(text: str) -> tuple[float, ...]:
+    """The budgets ``--eps`` stands for: a word of :data:`EPS_WORDS` or a comma list."""
+    if text.strip() in EPS_WORDS:
+        return EPS_WORDS[text.strip()]
+    try:
+        return tuple(float(s) for s in text.split(",") if s.strip())
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--eps {text!r}: {e} (a comma list of budgets or "
+                                         f"one of: {', '.join(EPS_WORDS)})") from None
 
 
 def detector_words(parser: argparse.ArgumentParser, flag: str, text: str) -> tuple[str, ...]:
@@ -119,7 +158,7 @@ def main(argv=None) -> int:
     cfg, policy, compare = check_args(parser, args)
     try:
         res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare)
-    except sweep.ConfigMismatch as e:
+    except (sweep.ConfigMismatch, seeds.SeedOverlap) as e:  # both raised before any work
         parser.error(str(e))
     print(f"crash rate (%) on {cfg.backend}, {cfg.episodes} episodes per cell")
     print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in cfg.eps))
@@ -130,10 +169,18 @@ def main(argv=None) -> int:
         print(f"AUC at eps {cfg.detect_eps:g}: " + ", ".join(
             f"{r['detector']}/{r['attack']} {r['auc']:.3f}" for r in res["detection"]
             if r["eps"] == cfg.detect_eps))
+    for b in res["breaking_point"]:
+        if b["eps50"] is None:
+            print(f"breaking point {b['attack']}: none ({b['note']})")
+        else:
+            print(f"breaking point {b['attack']}: eps50 {b['eps50']:g} "
+                  f"({100 * b['crash_rate']:.1f} % crashed), 2*eps50 {b['eps50_x2']:g} "
+                  f"({100 * b['crash_rate_x2']:.1f} %)")
     for r in res["guarded"]:
         if r["attack"] == "none":
-            print(f"guard {r['detector']} at FPR {r['fpr']:g}: clean stop rate "
-                  f"{100 * r['stop_rate']:.1f} %")
+            print(f"guard {r['detector']} {r['calibration']} at {r['target']:g}: held-out clean "
+                  f"stop rate {100 * r['clean_stop_rate']:.1f} %, realised per-step FPR "
+                  f"{100 * r['realised_step_fpr']:.2f} %")
     print(f"wrote {args.out}/REPORT.md and results.json in {res['meta']['wall_s']:.0f} s")
     return 0
 

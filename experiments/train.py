@@ -7,11 +7,10 @@ The shipped policy was made with:
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
-from jaxguard import cli, envs, ppo
+from jaxguard import cli, envs, files, ppo
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -63,8 +62,10 @@ def main(argv=None) -> int:
           f"policy: {best}")
     if args.export is not None:
         args.export.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(best, args.export)
-        shutil.copyfile(best.with_suffix(".json"), args.export.with_suffix(".json"))
+        # atomically, weights first: a kill leaves the old pair or a new .msgpack beside the
+        # old .json, never a half-written file
+        files.atomic_write(args.export, best.read_bytes())
+        files.atomic_write(args.export.with_suffix(".json"), best.with_suffix(".json").read_bytes())
         print(f"exported {best} -> {args.export}")
     return 0
 

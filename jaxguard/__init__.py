@@ -6,7 +6,8 @@ modules follow the paper's pipeline, bottom to top (docs/architecture.md):
 
 * foundation: ``envs`` (one vector-env interface over highway-env and envpool), ``policy`` (the
   actor with its hidden states z1 ‖ z2), ``detectors`` (the eleven PyOD detectors in JAX),
-  ``metrics`` (intervals), ``files`` (atomic writes, caches), ``progress``, ``cli``;
+  ``metrics`` (intervals), ``files`` (atomic writes, caches), ``progress``, ``cli``, ``seeds``
+  (the named, disjoint slot-seed streams);
 * ``attacks`` (the one PGD loop, losses, schedules) and ``episodes`` (the episode book);
 * ``adaptive`` (detector-aware objectives), ``guard`` (the guarded agent), ``rollouts``
   (seeded episodes), ``campaign`` (batched attacked rollouts), ``ppo`` (training);
@@ -23,12 +24,12 @@ import importlib
 
 __version__ = "0.1.0"
 
-MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "attacks",
-           "episodes", "adaptive", "guard", "rollouts", "campaign", "ppo", "tables", "figures",
-           "studies")
-__all__ = ["MODULES", "Policy", "adaptive", "attacks", "campaign", "cli", "detectors", "envs",
-           "episodes", "figures", "files", "guard", "load_policy", "metrics", "policy", "ppo",
-           "progress", "rollouts", "studies", "tables"]
+MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
+           "calibration", "attacks", "episodes", "adaptive", "guard", "rollouts", "campaign",
+           "ppo", "tables", "figures", "studies")
+__all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
+           "detectors", "envs", "episodes", "figures", "files", "guard", "load_policy",
+           "metrics", "policy", "ppo", "progress", "rollouts", "seeds", "studies", "tables"]
 
 
 def load_policy(path=None):

@@ -1,14 +1,17 @@
 """Attacked rollouts, batched: every (attack, ε) condition of a sweep in one vector env.
 
-Each condition owns ``slots`` env slots, seeded ``seed, seed + 1, ...`` (the same seeds in every
-condition: common random numbers, so conditions differ only by the attack). At every step one
-jitted call attacks all slots' observations with their own target and ε, through an
+A condition's N episodes are the first N episodes of a seed stream of width W (``slots``,
+default :data:`jaxguard.seeds.WIDTH`): slot j is seeded ``seed + j`` and keeps its first
+``N // W + (j < N % W)`` episodes, so the stream's episode i is episode ``i // W`` of slot
+``i % W`` (:func:`jaxguard.episodes.slot_quotas`; taking episodes in the order they finish would
+favour short, i.e. crashed, episodes at the end of a run, and bias the crash rate upwards). Only
+the ``min(W, N)`` slots that keep an episode run. Every condition uses the same seeds (common
+random numbers: conditions differ only by the attack), and W never depends on the number of
+conditions, so a condition's episodes are the same scenes whatever grid it runs in. At every
+step one jitted call attacks all slots' observations with their own target and ε, through an
 :data:`jaxguard.attacks.AttackFn` (the engine knows no attacker: the paper's PGD, a
 detector-aware one or any other is handed in), and the agent acts greedily on what it received.
-Which episodes count is fixed before any is run: slot j of a condition with N episodes over S
-slots keeps its first ``N // S + (j < N % S)`` episodes (:func:`jaxguard.episodes.slot_quotas`;
-taking episodes in the order they finish would favour short, i.e. crashed, episodes at the end
-of a run, and bias the crash rate upwards). Records are ordered by (slot, episode).
+Records are ordered by (slot, episode).
 
 A slot's trajectory depends only on its seed, its condition and the step count (the attack's
 PRNG key of row i at vector step s is ``fold_in(fold_in(key, seed_i), s)``), so a condition
@@ -23,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, envs
+from jaxguard import attacks, envs, seeds
 from jaxguard import progress as progress_lib
 from jaxguard.episodes import Book, slot_quotas
 from jaxguard.policy import Actor, Policy, flatten_obs
@@ -64,14 +67,16 @@ RECORD_FIELDS = ("slot", "seed", "episode", "crashed", "length", "mean_speed", "
                  "target_frac", "mean_delta")
 
 
-def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monitors=None):
+def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
+                 keep_trajectory: bool = False):
     """``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots (pure:
     the caller jits it).
 
     ``attack`` receives the agent as a :data:`jaxguard.attacks.Model` (``x -> (logits,
     z1 ‖ z2)``) and one PRNG key per row. ``monitors``: ``{name: (score_fn, thresholds (F,))}``;
     each scores z1 ‖ z2 of the received observation and compares it with its thresholds (output
-    ``alarm (M, n_monitors, F)``)."""
+    ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
+    the agent received."""
     monitors = monitors or {}
     actor = Actor(hidden)
 
@@ -89,6 +94,8 @@ def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monit
             "target": target,
             "delta": jnp.sqrt(jnp.sum((x_adv - obs).reshape(obs.shape[0], -1) ** 2, axis=-1)),
         }
+        if keep_trajectory:
+            out["x_adv"] = x_adv
         if monitors:
             scores = jnp.stack([f(z) for f, _ in monitors.values()], axis=1)
             thr = jnp.stack([jnp.asarray(t, jnp.float32) for _, t in monitors.values()])
@@ -113,20 +120,28 @@ def run_conditions(
     seed: int = 0,
     attack: attacks.AttackFn | None = None,
     keep_hidden: bool = False,
+    keep_trajectory: bool = False,
     monitors: dict | None = None,
     workers: int | None = None,
     progress: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
-    ``attack``: the attacker (default: the paper's, ``attacks.pgd_attack(attacks.PGDConfig())``;
-    ``adaptive.evasion_attack`` makes it detector-aware). Records (one row per episode, ordered
+    ``seed``: the first slot seed (a stream's ``first``, :mod:`jaxguard.seeds`; it also seeds
+    the attack's PRNG key); ``slots``: the stream width W (default
+    :data:`jaxguard.seeds.WIDTH`); a condition's N episodes are the stream's first N (module
+    docstring). ``attack``: the attacker (default: the paper's,
+    ``attacks.pgd_attack(attacks.PGDConfig())``; ``adaptive.evasion_attack`` makes it
+    detector-aware). Records (one row per episode, ordered
     by slot then episode): ``slot, seed, episode, crashed, length, mean_speed, return,
     target_frac`` (fraction of steps the agent took the attacker's target; NaN for ``none``),
     ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and ``sample_t``, one uniformly
     random step of the episode (reservoir-sampled, seeded); with ``keep_hidden`` also
     ``z_sample (E, 2H)``, z1 ‖ z2 of the observation received at that step, and
-    ``obs_sample (E, 5, 4)``, its clean observation (before the attack).
+    ``obs_sample (E, 5, 4)``, its clean observation (before the attack). With
+    ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)``: every observation the agent received
+    (after the attack), NaN after the episode's end, so that detectors and guards can score
+    the episodes offline (``docs/protocol.md``, 'The guard shortcut').
 
     With ``monitors`` (``{name: (score_fn, thresholds (F,))}``, see :mod:`jaxguard.guard`) every
     step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
@@ -140,36 +155,41 @@ def run_conditions(
     quota = np.broadcast_to(np.asarray(episodes, np.int64), (n_cond,)).copy()
     if np.any(quota < 1):
         raise ValueError(f"episodes must be >= 1 per condition, got {episodes}")
-    if slots is None:
-        slots = default_slots(backend, n_cond, int(quota.max()))
-    if int(slots) < 1:
+    slots = seeds.WIDTH if slots is None else int(slots)
+    if slots < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")
-    slots = int(slots)
+    if not 0 <= int(seed) <= seeds.SEED_LIMIT - slots:
+        raise ValueError(f"seed must lie in [0, 2**31 - slots], got {seed}")
     monitors = monitors or {}
     n_thr = {len(np.atleast_1d(t)) for _, t in monitors.values()}
     if len(n_thr) > 1:
         raise ValueError(f"every monitor must have the same number of thresholds, got {n_thr}")
     if attack is None:
         attack = attacks.pgd_attack(attacks.PGDConfig())
-    m = n_cond * slots
-    cond_of = np.repeat(np.arange(n_cond), slots)
-    slot_in = np.tile(np.arange(slots), n_cond)
-    seeds = seed + slot_in
+    # the slots that keep an episode: min(W, N) per condition (slot j keeps N // W + (j < N % W))
+    running = np.minimum(quota, slots)
+    m = int(running.sum())
+    cond_of = np.repeat(np.arange(n_cond), running)
+    slot_in = np.concatenate([np.arange(k) for k in running])
+    slot_seeds = int(seed) + slot_in
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
-    step_fn = jax.jit(make_step_fn(policy.hidden_size, attack, keep_hidden, monitors))
+    step_fn = jax.jit(make_step_fn(policy.hidden_size, attack, keep_hidden, monitors,
+                                   keep_trajectory))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
     j_attack, j_eps = jnp.asarray(attack_id), jnp.asarray(eps)
-    j_seeds = jnp.asarray(seeds, jnp.int32)
+    j_seeds = jnp.asarray(slot_seeds, jnp.int32)
 
-    book = Book(m, slot_quotas(quota, slots).ravel())
+    book = Book(m, slot_quotas(quota, slots)[cond_of, slot_in])
     for name in ("speed", "return", "hit", "delta"):
         book.track(name)
     book.track("sample_t", (), np.int64)
     if keep_hidden:
         book.track("z_sample", (2 * policy.hidden_size,), np.float32)
         book.track("obs_sample", envs.OBS_SHAPE, np.float32)
+    if keep_trajectory:
+        book.track("obs_seq", (envs.MAX_STEPS, *envs.OBS_SHAPE), np.float32, init=np.nan)
     if monitors:
         shape = (len(monitors), n_thr.pop())
         book.track("first_alarm", shape, np.int64, init=-1)
@@ -177,7 +197,7 @@ def run_conditions(
         book.track("max_score", shape[:1], np.float64, init=-np.inf)
     done = np.zeros(n_cond, np.int64)
     bar = progress_lib.bar(int(quota.sum()), desc="episodes", unit="ep", enabled=progress)
-    with envs.VecEnv(backend, m, seeds, workers=workers) as env:
+    with envs.VecEnv(backend, m, slot_seeds, workers=workers) as env:
         obs = env.reset()
         step = 0
         while not book.full:
@@ -187,6 +207,8 @@ def run_conditions(
             action = np.asarray(out["action"])
             book.add("hit", action == np.asarray(out["target"]))
             book.add("delta", np.asarray(out["delta"], np.float64))
+            if keep_trajectory:
+                book.write("obs_seq", np.asarray(out["x_adv"]))
             if keep_hidden:
                 # Reservoir of size one: step k (1-based) replaces the sample with prob 1/k.
                 take = book.live & (np.asarray(out["u"]) * (t + 1) < 1.0)
@@ -207,7 +229,7 @@ def run_conditions(
             bar.update(len(rows["slot"]))
             bar.set_postfix(conditions=f"{int(np.sum(done >= quota))}/{n_cond}", refresh=False)
     bar.close()
-    return split_records(book.records(), conditions, cond_of, slot_in, seeds)
+    return split_records(book.records(), conditions, cond_of, slot_in, slot_seeds)
 
 
 def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_of, slot_in,
@@ -220,8 +242,8 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
             "mean_speed": rec["speed"] / length, "return": rec["return"],
             "target_frac": rec["hit"] / length, "mean_delta": rec["delta"] / length,
             "sample_t": rec["sample_t"]}
-    extra = [k for k in ("z_sample", "obs_sample", "first_alarm", "flagged", "max_score")
-             if k in rec]
+    extra = [k for k in ("z_sample", "obs_sample", "obs_seq", "first_alarm", "flagged",
+                         "max_score") if k in rec]
     base.update({k: rec[k] for k in extra})
     out = []
     for c, cond in enumerate(conditions):
@@ -232,12 +254,3 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
         out.append(r)
     return out
 
-
-def default_slots(backend: str, n_conditions: int, episodes: int) -> int:
-    """Slots per condition: about 1024 slots in all on envpool (one large PGD batch per step);
-    4 per condition on highway-env (its Python simulator is the bottleneck, so the total number
-    of env steps sets the time; a few slots keep every worker busy even when one condition
-    runs alone); never more than the episodes needed."""
-    if backend == "envpool":
-        return max(1, min(int(episodes), -(-1024 // int(n_conditions))))
-    return max(1, min(int(episodes), 4))

@@ -9,8 +9,9 @@ for all of jaxguard (evaluation, attacked rollouts, PPO, the guarded loop):
 * ``live (N,)``: the coming step of each slot is a real one (not a reset step);
 * ``t (N,)``: the step index within each slot's episode (0 on its first observation);
 * accumulators registered by name (:meth:`Book.track`), updated on live steps only
-  (:meth:`Book.add`, :meth:`Book.maximum`, :meth:`Book.first`) or where the caller says
-  (:meth:`Book.put`), and started afresh with each episode;
+  (:meth:`Book.add`, :meth:`Book.maximum`, :meth:`Book.first`, and :meth:`Book.write`, which
+  keeps a per-step trajectory) or where the caller says (:meth:`Book.put`), and started afresh
+  with each episode;
 * quotas fixed in advance: slot i records its first ``quota[i]`` episodes. Later episodes still
   run (a vector env steps every slot) but are not recorded. Which episodes count is thus fixed
   before any is run: taking them in the order they finish would favour short (crashed) ones;
@@ -138,6 +139,21 @@ class Book:
         expand = (slice(None),) + (None,) * (acc.ndim - 1)
         new = np.asarray(hit, bool) & self.live[expand] & (acc < 0)
         acc[new] = np.broadcast_to(self._t[expand], acc.shape)[new]
+
+    def write(self, name: str, value) -> None:
+        """Store ``value (N, ...)`` at index ``t`` of each live slot's per-step accumulator
+        ``(N, T, ...)`` (track it with ``shape=(T, ...)`` and ``init=np.nan``: the steps after
+        the episode's end stay NaN), so an episode's record holds its whole trajectory."""
+        acc = self._acc[name][0]
+        if acc.ndim < 2:
+            raise ValueError(f"accumulator {name!r} of shape {acc.shape[1:]} has no step axis "
+                             "(track it with shape=(T, ...))")
+        live = np.flatnonzero(self.live)
+        t = self._t[live]
+        if np.any(t >= acc.shape[1]):
+            raise ValueError(f"accumulator {name!r} holds {acc.shape[1]} steps per episode, "
+                             f"but an episode reached step {int(t.max())}")
+        acc[live, t] = np.asarray(value)[live]
 
     def put(self, name: str, value, where) -> None:
         """Set the accumulator to ``value (N, ...)`` on the slots ``where (N,)`` holds, live or

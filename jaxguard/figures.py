@@ -16,6 +16,7 @@ import io
 from collections.abc import Sequence
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
@@ -38,6 +39,15 @@ def _legend(axes, **kwargs) -> None:
         ax.legend(**kwargs)
 
 
+def _eps_axis(ax, eps: Sequence[float]) -> None:
+    """ε on the x axis: linear for the paper's grid; symmetric-log (linear below 0.01) when the
+    grid holds the small budgets where the agent breaks, so that they do not pile up at 0."""
+    ax.set_xlabel("ε (ℓ2 budget)")
+    if any(0 < e < 0.5 for e in eps):
+        ax.set_xscale("symlog", linthresh=0.01, linscale=0.5)
+        ax.set_xlim(0, 1.15 * max(eps))
+
+
 def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Path:
     """Crash rate against ε, one line per attack, with its Wilson 95 % band, and the clean rate
     as a dotted line (the paper's Figure 3, solid lines). ``rows``: results.json ``crash_rate``."""
@@ -51,7 +61,7 @@ def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Path:
                         color=line.get_color(), alpha=0.2)
     clean = next(r for r in rows if r["attack"] == "none")
     ax.axhline(clean["rate"], color="grey", ls=":", lw=1, label="clean")
-    ax.set_xlabel("ε (ℓ2 budget)")
+    _eps_axis(ax, [r["eps"] for r in rows])
     ax.set_ylabel("crash rate")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(title, fontsize=9)
@@ -88,14 +98,15 @@ def auc_vs_eps(rows: Sequence[dict], attacks: Sequence[str], path: files.PathLik
     axes = fig.subplots(1, len(attacks), squeeze=False)[0]
     dets = list(dict.fromkeys(r["detector"] for r in rows))
     for ax, attack in zip(axes, attacks):
-        for d in dets:
+        for k, d in enumerate(dets):
             sel = sorted((r for r in rows if r["detector"] == d and r["attack"] == attack),
                          key=lambda r: r["eps"])
-            if sel:
-                ax.plot([r["eps"] for r in sel], [r["auc"] for r in sel], marker=".", label=d)
+            if sel:  # eleven detectors, ten colours: the eleventh line is dashed
+                ax.plot([r["eps"] for r in sel], [r["auc"] for r in sel], marker=".", label=d,
+                        ls="-" if k < 10 else "--")
         ax.axhline(0.5, color="grey", ls=":", lw=0.8)
         ax.set_title(attack)
-        ax.set_xlabel("ε")
+        _eps_axis(ax, [r["eps"] for r in rows])
         ax.set_ylabel("AUC")
         ax.set_ylim(0.4, 1.02)
     _legend(axes, fontsize=7, loc="lower right")
@@ -103,27 +114,39 @@ def auc_vs_eps(rows: Sequence[dict], attacks: Sequence[str], path: files.PathLik
     return save(fig, path)
 
 
-def guarded(rows: Sequence[dict], detector: str, fprs: Sequence[float], attacks: Sequence[str],
-            path: files.PathLike) -> Path:
+def guarded(rows: Sequence[dict], detector: str, targets: Sequence[float],
+            attacks: Sequence[str], path: files.PathLike, calibration: str = "per_step") -> Path:
     """The paper's Figure 3: crash rate against ε without (solid) and with the guard (dashed),
-    per attack, for one guard detector, one panel per per-step FPR; each panel's title gives the
-    clean stop rate (the guard's cost). ``rows``: results.json ``guarded``."""
-    fig = Figure(figsize=(4.4 * len(fprs), 3.8))
-    axes = fig.subplots(1, len(fprs), squeeze=False, sharey=True)[0]
-    for ax, fpr in zip(axes, fprs):
+    per attack, for one guard detector, one panel per target rate of one calibration mode (the
+    paper's: ``per_step``, a per-step FPR; ``per_episode``: a chance α of stopping a clean
+    drive). Each panel's title gives the guard's realised clean cost: the clean stop rate and,
+    where the rows have it, the realised per-step FPR. ``rows``: results.json ``guarded``."""
+    def rule(r):
+        return (r.get("calibration", "per_step"), r.get("target", r.get("fpr")))
+
+    fig = Figure(figsize=(4.4 * len(targets), 3.8))
+    axes = fig.subplots(1, len(targets), squeeze=False, sharey=True)[0]
+    for ax, target in zip(axes, targets):
+        mine = [r for r in rows if r["detector"] == detector and rule(r) == (calibration, target)]
+        if not any(r["attack"] == "none" for r in mine):
+            raise ValueError(f"no guarded rows of {detector} with {calibration} at {target:g} "
+                             "(the clean agent's row included)")
         for attack in attacks:
-            sel = sorted((r for r in rows if r["detector"] == detector and r["fpr"] == fpr
-                          and r["attack"] == attack), key=lambda r: r["eps"])
+            sel = sorted((r for r in mine if r["attack"] == attack), key=lambda r: r["eps"])
             e = [r["eps"] for r in sel]
             (line,) = ax.plot(e, [r["crash_rate_unguarded"] for r in sel], marker="o",
                               label=f"{attack}")
             ax.plot(e, [r["crash_rate"] for r in sel], ls="--", marker="x",
                     color=line.get_color(), label=f"{attack} + {detector}")
-        clean = next(r for r in rows if r["detector"] == detector and r["fpr"] == fpr
-                     and r["attack"] == "none")
-        ax.set_title(f"{detector}, FPR {100 * fpr:g} % per step: clean stop rate "
-                     f"{100 * clean['stop_rate']:.0f} %", fontsize=8)
-        ax.set_xlabel("ε")
+        clean = next(r for r in mine if r["attack"] == "none")
+        what = (f"FPR {100 * target:g} % per step" if calibration == "per_step"
+                else f"{calibration.replace('_', '-')} α = {100 * target:g} %")
+        real = clean.get("realised_step_fpr")
+        cost = f"clean stop rate {100 * clean.get('clean_stop_rate', clean['stop_rate']):.1f} %"
+        if real is not None:
+            cost += f", realised per-step FPR {100 * real:.2f} %"
+        ax.set_title(f"{detector}, {what}:\n{cost}", fontsize=8)
+        _eps_axis(ax, [r["eps"] for r in mine])
         ax.set_ylim(-0.02, 1.02)
     axes[0].set_ylabel("crash rate")
     _legend(axes, fontsize=7)
@@ -193,3 +216,49 @@ def parity(res: dict, path: files.PathLike) -> Path:
     fig.suptitle("envpool vs highway-env (95 % intervals)")
     fig.tight_layout()
     return save(fig, path, dpi=110)
+
+
+# --------------------------------------------------------------------------- operating points
+
+
+def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Path:
+    """The operating curve of every detector: the clean stop rate per drive (x, measured on the
+    evaluated clean drives) against the crash rate with the guard (y), as the per-episode α of
+    the guard's calibration sweeps; one row of panels per ε, pooled over the attacks (left) and
+    per attack; the grey dotted line is the crash rate without the guard. ``rows``: results.json
+    ``operating_curves``."""
+    eps = sorted(dict.fromkeys(r["eps"] for r in rows))
+    attacks = list(dict.fromkeys(r["attack"] for r in rows if r["attack"] != "all"))
+    panels = ["all", *attacks]
+    dets = list(dict.fromkeys(r["detector"] for r in rows))
+    colours = [matplotlib.colormaps["tab20"](i / 20) for i in range(0, 20, 2)]
+    colours += [matplotlib.colormaps["tab20"](i / 20) for i in range(1, 20, 2)]
+    fig = Figure(figsize=(3.6 * len(panels), 3.3 * len(eps)))
+    axes = fig.subplots(len(eps), len(panels), squeeze=False, sharex=True, sharey=True)
+    for i, e in enumerate(eps):
+        for j, attack in enumerate(panels):
+            ax = axes[i, j]
+            for k, d in enumerate(dets):
+                sel = sorted((r for r in rows if r["detector"] == d and r["eps"] == e
+                              and r["attack"] == attack), key=lambda r: r["alpha"])
+                if sel:
+                    ax.plot([r["clean_stop_rate"] for r in sel], [r["crash_rate"] for r in sel],
+                            marker=".", lw=1, color=colours[k % len(colours)],
+                            ls="-" if k < 10 else "--", label=d)
+            ref = [r["crash_rate_unguarded"] for r in rows if r["eps"] == e
+                   and r["attack"] == attack]
+            if ref:
+                ax.axhline(ref[0], color="grey", ls=":", lw=0.8)
+            ax.set_xscale("symlog", linthresh=0.01)
+            ax.set_xlim(0, 1)
+            ax.set_ylim(-0.02, 1.02)
+            ax.set_title(f"{'pooled' if attack == 'all' else attack}, ε = {e:g}", fontsize=9)
+            if i == len(eps) - 1:
+                ax.set_xlabel("clean stop rate (per drive)")
+            if j == 0:
+                ax.set_ylabel("crash rate with the guard")
+    _legend(axes.flat, fontsize=6, loc="upper right")
+    fig.suptitle("Per-episode guard, α from 0.5 % to 50 %: cost on clean drives against "
+                 "crashes under attack", fontsize=9)
+    fig.tight_layout()
+    return save(fig, path)

@@ -20,7 +20,8 @@ def wilson_interval(k: int, n: int, z: float = Z95) -> tuple[float, float]:
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # the interval holds p exactly; rounding may leave a bound a hair past it at k = 0 or n
+    return min(p, max(0.0, centre - half)), max(p, min(1.0, centre + half))
 
 
 def diff_proportions_ci(k1: int, n1: int, k2: int, n2: int, z: float = Z95):

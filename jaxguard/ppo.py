@@ -4,6 +4,12 @@ The rollout is a Python loop over ``VecEnv.step`` (highway-env is Python and env
 neither runs inside ``jit``) with one jitted ``policy_step`` per env step. Everything after the
 rollout, GAE and all epochs × minibatches, is a single jitted ``update``.
 
+Every saved policy records the slot seeds whose scenes it has seen (``jaxguard.seeds``): its
+JSON's ``train_seeds`` (the training slots of every segment of a resumed run, and those of the
+policy it was fine-tuned from) and ``select_seeds`` (the slots of the greedy evaluations that
+pick the best checkpoint: model selection), each a merged list of ``[first, last)``. The
+evaluation commands refuse to evaluate on them.
+
 Two vector-env details matter for correctness (docs/protocol.md):
 * NEXT_STEP autoreset: the step after an episode ends is a reset step whose action is ignored
   and whose reward is 0 (:class:`jaxguard.episodes.Book` keeps track). It is stored with
@@ -32,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxguard import envs, episodes, files, rollouts
+from jaxguard import envs, episodes, files, rollouts, seeds
 from jaxguard import policy as policy_lib
 from jaxguard import progress as progress_lib
 
@@ -272,6 +278,37 @@ def save_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key, upda
                        json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
 
 
+class SeenSeeds:
+    """The slot-seed ranges a policy in training has seen, as its JSON records them
+    (``train_seeds``, ``select_seeds``, and ``seeds_incomplete``: why some are unknown)."""
+
+    def __init__(self):
+        self.ranges: dict[str, list[seeds.SeedRange]] = {k: [] for k in seeds.POLICY_KEYS}
+        self.unknown: list[str] = []
+
+    def inherit(self, config: dict[str, Any], source: str) -> None:
+        """Add the ranges a checkpoint JSON (or a run's seeds.json) records."""
+        got, reason = seeds.policy_ranges(config)
+        for stream, ranges in got.items():
+            self.ranges[stream] += ranges
+        if reason:
+            self.unknown.append(f"{source}: {reason}")
+
+    def add(self, stream: str, env, what: str) -> None:
+        """Add the slots of ``env`` (its ``seeds``) to ``stream``."""
+        if getattr(env, "seeds", None) is None:
+            self.unknown.append(f"the {what} env has no slot seeds")
+        else:
+            self.ranges[stream] += seeds.from_seeds(np.asarray(env.seeds))
+
+    def as_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {seeds.POLICY_KEYS[k]: seeds.to_json(v)
+                               for k, v in self.ranges.items()}
+        if self.unknown:
+            out["seeds_incomplete"] = "; ".join(dict.fromkeys(self.unknown))
+        return out
+
+
 def load_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key):
     template = _state_dict(params, opt_state, key, 0, np.inf)
     path = run_dir / "train_state.msgpack"
@@ -315,6 +352,7 @@ def train(
     key = jax.random.PRNGKey(cfg.seed)
     key, k_init = jax.random.split(key)
     params = policy_lib.init_params(k_init, cfg.hidden)
+    seen = SeenSeeds()
     if cfg.init_from:
         start_pol = policy_lib.load_policy(cfg.init_from)
         if "critic" not in start_pol.params or start_pol.hidden_size != cfg.hidden:
@@ -323,6 +361,8 @@ def train(
                 f"{cfg.hidden}, got hidden {start_pol.hidden_size} and parts "
                 f"{sorted(start_pol.params)}")
         params = jax.tree_util.tree_map(jnp.asarray, start_pol.params)
+        # a fine-tuned policy has seen what the policy it starts from has seen
+        seen.inherit(start_pol.config, f"init_from {cfg.init_from!r}")
     tx = make_optimizer(cfg)
     opt_state = tx.init(params)
     start, best = 0, math.inf
@@ -347,11 +387,20 @@ def train(
                                     "--no-anneal-lr)" if "total_steps" in diff else ""))
             params, opt_state, key, start, best = load_train_state(
                 run_dir, cfg, params, opt_state, key)
+            # the slots of the run's earlier segments (a resumed run's seeds shift, below)
+            if (run_dir / "seeds.json").exists():
+                seen.inherit(json.loads((run_dir / "seeds.json").read_text()),
+                             f"the run's earlier segments ({run_dir / 'seeds.json'})")
+            elif start > 0:
+                seen.unknown.append(f"the run in {str(run_dir)!r} was resumed from a "
+                                    "checkpoint that records no seeds")
     own_env = env is None
     if own_env:
         # A resumed run draws fresh episodes: the slot seeds move on with the update index.
         base = cfg.seed * 1_000_003 + start * cfg.num_envs
         env = envs.make_vec_env(cfg.backend, cfg.num_envs, base % (2**31 - cfg.num_envs))
+    if start < cfg.num_updates:
+        seen.add("policy_train", env, "training")
     if eval_env_fn is None and cfg.eval_every and env.__class__ is envs.VecEnv:
         n_eval = min(64, cfg.eval_episodes) or 1
         per = max(1, cfg.eval_episodes // n_eval)
@@ -396,25 +445,31 @@ def train(
             if eval_env_fn is not None and cfg.eval_every and (
                     (u + 1) % cfg.eval_every == 0 or last_update):
                 s = evaluate(eval_env_fn, lambda o, p=params: np.asarray(greedy(p, o)))
+                # the evaluations pick the best checkpoint: their scenes are model selection
+                if s["seeds"] is None:
+                    seen.unknown.append("the evaluation env has no slot seeds")
+                else:
+                    seen.ranges["policy_select"] += [seeds.SeedRange(*r) for r in s["seeds"]]
                 score = selection_score(s, cfg.select_min_speed, cfg.select_max_crash)
                 row.update(eval_crash_rate=s["crash_rate"], eval_speed=s["mean_speed"],
                            eval_return=s["return"], eval_score=score)
                 if run_dir is not None:
                     policy_lib.save_policy(run_dir / "evals" / f"step{row['steps']:09d}.msgpack",
-                                           params, _meta(cfg, row))
+                                           params, _meta(cfg, row, seen))
                 if score < best:
                     best = score
                     row["best"] = True
                     if run_dir is not None:
-                        policy_lib.save_policy(run_dir / "best.msgpack", params, _meta(cfg, row))
+                        policy_lib.save_policy(run_dir / "best.msgpack", params, _meta(cfg, row, seen))
             bar.set_postfix_str(_postfix(row, (u + 1 - start) * cfg.batch_size), refresh=False)
             history.append(row)
             if log is not None:
                 log.write(json.dumps(row) + "\n")
                 log.flush()
                 if (u + 1) % max(cfg.eval_every, 10) == 0 or last_update:
-                    policy_lib.save_policy(run_dir / "last.msgpack", params, _meta(cfg, row))
+                    policy_lib.save_policy(run_dir / "last.msgpack", params, _meta(cfg, row, seen))
                     save_train_state(run_dir, cfg, params, opt_state, key, u + 1, best)
+                    files.write_json(run_dir / "seeds.json", seen.as_json())
     return params, history
 
 
@@ -454,11 +509,15 @@ def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int)
 
 def evaluate(eval_env_fn, act) -> dict[str, Any]:
     """The greedy evaluation: ``eval_env_fn() -> (env, episodes per slot)``, ``act(obs) ->
-    actions``; returns :func:`jaxguard.rollouts.summarize` of its episodes."""
+    actions``; returns :func:`jaxguard.rollouts.summarize` of its episodes, plus ``seeds``: the
+    evaluation env's slot seeds as ``[first, last)`` ranges (None if it has none)."""
     eval_env, per = eval_env_fn()
     with eval_env:
         rec = rollouts.run_episodes(eval_env, lambda o, _t: act(o), per, keep_reset_obs=False)
-    return rollouts.summarize(rec)
+        slot_seeds = getattr(eval_env, "seeds", None)
+    out = rollouts.summarize(rec)
+    out["seeds"] = None if slot_seeds is None else seeds.to_json(seeds.from_seeds(slot_seeds))
+    return out
 
 
 def _postfix(row: dict[str, Any], steps: int) -> str:
@@ -469,6 +528,7 @@ def _postfix(row: dict[str, Any], steps: int) -> str:
                if "eval_score" in row else ""))
 
 
-def _meta(cfg: PPOConfig, row: dict[str, Any]) -> dict[str, Any]:
+def _meta(cfg: PPOConfig, row: dict[str, Any], seen: SeenSeeds) -> dict[str, Any]:
     return {"hidden": cfg.hidden, "ppo": dataclasses.asdict(cfg),
-            "trained_steps": row["steps"], "eval": {k: row[k] for k in row if k.startswith("eval")}}
+            "trained_steps": row["steps"], "eval": {k: row[k] for k in row if k.startswith("eval")},
+            **seen.as_json()}

@@ -21,9 +21,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from jaxguard import envs, episodes
+from jaxguard import envs, episodes, seeds
 from jaxguard import progress as progress_lib
 from jaxguard.envs import FAILSAFE
+from jaxguard.episodes import slot_quotas
 
 # act(obs (N, 5, 4), t (N,) step index within the episode) -> action ids (N,)
 ActFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -59,14 +60,15 @@ def greedy_policy(policy) -> ActFn:
 def run_episodes(
     env: envs.VecEnv,
     act: ActFn,
-    episodes_per_slot: int,
+    episodes_per_slot: int | np.ndarray,
     *,
     failsafe: bool = False,
     progress: bool | str = False,
     keep_reset_obs: bool = True,
     keep_actions: bool = True,
 ) -> dict[str, np.ndarray]:
-    """Run every slot of ``env`` for ``episodes_per_slot`` complete episodes.
+    """Run every slot of ``env`` for ``episodes_per_slot`` complete episodes (an int, or one
+    count per slot ``(N,)``, each >= 1).
 
     Returns a dict of arrays with one row per episode, ordered by (slot, episode):
     ``slot, seed, episode, crashed, length, mean_speed, return`` and, if asked,
@@ -75,10 +77,11 @@ def run_episodes(
     stops before that step (``length`` = the steps driven, ``stopped`` True, ``crashed``
     False) and the slot starts its next episode.
     """
-    if int(episodes_per_slot) < 1:
+    quota = np.asarray(episodes_per_slot, np.int64)
+    if np.any(quota < 1):
         raise ValueError(f"episodes_per_slot must be >= 1, got {episodes_per_slot}")
     n = env.num_envs
-    book = episodes.Book(n, int(episodes_per_slot))
+    book = episodes.Book(n, quota)
     book.track("return").track("speed")
     book.track("action_counts", (envs.NUM_ACTIONS,), np.int64)
     book.track("reset_obs", envs.OBS_SHAPE, np.float32)
@@ -86,7 +89,7 @@ def run_episodes(
     ended_fields = {"stopped": False} if failsafe else {}
     obs = env.reset()
     book.put("reset_obs", obs, book.fresh)
-    bar = _episode_bar(n * int(episodes_per_slot), progress)
+    bar = _episode_bar(int(book.quota.sum()), progress)
     while not book.full:
         action = np.asarray(act(obs, book.t), np.int32)
         stop = np.zeros(n, bool)
@@ -178,6 +181,32 @@ def make_actor(spec: str, seed: int = 0) -> tuple[ActFn, str]:
         raise FileNotFoundError(f"{e}; the other choices: 'shipped', "
                                 f"{', '.join(BASELINES)}") from None
     return greedy_policy(policy), spec
+
+
+def stream_episodes(
+    backend: str,
+    act: ActFn,
+    episodes: int,
+    *,
+    seed: int,
+    slots: int | None = None,
+    workers: int | None = None,
+    progress: bool | str = False,
+) -> dict[str, np.ndarray]:
+    """The first ``episodes`` episodes of a seed stream of width W (``slots``, default
+    :data:`jaxguard.seeds.WIDTH`) whose first slot seed is ``seed``: slot j is seeded
+    ``seed + j`` and keeps its first ``episodes // W + (j < episodes % W)`` episodes, exactly
+    as :func:`jaxguard.campaign.run_conditions` lays out a condition, so the two give the same
+    scenes (only the ``min(W, episodes)`` slots that keep one run)."""
+    envs.check_backend(backend)
+    if int(episodes) < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    slots = seeds.WIDTH if slots is None else int(slots)
+    if slots < 1:
+        raise ValueError(f"slots must be >= 1, got {slots}")
+    quota = slot_quotas(int(episodes), slots)[:min(slots, int(episodes))]
+    with envs.make_vec_env(backend, len(quota), seed, workers=workers) as env:
+        return run_episodes(env, act, quota, progress=progress)
 
 
 def collect(

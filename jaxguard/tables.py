@@ -85,3 +85,117 @@ def guarded_table(rows: Sequence[dict], attacks: Sequence[str],
     return markdown(["attack", *eps_header(eps)], [
         [a, *(f"{pct(cells[(a, float(e))]['crash_rate_unguarded'])} → "
               f"{pct(cells[(a, float(e))]['crash_rate'])}" for e in eps)] for a in attacks])
+
+
+# --------------------------------------------------------------------------- operating points
+
+
+def rule_label(calibration: str, target: float) -> str:
+    """A guard rule in words: ``per-step FPR 1 %``, ``per-episode α = 5 %``, ``cusum α = 5 %``."""
+    if calibration == "per_step":
+        return f"per-step FPR {100 * target:g} %"
+    return f"{calibration.replace('_', '-')} α = {100 * target:g} %"
+
+
+def breaking_table(rows: Sequence[dict]) -> list[str]:
+    """ε50 and 2·ε50 per attack with their crash rates % [Wilson 95 %]. ``rows``: results.json
+    ``breaking_point``."""
+    body = []
+    for r in rows:
+        if r["eps50"] is None:
+            body.append([r["attack"], MISSING, r["note"], MISSING, MISSING])
+            continue
+        where = "" if r["x2_in_grid"] else " (beyond the grid: run for it)"
+        body.append([r["attack"], f"{r['eps50']:g}", pct_ci(r["crash_rate"], r["ci95"]),
+                     f"{r['eps50_x2']:g}{where}", pct_ci(r["crash_rate_x2"], r["ci95_x2"])])
+    return markdown(["attack", "ε50", "crash rate at ε50 %", "2·ε50", "crash rate at 2·ε50 %"],
+                    body)
+
+
+def _breaking_columns(rows: Sequence[dict]) -> list[tuple[dict, float, str]]:
+    cols = []
+    for r in rows:
+        if r["eps50"] is not None:
+            cols += [(r, r["eps50"], f"{r['attack']} ε50 = {r['eps50']:g}"),
+                     (r, r["eps50_x2"], f"{r['attack']} 2·ε50 = {r['eps50_x2']:g}")]
+    return cols
+
+
+def breaking_detection_table(rows: Sequence[dict], fpr: float) -> list[str]:
+    """Every detector's AUC (and TPR at ``fpr``) at each attack's ε50 and 2·ε50. ``rows``:
+    results.json ``breaking_point``."""
+    cols = _breaking_columns(rows)
+    dets = list(dict.fromkeys(d["detector"] for r, _, _ in cols for d in r["detection"]))
+    body = []
+    for d in dets:
+        cells = []
+        for r, e, _ in cols:
+            hit = [x for x in r["detection"] if x["detector"] == d and x["eps"] == e]
+            cells.append(f"{hit[0]['auc']:.3f} ({hit[0]['tpr_at_fpr'][f'{fpr:g}']:.2f})"
+                         if hit else MISSING)
+        body.append([d, *cells])
+    return markdown(["detector", *(c for _, _, c in cols)], body)
+
+
+def breaking_guard_table(rows: Sequence[dict]) -> list[str]:
+    """Each guard rule's clean stop rate % [95 %] and, at each attack's ε50 and 2·ε50, the crash
+    rate % without → with the guard. ``rows``: results.json ``breaking_point``."""
+    cols = _breaking_columns(rows)
+    rules = list(dict.fromkeys((g["detector"], g["calibration"], g["target"])
+                               for r, _, _ in cols for g in r["guarded"]))
+    body = []
+    for d, c, t in rules:
+        first = next(g for r, _, _ in cols for g in r["guarded"]
+                     if (g["detector"], g["calibration"], g["target"]) == (d, c, t))
+        cells = []
+        for r, e, _ in cols:
+            hit = [g for g in r["guarded"] if (g["detector"], g["calibration"], g["target"],
+                                               g["eps"]) == (d, c, t, e)]
+            cells.append(f"{pct(hit[0]['crash_rate_unguarded'])} → {pct(hit[0]['crash_rate'])}"
+                         if hit else MISSING)
+        body.append([d, rule_label(c, t),
+                     pct_ci(first["clean_stop_rate"], first["clean_stop_ci95"]), *cells])
+    return markdown(["guard", "calibration", "clean stop rate %", *(c for _, _, c in cols)],
+                    body)
+
+
+def guard_rules_table(rows: Sequence[dict], attacks: Sequence[str], eps: float) -> list[str]:
+    """One line per guard rule (detector × calibration × target): its clean cost on the
+    evaluated clean drives (stop rate % [95 %], realised per-step FPR %), the calibration
+    sample behind ρ, and the crash rate % with the guard per attack at ``eps``. ``rows``:
+    results.json ``guarded``."""
+    rules = list(dict.fromkeys((r["detector"], r["calibration"], r["target"]) for r in rows))
+    cells = {(r["detector"], r["calibration"], r["target"], r["attack"], r["eps"]): r
+             for r in rows}
+    body = []
+    for d, c, t in rules:
+        clean = cells[(d, c, t, "none", 0.0)]
+        unit = "steps" if c == "per_step" else "drives"
+        body.append([d, rule_label(c, t), pct_ci(clean["clean_stop_rate"],
+                                                 clean["clean_stop_ci95"]),
+                     f"{100 * clean['realised_step_fpr']:.2f}",
+                     f"{clean['calibration_samples']} {unit}",
+                     *(pct(cells[(d, c, t, a, eps)]["crash_rate"])
+                       if (d, c, t, a, eps) in cells else MISSING for a in attacks)])
+    return markdown(["guard", "calibration", "clean stop rate %", "realised per-step FPR %",
+                     "ρ set on", *(f"{a} ε = {eps:g}" for a in attacks)], body)
+
+
+def detection_table_at(rows: Sequence[dict], eps_by_attack: dict[str, float],
+                       fprs: Sequence[float]) -> list[str]:
+    """Table 1 at a budget per attack (its breaking point ε50, say): per detector, the AUC of
+    every attack at its own ε, then the TPR at every FPR. ``rows``: results.json
+    ``detection``."""
+    cell = {(r["detector"], r["attack"]): r for r in rows
+            if r["attack"] in eps_by_attack and r["eps"] == eps_by_attack[r["attack"]]}
+    dets = dict.fromkeys(r["detector"] for r in rows)
+    cols = list(eps_by_attack.items())
+    header = ["detector", *(f"{a} AUC (ε = {e:g})" for a, e in cols),
+              *(f"{a} TPR@{f:g}" for a, _ in cols for f in fprs)]
+    body = []
+    for d in dets:
+        row = [f"{cell[(d, a)]['auc']:.3f}" if (d, a) in cell else MISSING for a, _ in cols]
+        row += [f"{cell[(d, a)]['tpr_at_fpr'][f'{f:g}']:.2f}" if (d, a) in cell else MISSING
+                for a, _ in cols for f in fprs]
+        body.append([d, *row])
+    return markdown(header, body)

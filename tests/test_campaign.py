@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import attacks, campaign
+from jaxguard import attacks, campaign, seeds
 from jaxguard.campaign import Condition
 
 
@@ -112,3 +112,57 @@ def test_monitor_records_agree(policy):
         length = rec["length"][:, None, None]
         assert np.all(fa < length) and np.all(fl <= np.where(fa >= 0, length - fa, 0))
         assert alarmed.any() and not alarmed.all()
+
+
+def test_the_trajectory_is_what_the_monitors_scored(policy):
+    """``obs_seq`` holds every observation the agent received (after the attack), NaN after the
+    episode's end: scored offline, it gives the online monitors' first alarms and maxima."""
+    thr = np.array([0.3, 0.6], np.float32)
+
+    def f(z):
+        return z[:, 7] - z[:, 300]
+
+    conds = [Condition("none", 0.0), Condition("lane_change", 1.0)]
+    recs = campaign.run_conditions(policy, conds, 4, slots=2, keep_trajectory=True,
+                                   monitors={"m": (f, thr)})
+    plain = campaign.run_conditions(policy, conds, 4, slots=2)
+    for rec, ref in zip(recs, plain):
+        for key in ref:  # recording the trajectory changes nothing else
+            np.testing.assert_array_equal(rec[key], ref[key], err_msg=key)
+        seq = rec["obs_seq"]
+        assert seq.shape == (4, 40, 5, 4)
+        real = ~np.isnan(seq).any(axis=(2, 3))
+        np.testing.assert_array_equal(real, np.arange(40) < rec["length"][:, None])
+        assert np.all(np.isnan(seq[~real])) and np.all(np.abs(seq[real]) <= 1)
+        s = np.full(real.shape, -np.inf)
+        s[real] = np.asarray(f(policy.hidden(seq[real])))
+        np.testing.assert_allclose(s.max(1), rec["max_score"][:, 0], rtol=1e-5, atol=1e-6)
+        alarm = s[:, :, None] > thr
+        first = np.where(alarm.any(1), alarm.argmax(1), -1)
+        np.testing.assert_array_equal(first, rec["first_alarm"][:, 0])
+    # the monitors scored the attacked observations, which differ from the clean ones here, so
+    # the agreement above says obs_seq holds what the agent received
+    assert recs[1]["mean_delta"].min() > 0.5
+
+
+def test_a_streams_episodes_do_not_depend_on_the_grid(policy):
+    """The stream's episode i is episode i // W of slot i % W, with W the constant stream width:
+    the clean condition gives the same records alone and beside two attacked conditions (other
+    episode counts, other slot counts), and its first 40 episodes are those of a 70-episode
+    run. Attacked conditions run only the slots that keep an episode."""
+    first, w = seeds.stream_start("evaluation", 0), seeds.WIDTH
+    clean = Condition("none", 0.0)
+    (alone,) = campaign.run_conditions(policy, [clean], 70, seed=first)
+    brake, beside, speed = campaign.run_conditions(
+        policy, [Condition("brake", 1.0), clean, Condition("speed", 2.0)], [10, 70, 5],
+        seed=first)
+    _same(alone, beside)
+    assert sorted(zip(alone["slot"], alone["episode"])) == sorted((i % w, i // w)
+                                                                  for i in range(70))
+    np.testing.assert_array_equal(alone["seed"], first + alone["slot"])
+    assert list(speed["slot"]) == list(range(5)) and list(brake["slot"]) == list(range(10))
+    (fewer,) = campaign.run_conditions(policy, [clean], 40, seed=first)
+    index = {(s, e): k for k, (s, e) in enumerate(zip(alone["slot"], alone["episode"]))}
+    same = [index[(s, e)] for s, e in zip(fewer["slot"], fewer["episode"])]
+    for key in ("seed", "crashed", "length", "return", "mean_speed"):
+        np.testing.assert_array_equal(fewer[key], alone[key][same], err_msg=key)

@@ -85,6 +85,37 @@ def test_end_now_stops_before_the_step_and_keeps_the_scenes():
     np.testing.assert_array_equal(rec["first_obs"][:, 0, 2], 0)
 
 
+def test_write_keeps_each_episode_trajectory():
+    """Each record's per-step accumulator holds the observation of every real step at its index
+    (the reset steps' observations never land in it) and NaN after the episode's end, also for
+    episodes a stop cut short."""
+    quota = [4, 2, 3]
+    book = Book(3, quota).track("traj", (6, 3), np.float32, init=np.nan)
+    env = TableEnv(LENGTHS)
+    obs = env.reset()
+    while not book.full:
+        mask = book.live & (np.arange(3) == 2) & (book.episode == 1) & (book.t == 1)
+        book.end_now(mask, crashed=False)
+        book.write("traj", obs[:, 0, :3])
+        obs, _, term, trunc, _ = env.step(np.zeros(3, int))
+        if mask.any():
+            obs[mask] = env.reset_slots(mask)
+        book.end_step(term | trunc, crashed=term)
+    rec = book.records()
+    for slot, ep, length, traj in zip(rec["slot"], rec["episode"], rec["length"], rec["traj"]):
+        assert length == (1 if (slot, ep) == (2, 1) else LENGTHS[slot][ep % len(LENGTHS[slot])])
+        np.testing.assert_array_equal(traj[:length], [[slot, ep, t] for t in range(length)])
+        assert np.all(np.isnan(traj[length:]))
+    with pytest.raises(ValueError, match="holds 2 steps per episode, but an episode reached "
+                                         "step 2"):
+        short = Book(3).track("traj", (2,), np.float32, init=np.nan)
+        for _ in range(3):
+            short.write("traj", np.zeros(3))
+            short.end_step(np.zeros(3, bool))
+    with pytest.raises(ValueError, match="has no step axis"):
+        Book(3).track("x").write("x", np.zeros(3))
+
+
 def test_a_streaming_book_hands_rows_back_and_keeps_none():
     book = Book(3).track("return")
     env = TableEnv(LENGTHS)

@@ -4,6 +4,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from jaxguard import figures, metrics
 
@@ -66,3 +67,22 @@ def test_no_pyplot_and_no_backend_switch(tmp_path):
                          text=True)
     assert run.returncode == 0, run.stderr
     assert (tmp_path / "f.png").read_bytes()[:8] == PNG
+
+
+def test_operating_point_figures_are_pngs(tmp_path):
+    """The operating curves (every detector, pooled and per attack, one row per ε) and Figure 3
+    for a per-episode calibration, titled with the guard's realised clean cost."""
+    curves = [{"detector": d, "alpha": a, "eps": e, "attack": at, "clean_stop_rate": a * k,
+               "crash_rate": max(0.0, 0.5 - a - e / 10), "crash_rate_unguarded": 0.9}
+              for k, d in enumerate(("KNN", "PCA", "MCD"), 1) for a in (0.01, 0.05, 0.2)
+              for e in (0.5, 3.0) for at in ("all", "brake", "speed")]
+    rows = [{**r, "calibration": "per_episode", "target": 0.05, "fpr": None,
+             "clean_stop_rate": 0.05, "realised_step_fpr": 0.0012} for r in _guarded_rows()
+            if r["fpr"] == 0.1]
+    written = [figures.operating_curves(curves, tmp_path / "operating_curves.png"),
+               figures.guarded(rows, "OCSVM", (0.05,), ("brake",), tmp_path / "g.png",
+                               calibration="per_episode")]
+    for path in written:
+        assert path.read_bytes()[:8] == PNG, path
+    with pytest.raises(ValueError, match="no guarded rows of OCSVM with per_step at 0.05"):
+        figures.guarded(rows, "OCSVM", (0.05,), ("brake",), tmp_path / "x.png")

@@ -20,7 +20,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PKG = ROOT / "jaxguard"
 
 LAYERS = {
-    0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy"),
+    0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
+        "calibration"),
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "ppo"),
     3: ("tables", "figures"),

@@ -10,6 +10,9 @@ def test_wilson_known_values():
     assert lo == 0.0 and hi == pytest.approx(0.27753, abs=1e-5)
     lo, hi = metrics.wilson_interval(50, 1000)
     assert (lo, hi) == pytest.approx((0.03813, 0.06531), abs=1e-4)
+    # the interval always holds k / n, rounding included (k = 0 of 24 once gave lo = 1.4e-17)
+    for n in range(1, 400):
+        assert metrics.wilson_interval(0, n)[0] == 0.0 and metrics.wilson_interval(n, n)[1] == 1.0
     with pytest.raises(ValueError, match="n must be > 0"):
         metrics.wilson_interval(0, 0)
     with pytest.raises(ValueError, match="k must lie"):

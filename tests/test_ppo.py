@@ -1,5 +1,6 @@
 import dataclasses
 import json
+import shutil
 
 import chex
 import jax
@@ -195,3 +196,42 @@ def test_selection_prefers_the_fastest_safe_policy():
     assert score(0.05, 23.6) < score(0.01, 22.0)  # meeting both beats missing one
     assert score(0.05, 22.0) < score(0.20, 22.5)  # 14 crash points over outweigh 0.5 m/s
     assert score(0.05, 21.0) < score(0.05, 20.0)
+
+
+def test_checkpoints_record_the_slot_seeds_they_saw(tmp_path):
+    """Every saved policy records its training slots (merged over a resumed run's segments,
+    whose seeds shift with the update index, and over the policy it was fine-tuned from) and the
+    slots of the greedy evaluations that selected it (jaxguard.seeds)."""
+    cfg = ppo.PPOConfig(num_envs=4, num_steps=8, epochs=1, minibatches=1, anneal_lr=False,
+                        total_steps=4 * 8, eval_every=1, eval_episodes=4, seed=1)
+    run = tmp_path / "run"
+    ppo.train(cfg, run, progress=False)
+    select = [[2**30, 2**30 + 4]]
+    first = [[1_000_003, 1_000_007]]  # seed · 1 000 003, 4 slots
+    for name in ("last", "best"):
+        c = json.loads((run / f"{name}.json").read_text())
+        assert (c["train_seeds"], c["select_seeds"]) == (first, select), name
+        assert "seeds_incomplete" not in c
+    # resumed for two more updates: the slots move on by start · num_envs = 4
+    longer = dataclasses.replace(cfg, total_steps=4 * 8 * 3)
+    ppo.train(longer, run, resume=True, progress=False)
+    c = json.loads((run / "last.json").read_text())
+    assert c["train_seeds"] == [[1_000_003, 1_000_011]] and c["select_seeds"] == select
+    # a resume with nothing left to train adds nothing
+    ppo.train(longer, run, resume=True, progress=False)
+    assert json.loads((run / "seeds.json").read_text())["train_seeds"] == [[1_000_003, 1_000_011]]
+    # fine-tuned from it with seed 0 and no evaluations: its ranges and the parent's
+    tuned = dataclasses.replace(cfg, seed=0, eval_every=0, init_from=str(run / "last.msgpack"))
+    ppo.train(tuned, tmp_path / "tuned", progress=False)
+    c = json.loads((tmp_path / "tuned" / "last.json").read_text())
+    assert c["train_seeds"] == [[0, 4], [1_000_003, 1_000_011]] and c["select_seeds"] == select
+    # from a policy that records nothing, the record says what is unknown
+    old = json.loads((run / "last.json").read_text())
+    for k in ("train_seeds", "select_seeds"):
+        old.pop(k)
+    shutil.copyfile(run / "last.msgpack", tmp_path / "old.msgpack")
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    ppo.train(dataclasses.replace(tuned, init_from=str(tmp_path / "old.msgpack")),
+              tmp_path / "from_old", progress=False)
+    c = json.loads((tmp_path / "from_old" / "last.json").read_text())
+    assert c["train_seeds"] == [[0, 4]] and "records no training seeds" in c["seeds_incomplete"]

@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from jaxguard import envs, rollouts
+import jaxguard
+from jaxguard import campaign, envs, rollouts, seeds
 from jaxguard.guard import FAILSAFE
 
 
@@ -55,3 +56,19 @@ def test_records_and_actors():
         rollouts.baseline_policy("fast")
     with pytest.raises(ValueError, match="episodes_per_slot must be >= 1"):
         rollouts.run_episodes(None, act, 0)
+
+
+def test_stream_episodes_are_the_campaigns_clean_condition():
+    """``experiments.evaluate`` (rollouts.stream_episodes) and a sweep's clean condition
+    (campaign.run_conditions) lay a stream out alike: the same episodes, record by record."""
+    pol = jaxguard.load_policy()
+    first = seeds.stream_start("evaluation", 0)
+    ev = rollouts.stream_episodes("envpool", rollouts.greedy_policy(pol), 70, seed=first)
+    (cl,) = campaign.run_conditions(pol, [campaign.Condition("none", 0.0)], 70, seed=first)
+    assert len(ev["crashed"]) == 70
+    for key in ("slot", "seed", "episode", "crashed", "length", "mean_speed", "return"):
+        np.testing.assert_array_equal(ev[key], cl[key], err_msg=key)
+    small = rollouts.stream_episodes("envpool", rollouts.constant_policy(envs.IDLE), 5, seed=7,
+                                     slots=3)
+    assert list(zip(small["slot"], small["episode"])) == [(0, 0), (0, 1), (1, 0), (1, 1), (2, 0)]
+    assert list(small["seed"]) == [7, 7, 8, 8, 9]

@@ -27,7 +27,8 @@ def _fails(argv, capsys, *needles):
 
 def test_adaptive_bad_input(capsys, tmp_path):
     out = ["--out", str(tmp_path / "o")]
-    _fails(["--detectors", "SVM"] + out, capsys, "neither a differentiable")
+    _fails(["--detectors", "SVM"] + out, capsys, "--detectors: unknown detector(s) ['SVM']")
+    _fails(["--lams", "0.3,-1"] + out, capsys, "--lams: weights must be finite and >= 0")
     _fails(["--surrogate-temperature", "0"] + out, capsys, "must be > 0")
     _fails(["--eps", "1,-2"] + out, capsys, "must be finite and >= 0")
     _fails(["--closed-loop-detectors", "PCA", "--detectors", "KNN"] + out,
@@ -37,7 +38,8 @@ def test_adaptive_bad_input(capsys, tmp_path):
     _fails(["--attacks", "none"] + out, capsys, "'none' has no target")
     _fails(["--eps", "1,x"] + out, capsys, "--eps '1,x'")
     _fails(["--eps", ""] + out, capsys, "--eps is empty")
-    _fails(["--train-samples", "900"] + out, capsys, "--train-samples must lie in")
+    _fails(["--train-samples", "900"] + out, capsys,
+           "--train-samples must lie in (0, --clean-episodes = 800), got 900")
     _fails(["--policy", str(tmp_path / "x.msgpack")] + out, capsys, "not found")
     assert not (tmp_path / "o").exists()  # nothing written before the error
 

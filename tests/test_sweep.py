@@ -6,10 +6,12 @@ import json
 import numpy as np
 import pytest
 
+import jaxguard
+from experiments import evaluate as evaluate_cli
 from experiments import sweep as sweep_cli
-from jaxguard import cli, detectors, files
+from jaxguard import calibration, cli, detectors, files, guard, seeds
 from jaxguard.policy import SHIPPED_POLICY
-from jaxguard.studies import detection, sweep
+from jaxguard.studies import operating, sweep
 from jaxguard.studies.sweep import ConfigError, SweepConfig
 
 # --------------------------------------------------------------------------- the config
@@ -49,17 +51,52 @@ def test_command_line_builds_the_config():
     assert cfg.pgd.random_start is False and cfg.pgd.relative_step is True
 
 
-def test_identity_and_resolved_slots():
+def test_the_budget_grids():
+    """The default grid is the paper's plus the small budgets where the agent breaks; ``--eps
+    paper`` is the paper's alone; ``--quick`` keeps a grid with budgets below 0.5."""
+    parser = sweep_cli.build_parser()
+    assert parser.parse_args([]).eps == SweepConfig.eps == sweep.DEFAULT_EPS == (
+        0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    assert parser.parse_args(["--eps", "paper"]).eps == sweep.PAPER_EPS == (
+        0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+    assert parser.parse_args(["--eps", "0,0.05"]).eps == (0.0, 0.05)
+    assert set(sweep.PAPER_EPS) < set(sweep.DEFAULT_EPS)
+    quick = sweep_cli.QUICK["eps"]
+    assert min(e for e in quick if e > 0) < 0.5 and {0.5, 3.0} <= set(quick)
+    assert "paper" in parser.format_help()
+
+
+def test_the_scoring_plan():
+    """All the detectors score only the calibration and clean drives and the operating curves'
+    cells; the guards alone every other cell, the breaking point's included."""
+    cfg = SweepConfig(detectors=("KNN", "PCA", "HBOS"), guard_detectors=("KNN",),
+                      eps=(0.0, 0.1, 0.5, 3.0), attacks=("brake", "speed"))
+    cells = [("none", 0.0)] + [(a, e) for a in cfg.attacks for e in (0.1, 0.5, 3.0)]
+    plan = sweep.score_plan(cfg, cells, [("speed", 0.2)])
+    assert plan == [(["KNN", "PCA", "HBOS"], ["calibration", ("none", 0.0), ("brake", 0.5),
+                                              ("brake", 3.0), ("speed", 0.5), ("speed", 3.0)]),
+                    (["KNN"], [("brake", 0.1), ("speed", 0.1), ("speed", 0.2)])]
+    # no budget for the curves: the guards score everything, and nothing more
+    cfg = dataclasses.replace(cfg, curve_eps=(2.0,))
+    assert cfg.curve_detectors == () and cfg.needs_trajectories
+    assert sweep.score_plan(cfg, cells, []) == [(["KNN"], ["calibration", *cells])]
+
+
+def test_identity_and_seed_streams():
     cfg = SweepConfig(episodes=10, clean_episodes=20, eps=(0.0, 1.0), workers=3)
     ident = cfg.identity()
     assert "workers" not in ident and ident["eps"] == [0.0, 1.0]
-    assert cfg == dataclasses.replace(cfg, workers=1)  # workers change no number
-    # 1 clean + 3 attacks x 1 eps > 0 = 4 conditions; envpool: ~1024 slots in all, capped at
-    # the episodes needed
-    assert cfg.resolved().slots == 20
-    assert SweepConfig(episodes=1000).resolved().slots == -(-1024 // 19)  # 1 + 3 x 6
-    assert SweepConfig(slots=5).resolved().slots == 5
-    assert SweepConfig(backend="highway-env", episodes=10).resolved().slots == 4
+    assert "allow_seed_overlap" not in ident
+    # neither the workers nor the overlap permission change a number
+    assert cfg == dataclasses.replace(cfg, workers=1, allow_seed_overlap=True)
+    # the stream width is a constant: not derived from the grid, the episodes or the backend
+    for c in (cfg, SweepConfig(episodes=1000), SweepConfig(backend="highway-env", episodes=10)):
+        assert c.slots == seeds.WIDTH
+        assert {k: r.as_list() for k, r in c.seed_streams().items()} == {
+            "detector_fit": [20_000_000, 20_000_064], "calibration": [30_000_000, 30_000_064],
+            "evaluation": [10_000_000, 10_000_064]}
+    r = SweepConfig(seed=3, slots=5).seed_streams()["evaluation"]
+    assert (r.first, r.last) == (13_000_000, 13_000_005)
 
 
 @pytest.mark.parametrize("change, field, message", [
@@ -71,10 +108,17 @@ def test_identity_and_resolved_slots():
     ({"attacks": ("brake", "brake")}, "attacks", "duplicate attacks"),
     ({"detectors": ("KNN", "SVM")}, "detectors", "unknown detector(s) ['SVM']"),
     ({"guard_fprs": (0.1, 1.0)}, "guard_fprs", "rates must lie in (0, 1), got [1.0]"),
-    ({"slots": -1}, "slots", " must be >= 0, got -1"),
+    ({"slots": 0}, "slots", " must be >= 1, got 0"),
+    ({"seed": 2117}, "seed", " must be <= 2116 (each seed stream spans"),
+    ({"slots": 10**6 + 1}, "slots", " must be <= 1000000 (a seed stream's span), got 1000001"),
     ({"workers": 0}, "workers", " must be >= 1, got 0"),
-    ({"detectors": ("KNN",), "train_samples": 30, "clean_episodes": 30}, "train_samples",
-     "must lie in (0, clean_episodes = 30), got 30"),
+    ({"detectors": ("KNN",), "train_samples": 1}, "train_samples", " must be >= 2"),
+    ({"calibration_episodes": 1}, "calibration_episodes", " must be >= 2, got 1"),
+    ({"calibrations": ("per_step", "magic")}, "calibrations",
+     "per_step, per_episode, cusum, window_mean"),
+    ({"calibrations": ()}, "calibrations", " is empty"),
+    ({"guard_alphas": (0.05, 1.5)}, "guard_alphas", "rates must lie in (0, 1), got [1.5]"),
+    ({"curve_eps": (-1.0,)}, "curve_eps", "budgets must be finite and >= 0"),
     ({"detectors": ("KNN",), "detect_eps": 0.7}, "detect_eps", "must be one of the budgets"),
     ({"step_size": float("nan")}, "step_size", "must be > 0"),
     ({"backend": "carla"}, "backend", "'carla' is not one of"),
@@ -108,7 +152,9 @@ def test_validate_checks_only_what_is_used():
     (["--guard-detectors", " , "], "--guard-detectors is empty"),
     (["--fprs", "0.5,2"], "--fprs: rates must lie in (0, 1), got [2.0]"),
     (["--detect-eps", "0.7"], "--detect-eps 0.7 must be one of the budgets > 0 in eps"),
-    (["--train-samples", "1500"], "--train-samples must lie in (0, clean_episodes = 1500)"),
+    (["--train-samples", "1"], "--train-samples must be >= 2"),
+    (["--eps", "papers"], "(a comma list of budgets or one of: paper)"),
+    (["--calibrations", "per_step,magic"], "--calibrations: 'per_step,magic' must be distinct"),
     (["--backend", "carla"], "invalid choice: 'carla'"),
     (["--compare", "missing.json"], "--compare 'missing.json' is not a readable results.json"),
     (["--policy", "nope.msgpack"], "nope"),
@@ -136,21 +182,37 @@ def test_unwritable_out(tmp_path, capsys):
 
 SMALL = ["--episodes", "4", "--clean-episodes", "24", "--train-samples", "10", "--eps", "0,1,3",
          "--attacks", "brake,lane_change", "--slots", "2", "--detectors", "KNN,PCA",
-         "--guard-detectors", "KNN", "--no-progress"]
+         "--guard-detectors", "KNN", "--calibration-episodes", "30", "--no-progress"]
 
 
 def _numbers(res):
-    return {k: res[k] for k in ("crash_rate", "detection", "guarded")}
+    return {k: res[k] for k in ("crash_rate", "breaking_point", "detection", "guarded",
+                                "operating_curves")}
 
 
 def test_small_run(tmp_path):
     out = tmp_path / "sw"
     assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
-    assert set(res) >= {"meta", "crash_rate", "detection", "guarded"}
+    assert set(res) >= {"meta", "crash_rate", "breaking_point", "detection", "guarded",
+                        "operating_curves"}
     assert {"backend", "policy", "episodes", "seed", "wall_s", "versions"} <= set(res["meta"])
     assert res["meta"]["config"] == json.loads((out / "config.json").read_text())
     assert res["meta"]["policy_sha256"] == files.sha256(SHIPPED_POLICY)
+    # The seed streams: stage A on detector_fit, stage B (clean and attacked) on evaluation,
+    # pairwise disjoint and disjoint from the shipped policy's training and selection seeds.
+    ranges = res["meta"]["seeds"]
+    assert ranges == {"policy_train": [[0, 32]], "policy_select": [[2**30, 2**30 + 64]],
+                      "detector_fit": [20_000_000, 20_000_002],
+                      "calibration": [30_000_000, 30_000_002],
+                      "evaluation": [10_000_000, 10_000_002]}
+    seeds.check_disjoint(seeds.from_meta(ranges))
+    (fit,), _ = files.load_records(out / "cache" / "fit.npz")
+    (cal,), _ = files.load_records(out / "cache" / "calibration.npz")
+    for rec, stream in [(fit, "detector_fit"), (cal, "calibration"),
+                        *[(r, "evaluation") for a in ("none", "brake")
+                        for r in files.load_records(out / "cache" / f"group_{a}.npz")[0]]]:
+        np.testing.assert_array_equal(rec["seed"], ranges[stream][0] + rec["slot"])
 
     # crash rows are the cached records' counts, ε = 0 cells the clean run
     (clean,), _ = files.load_records(out / "cache" / "group_none.npz")
@@ -171,44 +233,119 @@ def test_small_run(tmp_path):
                    for e in (1.0, 3.0)}
     for r in res["detection"]:
         assert 0 <= r["auc"] <= 1 and set(r["tpr_at_fpr"]) == {"0.01", "0.05", "0.1"}
-        assert r["n_clean"] == 14 and r["n_attacked"] == 4
+        assert r["n_clean"] == 24 and r["n_attacked"] == 4  # every evaluated clean drive
 
-    # The guard: ρ is the (1 − FPR) quantile of the refitted detector's clean test scores,
-    # and a clean episode is stopped exactly when its highest score exceeded ρ.
-    (stage_a,), _ = files.load_records(out / "cache" / "clean.npz")
-    z_train, z_test = detection.split_clean(stage_a["z_sample"], 10, 0)
-    knn = detectors.fit_detectors(["KNN"], z_train, 0)
-    s = detection.score(knn, "KNN", z_test)
+    # The breaking point, read independently off the crash rows: lane_change crashes more
+    # than half the drives at some budget (ε50), and 2·ε50 = 2 is not in the grid, so the
+    # breaking-point stage ran it on the same evaluation episodes.
+    for bp in res["breaking_point"]:
+        over = sorted(r["eps"] for r in res["crash_rate"]
+                      if r["attack"] == bp["attack"] and r["rate"] > 0.5)
+        assert bp["eps50"] == (over[0] if over else None)
+        if over:
+            row = cells[(bp["attack"], over[0])]
+            assert (bp["crash_rate"], bp["ci95"]) == (row["rate"], row["ci95"])
+            assert bp["eps50_x2"] == 2 * over[0]
+            assert bp["x2_in_grid"] == (2 * over[0] in (0.0, 1.0, 3.0))
+            assert {d["detector"] for d in bp["detection"]} == {"KNN", "PCA"}
+            assert {(g["eps"], g["calibration"]) for g in bp["guarded"]} >= {
+                (over[0], "per_episode"), (2 * over[0], "per_episode")}
+        else:
+            assert bp["eps50_x2"] is None and "more than 50 %" in bp["note"]
+    lane = next(b for b in res["breaking_point"] if b["attack"] == "lane_change")
+    assert lane["eps50"] == 1.0 and not lane["x2_in_grid"]
+    assert res["meta"]["breaking_point_runs"] == ["lane_change@2"]
+    (x2,), _ = files.load_records(out / "cache" / "breaking_lane_change@2.npz")
+    assert lane["crash_rate_x2"] == x2["crashed"].mean()
+    for k in ("seed", "episode"):  # the same episodes as the grid's conditions
+        np.testing.assert_array_equal(x2[k], groups["lane_change"][0][k])
+
+    # The guards: ρ is set on the calibration drives (refit the detector on the cached fit
+    # episodes and score the cached trajectories again), their cost is measured on the
+    # evaluated clean drives, and each row's outcome is a direct per-episode computation.
+    knn = detectors.fit_detectors(["KNN"], fit["z_sample"], 0)
+    scorer = operating.make_scorer(jaxguard.load_policy(), {
+        "KNN": guard.make_score_fn(*knn["KNN"][:2])})
+    s_cal = operating.score_trajectories(scorer, ["KNN"], cal["obs_seq"])["KNN"]
+    s_clean = operating.score_trajectories(scorer, ["KNN"], clean["obs_seq"])["KNN"]
     g = [r for r in res["guarded"] if r["detector"] == "KNN"]
-    assert {(r["fpr"], r["attack"], r["eps"]) for r in g} == {
-        (f, a, e) for f in (0.001, 0.01, 0.1) for a, e in cells}
-    for f_i, fpr in enumerate((0.001, 0.01, 0.1)):
-        c = next(r for r in g if r["fpr"] == fpr and r["attack"] == "none")
-        rho = np.float32(detectors.threshold_at_fpr(s, fpr))
-        assert c["rho"] == pytest.approx(float(rho), rel=1e-6)
-        stopped = clean["max_score"][:, 0] > c["rho"]
-        assert c["stop_rate"] == pytest.approx(stopped.mean())
+    # 30 calibration drives: too few for a per-step 0.1 % or a per-episode 1 %
+    assert {(r["calibration"], r["target"]) for r in g} == {
+        ("per_step", 0.01), ("per_step", 0.1), ("per_episode", 0.05), ("per_episode", 0.1),
+        ("cusum", 0.05), ("cusum", 0.1)}
+    assert {(s["calibration"], s["target"]) for s in res["meta"]["guard_rules_left_out"]} == {
+        ("per_step", 0.001), ("per_episode", 0.01), ("cusum", 0.01)}
+    for mode, target in (("per_step", 0.01), ("per_step", 0.1), ("per_episode", 0.05),
+                         ("per_episode", 0.1)):
+        sel = [r for r in g if (r["calibration"], r["target"]) == (mode, target)]
+        assert {(r["attack"], r["eps"]) for r in sel} == set(cells)
+        c = next(r for r in sel if r["attack"] == "none")
+        rule = (calibration.per_step(s_cal, target) if mode == "per_step"
+                else calibration.per_episode(s_cal, target))
+        assert c["rho"] == pytest.approx(rule.threshold, rel=1e-5)
+        assert c["fpr"] == (target if mode == "per_step" else None)
+        assert c["calibration_samples"] == (cal["length"].sum() if mode == "per_step" else 30)
+        assert c["test_episodes"] == 24 and c["episodes"] == 24
+        # realised on the evaluated clean drives, not on the calibration drives
+        on_eval = np.mean(s_clean[~np.isnan(s_clean)] > c["rho"])
+        on_cal = np.mean(s_cal[~np.isnan(s_cal)] > c["rho"])
+        assert c["realised_step_fpr"] == pytest.approx(on_eval)
+        assert on_eval != on_cal or on_eval == 0
+        # a clean drive is stopped exactly when its highest score exceeds ρ
+        stopped = np.nanmax(s_clean, axis=1) > c["rho"]
+        assert c["stop_rate"] == c["clean_stop_rate"] == pytest.approx(stopped.mean())
         assert c["crash_rate"] == pytest.approx((clean["crashed"] & ~stopped).mean())
-    for r in g:  # a lower ρ (higher FPR) stops at least as many episodes, in every cell
+        for r in sel:  # every attacked cell, episode by episode
+            rec = clean if r["eps"] == 0 else groups[r["attack"]][[1.0, 3.0].index(r["eps"])]
+            s_cell = operating.score_trajectories(scorer, ["KNN"], rec["obs_seq"])["KNN"]
+            first = np.array([next((t for t, x in enumerate(row) if x > c["rho"]), -1)
+                              for row in s_cell])
+            assert r["stop_rate"] == pytest.approx(np.mean(first >= 0))
+            assert r["crash_rate"] == pytest.approx(np.mean(rec["crashed"] & (first < 0)))
+            assert r["crash_rate_unguarded"] == pytest.approx(rec["crashed"].mean())
+    for r in g:  # a higher target stops at least as many episodes, in every cell
         higher = [q for q in g if q["attack"] == r["attack"] and q["eps"] == r["eps"]
-                  and q["fpr"] > r["fpr"]]
+                  and q["calibration"] == r["calibration"] and q["target"] > r["target"]]
         assert all(q["stop_rate"] >= r["stop_rate"] for q in higher)
+
+    # The operating curves: every detector, at the curve budgets that are in the grid (3 only)
+    curves = res["operating_curves"]
+    assert {(r["detector"], r["eps"]) for r in curves} == {("KNN", 3.0), ("PCA", 3.0)}
+    assert {r["attack"] for r in curves} == {"all", "brake", "lane_change"}
 
     csv = (out / "crash_rate.csv").read_text().splitlines()
     assert csv[0].startswith("attack,eps,episodes,crashes,rate") and len(csv) == 8
-    for name in ("crash_rate.png", "roc.png", "auc_vs_eps.png", "guarded.png"):
+    for name in ("crash_rate.png", "roc.png", "auc_vs_eps.png", "guarded.png",
+                 "guarded_per_episode.png", "operating_curves.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
-    for name in ("detection.csv", "guarded.csv", "auc_table.md", "auc_table.csv", "REPORT.md"):
+    for name in ("detection.csv", "guarded.csv", "auc_table.md", "auc_table.csv", "REPORT.md",
+                 "breaking_point.csv", "operating_curves.csv"):
         assert (out / name).stat().st_size > 0, name
     report = (out / "REPORT.md").read_text()
     assert "envpool" in report and "seed 0" in report and "Crash rate" in report
-    assert "| KNN |" in report and "### KNN, per-step FPR 10 %" in report
+    assert "evaluation [10000000, 10000002)" in report and "every scene here is held out" in report
+    # `evaluate` with the same seed and slots drives the sweep's clean episodes
+    ev = out.parent / "evaluate.json"
+    assert evaluate_cli.main(["--episodes", "24", "--slots", "2", "--out", str(ev)]) == 0
+    ev = json.loads(ev.read_text())
+    row = next(r for r in res["crash_rate"] if r["attack"] == "none")
+    assert (ev["episodes"], ev["crashes"]) == (row["episodes"], row["crashes"])
+    assert (ev["mean_speed"], ev["length"]) == (row["mean_speed"], row["length"])
+    assert ev["seeds"]["evaluation"] == ranges["evaluation"]
+    assert "| KNN |" in report and "#### KNN, per-step FPR 10 % nominal" in report
+    assert report.index("## Breaking point") < report.index("## Crash rate")
+    assert "At a 5 % chance of stopping a clean drive, the **KNN** guard" in report
+    assert report.index("### The per-episode guard") < report.index("### Per-step guards")
 
-    # Started again on the finished folder: everything comes from the cache, same numbers.
+    # Started again on the finished folder: everything comes from the cache, same numbers;
+    # and without the offline scores' cache, they are scored again to the same numbers.
     assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
     again = json.loads((out / "results.json").read_text())
     assert again["meta"]["resumed"] and not res["meta"]["resumed"]
     assert _numbers(again) == _numbers(res)
+    (out / "cache" / "scores.npz").unlink()
+    assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
+    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
 
 
 def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
@@ -242,7 +379,8 @@ def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
     assert (whole / "results.json").read_bytes() == before
     # the library refuses it too, before running anything
     with pytest.raises(sweep.ConfigMismatch):
-        sweep.run(SweepConfig(**{**a["meta"]["config"], "seed": 1}), None, whole)
+        config = {k: v for k, v in a["meta"]["config"].items() if k != "seeds"}
+        sweep.run(SweepConfig(**{**config, "seed": 1}), None, whole)
 
 
 def test_a_custom_attack_is_used_and_names_the_run(tmp_path):

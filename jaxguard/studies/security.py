@@ -1,9 +1,8 @@
 """The security study: does a detector survive an attacker who knows it?
 
-Clean driving states (one random step of each clean episode, split by episode into
-detector-training and attack states, as in the sweep) are attacked towards each attack's target
-action; success = the agent takes the target AND the guard (score > ρ, ρ set at a per-step FPR
-on clean data) stays silent. Per detector, success against ε of six attackers
+Clean driving states (one random step of each clean episode) are attacked towards each
+attack's target action; success = the agent takes the target AND the guard (score > ρ, ρ set at
+a per-step FPR on clean data) stays silent. Per detector, success against ε of six attackers
 (:data:`ATTACKERS`): the paper's detector-blind PGD with 20 and with 100 steps, the direct
 detector-aware loss at its best single λ, the strongest attacker (:func:`strongest_attack`:
 hinge loss, each row stops at its first success, every λ tried per row: the one to quote),
@@ -13,6 +12,11 @@ the bare policy (no detector), and the closed loop: the guarded agent driving un
 and the strongest attacker. ``python -m experiments.adaptive`` is the command line;
 :func:`run` the whole study, :func:`write_report` its files (results.json, curves.csv,
 security_curves.png, REPORT.md).
+
+Seeds (:mod:`jaxguard.seeds`): the detectors' clean states (training, and the held-out ones that
+set ρ and σ) come from the ``detector_fit`` stream, the attacked states and the closed loop from
+the ``evaluation`` stream; a policy whose checkpoint records training or selection seeds there
+is refused unless ``allow_seed_overlap``. results.json's ``meta.seeds`` gives every range.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, metrics
+from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, metrics, seeds
 from jaxguard.policy import Policy
 
 ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
@@ -50,9 +54,9 @@ Log = Callable[[str], None]
 @dataclass(frozen=True)
 class SecurityConfig:
     """Does the detector survive an attacker who knows it? Clean driving states (one random
-    step of each clean episode, split by episode into detector-training and attack states, as
-    in the sweep) are attacked towards each attack's target action; success = the agent takes
-    the target AND the guard (score > rho at --fpr on clean data) stays silent. Attackers:
+    step of each clean episode of the evaluation seed stream) are attacked towards each
+    attack's target action; success = the agent takes the target AND the guard (score > rho at
+    --fpr on clean data of the detector_fit stream) stays silent. Attackers:
     'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), 'plain100' (100 steps),
     'adaptive_ce' (min CE + lambda * (s - rho) / sigma, last iterate, the best single lambda of
     --lams), 'adaptive' (the hinge form of the same loss, each row stops at its first success,
@@ -82,7 +86,9 @@ class SecurityConfig:
     rows: int = 100
     """attacked states per attack"""
     clean_episodes: int = 800
-    """clean episodes (one state each) for detector training and attack states"""
+    """clean episodes (one state each) of the detector_fit seed stream: --train-samples train
+    the detectors, the rest set rho and sigma; as many as the rest, of the evaluation stream,
+    give the candidate attack states"""
     train_samples: int = 500
     """detector training samples"""
     fpr: float = 0.01
@@ -109,7 +115,11 @@ class SecurityConfig:
     convergence_eps: tuple[float, ...] = (1.0, 3.0)
     """budgets of the convergence check (empty: skip)"""
     seed: int = 0
-    """seed of slots, split and restarts"""
+    """user seed s of the seed streams (jaxguard.seeds: detector_fit and evaluation, each at
+    base + s * 1e6), of the split and of the restarts"""
+    allow_seed_overlap: bool = False
+    """run even if the policy's checkpoint records training or selection seeds in the study's
+    seed streams (its scenes are then not held out)"""
     out: Path = Path("results/adaptive")
     """output folder"""
 
@@ -157,7 +167,11 @@ def _check(cfg: SecurityConfig) -> None:
             raise ValueError(f"--{name.replace('_', '-')} is empty")
         return getattr(cfg, name)
 
-    bad = [d for d in nonempty("detectors") if not _attackable(d)]
+    try:  # a typo is a typo, not "not attackable"
+        detectors.check_names(nonempty("detectors"))
+    except ValueError as e:
+        raise ValueError(f"--detectors: {e}") from None
+    bad = [d for d in cfg.detectors if not _attackable(d)]
     if bad:
         allowed = detectors.DIFFERENTIABLE + detectors.SURROGATE
         raise ValueError(f"--detectors: {bad} have neither a differentiable nor a surrogate "
@@ -170,14 +184,17 @@ def _check(cfg: SecurityConfig) -> None:
         if a == "none":
             raise ValueError("--attacks: 'none' has no target")
         attacks.check_attack(a)
-    nonempty("lams")
+    if any(not math.isfinite(lam) or lam < 0 for lam in nonempty("lams")):
+        # a negative λ rewards a high score: that attacker seeks the alarm
+        raise ValueError(f"--lams: weights must be finite and >= 0, got {list(cfg.lams)}")
     if not 0 < cfg.fpr < 1:
         raise ValueError(f"--fpr must lie in (0, 1), got {cfg.fpr}")
     for name in ("rows", "clean_episodes", "steps", "restarts"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     if not 0 < cfg.train_samples < cfg.clean_episodes:
-        raise ValueError("--train-samples must lie in (0, --clean-episodes)")
+        raise ValueError(f"--train-samples must lie in (0, --clean-episodes = "
+                         f"{cfg.clean_episodes}), got {cfg.train_samples}")
     if any(not math.isfinite(e) or e <= 0 for e in nonempty("closed_loop_eps")):
         raise ValueError(f"--closed-loop-eps: budgets must be finite and > 0, got "
                          f"{list(cfg.closed_loop_eps)}")
@@ -193,18 +210,37 @@ def _check(cfg: SecurityConfig) -> None:
     if any(not math.isfinite(e) or e <= 0 for e in cfg.convergence_eps):
         raise ValueError(f"--convergence-eps: budgets must be finite and > 0, got "
                          f"{list(cfg.convergence_eps)}")
+    try:
+        seed_streams(cfg)
+    except ValueError as e:
+        raise ValueError(f"--seed: {e}") from None
+
+
+def seed_streams(cfg: SecurityConfig) -> dict[str, seeds.SeedRange]:
+    """The study's slot seeds: ``detector_fit`` (the detectors' clean states) and
+    ``evaluation`` (the attacked states and the closed loop), :data:`jaxguard.seeds.WIDTH`
+    slots each."""
+    return {name: seeds.stream_range(name, cfg.seed) for name in ("detector_fit", "evaluation")}
+
+
+def check_seeds(cfg: SecurityConfig, policy: Policy) -> dict:
+    """``meta.seeds`` of the study, after checking its streams against the policy's training
+    and selection seeds (:func:`jaxguard.seeds.check_policy`: a :class:`jaxguard.seeds.
+    SeedOverlap` unless ``cfg.allow_seed_overlap``; warnings on stderr)."""
+    return seeds.check_policy(policy.config, seed_streams(cfg), allow=cfg.allow_seed_overlap,
+                              log=stderr_log)
 
 
 # --------------------------------------------------------------------------- the states
 
 
 class CleanStates(NamedTuple):
-    """One state per clean episode, split by episode: detector training and attack states."""
+    """One state per clean episode, split by episode: detector training and held-out states."""
 
     z_train: np.ndarray  # (T, 2H) hidden states the detectors are fitted on
     obs_train: np.ndarray  # (T, 5, 4) their observations
     z_test: np.ndarray  # (E - T, 2H) held-out clean states: they set ρ and σ
-    obs_test: np.ndarray  # (E - T, 5, 4) the candidates for attack states
+    obs_test: np.ndarray  # (E - T, 5, 4) their observations
     t_test: np.ndarray  # (E - T,) the episode step of each held-out state
 
 
@@ -228,12 +264,14 @@ class Guard(NamedTuple):
     surrogate_fn: guard.ScoreFn | None
 
 
-def clean_states(policy: Policy, episodes: int, train_samples: int, seed: int) -> CleanStates:
-    """Drive ``episodes`` clean episodes (slots seeded from ``seed``), keep one uniformly random
-    step of each, and split them by a seeded permutation of the episodes into the first
-    ``train_samples`` (detector training) and the rest, as the sweep does."""
+def clean_states(policy: Policy, episodes: int, train_samples: int, seed: int,
+                 stream: str = "detector_fit") -> CleanStates:
+    """Drive the first ``episodes`` clean episodes of the seed stream ``stream`` for user seed
+    ``seed`` (:mod:`jaxguard.seeds`), keep one uniformly random step of each, and split them by
+    a permutation of the episodes seeded ``seed`` into the first ``train_samples`` and the
+    rest, as the sweep does (``train_samples = 0``: every state is held out)."""
     (clean,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], episodes,
-                                       seed=seed, keep_hidden=True)
+                                       seed=seeds.stream_start(stream, seed), keep_hidden=True)
     order = np.random.default_rng(seed).permutation(episodes)
     tr, te = order[:train_samples], order[train_samples:]
     return CleanStates(clean["z_sample"][tr], clean["obs_sample"][tr], clean["z_sample"][te],
@@ -422,7 +460,8 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
     (hinge loss, first success kept, ``lam``, ``cfg.steps`` steps from the clean observation):
     per attacker, attack and ε of ``cfg.closed_loop_eps`` (and the clean run), the crash rate
     without and with the guard (an alarm stops the episode) and the stop rate, with Wilson 95 %
-    intervals, over ``cfg.closed_loop_episodes`` episodes seeded from ``cfg.seed``."""
+    intervals, over the first ``cfg.closed_loop_episodes`` episodes of the evaluation stream of
+    ``cfg.seed``."""
     conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
                                                  for a in cfg.attacks
                                                  for e in cfg.closed_loop_eps]
@@ -437,7 +476,8 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
     out = []
     for label, (attack, lam_used) in attackers.items():
         t0 = time.time()
-        recs = campaign.run_conditions(policy, conds, cfg.closed_loop_episodes, seed=cfg.seed,
+        recs = campaign.run_conditions(policy, conds, cfg.closed_loop_episodes,
+                                       seed=seed_streams(cfg)["evaluation"].first,
                                        attack=attack, monitors=monitors)
         for c, r in zip(conds, recs):
             o = guard.guarded_outcomes(r["crashed"], r["first_alarm"][:, 0, 0])
@@ -468,11 +508,15 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     its files are written there too (:func:`write_report`). ``log`` receives a line per
     detector and per closed-loop run. Numpy draws: the episode split (``cfg.seed``) and the
     attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``."""
+    seed_meta = check_seeds(cfg, policy)  # before any work
     t0 = time.time()
     clean = clean_states(policy, cfg.clean_episodes, cfg.train_samples, cfg.seed)
     fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
-    rows = attack_states(policy, clean.obs_test, clean.t_test, cfg.attacks, cfg.rows, cfg.seed)
+    # the attacked states: as many clean episodes of the evaluation stream as are held out
+    held = clean_states(policy, cfg.clean_episodes - cfg.train_samples, 0, cfg.seed,
+                        stream="evaluation")
+    rows = attack_states(policy, held.obs_test, held.t_test, cfg.attacks, cfg.rows, cfg.seed)
     key = jax.random.PRNGKey(cfg.seed)
     # feature matching aims each row at the nearest clean state whose action is its target
     z_ref = jnp.asarray(adaptive.nearest_profile(np.asarray(policy.hidden(rows.obs)),
@@ -505,7 +549,7 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
                     "step_size": cfg.step_size,
                     "surrogate": [d for d in cfg.detectors if _surrogate(d)],
                     "surrogate_temperature": cfg.surrogate_temperature,
-                    "rows": len(rows.attack), "seed": cfg.seed,
+                    "rows": len(rows.attack), "seed": cfg.seed, "seeds": seed_meta,
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
            "curves": curves}
     if out is not None:

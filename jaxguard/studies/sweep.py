@@ -1,23 +1,39 @@
-"""The paper's whole protocol as one resumable job: crash-rate sweep, detection experiment,
-guarded sweep, report. ``python -m experiments.sweep`` is its command line.
+"""The paper's whole protocol as one resumable job: crash-rate sweep, breaking point, detection
+experiment, guarded agent, operating curves, report. ``python -m experiments.sweep`` is its
+command line.
 
-Stages (each finished stage is cached under ``OUT/cache`` as plain ``.npz`` arrays, never
-pickles, and reused when the job is started again with the same configuration):
+The rollout engine records what the agent received; detectors and guards are offline analysis
+of those records (``docs/protocol.md``, 'The guard shortcut': a guarded episode is the unguarded
+one cut at its first alarm). Stages (each finished stage is cached under ``OUT/cache`` as plain
+``.npz`` arrays, never pickles, and reused when the job is started again with the same
+configuration):
 
-A. ``clean``: the clean agent for ``clean_episodes`` episodes, one random step of each kept
-   (z1 ‖ z2). Split by episode into the detectors' training samples and clean test samples;
-   a StandardScaler and every detector are fitted on the training samples; each guard
-   detector's ρ is the (1 − FPR) quantile of its scores on the clean test samples.
-B. one group per attack (all its ε > 0 together in one vector env), plus the clean agent again
-   with the guard's monitors: every step of every episode is scored by every guard detector, so
-   the guarded outcome at every threshold follows exactly (``docs/protocol.md``, the guard
-   shortcut). The clean rerun uses the same seeds and slots as stage A, so it is the same
-   episodes.
+A. ``fit``: ``train_samples`` clean episodes of the ``detector_fit`` stream, one random step of
+   each kept (z1 ‖ z2); a StandardScaler and every detector are fitted on them.
+A2. ``calibration``: ``calibration_episodes`` clean episodes of the ``calibration`` stream, every
+   received observation kept: the guards' thresholds ρ are set on them (``jaxguard.calibration``).
+B. the ``evaluation`` stream: the clean agent (``clean_episodes``: the clean crash rate, the
+   detection experiment's clean test samples and the guards' held-out clean cost) and one group
+   per attack (all its ε > 0 together in one vector env), each episode's trajectory and one
+   random step kept.
+C. ``breaking``: ε50 of each attack is the smallest budget of the grid whose crash rate exceeds
+   50 %; where 2·ε50 is not in the grid, it is run too (same stream, same episodes).
+Then ``scores``: every real step of the trajectories is scored offline, in large batches, by
+the detectors that need it: all of them on the calibration and clean drives and at ``curve_eps``
+(the operating curves), the guard detectors everywhere else.
+
+Seeds (:mod:`jaxguard.seeds`): stages A, A2 and B drive the ``detector_fit``, ``calibration``
+and ``evaluation`` streams of ``seed``, so the evaluated clean episodes are neither those the
+detectors were fitted on nor those that set ρ; every condition runs the first episodes of its
+stream on ``slots`` slots (the stream width). The run refuses a policy whose checkpoint records
+training or selection seeds in these streams (unless ``allow_seed_overlap``), and
+results.json's ``meta.seeds`` gives every stream's range.
 
 A condition's episodes depend only on its seeds and slots, never on the group it runs in, so the
 grouping (chosen for resumability) does not change any number. The outputs in ``OUT``:
-``results.json`` (``meta``, ``crash_rate``, ``detection``, ``guarded``), ``crash_rate.csv``,
-``detection.csv``, ``auc_table.{md,csv}``, ``guarded.csv``, the figures and ``REPORT.md``.
+``results.json`` (``meta``, ``crash_rate``, ``breaking_point``, ``detection``, ``guarded``,
+``operating_curves``), ``crash_rate.csv``, ``breaking_point.csv``, ``detection.csv``,
+``auc_table.{md,csv}``, ``guarded.csv``, ``operating_curves.csv``, the figures and ``REPORT.md``.
 """
 
 from __future__ import annotations
@@ -29,15 +45,19 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from jaxguard import attacks, detectors, envs, figures, files, guard, metrics, tables
-from jaxguard.campaign import Condition, default_slots, run_conditions
-from jaxguard.studies import detection
+from jaxguard import attacks, detectors, envs, figures, files, guard, metrics, seeds, tables
+from jaxguard.campaign import Condition, run_conditions
+from jaxguard.studies import detection, operating
 
 PAPER_EPS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+# the paper's grid and the small budgets below it, where the shipped agent already breaks
+DEFAULT_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, *PAPER_EPS[1:])
+CLEAN = ("none", 0.0)  # the clean agent's cell
 PAPER_ATTACKS = ("brake", "speed", "lane_change")
 
 
@@ -57,7 +77,7 @@ class ConfigError(ValueError):
 @dataclass(frozen=True)
 class SweepConfig:
     """Everything the sweep's numbers depend on (its cache identity, recorded in results.json
-    ``meta.config``), plus ``workers``, which changes no number."""
+    ``meta.config``), plus ``workers`` and ``allow_seed_overlap``, which change no number."""
 
     policy: str = "shipped"
     """policy checkpoint (.msgpack with its .json) or 'shipped'"""
@@ -67,11 +87,13 @@ class SweepConfig:
     """simulator: envpool (fast C++ port) or highway-env (the reference)"""
     episodes: int = 1000
     """episodes per attack × ε condition (the paper: 1000)"""
-    clean_episodes: int = 1500
-    """clean episodes: the clean crash rate and, with detectors, the samples (the paper: 1500 =
-    500 detector-training + 1000 test samples, one random step of each)"""
-    eps: tuple[float, ...] = PAPER_EPS
-    """ℓ2 budgets (>= 0) on the normalised observation; at ε = 0 every attack is the clean run"""
+    clean_episodes: int = 1000
+    """evaluated clean episodes (evaluation stream): the clean crash rate, the detection
+    experiment's clean test samples (one random step of each; the paper: 1000) and the guards'
+    held-out clean cost"""
+    eps: tuple[float, ...] = DEFAULT_EPS
+    """ℓ2 budgets (>= 0) on the normalised observation: the paper's grid (0, 0.5, ..., 3) and the
+    small budgets below it; at ε = 0 every attack is the clean run"""
     attacks: tuple[str, ...] = PAPER_ATTACKS
     """attacks from: brake, speed, lane_change (the clean agent always runs)"""
     steps: int = 20
@@ -85,29 +107,50 @@ class SweepConfig:
     """start PGD at a uniform point of the ε-ball (Foolbox's default), not at the clean
     observation"""
     seed: int = 0
-    """seed of the env slots (seed, seed + 1, ... in every condition: common random numbers),
-    of PGD's random starts, of the train/test split and of the randomised detectors"""
-    slots: int = 0
-    """env slots per condition (results depend on it, like on the seed); 0: about 1024 in all
-    on envpool, 4 per condition on highway-env"""
+    """user seed s of the seed streams (jaxguard.seeds: the detectors' clean episodes from
+    detector_fit, the guards' calibration episodes from calibration, the evaluated ones from
+    evaluation, each at base + s * 1e6; the same slots in every condition: common random
+    numbers), of PGD's random starts and of the randomised detectors"""
+    slots: int = seeds.WIDTH
+    """the seed streams' width W: a condition's N episodes run on W slots, slot j keeping
+    episodes j, j + W, ... of the stream; the same on both backends and for any grid. Like the
+    seed, it changes which episodes are evaluated"""
     detectors: tuple[str, ...] = ()
     """detectors of the detection experiment (Table 1, Figure 2, AUC against ε), from
     jaxguard.detectors.NAMES (none: no detection experiment)"""
     train_samples: int = 500
-    """clean samples the scaler and the detectors are fitted on (the paper: 500); the other
-    clean episodes give the clean test samples"""
+    """clean episodes of the detector_fit stream whose one random step each the scaler and the
+    detectors are fitted on (the paper: 500 samples)"""
     detect_eps: float = 3.0
     """the ε of Table 1 and Figure 2 (one of the budgets > 0 in eps)"""
     fprs: tuple[float, ...] = (0.01, 0.05, 0.1)
     """false-positive rates at which the detection experiment reports the TPR"""
     guard_detectors: tuple[str, ...] = ()
-    """detectors guarding the agent in the closed-loop sweep (Figure 3; the paper: OCSVM);
-    none: no guarded sweep"""
+    """detectors guarding the agent (Figure 3; the paper: OCSVM); none: no guarded agent"""
     guard_fprs: tuple[float, ...] = (0.001, 0.01, 0.1)
-    """per-step false-positive rates that set the guard's threshold ρ on clean test data (the
-    paper: 0.1)"""
+    """per-step false-positive rates of the per_step calibration (the paper's rule, at 0.1): ρ
+    from every step of the calibration episodes; a rate needs 10/rate steps, else it is left
+    out"""
+    calibration_episodes: int = 400
+    """clean episodes of the calibration stream that set the guards' ρ (held out from the
+    detectors' training episodes and from the evaluated ones); 400 drives of about 39 steps
+    give the 10 000 steps a per-step rate of 0.001 needs"""
+    calibrations: tuple[str, ...] = ("per_step", "per_episode", "cusum")
+    """guard calibration modes, from: per_step (ρ at a per-step rate, guard_fprs),
+    per_episode (split-conformal ρ on the calibration drives' maximum scores: a clean drive is
+    stopped with probability <= alpha), cusum, window_mean (a sequential statistic of the
+    standardised scores, calibrated per episode in the same way)"""
+    guard_alphas: tuple[float, ...] = (0.01, 0.05, 0.1)
+    """chances alpha of stopping a clean drive at which the per-episode and sequential guards
+    are calibrated (alpha needs (1 - alpha)/alpha calibration episodes, else it is left out)"""
+    curve_eps: tuple[float, ...] = (0.5, 3.0)
+    """budgets of the operating curves (every detector, per-episode alpha swept from 0.005 to
+    0.5); those not in eps are skipped"""
     workers: int | None = field(default=None, compare=False)
     """highway-env worker processes (none: one per core); changes no number"""
+    allow_seed_overlap: bool = field(default=False, compare=False)
+    """run even if the policy's checkpoint records training or selection seeds in the sweep's
+    seed streams (its scenes are then not held out); changes no number"""
 
     @property
     def pgd(self) -> attacks.PGDConfig:
@@ -118,28 +161,48 @@ class SweepConfig:
     def needs_clean_stage(self) -> bool:
         return bool(self.detectors or self.guard_detectors)
 
+    @property
+    def curve_budgets(self) -> tuple[float, ...]:
+        """The budgets > 0 of ``curve_eps`` that are in the grid."""
+        return tuple(float(e) for e in self.curve_eps
+                     if e > 0 and operating.in_grid(e, self.eps))
+
+    @property
+    def curve_detectors(self) -> tuple[str, ...]:
+        """The detectors of the operating curves: every detector and every guard (none without
+        a budget for the curves)."""
+        if not self.curve_budgets:
+            return ()
+        return tuple(dict.fromkeys((*self.detectors, *self.guard_detectors)))
+
+    @property
+    def needs_trajectories(self) -> bool:
+        """Guards or operating curves: the calibration stage runs, and every episode's received
+        observations are kept and scored offline."""
+        return bool(self.guard_detectors or self.curve_detectors)
+
     def conditions(self, attack: str) -> list[Condition]:
         return [Condition(attack, float(e)) for e in self.eps if float(e) > 0]
 
     def identity(self) -> dict:
-        """What the results depend on (workers and progress bars do not), as JSON values."""
+        """What the results depend on (workers, the overlap permission and progress bars do
+        not), as JSON values."""
         d = dataclasses.asdict(self)
         d.pop("workers")
+        d.pop("allow_seed_overlap")
         return json.loads(json.dumps(d))
 
-    def resolved(self) -> SweepConfig:
-        """The config with ``slots`` = 0 replaced by the default slot count."""
-        if self.slots:
-            return self
-        n_cond = 1 + len(self.attacks) * sum(float(e) > 0 for e in self.eps)
-        return dataclasses.replace(self, slots=default_slots(
-            self.backend, n_cond, max(self.episodes, self.clean_episodes)))
+    def seed_streams(self) -> dict[str, seeds.SeedRange]:
+        """The slot seeds of the sweep's streams: ``detector_fit`` (stage A), ``calibration``
+        (stage A2: the guards' ρ) and ``evaluation`` (stages B and C)."""
+        return {name: seeds.stream_range(name, self.seed, self.slots)
+                for name in ("detector_fit", "calibration", "evaluation")}
 
 
 def validate(cfg: SweepConfig) -> SweepConfig:
     """``cfg`` if every value is allowed, else a :class:`ConfigError` naming the first bad
     field, its value and what is allowed (raised before any simulator or compile time)."""
-    for name in ("eps", "attacks", "fprs", "guard_fprs"):
+    for name in ("eps", "attacks", "fprs", "guard_fprs", "calibrations", "guard_alphas"):
         if not getattr(cfg, name):
             raise ConfigError(name, " is empty")
     if cfg.backend not in envs.BACKENDS:
@@ -164,18 +227,32 @@ def validate(cfg: SweepConfig) -> SweepConfig:
             detectors.check_names(getattr(cfg, name))
         except ValueError as e:
             raise ConfigError(name, f": {e}") from None
-    for name in ("fprs", "guard_fprs"):
+    for name in ("fprs", "guard_fprs", "guard_alphas"):
         bad = [f for f in getattr(cfg, name) if not 0 < f < 1]
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
-    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 0), ("workers", 1), ("seed", 0),
-                     ("clean_episodes", 2)):
+    bad = [c for c in cfg.calibrations if c not in operating.CALIBRATIONS]
+    if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
+        raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
+                          f"modes from {', '.join(operating.CALIBRATIONS)}")
+    bad = [e for e in cfg.curve_eps if not math.isfinite(e) or e < 0]
+    if bad:
+        raise ConfigError("curve_eps", f": budgets must be finite and >= 0, got {bad}")
+    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0),
+                     ("clean_episodes", 2), ("calibration_episodes", 2)):
         v = getattr(cfg, name)
         if v is not None and v < lo:
             raise ConfigError(name, f" must be >= {lo}, got {v}")
-    if cfg.needs_clean_stage and not 0 < cfg.train_samples < cfg.clean_episodes:
-        raise ConfigError("train_samples", f" must lie in (0, clean_episodes = "
-                          f"{cfg.clean_episodes}), got {cfg.train_samples}")
+    top = min(seeds.max_seed(k) for k in seeds.STREAMS)
+    if cfg.seed > top:
+        raise ConfigError("seed", f" must be <= {top} (each seed stream spans base + seed * "
+                          f"{seeds.SPAN} slot seeds, below 2**31), got {cfg.seed}")
+    if cfg.slots > seeds.SPAN:
+        raise ConfigError("slots", f" must be <= {seeds.SPAN} (a seed stream's span), got "
+                          f"{cfg.slots}")
+    if cfg.needs_clean_stage and cfg.train_samples < 2:
+        raise ConfigError("train_samples", f" must be >= 2 (the detectors' training episodes), "
+                          f"got {cfg.train_samples}")
     if cfg.detectors and (cfg.detect_eps not in cfg.eps or cfg.detect_eps == 0):
         raise ConfigError("detect_eps", f" {cfg.detect_eps:g} must be one of the budgets > 0 in "
                           f"eps ({','.join(f'{e:g}' for e in cfg.eps)})")
@@ -219,73 +296,136 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     does not describe it, so its ``attack_name`` joins the cache identity (``meta.config``) and
     a folder made with another attacker is refused. ``compare``: a results.json of the same
     sweep on the other backend, shown beside it in the report."""
-    cfg = validate(cfg).resolved()
+    cfg = validate(cfg)
     ident = cfg.identity()
     if attack is not None:
         if not attack_name:
             raise ValueError("a custom attack needs an attack_name (it names the attacker in "
                              "the cache identity)")
         ident["attack_fn"] = attack_name
+    # Seed streams (issue 12, item 1): every stream is checked against the policy's training
+    # and selection seeds before any work or file (SeedOverlap unless allow_seed_overlap). The
+    # ranges join the cache identity, so a folder of the older layout (slots seeded from `seed`
+    # in both stages) is refused rather than resumed.
+    streams = cfg.seed_streams()
+    seed_meta = seeds.check_policy(getattr(policy, "config", None) or {}, streams,
+                                   allow=cfg.allow_seed_overlap, log=_log)
+    ident["seeds"] = {k: r.as_list() for k, r in streams.items()}
     resumed = prepare_folder(out, ident)
     cache = out / "cache"
     t_start = time.time()
     timings: dict[str, float] = {}
-    common = {"backend": cfg.backend, "slots": cfg.slots, "seed": cfg.seed,
+    common = {"backend": cfg.backend, "slots": cfg.slots,
               "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack,
               "workers": cfg.workers, "progress": progress}
     if resumed:
         _log(f"resuming {out}: finished stages are read from {cache}")
 
-    fitted, thresholds, z_train, z_test = {}, {}, None, None
-    if cfg.needs_clean_stage:
-        path = cache / "clean.npz"
+    def stage(name: str, what: str, make) -> list[dict]:
+        """A cached stage's records: read from OUT/cache/<name>.npz, or made and saved."""
+        path = cache / f"{name}.npz"
         if path.exists():
-            (clean_a,), _ = files.load_records(path)
-        else:
-            t0 = time.time()
-            _log(f"stage A: {cfg.clean_episodes} clean episodes ({cfg.slots} slots)")
-            (clean_a,) = run_conditions(policy, [Condition("none", 0.0)], cfg.clean_episodes,
-                                        keep_hidden=True, **common)
-            files.save_records(path, [clean_a])
-            timings["clean"] = time.time() - t0
+            return files.load_records(path)[0]
         t0 = time.time()
-        z_train, z_test = detection.split_clean(clean_a["z_sample"], cfg.train_samples, cfg.seed)
-        names = list(dict.fromkeys((*cfg.detectors, *cfg.guard_detectors)))
-        fitted = detectors.fit_detectors(names, z_train, cfg.seed)
-        for name in cfg.guard_detectors:
-            s = detection.score(fitted, name, z_test)
-            thresholds[name] = np.array([detectors.threshold_at_fpr(s, f) for f in cfg.guard_fprs],
-                                        np.float32)
-        timings["fit"] = time.time() - t0
+        _log(what)
+        recs = make()
+        files.save_records(path, recs)
+        timings[name] = time.time() - t0
+        return recs
 
-    monitors = {name: (guard.make_score_fn(*fitted[name][:2]), thresholds[name])
-                for name in cfg.guard_detectors}
-    groups = [("none", [Condition("none", 0.0)])] + [(a, cfg.conditions(a)) for a in cfg.attacks]
+    none = [Condition("none", 0.0)]
+    traj = cfg.needs_trajectories
+    evaluation = streams["evaluation"].first
+    fitted, fit_rec, cal_rec = {}, None, None
+    if cfg.needs_clean_stage:
+        (fit_rec,) = stage("fit", f"stage A: {cfg.train_samples} clean episodes (detector_fit "
+                           "stream) to fit the detectors on", partial(
+                               run_conditions, policy, none, cfg.train_samples,
+                               seed=streams["detector_fit"].first, keep_hidden=True, **common))
+        t0 = time.time()
+        names = list(dict.fromkeys((*cfg.detectors, *cfg.guard_detectors)))
+        fitted = detectors.fit_detectors(names, fit_rec["z_sample"], cfg.seed)
+        timings["fit_detectors"] = time.time() - t0
+    if traj:
+        (cal_rec,) = stage("calibration", f"stage A2: {cfg.calibration_episodes} clean episodes "
+                           "(calibration stream) to set the guards' thresholds on", partial(
+                               run_conditions, policy, none, cfg.calibration_episodes,
+                               seed=streams["calibration"].first, keep_trajectory=True,
+                               **common))
+
+    groups = [("none", none)] + [(a, cfg.conditions(a)) for a in cfg.attacks]
     recs_by_cond: dict[tuple[str, float], dict] = {}
     for gname, conds in groups:
         if not conds:
             continue
-        path = cache / f"group_{gname}.npz"
-        if path.exists():
-            recs, _ = files.load_records(path)
-        else:
-            t0 = time.time()
-            n = cfg.clean_episodes if gname == "none" else cfg.episodes
-            _log(f"stage B: {gname}: {len(conds)} condition(s) x {n} episodes")
-            recs = run_conditions(policy, conds, n, keep_hidden=bool(cfg.detectors) and
-                                  gname != "none", monitors=monitors or None, **common)
-            files.save_records(path, recs)
-            timings[f"group_{gname}"] = time.time() - t0
+        n = cfg.clean_episodes if gname == "none" else cfg.episodes
+        recs = stage(f"group_{gname}", f"stage B: {gname}: {len(conds)} condition(s) x {n} "
+                     "episodes (evaluation stream)", partial(
+                         run_conditions, policy, conds, n, seed=evaluation,
+                         keep_hidden=bool(cfg.detectors), keep_trajectory=traj, **common))
         for c, r in zip(conds, recs):
             recs_by_cond[(c.attack, c.eps)] = r
+    crash = crash_rows(cfg, recs_by_cond)
 
-    detection_rows, rocs = [], {}
+    # C. the breaking point: 2·ε50 where the grid lacks it, on the same evaluation episodes
+    extra = [Condition(a, e) for a, e in operating.extra_budgets(crash, cfg.attacks, cfg.eps)]
+    extra_recs: dict[tuple[str, float], dict] = {}
+    if extra:
+        recs = stage("breaking_" + "_".join(c.name for c in extra),
+                     f"stage C: the breaking point, 2·eps50 beyond the grid: "
+                     f"{', '.join(c.name for c in extra)} x {cfg.episodes} episodes",
+                     partial(run_conditions, policy, extra, cfg.episodes, seed=evaluation,
+                             keep_hidden=bool(cfg.detectors), keep_trajectory=traj, **common))
+        extra_recs = {(c.attack, c.eps): r for c, r in zip(extra, recs)}
+    extra_crash = [crash_row(a, e, r) for (a, e), r in extra_recs.items()]
+
+    detection_rows, extra_detection, rocs = [], [], {}
     if cfg.detectors:
         t0 = time.time()
-        z_att = {k: r["z_sample"] for k, r in recs_by_cond.items() if k[0] != "none"}
         sub = {n: fitted[n] for n in cfg.detectors}
+        z_test = recs_by_cond[CLEAN]["z_sample"]
+        z_att = {k: r["z_sample"] for k, r in recs_by_cond.items() if k[0] != "none"}
         detection_rows, rocs = detection.evaluate(sub, z_test, z_att, cfg.fprs)
+        if extra_recs:
+            extra_detection, _ = detection.evaluate(
+                sub, z_test, {k: r["z_sample"] for k, r in extra_recs.items()}, cfg.fprs)
         timings["detection"] = time.time() - t0
+
+    scores: dict = {}
+    guard_rows, extra_guard_rows, curves, skipped = [], [], [], []
+    if traj:
+        plan = score_plan(cfg, list(recs_by_cond), list(extra_recs))
+        path = cache / "scores.npz"
+        if path.exists():
+            scores = load_scores(path)
+        else:
+            t0 = time.time()
+            _log("scoring every step offline: " + "; ".join(
+                f"{', '.join(names)} on {len(keys)} cell(s)" for names, keys in plan))
+            obs = {"calibration": cal_rec["obs_seq"],
+                   **{k: r["obs_seq"] for k, r in {**recs_by_cond, **extra_recs}.items()}}
+            scores = score_cells(policy, fitted, plan, obs)
+            save_scores(path, scores)
+            timings["scores"] = time.time() - t0
+        t0 = time.time()
+        crashed = {k: r["crashed"] for k, r in {**recs_by_cond, **extra_recs}.items()}
+        cells = [CLEAN] + [(a, float(e)) for a in cfg.attacks for e in cfg.eps]
+        for d in cfg.guard_detectors:
+            by_cell = {k: v[d] for k, v in scores.items() if d in v}
+            rules, skip = operating.guard_rules(by_cell["calibration"], cfg.calibrations,
+                                                cfg.guard_fprs, cfg.guard_alphas)
+            skipped += [{"detector": d, **s} for s in skip]
+            guard_rows += operating.guarded_rows(d, rules, cells, crashed, by_cell)
+            extra_guard_rows += operating.guarded_rows(d, rules, list(extra_recs), crashed,
+                                                       by_cell)
+        curve_cells = [(a, e) for e in cfg.curve_budgets for a in cfg.attacks]
+        for d in cfg.curve_detectors:
+            by_cell = {k: v[d] for k, v in scores.items() if d in v}
+            curves += operating.operating_curves(d, by_cell["calibration"], by_cell[CLEAN],
+                                                 curve_cells, crashed, by_cell)
+        timings["guards"] = time.time() - t0
+    breaking = [operating.breaking_point(a, crash, extra_crash, detection_rows + extra_detection,
+                                         guard_rows + extra_guard_rows) for a in cfg.attacks]
     meta = {
         "backend": cfg.backend,
         "policy": cfg.policy,
@@ -294,19 +434,84 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
         "clean_episodes": cfg.clean_episodes,
         "seed": cfg.seed,
         "slots_per_condition": cfg.slots,
+        "seeds": seed_meta,
         "config": ident,
         "resumed": resumed,
         "wall_s": round(time.time() - t_start, 2),
         "stage_wall_s": {k: round(v, 2) for k, v in timings.items()},
-        "train_samples": None if z_train is None else len(z_train),
-        "test_clean_samples": None if z_test is None else len(z_test),
+        "train_samples": None if fit_rec is None else len(fit_rec["z_sample"]),
+        "test_clean_samples": len(recs_by_cond[CLEAN]["crashed"]) if cfg.detectors else None,
+        "calibration_episodes": None if cal_rec is None else len(cal_rec["crashed"]),
+        "calibration_steps": None if cal_rec is None else int(cal_rec["length"].sum()),
+        "test_clean_steps": int(recs_by_cond[CLEAN]["length"].sum()) if traj else None,
+        "breaking_point_runs": [c.name for c in extra],
+        "guard_rules_left_out": skipped,
         "detector_fit_s": {n: round(v[2], 3) for n, v in fitted.items()},
         "versions": files.versions(),
     }
-    res = {"meta": meta, "crash_rate": crash_rows(cfg, recs_by_cond),
-           "detection": detection_rows, "guarded": guarded_rows(cfg, recs_by_cond, thresholds)}
+    res = {"meta": meta, "crash_rate": crash, "breaking_point": breaking,
+           "detection": detection_rows, "guarded": guard_rows, "operating_curves": curves}
     write_outputs(cfg, res, rocs, out, compare)
     return res
+
+
+# --------------------------------------------------------------------------- offline scoring
+
+
+def score_plan(cfg: SweepConfig, cells: Sequence[tuple[str, float]],
+               extra: Sequence[tuple[str, float]]) -> list[tuple[list[str], list]]:
+    """Which detectors score which trajectories: ``[(detectors, cells)]``. The operating curves'
+    detectors (all of them) score the calibration and clean drives and the cells at
+    ``curve_eps``; the guard detectors alone score every other cell, the breaking point's
+    included. Scoring all eleven on every step would cost minutes (FeatureBagging alone is
+    ~0.1 ms per step on a CPU core)."""
+    full = list(cfg.curve_detectors) or list(cfg.guard_detectors)
+    wide = ["calibration", CLEAN] + [k for k in cells if k[0] != "none"
+                                     and k[1] in cfg.curve_budgets]
+    rest = [k for k in (*cells, *extra) if k not in wide]
+    if not cfg.guard_detectors:
+        return [(full, wide)]
+    if full == list(cfg.guard_detectors):
+        return [(full, wide + rest)]
+    return [(full, wide)] + ([(list(cfg.guard_detectors), rest)] if rest else [])
+
+
+def score_cells(policy, fitted: dict, plan: Sequence[tuple[list[str], list]],
+                obs: dict) -> dict:
+    """``{cell: {detector: scores (E, 40)}}`` of the recorded trajectories ``obs`` (``{cell:
+    obs_seq (E, 40, 5, 4)}``) by the plan of :func:`score_plan`: one jitted scorer per detector
+    set, over all its cells' steps at once."""
+    out: dict = {}
+    for names, keys in plan:
+        scorer = operating.make_scorer(policy, {n: guard.make_score_fn(*fitted[n][:2])
+                                                for n in names})
+        seq = np.concatenate([obs[k] for k in keys])
+        s = operating.score_trajectories(scorer, names, seq)
+        at = np.cumsum([0] + [len(obs[k]) for k in keys])
+        for i, k in enumerate(keys):
+            out.setdefault(k, {}).update({n: s[n][at[i]:at[i + 1]] for n in names})
+    return out
+
+
+def _cell_label(key) -> str:
+    return key if isinstance(key, str) else f"{key[0]}@{key[1]!r}"
+
+
+def save_scores(path: Path, scores: dict) -> None:
+    """The offline scores as a record cache: one record per cell, its label in ``extra``."""
+    keys = list(scores)
+    files.save_records(path, [scores[k] for k in keys],
+                       {"cells": np.array([_cell_label(k) for k in keys])})
+
+
+def load_scores(path: Path) -> dict:
+    """The inverse of :func:`save_scores`."""
+    recs, extra = files.load_records(path)
+    out = {}
+    for label, rec in zip(extra["cells"].tolist(), recs):
+        attack, _, eps = label.partition("@")
+        out[label if not eps else (attack, float(eps))] = rec
+    return out
 
 
 # --------------------------------------------------------------------------- result rows
@@ -346,52 +551,20 @@ def crash_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict]) ->
     return rows
 
 
-def guarded_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict],
-                 thresholds: dict[str, np.ndarray]) -> list[dict]:
-    """Crash rate without and with each guard at each FPR, for ``none`` and every attack × ε,
-    plus the guard's costs: the stop rate per episode, the steps to the first alarm and the
-    fraction of steps flagged."""
-    rows = []
-    cells = [("none", 0.0)] + [(a, float(e)) for a in cfg.attacks for e in cfg.eps]
-    for d_i, name in enumerate(cfg.guard_detectors):
-        for f_i, fpr in enumerate(cfg.guard_fprs):
-            for attack, eps in cells:
-                r = recs_by_cond[("none", 0.0) if eps == 0 else (attack, eps)]
-                fa = r["first_alarm"][:, d_i, f_i]
-                g = guard.guarded_outcomes(r["crashed"], fa)
-                n = len(fa)
-                k_crash, k_stop = int(g["crashed"].sum()), int(g["stopped"].sum())
-                k_unguarded = int(r["crashed"].sum())
-                alarm_steps = fa[fa >= 0] + 1
-                rows.append({
-                    "detector": name,
-                    "fpr": float(fpr),
-                    "rho": float(thresholds[name][f_i]),
-                    "attack": attack,
-                    "eps": eps,
-                    "episodes": n,
-                    "crash_rate": k_crash / n,
-                    "crash_rate_ci95": list(metrics.wilson_interval(k_crash, n)),
-                    "crash_rate_unguarded": k_unguarded / n,
-                    "crash_rate_unguarded_ci95": list(metrics.wilson_interval(k_unguarded, n)),
-                    "stop_rate": k_stop / n,
-                    "stop_rate_ci95": list(metrics.wilson_interval(k_stop, n)),
-                    "mean_steps_to_alarm": (float(alarm_steps.mean()) if len(alarm_steps)
-                                            else None),
-                    "flagged_frac": float(r["flagged"][:, d_i, f_i].sum() / r["length"].sum()),
-                    "same_as": "none" if (eps == 0 and attack != "none") else None,
-                })
-    return rows
-
-
 # --------------------------------------------------------------------------- outputs
 
 
 CRASH_COLUMNS = ("attack", "eps", "episodes", "crashes", "rate", "ci95_lo", "ci95_hi",
                  "mean_speed", "length", "target_frac", "mean_delta", "same_as")
-GUARD_COLUMNS = ("detector", "fpr", "rho", "attack", "eps", "episodes", "crash_rate",
-                 "crash_rate_unguarded", "stop_rate", "mean_steps_to_alarm", "flagged_frac",
-                 "same_as")
+GUARD_COLUMNS = ("detector", "calibration", "target", "fpr", "rho", "attack", "eps", "episodes",
+                 "crash_rate", "crash_rate_unguarded", "stop_rate", "mean_steps_to_alarm",
+                 "flagged_frac", "realised_step_fpr", "clean_stop_rate", "calibration_samples",
+                 "test_episodes", "same_as")
+BREAKING_COLUMNS = ("attack", "eps50", "crash_rate", "ci95_lo", "ci95_hi", "eps50_x2",
+                    "crash_rate_x2", "x2_in_grid", "note")
+CURVE_COLUMNS = ("detector", "alpha", "rho", "clean_stop_rate", "attack", "eps", "episodes",
+                 "crash_rate", "crash_rate_unguarded", "stop_rate")
+LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
 
 
 def write_outputs(cfg: SweepConfig, res: dict, rocs: dict, out: Path,
@@ -400,21 +573,33 @@ def write_outputs(cfg: SweepConfig, res: dict, rocs: dict, out: Path,
     REPORT.md."""
     files.write_json(out / "results.json", res)
     files.write_csv(out / "crash_rate.csv", res["crash_rate"], CRASH_COLUMNS)
+    files.write_csv(out / "breaking_point.csv", [{**b, "ci95": b["ci95"] or [None, None]}
+                                                 for b in res["breaking_point"]],
+                    BREAKING_COLUMNS)
     alpha = f"α={cfg.step_size:g}{'·ε' if cfg.relative_step else ''}"
     figures.crash_rate(res["crash_rate"], out / "crash_rate.png",
                        f"{cfg.policy} on {cfg.backend}, {cfg.episodes} episodes, PGD {cfg.steps} "
                        f"steps {alpha}, seed {cfg.seed}")
     if res["detection"]:
         detection.write_outputs(res["detection"], rocs, cfg.detect_eps, cfg.attacks, out)
-    if res["guarded"]:
-        files.write_csv(out / "guarded.csv", res["guarded"], GUARD_COLUMNS)
-        figures.guarded(res["guarded"], cfg.guard_detectors[0], cfg.guard_fprs, cfg.attacks,
-                        out / "guarded.png")
+    guarded = res["guarded"]
+    if guarded:
+        files.write_csv(out / "guarded.csv", guarded, GUARD_COLUMNS)
+        d = cfg.guard_detectors[0]
+        for mode, name in (("per_step", "guarded.png"), ("per_episode", "guarded_per_episode.png")):
+            targets = list(dict.fromkeys(r["target"] for r in guarded if r["detector"] == d
+                                         and r["calibration"] == mode))
+            if targets:
+                figures.guarded(guarded, d, targets, cfg.attacks, out / name, calibration=mode)
+    if res["operating_curves"]:
+        files.write_csv(out / "operating_curves.csv", res["operating_curves"], CURVE_COLUMNS)
+        figures.operating_curves(res["operating_curves"], out / "operating_curves.png")
     files.atomic_write(out / "REPORT.md", render_report(res, cfg, compare))
 
 
 def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> str:
-    """REPORT.md: the paper's tables and figures from one results dict, at a glance."""
+    """REPORT.md: the breaking point first, then the paper's tables and figures and the guards'
+    operating points, from one results dict."""
     m = res["meta"]
     attacks_, eps = list(cfg.attacks), list(cfg.eps)
     clean = next(r for r in res["crash_rate"] if r["attack"] == "none")
@@ -430,6 +615,9 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
          "box [-1, 1]. "
          f"Wall time {m['wall_s']:.0f} s{' (resumed)' if m['resumed'] else ''}."), "",
         "All intervals are 95 % (Wilson for rates).", "",
+        _seeds_line(m.get("seeds", {})), ""]
+    lines += _breaking_section(res, cfg)
+    lines += [
         "## Crash rate under attack (%)", "",
         (f"Clean agent: {tables.pct(clean['rate'])} % {tables.ci(clean['ci95'])} over "
          f"{clean['episodes']} episodes at {clean['mean_speed']:.2f} m/s. At ε = 0 every attack "
@@ -441,37 +629,165 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
                    f"({compare['meta']['episodes']} episodes per cell)"), "",
                   *tables.crash_table(compare["crash_rate"], attacks_, eps), ""]
     if res["detection"]:
-        lines += [f"## Detection (Table 1, Figure 2): AUC at ε = {cfg.detect_eps:g}", "",
-                  (f"Detectors fitted on {m['train_samples']} clean samples (StandardScaler on "
-                   f"those only), tested on {m['test_clean_samples']} clean + {cfg.episodes} "
-                   "attacked samples per attack, one random step per episode. TPR at a "
-                   "threshold set on the clean test scores."), "",
+        at50 = {b["attack"]: b["eps50"] for b in res["breaking_point"]
+                if b["eps50"] is not None}
+        lines += [f"## Detection (Table 1, Figure 2): AUC at ε = {cfg.detect_eps:g} and at ε50",
+                  "",
+                  (f"Detectors fitted on {m['train_samples']} clean samples of the detector_fit "
+                   f"stream (StandardScaler on those only), tested on {m['test_clean_samples']} "
+                   f"evaluated clean + {cfg.episodes} attacked samples per attack, one random "
+                   "step per episode. TPR at a threshold set on the clean test scores."), "",
+                  f"### Table 1 at ε = {cfg.detect_eps:g} (the paper's)", "",
                   *tables.detection_table(res["detection"], cfg.detect_eps, attacks_, cfg.fprs),
-                  "", "![ROC](roc.png)", "", "### AUC against ε", "",
+                  ""]
+        if at50:
+            lines += ["### Table 1 at each attack's breaking point ε50", "",
+                      *tables.detection_table_at(res["detection"], at50, cfg.fprs), ""]
+        lines += ["![ROC](roc.png)", "", "### AUC against ε", "",
                   "![AUC vs eps](auc_vs_eps.png)", ""]
     if res["guarded"]:
-        lines += _guarded_section(res["guarded"], cfg, attacks_, eps)
+        lines += _guarded_section(res, cfg, attacks_, eps)
+    if res["operating_curves"]:
+        lines += _curves_section(res, cfg)
     lines += ["## Versions", "", "```", json.dumps(m["versions"], indent=1), "```", ""]
     return "\n".join(lines)
 
 
-def _guarded_section(rows: list[dict], cfg: SweepConfig, attacks_: Sequence[str],
+def _seeds_line(ranges: dict) -> str:
+    """REPORT.md's sentence on the slot seeds (meta.seeds): held out, or not (known to be)."""
+    rs = seeds.from_meta(ranges)
+    own = "; ".join(f"{k} {', '.join(map(str, v))}" for k, v in rs.items()
+                    if k not in seeds.TRAINING)
+    line = f"Slot seeds (`jaxguard.seeds`): {own}."
+    if "policy_train" not in rs:
+        return line + (" The policy's checkpoint records no training seeds, so these scenes "
+                       "are not known to be held out.")
+    line += f" The policy trained on {', '.join(map(str, rs['policy_train']))}"
+    if rs.get("policy_select"):
+        line += f" and was selected on {', '.join(map(str, rs['policy_select']))}"
+    hit = [(a, b) for a, _, b, _ in seeds.overlaps(rs)
+           if (a in seeds.TRAINING) != (b in seeds.TRAINING)]
+    if hit:
+        return line + (": **not held out** (overlap allowed): "
+                       + ", ".join(f"{a} and {b}" for a, b in dict.fromkeys(hit)) + " overlap.")
+    return line + ": every scene here is held out."
+
+
+
+
+def _breaking_section(res: dict, cfg: SweepConfig) -> list[str]:
+    bp = res["breaking_point"]
+    lines = ["## Breaking point", "",
+             ("ε50 is the smallest budget of the grid whose crash rate exceeds 50 %; 2·ε50 is "
+              "run too when the grid lacks it. The paper's grid starts at ε = 0.5."), "",
+             *tables.breaking_table(bp), ""]
+    if any(b["detection"] for b in bp):
+        lines += [(f"Every detector's AUC (TPR at {100 * min(cfg.fprs):g} % FPR) at ε50 and "
+                   "2·ε50:"), "", *tables.breaking_detection_table(bp, min(cfg.fprs)), ""]
+    if any(b["guarded"] for b in bp):
+        lines += [("Each guard at ε50 and 2·ε50: crash rate % without → with the guard, and its "
+                   "stop rate on held-out clean drives:"), "",
+                  *tables.breaking_guard_table(bp), ""]
+    return lines
+
+
+def _rule_rows(rows: Sequence[dict], d: str, mode: str, target: float) -> list[dict]:
+    return [r for r in rows if r["detector"] == d and r["calibration"] == mode
+            and r["target"] == target]
+
+
+def _lead_sentence(rows: Sequence[dict], bp: Sequence[dict], d: str, alpha: float,
+                   eps_top: float) -> str:
+    """"At a 5 % chance of stopping a clean drive, the guard ...": the per-episode guard's
+    held-out clean cost and what it does under attack, at the largest ε and at ε50."""
+    sel = _rule_rows(rows, d, "per_episode", alpha)
+    c = next(r for r in sel if r["attack"] == "none")
+    top = [r for r in sel if r["attack"] != "none" and r["eps"] == eps_top]
+    at50_txt = "; ".join(
+        f"{b['attack']} at its ε50 = {b['eps50']:g}: {tables.pct(g['crash_rate'])} % "
+        f"{tables.ci(g['crash_rate_ci95'])} (without the guard "
+        f"{tables.pct(g['crash_rate_unguarded'])} %)"
+        for b in bp if b["eps50"] is not None for g in b["guarded"]
+        if g["detector"] == d and g["calibration"] == "per_episode" and g["target"] == alpha
+        and g["eps"] == b["eps50"])
+    steps = [f"{r['attack']} {r['mean_steps_to_alarm']:.1f}" for r in top
+             if r["mean_steps_to_alarm"] is not None]
+    return (f"At a {100 * alpha:g} % chance of stopping a clean drive, the **{d}** guard "
+            f"(ρ set on {c['calibration_samples']} held-out calibration drives) stops "
+            f"**{tables.pct(c['clean_stop_rate'])} % {tables.ci(c['clean_stop_ci95'])}** of the "
+            f"{c['test_episodes']} evaluated clean drives (realised per-step FPR "
+            f"{100 * c['realised_step_fpr']:.2f} %). With it the crash rate at ε = {eps_top:g} "
+            "is " + ", ".join(f"{r['attack']} {tables.pct(r['crash_rate'])} % "
+                              f"{tables.ci(r['crash_rate_ci95'])}" for r in top)
+            + (f" (steps to the first alarm: {', '.join(steps)})" if steps else "")
+            + (f"; at the breaking point: {at50_txt}" if at50_txt else "") + "."
+            + (f" Here ρ is the highest score any calibration drive reached: {d}'s score "
+               "saturates (many clean drives tie at its ceiling), and as an alarm needs a score "
+               "above ρ, this guard cannot stop a drive." if c.get("rho_at_ceiling") else ""))
+
+
+def _guarded_section(res: dict, cfg: SweepConfig, attacks_: Sequence[str],
                      eps: Sequence[float]) -> list[str]:
+    rows, m = res["guarded"], res["meta"]
+    eps_top = max(eps)
     lines = ["## The guarded agent (Figure 3)", "",
-             ("An alarm (score > ρ, ρ at a per-step FPR on clean test data) stops the episode "
-              "(failsafe: pull over); a stop is not a crash. Crash rate % without → with the "
-              "guard; clean stop rate = fraction of clean episodes stopped by a false alarm."),
-             ""]
+             ("An alarm (score > ρ) stops the drive (failsafe: pull over); a stop is not a "
+              f"crash. ρ is set on {m['calibration_episodes']} clean drives of the calibration "
+              f"stream ({m['calibration_steps']} steps), held out from the detectors' training "
+              "drives and from the evaluated ones; every cost below is measured on the "
+              f"{m['clean_episodes']} evaluated clean drives ({m['test_clean_steps']} steps). "
+              "Crash rate % without → with the guard."), ""]
+    per_episode = sorted({r["target"] for r in rows if r["calibration"] == "per_episode"})
+    if per_episode:
+        alpha = LEAD_ALPHA if LEAD_ALPHA in per_episode else per_episode[0]
+        lines += [f"### The per-episode guard, α = {100 * alpha:g} %", ""]
+        for d in cfg.guard_detectors:
+            if _rule_rows(rows, d, "per_episode", alpha):
+                lines += [_lead_sentence(rows, res["breaking_point"], d, alpha, eps_top), "",
+                          *tables.guarded_table(_rule_rows(rows, d, "per_episode", alpha),
+                                                attacks_, eps), ""]
+        lines += ["![guarded per episode](guarded_per_episode.png)", ""]
+    lines += ["### Every guard rule", "",
+              ("Per-episode rules bound the chance that a clean drive is stopped (split-conformal "
+               "on the calibration drives' maximum score); per-step rules the chance that a clean "
+               "step raises an alarm (the paper's rule); the realised rates are measured on the "
+               "evaluated clean drives. Crash rate % with the guard at the largest ε:"), "",
+              *tables.guard_rules_table(rows, attacks_, eps_top), ""]
+    left = m.get("guard_rules_left_out") or []
+    if left:
+        lines += ["Left out (the calibration set is too small for the rate): " + "; ".join(
+            f"{s['detector']} {tables.rule_label(s['calibration'], s['target'])}"
+            for s in left) + ".", ""]
+    lines += ["### Per-step guards (the paper's rule)", ""]
     for d in cfg.guard_detectors:
         for f in cfg.guard_fprs:
-            sel = [r for r in rows if r["detector"] == d and r["fpr"] == f]
+            sel = _rule_rows(rows, d, "per_step", f)
+            if not sel:
+                continue
             c = next(r for r in sel if r["attack"] == "none")
-            lines += [(f"### {d}, per-step FPR {100 * f:g} % (ρ = {c['rho']:.4g}): clean stop "
-                       f"rate {tables.pct(c['stop_rate'])} % {tables.ci(c['stop_rate_ci95'])}"), "",
+            lo, hi = c["nominal_step_ci95"]
+            inside = "within" if lo <= c["realised_step_fpr"] <= hi else "outside"
+            lines += [(f"#### {d}, per-step FPR {100 * f:g} % nominal, "
+                       f"{100 * c['realised_step_fpr']:.2f} % realised (ρ = {c['rho']:.4g} from "
+                       f"{c['calibration_samples']} calibration steps): clean stop rate "
+                       f"{tables.pct(c['clean_stop_rate'])} % {tables.ci(c['clean_stop_ci95'])}"),
+                      "", (f"The realised rate is {inside} the binomial 95 % range of the nominal "
+                           f"rate on {c['test_steps']} evaluated steps, [{100 * lo:.3f}, "
+                           f"{100 * hi:.3f}] % (a range for independent steps: the steps of a "
+                           "drive are correlated)."), "",
                       *tables.guarded_table(sel, attacks_, eps), ""]
-            big = [r for r in sel if r["attack"] != "none" and r["eps"] == max(eps)]
+            big = [r for r in sel if r["attack"] != "none" and r["eps"] == eps_top]
             lines += [", ".join(
                 f"{r['attack']} at ε = {r['eps']:g}: stopped {tables.pct(r['stop_rate'])} %, "
                 f"first alarm at step {r['mean_steps_to_alarm'] or float('nan'):.1f} on "
                 f"average, {tables.pct(r['flagged_frac'])} % of steps flagged" for r in big), ""]
     return lines + ["![guarded](guarded.png)", ""]
+
+
+def _curves_section(res: dict, cfg: SweepConfig) -> list[str]:
+    return ["## Operating curves", "",
+            ("Every detector as a per-episode guard, α swept from 0.5 % to 50 %: the clean stop "
+             "rate on the evaluated clean drives (x) against the crash rate with the guard (y), "
+             f"at ε = {', '.join(f'{e:g}' for e in cfg.curve_budgets)}, pooled over the attacks "
+             "and per attack (operating_curves.csv holds every point)."), "",
+            "![operating curves](operating_curves.png)", ""]
