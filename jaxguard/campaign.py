@@ -87,7 +87,11 @@ def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monit
 
         target = attacks.target_action(attack_id, t)
         row_keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(key, s), step))(seeds)
-        x_adv = attack(model, obs, target, eps, row_keys)
+        # The clean rows (ε = 0: the clean agent, and every stage that fits or calibrates a
+        # detector) are never the attack's to touch, whatever attack it is handed. PGD returns x
+        # exactly at ε = 0, so this changes no number of the paper's attacker.
+        x_adv = jnp.where((eps > 0)[:, None, None], attack(model, obs, target, eps, row_keys),
+                          obs)
         logits, z = model(x_adv)
         out = {
             "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),

@@ -1,6 +1,7 @@
 """Batched attacked rollouts."""
 
 import chex
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -82,6 +83,21 @@ def test_the_engine_runs_the_attack_it_is_given(policy):
         np.testing.assert_array_equal(clean[key], default[0][key], err_msg=key)
     assert np.all(brake["mean_delta"] == 0)
     assert default[1]["mean_speed"].mean() < clean["mean_speed"].mean() - 1  # the real one brakes
+
+
+def test_an_attack_never_touches_the_clean_rows(policy):
+    """Whatever attack the engine is handed, the clean condition (ε = 0) drives on what it saw:
+    its records equal those of a run with the paper's attacker."""
+    conds = [Condition("none", 0.0), Condition("speed", 1.0)]
+    default = campaign.run_conditions(policy, conds, 3, slots=3)
+
+    def shove(model, obs, target, eps, keys):  # moves every row, ε or not
+        return jnp.clip(obs + 0.5, -1.0, 1.0)
+
+    clean, speed = campaign.run_conditions(policy, conds, 3, slots=3, attack=shove)
+    for key in ("crashed", "length", "return", "mean_speed", "mean_delta"):
+        np.testing.assert_array_equal(clean[key], default[0][key], err_msg=key)
+    assert np.all(clean["mean_delta"] == 0) and np.all(speed["mean_delta"] > 0)
 
 
 def test_the_step_compiles_once_per_run(policy, monkeypatch):
