@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import envs
+from jaxguard import envs, metrics
 from jaxguard.detectors import Detector, ScoreFn
 from jaxguard.policy import Policy
 
@@ -102,3 +102,22 @@ def guarded_outcomes(crashed: np.ndarray, first_alarm: np.ndarray) -> dict[str, 
     first_alarm = np.asarray(first_alarm)
     stopped = first_alarm >= 0
     return {"crashed": crashed & ~stopped, "stopped": stopped}
+
+
+def guarded_summary(crashed: np.ndarray, first_alarm: np.ndarray) -> dict:
+    """One cell's guarded outcome as a results row: ``episodes``, ``crash_rate`` with the guard,
+    ``crash_rate_unguarded`` and ``stop_rate``, each with its Wilson 95 % interval (``*_ci95``),
+    and ``mean_steps_to_alarm`` (steps up to and including the first alarm, over the stopped
+    episodes; None without one). The one place every study turns outcomes into rates."""
+    crashed = np.asarray(crashed, bool)
+    first_alarm = np.asarray(first_alarm)
+    g = guarded_outcomes(crashed, first_alarm)
+    n = len(first_alarm)
+    row: dict = {"episodes": n}
+    for key, k in (("crash_rate", g["crashed"].sum()), ("crash_rate_unguarded", crashed.sum()),
+                   ("stop_rate", g["stopped"].sum())):
+        row[key] = int(k) / n
+        row[f"{key}_ci95"] = list(metrics.wilson_interval(int(k), n))
+    steps = first_alarm[first_alarm >= 0] + 1
+    row["mean_steps_to_alarm"] = float(steps.mean()) if len(steps) else None
+    return row

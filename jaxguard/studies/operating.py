@@ -139,16 +139,7 @@ def guard_outcome(crashed: np.ndarray, scores: np.ndarray,
     of steps up to and including the first alarm (None without one) and the share of steps an
     alarm was raised on (of the unguarded episodes, after the first alarm too)."""
     fa, fl = _alarms(scores, rule)
-    g = guard.guarded_outcomes(crashed, fa)
-    n = len(fa)
-    crash, crash_ci = _rate(int(g["crashed"].sum()), n)
-    stop, stop_ci = _rate(int(g["stopped"].sum()), n)
-    unguarded, unguarded_ci = _rate(int(np.sum(crashed)), n)
-    steps = fa[fa >= 0] + 1
-    return {"episodes": n, "crash_rate": crash, "crash_rate_ci95": crash_ci,
-            "crash_rate_unguarded": unguarded, "crash_rate_unguarded_ci95": unguarded_ci,
-            "stop_rate": stop, "stop_rate_ci95": stop_ci,
-            "mean_steps_to_alarm": float(steps.mean()) if len(steps) else None,
+    return {**guard.guarded_summary(crashed, fa),
             "flagged_frac": float(fl.sum() / np.sum(~np.isnan(scores)))}
 
 

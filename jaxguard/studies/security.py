@@ -33,7 +33,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, metrics, seeds
+from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, seeds
 from jaxguard.policy import Policy
 
 ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
@@ -480,17 +480,9 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
                                        seed=seed_streams(cfg)["evaluation"].first,
                                        attack=attack, monitors=monitors)
         for c, r in zip(conds, recs):
-            o = guard.guarded_outcomes(r["crashed"], r["first_alarm"][:, 0, 0])
-            n = len(r["crashed"])
-            k_u, k_g, k_s = int(r["crashed"].sum()), int(o["crashed"].sum()), int(o["stopped"].sum())
             out.append({"detector": name, "fpr": cfg.fpr, "rho": g.rho,
-                        "attacker": label, "lam": lam_used,
-                        "attack": c.attack, "eps": c.eps, "episodes": n,
-                        "crash_rate_unguarded": k_u / n,
-                        "crash_rate_unguarded_ci95": list(metrics.wilson_interval(k_u, n)),
-                        "crash_rate": k_g / n,
-                        "crash_rate_ci95": list(metrics.wilson_interval(k_g, n)),
-                        "stop_rate": k_s / n, "stop_rate_ci95": list(metrics.wilson_interval(k_s, n)),
+                        "attacker": label, "lam": lam_used, "attack": c.attack, "eps": c.eps,
+                        **guard.guarded_summary(r["crashed"], r["first_alarm"][:, 0, 0]),
                         "target_frac": None if c.attack == "none"
                         else float(np.mean(r["target_frac"]))})
         if log:
