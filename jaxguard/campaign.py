@@ -63,10 +63,6 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
     return conds
 
 
-RECORD_FIELDS = ("slot", "seed", "episode", "crashed", "length", "mean_speed", "return",
-                 "target_frac", "mean_delta")
-
-
 def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
                  keep_trajectory: bool = False):
     """``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots (pure:

@@ -107,10 +107,6 @@ class Book:
         """Every slot has finished its quota."""
         return bool(np.all(self._episode >= self.quota))
 
-    def __getitem__(self, name: str) -> np.ndarray:
-        """The accumulator ``name`` of every slot's current episode, (N, ...)."""
-        return self._acc[name][0]
-
     # ------------------------------------------------------------------ accumulators
 
     def track(self, name: str, shape: tuple[int, ...] = (), dtype=np.float64, init=0) -> Book:
