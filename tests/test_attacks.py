@@ -37,16 +37,22 @@ def fresh():
     return Policy(init_params(jax.random.PRNGKey(3)), {"hidden": 256})
 
 
-@pytest.fixture(scope="module")
-def batch(shipped):
-    """Observations from real driving (64 slots after a few steps) and random wrong targets."""
-    with envs.make_vec_env("envpool", 64, 5) as env:
+def driving_states(policy, slots: int, seed: int, target_seed: int):
+    """Observations of real driving (``slots`` scenes after a few steps) and a random wrong
+    target for each."""
+    with envs.make_vec_env("envpool", slots, seed) as env:
         obs = env.reset()
         for _ in range(4):
-            obs, *_ = env.step(np.asarray(shipped.act(obs)))
-    clean = np.asarray(shipped.act(obs))
-    target = (clean + np.random.default_rng(0).integers(1, 5, len(clean))) % 5
+            obs, *_ = env.step(np.asarray(policy.act(obs)))
+    clean = np.asarray(policy.act(obs))
+    target = (clean + np.random.default_rng(target_seed).integers(1, 5, len(clean))) % 5
     return jnp.asarray(obs), jnp.asarray(target, jnp.int32)
+
+
+@pytest.fixture(scope="module")
+def batch(shipped):
+    """64 driving states with wrong targets."""
+    return driving_states(shipped, 64, 5, 0)
 
 
 def foolbox_pgd(policy, x0, target, eps, *, rel, random_start, key=None, steps=20):
@@ -96,13 +102,7 @@ def test_trained_policy_matches_foolbox(shipped, batch, rel):
 @pytest.fixture(scope="module")
 def many(shipped):
     """512 distinct driving states (independent scenes, so 512 independent trials each)."""
-    with envs.make_vec_env("envpool", 512, 1000) as env:
-        obs = env.reset()
-        for _ in range(4):
-            obs, *_ = env.step(np.asarray(shipped.act(obs)))
-    clean = np.asarray(shipped.act(obs))
-    target = (clean + np.random.default_rng(1).integers(1, 5, len(clean))) % 5
-    return jnp.asarray(obs), jnp.asarray(target, jnp.int32)
+    return driving_states(shipped, 512, 1000, 1)
 
 
 def test_random_start_success_agrees_statistically(shipped, many):
