@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import clean_driving_states
 from sklearn.preprocessing import StandardScaler
 
 import jaxguard
@@ -15,13 +16,7 @@ from jaxguard.policy import Policy, init_params
 @pytest.fixture(scope="module")
 def setup():
     pol = jaxguard.load_policy()
-    with envs.make_vec_env("envpool", 64, 11) as env:
-        obs = env.reset()
-        states = []
-        for _ in range(6):
-            obs, *_ = env.step(np.asarray(pol.act(obs)))
-            states.append(obs)
-    states = np.concatenate(states)  # 384 clean driving states
+    states = clean_driving_states(pol, 64, 11, 6)  # 384 clean driving states
     z = np.asarray(pol.hidden(jnp.asarray(states)))
     scaler = StandardScaler().fit(z[:256])
     det = detectors.make("KNN").fit(scaler.transform(z[:256]))

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import closed_loop_matches_shortcut
 
 import jaxguard
 from jaxguard import campaign, envs, guard, rollouts
@@ -62,18 +63,8 @@ def test_closed_loop_equals_the_shortcut():
                                         slots=len(seeds), seed=seeds[0],
                                         monitors={"g": (score, np.array([rho], np.float32))})[0]
     first_alarm = unguarded["first_alarm"][:, 0, 0]
-    shortcut = guard.guarded_outcomes(unguarded["crashed"], first_alarm)
-    g = guard.GuardedPolicy(pol, score, rho)
-    with envs.VecEnv("envpool", len(seeds), seeds) as env:
-        closed = rollouts.run_episodes(env, rollouts.greedy_policy(g), per_slot, failsafe=True)
-
-    np.testing.assert_array_equal(closed["seed"], unguarded["seed"])
-    np.testing.assert_array_equal(closed["episode"], unguarded["episode"])
-    np.testing.assert_array_equal(closed["stopped"], shortcut["stopped"])
-    np.testing.assert_array_equal(closed["crashed"], shortcut["crashed"])
-    # a stop comes at the first alarm; an episode without one is the unguarded episode itself
-    np.testing.assert_array_equal(closed["length"],
-                                  np.where(shortcut["stopped"], first_alarm, unguarded["length"]))
+    closed, shortcut = closed_loop_matches_shortcut(pol, score, rho, seeds, per_slot, unguarded,
+                                                    first_alarm)
     free = ~shortcut["stopped"]
     for key in ("return", "mean_speed"):
         np.testing.assert_array_equal(closed[key][free], unguarded[key][free], err_msg=key)

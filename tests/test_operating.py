@@ -8,9 +8,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import closed_loop_matches_shortcut
 
 import jaxguard
-from jaxguard import calibration, campaign, detectors, envs, guard, metrics, rollouts
+from jaxguard import calibration, campaign, detectors, guard, metrics
 from jaxguard.campaign import Condition
 from jaxguard.policy import Policy, init_params
 from jaxguard.studies import operating
@@ -280,16 +281,8 @@ def test_closed_loop_guard_equals_the_shortcut_per_episode():
                                   slots=len(seeds), seed=seeds[0], keep_trajectory=True)[0]
     scores = operating.score_trajectories(scorer, ["PCA"], rec["obs_seq"])["PCA"]
     first_alarm = calibration.first_alarm(scores, rule)
-    shortcut = guard.guarded_outcomes(rec["crashed"], first_alarm)
-    g = guard.GuardedPolicy(pol, score_fn, rule.threshold)
-    with envs.VecEnv("envpool", len(seeds), seeds) as env:
-        closed = rollouts.run_episodes(env, rollouts.greedy_policy(g), per_slot, failsafe=True)
-    np.testing.assert_array_equal(closed["seed"], rec["seed"])
-    np.testing.assert_array_equal(closed["episode"], rec["episode"])
-    np.testing.assert_array_equal(closed["stopped"], shortcut["stopped"])
-    np.testing.assert_array_equal(closed["crashed"], shortcut["crashed"])
-    np.testing.assert_array_equal(closed["length"],
-                                  np.where(shortcut["stopped"], first_alarm, rec["length"]))
+    _, shortcut = closed_loop_matches_shortcut(pol, score_fn, rule.threshold, seeds, per_slot,
+                                               rec, first_alarm)
     stopped, crashed = shortcut["stopped"], rec["crashed"]
     assert np.any(stopped & (first_alarm > 0)) and np.any(stopped & crashed)
     assert np.any(~stopped & crashed) or np.any(~stopped & ~crashed)

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import clean_driving_states
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
@@ -73,13 +74,7 @@ def test_help_keeps_every_flag():
 @pytest.fixture(scope="module")
 def states():
     pol = jaxguard.load_policy()
-    with envs.make_vec_env("envpool", 64, 11) as env:
-        obs = env.reset()
-        seen = []
-        for _ in range(4):
-            obs, *_ = env.step(np.asarray(pol.act(obs)))
-            seen.append(obs)
-    obs = np.concatenate(seen)  # 256 clean driving states
+    obs = clean_driving_states(pol, 64, 11, 4)  # 256 clean driving states
     z = np.asarray(pol.hidden(jnp.asarray(obs)))
     (scaler, det, _), = detectors.fit_detectors(["KNN"], z[:160]).values()
     g = security.make_guard(scaler, det, z[160:], 0.05, False, 0.1)

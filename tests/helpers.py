@@ -1,0 +1,40 @@
+"""Shared test helpers: real driving states, and the closed-loop guard check."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import envs, guard, rollouts
+
+
+def clean_driving_states(policy, slots: int, seed: int, steps: int) -> np.ndarray:
+    """The observations of ``slots`` envpool scenes over their first ``steps`` greedy steps,
+    concatenated: ``(steps * slots, 5, 4)`` clean driving states."""
+    with envs.make_vec_env("envpool", slots, seed) as env:
+        obs = env.reset()
+        seen = []
+        for _ in range(steps):
+            obs, *_ = env.step(np.asarray(policy.act(jnp.asarray(obs))))
+            seen.append(obs)
+    return np.concatenate(seen)
+
+
+def closed_loop_matches_shortcut(policy, score_fn, rho: float, seeds, per_slot: int,
+                                 unguarded: dict, first_alarm: np.ndarray):
+    """Drive ``GuardedPolicy(policy, score_fn, rho)`` in a real closed loop (the failsafe ends
+    the episode) on slots ``seeds``, ``per_slot`` episodes each, and assert that episode by
+    episode it stops and crashes exactly as the shortcut derives from the unguarded records
+    ``unguarded`` and their ``first_alarm``; a stop comes at the first alarm, any other episode
+    is the unguarded one. Returns ``(closed, shortcut)`` for further checks."""
+    shortcut = guard.guarded_outcomes(unguarded["crashed"], first_alarm)
+    g = guard.GuardedPolicy(policy, score_fn, rho)
+    with envs.VecEnv("envpool", len(seeds), seeds) as env:
+        closed = rollouts.run_episodes(env, rollouts.greedy_policy(g), per_slot, failsafe=True)
+    for key in ("seed", "episode"):
+        np.testing.assert_array_equal(closed[key], unguarded[key], err_msg=key)
+    np.testing.assert_array_equal(closed["stopped"], shortcut["stopped"])
+    np.testing.assert_array_equal(closed["crashed"], shortcut["crashed"])
+    np.testing.assert_array_equal(closed["length"],
+                                  np.where(shortcut["stopped"], first_alarm, unguarded["length"]))
+    return closed, shortcut
