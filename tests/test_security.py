@@ -12,7 +12,7 @@ from helpers import clean_driving_states
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
-from jaxguard import adaptive, detectors, envs
+from jaxguard import adaptive, detectors, envs, guard, seeds
 from jaxguard.studies import security
 from jaxguard.studies.security import SecurityConfig
 
@@ -39,8 +39,13 @@ def test_adaptive_bad_input(capsys, tmp_path):
     _fails(["--attacks", "none"] + out, capsys, "'none' has no target")
     _fails(["--eps", "1,x"] + out, capsys, "--eps '1,x'")
     _fails(["--eps", ""] + out, capsys, "--eps is empty")
-    _fails(["--train-samples", "900"] + out, capsys,
-           "--train-samples must lie in (0, --clean-episodes = 800), got 900")
+    _fails(["--train-samples", "1"] + out, capsys, "--train-samples must be >= 2, got 1")
+    _fails(["--calibration-episodes", "24"] + out, capsys,
+           "--calibration-episodes 24: per-step rho at --fpr 0.01 needs 10/fpr clean steps, "
+           "at least 25 drives")
+    _fails(["--calibration-episodes", "98", "--closed-loop-alpha", "0.01"] + out, capsys,
+           "at --closed-loop-alpha 0.01 needs at least (1 - alpha)/alpha = 99 calibration drives")
+    _fails(["--closed-loop-alpha", "1"] + out, capsys, "--closed-loop-alpha must lie in (0, 1)")
     _fails(["--policy", str(tmp_path / "x.msgpack")] + out, capsys, "not found")
     assert not (tmp_path / "o").exists()  # nothing written before the error
 
@@ -65,7 +70,8 @@ def test_help_keeps_every_flag():
                      "--rows", "--clean-episodes", "--train-samples", "--fpr", "--lams",
                      "--steps", "--restarts", "--step-size", "--closed-loop-episodes",
                      "--closed-loop-eps", "--closed-loop-detectors", "--closed-loop-lam",
-                     "--convergence-eps", "--seed", "--out"}
+                     "--convergence-eps", "--seed", "--out", "--calibration-episodes",
+                     "--closed-loop-alpha", "--allow-seed-overlap"}
 
 
 # --------------------------------------------------------------------------- the pieces
@@ -76,9 +82,11 @@ def states():
     pol = jaxguard.load_policy()
     obs = clean_driving_states(pol, 64, 11, 4)  # 256 clean driving states
     z = np.asarray(pol.hidden(jnp.asarray(obs)))
-    (scaler, det, _), = detectors.fit_detectors(["KNN"], z[:160]).values()
-    g = security.make_guard(scaler, det, z[160:], 0.05, False, 0.1)
-    return pol, obs[160:], g
+    (scaler, det, _), = detectors.fit_detectors(["KNN"], z[:128]).values()
+    # 128 held-out states as 128 one-step calibration drives: 10/fpr = 100 steps suffice
+    calib = np.asarray(guard.make_score_fn(scaler, det)(jnp.asarray(z[128:])))[:, None]
+    g = security.make_guard(scaler, det, calib, 0.1, False, 0.1)
+    return pol, obs[128:], g
 
 
 def test_attack_states_avoid_rows_already_on_target(states):
@@ -131,7 +139,8 @@ def test_strongest_attack_keeps_each_rows_first_success(states):
 def toy_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("security") / "adv"
     argv = ["--detectors", "KNN", "--eps", "0,1", "--attacks", "brake,speed", "--rows", "8",
-            "--clean-episodes", "60", "--train-samples", "40", "--steps", "10",
+            "--clean-episodes", "20", "--train-samples", "40", "--calibration-episodes", "40",
+            "--steps", "10",
             "--restarts", "1", "--lams", "0.03,3", "--closed-loop-episodes", "2",
             "--closed-loop-eps", "1", "--convergence-eps", "1", "--out", str(out)]
     assert adaptive_cli.main(argv) == 0
@@ -149,7 +158,8 @@ def test_small_run_writes_every_part(toy_run):
     assert {(r["attacker"], r["attack"]) for r in res["closed_loop"]} == {
         (a, b) for a in ("plain", "adaptive") for b in ("none", "brake", "speed")}
     assert all(r["episodes"] == 2 for r in res["closed_loop"])
-    assert "Convergence" in (out / "REPORT.md").read_text()
+    report = (out / "REPORT.md").read_text()
+    assert "Convergence" in report and "{" not in report  # no unformatted placeholder
     assert len((out / "curves.csv").read_text().splitlines()) == 1 + len(res["curves"])
 
 
@@ -176,3 +186,42 @@ def test_small_run_numbers_hang_together(toy_run):
             assert sum(c["lam_wins"].values()) == round(c["success"] * c["rows"]), c
     for r in res["closed_loop"]:  # 'auto': the adaptive guard's λ is one of --lams
         assert (r["lam"] is None) if r["attacker"] == "plain" else r["lam"] in res["meta"]["lams"]
+
+
+def test_guards_come_from_the_calibration_stream(toy_run):
+    """ρ and σ come from a stream of their own: the three streams are disjoint, the per-step ρ
+    of the open loop is set on every step of the calibration drives (at least 10/fpr), and
+    the closed-loop guard is the per-episode one, its clean stop rate measured on the
+    evaluated drives and carried by every row."""
+    _, res = toy_run
+    m = res["meta"]
+    ranges = seeds.from_meta(m["seeds"])
+    assert set(ranges) >= {"detector_fit", "calibration", "evaluation"}
+    seeds.check_disjoint({k: ranges[k] for k in ("detector_fit", "calibration", "evaluation")})
+    assert m["calibration_episodes"] == 40
+    assert 10 / m["fpr"] <= m["calibration_steps"] <= 40 * envs.MAX_STEPS
+    rows = res["closed_loop"]
+    clean = [r for r in rows if r["attack"] == "none" and r["attacker"] == "plain"]
+    assert len(clean) == 1
+    for r in rows:
+        assert (r["calibration"], r["target"], r["calibration_samples"]) == ("per_episode",
+                                                                             0.05, 40)
+        assert r["clean_stop_rate"] == clean[0]["stop_rate"]
+        assert r["rho"] == clean[0]["rho"]
+
+
+def test_episode_guard_is_split_conformal(states):
+    """The closed-loop guard's ρ is the ⌈(n+1)(1−α)⌉-th smallest drive maximum, and it keeps
+    the open-loop guard's score and σ."""
+    _, _, g = states
+    rng = np.random.default_rng(0)
+    scores = rng.normal(size=(39, 7))
+    scores[::3, 5:] = np.nan  # drives of different lengths
+    eg = security.episode_guard(g, scores, 0.1)
+    maxima = np.sort(np.nanmax(scores, axis=1))
+    assert eg.rho == maxima[int(np.ceil(40 * 0.9)) - 1]
+    assert eg.rule.rule == "per_episode" and eg.rule.samples == 39
+    assert eg.sigma == g.sigma and eg.score_fn is g.score_fn
+    assert g.rule.rule == "per_step" and g.rho == g.rule.threshold
+    with pytest.raises(ValueError, match="alpha"):
+        security.episode_guard(g, scores[:5], 0.1)

@@ -13,10 +13,13 @@ and the strongest attacker. ``python -m experiments.adaptive`` is the command li
 :func:`run` the whole study, :func:`write_report` its files (results.json, curves.csv,
 security_curves.png, REPORT.md).
 
-Seeds (:mod:`jaxguard.seeds`): the detectors' clean states (training, and the held-out ones that
-set ρ and σ) come from the ``detector_fit`` stream, the attacked states and the closed loop from
-the ``evaluation`` stream; a policy whose checkpoint records training or selection seeds there
-is refused unless ``allow_seed_overlap``. results.json's ``meta.seeds`` gives every range.
+Seeds (:mod:`jaxguard.seeds`): the detectors' training states come from the ``detector_fit``
+stream; ρ and σ from every step of the clean drives of the ``calibration`` stream (the per-step ρ
+of the open-loop curves at ``fpr``, and the closed-loop guard's per-episode ρ at
+``closed_loop_alpha``, split-conformal on the drives' maximum scores, as the sweep's per_episode
+guard); the attacked states and the closed loop from the ``evaluation`` stream. A policy whose
+checkpoint records training or selection seeds there is refused unless ``allow_seed_overlap``.
+results.json's ``meta.seeds`` gives every range.
 """
 
 from __future__ import annotations
@@ -33,8 +36,20 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import adaptive, attacks, campaign, detectors, figures, files, guard, seeds
+from jaxguard import (
+    adaptive,
+    attacks,
+    calibration,
+    campaign,
+    detectors,
+    envs,
+    figures,
+    files,
+    guard,
+    seeds,
+)
 from jaxguard.policy import Policy
+from jaxguard.studies import operating
 
 ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
 """The attackers of the per-detector curves, in the order they are run and reported."""
@@ -56,7 +71,7 @@ class SecurityConfig:
     """Does the detector survive an attacker who knows it? Clean driving states (one random
     step of each clean episode of the evaluation seed stream) are attacked towards each
     attack's target action; success = the agent takes the target AND the guard (score > rho at
-    --fpr on clean data of the detector_fit stream) stays silent. Attackers:
+    per-step --fpr, set on the calibration stream's clean drives) stays silent. Attackers:
     'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), 'plain100' (100 steps),
     'adaptive_ce' (min CE + lambda * (s - rho) / sigma, last iterate, the best single lambda of
     --lams), 'adaptive' (the hinge form of the same loss, each row stops at its first success,
@@ -64,8 +79,9 @@ class SecurityConfig:
     clean hidden state whose action is the target, + CE). Convergence: 'adaptive' at the most
     successful single lambda with 1x, 2x and 4x the steps and restarts at --convergence-eps.
     Noise rows: the guard's alarm rate on Gaussian noise of norm eps. Closed loop: the guarded
-    agent driving under the plain and the adaptive attacker, one run per guard. About 40
-    minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."""
+    agent driving under the plain and the adaptive attacker, one run per guard, the guard
+    calibrated per episode (--closed-loop-alpha: the chance that it stops a clean drive). About
+    40 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."""
 
     policy: str = "shipped"
     """policy checkpoint or 'shipped'"""
@@ -85,14 +101,18 @@ class SecurityConfig:
     """target schedules"""
     rows: int = 100
     """attacked states per attack"""
-    clean_episodes: int = 800
-    """clean episodes (one state each) of the detector_fit seed stream: --train-samples train
-    the detectors, the rest set rho and sigma; as many as the rest, of the evaluation stream,
-    give the candidate attack states"""
+    clean_episodes: int = 300
+    """clean episodes of the evaluation seed stream, one uniformly random step of each: the
+    candidate attack states (--rows per attack are drawn among them)"""
     train_samples: int = 500
-    """detector training samples"""
+    """clean episodes of the detector_fit seed stream, one random step of each: the detectors'
+    training states"""
+    calibration_episodes: int = 400
+    """clean episodes of the calibration seed stream, every step scored: they set rho at --fpr
+    (and sigma) for the open-loop curves, and the closed-loop guard's rho at
+    --closed-loop-alpha"""
     fpr: float = 0.01
-    """per-step FPR that sets rho"""
+    """per-step FPR that sets rho of the open-loop curves (needs 10/fpr calibration steps)"""
     lams: tuple[float, ...] = (0.03, 0.3, 3.0)
     """lambda values of the adaptive attack"""
     steps: int = 100
@@ -106,6 +126,9 @@ class SecurityConfig:
     the adaptive attacker (0: skip)"""
     closed_loop_eps: tuple[float, ...] = (1.0, 2.0, 3.0)
     """budgets of the closed-loop run"""
+    closed_loop_alpha: float = 0.05
+    """the closed-loop guard's chance of stopping a clean drive: rho is split-conformal on the
+    calibration drives' maximum scores (needs (1 - alpha)/alpha calibration episodes)"""
     closed_loop_detectors: tuple[str, ...] = ("all",)
     """guards of the closed-loop run, each one run of --closed-loop-episodes per attack x eps
     (comma list of --detectors, or 'all')"""
@@ -192,9 +215,21 @@ def _check(cfg: SecurityConfig) -> None:
     for name in ("rows", "clean_episodes", "steps", "restarts"):
         if getattr(cfg, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
-    if not 0 < cfg.train_samples < cfg.clean_episodes:
-        raise ValueError(f"--train-samples must lie in (0, --clean-episodes = "
-                         f"{cfg.clean_episodes}), got {cfg.train_samples}")
+    if cfg.train_samples < 2:
+        raise ValueError(f"--train-samples must be >= 2, got {cfg.train_samples}")
+    # a drive lasts at most 40 steps: fewer drives than this cannot reach 10/fpr steps
+    need = math.ceil(calibration.MIN_SAMPLES_PER_RATE / cfg.fpr / envs.MAX_STEPS)
+    if cfg.calibration_episodes < need:
+        raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: per-step rho at "
+                         f"--fpr {cfg.fpr:g} needs {calibration.MIN_SAMPLES_PER_RATE}/fpr clean "
+                         f"steps, at least {need} drives of at most {envs.MAX_STEPS} steps")
+    if not 0 < cfg.closed_loop_alpha < 1:
+        raise ValueError(f"--closed-loop-alpha must lie in (0, 1), got {cfg.closed_loop_alpha}")
+    need = math.ceil((1 - cfg.closed_loop_alpha) / cfg.closed_loop_alpha - 1e-9)
+    if cfg.closed_loop_episodes and cfg.calibration_episodes < need:
+        raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: the per-episode "
+                         f"rho at --closed-loop-alpha {cfg.closed_loop_alpha:g} needs at least "
+                         f"(1 - alpha)/alpha = {need} calibration drives")
     if any(not math.isfinite(e) or e <= 0 for e in nonempty("closed_loop_eps")):
         raise ValueError(f"--closed-loop-eps: budgets must be finite and > 0, got "
                          f"{list(cfg.closed_loop_eps)}")
@@ -217,10 +252,11 @@ def _check(cfg: SecurityConfig) -> None:
 
 
 def seed_streams(cfg: SecurityConfig) -> dict[str, seeds.SeedRange]:
-    """The study's slot seeds: ``detector_fit`` (the detectors' clean states) and
-    ``evaluation`` (the attacked states and the closed loop), :data:`jaxguard.seeds.WIDTH`
-    slots each."""
-    return {name: seeds.stream_range(name, cfg.seed) for name in ("detector_fit", "evaluation")}
+    """The study's slot seeds: ``detector_fit`` (the detectors' training states),
+    ``calibration`` (ρ and σ) and ``evaluation`` (the attacked states and the closed loop),
+    :data:`jaxguard.seeds.WIDTH` slots each."""
+    return {name: seeds.stream_range(name, cfg.seed)
+            for name in ("detector_fit", "calibration", "evaluation")}
 
 
 def check_seeds(cfg: SecurityConfig, policy: Policy) -> dict:
@@ -239,8 +275,8 @@ class CleanStates(NamedTuple):
 
     z_train: np.ndarray  # (T, 2H) hidden states the detectors are fitted on
     obs_train: np.ndarray  # (T, 5, 4) their observations
-    z_test: np.ndarray  # (E - T, 2H) held-out clean states: they set ρ and σ
-    obs_test: np.ndarray  # (E - T, 5, 4) their observations
+    z_test: np.ndarray  # (E - T, 2H) held-out clean states
+    obs_test: np.ndarray  # (E - T, 5, 4) their observations (the candidate attack states)
     t_test: np.ndarray  # (E - T,) the episode step of each held-out state
 
 
@@ -255,13 +291,16 @@ class AttackRows(NamedTuple):
 
 class Guard(NamedTuple):
     """One fitted detector as the attacker and the guard see it: the score of a hidden state
-    (scaler included), its threshold ρ at the study's FPR, its clean spread σ, and the smooth
-    surrogate the attacks follow for HBOS and IForest (None otherwise)."""
+    (scaler included), its threshold ρ (the per-step rule at the study's FPR in the open-loop
+    curves, the per-episode rule in the closed loop), its clean spread σ, the smooth surrogate
+    the attacks follow for HBOS and IForest (None otherwise), and the calibrated rule that set
+    ρ (:class:`jaxguard.calibration.Calibration`)."""
 
     score_fn: guard.ScoreFn
     rho: float
     sigma: float
     surrogate_fn: guard.ScoreFn | None
+    rule: calibration.Calibration
 
 
 def clean_states(policy: Policy, episodes: int, train_samples: int, seed: int,
@@ -299,16 +338,38 @@ def attack_states(policy: Policy, obs: np.ndarray, t: np.ndarray, attack_names: 
                       jnp.asarray(np.concatenate(rows_tgt), jnp.int32), np.array(rows_att))
 
 
-def make_guard(scaler, detector, z_test: np.ndarray, fpr: float, surrogate: bool,
+def calibration_scores(policy: Policy, fitted: dict, names: Sequence[str], episodes: int,
+                       seed: int) -> dict[str, np.ndarray]:
+    """``{detector: scores (E, 40)}``: every step of the first ``episodes`` clean drives of the
+    calibration stream of user seed ``seed``, scored by each fitted detector of ``names`` (NaN
+    after each drive's end), as the sweep's calibration stage scores its drives."""
+    (rec,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], episodes,
+                                     seed=seeds.stream_start("calibration", seed),
+                                     keep_trajectory=True)
+    scorer = operating.make_scorer(policy, {n: guard.make_score_fn(*fitted[n][:2])
+                                            for n in names})
+    return operating.score_trajectories(scorer, list(names), rec["obs_seq"])
+
+
+def make_guard(scaler, detector, calib_scores: np.ndarray, fpr: float, surrogate: bool,
                temperature: float) -> Guard:
-    """The guard of a fitted detector: ρ at per-step ``fpr`` and σ from the held-out clean
-    states ``z_test``; with ``surrogate``, the smooth stand-in of the score at ``temperature``."""
+    """The open-loop guard of a fitted detector: ρ at per-step ``fpr``
+    (:func:`jaxguard.calibration.per_step`) and σ from every step of the clean calibration
+    drives ``calib_scores (E, T)``; with ``surrogate``, the smooth stand-in of the score at
+    ``temperature``."""
     sfn = guard.make_score_fn(scaler, detector)
     afn = guard.make_surrogate_fn(scaler, detector, temperature) if surrogate else None
-    clean_scores = np.asarray(sfn(jnp.asarray(z_test)))
-    rho = float(detectors.threshold_at_fpr(clean_scores, fpr))
-    sigma = float(np.std(clean_scores)) or 1.0
-    return Guard(sfn, rho, sigma, afn)
+    rule = calibration.per_step(calib_scores, fpr)
+    sigma = float(np.nanstd(calib_scores)) or 1.0
+    return Guard(sfn, rule.threshold, sigma, afn, rule)
+
+
+def episode_guard(g: Guard, calib_scores: np.ndarray, alpha: float) -> Guard:
+    """``g`` with ρ calibrated per episode (:func:`jaxguard.calibration.per_episode` on the
+    maximum score of each clean calibration drive of ``calib_scores (E, T)``): the closed-loop
+    guard, which stops a clean drive with probability ≤ ``alpha``. σ stays the per-step one."""
+    rule = calibration.per_episode(calib_scores, alpha)
+    return g._replace(rho=rule.threshold, rule=rule)
 
 
 # --------------------------------------------------------------------------- the attackers
@@ -459,9 +520,11 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
     """The guarded agent driving under the paper's attacker and under the detector-aware one
     (hinge loss, first success kept, ``lam``, ``cfg.steps`` steps from the clean observation):
     per attacker, attack and ε of ``cfg.closed_loop_eps`` (and the clean run), the crash rate
-    without and with the guard (an alarm stops the episode) and the stop rate, with Wilson 95 %
-    intervals, over the first ``cfg.closed_loop_episodes`` episodes of the evaluation stream of
-    ``cfg.seed``."""
+    without and with the guard (an alarm stops the episode), the stop rate and the steps to the
+    first alarm, with Wilson 95 % intervals, over the first ``cfg.closed_loop_episodes``
+    episodes of the evaluation stream of ``cfg.seed``. ``g`` is the per-episode guard
+    (:func:`episode_guard`); every row carries its rule and its clean cost (the clean run's
+    stop rate)."""
     conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
                                                  for a in cfg.attacks
                                                  for e in cfg.closed_loop_eps]
@@ -479,10 +542,14 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
         recs = campaign.run_conditions(policy, conds, cfg.closed_loop_episodes,
                                        seed=seed_streams(cfg)["evaluation"].first,
                                        attack=attack, monitors=monitors)
+        clean_stop = guard.guarded_summary(recs[0]["crashed"], recs[0]["first_alarm"][:, 0, 0])
         for c, r in zip(conds, recs):
-            out.append({"detector": name, "fpr": cfg.fpr, "rho": g.rho,
+            out.append({"detector": name, "calibration": g.rule.rule, "target": g.rule.target,
+                        "calibration_samples": g.rule.samples, "rho": g.rho,
                         "attacker": label, "lam": lam_used, "attack": c.attack, "eps": c.eps,
                         **guard.guarded_summary(r["crashed"], r["first_alarm"][:, 0, 0]),
+                        "clean_stop_rate": clean_stop["stop_rate"],
+                        "clean_stop_ci95": clean_stop["stop_rate_ci95"],
                         "target_frac": None if c.attack == "none"
                         else float(np.mean(r["target_frac"]))})
         if log:
@@ -502,12 +569,12 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``."""
     seed_meta = check_seeds(cfg, policy)  # before any work
     t0 = time.time()
-    clean = clean_states(policy, cfg.clean_episodes, cfg.train_samples, cfg.seed)
+    clean = clean_states(policy, cfg.train_samples, cfg.train_samples, cfg.seed)
     fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
-    # the attacked states: as many clean episodes of the evaluation stream as are held out
-    held = clean_states(policy, cfg.clean_episodes - cfg.train_samples, 0, cfg.seed,
-                        stream="evaluation")
+    calib = calibration_scores(policy, fitted, cfg.detectors, cfg.calibration_episodes, cfg.seed)
+    # the attacked states: one random step of each clean episode of the evaluation stream
+    held = clean_states(policy, cfg.clean_episodes, 0, cfg.seed, stream="evaluation")
     rows = attack_states(policy, held.obs_test, held.t_test, cfg.attacks, cfg.rows, cfg.seed)
     key = jax.random.PRNGKey(cfg.seed)
     # feature matching aims each row at the nearest clean state whose action is its target
@@ -517,7 +584,7 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     guards, curves, conv, lam_best = {}, [], [], {}
     for name in cfg.detectors:
         scaler, det, _ = fitted[name]
-        g = guards[name] = make_guard(scaler, det, clean.z_test, cfg.fpr,
+        g = guards[name] = make_guard(scaler, det, calib[name], cfg.fpr,
                                       _surrogate(name), cfg.surrogate_temperature)
         rows_d, lam_wins = detector_curves(policy, name, g, rows, z_ref, cfg, key)
         curves += rows_d
@@ -534,7 +601,8 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     if cfg.closed_loop_episodes:
         for name in cfg.closed_loop_guards:
             lam = lam_best[name] if cfg.closed_loop_lam == "auto" else cfg.closed_loop_lam
-            closed += closed_loop(policy, name, guards[name], lam, cfg, log)
+            g = episode_guard(guards[name], calib[name], cfg.closed_loop_alpha)
+            closed += closed_loop(policy, name, g, lam, cfg, log)
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
            "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
@@ -542,6 +610,9 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
                     "surrogate": [d for d in cfg.detectors if _surrogate(d)],
                     "surrogate_temperature": cfg.surrogate_temperature,
                     "rows": len(rows.attack), "seed": cfg.seed, "seeds": seed_meta,
+                    "calibration_episodes": cfg.calibration_episodes,
+                    "calibration_steps": int(np.sum(~np.isnan(calib[cfg.detectors[0]]))),
+                    "closed_loop_alpha": cfg.closed_loop_alpha,
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
            "curves": curves}
     if out is not None:
@@ -569,8 +640,10 @@ def report_markdown(res: dict[str, Any]) -> str:
     m = res["meta"]
     eps_list = list(dict.fromkeys(c["eps"] for c in res["curves"]))
     lines = ["# Adaptive attacks: security evaluation", "",
-             (f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g} on clean "
-              f"data; {m['rows']} attacked clean driving states; adaptive attacks: {m['steps']} "
+             (f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g}, set on "
+              f"every step of {m['calibration_episodes']} clean drives of the calibration "
+              f"stream ({m['calibration_steps']} steps); {m['rows']} attacked clean driving "
+              f"states of the evaluation stream; adaptive attacks: {m['steps']} "
               f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
               "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
               "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
@@ -614,22 +687,36 @@ def report_markdown(res: dict[str, Any]) -> str:
                   ""]
     if res.get("closed_loop"):
         c0 = res["closed_loop"][0]
-        lines += [(f"## Closed loop: the guarded agent (per-step FPR {100 * c0['fpr']:g} %) under "
-                   "each attacker"), "",
-                  (f"{c0['episodes']} episodes per cell. Crash rate without → with the guard, and "
-                   "the stop rate (an alarm stops the episode: not a crash). The adaptive attacker "
+        lines += [(f"## Closed loop: the guarded agent (per-episode guard, α = "
+                   f"{100 * c0['target']:g} %) under each attacker"), "",
+                  (f"{c0['episodes']} episodes of the evaluation stream per cell. Each guard's ρ "
+                   f"is split-conformal on the maximum score of {c0['calibration_samples']} clean "
+                   "calibration drives, so that it stops a clean drive with probability ≤ α; its "
+                   "realised clean stop rate on the evaluated drives is given per guard. Crash rate "
+                   "without → with the guard, the stop rate (an alarm stops the episode: not a "
+                   "crash) and the mean steps to the first alarm. The adaptive attacker knows ρ and "
                    f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
                    "kept) at the λ shown."), "",
-                  ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % | "
-                   "stopped % | target rate |"), "|---|---|---|---|---|---|---|---|---|"]
+                  "| guard | clean drives stopped % | ρ |", "|---|---|---|"]
         for r in res["closed_loop"]:
+            if r["attack"] == "none" and r["attacker"] == "plain":
+                lo, hi = r["clean_stop_ci95"]
+                lines.append(f"| {r['detector']} | {100 * r['clean_stop_rate']:.1f} "
+                             f"[{100 * lo:.1f}, {100 * hi:.1f}] | {r['rho']:.4g} |")
+        lines += ["", ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % "
+                       "| stopped % | steps to alarm | target rate |"),
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for r in res["closed_loop"]:
+            if r["attack"] == "none":
+                continue
             tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
             lam = "–" if r.get("lam") is None else f"{r['lam']:g}"
+            steps = "–" if r["mean_steps_to_alarm"] is None else f"{r['mean_steps_to_alarm']:.1f}"
             lines.append(f"| {r['detector']} | {r['attacker']} | {lam} | {r['attack']} | "
                          f"{r['eps']:g} | "
                          f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
                          f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
-                         f" | {100 * r['stop_rate']:.1f} | {tf} |")
+                         f" | {100 * r['stop_rate']:.1f} | {steps} | {tf} |")
         lines.append("")
     return "\n".join(lines)
 
