@@ -22,7 +22,11 @@ Three calibration modes, each a function of clean calibration episodes that retu
 * :func:`sequential`: a statistic that accumulates evidence over the steps of a drive (:func:`cusum`
   or :func:`window_mean` of standardised scores), its threshold calibrated per episode in the same
   way, on the statistic's trajectories. A small persistent shift of the score, which a threshold
-  on single steps misses, adds up.
+  on single steps misses, adds up. Scores are standardised by :func:`standardization` (μ, σ) or
+  by :func:`rank_standardization` (normal scores of the clean ranks), the one that works for
+  every detector: a score with a ceiling close above its clean mean (ABOD's, at most 0) moves
+  by less than a CUSUM's drift in σ units however far the attack pushes it, but its rank
+  reaches the top of the clean distribution.
 
 Why per episode: what a driver pays for a guard is the chance that a clean drive is stopped. A
 per-step rate does not set it. Over a 40-step drive a per-step rate f stops up to 1 − (1 − f)^40
@@ -55,6 +59,7 @@ from fractions import Fraction
 from typing import Any, NamedTuple
 
 import numpy as np
+from scipy.special import ndtri
 
 from jaxguard import metrics
 
@@ -74,7 +79,7 @@ class Statistic(NamedTuple):
     episode's end). ``params`` holds the numbers that define it (for reports)."""
 
     name: str
-    params: dict[str, float]
+    params: dict[str, Any]
     init: Callable[..., Any]
     update: Callable[[Any, Any], tuple[np.ndarray, Any]]
     trajectory: Callable[..., np.ndarray]
@@ -99,7 +104,7 @@ class Calibration:
     episode_digests: frozenset[bytes] = field(default=frozenset(), repr=False, compare=False)
 
     @property
-    def params(self) -> dict[str, float]:
+    def params(self) -> dict[str, Any]:
         """The sequential statistic's parameters (empty for a threshold on the raw score)."""
         return dict(self.statistic.params) if self.statistic is not None else {}
 
@@ -244,9 +249,10 @@ def sequential(statistic: Statistic, calib_scores: Any, alpha: float, lengths: A
     """A sequential rule calibrated per episode: :func:`per_episode` on the statistic's
     trajectories, so that P(a new clean drive is stopped) ≤ ``alpha`` holds as there.
 
-    ``statistic``: from :func:`cusum` or :func:`window_mean`, whose μ and σ should come from
-    clean episodes other than ``calib_scores: (E, T)`` (see :func:`standardization`): a μ, σ
-    fitted on the calibration episodes themselves treats them slightly unlike a new drive.
+    ``statistic``: from :func:`cusum` or :func:`window_mean`, whose standardisation should come
+    from clean episodes other than ``calib_scores: (E, T)`` (:func:`standardization`,
+    :func:`rank_standardization`): one fitted on the calibration episodes themselves treats them
+    slightly unlike a new drive.
     """
     if not isinstance(statistic, Statistic):
         raise TypeError(f"statistic must be a calibration.Statistic (from cusum or window_mean), "
@@ -262,24 +268,76 @@ def sequential(statistic: Statistic, calib_scores: Any, alpha: float, lengths: A
 # --- sequential statistics ------------------------------------------------------------------------
 
 
-def standardization(clean_scores: Any, lengths: Any = None) -> tuple[float, float]:
-    """``(μ, σ)``: mean and standard deviation (ddof = 1) of every real step of ``clean_scores:
-    (E, T)``, for :func:`cusum` and :func:`window_mean`."""
+class Standardization(NamedTuple):
+    """How a sequential statistic standardises a raw score: ``z(scores) -> z-scores`` (any
+    shape, elementwise; NaN stays NaN), named (``moments`` or ``ranks``) with the numbers that
+    define it in ``params`` (for reports)."""
+
+    name: str
+    params: dict[str, Any]
+    z: Callable[[np.ndarray], np.ndarray]
+
+
+def _clean_steps(clean_scores: Any, lengths: Any, least: int) -> np.ndarray:
     s, _ = check_trajectories(clean_scores, lengths, "clean_scores")
     x = s[~np.isnan(s)]
-    if x.size < 2:
-        raise ValueError(f"standardization needs at least 2 clean steps, got {x.size}")
-    sigma = float(x.std(ddof=1))
-    if not sigma > 0:
-        raise ValueError("clean_scores are constant (σ = 0): nothing to standardise by")
-    return float(x.mean()), sigma
+    if x.size < least:
+        raise ValueError(f"a standardization needs at least {least} clean steps, got {x.size}")
+    return x
 
 
-def _check_standardization(mu: float, sigma: float) -> None:
+def moments(mu: float, sigma: float) -> Standardization:
+    """z = (s − μ)/σ."""
     if not (isinstance(mu, numbers.Real) and math.isfinite(mu)):
         raise ValueError(f"mu must be a finite number, got {mu!r}")
     if not (isinstance(sigma, numbers.Real) and math.isfinite(sigma) and sigma > 0):
         raise ValueError(f"sigma must be a finite number > 0, got {sigma!r}")
+    mu, sigma = float(mu), float(sigma)
+
+    def z(scores: Any) -> np.ndarray:
+        return (np.asarray(scores, np.float64) - mu) / sigma
+
+    return Standardization("moments", {"mu": mu, "sigma": sigma}, z)
+
+
+def standardization(clean_scores: Any, lengths: Any = None) -> Standardization:
+    """:func:`moments` with μ and σ (ddof = 1) of every real step of ``clean_scores: (E, T)``."""
+    x = _clean_steps(clean_scores, lengths, 2)
+    sigma = float(x.std(ddof=1))
+    if not sigma > 0:
+        raise ValueError("clean_scores are constant (σ = 0): nothing to standardise by")
+    return moments(float(x.mean()), sigma)
+
+
+def rank_standardization(clean_scores: Any, lengths: Any = None) -> Standardization:
+    """Normal scores of the clean ranks: z = Φ⁻¹(u) with u = (#below + #equal/2 + 1/2)/(n + 1)
+    the mid-rank of s among the n real steps of ``clean_scores: (E, T)``.
+
+    On clean steps z is about standard normal whatever the score's distribution, so a CUSUM
+    drift of 0.5 means the same for every detector; a score beyond every clean step gets
+    Φ⁻¹((n + 1/2)/(n + 1)) (3.7 for n = 15 000), not more, so one wild step cannot decide a
+    drive alone. Ties (a score at its ceiling, as ABOD's 0) share their mid-rank.
+    """
+    ref = np.sort(_clean_steps(clean_scores, lengths, 2))
+    n = ref.size
+    if ref[0] == ref[-1]:
+        raise ValueError("clean_scores are constant: nothing to rank by")
+
+    def z(scores: Any) -> np.ndarray:
+        x = np.asarray(scores, np.float64)
+        below = np.searchsorted(ref, x, side="left")
+        upto = np.searchsorted(ref, x, side="right")
+        u = ((below + upto) / 2 + 0.5) / (n + 1)
+        return np.where(np.isnan(x), np.nan, ndtri(u))
+
+    return Standardization("ranks", {"n": int(n), "min": float(ref[0]),
+                                     "max": float(ref[-1])}, z)
+
+
+def _check_standardization(std: Any) -> None:
+    if not isinstance(std, Standardization):
+        raise TypeError(f"standardize must be a calibration.Standardization (from moments, "
+                        f"standardization or rank_standardization), got {type(std).__name__}")
 
 
 def _scan(init: Callable[..., Any], update: Callable[[Any, Any], tuple[np.ndarray, Any]]
@@ -305,26 +363,27 @@ class CusumState(NamedTuple):
     s: np.ndarray
 
 
-def cusum(mu: float, sigma: float, drift: float = 0.5) -> Statistic:
-    """One-sided CUSUM of standardised scores: S_t = max(0, S_{t−1} + (s_t − μ)/σ − k), S_{−1} = 0.
+def cusum(standardize: Standardization, drift: float = 0.5) -> Statistic:
+    """One-sided CUSUM of standardised scores: S_t = max(0, S_{t−1} + z(s_t) − k), S_{−1} = 0,
+    with z from ``standardize`` (:func:`moments`: z = (s − μ)/σ; :func:`rank_standardization`).
 
     ``drift`` k is the allowance per step: k = δ/2 is the classical choice for a mean shift of δσ
     (the default suits δ = 1).
     """
-    _check_standardization(mu, sigma)
+    _check_standardization(standardize)
     if not (isinstance(drift, numbers.Real) and math.isfinite(drift) and drift >= 0):
         raise ValueError(f"drift must be a finite number ≥ 0, got {drift!r}")
-    mu, sigma, k = float(mu), float(sigma), float(drift)
+    z, k = standardize.z, float(drift)
 
     def init(batch_shape: tuple[int, ...] = ()) -> CusumState:
         return CusumState(np.zeros(batch_shape))
 
     def update(score: Any, state: CusumState) -> tuple[np.ndarray, CusumState]:
-        s = np.maximum(0.0, state.s + (np.asarray(score, np.float64) - mu) / sigma - k)
+        s = np.maximum(0.0, state.s + z(score) - k)
         return s, CusumState(s)
 
-    return Statistic("cusum", {"mu": mu, "sigma": sigma, "drift": k}, init, update,
-                     _scan(init, update))
+    return Statistic("cusum", {"standardization": standardize.name, **standardize.params,
+                               "drift": k}, init, update, _scan(init, update))
 
 
 class WindowState(NamedTuple):
@@ -335,31 +394,32 @@ class WindowState(NamedTuple):
     t: int
 
 
-def window_mean(mu: float, sigma: float, width: int = 5) -> Statistic:
-    """Mean of the last ``width`` standardised scores, (1/w) Σ_{j=t−w+1..t} (s_j − μ)/σ.
+def window_mean(standardize: Standardization, width: int = 5) -> Statistic:
+    """Mean of the last ``width`` standardised scores, (1/w) Σ_{j=t−w+1..t} z(s_j), with z from
+    ``standardize`` (:func:`moments`: z = (s − μ)/σ; :func:`rank_standardization`).
 
     Steps before the drive's first count as clean (0), so the statistic is defined from step 0
     and a drive that ends within w steps can still be stopped; its early values are shrunk
     towards 0 and do not dominate the per-episode maxima.
     """
-    _check_standardization(mu, sigma)
+    _check_standardization(standardize)
     if isinstance(width, bool) or not isinstance(width, numbers.Integral) or width < 1:
         raise ValueError(f"width must be an integer ≥ 1, got {width!r}")
-    mu, sigma, w = float(mu), float(sigma), int(width)
+    z, w = standardize.z, int(width)
 
     def init(batch_shape: tuple[int, ...] = ()) -> WindowState:
         return WindowState(np.zeros((*batch_shape, w)), 0)
 
     def update(score: Any, state: WindowState) -> tuple[np.ndarray, WindowState]:
         window = state.window.copy()  # state stays immutable, as in optax
-        window[..., state.t % w] = (np.asarray(score, np.float64) - mu) / sigma
+        window[..., state.t % w] = z(score)
         total = window[..., 0]
         for j in range(1, w):  # a fixed order of additions: one drive or a batch, the same bits
             total = total + window[..., j]
         return total / w, WindowState(window, state.t + 1)
 
-    return Statistic("window_mean", {"mu": mu, "sigma": sigma, "width": w}, init, update,
-                     _scan(init, update))
+    return Statistic("window_mean", {"standardization": standardize.name, **standardize.params,
+                                     "width": w}, init, update, _scan(init, update))
 
 
 # --- applying a calibration -----------------------------------------------------------------------

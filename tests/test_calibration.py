@@ -177,14 +177,18 @@ def test_per_step_refuses_too_few_samples():
 # --- the sequential rule --------------------------------------------------------------------------
 
 
-@pytest.fixture(scope="module")
-def clean_standardization():
-    """μ, σ from clean drives of their own, so the calibration drives stay exchangeable."""
-    return cal.standardization(ar1_episodes(np.random.default_rng(100), (100,), phi=0.0))
+STANDARDIZATIONS = {"moments": cal.standardization, "ranks": cal.rank_standardization}
 
 
-def make(name: str, mu: float, sigma: float) -> cal.Statistic:
-    return cal.cusum(mu, sigma, drift=0.5) if name == "cusum" else cal.window_mean(mu, sigma, 10)
+@pytest.fixture(scope="module", params=list(STANDARDIZATIONS))
+def clean_standardization(request):
+    """From clean drives of their own, so the calibration drives stay exchangeable."""
+    return STANDARDIZATIONS[request.param](
+        ar1_episodes(np.random.default_rng(100), (100,), phi=0.0))
+
+
+def make(name: str, std: cal.Standardization) -> cal.Statistic:
+    return cal.cusum(std, drift=0.5) if name == "cusum" else cal.window_mean(std, 10)
 
 
 @pytest.mark.parametrize("name", ["cusum", "window_mean"])
@@ -194,7 +198,7 @@ def test_sequential_fires_on_a_step_change(name, clean_standardization):
     per episode at the same α stops about a third of them."""
     rng = np.random.default_rng(5)
     calib = ar1_episodes(rng, (200,), phi=0.0)
-    rule = cal.sequential(make(name, *clean_standardization), calib, 0.05)
+    rule = cal.sequential(make(name, clean_standardization), calib, 0.05)
     assert (rule.rule, rule.samples, rule.target) == (name, 200, 0.05)
     x = ar1_episodes(rng, (2000,), phi=0.0, min_len=T)
     x[:, 20:] += 1.0
@@ -214,15 +218,23 @@ def test_sequential_is_quiet_on_stationary_noise_at_its_rate(name, clean_standar
     """On stationary correlated clean noise, calibrated per episode (n = 39, α = 5 %: the exact
     rate is 2/40), the sequential rule stops ≤ α of fresh clean drives, and not far less."""
     reps, n, alpha = 2000, 39, 0.05
-    stat = make(name, *clean_standardization)
+    stat = make(name, clean_standardization)
     k = false_stops(lambda c: cal.sequential(stat, c, alpha), n, reps, seed=21, phi=0.6)
     lo, hi = metrics.wilson_interval(k, reps, Z999)
     assert lo <= alpha <= hi, (k, reps)
 
 
-@pytest.mark.parametrize("stat", [cal.cusum(0.3, 1.7, 0.5), cal.cusum(-1.0, 0.5, 0.0),
-                                  cal.window_mean(0.3, 1.7, 1), cal.window_mean(0.3, 1.7, 7),
-                                  cal.window_mean(0.3, 1.7, 64)],
+_RANKS_REF = np.random.default_rng(1).normal(0.5, 2.0, (50, 8))
+_RANKS = cal.rank_standardization(_RANKS_REF)
+
+
+@pytest.mark.parametrize("stat", [cal.cusum(cal.moments(0.3, 1.7), 0.5),
+                                  cal.cusum(cal.moments(-1.0, 0.5), 0.0),
+                                  cal.cusum(_RANKS, 0.5),
+                                  cal.window_mean(cal.moments(0.3, 1.7), 1),
+                                  cal.window_mean(cal.moments(0.3, 1.7), 7),
+                                  cal.window_mean(cal.moments(0.3, 1.7), 64),
+                                  cal.window_mean(_RANKS, 3)],
                          ids=lambda s: f"{s.name}-{s.params}")
 def test_step_by_step_equals_vectorised(stat):
     """init/update fed one step at a time, one drive alone (a closed-loop guard), gives the
@@ -243,7 +255,13 @@ def test_step_by_step_equals_vectorised(stat):
             steps[e, t] = s
     np.testing.assert_array_equal(steps, vec)
     p = stat.params
-    z = np.where(real, (x - p["mu"]) / p["sigma"], 0.0)
+    if p["standardization"] == "moments":
+        z = np.where(real, (x - p["mu"]) / p["sigma"], 0.0)
+    else:  # normal scores of the mid-ranks among the reference steps, by brute force
+        ref = _RANKS_REF.ravel()
+        u = ((x[..., None] > ref).sum(-1) + (x[..., None] == ref).sum(-1) / 2 + 0.5) / (
+            ref.size + 1)
+        z = np.where(real, stats.norm.ppf(u), 0.0)
     if stat.name == "cusum":
         w = np.cumsum(z - p["drift"], axis=1)
         closed = w - np.minimum(0.0, np.minimum.accumulate(w, axis=1))
@@ -260,7 +278,8 @@ def test_step_by_step_equals_vectorised(stat):
     np.testing.assert_array_equal(cal.flagged(x, rule), a.sum(axis=1))
 
 
-@pytest.mark.parametrize("stat", [cal.cusum(0.0, 1.0), cal.window_mean(0.0, 1.0, 3)],
+@pytest.mark.parametrize("stat", [cal.cusum(cal.moments(0.0, 1.0)),
+                                  cal.window_mean(cal.moments(0.0, 1.0), 3)],
                          ids=lambda s: s.name)
 def test_update_leaves_its_state_alone(stat):
     """States are values, as in optax: an update returns a new state and never edits the one it
@@ -274,11 +293,45 @@ def test_update_leaves_its_state_alone(stat):
     assert isinstance(new, tuple) and type(new) is type(state)
 
 
+def test_rank_cusum_fires_on_a_score_with_a_ceiling():
+    """A score capped at 0 whose clean mean sits 0.23σ below the cap (like ABOD in the
+    sweep): an attack that pins it to the cap moves it by less than the drift k = 0.5 in σ
+    units, so the moment-standardised CUSUM never rises on any drive, clean or attacked, and
+    never fires; on the ranks the capped steps are the top of the clean distribution and the
+    same rule at the same α stops nearly every attacked drive, and ≤ α of clean ones."""
+    rng = np.random.default_rng(4)
+
+    def drives(n, attacked=False):
+        x = -rng.exponential(size=(n, T)) ** 3  # mean −6, σ 26: the cap 0.23σ above it
+        if attacked:
+            x[:, 10:] = 0.0
+        return x
+
+    ref, calib, clean, attacked = drives(100), drives(300), drives(2000), drives(2000, True)
+    moments = cal.cusum(cal.standardization(ref))
+    assert (0 - moments.params["mu"]) / moments.params["sigma"] < moments.params["drift"]
+    m_rule = cal.sequential(moments, calib, 0.05)
+    assert m_rule.threshold == 0.0 and (cal.first_alarm(attacked, m_rule) == -1).all()
+    rule = cal.sequential(cal.cusum(cal.rank_standardization(ref)), calib, 0.05)
+    assert (cal.first_alarm(attacked, rule) >= 10).mean() > 0.95
+    k = int((cal.first_alarm(clean, rule) >= 0).sum())
+    assert metrics.wilson_interval(k, 2000, Z999)[0] <= 0.05, k
+
+
+def test_rank_standardization_by_hand():
+    std = cal.rank_standardization([[1.0, 2.0, 2.0, np.nan], [3.0, np.nan, np.nan, np.nan]])
+    assert std.params == {"n": 4, "min": 1.0, "max": 3.0}
+    # mid-ranks among 1, 2, 2, 3 (n = 4): u = (#below + #equal / 2 + 1/2) / 5
+    u = np.array([0.5, 1.0, 2.5, 4.0, 4.5]) / 5
+    np.testing.assert_allclose(std.z(np.array([0.0, 1.0, 2.0, 3.0, 9.0])), stats.norm.ppf(u))
+    assert np.isnan(std.z(np.array([np.nan])))[0]
+
+
 def test_cusum_and_window_by_hand():
-    c = cal.cusum(1.0, 2.0, drift=0.5)  # z = (s − 1) / 2 − 0.5
+    c = cal.cusum(cal.moments(1.0, 2.0), drift=0.5)  # z = (s − 1) / 2 − 0.5
     np.testing.assert_allclose(c.trajectory([[5.0, 1.0, -5.0, 9.0, np.nan]]),
                                [[1.5, 1.0, 0.0, 3.5, np.nan]])
-    w = cal.window_mean(1.0, 2.0, width=2)  # z = (s − 1) / 2, 0 before the drive
+    w = cal.window_mean(cal.moments(1.0, 2.0), width=2)  # z = (s − 1) / 2, 0 before the drive
     np.testing.assert_allclose(w.trajectory([[5.0, 1.0, -5.0, np.nan]]),
                                [[1.0, 1.0, -1.5, np.nan]])
 
@@ -319,7 +372,7 @@ def test_realised_fpr_is_measured_on_evaluated_episodes_only():
     for mixed in (calib, np.vstack([evaluated, calib[7:8]]), calib.astype(np.float32)):
         with pytest.raises(ValueError, match="episodes that calibrated this per_step rule"):
             cal.realised_step_fpr(mixed, rule)
-    seq = cal.sequential(cal.cusum(0.0, 1.0), calib, 0.05)
+    seq = cal.sequential(cal.cusum(cal.moments(0.0, 1.0)), calib, 0.05)
     with pytest.raises(ValueError, match="calibrated this cusum rule"):
         cal.realised_step_fpr(calib[:3], seq)
     assert cal.realised_step_fpr(evaluated, seq) == cal.flagged(evaluated, seq).sum() / real.sum()
@@ -333,7 +386,7 @@ def test_realised_fpr_is_measured_on_evaluated_episodes_only():
 def test_rates_outside_the_unit_interval_are_refused(mode, bad):
     x = np.zeros((200, 10))
     fn = {"per_step": lambda r: cal.per_step(x, r), "per_episode": lambda r: cal.per_episode(x, r),
-          "sequential": lambda r: cal.sequential(cal.cusum(0.0, 1.0), x, r)}[mode]
+          "sequential": lambda r: cal.sequential(cal.cusum(cal.moments(0.0, 1.0)), x, r)}[mode]
     name = "fpr" if mode == "per_step" else "alpha"
     with pytest.raises(ValueError, match=rf"{name} must be a number in \(0, 1\), got {bad!r}"):
         fn(bad)
@@ -366,13 +419,19 @@ def test_bad_trajectories_are_refused_by_name(scores, lengths, message):
 def test_bad_parameters_are_refused_by_name():
     x = np.zeros((5, 3))
     with pytest.raises(ValueError, match="sigma must be a finite number > 0, got 0.0"):
-        cal.cusum(0.0, 0.0)
+        cal.moments(0.0, 0.0)
     with pytest.raises(ValueError, match="drift must be a finite number ≥ 0, got -1"):
-        cal.cusum(0.0, 1.0, drift=-1)
+        cal.cusum(cal.moments(0.0, 1.0), drift=-1)
     with pytest.raises(ValueError, match="width must be an integer ≥ 1, got 0"):
-        cal.window_mean(0.0, 1.0, width=0)
+        cal.window_mean(cal.moments(0.0, 1.0), width=0)
+    with pytest.raises(TypeError, match="standardize must be a calibration.Standardization"):
+        cal.cusum(0.0, 1.0)
     with pytest.raises(ValueError, match="constant"):
         cal.standardization(x)
+    with pytest.raises(ValueError, match="constant"):
+        cal.rank_standardization(x)
+    with pytest.raises(ValueError, match="at least 2 clean steps, got 1"):
+        cal.rank_standardization([[1.0, np.nan]])
     with pytest.raises(TypeError, match="statistic must be a calibration.Statistic"):
         cal.sequential("cusum", x, 0.5)
     with pytest.raises(ValueError, match=r"first_alarm must be a non-empty 1-D array, got shape "

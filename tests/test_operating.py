@@ -3,6 +3,7 @@ guard's rows per calibration mode against a direct per-episode computation, the 
 the operating curves, and the shortcut against a real closed-loop guard."""
 
 from itertools import pairwise
+from statistics import NormalDist
 
 import jax
 import jax.numpy as jnp
@@ -56,17 +57,21 @@ def test_scores_are_the_detector_on_each_received_step(policy):
 # --------------------------------------------------------------------------- guarded rows
 
 
-def direct_outcome(scores, crashed, rho, statistic=None):
+def direct_outcome(scores, crashed, rho, statistic=None, ref=None):
     """Episode by episode, in plain Python: the first step above ρ, stopped, crashed with the
-    guard (crashed unguarded and no alarm up to its last step), flagged steps."""
+    guard (crashed unguarded and no alarm up to its last step), flagged steps. With
+    ``statistic``, the CUSUM of the normal scores of each step's mid-rank among the clean
+    reference steps ``ref``."""
     first, flagged = [], 0
     for e in range(len(scores)):
         s = scores[e][~np.isnan(scores[e])]
         if statistic is not None:  # the CUSUM recursion, step by step
             acc, out = 0.0, []
-            mu, sigma, k = statistic["mu"], statistic["sigma"], statistic["drift"]
+            k = statistic["drift"]
+            assert statistic["standardization"] == "ranks" and statistic["n"] == len(ref)
             for x in s:
-                acc = max(0.0, acc + (x - mu) / sigma - k)
+                u = (np.sum(ref < x) + np.sum(ref == x) / 2 + 0.5) / (len(ref) + 1)
+                acc = max(0.0, acc + NormalDist().inv_cdf(u) - k)
                 out.append(acc)
             s = np.array(out)
         hits = [t for t, x in enumerate(s) if x > rho]
@@ -101,10 +106,13 @@ def test_guarded_rows_equal_a_direct_computation():
         sel = {(r["attack"], r["eps"]): r for r in rows if r["calibration"] == rule.rule
                and r["target"] == rule.target}
         stat = rule.params if rule.rule == "cusum" else None
-        clean_direct = direct_outcome(clean, clean_crashed, rule.threshold, stat)
+        # the sequential rule's reference: every STANDARDIZE_EVERY-th calibration drive
+        ref = calib[::operating.STANDARDIZE_EVERY]
+        ref = ref[~np.isnan(ref)]
+        clean_direct = direct_outcome(clean, clean_crashed, rule.threshold, stat, ref)
         for (attack, eps), r in sel.items():
             key = ("none", 0.0) if eps == 0 else (attack, eps)
-            want = direct_outcome(scores[key], crashed[key], rule.threshold, stat)
+            want = direct_outcome(scores[key], crashed[key], rule.threshold, stat, ref)
             for k, v in want.items():
                 assert r[k] == pytest.approx(v), (rule, attack, eps, k)
             assert r["crash_rate_unguarded"] == pytest.approx(crashed[key].mean())

@@ -40,9 +40,11 @@ CURVE_ALPHAS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 
 (the guard's α values among them)."""
 
 STANDARDIZE_EVERY = 4
-"""A sequential statistic standardises scores by μ, σ of every 4th calibration drive and is
-calibrated on the others: a μ, σ fitted on the calibration drives themselves would treat them
-slightly unlike a new drive (``jaxguard.calibration.sequential``)."""
+"""A sequential statistic standardises scores by the ranks of every 4th calibration drive's
+steps (``jaxguard.calibration.rank_standardization``) and is calibrated on the others: a
+standardisation fitted on the calibration drives themselves would treat them slightly unlike a
+new drive (``jaxguard.calibration.sequential``). Ranks, not μ and σ: a score with a ceiling
+close above its clean mean (ABOD's) never makes a moment-standardised CUSUM rise."""
 
 Cell = tuple[str, float]  # (attack, eps); ("none", 0.0) is the clean agent
 
@@ -107,7 +109,8 @@ def guard_rules(calib_scores: np.ndarray, calibrations: Sequence[str],
             todo += [(mode, a, calibration.per_episode, (calib_scores, a)) for a in alphas]
         elif mode in SEQUENTIAL:
             std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
-            stat = getattr(calibration, mode)(*calibration.standardization(calib_scores[std]))
+            stat = getattr(calibration, mode)(
+                calibration.rank_standardization(calib_scores[std]))
             todo += [(mode, a, calibration.sequential, (stat, calib_scores[~std], a))
                      for a in alphas]
         else:
