@@ -310,28 +310,34 @@ def standardization(clean_scores: Any, lengths: Any = None) -> Standardization:
 
 
 def rank_standardization(clean_scores: Any, lengths: Any = None) -> Standardization:
-    """Normal scores of the clean ranks: z = Φ⁻¹(u) with u = (#below + #equal/2 + 1/2)/(n + 1)
-    the mid-rank of s among the n real steps of ``clean_scores: (E, T)``.
+    """Normal scores of the clean ranks, with a linear tail: z = Φ⁻¹(u), u = (#below + #equal/2
+    + 1/2)/(n + 1) the mid-rank of s among the n real steps of ``clean_scores: (E, T)``; above
+    the clean maximum m, z = Φ⁻¹((n + 1/2)/(n + 1)) + (s − m)/σ (σ of the clean steps).
 
     On clean steps z is about standard normal whatever the score's distribution, so a CUSUM
-    drift of 0.5 means the same for every detector; a score beyond every clean step gets
-    Φ⁻¹((n + 1/2)/(n + 1)) (3.7 for n = 15 000), not more, so one wild step cannot decide a
-    drive alone. Ties (a score at its ceiling, as ABOD's 0) share their mid-rank.
+    drift of 0.5 means the same for every detector, and a score at a ceiling that clean steps
+    also approach (ABOD's 0) still ranks at the top (ties share their mid-rank). Ranks alone
+    would cap z near 3.7 (n = 15 000), so a step far beyond every clean one could add no more
+    than that and a CUSUM would need several steps where one is evidence enough; beyond the
+    clean maximum the distance in σ units takes over, as a moment standardisation would.
     """
     ref = np.sort(_clean_steps(clean_scores, lengths, 2))
-    n = ref.size
+    n, top = ref.size, float(ref[-1])
     if ref[0] == ref[-1]:
         raise ValueError("clean_scores are constant: nothing to rank by")
+    sigma = float(ref.std(ddof=1))
+    z_top = float(ndtri((n + 0.5) / (n + 1)))
 
     def z(scores: Any) -> np.ndarray:
         x = np.asarray(scores, np.float64)
         below = np.searchsorted(ref, x, side="left")
         upto = np.searchsorted(ref, x, side="right")
         u = ((below + upto) / 2 + 0.5) / (n + 1)
-        return np.where(np.isnan(x), np.nan, ndtri(u))
+        out = np.where(x > top, z_top + (x - top) / sigma, ndtri(u))
+        return np.where(np.isnan(x), np.nan, out)
 
-    return Standardization("ranks", {"n": int(n), "min": float(ref[0]),
-                                     "max": float(ref[-1])}, z)
+    return Standardization("ranks", {"n": int(n), "min": float(ref[0]), "max": top,
+                                     "sigma": sigma}, z)
 
 
 def _check_standardization(std: Any) -> None:

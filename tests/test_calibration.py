@@ -261,7 +261,9 @@ def test_step_by_step_equals_vectorised(stat):
         ref = _RANKS_REF.ravel()
         u = ((x[..., None] > ref).sum(-1) + (x[..., None] == ref).sum(-1) / 2 + 0.5) / (
             ref.size + 1)
-        z = np.where(real, stats.norm.ppf(u), 0.0)
+        tail = stats.norm.ppf((ref.size + 0.5) / (ref.size + 1)) + (x - ref.max()) / ref.std(
+            ddof=1)
+        z = np.where(real, np.where(x > ref.max(), tail, stats.norm.ppf(u)), 0.0)
     if stat.name == "cusum":
         w = np.cumsum(z - p["drift"], axis=1)
         closed = w - np.minimum(0.0, np.minimum.accumulate(w, axis=1))
@@ -316,14 +318,23 @@ def test_rank_cusum_fires_on_a_score_with_a_ceiling():
     assert (cal.first_alarm(attacked, rule) >= 10).mean() > 0.95
     k = int((cal.first_alarm(clean, rule) >= 0).sum())
     assert metrics.wilson_interval(k, 2000, Z999)[0] <= 0.05, k
+    # a single step far beyond every clean one is enough by itself, as with μ and σ
+    jump = drives(200)
+    jump[:, 10] = -jump[:, 10] + 100 * moments.params["sigma"]
+    fa = cal.first_alarm(jump, rule)
+    assert (fa[fa >= 0] < 10).mean() < 0.1 and (fa == 10).mean() > 0.9
 
 
 def test_rank_standardization_by_hand():
     std = cal.rank_standardization([[1.0, 2.0, 2.0, np.nan], [3.0, np.nan, np.nan, np.nan]])
-    assert std.params == {"n": 4, "min": 1.0, "max": 3.0}
+    sigma = np.std([1.0, 2.0, 2.0, 3.0], ddof=1)
+    assert std.params == {"n": 4, "min": 1.0, "max": 3.0, "sigma": sigma}
     # mid-ranks among 1, 2, 2, 3 (n = 4): u = (#below + #equal / 2 + 1/2) / 5
-    u = np.array([0.5, 1.0, 2.5, 4.0, 4.5]) / 5
-    np.testing.assert_allclose(std.z(np.array([0.0, 1.0, 2.0, 3.0, 9.0])), stats.norm.ppf(u))
+    u = np.array([0.5, 1.0, 2.5, 4.0]) / 5
+    np.testing.assert_allclose(std.z(np.array([0.0, 1.0, 2.0, 3.0])), stats.norm.ppf(u))
+    # beyond the clean maximum: the top rank's score plus the distance in σ units
+    top = stats.norm.ppf(4.5 / 5)
+    np.testing.assert_allclose(std.z(np.array([3.5, 9.0])), top + np.array([0.5, 6.0]) / sigma)
     assert np.isnan(std.z(np.array([np.nan])))[0]
 
 

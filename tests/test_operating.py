@@ -70,8 +70,13 @@ def direct_outcome(scores, crashed, rho, statistic=None, ref=None):
             k = statistic["drift"]
             assert statistic["standardization"] == "ranks" and statistic["n"] == len(ref)
             for x in s:
-                u = (np.sum(ref < x) + np.sum(ref == x) / 2 + 0.5) / (len(ref) + 1)
-                acc = max(0.0, acc + NormalDist().inv_cdf(u) - k)
+                if x > ref.max():  # beyond every clean step: the top rank + σ units
+                    z = NormalDist().inv_cdf((len(ref) + 0.5) / (len(ref) + 1)) + (
+                        x - ref.max()) / ref.std(ddof=1)
+                else:
+                    z = NormalDist().inv_cdf(
+                        (np.sum(ref < x) + np.sum(ref == x) / 2 + 0.5) / (len(ref) + 1))
+                acc = max(0.0, acc + z - k)
                 out.append(acc)
             s = np.array(out)
         hits = [t for t, x in enumerate(s) if x > rho]
@@ -82,6 +87,25 @@ def direct_outcome(scores, crashed, rho, statistic=None, ref=None):
     return {"stop_rate": stopped.mean(), "crash_rate": (crashed & ~stopped).mean(),
             "flagged_frac": flagged / np.sum(~np.isnan(scores)),
             "mean_steps_to_alarm": (first[stopped] + 1).mean() if stopped.any() else None}
+
+
+def test_sequential_modes_name_their_standardisation():
+    """``cusum`` and ``window_mean`` standardise by the ranks of every STANDARDIZE_EVERY-th
+    calibration drive, the ``*_moments`` modes by their μ and σ; each row is named by its mode."""
+    calib, _ = trajectories(np.random.default_rng(3), 120)
+    modes = ("cusum", "window_mean", "cusum_moments", "window_mean_moments")
+    rules, skipped = operating.guard_rules(calib, modes, (), (0.1,))
+    assert not skipped and [r.rule for r in rules] == list(modes)
+    ref = calib[::operating.STANDARDIZE_EVERY]
+    ref = ref[~np.isnan(ref)]
+    for r in rules:
+        p = r.params
+        if r.rule.endswith("_moments"):
+            assert p["standardization"] == "moments"
+            assert (p["mu"], p["sigma"]) == pytest.approx((ref.mean(), ref.std(ddof=1)))
+        else:
+            assert p["standardization"] == "ranks" and p["n"] == ref.size
+            assert p["max"] == ref.max()
 
 
 def test_guarded_rows_equal_a_direct_computation():

@@ -115,7 +115,7 @@ def test_identity_and_seed_streams():
     ({"detectors": ("KNN",), "train_samples": 1}, "train_samples", " must be >= 2"),
     ({"calibration_episodes": 1}, "calibration_episodes", " must be >= 2, got 1"),
     ({"calibrations": ("per_step", "magic")}, "calibrations",
-     "per_step, per_episode, cusum, window_mean"),
+     "per_step, per_episode, cusum, window_mean, cusum_moments, window_mean_moments"),
     ({"calibrations": ()}, "calibrations", " is empty"),
     ({"guard_alphas": (0.05, 1.5)}, "guard_alphas", "rates must lie in (0, 1), got [1.5]"),
     ({"curve_eps": (-1.0,)}, "curve_eps", "budgets must be finite and >= 0"),

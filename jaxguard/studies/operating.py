@@ -32,7 +32,16 @@ import numpy as np
 
 from jaxguard import calibration, guard, metrics
 
-SEQUENTIAL = ("cusum", "window_mean")
+SEQUENTIAL = {
+    "cusum": (calibration.cusum, calibration.rank_standardization),
+    "window_mean": (calibration.window_mean, calibration.rank_standardization),
+    "cusum_moments": (calibration.cusum, calibration.standardization),
+    "window_mean_moments": (calibration.window_mean, calibration.standardization),
+}
+"""The sequential calibration modes: (statistic, standardisation). Ranks by default (they work
+for every detector; see :data:`STANDARDIZE_EVERY`); ``*_moments`` standardise by μ and σ, which
+lets one step far beyond the clean range decide alone but never fires on a score whose ceiling
+lies within the drift of its clean mean."""
 CALIBRATIONS = ("per_step", "per_episode", *SEQUENTIAL)
 
 CURVE_ALPHAS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
@@ -108,9 +117,9 @@ def guard_rules(calib_scores: np.ndarray, calibrations: Sequence[str],
         elif mode == "per_episode":
             todo += [(mode, a, calibration.per_episode, (calib_scores, a)) for a in alphas]
         elif mode in SEQUENTIAL:
+            statistic, standardize = SEQUENTIAL[mode]
             std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
-            stat = getattr(calibration, mode)(
-                calibration.rank_standardization(calib_scores[std]))
+            stat = statistic(standardize(calib_scores[std]))._replace(name=mode)
             todo += [(mode, a, calibration.sequential, (stat, calib_scores[~std], a))
                      for a in alphas]
         else:

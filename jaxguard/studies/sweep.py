@@ -139,7 +139,8 @@ class SweepConfig:
     """guard calibration modes, from: per_step (ρ at a per-step rate, guard_fprs),
     per_episode (split-conformal ρ on the calibration drives' maximum scores: a clean drive is
     stopped with probability <= alpha), cusum, window_mean (a sequential statistic of the
-    standardised scores, calibrated per episode in the same way)"""
+    scores standardised by their clean ranks, calibrated per episode in the same way),
+    cusum_moments, window_mean_moments (the same, standardised by the clean mean and sd)"""
     guard_alphas: tuple[float, ...] = (0.01, 0.05, 0.1)
     """chances alpha of stopping a clean drive at which the per-episode and sequential guards
     are calibrated (alpha needs (1 - alpha)/alpha calibration episodes, else it is left out)"""
