@@ -482,6 +482,38 @@ def realised_step_fpr(evaluated_clean_scores: Any, rule: Calibration | float,
     return float(a.sum() / length.sum())
 
 
+def realised_step_fpr_interval(calib_scores: Any, evaluated_clean_scores: Any, fpr: float, *,
+                               reps: int = 400, seed: int = 0, level: float = 0.95
+                               ) -> tuple[float, float]:
+    """Where the realised per-step rate of :func:`per_step` at ``fpr`` would fall on another
+    calibration set and another evaluation set: a percentile bootstrap over DRIVES of both.
+
+    Each of ``reps`` replicates resamples the calibration drives ``calib_scores (E, T)`` with
+    replacement, recalibrates ρ, resamples the evaluated drives ``evaluated_clean_scores (E',
+    T)`` and measures the rate on them; the interval is the central ``level`` of the replicates.
+    Two things move a realised rate that a binomial interval on evaluated steps ignores: ρ is
+    itself a sample quantile, and the steps of a drive are correlated, so n steps carry less
+    than n independent steps' worth. Resampling whole drives keeps both. The nominal rate lying
+    inside this interval is what a calibrated rule should show. Seeded by ``seed``.
+    """
+    f = _check_rate(fpr, "fpr")
+    if isinstance(reps, bool) or not isinstance(reps, numbers.Integral) or reps < 2:
+        raise ValueError(f"reps must be an integer >= 2, got {reps!r}")
+    c, _ = check_trajectories(calib_scores, None, "calib_scores")
+    realised_step_fpr(evaluated_clean_scores, per_step(c, fpr))  # refuses calibration drives
+    e, e_len = check_trajectories(evaluated_clean_scores, None, "evaluated_clean_scores")
+    rng = np.random.default_rng(seed)
+    rates = np.empty(reps)
+    for r in range(reps):
+        cs = c[rng.integers(0, len(c), len(c))]
+        rho = _rank_threshold(cs[~np.isnan(cs)], f, "fpr", "steps")
+        i = rng.integers(0, len(e), len(e))
+        alarms_ = np.where(np.isnan(e[i]), False, e[i] > rho)
+        rates[r] = alarms_.sum() / e_len[i].sum()
+    lo, hi = np.quantile(rates, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
 def clean_stop_rate(first_alarm: Any) -> tuple[float, tuple[float, float]]:
     """The share of clean drives stopped, with its 95 % Wilson interval: ``first_alarm: (E,)``
     from :func:`first_alarm` on evaluated clean episodes (−1: not stopped)."""

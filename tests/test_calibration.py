@@ -450,3 +450,36 @@ def test_bad_parameters_are_refused_by_name():
         cal.clean_stop_rate(np.array([], np.int64))
     with pytest.raises(ValueError, match="min -2"):
         cal.clean_stop_rate(np.array([3, -2]))
+
+
+def test_realised_rate_interval_covers_the_nominal_rate():
+    """Over repeated draws of correlated drives (AR(1), φ = 0.8) a per-step rule at 5 % on 60
+    calibration drives, evaluated on 150 others: the drive bootstrap's interval holds the
+    nominal rate in about 95 % of the draws, while the binomial range of the nominal on the
+    evaluated steps (steps taken as independent, ρ as exact) holds the realised rate far less
+    often: that range is the wrong yardstick for a realised per-step rate. And the interval is
+    not vacuous: about as wide as the realised rates' own spread over the draws."""
+    rng = np.random.default_rng(12)
+    trials, fpr, inside, binomial, widths, realised = 60, 0.05, 0, 0, [], []
+    for _ in range(trials):
+        calib = ar1_episodes(rng, (60,), phi=0.8)
+        ev = ar1_episodes(rng, (150,), phi=0.8)
+        lo, hi = cal.realised_step_fpr_interval(calib, ev, fpr, reps=200, seed=1)
+        inside += lo <= fpr <= hi
+        widths.append(hi - lo)
+        steps = int(np.sum(~np.isnan(ev)))
+        b_lo, b_hi = metrics.wilson_interval(fpr * steps, steps)
+        realised.append(cal.realised_step_fpr(ev, cal.per_step(calib, fpr)))
+        binomial += b_lo <= realised[-1] <= b_hi
+    # measured: 60 / 60 inside the bootstrap interval, 26 / 60 inside the binomial range; mean
+    # width 0.053 against 0.044 for the central 95 % of the realised rates (2 · 1.96 sd)
+    assert inside >= 0.85 * trials, inside
+    assert binomial <= 0.7 * trials, binomial
+    assert np.mean(widths) <= 1.5 * 2 * 1.96 * np.std(realised), (np.mean(widths),
+                                                                  np.std(realised))
+    assert cal.realised_step_fpr_interval(calib, ev, fpr, reps=50, seed=3) == \
+        cal.realised_step_fpr_interval(calib, ev, fpr, reps=50, seed=3)
+    with pytest.raises(ValueError, match="holds 150 of the episodes that calibrated"):
+        cal.realised_step_fpr_interval(ev, ev, fpr)
+    with pytest.raises(ValueError, match="reps must be an integer >= 2, got 1"):
+        cal.realised_step_fpr_interval(calib, ev, fpr, reps=1)

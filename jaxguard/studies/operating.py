@@ -180,6 +180,11 @@ def rule_cost(rule: calibration.Calibration, clean_scores: np.ndarray,
             # if they were independent (they are not: steps of a drive are correlated)
             "nominal_step_ci95": (list(metrics.wilson_interval(rule.target * steps, steps))
                                   if per_step else None),
+            # and where it would fall on other calibration and evaluation drives (a bootstrap
+            # over drives: ρ's own sampling error and the correlation within drives included)
+            "realised_step_fpr_ci95": (list(calibration.realised_step_fpr_interval(
+                calib_scores, clean_scores, rule.target))
+                if per_step and calib_scores is not None else None),
             "clean_stop_rate": stop, "clean_stop_ci95": list(stop_ci),
             "calibration_samples": rule.samples, "test_episodes": len(fa), "test_steps": steps,
             "rho_at_ceiling": None if calib_scores is None else _at_ceiling(rule, calib_scores)}

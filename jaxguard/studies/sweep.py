@@ -774,8 +774,8 @@ def _guarded_section(res: dict, cfg: SweepConfig, attacks_: Sequence[str],
                        f"{tables.pct(c['clean_stop_rate'])} % {tables.ci(c['clean_stop_ci95'])}"),
                       "", (f"The realised rate is {inside} the binomial 95 % range of the nominal "
                            f"rate on {c['test_steps']} evaluated steps, [{100 * lo:.3f}, "
-                           f"{100 * hi:.3f}] % (a range for independent steps: the steps of a "
-                           "drive are correlated)."), "",
+                           f"{100 * hi:.3f}] % (a range for independent steps and an exact ρ)."
+                           + _bootstrap_sentence(c, f)), "",
                       *tables.guarded_table(sel, attacks_, eps), ""]
             big = [r for r in sel if r["attack"] != "none" and r["eps"] == eps_top]
             lines += [", ".join(
@@ -783,6 +783,16 @@ def _guarded_section(res: dict, cfg: SweepConfig, attacks_: Sequence[str],
                 f"first alarm at step {r['mean_steps_to_alarm'] or float('nan'):.1f} on "
                 f"average, {tables.pct(r['flagged_frac'])} % of steps flagged" for r in big), ""]
     return lines + ["![guarded](guarded.png)", ""]
+
+
+def _bootstrap_sentence(c: dict, f: float) -> str:
+    ci = c.get("realised_step_fpr_ci95")
+    if not ci:
+        return ""
+    where = "holds" if ci[0] <= f <= ci[1] else "does not hold"
+    return (f" Resampling whole calibration and evaluated drives (ρ's own sampling error and the "
+            f"correlation of a drive's steps included), the realised rate would fall in "
+            f"[{100 * ci[0]:.3f}, {100 * ci[1]:.3f}] %, which {where} the nominal {100 * f:g} %.")
 
 
 def _curves_section(res: dict, cfg: SweepConfig) -> list[str]:
