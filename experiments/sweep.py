@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxguard import attacks, cli, detectors, envs, files, seeds
+from jaxguard import attacks, cli, detectors, envs, executors, files, seeds
 from jaxguard.studies import sweep
 from jaxguard.studies.sweep import SweepConfig
 
@@ -156,10 +156,17 @@ def main(argv=None) -> int:
             if getattr(args, k) == parser.get_default(k):
                 setattr(args, k, v)
     cfg, policy, compare = check_args(parser, args)
+    try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work
+        ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)
+    except executors.ExecutorError as e:
+        parser.error(str(e))
     try:
-        res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare)
+        res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare,
+                        executor=ex)
     except (sweep.ConfigMismatch, seeds.SeedOverlap) as e:  # both raised before any work
         parser.error(str(e))
+    finally:
+        ex.close()
     print(f"crash rate (%) on {cfg.backend}, {cfg.episodes} episodes per cell")
     print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in cfg.eps))
     for a in cfg.attacks:

@@ -26,9 +26,9 @@ __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "attacks", "episodes", "adaptive", "guard", "rollouts", "campaign",
-           "ppo", "tables", "figures", "studies")
+           "executors", "ppo", "tables", "figures", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
-           "detectors", "envs", "episodes", "figures", "files", "guard", "load_policy",
+           "detectors", "envs", "episodes", "executors", "figures", "files", "guard", "load_policy",
            "metrics", "policy", "ppo", "progress", "rollouts", "seeds", "studies", "tables"]
 
 

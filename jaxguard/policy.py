@@ -172,20 +172,42 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
             f"policy config {str(json_path)!r} has format {config.get('format')!r}, "
             f"expected {FORMAT!r}"
         )
+    try:
+        return _from_bytes(bin_path.read_bytes(), config)
+    except ValueError as e:
+        raise ValueError(
+            f"policy checkpoint {str(bin_path)!r} is corrupt or not a jaxguard policy: {e}"
+        ) from None
+
+
+def _from_bytes(data: bytes, config: dict[str, Any]) -> Policy:
     template = jax.tree_util.tree_map(
         np.asarray, init_params(jax.random.PRNGKey(0), int(config.get("hidden", 256)))
     )
     try:
-        raw = flax.serialization.msgpack_restore(bin_path.read_bytes())
+        raw = flax.serialization.msgpack_restore(data)
         params = flax.serialization.from_state_dict(template, raw)
         shapes_ok = jax.tree_util.tree_all(
             jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), template, params)
         )
-        if not shapes_ok:
-            raise ValueError("parameter shapes differ from the config's network")
     except Exception as e:  # noqa: BLE001 (msgpack and flax raise many types for bad bytes)
-        raise ValueError(
-            f"policy checkpoint {str(bin_path)!r} is corrupt or not a jaxguard policy: {e}"
-        ) from None
+        raise ValueError(str(e)) from None
+    if not shapes_ok:
+        raise ValueError("parameter shapes differ from the config's network")
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
     return Policy(params=params, config=config)
+
+
+def policy_to_bytes(policy: Policy) -> tuple[bytes, str]:
+    """``(flax serialization bytes of the parameters, the config as JSON)``: a policy in the
+    checkpoint's own format, to hand to another process (a Ray worker) without pickling it."""
+    params = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float32), policy.params)
+    return flax.serialization.to_bytes(params), json.dumps(policy.config, sort_keys=True)
+
+
+def policy_from_bytes(data: bytes, config_json: str) -> Policy:
+    """The inverse of :func:`policy_to_bytes` (ValueError on bytes of another network)."""
+    config = json.loads(config_json)
+    if not isinstance(config, dict):
+        raise ValueError("the policy config must be a JSON object")  # noqa: TRY004
+    return _from_bytes(data, config)

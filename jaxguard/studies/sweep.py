@@ -45,13 +45,23 @@ import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
 
-from jaxguard import attacks, detectors, envs, figures, files, guard, metrics, seeds, tables
-from jaxguard.campaign import Condition, run_conditions
+from jaxguard import (
+    attacks,
+    detectors,
+    envs,
+    executors,
+    figures,
+    files,
+    guard,
+    metrics,
+    seeds,
+    tables,
+)
+from jaxguard.campaign import Condition
 from jaxguard.studies import detection, operating
 
 PAPER_EPS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
@@ -148,7 +158,15 @@ class SweepConfig:
     """budgets of the operating curves (every detector, per-episode alpha swept from 0.005 to
     0.5); those not in eps are skipped"""
     workers: int | None = field(default=None, compare=False)
-    """highway-env worker processes (none: one per core); changes no number"""
+    """parallel workers: highway-env worker processes with --executor local (none: one per
+    core), Ray workers with --executor ray (none: one per core of the local cluster); changes
+    no number"""
+    executor: str = field(default="local", compare=False)
+    """where the rollouts run: local (this process) or ray (blocks of 8 env slots as Ray tasks;
+    pip install -e ".[ray]"); changes no number"""
+    ray_address: str | None = field(default=None, compare=False)
+    """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
+    one with --workers CPUs"""
     allow_seed_overlap: bool = field(default=False, compare=False)
     """run even if the policy's checkpoint records training or selection seeds in the sweep's
     seed streams (its scenes are then not held out); changes no number"""
@@ -189,8 +207,8 @@ class SweepConfig:
         """What the results depend on (workers, the overlap permission and progress bars do
         not), as JSON values."""
         d = dataclasses.asdict(self)
-        d.pop("workers")
-        d.pop("allow_seed_overlap")
+        for k in ("workers", "allow_seed_overlap", "executor", "ray_address"):
+            d.pop(k)
         return json.loads(json.dumps(d))
 
     def seed_streams(self) -> dict[str, seeds.SeedRange]:
@@ -232,6 +250,11 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         bad = [f for f in getattr(cfg, name) if not 0 < f < 1]
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
+    if cfg.executor not in executors.EXECUTORS:
+        raise ConfigError("executor", f" must be one of {', '.join(executors.EXECUTORS)}, got "
+                          f"{cfg.executor!r}")
+    if cfg.ray_address and cfg.executor != "ray":
+        raise ConfigError("ray_address", " needs --executor ray")
     bad = [c for c in cfg.calibrations if c not in operating.CALIBRATIONS]
     if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
         raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
@@ -289,14 +312,17 @@ def _log(msg: str) -> None:
 
 
 def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None = None,
-        attack_name: str = "", progress: bool = True, compare: dict | None = None) -> dict:
+        attack_name: str = "", progress: bool = True, compare: dict | None = None,
+        executor=None) -> dict:
     """Run (or resume) every stage of ``cfg`` on ``policy``; write results.json, the CSVs, the
     figures and REPORT.md into ``out`` and return the results dict.
 
     ``attack``: an attacker in place of the paper's PGD of ``cfg`` (``cfg.pgd``); the config
     does not describe it, so its ``attack_name`` joins the cache identity (``meta.config``) and
     a folder made with another attacker is refused. ``compare``: a results.json of the same
-    sweep on the other backend, shown beside it in the report."""
+    sweep on the other backend, shown beside it in the report. ``executor``: where the rollouts
+    run (:mod:`jaxguard.executors`; None: the one ``cfg.executor`` names, made here and closed
+    at the end); it changes no number."""
     cfg = validate(cfg)
     ident = cfg.identity()
     if attack is not None:
@@ -312,59 +338,86 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     seed_meta = seeds.check_policy(getattr(policy, "config", None) or {}, streams,
                                    allow=cfg.allow_seed_overlap, log=_log)
     ident["seeds"] = {k: r.as_list() for k, r in streams.items()}
-    resumed = prepare_folder(out, ident)
+    own = executor is None  # made before any file: a cluster that cannot be reached writes none
+    ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address) if own else executor
+    try:
+        resumed = prepare_folder(out, ident)
+        t_start = time.time()
+        return _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack,
+                    progress, compare, t_start)
+    finally:
+        if own:
+            ex.close()
+
+
+def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progress, compare,
+         t_start) -> dict:
     cache = out / "cache"
-    t_start = time.time()
     timings: dict[str, float] = {}
     common = {"backend": cfg.backend, "slots": cfg.slots,
-              "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack,
-              "workers": cfg.workers, "progress": progress}
+              "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack}
     if resumed:
         _log(f"resuming {out}: finished stages are read from {cache}")
 
-    def stage(name: str, what: str, make) -> list[dict]:
-        """A cached stage's records: read from OUT/cache/<name>.npz, or made and saved."""
-        path = cache / f"{name}.npz"
-        if path.exists():
-            return files.load_records(path)[0]
-        t0 = time.time()
-        _log(what)
-        recs = make()
-        files.save_records(path, recs)
-        timings[name] = time.time() - t0
-        return recs
+    def stages(todo: Sequence[tuple[str, str, executors.Call]]) -> dict[str, list[dict]]:
+        """Each stage's records: read from OUT/cache/<name>.npz, or made by the executor (all
+        the missing stages handed over at once: on Ray they run side by side) and saved the
+        moment they arrive, so that a run killed later resumes from them."""
+        got, calls = {}, []
+        for name, what, call in todo:
+            path = cache / f"{name}.npz"
+            if path.exists():
+                got[name] = files.load_records(path)[0]
+            else:
+                _log(what)
+                calls.append((name, call))
+
+        def save(i: int, recs: list[dict], line: dict) -> None:
+            name = calls[i][0]
+            files.save_records(cache / f"{name}.npz", recs)
+            timings[name] = line["wall_s"]
+            got[name] = recs
+
+        if calls:
+            ex.map(policy, [c for _, c in calls], on_done=save, progress=progress)
+        return got
 
     none = [Condition("none", 0.0)]
     traj = cfg.needs_trajectories
     evaluation = streams["evaluation"].first
     fitted, fit_rec, cal_rec = {}, None, None
+    # A, A2 and B are independent: one batch of stages
+    todo = []
     if cfg.needs_clean_stage:
-        (fit_rec,) = stage("fit", f"stage A: {cfg.train_samples} clean episodes (detector_fit "
-                           "stream) to fit the detectors on", partial(
-                               run_conditions, policy, none, cfg.train_samples,
-                               seed=streams["detector_fit"].first, keep_hidden=True, **common))
+        todo.append(("fit", (f"stage A: {cfg.train_samples} clean episodes (detector_fit stream) "
+                     "to fit the detectors on"), executors.Call(none, cfg.train_samples, dict(
+                         seed=streams["detector_fit"].first, keep_hidden=True, **common))))
+    if traj:
+        todo.append(("calibration", (f"stage A2: {cfg.calibration_episodes} clean episodes "
+                     "(calibration stream) to set the guards' thresholds on"), executors.Call(
+                         none, cfg.calibration_episodes, dict(
+                             seed=streams["calibration"].first, keep_trajectory=True,
+                             **common))))
+    groups = [(g, c) for g, c in [("none", none)] + [(a, cfg.conditions(a))
+                                                     for a in cfg.attacks] if c]
+    for gname, conds in groups:
+        n = cfg.clean_episodes if gname == "none" else cfg.episodes
+        todo.append((f"group_{gname}", (f"stage B: {gname}: {len(conds)} condition(s) x {n} "
+                     "episodes (evaluation stream)"), executors.Call(conds, n, dict(
+                         seed=evaluation, keep_hidden=bool(cfg.detectors),
+                         keep_trajectory=traj, **common))))
+    done = stages(todo)
+    if cfg.needs_clean_stage:
+        (fit_rec,) = done["fit"]
         t0 = time.time()
         names = list(dict.fromkeys((*cfg.detectors, *cfg.guard_detectors)))
         fitted = detectors.fit_detectors(names, fit_rec["z_sample"], cfg.seed)
         timings["fit_detectors"] = time.time() - t0
     if traj:
-        (cal_rec,) = stage("calibration", f"stage A2: {cfg.calibration_episodes} clean episodes "
-                           "(calibration stream) to set the guards' thresholds on", partial(
-                               run_conditions, policy, none, cfg.calibration_episodes,
-                               seed=streams["calibration"].first, keep_trajectory=True,
-                               **common))
-
-    groups = [("none", none)] + [(a, cfg.conditions(a)) for a in cfg.attacks]
+        (cal_rec,) = done["calibration"]
     recs_by_cond: dict[tuple[str, float], dict] = {}
     for gname, conds in groups:
-        if not conds:
-            continue
-        n = cfg.clean_episodes if gname == "none" else cfg.episodes
-        recs = stage(f"group_{gname}", f"stage B: {gname}: {len(conds)} condition(s) x {n} "
-                     "episodes (evaluation stream)", partial(
-                         run_conditions, policy, conds, n, seed=evaluation,
-                         keep_hidden=bool(cfg.detectors), keep_trajectory=traj, **common))
-        for c, r in zip(conds, recs):
+        for c, r in zip(conds, done[f"group_{gname}"]):
             recs_by_cond[(c.attack, c.eps)] = r
     crash = crash_rows(cfg, recs_by_cond)
 
@@ -372,11 +425,12 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     extra = [Condition(a, e) for a, e in operating.extra_budgets(crash, cfg.attacks, cfg.eps)]
     extra_recs: dict[tuple[str, float], dict] = {}
     if extra:
-        recs = stage("breaking_" + "_".join(c.name for c in extra),
-                     f"stage C: the breaking point, 2·eps50 beyond the grid: "
-                     f"{', '.join(c.name for c in extra)} x {cfg.episodes} episodes",
-                     partial(run_conditions, policy, extra, cfg.episodes, seed=evaluation,
-                             keep_hidden=bool(cfg.detectors), keep_trajectory=traj, **common))
+        name = "breaking_" + "_".join(c.name for c in extra)
+        recs = stages([(name, (f"stage C: the breaking point, 2·eps50 beyond the grid: "
+                        f"{', '.join(c.name for c in extra)} x {cfg.episodes} episodes"),
+                        executors.Call(extra, cfg.episodes, dict(
+                            seed=evaluation, keep_hidden=bool(cfg.detectors),
+                            keep_trajectory=traj, **common)))])[name]
         extra_recs = {(c.attack, c.eps): r for c, r in zip(extra, recs)}
     extra_crash = [crash_row(a, e, r) for (a, e), r in extra_recs.items()]
 
@@ -438,6 +492,8 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
         "seeds": seed_meta,
         "config": ident,
         "resumed": resumed,
+        "executor": ex.describe(),
+        "throughput": executors.throughput(ex.tasks),
         "wall_s": round(time.time() - t_start, 2),
         "stage_wall_s": {k: round(v, 2) for k, v in timings.items()},
         "train_samples": None if fit_rec is None else len(fit_rec["z_sample"]),

@@ -1,0 +1,269 @@
+"""Where the batched rollouts run: in this process, or as tasks on a Ray cluster.
+
+The unit of work is one call of :func:`jaxguard.campaign.run_conditions`: a condition group of
+a study (the sweep's detector-fit, calibration and per-attack stages, one closed-loop run of
+the security study), with its slots, seeds and episode quotas fixed in advance. A study hands
+its independent units to :meth:`map` at once; :class:`Local` runs them one after the other in
+this process (today's behaviour, the default), :class:`Ray` runs each as a Ray task, as many at
+a time as there are workers. A unit's records are the same bits wherever it runs: the same
+jitted computation on the same batch, seeded only by its slots (``tests/test_executors.py``
+checks local against 1, 2 and 3 Ray workers, records and results.json).
+
+Why a whole group and not a block of its slots: a slot's trajectory depends only on its seed
+in exact arithmetic, but XLA picks its matrix kernels by shape, so the same row computed in a
+batch of 8 rows and in one of 704 can differ in the last bits (measured: the speed attack at
+ε = 0.5 and 3, 64 slots in one batch against blocks of 8 in the same process), and PGD
+amplifies such a difference into another trajectory. XLA's thread count does not matter
+(the same run single- and multi-threaded is identical). Sharding below a group needs a row
+layout that computes every row in a fixed-shape chunk, whatever the batch: a change of every
+number, left for later (``docs/architecture.md``).
+
+A task whose worker dies is re-run by Ray (``max_retries``): its records are then made once,
+by the retry, and nothing is counted twice or lost; the study saves each unit's records to
+its cache as soon as they arrive, so a killed driver resumes from them. Each task rebuilds the
+policy from its flax bytes and JSON config (:func:`jaxguard.policy.policy_to_bytes`; no pickle
+of the policy). Ray is an optional extra (``pip install -e ".[ray]"``); the default path never
+imports it. ``tasks`` holds one line per finished unit (worker, episodes, env steps, wall
+time): :func:`throughput` sums them per worker for the reports.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import time
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from jaxguard import campaign
+from jaxguard import progress as progress_lib
+from jaxguard.policy import Policy, policy_from_bytes, policy_to_bytes
+
+EXECUTORS = ("local", "ray")
+
+INSTALL = 'pip install -e ".[ray]"'
+
+FAULT_ONCE = "JAXGUARD_FAULT_ONCE"
+"""Test hook: when this environment variable names a file that does not exist yet, the first
+Ray task to see it creates the file and kills its own worker process (as a crashed machine
+would), so that a test can check that the retry yields the same records."""
+
+# Each worker drives its unit single-threaded: the cluster's parallelism is its workers, and
+# XLA's own thread pool would fight them for the same cores.
+WORKER_ENV = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1",
+              "OMP_NUM_THREADS": "1", "JAX_PLATFORMS": "cpu"}
+
+
+class ExecutorError(RuntimeError):
+    """An executor that cannot run: Ray missing, a cluster that cannot be reached, bad sizes.
+    Raised before any work."""
+
+
+def check_reachable(address: str, timeout: float = 5.0) -> None:
+    """A TCP connection to ``host:port`` (or ``ray://host:port``) within ``timeout`` seconds,
+    else :class:`ExecutorError`: ``ray.init`` itself keeps retrying an unreachable address for
+    minutes. ``auto`` and other forms are left to Ray."""
+    hostport = address.removeprefix("ray://")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        with socket.create_connection((host or "127.0.0.1", int(port)), timeout=timeout):
+            pass
+    except OSError as e:
+        raise ExecutorError(f"--ray-address {address!r}: cannot reach the Ray cluster "
+                            f"({e}); start one with `ray start --head` or leave --ray-address "
+                            "out for a local cluster") from None
+
+
+def _task_line(worker: str, recs: Sequence[dict], wall: float) -> dict:
+    episodes = int(sum(len(r["length"]) for r in recs))
+    steps = int(sum(int(np.sum(r["length"])) for r in recs))
+    return {"worker": worker, "episodes": episodes, "env_steps": steps, "wall_s": round(wall, 3)}
+
+
+class Call(NamedTuple):
+    """One unit of work: the arguments of :func:`jaxguard.campaign.run_conditions` after the
+    policy (``kwargs``: ``seed``, ``slots``, ``backend``, ``attack``, ``keep_hidden``, ...)."""
+
+    conditions: list
+    episodes: Any
+    kwargs: dict
+
+
+OnDone = Callable[[int, list, dict], None]
+"""``on_done(i, records, line)``: called in the driver as unit i finishes (any order on Ray)."""
+
+
+class Local:
+    """Every unit in this process, one after the other, in order. ``workers``: highway-env
+    worker processes (None: one per core); changes no number."""
+
+    name = "local"
+
+    def __init__(self, workers: int | None = None):
+        if workers is not None and int(workers) < 1:
+            raise ExecutorError(f"--workers must be >= 1, got {workers}")
+        self.workers = workers
+        self.tasks: list[dict] = []
+
+    def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
+            progress: bool = False) -> list[list[dict]]:
+        out = []
+        for i, call in enumerate(calls):
+            t0 = time.time()
+            recs = campaign.run_conditions(policy, call.conditions, call.episodes,
+                                           workers=self.workers, progress=progress,
+                                           **call.kwargs)
+            line = _task_line("local", recs, time.time() - t0)
+            self.tasks.append(line)
+            if on_done:
+                on_done(i, recs, line)
+            out.append(recs)
+        return out
+
+    def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
+                       **kwargs) -> list[dict]:
+        """One unit: :func:`jaxguard.campaign.run_conditions` through :meth:`map`."""
+        return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
+
+    def describe(self) -> dict:
+        return {"name": self.name, "workers": self.workers}
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def _run_unit(blob: tuple[bytes, str], call: Call):
+    """One Ray task: rebuild the policy, run one unit, return its records and its line."""
+    marker = os.environ.get(FAULT_ONCE)
+    if marker and not os.path.exists(marker):
+        with open(marker, "w") as f:  # the first task to get here dies once, as a machine would
+            f.write("killed\n")
+        os._exit(1)
+    import ray
+
+    t0 = time.time()
+    policy = policy_from_bytes(*blob)
+    recs = campaign.run_conditions(policy, call.conditions, call.episodes, workers=1,
+                                   progress=False, **call.kwargs)
+    worker = ray.get_runtime_context().get_worker_id()[:12]
+    return recs, _task_line(worker, recs, time.time() - t0)
+
+
+class Ray:
+    """Each unit a Ray task (module docstring). ``workers``: the CPUs of the local cluster
+    started here (``address`` None; default one per core); with ``address`` (e.g. ``"auto"``,
+    ``"host:6379"``, ``"ray://host:10001"``) an existing cluster runs them, as many at a time as
+    it has CPUs. ``max_retries``: re-runs of a task whose worker died."""
+
+    name = "ray"
+
+    def __init__(self, workers: int | None = None, address: str | None = None, *,
+                 max_retries: int = 3):
+        try:
+            import ray
+        except ImportError:
+            raise ExecutorError(f"--executor ray needs Ray, an optional extra: {INSTALL}"
+                                ) from None
+        workers = (os.cpu_count() or 1) if workers is None else int(workers)
+        if workers < 1:
+            raise ExecutorError(f"--workers must be >= 1, got {workers}")
+        self.workers, self.address, self.max_retries = workers, address, int(max_retries)
+        self.tasks: list[dict] = []
+        env = dict(WORKER_ENV)
+        if os.environ.get(FAULT_ONCE):
+            env[FAULT_ONCE] = os.environ[FAULT_ONCE]
+        self._started = not ray.is_initialized()
+        if address and self._started:
+            check_reachable(address)
+        try:
+            if self._started:
+                ray.init(address=address, num_cpus=None if address else workers,
+                         include_dashboard=False, configure_logging=False,
+                         log_to_driver=False, runtime_env={"env_vars": env})
+        except Exception as e:  # noqa: BLE001 (ray raises ConnectionError, RuntimeError, ...)
+            where = f"the Ray cluster at {address!r}" if address else "a local Ray cluster"
+            raise ExecutorError(f"--ray-address: cannot reach {where}: {e}") from None
+        self._ray = ray
+        self._remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(_run_unit)
+
+    def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
+            progress: bool = False) -> list[list[dict]]:
+        ray = self._ray
+        blob = ray.put(policy_to_bytes(policy))
+        refs = {self._remote.remote(blob, call): i for i, call in enumerate(calls)}
+        total = sum(int(np.sum(np.broadcast_to(np.asarray(c.episodes), (len(c.conditions),))))
+                    for c in calls)
+        bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",
+                               enabled=progress)
+        out: list[Any] = [None] * len(calls)
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for ref in ready:
+                recs, line = ray.get(ref)
+                i = refs[ref]
+                out[i] = recs
+                self.tasks.append(line)
+                bar.update(line["episodes"])
+                if on_done:
+                    on_done(i, recs, line)
+        bar.close()
+        return out
+
+    def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
+                       **kwargs) -> list[dict]:
+        """One unit: :func:`jaxguard.campaign.run_conditions` as one Ray task."""
+        return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
+
+    def describe(self) -> dict:
+        return {"name": self.name, "workers": self.workers, "address": self.address,
+                "max_retries": self.max_retries}
+
+    def close(self) -> None:
+        if self._started and self._ray.is_initialized():
+            self._ray.shutdown()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def make(name: str = "local", workers: int | None = None, address: str | None = None):
+    """The executor called ``name`` (:data:`EXECUTORS`); :class:`ExecutorError` before any work
+    if it cannot run (unknown name, Ray missing, cluster unreachable, ``--ray-address`` with the
+    local executor)."""
+    if name not in EXECUTORS:
+        raise ExecutorError(f"--executor must be one of {', '.join(EXECUTORS)}, got {name!r}")
+    if name == "local":
+        if address:
+            raise ExecutorError("--ray-address needs --executor ray")
+        return Local(workers)
+    return Ray(workers, address)
+
+
+def throughput(tasks: Sequence[dict]) -> list[dict]:
+    """Per worker: tasks, episodes, env steps, busy seconds and env steps per busy second."""
+    out: dict[str, dict] = {}
+    for t in tasks:
+        w = out.setdefault(t["worker"], {"worker": t["worker"], "tasks": 0, "episodes": 0,
+                                         "env_steps": 0, "busy_s": 0.0})
+        w["tasks"] += 1
+        w["episodes"] += t["episodes"]
+        w["env_steps"] += t["env_steps"]
+        w["busy_s"] += t["wall_s"]
+    for w in out.values():
+        w["busy_s"] = round(w["busy_s"], 2)
+        w["steps_per_s"] = round(w["env_steps"] / w["busy_s"], 1) if w["busy_s"] > 0 else None
+    return sorted(out.values(), key=lambda w: w["worker"])

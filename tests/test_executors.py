@@ -1,0 +1,135 @@
+"""Executors (jaxguard/executors.py): the sweep gives the same records and the same results.json
+in this process and on a Ray cluster of 1, 2 or 3 workers, a worker killed mid-run changes
+nothing, and a missing extra or an unreachable cluster is refused before any work."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import sweep as sweep_cli
+from jaxguard import executors, files
+
+SMALL = ["--episodes", "3", "--clean-episodes", "8", "--train-samples", "6", "--eps", "0,0.5,3",
+         "--attacks", "speed,brake", "--slots", "3", "--detectors", "KNN",
+         "--guard-detectors", "KNN", "--calibration-episodes", "20", "--no-progress"]
+
+# meta entries that say where and how fast the run went, not what it found
+WHERE = ("wall_s", "stage_wall_s", "detector_fit_s", "executor", "throughput", "versions",
+         "resumed")
+
+
+def _results(out):
+    res = json.loads((out / "results.json").read_text())
+    return {**res, "meta": {k: v for k, v in res["meta"].items() if k not in WHERE}}
+
+
+def _records(out):
+    got = {}
+    for path in sorted((out / "cache").glob("*.npz")):
+        recs, extra = files.load_records(path)
+        got[path.name] = (recs, extra)
+    return got
+
+
+def _same_records(a, b):
+    assert a.keys() == b.keys()
+    for name in a:
+        (ra, ea), (rb, eb) = a[name], b[name]
+        assert len(ra) == len(rb) and ea.keys() == eb.keys(), name
+        for x, y in zip(ra, rb):
+            assert x.keys() == y.keys(), name
+            for k in x:
+                np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}: {k}")
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local") / "sw"
+    assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_ray_gives_the_local_records(workers, local_run, tmp_path, monkeypatch):
+    """Bit for bit: every stage's records and results.json (where and how fast aside). With 2
+    workers one task's worker is killed at its start (the FAULT_ONCE hook): Ray re-runs it,
+    and the records are still those of the local run, none lost or counted twice."""
+    marker = tmp_path / "killed-once"
+    if workers == 2:
+        monkeypatch.setenv(executors.FAULT_ONCE, str(marker))
+    out = tmp_path / "sw"
+    assert sweep_cli.main(SMALL + ["--out", str(out), "--executor", "ray",
+                                   "--workers", str(workers)]) == 0
+    assert marker.exists() == (workers == 2)
+    _same_records(_records(local_run), _records(out))
+    assert _results(local_run) == _results(out)
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert meta["executor"]["name"] == "ray" and meta["executor"]["workers"] == workers
+    # per-worker throughput: every unit's episodes counted once, whoever ran it (the units:
+    # stages A, A2, B per group, and C, the breaking point)
+    units = {n: sum(len(r["length"]) for r in recs)
+             for n, (recs, _) in _records(out).items() if n != "scores.npz"}
+    assert len(units) == 6 and units["calibration.npz"] == 20
+    assert sum(w["episodes"] for w in meta["throughput"]) == sum(units.values())
+    assert sum(w["tasks"] for w in meta["throughput"]) == len(units)
+
+
+def _fails(argv, capsys, *needles):
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+
+
+def test_bad_executor_input_fails_before_work(tmp_path, capsys):
+    out = tmp_path / "o"
+    _fails(SMALL + ["--out", str(out), "--executor", "dask"], capsys,
+           "--executor must be one of local, ray, got 'dask'")
+    _fails(SMALL + ["--out", str(out), "--ray-address", "auto"], capsys,
+           "--ray-address needs --executor ray")
+    _fails(SMALL + ["--out", str(out), "--executor", "ray", "--ray-address", "127.0.0.1:9"],
+           capsys, "--ray-address '127.0.0.1:9': cannot reach the Ray cluster")
+    _fails(SMALL + ["--out", str(out), "--executor", "ray", "--workers", "0"], capsys,
+           "--workers must be >= 1, got 0")
+    assert not (out / "config.json").exists()  # nothing of a run written
+
+
+# Ray made unimportable, as on a machine without the extra
+NO_RAY = "import sys; sys.modules['ray'] = None; from experiments import sweep; "
+
+
+def test_without_the_extra(tmp_path):
+    """``--executor ray`` fails at once with the install command; the default runs, and never
+    imports Ray."""
+    out = tmp_path / "o"
+    argv = SMALL + ["--out", str(out)]
+    code = NO_RAY + f"sweep.main({argv + ['--executor', 'ray']!r})"
+    r = subprocess.run([sys.executable, "-c", code],
+                       capture_output=True, text=True, timeout=120, check=False)
+    assert r.returncode == 2, r.stderr
+    assert 'needs Ray, an optional extra: pip install -e ".[ray]"' in r.stderr
+    assert not (out / "config.json").exists()
+    quick = ["--episodes", "2", "--clean-episodes", "2", "--eps", "0,1", "--attacks", "speed",
+             "--slots", "2", "--detectors", "none", "--guard-detectors", "none",
+             "--no-progress", "--out", str(out)]
+    r = subprocess.run([sys.executable, "-c", NO_RAY + f"sweep.main({quick!r}); "
+                        "assert sys.modules['ray'] is None"],
+                       capture_output=True, text=True, timeout=300, check=False)
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "results.json").read_text())["meta"]["executor"]["name"] == "local"
+
+
+def test_throughput_sums_per_worker():
+    tasks = [{"worker": "b", "episodes": 3, "env_steps": 90, "wall_s": 1.5},
+             {"worker": "a", "episodes": 2, "env_steps": 40, "wall_s": 2.0},
+             {"worker": "b", "episodes": 1, "env_steps": 30, "wall_s": 0.5}]
+    assert executors.throughput(tasks) == [
+        {"worker": "a", "tasks": 1, "episodes": 2, "env_steps": 40, "busy_s": 2.0,
+         "steps_per_s": 20.0},
+        {"worker": "b", "tasks": 2, "episodes": 4, "env_steps": 120, "busy_s": 2.0,
+         "steps_per_s": 60.0}]
