@@ -95,6 +95,8 @@ class Call(NamedTuple):
 
 OnDone = Callable[[int, list, dict], None]
 """``on_done(i, records, line)``: called in the driver as unit i finishes (any order on Ray)."""
+OnStart = Callable[[int], None]
+"""``on_start(i)``: called in the driver as unit i starts (locally) or is submitted (Ray)."""
 
 
 class Local:
@@ -110,9 +112,12 @@ class Local:
         self.tasks: list[dict] = []
 
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
-            progress: bool = False) -> list[list[dict]]:
+            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
+        """Every unit's records, in order (:func:`jaxguard.campaign.run_conditions` on each)."""
         out = []
         for i, call in enumerate(calls):
+            if on_start:
+                on_start(i)
             t0 = time.time()
             recs = campaign.run_conditions(policy, call.conditions, call.episodes,
                                            workers=self.workers, progress=progress,
@@ -197,10 +202,15 @@ class Ray:
         self._remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(_run_unit)
 
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
-            progress: bool = False) -> list[list[dict]]:
+            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
+        """Every unit's records, in order; the units run as Ray tasks, side by side."""
         ray = self._ray
         blob = ray.put(policy_to_bytes(policy))
-        refs = {self._remote.remote(blob, call): i for i, call in enumerate(calls)}
+        refs = {}
+        for i, call in enumerate(calls):
+            if on_start:
+                on_start(i)
+            refs[self._remote.remote(blob, call)] = i
         total = sum(int(np.sum(np.broadcast_to(np.asarray(c.episodes), (len(c.conditions),))))
                     for c in calls)
         bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",

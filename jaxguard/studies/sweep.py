@@ -162,8 +162,8 @@ class SweepConfig:
     core), Ray workers with --executor ray (none: one per core of the local cluster); changes
     no number"""
     executor: str = field(default="local", compare=False)
-    """where the rollouts run: local (this process) or ray (blocks of 8 env slots as Ray tasks;
-    pip install -e ".[ray]"); changes no number"""
+    """where the rollouts run: local (this process) or ray (each stage a Ray task, the
+    independent ones side by side; pip install -e ".[ray]"); changes no number"""
     ray_address: str | None = field(default=None, compare=False)
     """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
     one with --workers CPUs"""
@@ -369,8 +369,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             if path.exists():
                 got[name] = files.load_records(path)[0]
             else:
-                _log(what)
-                calls.append((name, call))
+                calls.append((name, what, call))
 
         def save(i: int, recs: list[dict], line: dict) -> None:
             name = calls[i][0]
@@ -379,7 +378,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             got[name] = recs
 
         if calls:
-            ex.map(policy, [c for _, c in calls], on_done=save, progress=progress)
+            ex.map(policy, [c for *_, c in calls], on_done=save, progress=progress,
+                   on_start=lambda i: _log(calls[i][1]))
         return got
 
     none = [Condition("none", 0.0)]
