@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxguard import cli, files, seeds
+from jaxguard import cli, executors, files, seeds
 from jaxguard.studies import security
 
 
@@ -33,14 +33,20 @@ def main(argv=None) -> int:
         policy = jaxguard.load_policy(None if cfg.policy == "shipped" else cfg.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
+    try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
+        ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)
+    except executors.ExecutorError as e:
+        parser.error(str(e))
     try:
-        files.check_writable(cfg.out)
-    except OSError as e:
-        parser.error(f"--out: {e}")
-    try:
-        res = security.run(cfg, policy, cfg.out, log=security.stderr_log)
+        try:
+            files.check_writable(cfg.out)
+        except OSError as e:
+            parser.error(f"--out: {e}")
+        res = security.run(cfg, policy, cfg.out, log=security.stderr_log, executor=ex)
     except seeds.SeedOverlap as e:  # raised before any work
         parser.error(str(e))
+    finally:
+        ex.close()
     print(f"wrote {cfg.out}/REPORT.md in {res['meta']['wall_s']:.0f} s")
     return 0
 

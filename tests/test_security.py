@@ -46,6 +46,10 @@ def test_adaptive_bad_input(capsys, tmp_path):
     _fails(["--calibration-episodes", "98", "--closed-loop-alpha", "0.01"] + out, capsys,
            "at --closed-loop-alpha 0.01 needs at least (1 - alpha)/alpha = 99 calibration drives")
     _fails(["--closed-loop-alpha", "1"] + out, capsys, "--closed-loop-alpha must lie in (0, 1)")
+    _fails(["--executor", "dask"] + out, capsys, "--executor must be one of local, ray")
+    _fails(["--ray-address", "auto"] + out, capsys, "--ray-address needs --executor ray")
+    _fails(["--executor", "ray", "--ray-address", "127.0.0.1:9"] + out, capsys,
+           "cannot reach the Ray cluster")
     _fails(["--policy", str(tmp_path / "x.msgpack")] + out, capsys, "not found")
     assert not (tmp_path / "o").exists()  # nothing written before the error
 
@@ -135,16 +139,33 @@ def test_strongest_attack_keeps_each_rows_first_success(states):
 # --------------------------------------------------------------------------- the whole study
 
 
-@pytest.fixture(scope="module")
-def toy_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("security") / "adv"
-    argv = ["--detectors", "KNN", "--eps", "0,1", "--attacks", "brake,speed", "--rows", "8",
+TOY = ["--detectors", "KNN", "--eps", "0,1", "--attacks", "brake,speed", "--rows", "8",
             "--clean-episodes", "20", "--train-samples", "40", "--calibration-episodes", "40",
             "--steps", "10",
             "--restarts", "1", "--lams", "0.03,3", "--closed-loop-episodes", "2",
-            "--closed-loop-eps", "1", "--convergence-eps", "1", "--out", str(out)]
-    assert adaptive_cli.main(argv) == 0
+            "--closed-loop-eps", "1", "--convergence-eps", "1"]
+
+
+@pytest.fixture(scope="module")
+def toy_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("security") / "adv"
+    assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
     return out, json.loads((out / "results.json").read_text())
+
+
+def test_ray_executor_gives_the_same_study(toy_run, tmp_path):
+    """The three clean rollouts and every closed-loop run as Ray tasks on 2 workers: the same
+    results.json, where and how fast aside."""
+    out = tmp_path / "adv"
+    assert adaptive_cli.main(TOY + ["--out", str(out), "--executor", "ray", "--workers",
+                                    "2"]) == 0
+    got = json.loads((out / "results.json").read_text())
+    where = ("wall_s", "versions", "executor", "throughput")
+    assert got["meta"]["executor"]["name"] == "ray"
+    assert sum(w["tasks"] for w in got["meta"]["throughput"]) == 3 + 2  # 3 clean, 2 closed
+    strip = [{**r, "meta": {k: v for k, v in r["meta"].items() if k not in where}}
+             for r in (toy_run[1], got)]
+    assert strip[0] == strip[1]
 
 
 def test_small_run_writes_every_part(toy_run):

@@ -43,6 +43,7 @@ from jaxguard import (
     campaign,
     detectors,
     envs,
+    executors,
     figures,
     files,
     guard,
@@ -143,6 +144,15 @@ class SecurityConfig:
     allow_seed_overlap: bool = False
     """run even if the policy's checkpoint records training or selection seeds in the study's
     seed streams (its scenes are then not held out)"""
+    executor: str = "local"
+    """where the rollouts run: local (this process) or ray (each rollout a Ray task: the three
+    clean stages side by side, then every closed-loop run; pip install -e ".[ray]"); changes no
+    number"""
+    workers: int | None = None
+    """Ray workers with --executor ray (none: one per core of the local cluster)"""
+    ray_address: str | None = None
+    """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
+    one with --workers CPUs"""
     out: Path = Path("results/adaptive")
     """output folder"""
 
@@ -245,6 +255,13 @@ def _check(cfg: SecurityConfig) -> None:
     if any(not math.isfinite(e) or e <= 0 for e in cfg.convergence_eps):
         raise ValueError(f"--convergence-eps: budgets must be finite and > 0, got "
                          f"{list(cfg.convergence_eps)}")
+    if cfg.executor not in executors.EXECUTORS:
+        raise ValueError(f"--executor must be one of {', '.join(executors.EXECUTORS)}, got "
+                         f"{cfg.executor!r}")
+    if cfg.ray_address and cfg.executor != "ray":
+        raise ValueError("--ray-address needs --executor ray")
+    if cfg.workers is not None and cfg.workers < 1:
+        raise ValueError(f"--workers must be >= 1, got {cfg.workers}")
     try:
         seed_streams(cfg)
     except ValueError as e:
@@ -303,14 +320,21 @@ class Guard(NamedTuple):
     rule: calibration.Calibration
 
 
-def clean_states(policy: Policy, episodes: int, train_samples: int, seed: int,
-                 stream: str = "detector_fit") -> CleanStates:
-    """Drive the first ``episodes`` clean episodes of the seed stream ``stream`` for user seed
-    ``seed`` (:mod:`jaxguard.seeds`), keep one uniformly random step of each, and split them by
-    a permutation of the episodes seeded ``seed`` into the first ``train_samples`` and the
-    rest, as the sweep does (``train_samples = 0``: every state is held out)."""
-    (clean,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], episodes,
-                                       seed=seeds.stream_start(stream, seed), keep_hidden=True)
+CLEAN = [campaign.Condition("none", 0.0)]
+
+
+def clean_call(stream: str, episodes: int, seed: int, **keep) -> executors.Call:
+    """The rollout of the first ``episodes`` clean episodes of the seed stream ``stream`` for
+    user seed ``seed`` (:mod:`jaxguard.seeds`), with what ``keep`` asks the records to hold."""
+    return executors.Call(CLEAN, episodes, {"seed": seeds.stream_start(stream, seed), **keep})
+
+
+def clean_states(clean: dict, train_samples: int, seed: int) -> CleanStates:
+    """One uniformly random step of each clean episode of the records ``clean`` (a
+    :func:`clean_call` with ``keep_hidden``), split by a permutation of the episodes seeded
+    ``seed`` into the first ``train_samples`` and the rest, as the sweep does
+    (``train_samples = 0``: every state is held out)."""
+    episodes = len(clean["length"])
     order = np.random.default_rng(seed).permutation(episodes)
     tr, te = order[:train_samples], order[train_samples:]
     return CleanStates(clean["z_sample"][tr], clean["obs_sample"][tr], clean["z_sample"][te],
@@ -338,14 +362,12 @@ def attack_states(policy: Policy, obs: np.ndarray, t: np.ndarray, attack_names: 
                       jnp.asarray(np.concatenate(rows_tgt), jnp.int32), np.array(rows_att))
 
 
-def calibration_scores(policy: Policy, fitted: dict, names: Sequence[str], episodes: int,
-                       seed: int) -> dict[str, np.ndarray]:
-    """``{detector: scores (E, 40)}``: every step of the first ``episodes`` clean drives of the
-    calibration stream of user seed ``seed``, scored by each fitted detector of ``names`` (NaN
-    after each drive's end), as the sweep's calibration stage scores its drives."""
-    (rec,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], episodes,
-                                     seed=seeds.stream_start("calibration", seed),
-                                     keep_trajectory=True)
+def calibration_scores(policy: Policy, fitted: dict, names: Sequence[str], rec: dict
+                       ) -> dict[str, np.ndarray]:
+    """``{detector: scores (E, 40)}``: every step of the clean calibration drives ``rec`` (a
+    :func:`clean_call` of the calibration stream with ``keep_trajectory``), scored by each
+    fitted detector of ``names`` (NaN after each drive's end), as the sweep's calibration stage
+    scores its drives."""
     scorer = operating.make_scorer(policy, {n: guard.make_score_fn(*fitted[n][:2])
                                             for n in names})
     return operating.score_trajectories(scorer, list(names), rec["obs_seq"])
@@ -515,19 +537,19 @@ def bare_policy_check(policy: Policy, g: Guard, rows: AttackRows, cfg: SecurityC
     return [{"eps": e, "target_rate": v} for e, v in rate.items()]
 
 
-def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityConfig,
-                log: Log | None = None) -> list[dict]:
-    """The guarded agent driving under the paper's attacker and under the detector-aware one
-    (hinge loss, first success kept, ``lam``, ``cfg.steps`` steps from the clean observation):
-    per attacker, attack and ε of ``cfg.closed_loop_eps`` (and the clean run), the crash rate
-    without and with the guard (an alarm stops the episode), the stop rate and the steps to the
-    first alarm, with Wilson 95 % intervals, over the first ``cfg.closed_loop_episodes``
-    episodes of the evaluation stream of ``cfg.seed``. ``g`` is the per-episode guard
-    (:func:`episode_guard`); every row carries its rule and its clean cost (the clean run's
-    stop rate)."""
-    conds = [campaign.Condition("none", 0.0)] + [campaign.Condition(a, float(e))
-                                                 for a in cfg.attacks
-                                                 for e in cfg.closed_loop_eps]
+def closed_loop_conditions(cfg: SecurityConfig) -> list[campaign.Condition]:
+    """The clean run, then every attack × ε of ``cfg.closed_loop_eps``."""
+    return CLEAN + [campaign.Condition(a, float(e)) for a in cfg.attacks
+                    for e in cfg.closed_loop_eps]
+
+
+def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig
+                      ) -> list[tuple[str, float | None, executors.Call]]:
+    """The guarded agent's runs, ``[(attacker, λ recorded, call)]``: under the paper's attacker
+    and under the detector-aware one (hinge loss, first success kept, ``lam``, ``cfg.steps``
+    steps from the clean observation), over the first ``cfg.closed_loop_episodes`` episodes
+    of the evaluation stream of ``cfg.seed``, every step scored by the guard ``g`` (the
+    per-episode one, :func:`episode_guard`)."""
     evasion_cfg = attacks.PGDConfig(steps=cfg.steps, step_size=cfg.step_size,
                                     random_start=False)
     attackers = {  # label: (attack, λ recorded)
@@ -536,45 +558,67 @@ def closed_loop(policy: Policy, name: str, g: Guard, lam: float, cfg: SecurityCo
             g.score_fn, lam, g.rho, g.sigma, surrogate_fn=g.surrogate_fn)), lam),
     }
     monitors = {"guard": (g.score_fn, np.array([g.rho], np.float32))}
-    out = []
-    for label, (attack, lam_used) in attackers.items():
-        t0 = time.time()
-        recs = campaign.run_conditions(policy, conds, cfg.closed_loop_episodes,
-                                       seed=seed_streams(cfg)["evaluation"].first,
-                                       attack=attack, monitors=monitors)
-        clean_stop = guard.guarded_summary(recs[0]["crashed"], recs[0]["first_alarm"][:, 0, 0])
-        for c, r in zip(conds, recs):
-            out.append({"detector": name, "calibration": g.rule.rule, "target": g.rule.target,
-                        "calibration_samples": g.rule.samples, "rho": g.rho,
-                        "attacker": label, "lam": lam_used, "attack": c.attack, "eps": c.eps,
-                        **guard.guarded_summary(r["crashed"], r["first_alarm"][:, 0, 0]),
-                        "clean_stop_rate": clean_stop["stop_rate"],
-                        "clean_stop_ci95": clean_stop["stop_rate_ci95"],
-                        "target_frac": None if c.attack == "none"
-                        else float(np.mean(r["target_frac"]))})
-        if log:
-            log(f"closed loop, {name} guard, {label} attacker: {time.time() - t0:.0f} s")
-    return out
+    first = seed_streams(cfg)["evaluation"].first
+    return [(label, lam_used, executors.Call(
+        closed_loop_conditions(cfg), cfg.closed_loop_episodes,
+        {"seed": first, "attack": attack, "monitors": monitors}))
+        for label, (attack, lam_used) in attackers.items()]
+
+
+def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
+                     conds: Sequence[campaign.Condition], recs: Sequence[dict]) -> list[dict]:
+    """Per condition of one closed-loop run, the crash rate without and with the guard (an
+    alarm stops the episode), the stop rate and the steps to the first alarm, with Wilson 95 %
+    intervals; every row carries the guard's rule and its clean cost (the clean run's stop
+    rate)."""
+    clean_stop = guard.guarded_summary(recs[0]["crashed"], recs[0]["first_alarm"][:, 0, 0])
+    return [{"detector": name, "calibration": g.rule.rule, "target": g.rule.target,
+             "calibration_samples": g.rule.samples, "rho": g.rho,
+             "attacker": label, "lam": lam_used, "attack": c.attack, "eps": c.eps,
+             **guard.guarded_summary(r["crashed"], r["first_alarm"][:, 0, 0]),
+             "clean_stop_rate": clean_stop["stop_rate"],
+             "clean_stop_ci95": clean_stop["stop_rate_ci95"],
+             "target_frac": None if c.attack == "none" else float(np.mean(r["target_frac"]))}
+            for c, r in zip(conds, recs)]
 
 
 # --------------------------------------------------------------------------- the study
 
 
 def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, *,
-        log: Log | None = None) -> dict[str, Any]:
+        log: Log | None = None, executor=None) -> dict[str, Any]:
     """The whole security study of ``policy`` as the results dict (what results.json holds:
     ``curves``, ``convergence``, ``bare_policy_long``, ``closed_loop``, ``meta``); with ``out``,
     its files are written there too (:func:`write_report`). ``log`` receives a line per
     detector and per closed-loop run. Numpy draws: the episode split (``cfg.seed``) and the
-    attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``."""
+    attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``.
+    ``executor``: where the rollouts run (:mod:`jaxguard.executors`; None: the one
+    ``cfg.executor`` names, made here and closed at the end); it changes no number."""
     seed_meta = check_seeds(cfg, policy)  # before any work
+    own = executor is None
+    ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address) if own else executor
+    try:
+        return _run(cfg, policy, out, log, ex, seed_meta)
+    finally:
+        if own:
+            ex.close()
+
+
+def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_meta: dict
+         ) -> dict[str, Any]:
     t0 = time.time()
-    clean = clean_states(policy, cfg.train_samples, cfg.train_samples, cfg.seed)
+    # the three clean rollouts do not depend on each other: the detectors' training states,
+    # the calibration drives (every step kept) and the candidate attack states
+    (fit_rec,), (cal_rec,), (eval_rec,) = ex.map(policy, [
+        clean_call("detector_fit", cfg.train_samples, cfg.seed, keep_hidden=True),
+        clean_call("calibration", cfg.calibration_episodes, cfg.seed, keep_trajectory=True),
+        clean_call("evaluation", cfg.clean_episodes, cfg.seed, keep_hidden=True)])
+    clean = clean_states(fit_rec, cfg.train_samples, cfg.seed)
     fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
-    calib = calibration_scores(policy, fitted, cfg.detectors, cfg.calibration_episodes, cfg.seed)
+    calib = calibration_scores(policy, fitted, cfg.detectors, cal_rec)
     # the attacked states: one random step of each clean episode of the evaluation stream
-    held = clean_states(policy, cfg.clean_episodes, 0, cfg.seed, stream="evaluation")
+    held = clean_states(eval_rec, 0, cfg.seed)
     rows = attack_states(policy, held.obs_test, held.t_test, cfg.attacks, cfg.rows, cfg.seed)
     key = jax.random.PRNGKey(cfg.seed)
     # feature matching aims each row at the nearest clean state whose action is its target
@@ -599,10 +643,21 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     bare = bare_policy_check(policy, guards[cfg.detectors[0]], rows, cfg, key)
     closed = []
     if cfg.closed_loop_episodes:
+        runs = []  # (guard, its guard, attacker, λ, call): all of them at once, side by side
         for name in cfg.closed_loop_guards:
             lam = lam_best[name] if cfg.closed_loop_lam == "auto" else cfg.closed_loop_lam
             g = episode_guard(guards[name], calib[name], cfg.closed_loop_alpha)
-            closed += closed_loop(policy, name, g, lam, cfg, log)
+            runs += [(name, g, label, lam_used, call)
+                     for label, lam_used, call in closed_loop_calls(name, g, lam, cfg)]
+
+        def done(i: int, recs: list, line: dict) -> None:
+            if log:
+                name, _, label, *_ = runs[i]
+                log(f"closed loop, {name} guard, {label} attacker: {line['wall_s']:.0f} s")
+
+        recs = ex.map(policy, [r[-1] for r in runs], on_done=done)
+        for (name, g, label, lam_used, call), r in zip(runs, recs):
+            closed += closed_loop_rows(name, g, label, lam_used, call.conditions, r)
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
            "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
@@ -613,6 +668,7 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
                     "calibration_episodes": cfg.calibration_episodes,
                     "calibration_steps": int(np.sum(~np.isnan(calib[cfg.detectors[0]]))),
                     "closed_loop_alpha": cfg.closed_loop_alpha,
+                    "executor": ex.describe(), "throughput": executors.throughput(ex.tasks),
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
            "curves": curves}
     if out is not None:
