@@ -1,4 +1,5 @@
-"""Shared test helpers: real driving states, and the closed-loop guard check."""
+"""Shared test helpers: real driving states, the closed-loop guard check, and a command line
+that must fail with exit 2."""
 
 from __future__ import annotations
 
@@ -38,3 +39,17 @@ def closed_loop_matches_shortcut(policy, score_fn, rho: float, seeds, per_slot: 
     np.testing.assert_array_equal(closed["length"],
                                   np.where(shortcut["stopped"], first_alarm, unguarded["length"]))
     return closed, shortcut
+
+
+def cli_fails(main, argv, capsys, *needles) -> str:
+    """``main(argv)`` exits 2 (argparse's error) and its stderr holds every one of ``needles``;
+    returns that stderr."""
+    import pytest
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    for n in needles:
+        assert n in err, err
+    return err

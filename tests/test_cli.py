@@ -1,15 +1,9 @@
 import pytest
+from helpers import cli_fails
 
 from experiments import adaptive, evaluate, parity, train
 
-
-def _fails(main, argv, capsys, *needles):
-    with pytest.raises(SystemExit) as e:
-        main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, err
+_fails = cli_fails
 
 
 def test_evaluate_bad_input(capsys, tmp_path):

@@ -8,6 +8,7 @@ import sys
 
 import numpy as np
 import pytest
+from helpers import cli_fails
 
 from experiments import sweep as sweep_cli
 from jaxguard import executors, files
@@ -78,12 +79,7 @@ def test_ray_gives_the_local_records(workers, local_run, tmp_path, monkeypatch):
 
 
 def _fails(argv, capsys, *needles):
-    with pytest.raises(SystemExit) as e:
-        sweep_cli.main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, err
+    return cli_fails(sweep_cli.main, argv, capsys, *needles)
 
 
 def test_bad_executor_input_fails_before_work(tmp_path, capsys):

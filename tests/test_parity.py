@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import pytest
+from helpers import cli_fails
 
 from experiments import parity as parity_cli
 from jaxguard import figures
@@ -73,12 +74,7 @@ def test_highway_episode_counts():
 
 
 def _fails(argv, capsys, *needles):
-    with pytest.raises(SystemExit) as e:
-        parity_cli.main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, err
+    return cli_fails(parity_cli.main, argv, capsys, *needles)
 
 
 def test_parity_bad_input(capsys, tmp_path):

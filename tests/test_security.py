@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import clean_driving_states
+from helpers import clean_driving_states, cli_fails
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
@@ -18,12 +18,7 @@ from jaxguard.studies.security import SecurityConfig
 
 
 def _fails(argv, capsys, *needles):
-    with pytest.raises(SystemExit) as e:
-        adaptive_cli.main(argv)
-    assert e.value.code == 2
-    err = capsys.readouterr().err
-    for n in needles:
-        assert n in err, err
+    return cli_fails(adaptive_cli.main, argv, capsys, *needles)
 
 
 def test_adaptive_bad_input(capsys, tmp_path):
