@@ -99,7 +99,33 @@ OnStart = Callable[[int], None]
 """``on_start(i)``: called in the driver as unit i starts (locally) or is submitted (Ray)."""
 
 
-class Local:
+class _Executor:
+    """What both executors share: one unit through :meth:`map`, and use as a context manager
+    (``close`` at the end)."""
+
+    name = ""
+    tasks: list[dict]
+
+    def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
+            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
+        raise NotImplementedError
+
+    def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
+                       **kwargs) -> list[dict]:
+        """One unit: :func:`jaxguard.campaign.run_conditions`'s arguments, through :meth:`map`."""
+        return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class Local(_Executor):
     """Every unit in this process, one after the other, in order. ``workers``: highway-env
     worker processes (None: one per core); changes no number."""
 
@@ -129,22 +155,8 @@ class Local:
             out.append(recs)
         return out
 
-    def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
-                       **kwargs) -> list[dict]:
-        """One unit: :func:`jaxguard.campaign.run_conditions` through :meth:`map`."""
-        return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
-
     def describe(self) -> dict:
         return {"name": self.name, "workers": self.workers}
-
-    def close(self) -> None:
-        pass
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def _run_unit(blob: tuple[bytes, str], call: Call):
@@ -164,7 +176,7 @@ def _run_unit(blob: tuple[bytes, str], call: Call):
     return recs, _task_line(worker, recs, time.time() - t0)
 
 
-class Ray:
+class Ray(_Executor):
     """Each unit a Ray task (module docstring). ``workers``: the CPUs of the local cluster
     started here (``address`` None; default one per core); with ``address`` (e.g. ``"auto"``,
     ``"host:6379"``, ``"ray://host:10001"``) an existing cluster runs them, as many at a time as
@@ -230,11 +242,6 @@ class Ray:
         bar.close()
         return out
 
-    def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
-                       **kwargs) -> list[dict]:
-        """One unit: :func:`jaxguard.campaign.run_conditions` as one Ray task."""
-        return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
-
     def describe(self) -> dict:
         return {"name": self.name, "workers": self.workers, "address": self.address,
                 "max_retries": self.max_retries}
@@ -242,12 +249,6 @@ class Ray:
     def close(self) -> None:
         if self._started and self._ray.is_initialized():
             self._ray.shutdown()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def make(name: str = "local", workers: int | None = None, address: str | None = None):
