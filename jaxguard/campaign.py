@@ -15,7 +15,11 @@ Records are ordered by (slot, episode).
 
 A slot's trajectory depends only on its seed, its condition and the step count (the attack's
 PRNG key of row i at vector step s is ``fold_in(fold_in(key, seed_i), s)``), so a condition
-gives the same records whether it runs alone or next to others.
+meets the same scenes and draws whether it runs alone or next to others. In exact arithmetic
+its records are the same too; in floats XLA picks kernels by the batch's shape, so an
+attacked row in a batch of another size can differ in the last bits, which PGD can amplify
+(``docs/protocol.md``, 'Seeds and episodes'). One call is one batch: the same call gives the
+same bits wherever it runs (``jaxguard.executors``).
 """
 
 from __future__ import annotations
