@@ -128,6 +128,7 @@ def run_conditions(
     monitors: dict | None = None,
     workers: int | None = None,
     progress: bool = False,
+    on_episodes=None,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -151,6 +152,9 @@ def run_conditions(
     step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
     first step whose score exceeded the threshold, −1 if none), ``flagged (E, n, F)`` (how many
     steps did) and ``max_score (E, n)``: the guarded outcome of each episode follows exactly.
+
+    ``on_episodes(k)``, if given, is called whenever k recorded episodes have just ended (a
+    progress count for a bar elsewhere: ``jaxguard.executors``); it changes nothing.
     """
     envs.check_backend(backend)
     if not conditions:
@@ -231,6 +235,8 @@ def run_conditions(
             rows = book.end_step(term | trunc, crashed=info["crashed"] | term)
             np.add.at(done, cond_of[rows["slot"]], 1)
             bar.update(len(rows["slot"]))
+            if on_episodes is not None and len(rows["slot"]):
+                on_episodes(len(rows["slot"]))
             bar.set_postfix(conditions=f"{int(np.sum(done >= quota))}/{n_cond}", refresh=False)
     bar.close()
     return split_records(book.records(), conditions, cond_of, slot_in, slot_seeds)

@@ -159,8 +159,9 @@ class Local(_Executor):
         return {"name": self.name, "workers": self.workers}
 
 
-def _run_unit(blob: tuple[bytes, str], call: Call):
-    """One Ray task: rebuild the policy, run one unit, return its records and its line."""
+def _run_unit(blob: tuple[bytes, str], call: Call, counter=None):
+    """One Ray task: rebuild the policy, run one unit, return its records and its line;
+    ``counter``: a :func:`_progress_counter` actor told of every finished episode."""
     marker = os.environ.get(FAULT_ONCE)
     if marker and not os.path.exists(marker):
         with open(marker, "w") as f:  # the first task to get here dies once, as a machine would
@@ -170,10 +171,31 @@ def _run_unit(blob: tuple[bytes, str], call: Call):
 
     t0 = time.time()
     policy = policy_from_bytes(*blob)
+    tell = None if counter is None else (lambda k: counter.add.remote(k))
     recs = campaign.run_conditions(policy, call.conditions, call.episodes, workers=1,
-                                   progress=False, **call.kwargs)
+                                   progress=False, on_episodes=tell, **call.kwargs)
+    if counter is not None:  # an actor runs one caller's calls in order: all counted by now
+        ray.get(counter.add.remote(0))
     worker = ray.get_runtime_context().get_worker_id()[:12]
     return recs, _task_line(worker, recs, time.time() - t0)
+
+
+def _progress_counter(ray):
+    """A Ray actor that sums the episodes every task reports (no CPU of its own): the
+    driver's one bar over all workers reads it."""
+
+    @ray.remote(num_cpus=0)
+    class Counter:
+        def __init__(self):
+            self.n = 0
+
+        def add(self, k: int) -> None:
+            self.n += int(k)
+
+        def get(self) -> int:
+            return self.n
+
+    return Counter.remote()
 
 
 class Ray(_Executor):
@@ -196,6 +218,7 @@ class Ray(_Executor):
             raise ExecutorError(f"--workers must be >= 1, got {workers}")
         self.workers, self.address, self.max_retries = workers, address, int(max_retries)
         self.tasks: list[dict] = []
+        self.counted: int | None = None  # episodes the last progress counter saw
         env = dict(WORKER_ENV)
         if os.environ.get(FAULT_ONCE):
             env[FAULT_ONCE] = os.environ[FAULT_ONCE]
@@ -218,27 +241,34 @@ class Ray(_Executor):
         """Every unit's records, in order; the units run as Ray tasks, side by side."""
         ray = self._ray
         blob = ray.put(policy_to_bytes(policy))
+        # one bar over all workers, fed by a counter actor as episodes end anywhere; a unit
+        # re-run after a worker died counts its episodes again here (not in the results)
+        counter = _progress_counter(ray) if progress else None
         refs = {}
         for i, call in enumerate(calls):
             if on_start:
                 on_start(i)
-            refs[self._remote.remote(blob, call)] = i
+            refs[self._remote.remote(blob, call, counter)] = i
         total = sum(int(np.sum(np.broadcast_to(np.asarray(c.episodes), (len(c.conditions),))))
                     for c in calls)
         bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",
                                enabled=progress)
         out: list[Any] = [None] * len(calls)
-        pending = list(refs)
+        pending, shown = list(refs), 0
         while pending:
-            ready, pending = ray.wait(pending, num_returns=1)
+            ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             for ref in ready:
                 recs, line = ray.get(ref)
                 i = refs[ref]
                 out[i] = recs
                 self.tasks.append(line)
-                bar.update(line["episodes"])
                 if on_done:
                     on_done(i, recs, line)
+            if counter is not None:
+                n = min(int(ray.get(counter.get.remote())), total)
+                bar.update(n - shown)
+                shown = n
+        self.counted = None if counter is None else int(ray.get(counter.get.remote()))
         bar.close()
         return out
 

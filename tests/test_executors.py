@@ -129,3 +129,18 @@ def test_throughput_sums_per_worker():
          "steps_per_s": 20.0},
         {"worker": "b", "tasks": 2, "episodes": 4, "env_steps": 120, "busy_s": 2.0,
          "steps_per_s": 60.0}]
+
+
+def test_one_progress_count_over_all_workers():
+    """With a bar asked for, every episode that ends on any worker reaches the driver's one
+    counter: after the run it has counted each recorded episode once."""
+    import jaxguard
+    from jaxguard.campaign import Condition
+
+    policy = jaxguard.load_policy()
+    calls = [executors.Call([Condition("none", 0.0)], 5, {"seed": 10_000_000, "slots": 2}),
+             executors.Call([Condition("speed", 0.5), Condition("brake", 3.0)], 3,
+                            {"seed": 10_000_000, "slots": 2})]
+    with executors.Ray(workers=2) as ex:
+        recs = ex.map(policy, calls, progress=True)
+    assert ex.counted == sum(len(r["length"]) for unit in recs for r in unit) == 5 + 2 * 3
