@@ -117,7 +117,9 @@ def detector_words(parser: argparse.ArgumentParser, flag: str, text: str) -> tup
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     """``(config, policy, compare results)``; every bad value is reported here (exit 2),
-    before any simulator or compile time is spent."""
+    before any simulator or compile time is spent (--out is checked, and created, in
+    :func:`main` once the executor is up, so that an executor that cannot run leaves no
+    folder behind)."""
     from jaxguard import load_policy
     from jaxguard.policy import SHIPPED_POLICY
 
@@ -135,10 +137,6 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
             compare["crash_rate"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             parser.error(f"--compare {str(args.compare)!r} is not a readable results.json: {e}")
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
     shipped = args.policy == "shipped"
     try:
         policy = load_policy(None if shipped else args.policy)
@@ -156,11 +154,15 @@ def main(argv=None) -> int:
             if getattr(args, k) == parser.get_default(k):
                 setattr(args, k, v)
     cfg, policy, compare = check_args(parser, args)
-    try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work
+    try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
         ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)
     except executors.ExecutorError as e:
         parser.error(str(e))
     try:
+        try:
+            files.check_writable(args.out)
+        except OSError as e:
+            parser.error(f"--out {e}")
         res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare,
                         executor=ex)
     except (sweep.ConfigMismatch, seeds.SeedOverlap) as e:  # both raised before any work

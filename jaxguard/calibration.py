@@ -189,6 +189,20 @@ def _digests(s: np.ndarray, length: np.ndarray) -> frozenset[bytes]:
                      for e in range(s.shape[0]))
 
 
+def steps_needed(fpr: float) -> int:
+    """The fewest clean calibration steps :func:`per_step` accepts at ``fpr``: 10/fpr
+    (:data:`MIN_SAMPLES_PER_RATE`), computed on the rate's exact decimal value."""
+    return math.ceil(MIN_SAMPLES_PER_RATE / _check_rate(fpr, "fpr"))
+
+
+def episodes_needed(alpha: float) -> int:
+    """The fewest clean calibration drives :func:`per_episode` (and :func:`sequential`) accept
+    at ``alpha``: the conformal rank ⌈(n+1)(1−α)⌉ must not exceed n, i.e. n ≥ (1 − α)/α
+    (19 for 5 %, 99 for 1 %), computed on the rate's exact decimal value."""
+    a = _check_rate(alpha, "alpha")
+    return math.ceil((1 - a) / a)
+
+
 def _rank_threshold(values: np.ndarray, level: Fraction, name: str, unit: str) -> float:
     # The conformal rank k = ⌈(n+1)(1−level)⌉: a new exchangeable value exceeds the k-th smallest
     # of n with probability (n+1−k)/(n+1) ≤ level (exactly, without ties; ties only lower it,
@@ -197,7 +211,7 @@ def _rank_threshold(values: np.ndarray, level: Fraction, name: str, unit: str) -
     n = int(values.size)
     k = math.ceil((n + 1) * (1 - level))
     if k > n:
-        need = math.ceil((1 - level) / level)
+        need = math.ceil((1 - level) / level)  # episodes_needed, for any unit
         raise ValueError(f"{n} calibration {unit} are too few for {name}={float(level):g}: the "
                          f"conformal rank ⌈(n+1)(1−{name})⌉ = {k} exceeds n = {n} (ρ would be "
                          f"+inf, a guard that never fires); need at least {need} {unit}")
@@ -222,7 +236,7 @@ def per_step(calib_scores: Any, fpr: float, lengths: Any = None) -> Calibration:
     s, length = check_trajectories(calib_scores, lengths, "calib_scores")
     n = int(length.sum())
     if n * f < MIN_SAMPLES_PER_RATE:
-        need = math.ceil(MIN_SAMPLES_PER_RATE / f)
+        need = steps_needed(fpr)
         raise ValueError(f"per_step at fpr={fpr:g} needs at least {MIN_SAMPLES_PER_RATE}/fpr = "
                          f"{need} clean calibration steps, got {n} (in {s.shape[0]} episodes)")
     rho = _rank_threshold(s[~np.isnan(s)], f, "fpr", "steps")

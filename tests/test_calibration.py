@@ -483,3 +483,23 @@ def test_realised_rate_interval_covers_the_nominal_rate():
         cal.realised_step_fpr_interval(ev, ev, fpr)
     with pytest.raises(ValueError, match="reps must be an integer >= 2, got 1"):
         cal.realised_step_fpr_interval(calib, ev, fpr, reps=1)
+
+
+def test_what_each_rule_needs_is_what_it_refuses():
+    """steps_needed / episodes_needed are exactly the sizes per_step / per_episode accept: one
+    fewer is refused (decimal rates computed exactly: 1000 · 0.001 is 10/0.001 = 10000)."""
+    rng = np.random.default_rng(2)
+    for fpr in (0.001, 0.01, 0.07, 0.1):
+        n = cal.steps_needed(fpr)
+        x = rng.standard_normal((n, 1))
+        cal.per_step(x, fpr)
+        with pytest.raises(ValueError, match=f"{n} clean calibration steps, got {n - 1}"):
+            cal.per_step(x[:-1], fpr)
+    assert cal.steps_needed(0.001) == 10_000 and cal.steps_needed(0.07) == 143
+    for alpha in (0.01, 0.05, 0.059, 0.1, 0.3):
+        n = cal.episodes_needed(alpha)
+        x = rng.standard_normal((n, 3))
+        cal.per_episode(x, alpha)
+        with pytest.raises(ValueError, match=f"need at least {n} episodes"):
+            cal.per_episode(x[:-1], alpha)
+    assert (cal.episodes_needed(0.05), cal.episodes_needed(0.01)) == (19, 99)

@@ -92,7 +92,7 @@ def test_bad_executor_input_fails_before_work(tmp_path, capsys):
            capsys, "--ray-address '127.0.0.1:9': cannot reach the Ray cluster")
     _fails(SMALL + ["--out", str(out), "--executor", "ray", "--workers", "0"], capsys,
            "--workers must be >= 1, got 0")
-    assert not (out / "config.json").exists()  # nothing of a run written
+    assert not out.exists()  # nothing written, not even the folder
 
 
 # Ray made unimportable, as on a machine without the extra

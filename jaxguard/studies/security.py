@@ -228,14 +228,14 @@ def _check(cfg: SecurityConfig) -> None:
     if cfg.train_samples < 2:
         raise ValueError(f"--train-samples must be >= 2, got {cfg.train_samples}")
     # a drive lasts at most 40 steps: fewer drives than this cannot reach 10/fpr steps
-    need = math.ceil(calibration.MIN_SAMPLES_PER_RATE / cfg.fpr / envs.MAX_STEPS)
+    need = math.ceil(calibration.steps_needed(cfg.fpr) / envs.MAX_STEPS)
     if cfg.calibration_episodes < need:
         raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: per-step rho at "
                          f"--fpr {cfg.fpr:g} needs {calibration.MIN_SAMPLES_PER_RATE}/fpr clean "
                          f"steps, at least {need} drives of at most {envs.MAX_STEPS} steps")
     if not 0 < cfg.closed_loop_alpha < 1:
         raise ValueError(f"--closed-loop-alpha must lie in (0, 1), got {cfg.closed_loop_alpha}")
-    need = math.ceil((1 - cfg.closed_loop_alpha) / cfg.closed_loop_alpha - 1e-9)
+    need = calibration.episodes_needed(cfg.closed_loop_alpha)
     if cfg.closed_loop_episodes and cfg.calibration_episodes < need:
         raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: the per-episode "
                          f"rho at --closed-loop-alpha {cfg.closed_loop_alpha:g} needs at least "
