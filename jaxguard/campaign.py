@@ -18,8 +18,11 @@ PRNG key of row i at vector step s is ``fold_in(fold_in(key, seed_i), s)``), so 
 meets the same scenes and draws whether it runs alone or next to others. In exact arithmetic
 its records are the same too; in floats XLA picks kernels by the batch's shape, so an
 attacked row in a batch of another size can differ in the last bits, which PGD can amplify
-(``docs/protocol.md``, 'Seeds and episodes'). One call is one batch: the same call gives the
-same bits wherever it runs (``jaxguard.executors``).
+(``docs/protocol.md``, 'Seeds and episodes'). By default one call is one batch: the same
+call gives the same bits wherever it runs (``jaxguard.executors``). With ``block`` each
+condition's slots run in fixed blocks, one jitted call per block, so a block gives the same
+bits alone or beside any others: an executor may then split a call into condition × block
+units.
 """
 
 from __future__ import annotations
@@ -129,6 +132,8 @@ def run_conditions(
     workers: int | None = None,
     progress: bool = False,
     on_episodes=None,
+    block: int | None = None,
+    slot_range: tuple[int, int] | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -155,6 +160,15 @@ def run_conditions(
 
     ``on_episodes(k)``, if given, is called whenever k recorded episodes have just ended (a
     progress count for a bar elsewhere: ``jaxguard.executors``); it changes nothing.
+
+    ``block``: the rows of one jitted call. None (the default): every running slot of every
+    condition in one batch, one call per step. An int k: each condition's slots in blocks of k
+    (slots ``[b·k, (b+1)·k)``, the last one shorter), one call per block and step, so that a
+    row's floats depend only on its condition and its block, never on what else runs: a block
+    run alone gives the same records as beside others, which is what lets an executor shard
+    a call by condition × block (module docstring). ``slot_range (a, b)``: run only slots
+    ``a <= j < b`` of every condition (records keep their slot index j and seed ``seed + j``);
+    an executor's unit of one block. Default: all ``min(W, N)`` running slots.
     """
     envs.check_backend(backend)
     if not conditions:
@@ -174,20 +188,31 @@ def run_conditions(
         raise ValueError(f"every monitor must have the same number of thresholds, got {n_thr}")
     if attack is None:
         attack = attacks.pgd_attack(attacks.PGDConfig())
+    if block is not None and int(block) < 1:
+        raise ValueError(f"block must be >= 1 (or None: one batch), got {block}")
     # the slots that keep an episode: min(W, N) per condition (slot j keeps N // W + (j < N % W))
     running = np.minimum(quota, slots)
-    m = int(running.sum())
-    cond_of = np.repeat(np.arange(n_cond), running)
-    slot_in = np.concatenate([np.arange(k) for k in running])
+    lo, hi = (0, slots) if slot_range is None else (int(slot_range[0]), int(slot_range[1]))
+    if not 0 <= lo < hi <= slots:
+        raise ValueError(f"slot_range must satisfy 0 <= a < b <= slots={slots}, got "
+                         f"{slot_range}")
+    ranges = [np.arange(lo, min(hi, k)) for k in running]
+    if not all(len(r) for r in ranges):
+        raise ValueError(f"slot_range {slot_range} leaves a condition without a running slot "
+                         f"(running slots per condition: {running.tolist()})")
+    m = int(sum(len(r) for r in ranges))
+    cond_of = np.repeat(np.arange(n_cond), [len(r) for r in ranges])
+    slot_in = np.concatenate(ranges)
     slot_seeds = int(seed) + slot_in
+    blocks = row_blocks(cond_of, slot_in, block)
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     step_fn = jax.jit(make_step_fn(policy.hidden_size, attack, keep_hidden, monitors,
                                    keep_trajectory))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
-    j_attack, j_eps = jnp.asarray(attack_id), jnp.asarray(eps)
-    j_seeds = jnp.asarray(slot_seeds, jnp.int32)
+    per_block = [(slice(a, b), jnp.asarray(attack_id[a:b]), jnp.asarray(eps[a:b]),
+                  jnp.asarray(slot_seeds[a:b], jnp.int32)) for a, b in blocks]
 
     book = Book(m, slot_quotas(quota, slots)[cond_of, slot_in])
     for name in ("speed", "return", "hit", "delta"):
@@ -210,8 +235,11 @@ def run_conditions(
         step = 0
         while not book.full:
             t = book.t
-            out = step_fn(params, jnp.asarray(obs), j_attack, jnp.asarray(t, jnp.int32), j_eps,
-                          j_seeds, step, key)
+            outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
+                            jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key)
+                    for rows, j_attack, j_eps, j_seeds in per_block]
+            out = outs[0] if len(outs) == 1 else {
+                k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
             action = np.asarray(out["action"])
             book.add("hit", action == np.asarray(out["target"]))
             book.add("delta", np.asarray(out["delta"], np.float64))
@@ -240,6 +268,18 @@ def run_conditions(
             bar.set_postfix(conditions=f"{int(np.sum(done >= quota))}/{n_cond}", refresh=False)
     bar.close()
     return split_records(book.records(), conditions, cond_of, slot_in, slot_seeds)
+
+
+def row_blocks(cond_of: np.ndarray, slot_in: np.ndarray, block: int | None
+               ) -> list[tuple[int, int]]:
+    """The row ranges ``[a, b)`` of the jitted calls (see ``block`` in :func:`run_conditions`):
+    one for all rows (``block`` None), else one per condition and block of slot indices
+    ``j // block``. Rows are ordered by condition, then slot."""
+    if block is None:
+        return [(0, len(cond_of))]
+    key = cond_of.astype(np.int64) * (int(slot_in.max()) + 1) + slot_in // int(block)
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    return list(zip(starts.tolist(), np.r_[starts[1:], len(key)].tolist()))
 
 
 def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_of, slot_in,

@@ -2,21 +2,25 @@
 
 The unit of work is one call of :func:`jaxguard.campaign.run_conditions`: a condition group of
 a study (the sweep's detector-fit, calibration and per-attack stages, one closed-loop run of
-the security study), with its slots, seeds and episode quotas fixed in advance. A study hands
+the security study), with its slots, seeds and episode quotas fixed in advance; or, when the
+call sets ``block`` (``--block``), one condition × block of its slots (:func:`split`,
+:func:`merge`). A study hands
 its independent units to :meth:`map` at once; :class:`Local` runs them one after the other in
 this process (today's behaviour, the default), :class:`Ray` runs each as a Ray task, as many at
 a time as there are workers. A unit's records are the same bits wherever it runs: the same
 jitted computation on the same batch, seeded only by its slots (``tests/test_executors.py``
 checks local against 1, 2 and 3 Ray workers, records and results.json).
 
-Why a whole group and not a block of its slots: a slot's trajectory depends only on its seed
-in exact arithmetic, but XLA picks its matrix kernels by shape, so the same row computed in a
-batch of 8 rows and in one of 704 can differ in the last bits (measured: the speed attack at
-ε = 0.5 and 3, 64 slots in one batch against blocks of 8 in the same process), and PGD
-amplifies such a difference into another trajectory. XLA's thread count does not matter
-(the same run single- and multi-threaded is identical). Sharding below a group needs a row
-layout that computes every row in a fixed-shape chunk, whatever the batch: a change of every
-number, left for later (``docs/architecture.md``).
+Why a whole group by default and not a block of its slots: a slot's trajectory depends only
+on its seed in exact arithmetic, but XLA picks its matrix kernels by shape, so the same row
+computed in a batch of 8 rows and in one of 704 can differ in the last bits (measured: the
+speed attack at ε = 0.5 and 3, 64 slots in one batch against blocks of 8 in the same
+process), and PGD amplifies such a difference into another trajectory. XLA's thread count
+does not matter (the same run single- and multi-threaded is identical). With ``block`` the
+campaign computes each condition's slots in fixed blocks, one jitted call per block, so a
+block is the same bits alone on a worker or beside the others in :class:`Local`'s one batch
+of env slots; the block size is then part of what the numbers depend on (a study's config),
+the sharding is not.
 
 A task whose worker dies is re-run by Ray (``max_retries``): its records are then made once,
 by the retry, and nothing is counted twice or lost; the study saves each unit's records to
@@ -37,7 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxguard import campaign
+from jaxguard import campaign, seeds
 from jaxguard import progress as progress_lib
 from jaxguard.policy import Policy, policy_from_bytes, policy_to_bytes
 
@@ -93,8 +97,46 @@ class Call(NamedTuple):
     kwargs: dict
 
 
+def split(call: Call) -> list[tuple[int | None, Call]]:
+    """The units of a call: itself (``(None, call)``) when its ``kwargs`` set no ``block``;
+    else one ``(condition index, call)`` per condition and block of its running slots
+    (``slot_range``), each giving exactly that block's rows of the whole call
+    (:func:`jaxguard.campaign.run_conditions`)."""
+    block = call.kwargs.get("block")
+    if block is None:
+        return [(None, call)]
+    width = int(call.kwargs.get("slots") or seeds.WIDTH)
+    quota = np.broadcast_to(np.asarray(call.episodes, np.int64), (len(call.conditions),))
+    return [(c, Call([cond], int(n), {**call.kwargs, "slot_range": (a, min(a + int(block),
+                                                                          width))}))
+            for c, (cond, n) in enumerate(zip(call.conditions, quota))
+            for a in range(0, min(int(n), width), int(block))]
+
+
+def merge(units: Sequence[tuple[int | None, Call]], recs: Sequence[list[dict]]) -> list[dict]:
+    """One call's records from its units' (:func:`split`, in that order): per condition, its
+    blocks' records one after the other, i.e. ordered by slot then episode as a whole run."""
+    if len(units) == 1 and units[0][0] is None:
+        return recs[0]
+    by_cond: dict[int, list[dict]] = {}
+    for (c, _), (r,) in zip(units, recs):
+        by_cond.setdefault(c, []).append(r)
+    return [{k: np.concatenate([r[k] for r in parts]) for k in parts[0]}
+            for _, parts in sorted(by_cond.items())]
+
+
+def call_line(lines: Sequence[dict]) -> dict:
+    """One line for a call from its units' lines: its episodes, env steps and busy seconds
+    summed, and ``tasks``, the units' own lines (what :func:`throughput` sums)."""
+    workers = sorted({x["worker"] for x in lines})
+    return {"worker": ",".join(workers), "episodes": sum(x["episodes"] for x in lines),
+            "env_steps": sum(x["env_steps"] for x in lines),
+            "wall_s": round(sum(x["wall_s"] for x in lines), 3), "tasks": list(lines)}
+
+
 OnDone = Callable[[int, list, dict], None]
-"""``on_done(i, records, line)``: called in the driver as unit i finishes (any order on Ray)."""
+"""``on_done(i, records, line)``: called in the driver as call i finishes (any order on Ray);
+``line``: :func:`call_line`."""
 OnStart = Callable[[int], None]
 """``on_start(i)``: called in the driver as unit i starts (locally) or is submitted (Ray)."""
 
@@ -151,7 +193,7 @@ class Local(_Executor):
             line = _task_line("local", recs, time.time() - t0)
             self.tasks.append(line)
             if on_done:
-                on_done(i, recs, line)
+                on_done(i, recs, call_line([line]))
             out.append(recs)
         return out
 
@@ -244,26 +286,32 @@ class Ray(_Executor):
         # one bar over all workers, fed by a counter actor as episodes end anywhere; a unit
         # re-run after a worker died counts its episodes again here (not in the results)
         counter = _progress_counter(ray) if progress else None
+        units = [split(call) for call in calls]
         refs = {}
-        for i, call in enumerate(calls):
+        for i, parts in enumerate(units):
             if on_start:
                 on_start(i)
-            refs[self._remote.remote(blob, call, counter)] = i
+            for u, (_, unit) in enumerate(parts):
+                refs[self._remote.remote(blob, unit, counter)] = (i, u)
         total = sum(int(np.sum(np.broadcast_to(np.asarray(c.episodes), (len(c.conditions),))))
                     for c in calls)
         bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",
                                enabled=progress)
         out: list[Any] = [None] * len(calls)
+        got: list[dict] = [{} for _ in calls]  # per call: unit index -> (records, line)
         pending, shown = list(refs), 0
         while pending:
             ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
             for ref in ready:
                 recs, line = ray.get(ref)
-                i = refs[ref]
-                out[i] = recs
+                i, u = refs[ref]
+                got[i][u] = (recs, line)
                 self.tasks.append(line)
-                if on_done:
-                    on_done(i, recs, line)
+                if len(got[i]) == len(units[i]):  # the call's last unit: merge, hand over
+                    parts = [got[i][k] for k in range(len(units[i]))]
+                    out[i] = merge(units[i], [r for r, _ in parts])
+                    if on_done:
+                        on_done(i, out[i], call_line([x for _, x in parts]))
             if counter is not None:
                 n = min(int(ray.get(counter.get.remote())), total)
                 bar.update(n - shown)

@@ -53,29 +53,91 @@ def local_run(tmp_path_factory):
     return out
 
 
+# blocks of 2 of the 3 slots: each condition's slots {0, 1} and {2} are units of their own
+BLOCK = ["--block", "2"]
+
+
+@pytest.fixture(scope="module")
+def local_block_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("local_block") / "sw"
+    assert sweep_cli.main(SMALL + BLOCK + ["--out", str(out)]) == 0
+    return out
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
-def test_ray_gives_the_local_records(workers, local_run, tmp_path, monkeypatch):
+def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_path,
+                                     monkeypatch):
     """Bit for bit: every stage's records and results.json (where and how fast aside). With 2
     workers one task's worker is killed at its start (the FAULT_ONCE hook): Ray re-runs it,
-    and the records are still those of the local run, none lost or counted twice."""
+    and the records are still those of the local run, none lost or counted twice. With 3
+    workers every condition's slots run in blocks (``--block 2``), each block a task of its
+    own: the records are those of the local run with the same blocks, made in one batch."""
     marker = tmp_path / "killed-once"
     if workers == 2:
         monkeypatch.setenv(executors.FAULT_ONCE, str(marker))
+    blocks = workers == 3
+    local = local_block_run if blocks else local_run
     out = tmp_path / "sw"
-    assert sweep_cli.main(SMALL + ["--out", str(out), "--executor", "ray",
-                                   "--workers", str(workers)]) == 0
+    assert sweep_cli.main(SMALL + (BLOCK if blocks else []) + [
+        "--out", str(out), "--executor", "ray", "--workers", str(workers)]) == 0
     assert marker.exists() == (workers == 2)
-    _same_records(_records(local_run), _records(out))
-    assert _results(local_run) == _results(out)
+    _same_records(_records(local), _records(out))
+    assert _results(local) == _results(out)
     meta = json.loads((out / "results.json").read_text())["meta"]
     assert meta["executor"]["name"] == "ray" and meta["executor"]["workers"] == workers
-    # per-worker throughput: every unit's episodes counted once, whoever ran it (the units:
-    # stages A, A2, B per group, and C, the breaking point)
-    units = {n: sum(len(r["length"]) for r in recs)
-             for n, (recs, _) in _records(out).items() if n != "scores.npz"}
+    assert meta["config"].get("block") == (2 if blocks else None)
+    # per-worker throughput: every unit's episodes counted once, whoever ran it (the stages:
+    # A, A2, B per group, and C, the breaking point; with blocks, two units per condition)
+    stages = {n: recs for n, (recs, _) in _records(out).items() if n != "scores.npz"}
+    units = {n: sum(len(r["length"]) for r in recs) for n, recs in stages.items()}
     assert len(units) == 6 and units["calibration.npz"] == 20
     assert sum(w["episodes"] for w in meta["throughput"]) == sum(units.values())
-    assert sum(w["tasks"] for w in meta["throughput"]) == len(units)
+    n_conditions = sum(len(recs) for recs in stages.values())
+    assert sum(w["tasks"] for w in meta["throughput"]) == (2 * n_conditions if blocks
+                                                           else len(units))
+
+
+def test_blocks_alone_give_the_call_records():
+    """A call run with ``block`` in one batch gives, row for row, what its condition × block
+    units give run one by one and merged (:func:`executors.split`, :func:`executors.merge`):
+    a block's floats do not depend on what runs beside it. The premise, checked too: the
+    same call as one batch (no ``block``) computes other floats (PGD's ‖δ‖ differ in the
+    last bits at 64 slots, and an episode's outcome with them). Without ``block`` a call is
+    its own unit."""
+    import jaxguard
+    from jaxguard import campaign
+    from jaxguard.campaign import Condition
+
+    policy = jaxguard.load_policy()
+    conds = [Condition("speed", 0.5), Condition("lane_change", 3.0)]
+    call = executors.Call(conds, 64, {"seed": 10_000_000, "slots": 64, "block": 32})
+    whole = campaign.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
+    units = executors.split(call)
+    assert [(c, u.kwargs["slot_range"]) for c, u in units] == [
+        (c, r) for c in range(2) for r in ((0, 32), (32, 64))]
+    merged = executors.merge(units, [
+        campaign.run_conditions(policy, u.conditions, u.episodes, **u.kwargs)
+        for _, u in units])
+    for a, b in zip(whole, merged):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    one_batch = campaign.run_conditions(policy, conds, 64, seed=10_000_000, slots=64)
+    assert not any(np.array_equal(a["mean_delta"], b["mean_delta"])
+                   for a, b in zip(one_batch, whole))
+    plain = executors.Call(conds, 3, {"seed": 10_000_000})
+    assert executors.split(plain) == [(None, plain)]
+
+
+def test_split_lays_out_blocks_by_condition():
+    """Blocks of 2 of 5 slots; a condition with 2 episodes runs only its 2 slots."""
+    from jaxguard.campaign import Condition
+
+    conds = [Condition("none", 0.0), Condition("speed", 0.5)]
+    units = executors.split(executors.Call(conds, [7, 2], {"slots": 5, "block": 2}))
+    assert [(c, u.episodes, u.kwargs["slot_range"]) for c, u in units] == [
+        (0, 7, (0, 2)), (0, 7, (2, 4)), (0, 7, (4, 5)), (1, 2, (0, 2))]
+    assert all(len(u.conditions) == 1 for _, u in units)
 
 
 def _fails(argv, capsys, *needles):
@@ -92,6 +154,7 @@ def test_bad_executor_input_fails_before_work(tmp_path, capsys):
            capsys, "--ray-address '127.0.0.1:9': cannot reach the Ray cluster")
     _fails(SMALL + ["--out", str(out), "--executor", "ray", "--workers", "0"], capsys,
            "--workers must be >= 1, got 0")
+    _fails(SMALL + ["--out", str(out), "--block", "0"], capsys, "--block must be >= 1, got 0")
     assert not out.exists()  # nothing written, not even the folder
 
 

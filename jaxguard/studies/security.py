@@ -150,6 +150,10 @@ class SecurityConfig:
     number"""
     workers: int | None = None
     """Ray workers with --executor ray (none: one per core of the local cluster)"""
+    block: int | None = None
+    """env slots per unit of work: each condition's slots in blocks of this many, one jitted
+    call per block, each condition × block a unit an executor may run apart; the attacked
+    rows' last bits depend on it, the sharding then does not. none: each rollout one batch"""
     ray_address: str | None = None
     """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
     one with --workers CPUs"""
@@ -262,6 +266,8 @@ def _check(cfg: SecurityConfig) -> None:
         raise ValueError("--ray-address needs --executor ray")
     if cfg.workers is not None and cfg.workers < 1:
         raise ValueError(f"--workers must be >= 1, got {cfg.workers}")
+    if cfg.block is not None and cfg.block < 1:
+        raise ValueError(f"--block must be >= 1, got {cfg.block}")
     try:
         seed_streams(cfg)
     except ValueError as e:
@@ -561,7 +567,7 @@ def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig
     first = seed_streams(cfg)["evaluation"].first
     return [(label, lam_used, executors.Call(
         closed_loop_conditions(cfg), cfg.closed_loop_episodes,
-        {"seed": first, "attack": attack, "monitors": monitors}))
+        {"seed": first, "attack": attack, "monitors": monitors, "block": cfg.block}))
         for label, (attack, lam_used) in attackers.items()]
 
 
@@ -610,9 +616,12 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
     # the three clean rollouts do not depend on each other: the detectors' training states,
     # the calibration drives (every step kept) and the candidate attack states
     (fit_rec,), (cal_rec,), (eval_rec,) = ex.map(policy, [
-        clean_call("detector_fit", cfg.train_samples, cfg.seed, keep_hidden=True),
-        clean_call("calibration", cfg.calibration_episodes, cfg.seed, keep_trajectory=True),
-        clean_call("evaluation", cfg.clean_episodes, cfg.seed, keep_hidden=True)])
+        clean_call("detector_fit", cfg.train_samples, cfg.seed, block=cfg.block,
+                   keep_hidden=True),
+        clean_call("calibration", cfg.calibration_episodes, cfg.seed, block=cfg.block,
+                   keep_trajectory=True),
+        clean_call("evaluation", cfg.clean_episodes, cfg.seed, block=cfg.block,
+                   keep_hidden=True)])
     clean = clean_states(fit_rec, cfg.train_samples, cfg.seed)
     fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
@@ -668,6 +677,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
                     "calibration_episodes": cfg.calibration_episodes,
                     "calibration_steps": int(np.sum(~np.isnan(calib[cfg.detectors[0]]))),
                     "closed_loop_alpha": cfg.closed_loop_alpha,
+                    **({} if cfg.block is None else {"block": cfg.block}),
                     "executor": ex.describe(), "throughput": executors.throughput(ex.tasks),
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
            "curves": curves}

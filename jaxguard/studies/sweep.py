@@ -157,6 +157,11 @@ class SweepConfig:
     curve_eps: tuple[float, ...] = (0.5, 3.0)
     """budgets of the operating curves (every detector, per-episode alpha swept from 0.005 to
     0.5); those not in eps are skipped"""
+    block: int | None = None
+    """env slots per unit of work: each condition's slots run in blocks of this many, one
+    jitted call per block, and an executor may run every condition × block apart (units
+    small enough to spread a stage over many Ray workers); the attacked rows' last bits
+    depend on it, the sharding then does not. none: each stage one batch and one unit"""
     workers: int | None = field(default=None, compare=False)
     """parallel workers: highway-env worker processes with --executor local (none: one per
     core), Ray workers with --executor ray (none: one per core of the local cluster); changes
@@ -209,6 +214,8 @@ class SweepConfig:
         d = dataclasses.asdict(self)
         for k in ("workers", "allow_seed_overlap", "executor", "ray_address"):
             d.pop(k)
+        if d["block"] is None:  # as before blocks existed: older folders still resume
+            d.pop("block")
         return json.loads(json.dumps(d))
 
     def seed_streams(self) -> dict[str, seeds.SeedRange]:
@@ -262,7 +269,8 @@ def validate(cfg: SweepConfig) -> SweepConfig:
     bad = [e for e in cfg.curve_eps if not math.isfinite(e) or e < 0]
     if bad:
         raise ConfigError("curve_eps", f": budgets must be finite and >= 0, got {bad}")
-    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("seed", 0),
+    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("block", 1),
+                     ("seed", 0),
                      ("clean_episodes", 2), ("calibration_episodes", 2)):
         v = getattr(cfg, name)
         if v is not None and v < lo:
@@ -354,7 +362,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
          t_start) -> dict:
     cache = out / "cache"
     timings: dict[str, float] = {}
-    common = {"backend": cfg.backend, "slots": cfg.slots,
+    carried: list[dict] = []  # the unit lines of the stages read from the cache
+    common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block,
               "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack}
     if resumed:
         _log(f"resuming {out}: finished stages are read from {cache}")
@@ -367,13 +376,18 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         for name, what, call in todo:
             path = cache / f"{name}.npz"
             if path.exists():
-                got[name] = files.load_records(path)[0]
+                got[name], extra = files.load_records(path)
+                if "made_by" in extra:  # how long the stage took, whichever run made it
+                    line = json.loads(str(extra["made_by"]))
+                    timings[name] = line["wall_s"]
+                    carried.extend(line["tasks"])
             else:
                 calls.append((name, what, call))
 
         def save(i: int, recs: list[dict], line: dict) -> None:
             name = calls[i][0]
-            files.save_records(cache / f"{name}.npz", recs)
+            files.save_records(cache / f"{name}.npz", recs,
+                               {"made_by": json.dumps(line, sort_keys=True)})
             timings[name] = line["wall_s"]
             got[name] = recs
 
@@ -493,7 +507,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         "config": ident,
         "resumed": resumed,
         "executor": ex.describe(),
-        "throughput": executors.throughput(ex.tasks),
+        "throughput": executors.throughput(carried + ex.tasks),
         "wall_s": round(time.time() - t_start, 2),
         "stage_wall_s": {k: round(v, 2) for k, v in timings.items()},
         "train_samples": None if fit_rec is None else len(fit_rec["z_sample"]),
