@@ -82,8 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("results/sweep"),
                    help="output folder (results.json, CSVs, figures, REPORT.md, cache/)")
     p.add_argument("--compare", type=Path, default=None,
-                   help="results.json of the same sweep on the other backend: REPORT.md shows "
-                   "both crash-rate tables side by side")
+                   help="results.json of the same sweep (same policy) on the other backend: "
+                   "REPORT.md shows both crash-rate tables and every cell's difference with its "
+                   "95 %% interval (also results.json parity, parity.csv, crash_parity.png)")
     p.add_argument("--quick", action="store_true",
                    help="a small run in under a minute: " + ", ".join(
                        f"--{k.replace('_', '-')} "
@@ -143,6 +144,11 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     sha = files.sha256(SHIPPED_POLICY if shipped else Path(args.policy).with_suffix(".msgpack"))
+    theirs = (compare or {}).get("meta", {}).get("policy_sha256")
+    if compare is not None and theirs != sha:
+        parser.error(f"--compare {str(args.compare)!r} was made with another policy (sha256 "
+                     f"{str(theirs)[:12]}, this run's {sha[:12]}): a cell-by-cell comparison "
+                     "needs the same policy")
     return dataclasses.replace(cfg, policy_sha256=sha), policy, compare
 
 

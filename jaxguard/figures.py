@@ -70,6 +70,31 @@ def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Path:
     return save(fig, path)
 
 
+def crash_parity(rows: Sequence[dict], other: Sequence[dict], path: files.PathLike,
+                 this: str, other_name: str) -> Path:
+    """One panel per attack: crash rate against ε on both backends, each with its Wilson 95 %
+    band (solid: this sweep; dashed: the other). ``rows``, ``other``: ``crash_rate`` rows."""
+    attacks_ = list(dict.fromkeys(r["attack"] for r in rows if r["attack"] != "none"))
+    fig = Figure(figsize=(3.6 * len(attacks_), 3.4))
+    axes = fig.subplots(1, len(attacks_), squeeze=False)[0]
+    grid = sorted({r["eps"] for r in rows})
+    for ax, attack in zip(axes, attacks_):
+        for sel_rows, name, ls in ((rows, this, "-"), (other, other_name, "--")):
+            sel = sorted((r for r in sel_rows if r["attack"] == attack and r["eps"] in grid),
+                         key=lambda r: r["eps"])
+            e = np.array([r["eps"] for r in sel])
+            (line,) = ax.plot(e, [r["rate"] for r in sel], ls=ls, marker="o", ms=3, label=name)
+            ax.fill_between(e, [r["ci95"][0] for r in sel], [r["ci95"][1] for r in sel],
+                            color=line.get_color(), alpha=0.2)
+        _eps_axis(ax, grid)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_title(attack, fontsize=9)
+    axes[0].set_ylabel("crash rate")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    return save(fig, path)
+
+
 def roc(rocs: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]], eps: float,
         attacks: Sequence[str], path: files.PathLike) -> Path:
     """The paper's Figure 2: ROC curves of every detector, one panel per attack, at one ε.

@@ -50,6 +50,22 @@ def crash_table(rows: Sequence[dict], attacks: Sequence[str], eps: Sequence[floa
                     [[a, *(cell(a, e) for e in eps)] for a in attacks])
 
 
+def parity_table(rows: Sequence[dict], this: str, other: str) -> list[str]:
+    """One line per cell of two sweeps: both crash rates % [Wilson 95 %] and the difference in
+    points [Newcombe 95 %], marked where its interval leaves out 0. ``rows``: results.json
+    ``parity``."""
+    def diff(r):
+        lo, hi = r["diff_ci95"]
+        mark = "" if r["holds_zero"] else " **≠ 0**"
+        return f"{100 * r['diff']:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{mark}"
+
+    return markdown(["attack", "ε", f"{this} (n)", f"{other} (n)", "difference (points)"], [
+        [r["attack"] if r["attack"] != "none" else "clean", f"{r['eps']:g}",
+         f"{pct_ci(r['rate'], r['ci95'])} ({r['episodes']})",
+         f"{pct_ci(r['other_rate'], r['other_ci95'])} ({r['other_episodes']})", diff(r)]
+        for r in rows])
+
+
 def auc_table(rows: Sequence[dict], eps: float, attacks: Sequence[str]) -> list[str]:
     """The paper's Table 1: AUC per detector (rows) and attack (columns) at one ε. ``rows``:
     results.json ``detection``."""

@@ -112,6 +112,7 @@ def test_identity_and_seed_streams():
     ({"seed": 2117}, "seed", " must be <= 2116 (each seed stream spans"),
     ({"slots": 10**6 + 1}, "slots", " must be <= 1000000 (a seed stream's span), got 1000001"),
     ({"workers": 0}, "workers", " must be >= 1, got 0"),
+    ({"block": 0}, "block", " must be >= 1, got 0"),
     ({"detectors": ("KNN",), "train_samples": 1}, "train_samples", " must be >= 2"),
     ({"calibration_episodes": 1}, "calibration_episodes", " must be >= 2, got 1"),
     ({"calibrations": ("per_step", "magic")}, "calibrations",
@@ -370,6 +371,11 @@ def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
     b = json.loads((whole / "results.json").read_text())
     assert a["meta"]["resumed"] and not b["meta"]["resumed"]
     assert _numbers(a) == _numbers(b)
+    # the stages read from the cache keep the times and task lines of the run that made them
+    assert "group_none" in a["meta"]["stage_wall_s"]
+    assert a["meta"]["stage_wall_s"].keys() == b["meta"]["stage_wall_s"].keys()
+    assert ([sum(w[k] for w in a["meta"]["throughput"]) for k in ("tasks", "episodes")]
+            == [sum(w[k] for w in b["meta"]["throughput"]) for k in ("tasks", "episodes")])
     # another configuration in the same folder is refused, and nothing is overwritten
     before = (whole / "results.json").read_bytes()
     with pytest.raises(SystemExit) as e:
@@ -381,6 +387,43 @@ def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
     with pytest.raises(sweep.ConfigMismatch):
         config = {k: v for k, v in a["meta"]["config"].items() if k != "seeds"}
         sweep.run(SweepConfig(**{**config, "seed": 1}), None, whole)
+
+
+def test_compare_reports_every_cell_with_its_difference(tmp_path, capsys):
+    """``--compare``: the other sweep's cells beside this one's, each difference with its
+    Newcombe interval (results.json ``parity``, parity.csv, REPORT.md, the figure); a
+    results.json of another policy is refused before work."""
+    from jaxguard import metrics
+
+    base, other = tmp_path / "base", tmp_path / "other"
+    assert sweep_cli.main(SMALL + ["--out", str(base)]) == 0
+    assert sweep_cli.main(SMALL + ["--out", str(other), "--seed", "1",
+                                   "--compare", str(base / "results.json")]) == 0
+    a = json.loads((other / "results.json").read_text())
+    b = json.loads((base / "results.json").read_text())
+    cells = [(r["attack"], r["eps"]) for r in a["crash_rate"] if r["same_as"] is None]
+    assert [(p["attack"], p["eps"]) for p in a["parity"]] == cells
+    theirs = {(r["attack"], r["eps"]): r for r in b["crash_rate"]}
+    for p in a["parity"]:
+        o = theirs[(p["attack"], p["eps"])]
+        assert p["other_rate"] == o["rate"] and p["other_episodes"] == o["episodes"]
+        d, lo, hi = metrics.diff_proportions_ci(round(p["rate"] * p["episodes"]),
+                                                p["episodes"], o["crashes"], o["episodes"])
+        assert p["diff"] == pytest.approx(p["rate"] - o["rate"]) == pytest.approx(d)
+        assert p["diff_ci95"] == pytest.approx([lo, hi]) and lo <= p["diff"] <= hi
+        assert p["holds_zero"] == (lo <= 0 <= hi)
+    assert a["meta"]["compare"]["policy_sha256"] == b["meta"]["policy_sha256"]
+    assert len((other / "parity.csv").read_text().splitlines()) == len(cells) + 1
+    assert (other / "crash_parity.png").stat().st_size > 0
+    report = (other / "REPORT.md").read_text()
+    assert "Cell by cell: envpool − envpool" in report and "![parity](crash_parity.png)" in report
+    # another policy's results are refused, before any work
+    alien = tmp_path / "alien.json"
+    alien.write_text(json.dumps({**b, "meta": {**b["meta"], "policy_sha256": "0" * 64}}))
+    with pytest.raises(SystemExit) as e:
+        sweep_cli.main(SMALL + ["--out", str(tmp_path / "x"), "--compare", str(alien)])
+    assert e.value.code == 2 and "made with another policy" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
 
 
 def test_a_custom_attack_is_used_and_names_the_run(tmp_path):

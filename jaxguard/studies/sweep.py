@@ -522,6 +522,11 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
     }
     res = {"meta": meta, "crash_rate": crash, "breaking_point": breaking,
            "detection": detection_rows, "guarded": guard_rows, "operating_curves": curves}
+    if compare is not None:  # parity of the attacked rollouts with the other backend's sweep
+        cm = compare["meta"]
+        meta["compare"] = {"backend": cm.get("backend"), "episodes": cm.get("episodes"),
+                           "policy_sha256": cm.get("policy_sha256")}
+        res["parity"] = parity_rows(crash, compare["crash_rate"])
     write_outputs(cfg, res, rocs, out, compare)
     return res
 
@@ -625,6 +630,9 @@ def crash_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict]) ->
 # --------------------------------------------------------------------------- outputs
 
 
+PARITY_COLUMNS = ("attack", "eps", "episodes", "rate", "ci95_lo", "ci95_hi", "other_episodes",
+                  "other_rate", "other_ci95_lo", "other_ci95_hi", "diff", "diff_ci95_lo",
+                  "diff_ci95_hi", "holds_zero", "mean_speed", "other_mean_speed")
 CRASH_COLUMNS = ("attack", "eps", "episodes", "crashes", "rate", "ci95_lo", "ci95_hi",
                  "mean_speed", "length", "target_frac", "mean_delta", "same_as")
 GUARD_COLUMNS = ("detector", "calibration", "target", "fpr", "rho", "attack", "eps", "episodes",
@@ -637,6 +645,27 @@ CURVE_COLUMNS = ("detector", "alpha", "rho", "clean_stop_rate", "attack", "eps",
                  "crash_rate", "crash_rate_unguarded", "stop_rate")
 LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
 
+
+
+def parity_rows(crash: Sequence[dict], other: Sequence[dict]) -> list[dict]:
+    """Cell by cell against the same sweep elsewhere (``other``: its ``crash_rate`` rows): the
+    clean agent, then every attack × ε > 0 that both ran, with both crash rates, their
+    difference (this − other) and its Newcombe 95 % interval (``metrics.diff_proportions_ci``;
+    the two runs share no episode: different simulators, independent samples)."""
+    theirs = {(r["attack"], r["eps"]): r for r in other if r.get("same_as") is None}
+    out = []
+    for r in crash:
+        o = theirs.get((r["attack"], r["eps"]))
+        if r.get("same_as") is not None or o is None:
+            continue
+        d, lo, hi = metrics.diff_proportions_ci(r["crashes"], r["episodes"], o["crashes"],
+                                                o["episodes"])
+        out.append({"attack": r["attack"], "eps": r["eps"], "rate": r["rate"],
+                    "ci95": r["ci95"], "episodes": r["episodes"], "other_rate": o["rate"],
+                    "other_ci95": o["ci95"], "other_episodes": o["episodes"],
+                    "diff": d, "diff_ci95": [lo, hi], "holds_zero": bool(lo <= 0 <= hi),
+                    "mean_speed": r["mean_speed"], "other_mean_speed": o["mean_speed"]})
+    return out
 
 def write_outputs(cfg: SweepConfig, res: dict, rocs: dict, out: Path,
                   compare: dict | None = None) -> None:
@@ -665,6 +694,12 @@ def write_outputs(cfg: SweepConfig, res: dict, rocs: dict, out: Path,
     if res["operating_curves"]:
         files.write_csv(out / "operating_curves.csv", res["operating_curves"], CURVE_COLUMNS)
         figures.operating_curves(res["operating_curves"], out / "operating_curves.png")
+    if res.get("parity"):
+        flat = [{**p, **{f"{k}_{e}": p[k][i] for k in ("other_ci95", "diff_ci95")
+                         for i, e in enumerate(("lo", "hi"))}} for p in res["parity"]]
+        files.write_csv(out / "parity.csv", flat, PARITY_COLUMNS)
+        figures.crash_parity(res["crash_rate"], compare["crash_rate"], out / "crash_parity.png",
+                             res["meta"]["backend"], compare["meta"]["backend"])
     files.atomic_write(out / "REPORT.md", render_report(res, cfg, compare))
 
 
@@ -696,9 +731,19 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
         *tables.crash_table(res["crash_rate"], attacks_, eps), "",
         "![crash rate](crash_rate.png)", ""]
     if compare is not None:
-        lines += [(f"### Same sweep on {compare['meta']['backend']} "
+        other = compare["meta"]["backend"]
+        par = res.get("parity") or parity_rows(res["crash_rate"], compare["crash_rate"])
+        held = sum(p["holds_zero"] for p in par)
+        lines += [(f"### Same sweep on {other} "
                    f"({compare['meta']['episodes']} episodes per cell)"), "",
-                  *tables.crash_table(compare["crash_rate"], attacks_, eps), ""]
+                  *tables.crash_table(compare["crash_rate"], attacks_, eps), "",
+                  f"### Cell by cell: {m['backend']} − {other}", "",
+                  (f"Crash rates of the same policy under the same attacks in both runs "
+                   f"(no episode shared: independent samples); the difference with its "
+                   f"Newcombe 95 % interval. The interval holds 0 in {held} of {len(par)} "
+                   "cells; with no true difference about 1 in 20 would miss by chance."), "",
+                  *tables.parity_table(par, m["backend"], other), "",
+                  "![parity](crash_parity.png)", ""]
     if res["detection"]:
         at50 = {b["attack"]: b["eps50"] for b in res["breaking_point"]
                 if b["eps50"] is not None}
