@@ -216,7 +216,7 @@ def adaptive_pgd(
             raise ValueError("mode='features' needs z_ref, the clean profile to match")
         z_ref = jnp.asarray(z_ref, jnp.float32)
     else:
-        z_ref = jnp.zeros((n, 2 * policy.hidden_size), jnp.float32)
+        z_ref = jnp.zeros((n, policy.z_dim), jnp.float32)
     if key is None:
         key = jax.random.PRNGKey(0)
     return _attack(policy.logits, policy.hidden, score_fn, obs, target, eps,

@@ -70,7 +70,7 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
     return conds
 
 
-def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
+def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
                  keep_trajectory: bool = False):
     """``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots (pure:
     the caller jits it).
@@ -81,12 +81,10 @@ def make_step_fn(hidden: int, attack: attacks.AttackFn, keep_hidden: bool, monit
     ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
     the agent received."""
     monitors = monitors or {}
-    actor = Actor(hidden)
 
     def step_fn(params, obs, attack_id, t, eps, seeds, step, key):
         def model(x):
-            logits, z1, z2 = actor.apply({"params": params}, flatten_obs(x))
-            return logits, jnp.concatenate([z1, z2], axis=-1)
+            return actor.apply({"params": params}, flatten_obs(x))
 
         target = attacks.target_action(attack_id, t)
         row_keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(key, s), step))(seeds)
@@ -207,7 +205,7 @@ def run_conditions(
     blocks = row_blocks(cond_of, slot_in, block)
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
-    step_fn = jax.jit(make_step_fn(policy.hidden_size, attack, keep_hidden, monitors,
+    step_fn = jax.jit(make_step_fn(policy.actor, attack, keep_hidden, monitors,
                                    keep_trajectory))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
@@ -219,7 +217,7 @@ def run_conditions(
         book.track(name)
     book.track("sample_t", (), np.int64)
     if keep_hidden:
-        book.track("z_sample", (2 * policy.hidden_size,), np.float32)
+        book.track("z_sample", (policy.z_dim,), np.float32)
         book.track("obs_sample", envs.OBS_SHAPE, np.float32)
     if keep_trajectory:
         book.track("obs_seq", (envs.MAX_STEPS, *envs.OBS_SHAPE), np.float32, init=np.nan)

@@ -84,7 +84,7 @@ class GuardedPolicy:
     rho: float
 
     def score(self, obs: jax.Array) -> jax.Array:
-        return self.score_fn(self.policy.hidden(obs).reshape(-1, 2 * self.policy.hidden_size)
+        return self.score_fn(self.policy.hidden(obs).reshape(-1, self.policy.z_dim)
                              ).reshape(obs.shape[:-2])
 
     def alarm(self, obs: jax.Array) -> jax.Array:

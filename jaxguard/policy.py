@@ -27,32 +27,44 @@ SHIPPED_POLICY = Path(__file__).parent / "assets" / "policy.msgpack"
 OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]
 
 
-class Actor(nn.Module):
-    """obs (..., 20) -> (logits (..., A), z1 (..., H), z2 (..., H))."""
+# the latent layers' activations a checkpoint may name (SB3's Tanh and ReLU among them)
+ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu, "leaky_relu": nn.leaky_relu,
+               "silu": nn.silu, "gelu": nn.gelu, "sigmoid": nn.sigmoid}
 
-    hidden: int = 256
+
+class Actor(nn.Module):
+    """obs (..., 20) -> (logits (..., A), z (..., sum(layers))): z is every latent layer's
+    post-activation output, concatenated (the paper's z1 ‖ z2 for its two layers of 256)."""
+
+    layers: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
     num_actions: int = envs.NUM_ACTIONS
 
     @nn.compact
     def __call__(self, x):
         init = nn.initializers.orthogonal
-        z1 = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)), name="dense1")(x))
-        z2 = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)), name="dense2")(z1))
+        act = ACTIVATIONS[self.activation]
+        h, zs = x, []
+        for i, width in enumerate(self.layers):
+            h = act(nn.Dense(width, kernel_init=init(np.sqrt(2)), name=f"dense{i + 1}")(h))
+            zs.append(h)
         # A small last layer keeps the initial policy near uniform (PureJaxRL, CleanRL).
-        logits = nn.Dense(self.num_actions, kernel_init=init(0.01), name="logits")(z2)
-        return logits, z1, z2
+        logits = nn.Dense(self.num_actions, kernel_init=init(0.01), name="logits")(h)
+        return logits, jnp.concatenate(zs, axis=-1)
 
 
 class Critic(nn.Module):
     """obs (..., 20) -> value (...)."""
 
-    hidden: int = 256
+    layers: tuple[int, ...] = (256, 256)
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, x):
         init = nn.initializers.orthogonal
-        h = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)))(x))
-        h = nn.tanh(nn.Dense(self.hidden, kernel_init=init(np.sqrt(2)))(h))
+        h = x
+        for width in self.layers:
+            h = ACTIVATIONS[self.activation](nn.Dense(width, kernel_init=init(np.sqrt(2)))(h))
         return nn.Dense(1, kernel_init=init(1.0))(h)[..., 0]
 
 
@@ -62,13 +74,40 @@ def flatten_obs(obs: jax.Array) -> jax.Array:
 
 
 def init_params(key: jax.Array, hidden: int = 256) -> dict[str, Any]:
-    """Fresh ``{"actor": ..., "critic": ...}`` parameters."""
+    """Fresh ``{"actor": ..., "critic": ...}`` parameters of the paper's networks (two layers
+    of ``hidden`` tanh units each)."""
+    return init_params_for(key, {"hidden": hidden})
+
+
+def architecture(config: dict[str, Any]) -> dict[str, Any]:
+    """The networks a checkpoint config describes: ``layers`` (the actor's latent widths;
+    default two of ``hidden``), ``activation`` (default tanh), ``num_actions``, and
+    ``critic_layers`` (None: no critic, e.g. an imported Q-network)."""
+    hidden = int(config.get("hidden", 256))
+    layers = tuple(int(w) for w in config.get("layers", (hidden, hidden)))
+    activation = config.get("activation", "tanh")
+    if not layers or min(layers) < 1:
+        raise ValueError(f"layers must be one or more widths >= 1, got {list(layers)}")
+    if activation not in ACTIVATIONS:
+        raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got "
+                         f"{activation!r}")
+    critic = config.get("critic_layers", layers)
+    return {"layers": layers, "activation": activation,
+            "num_actions": int(config.get("num_actions", envs.NUM_ACTIONS)),
+            "critic_layers": None if critic is None else tuple(int(w) for w in critic)}
+
+
+def init_params_for(key: jax.Array, config: dict[str, Any]) -> dict[str, Any]:
+    """Fresh parameters of the networks ``config`` describes (:func:`architecture`)."""
+    arch = architecture(config)
     k_actor, k_critic = jax.random.split(key)
     dummy = jnp.zeros((1, OBS_DIM), jnp.float32)
-    return {
-        "actor": Actor(hidden).init(k_actor, dummy)["params"],
-        "critic": Critic(hidden).init(k_critic, dummy)["params"],
-    }
+    out = {"actor": Actor(arch["layers"], arch["activation"], arch["num_actions"]).init(
+        k_actor, dummy)["params"]}
+    if arch["critic_layers"] is not None:
+        out["critic"] = Critic(arch["critic_layers"], arch["activation"]).init(
+            k_critic, dummy)["params"]
+    return out
 
 
 def _check_obs(obs) -> None:
@@ -95,7 +134,19 @@ class Policy:
 
     @property
     def hidden_size(self) -> int:
+        """The width of PPO's layers (its training config's ``hidden``)."""
         return int(self.config.get("hidden", 256))
+
+    @property
+    def actor(self) -> Actor:
+        """The actor network (flax module) the parameters ``params["actor"]`` belong to."""
+        arch = architecture(self.config)
+        return Actor(arch["layers"], arch["activation"], arch["num_actions"])
+
+    @property
+    def z_dim(self) -> int:
+        """The width of the hidden state z (every latent layer, concatenated)."""
+        return int(sum(self.actor.layers))
 
     @property
     def env_config(self) -> dict[str, Any]:
@@ -105,7 +156,7 @@ class Policy:
     def _actor(self, obs):
         _check_obs(obs)
         x = flatten_obs(jnp.asarray(obs, jnp.float32))
-        return Actor(self.hidden_size).apply({"params": self.params["actor"]}, x)
+        return self.actor.apply({"params": self.params["actor"]}, x)
 
     def logits(self, obs: jax.Array) -> jax.Array:
         """obs (..., 5, 4) -> action logits (..., 5)."""
@@ -116,15 +167,18 @@ class Policy:
         return jnp.argmax(self.logits(obs), axis=-1).astype(jnp.int32)
 
     def hidden(self, obs: jax.Array) -> jax.Array:
-        """obs (..., 5, 4) -> z1 ‖ z2 (..., 2 * hidden), the post-tanh activations."""
-        _, z1, z2 = self._actor(obs)
-        return jnp.concatenate([z1, z2], axis=-1)
+        """obs (..., 5, 4) -> z = z1 ‖ z2 (..., z_dim), the latent layers' activations."""
+        return self._actor(obs)[1]
 
     def value(self, obs: jax.Array) -> jax.Array:
         """obs (..., 5, 4) -> critic value (...)."""
         _check_obs(obs)
+        if "critic" not in self.params:
+            raise ValueError("this policy has no critic (an imported Q-network)")
         x = flatten_obs(jnp.asarray(obs, jnp.float32))
-        return Critic(self.hidden_size).apply({"params": self.params["critic"]}, x)
+        arch = architecture(self.config)
+        return Critic(arch["critic_layers"], arch["activation"]).apply(
+            {"params": self.params["critic"]}, x)
 
 
 # --------------------------------------------------------------------------- checkpoints
@@ -181,9 +235,11 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
 
 
 def _from_bytes(data: bytes, config: dict[str, Any]) -> Policy:
-    template = jax.tree_util.tree_map(
-        np.asarray, init_params(jax.random.PRNGKey(0), int(config.get("hidden", 256)))
-    )
+    try:
+        template = jax.tree_util.tree_map(np.asarray,
+                                          init_params_for(jax.random.PRNGKey(0), config))
+    except ValueError as e:
+        raise ValueError(f"the config's network: {e}") from None
     try:
         raw = flax.serialization.msgpack_restore(data)
         params = flax.serialization.from_state_dict(template, raw)

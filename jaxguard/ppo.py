@@ -143,8 +143,8 @@ class Batch(NamedTuple):
 def actor_critic(params, obs, hidden: int = 256):
     """obs (..., 5, 4) -> (logits (..., A), value (...))."""
     x = policy_lib.flatten_obs(obs)
-    logits, _, _ = policy_lib.Actor(hidden).apply({"params": params["actor"]}, x)
-    value = policy_lib.Critic(hidden).apply({"params": params["critic"]}, x)
+    logits, _ = policy_lib.Actor((hidden, hidden)).apply({"params": params["actor"]}, x)
+    value = policy_lib.Critic((hidden, hidden)).apply({"params": params["critic"]}, x)
     return logits, value
 
 
