@@ -30,7 +30,7 @@ def main(argv=None) -> int:
     import jaxguard
 
     try:
-        policy = jaxguard.load_policy(None if cfg.policy == "shipped" else cfg.policy)
+        policy = jaxguard.load_policy(cfg.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file

@@ -26,7 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
         "2 cores (500 episodes of a good policy: about 8 minutes); envpool about 20k.",
         formatter_class=cli.HelpFormatter)
     p.add_argument("--policy", default="shipped",
-                   help="a .msgpack checkpoint, 'shipped', or a baseline: "
+                   help="a .msgpack checkpoint, 'shipped', sb3:PATH.zip (a Stable-Baselines3 "
+                   "agent), or a baseline: "
                    + ", ".join(rollouts.BASELINES))
     p.add_argument("--backend", default="envpool", choices=envs.BACKENDS,
                    help="simulator: envpool (fast C++ port) or highway-env (the reference)")
@@ -70,7 +71,7 @@ def main(argv=None) -> int:
     else:
         from jaxguard.policy import load_policy
 
-        config = load_policy(None if args.policy == "shipped" else args.policy).config
+        config = load_policy(args.policy).config
         try:
             seed_meta = seeds.check_policy(config, used, allow=args.allow_seed_overlap)
         except seeds.SeedOverlap as e:

@@ -122,7 +122,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     :func:`main` once the executor is up, so that an executor that cannot run leaves no
     folder behind)."""
     from jaxguard import load_policy
-    from jaxguard.policy import SHIPPED_POLICY
+    from jaxguard.policy import policy_file
 
     lists = {n: detector_words(parser, n.replace("_", "-"), getattr(args, n))
              for n in DETECTOR_FLAGS}
@@ -138,12 +138,11 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
             compare["crash_rate"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             parser.error(f"--compare {str(args.compare)!r} is not a readable results.json: {e}")
-    shipped = args.policy == "shipped"
     try:
-        policy = load_policy(None if shipped else args.policy)
+        policy = load_policy(args.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
-    sha = files.sha256(SHIPPED_POLICY if shipped else Path(args.policy).with_suffix(".msgpack"))
+    sha = files.sha256(policy_file(args.policy))
     theirs = (compare or {}).get("meta", {}).get("policy_sha256")
     if compare is not None and theirs != sha:
         parser.error(f"--compare {str(args.compare)!r} was made with another policy (sha256 "

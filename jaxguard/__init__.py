@@ -25,15 +25,16 @@ import importlib
 __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
-           "calibration", "attacks", "episodes", "adaptive", "guard", "rollouts", "campaign",
-           "executors", "ppo", "tables", "figures", "studies")
+           "calibration", "sb3", "attacks", "episodes", "adaptive", "guard", "rollouts",
+           "campaign", "executors", "ppo", "tables", "figures", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "detectors", "envs", "episodes", "executors", "figures", "files", "guard", "load_policy",
-           "metrics", "policy", "ppo", "progress", "rollouts", "seeds", "studies", "tables"]
+           "metrics", "policy", "ppo", "progress", "rollouts", "sb3", "seeds", "studies", "tables"]
 
 
 def load_policy(path=None):
-    """Load a policy checkpoint (``None``: the shipped policy). See ``jaxguard.policy``."""
+    """Load a policy: ``None`` or ``"shipped"`` (the shipped policy), a checkpoint path, or
+    ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent). See ``jaxguard.policy``."""
     from jaxguard.policy import load_policy as _load
 
     return _load(path)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +30,8 @@ OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]
 
 # the latent layers' activations a checkpoint may name (SB3's Tanh and ReLU among them)
 ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu, "leaky_relu": nn.leaky_relu,
-               "silu": nn.silu, "gelu": nn.gelu, "sigmoid": nn.sigmoid}
+               "silu": nn.silu, "gelu": partial(nn.gelu, approximate=False),  # torch's GELU
+               "sigmoid": nn.sigmoid}
 
 
 class Actor(nn.Module):
@@ -206,14 +208,20 @@ def save_policy(path: str | os.PathLike, params: dict[str, Any], config: dict[st
 
 
 def load_policy(path: str | os.PathLike | None = None) -> Policy:
-    """Load a policy checkpoint (None: the shipped policy). Raises a clear error when the
-    files are missing, unreadable, or hold parameters of the wrong structure."""
-    bin_path, json_path = _paths(SHIPPED_POLICY if path is None else path)
+    """Load a policy: None or ``"shipped"`` (the shipped policy), a jaxguard checkpoint
+    (``NAME.msgpack`` + ``NAME.json``), or ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent,
+    :mod:`jaxguard.sb3`). Raises a clear error when the files are missing, unreadable, or hold
+    parameters of the wrong structure."""
+    from jaxguard import sb3
+
+    if sb3.is_sb3(path):
+        return sb3.load(str(path))
+    bin_path, json_path = _paths(SHIPPED_POLICY if path in (None, "shipped") else path)
     for p in (bin_path, json_path):
         if not p.is_file():
             raise FileNotFoundError(
                 f"policy checkpoint {str(p)!r} not found: a checkpoint is NAME.msgpack "
-                "(flax serialization bytes) plus NAME.json (its config)"
+                "(flax serialization bytes) plus NAME.json (its config), or sb3:PATH.zip"
             )
     try:
         config = json.loads(json_path.read_text())
@@ -234,24 +242,45 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
         ) from None
 
 
-def _from_bytes(data: bytes, config: dict[str, Any]) -> Policy:
+def policy_file(spec: str | os.PathLike | None = None) -> Path:
+    """The file whose bytes name a policy (its sha256 goes into a run's results): the
+    shipped or given ``.msgpack``, or the SB3 zip."""
+    from jaxguard import sb3
+
+    if sb3.is_sb3(spec):
+        return sb3.zip_path(str(spec))
+    return _paths(SHIPPED_POLICY if spec in (None, "shipped") else spec)[0]
+
+
+def _template(config: dict[str, Any]):
     try:
-        template = jax.tree_util.tree_map(np.asarray,
-                                          init_params_for(jax.random.PRNGKey(0), config))
+        return jax.tree_util.tree_map(np.asarray,
+                                      init_params_for(jax.random.PRNGKey(0), config))
     except ValueError as e:
         raise ValueError(f"the config's network: {e}") from None
-    try:
-        raw = flax.serialization.msgpack_restore(data)
-        params = flax.serialization.from_state_dict(template, raw)
-        shapes_ok = jax.tree_util.tree_all(
-            jax.tree_util.tree_map(lambda a, b: np.shape(a) == np.shape(b), template, params)
-        )
-    except Exception as e:  # noqa: BLE001 (msgpack and flax raise many types for bad bytes)
-        raise ValueError(str(e)) from None
-    if not shapes_ok:
+
+
+def policy_from_params(params: dict[str, Any], config: dict[str, Any]) -> Policy:
+    """A :class:`Policy` of ``params`` (NumPy or JAX arrays), checked against the networks
+    ``config`` describes (same tree, same shapes; ValueError otherwise)."""
+    template = _template(config)
+    same_tree = (jax.tree_util.tree_structure(template)
+                 == jax.tree_util.tree_structure(params))
+    if not same_tree or not jax.tree_util.tree_all(jax.tree_util.tree_map(
+            lambda a, b: np.shape(a) == np.shape(b), template, params)):
         raise ValueError("parameter shapes differ from the config's network")
     params = jax.tree_util.tree_map(lambda a: jnp.asarray(a, jnp.float32), params)
     return Policy(params=params, config=config)
+
+
+def _from_bytes(data: bytes, config: dict[str, Any]) -> Policy:
+    template = _template(config)
+    try:
+        raw = flax.serialization.msgpack_restore(data)
+        params = flax.serialization.from_state_dict(template, raw)
+    except Exception as e:  # noqa: BLE001 (msgpack and flax raise many types for bad bytes)
+        raise ValueError(str(e)) from None
+    return policy_from_params(params, config)
 
 
 def policy_to_bytes(policy: Policy) -> tuple[bytes, str]:

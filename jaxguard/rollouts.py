@@ -176,7 +176,7 @@ def make_actor(spec: str, seed: int = 0) -> tuple[ActFn, str]:
     from jaxguard.policy import load_policy
 
     try:
-        policy = load_policy(None if spec == "shipped" else spec)
+        policy = load_policy(spec)
     except FileNotFoundError as e:
         raise FileNotFoundError(f"{e}; the other choices: 'shipped', "
                                 f"{', '.join(BASELINES)}") from None

@@ -21,7 +21,7 @@ PKG = ROOT / "jaxguard"
 
 LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
-        "calibration"),
+        "calibration", "sb3"),
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "executors", "ppo"),
     3: ("tables", "figures"),

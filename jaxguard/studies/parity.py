@@ -163,8 +163,7 @@ def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed
     if name == "agent":
         from jaxguard import policy as policy_lib
 
-        path = policy_lib.SHIPPED_POLICY if agent_spec == "shipped" else Path(agent_spec)
-        tag = "agent-" + files.sha256(Path(path).with_suffix(".msgpack"))[:12]
+        tag = "agent-" + files.sha256(policy_lib.policy_file(agent_spec))[:12]
     return f"{tag}_{backend}_n{n}_slots{slots}_seed{seed}.npz"
 
 

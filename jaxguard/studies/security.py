@@ -85,7 +85,7 @@ class SecurityConfig:
     40 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."""
 
     policy: str = "shipped"
-    """policy checkpoint or 'shipped'"""
+    """policy checkpoint, 'shipped', or sb3:PATH.zip (a Stable-Baselines3 agent)"""
     detectors: tuple[str, ...] = ("ABOD", "CBLOF", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA")
     """detectors to attack: any with a differentiable jax score (jaxguard.detectors.DIFFERENTIABLE)
     or a surrogate (SURROGATE). FeatureBagging's gradient steps cost ten LOFs (about 15 minutes

@@ -90,9 +90,11 @@ class SweepConfig:
     ``meta.config``), plus ``workers`` and ``allow_seed_overlap``, which change no number."""
 
     policy: str = "shipped"
-    """policy checkpoint (.msgpack with its .json) or 'shipped'"""
+    """policy checkpoint (.msgpack with its .json), 'shipped', or sb3:PATH.zip (a
+    Stable-Baselines3 PPO/A2C/DQN MlpPolicy, pip install -e ".[sb3]")"""
     policy_sha256: str = ""
-    """SHA-256 of the policy's .msgpack: names the exact weights in the cache identity"""
+    """SHA-256 of the policy's .msgpack (or SB3 zip): names the exact weights in the cache
+    identity"""
     backend: str = "envpool"
     """simulator: envpool (fast C++ port) or highway-env (the reference)"""
     episodes: int = 1000
