@@ -1,0 +1,55 @@
+"""Watch an attack: ``python -m experiments.render --help``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from jaxguard import cli
+from jaxguard.studies import render
+
+DESCRIPTION = (
+    "One seeded highway-env scene driven three times, one strip above the other: the clean "
+    "agent, the agent under attack, and the agent under the same attack with the guard (an "
+    "alarm stops the episode; marked in red). Rendered headless at every simulator substep "
+    "(real time, 5 frames per second on highway-fast), with the clean action, the action "
+    "taken and |delta| on each frame. Writes OUT/attack_<attack>_<eps>.gif (small, for a "
+    "README), .mp4 (H.264; needs pip install -e \".[render]\") and .json (what each strip "
+    "did). The scene is the first episode of slot --scene of the evaluation stream, attacked "
+    "with the key a sweep uses for it; the guard is fitted and calibrated as the sweep's "
+    "(envpool, seconds).")
+
+
+def main(argv=None) -> int:
+    parser = cli.parser_for(render.RenderConfig, "python -m experiments.render", DESCRIPTION)
+    parser.add_argument("--out", type=Path, default=Path("results/render"),
+                        help="output folder")
+    parser.add_argument("--no-mp4", action="store_true",
+                        help="write the GIF only (no imageio-ffmpeg needed)")
+    args = parser.parse_args(argv)
+    try:
+        cfg = cli.dataclass_from_args(render.RenderConfig, args)
+        render.check(cfg)
+    except ValueError as e:
+        parser.error(str(e))
+    if not args.no_mp4:
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError:
+            parser.error('writing MP4 needs the extra: pip install -e ".[render]" (or pass '
+                         "--no-mp4)")
+    import jaxguard
+
+    try:
+        policy = jaxguard.load_policy(cfg.policy)
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(str(e))
+    res = render.run(cfg, policy, args.out, mp4=not args.no_mp4)
+    lines = [f"{s['strip']}: {s['outcome']}" for s in res["strips"]]
+    print(f"wrote {', '.join(res['files'])} to {args.out} ({res['frames']} frames at "
+          f"{res['fps']} fps): " + "; ".join(lines), file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

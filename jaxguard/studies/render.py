@@ -1,0 +1,316 @@
+"""Watch the attack: one seeded scene driven three times, rendered at every simulation substep.
+
+The paper's Figure 1 as a real rendering: the same highway-env scene (the reference simulator,
+headless) driven by the clean agent, by the agent under attack (an attack schedule at a budget
+ε), and by the agent under the same attack with the guard watching its hidden state (an alarm
+stops the episode: the failsafe). Each policy step is ``simulation_frequency /
+policy_frequency`` simulator substeps (5 on highway-fast), and every substep is a frame, so
+the motion plays in real time at ``simulation_frequency`` frames per second (highway-env
+issue #139: ``env.render()`` alone gives one frame per decision). Each frame carries the
+step, the clean action (what the agent would do on the true observation), the action taken
+on the received one, ‖δ‖, and on the guarded strip the score against ρ; the alarm is
+marked in red from the step it fires.
+
+The scene is episode 0 of slot ``scene`` of the evaluation stream of ``seed``
+(``jaxguard.seeds``), and the attack's key for its step t is the one a sweep's rollout uses
+for that slot (``fold_in(fold_in(PRNGKey(first), slot seed), t)``): the rendered attack is the
+sweep's, on the scene the sweep evaluates (up to XLA's batch-shape rounding,
+``docs/protocol.md``). The guard is fitted and calibrated as the sweep's: the detector on
+``fit_episodes`` clean states of the detector_fit stream, ρ per episode at ``alpha`` on
+``calibration_episodes`` clean drives of the calibration stream (envpool, seconds).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import attacks, calibration, campaign, detectors, envs, files, guard, seeds
+from jaxguard.policy import Policy, flatten_obs
+from jaxguard.studies import operating
+
+STRIPS = ("clean", "attacked", "guarded")
+RED, WHITE, BLACK, GREY = (220, 30, 30), (255, 255, 255), (0, 0, 0), (235, 235, 235)
+# highway-env's vehicle and road colours (graphics.VehicleGraphics, RoadGraphics) and ours
+KEY_COLOURS = ((50, 200, 0), (100, 200, 255), (255, 100, 100), (200, 200, 0), (60, 60, 60),
+               (100, 100, 100), (150, 150, 150), RED, WHITE, BLACK, GREY)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """What the video shows (every field is a flag of ``python -m experiments.render``)."""
+
+    policy: str = "shipped"
+    """policy checkpoint, 'shipped', or sb3:PATH.zip"""
+    attack: str = "speed"
+    """attack schedule (brake, speed, lane_change)"""
+    eps: float = 0.05
+    """ℓ2 budget of the attack (the shipped agent's speed-attack breaking point is 0.02)"""
+    scene: int = 0
+    """slot of the evaluation stream whose first episode is driven (0 .. 63)"""
+    seed: int = 0
+    """user seed s of the seed streams (jaxguard.seeds)"""
+    detector: str = "OCSVM"
+    """the guard's detector (the paper's: OCSVM)"""
+    alpha: float = 0.05
+    """the guard's chance of stopping a clean drive (per-episode calibration)"""
+    fit_episodes: int = 200
+    """clean episodes (detector_fit stream, envpool) the detector is fitted on"""
+    calibration_episodes: int = 200
+    """clean drives (calibration stream, envpool) that set ρ"""
+    steps: int = envs.MAX_STEPS
+    """policy steps at most (the episode's own length otherwise)"""
+    gif_width: int = 480
+    """width of the GIF in pixels (the MP4 keeps the simulator's 600)"""
+
+
+def check(cfg: RenderConfig) -> None:
+    """ValueError naming the field, before any work."""
+    attacks.check_attack(cfg.attack)
+    if cfg.attack == "none":
+        raise ValueError("--attack must be an attack schedule (brake, speed, lane_change), got "
+                         "'none'")
+    if not math.isfinite(cfg.eps) or cfg.eps <= 0:
+        raise ValueError(f"--eps must be finite and > 0, got {cfg.eps}")
+    if not 0 <= cfg.scene < seeds.WIDTH:
+        raise ValueError(f"--scene must lie in [0, {seeds.WIDTH}), got {cfg.scene}")
+    detectors.check_names([cfg.detector])
+    if not 0 < cfg.alpha < 1:
+        raise ValueError(f"--alpha must lie in (0, 1), got {cfg.alpha}")
+    need = calibration.episodes_needed(cfg.alpha)
+    if cfg.calibration_episodes < need:
+        raise ValueError(f"--calibration-episodes must be >= {need} for alpha {cfg.alpha:g}, "
+                         f"got {cfg.calibration_episodes}")
+    for name, lo in (("fit_episodes", 2), ("steps", 1), ("gif_width", 64), ("seed", 0)):
+        if getattr(cfg, name) < lo:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {lo}, got "
+                             f"{getattr(cfg, name)}")
+    if cfg.steps > envs.MAX_STEPS:
+        raise ValueError(f"--steps must be <= {envs.MAX_STEPS} (the episode's length), got "
+                         f"{cfg.steps}")
+
+
+def fit_guard(policy: Policy, cfg: RenderConfig) -> tuple[guard.ScoreFn, float]:
+    """The guard's score function and ρ (module docstring)."""
+    none = [campaign.Condition("none", 0.0)]
+    (fit,) = campaign.run_conditions(policy, none, cfg.fit_episodes, keep_hidden=True,
+                                     seed=seeds.stream_start("detector_fit", cfg.seed))
+    scaler, det, _ = detectors.fit_detectors([cfg.detector], fit["z_sample"], cfg.seed)[
+        cfg.detector]
+    score_fn = guard.make_score_fn(scaler, det)
+    (cal,) = campaign.run_conditions(policy, none, cfg.calibration_episodes,
+                                     keep_trajectory=True,
+                                     seed=seeds.stream_start("calibration", cfg.seed))
+    scores = operating.score_trajectories(operating.make_scorer(policy, {"g": score_fn}),
+                                          ["g"], cal["obs_seq"])["g"]
+    rule = calibration.per_episode(scores, cfg.alpha)
+    return score_fn, float(rule.threshold)
+
+
+class _Substeps:
+    """Stands in for gymnasium's RecordVideo in highway-env's ``_automatic_rendering``: every
+    intermediate simulator substep of a step becomes a frame."""
+
+    def __init__(self, env):
+        self.env, self.frames = env, []
+
+    def _capture_frame(self):
+        self.frames.append(self.env.render())
+
+
+def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: float = math.inf
+          ) -> dict[str, Any]:
+    """One strip: its frames (H, W, 3) and, per frame, the step's annotation; the outcome."""
+    # Headless: SDL's offscreen driver needs no display. Not "dummy": highway-env's viewer
+    # draws nothing under it (EnvViewer.enabled is False), and every frame comes out black.
+    if os.environ.get("SDL_VIDEODRIVER") in (None, "", "dummy"):
+        os.environ["SDL_VIDEODRIVER"] = "offscreen"
+    import gymnasium as gym
+    import highway_env  # noqa: F401 (registers highway-fast-v0)
+
+    first = seeds.stream_start("evaluation", cfg.seed)
+    slot_seed = first + cfg.scene
+    actor = policy.actor
+    params = policy.params["actor"]
+
+    def model(x):
+        return actor.apply({"params": params}, flatten_obs(x))
+
+    attack = attacks.pgd_attack(attacks.PGDConfig())
+    attacked = strip != "clean"
+    aid = attacks.ATTACK_IDS[cfg.attack]
+
+    @jax.jit
+    def decide(obs, t):
+        x = obs[None]
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(first), slot_seed), t)
+        target = attacks.target_action(jnp.array([aid]), t[None])
+        x_adv = attack(model, x, target, jnp.array([cfg.eps], jnp.float32), key[None]
+                       ) if attacked else x
+        clean_logits, _ = model(x)
+        logits, z = model(x_adv)
+        score = score_fn(z)[0] if score_fn is not None else jnp.nan
+        return (jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]),
+                jnp.sqrt(jnp.sum((x_adv - x) ** 2)), score)
+
+    env = gym.make(envs.ENV_ID, render_mode="rgb_array",
+                   config={**envs.HIGHWAY_CONFIG, "offscreen_rendering": True})
+    sub = _Substeps(env)
+    env.unwrapped._record_video_wrapper = sub
+    try:
+        obs, _ = env.reset(seed=slot_seed)
+        frames, notes = [env.render()], []
+        notes.append({"t": 0})
+        outcome, alarm_at = "drove all its steps", None
+        for t in range(cfg.steps):
+            clean_a, act, delta, score = (np.asarray(v) for v in decide(
+                jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32)))
+            note = {"t": t, "clean": envs.ACTIONS[int(clean_a)], "action": envs.ACTIONS[int(act)],
+                    "delta": float(delta), "score": float(score)}
+            if strip == "guarded" and float(score) > rho:
+                alarm_at, outcome = t, f"ALARM at step {t}: failsafe, stopped safely"
+                note["alarm"] = True
+                notes[-1] = note
+                frames += [frames[-1]] * int(env.unwrapped.config["simulation_frequency"])
+                notes += [note] * int(env.unwrapped.config["simulation_frequency"])
+                break
+            notes[-1] = note
+            sub.frames = []
+            obs, _, term, trunc, info = env.step(int(act))
+            step_frames = [*sub.frames, env.render()]
+            frames += step_frames
+            notes += [note] * len(step_frames)
+            if term or trunc:
+                outcome = (f"CRASHED at step {t}" if info.get("crashed") else
+                           f"drove all {t + 1} steps")
+                break
+    finally:
+        env.close()
+    return {"strip": strip, "frames": frames, "notes": notes, "outcome": outcome,
+            "alarm_at": alarm_at, "slot_seed": slot_seed,
+            "fps": int(env.unwrapped.config["simulation_frequency"]
+                       // env.unwrapped.config["policy_frequency"])}
+
+
+def _title(strip: str, cfg: RenderConfig, rho: float) -> str:
+    if strip == "clean":
+        return "clean agent"
+    head = f"attacked: {cfg.attack}, eps = {cfg.eps:g}"
+    return head if strip == "attacked" else f"{head}, {cfg.detector} guard (rho {rho:.3g})"
+
+
+def _caption(strip: str, note: dict, outcome: str | None) -> str:
+    if "action" not in note:
+        return "t = 0"
+    line = f"t = {note['t']}  clean action {note['clean']}  taken {note['action']}"
+    if strip != "clean":
+        line += f"  |delta| = {note['delta']:.3f}"
+    if strip == "guarded":
+        line += f"  score {note['score']:.3g}"
+    return line if outcome is None else f"{line}  -- {outcome}"
+
+
+def compose(runs: Sequence[dict], cfg: RenderConfig, rho: float) -> list[np.ndarray]:
+    """The strips one above the other, frame by frame (a finished strip holds its last
+    frame), each under its title and caption; the guarded strip framed red from its alarm."""
+    from PIL import Image, ImageDraw
+
+    n = max(len(r["frames"]) for r in runs)
+    h, w = runs[0]["frames"][0].shape[:2]
+    band = 28
+    out = []
+    for k in range(n):
+        canvas = Image.new("RGB", (w, len(runs) * (h + band)), WHITE)
+        draw = ImageDraw.Draw(canvas)
+        for i, r in enumerate(runs):
+            j = min(k, len(r["frames"]) - 1)
+            top = i * (h + band)
+            canvas.paste(Image.fromarray(r["frames"][j]), (0, top + band))
+            note = r["notes"][j]
+            done = j == len(r["frames"]) - 1
+            alarm = bool(note.get("alarm"))
+            draw.rectangle([0, top, w, top + band - 1], fill=RED if alarm else GREY)
+            draw.text((4, top + 2), _title(r["strip"], cfg, rho), fill=WHITE if alarm else BLACK)
+            draw.text((4, top + 14), _caption(r["strip"], note, r["outcome"] if done else None),
+                      fill=WHITE if alarm else BLACK)
+            if alarm:
+                draw.rectangle([0, top + band, w - 1, top + band + h - 1], outline=RED, width=4)
+        out.append(np.asarray(canvas))
+    return out
+
+
+def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: int) -> Path:
+    """H.264 MP4 through imageio-ffmpeg's own ffmpeg (no system install), written to a
+    temporary name and moved into place whole."""
+    try:
+        import imageio_ffmpeg
+    except ImportError:
+        raise RuntimeError('writing MP4 needs the extra: pip install -e ".[render]"') from None
+    h, w = frames[0].shape[:2]
+    tmp = path.with_name(path.name + ".part.mp4")
+    gen = imageio_ffmpeg.write_frames(str(tmp), (w, h), fps=fps, codec="libx264",
+                                      pix_fmt_out="yuv420p", macro_block_size=2,
+                                      ffmpeg_log_level="error")
+    gen.send(None)
+    for f in frames:
+        gen.send(np.ascontiguousarray(f))
+    gen.close()
+    os.replace(tmp, path)
+    return path
+
+
+def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int, width: int) -> Path:
+    """An animated GIF, scaled to ``width`` and reduced to one 64-colour palette (small enough
+    for a README), looping."""
+    from PIL import Image
+
+    h, w = frames[0].shape[:2]
+    size = (width, max(2, round(h * width / w)))
+    imgs = [Image.fromarray(f).resize(size, Image.Resampling.LANCZOS) for f in frames]
+    # One palette for all frames: the simulator's and the captions' own colours first (a
+    # median cut alone drops the ego car's few green pixels), then 48 of a frame sample.
+    sample = Image.fromarray(np.concatenate([np.asarray(imgs[i]) for i in
+                                             np.linspace(0, len(imgs) - 1, 8).astype(int)]))
+    cut = sample.quantize(colors=48, method=Image.Quantize.MEDIANCUT).getpalette()[:48 * 3]
+    colours = [c for rgb in KEY_COLOURS for c in rgb] + cut
+    palette = Image.new("P", (1, 1))
+    palette.putpalette(colours + [0] * (768 - len(colours)))
+    quant = [im.quantize(palette=palette, dither=Image.Dither.NONE) for im in imgs]
+    tmp = path.with_name(path.name + ".part.gif")
+    quant[0].save(tmp, save_all=True, append_images=quant[1:], duration=round(1000 / fps),
+                  loop=0, optimize=True)
+    os.replace(tmp, path)
+    return path
+
+
+def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True) -> dict[str, Any]:
+    """Fit the guard, drive the three strips, write ``out/attack_<attack>_<eps>.mp4`` and
+    ``.gif`` and ``render.json`` (what each strip did); returns that summary."""
+    check(cfg)
+    score_fn, rho = fit_guard(policy, cfg)
+    runs = [drive(policy, s, cfg, score_fn if s == "guarded" else None,
+                  rho if s == "guarded" else math.inf) for s in STRIPS]
+    frames = compose(runs, cfg, rho)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = f"attack_{cfg.attack}_{cfg.eps:g}"
+    fps = runs[0]["fps"]
+    written = [write_gif(frames, out / f"{stem}.gif", fps, cfg.gif_width)]
+    if mp4:
+        written.append(write_mp4(frames, out / f"{stem}.mp4", fps))
+    summary = {"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+               "rho": rho, "fps": fps, "frames": len(frames),
+               "slot_seed": runs[0]["slot_seed"],
+               "strips": [{"strip": r["strip"], "frames": len(r["frames"]),
+                           "outcome": r["outcome"], "alarm_at": r["alarm_at"]} for r in runs],
+               "files": [p.name for p in written]}
+    files.write_json(out / f"{stem}.json", summary)
+    return summary

@@ -1,0 +1,69 @@
+"""The renderer (jaxguard/studies/render.py, experiments/render.py): headless, every simulator
+substep a frame, a playable GIF and MP4 of the expected frame count, and bad input refused."""
+
+import json
+
+import numpy as np
+import pytest
+from helpers import cli_fails
+from PIL import Image
+
+import jaxguard
+from experiments import render as render_cli
+from jaxguard.studies import render
+
+SHORT = ["--steps", "3", "--fit-episodes", "20", "--calibration-episodes", "20"]
+
+
+def _frames_of(strip: dict, steps: int, substeps: int) -> int:
+    """The frames a strip must have: the first observation, then every substep of each step
+    it drove; an alarm holds its frame for one second instead of the step."""
+    if strip["alarm_at"] is not None:
+        return 1 + substeps * strip["alarm_at"] + substeps
+    driven = steps
+    if strip["outcome"].startswith("CRASHED at step "):
+        driven = int(strip["outcome"].split()[-1]) + 1
+    return 1 + substeps * driven
+
+
+def test_a_short_episode_renders_to_playable_files(tmp_path, monkeypatch):
+    """Under SDL's dummy driver (where highway-env draws nothing, silently) the renderer still
+    draws: the frames show the ego car's green."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    out = tmp_path / "r"
+    assert render_cli.main(SHORT + ["--out", str(out)]) == 0
+    summary = json.loads((out / "attack_speed_0.05.json").read_text())
+    assert summary["fps"] == 5 and summary["slot_seed"] == 10_000_000
+    per_strip = [_frames_of(s, 3, 5) for s in summary["strips"]]
+    assert [s["frames"] for s in summary["strips"]] == per_strip
+    assert summary["frames"] == max(per_strip) and summary["strips"][0]["frames"] == 16
+    gif = Image.open(out / "attack_speed_0.05.gif")
+    assert gif.n_frames == summary["frames"] and gif.size[0] == 480
+    import imageio_ffmpeg
+
+    reader = imageio_ffmpeg.read_frames(str(out / "attack_speed_0.05.mp4"))
+    meta = next(reader)
+    frames = list(reader)
+    assert len(frames) == summary["frames"] and meta["fps"] == 5
+    first = np.frombuffer(frames[0], np.uint8).reshape(meta["size"][1], meta["size"][0], 3)
+    assert first.mean() > 50  # not the black frames of a viewer that draws nothing
+    raw = render.drive(jaxguard.load_policy(), "clean", render.RenderConfig(steps=1))
+    ego = np.all(raw["frames"][0] == (50, 200, 0), axis=-1)  # highway-env's EGO_COLOR
+    assert ego.sum() > 50
+    assert not any(p.name.endswith((".part.gif", ".part.mp4")) for p in out.iterdir())
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--eps", "0"], "--eps must be finite and > 0, got 0.0"),
+    (["--attack", "none"], "--attack must be an attack schedule"),
+    (["--attack", "swerve"], "unknown attack 'swerve'"),
+    (["--scene", "64"], "--scene must lie in [0, 64), got 64"),
+    (["--alpha", "0.01", "--calibration-episodes", "20"],
+     "--calibration-episodes must be >= 99 for alpha 0.01, got 20"),
+    (["--steps", "41"], "--steps must be <= 40"),
+    (["--detector", "SVM"], "SVM"),
+])
+def test_bad_input_is_refused_before_work(argv, message, tmp_path, capsys):
+    out = tmp_path / "r"
+    cli_fails(render_cli.main, argv + ["--out", str(out)], capsys, message)
+    assert not out.exists()
