@@ -67,3 +67,28 @@ def test_bad_input_is_refused_before_work(argv, message, tmp_path, capsys):
     out = tmp_path / "r"
     cli_fails(render_cli.main, argv + ["--out", str(out)], capsys, message)
     assert not out.exists()
+
+
+def test_the_sweep_embeds_one_rendering_per_attack(tmp_path):
+    """``--render-eps``: a GIF per attack under OUT/render, guarded by the sweep's own first
+    guard detector at its per-episode ρ, embedded in REPORT.md; no number moves."""
+    from experiments import sweep as sweep_cli
+
+    small = ["--episodes", "2", "--clean-episodes", "4", "--train-samples", "6", "--eps",
+             "0,1", "--attacks", "speed,brake", "--slots", "2", "--detectors", "none",
+             "--guard-detectors", "KNN", "--calibration-episodes", "20", "--no-progress"]
+    plain, rendered = tmp_path / "plain", tmp_path / "rendered"
+    assert sweep_cli.main(small + ["--out", str(plain)]) == 0
+    assert sweep_cli.main(small + ["--out", str(rendered), "--render-eps", "1"]) == 0
+    res = json.loads((rendered / "results.json").read_text())
+    assert [r["attack"] for r in res["renders"]] == ["speed", "brake"]
+    report = (rendered / "REPORT.md").read_text()
+    for r in res["renders"]:
+        assert Image.open(rendered / r["gif"]).n_frames > 1
+        assert f"]({r['gif']})" in report
+        assert r["rho"] == pytest.approx(next(
+            g["rho"] for g in res["guarded"] if g["detector"] == "KNN"
+            and g["calibration"] == "per_episode" and g["target"] == 0.05))
+    base = json.loads((plain / "results.json").read_text())
+    for key in ("crash_rate", "guarded", "breaking_point"):
+        assert res[key] == base[key]

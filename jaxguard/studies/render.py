@@ -291,11 +291,13 @@ def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int, width: int) ->
     return path
 
 
-def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True) -> dict[str, Any]:
-    """Fit the guard, drive the three strips, write ``out/attack_<attack>_<eps>.mp4`` and
-    ``.gif`` and ``render.json`` (what each strip did); returns that summary."""
+def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
+        guard_fn: tuple[guard.ScoreFn, float] | None = None) -> dict[str, Any]:
+    """Fit the guard (or take ``guard_fn = (score_fn, rho)``, e.g. a sweep's), drive the three
+    strips, write ``out/attack_<attack>_<eps>.gif`` (and ``.mp4``) and ``.json`` (what each
+    strip did); returns that summary."""
     check(cfg)
-    score_fn, rho = fit_guard(policy, cfg)
+    score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
     runs = [drive(policy, s, cfg, score_fn if s == "guarded" else None,
                   rho if s == "guarded" else math.inf) for s in STRIPS]
     frames = compose(runs, cfg, rho)

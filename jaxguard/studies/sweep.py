@@ -51,6 +51,7 @@ import numpy as np
 
 from jaxguard import (
     attacks,
+    calibration,
     detectors,
     envs,
     executors,
@@ -159,6 +160,10 @@ class SweepConfig:
     curve_eps: tuple[float, ...] = (0.5, 3.0)
     """budgets of the operating curves (every detector, per-episode alpha swept from 0.005 to
     0.5); those not in eps are skipped"""
+    render_eps: float | None = field(default=None, compare=False)
+    """also render one scene per attack at this budget (python -m experiments.render: clean,
+    attacked, guarded by the first guard detector at per-episode alpha 0.05) and embed the
+    GIFs in REPORT.md; none: no rendering. Changes no number"""
     block: int | None = None
     """env slots per unit of work: each condition's slots run in blocks of this many, one
     jitted call per block, and an executor may run every condition × block apart (units
@@ -214,7 +219,7 @@ class SweepConfig:
         """What the results depend on (workers, the overlap permission and progress bars do
         not), as JSON values."""
         d = dataclasses.asdict(self)
-        for k in ("workers", "allow_seed_overlap", "executor", "ray_address"):
+        for k in ("workers", "allow_seed_overlap", "executor", "ray_address", "render_eps"):
             d.pop(k)
         if d["block"] is None:  # as before blocks existed: older folders still resume
             d.pop("block")
@@ -287,6 +292,15 @@ def validate(cfg: SweepConfig) -> SweepConfig:
     if cfg.needs_clean_stage and cfg.train_samples < 2:
         raise ConfigError("train_samples", f" must be >= 2 (the detectors' training episodes), "
                           f"got {cfg.train_samples}")
+    if cfg.render_eps is not None:
+        if not math.isfinite(cfg.render_eps) or cfg.render_eps <= 0:
+            raise ConfigError("render_eps", f" must be finite and > 0, got {cfg.render_eps}")
+        if not cfg.guard_detectors:
+            raise ConfigError("render_eps", " needs a guard detector (--guard-detectors) for "
+                              "the guarded strip")
+        if cfg.calibration_episodes < calibration.episodes_needed(0.05):
+            raise ConfigError("render_eps", " needs --calibration-episodes >= "
+                              f"{calibration.episodes_needed(0.05)} (the guard's alpha 0.05)")
     if cfg.detectors and (cfg.detect_eps not in cfg.eps or cfg.detect_eps == 0):
         raise ConfigError("detect_eps", f" {cfg.detect_eps:g} must be one of the budgets > 0 in "
                           f"eps ({','.join(f'{e:g}' for e in cfg.eps)})")
@@ -495,6 +509,11 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             curves += operating.operating_curves(d, by_cell["calibration"], by_cell[CLEAN],
                                                  curve_cells, crashed, by_cell)
         timings["guards"] = time.time() - t0
+    renders = []
+    if cfg.render_eps is not None:
+        t0 = time.time()
+        renders = render_attacks(cfg, policy, fitted, scores, out / "render")
+        timings["render"] = time.time() - t0
     breaking = [operating.breaking_point(a, crash, extra_crash, detection_rows + extra_detection,
                                          guard_rows + extra_guard_rows) for a in cfg.attacks]
     meta = {
@@ -524,6 +543,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
     }
     res = {"meta": meta, "crash_rate": crash, "breaking_point": breaking,
            "detection": detection_rows, "guarded": guard_rows, "operating_curves": curves}
+    if renders:
+        res["renders"] = renders
     if compare is not None:  # parity of the attacked rollouts with the other backend's sweep
         cm = compare["meta"]
         meta["compare"] = {"backend": cm.get("backend"), "episodes": cm.get("episodes"),
@@ -649,6 +670,36 @@ LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
 
 
 
+def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Path
+                   ) -> list[dict]:
+    """One rendered scene per attack at ``cfg.render_eps`` (:mod:`jaxguard.studies.render`),
+    guarded by the first guard detector with its per-episode ρ at α = 0.05 from the sweep's
+    own calibration scores; GIFs always, MP4s when imageio-ffmpeg is installed."""
+    from jaxguard.studies import render
+
+    try:
+        import imageio_ffmpeg  # noqa: F401
+        mp4 = True
+    except ImportError:
+        mp4 = False
+        _log('render: GIFs only (MP4 needs pip install -e ".[render]")')
+    d = cfg.guard_detectors[0]
+    rule = calibration.per_episode(scores["calibration"][d], 0.05)
+    scaler, det, _ = fitted[d]
+    guard_fn = (guard.make_score_fn(scaler, det), float(rule.threshold))
+    out_rows = []
+    for a in cfg.attacks:
+        rc = render.RenderConfig(policy=cfg.policy, attack=a, eps=float(cfg.render_eps),
+                                 seed=cfg.seed, detector=d, alpha=0.05)
+        summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn)
+        _log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
+            f"{s['strip']} {s['outcome']}" for s in summary["strips"]))
+        out_rows.append({"attack": a, "eps": float(cfg.render_eps), "detector": d,
+                         "rho": summary["rho"], "gif": f"render/{summary['files'][0]}",
+                         "strips": summary["strips"]})
+    return out_rows
+
+
 def parity_rows(crash: Sequence[dict], other: Sequence[dict]) -> list[dict]:
     """Cell by cell against the same sweep elsewhere (``other``: its ``crash_rate`` rows): the
     clean agent, then every attack × ε > 0 that both ran, with both crash rates, their
@@ -732,6 +783,17 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
          "is the clean run."), "",
         *tables.crash_table(res["crash_rate"], attacks_, eps), "",
         "![crash rate](crash_rate.png)", ""]
+    if res.get("renders"):
+        lines += [f"## What the attack does (ε = {res['renders'][0]['eps']:g}, rendered)", "",
+                  ("The first episode of slot 0 of the evaluation stream on highway-env, driven "
+                   "three times, every simulator substep a frame: clean, under attack, and "
+                   f"under attack with the {res['renders'][0]['detector']} guard (per-episode "
+                   "ρ at α = 5 %; an alarm stops the episode). `python -m experiments.render` "
+                   "makes any other scene."), ""]
+        for r in res["renders"]:
+            outcomes = "; ".join(f"{s['strip']}: {s['outcome']}" for s in r["strips"])
+            lines += [f"**{r['attack']}**: {outcomes}.", "",
+                      f"![{r['attack']} at ε = {r['eps']:g}]({r['gif']})", ""]
     if compare is not None:
         other = compare["meta"]["backend"]
         par = res.get("parity") or parity_rows(res["crash_rate"], compare["crash_rate"])
