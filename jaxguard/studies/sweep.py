@@ -770,9 +770,10 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
         "# jaxguard sweep report", "",
         (f"Policy `{m['policy']}` (sha256 {m['policy_sha256'][:12]}), backend **{m['backend']}**, "
          f"seed {m['seed']}, {m['episodes']} episodes per attack × ε ({m['clean_episodes']} "
-         f"clean), {m['slots_per_condition']} env slots per condition. {attacker}, "
+         f"clean), {m['slots_per_condition']} env slots per condition"
+         f"{f' in blocks of {cfg.block}' if cfg.block else ''}. {attacker}, "
          "box [-1, 1]. "
-         f"Wall time {m['wall_s']:.0f} s{' (resumed)' if m['resumed'] else ''}."), "",
+         f"Wall time {m['wall_s']:.0f} s{_resumed_note(m)}."), "",
         "All intervals are 95 % (Wilson for rates).", "",
         _seeds_line(m.get("seeds", {})), ""]
     lines += _breaking_section(res, cfg)
@@ -853,6 +854,17 @@ def _seeds_line(ranges: dict) -> str:
     return line + ": every scene here is held out."
 
 
+
+
+def _resumed_note(meta: dict) -> str:
+    """After a resumed run's wall time: what the stages it read from its cache cost when they
+    were made (their workers' busy seconds), so that the report still says what the run cost."""
+    if not meta["resumed"]:
+        return ""
+    busy = sum(w["busy_s"] for w in meta.get("throughput", []))
+    return (f" (resumed from its cache; the rollouts took {busy:.0f} s of worker time when "
+            f"made, on {len(meta.get('throughput', []))} worker(s): `meta.throughput`)"
+            if busy else " (resumed)")
 
 
 def _breaking_section(res: dict, cfg: SweepConfig) -> list[str]:
