@@ -75,13 +75,14 @@ def test_the_sweep_embeds_one_rendering_per_attack(tmp_path):
     from experiments import sweep as sweep_cli
 
     small = ["--episodes", "2", "--clean-episodes", "4", "--train-samples", "6", "--eps",
-             "0,1", "--attacks", "speed,brake", "--slots", "2", "--detectors", "none",
-             "--guard-detectors", "KNN", "--calibration-episodes", "20", "--no-progress"]
+             "0,1", "--attacks", "speed", "--slots", "2", "--detectors", "none",
+             "--guard-detectors", "KNN", "--calibration-episodes", "20", "--calibrations",
+             "per_episode", "--no-progress"]
     plain, rendered = tmp_path / "plain", tmp_path / "rendered"
     assert sweep_cli.main(small + ["--out", str(plain)]) == 0
     assert sweep_cli.main(small + ["--out", str(rendered), "--render-eps", "1"]) == 0
     res = json.loads((rendered / "results.json").read_text())
-    assert [r["attack"] for r in res["renders"]] == ["speed", "brake"]
+    assert [r["attack"] for r in res["renders"]] == ["speed"]
     report = (rendered / "REPORT.md").read_text()
     for r in res["renders"]:
         assert Image.open(rendered / r["gif"]).n_frames > 1

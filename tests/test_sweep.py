@@ -400,8 +400,11 @@ def test_compare_reports_every_cell_with_its_difference(tmp_path, capsys):
     from jaxguard import metrics
 
     base, other = tmp_path / "base", tmp_path / "other"
-    assert sweep_cli.main(SMALL + ["--out", str(base)]) == 0
-    assert sweep_cli.main(SMALL + ["--out", str(other), "--seed", "1",
+    small = ["--episodes", "4", "--clean-episodes", "8", "--eps", "0,1,3", "--attacks",
+             "brake,lane_change", "--slots", "2", "--detectors", "none", "--guard-detectors",
+             "none", "--no-progress"]
+    assert sweep_cli.main(small + ["--out", str(base)]) == 0
+    assert sweep_cli.main(small + ["--out", str(other), "--seed", "1",
                                    "--compare", str(base / "results.json")]) == 0
     a = json.loads((other / "results.json").read_text())
     b = json.loads((base / "results.json").read_text())
@@ -425,7 +428,7 @@ def test_compare_reports_every_cell_with_its_difference(tmp_path, capsys):
     alien = tmp_path / "alien.json"
     alien.write_text(json.dumps({**b, "meta": {**b["meta"], "policy_sha256": "0" * 64}}))
     with pytest.raises(SystemExit) as e:
-        sweep_cli.main(SMALL + ["--out", str(tmp_path / "x"), "--compare", str(alien)])
+        sweep_cli.main(small + ["--out", str(tmp_path / "x"), "--compare", str(alien)])
     assert e.value.code == 2 and "made with another policy" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
 
