@@ -215,7 +215,8 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
     from jaxguard import sb3
 
     if sb3.is_sb3(path):
-        return sb3.load(str(path))
+        params, config = sb3.load(str(path))
+        return policy_from_params(params, {"format": FORMAT, **config})
     bin_path, json_path = _paths(SHIPPED_POLICY if path in (None, "shipped") else path)
     for p in (bin_path, json_path):
         if not p.is_file():

@@ -207,17 +207,15 @@ def convert(info: dict, *, source: str = "") -> tuple[dict, dict]:
     return params, config
 
 
-def load(spec: str, env_config: dict | None = None):
-    """The :class:`jaxguard.policy.Policy` of the SB3 zip ``spec`` (``"sb3:path.zip"``).
-    ``env_config``: the ``{"id", "config"}`` it was trained on, recorded in its config (an SB3
-    zip does not hold it; default: jaxguard's)."""
-    from jaxguard import policy as policy_lib
-
+def load(spec: str, env_config: dict | None = None) -> tuple[dict, dict]:
+    """``(params, config)`` of the SB3 zip ``spec`` (``"sb3:path.zip"``), for
+    :func:`jaxguard.policy.load_policy` to check and wrap. ``env_config``: the ``{"id",
+    "config"}`` it was trained on, recorded in its config (an SB3 zip does not hold it;
+    default: jaxguard's)."""
     path = zip_path(spec)
     info = read_zip(path)
     params, arch = convert(info, source=str(path))
-    config = {"format": policy_lib.FORMAT, **arch,
-              "env": env_config if env_config is not None else envs.env_config(),
+    config = {**arch, "env": env_config if env_config is not None else envs.env_config(),
               "source": {"kind": "sb3", "file": path.name, "sha256": files.sha256(path),
                          "sb3_version": info["version"], "policy_class": info["policy_class"]}}
-    return policy_lib.policy_from_params(params, config)
+    return params, config
