@@ -42,6 +42,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from jaxguard import campaign, seeds
+from jaxguard import episodes as episodes_lib
 from jaxguard import progress as progress_lib
 from jaxguard.policy import Policy, policy_from_bytes, policy_to_bytes
 
@@ -113,6 +114,16 @@ def split(call: Call) -> list[tuple[int | None, Call]]:
             for a in range(0, min(int(n), width), int(block))]
 
 
+def unit_episodes(call: Call) -> int:
+    """The episodes a call records (a unit's: its slots' quotas only)."""
+    quota = np.broadcast_to(np.asarray(call.episodes, np.int64), (len(call.conditions),))
+    if "slot_range" not in call.kwargs:
+        return int(quota.sum())
+    a, b = call.kwargs["slot_range"]
+    width = int(call.kwargs.get("slots") or seeds.WIDTH)
+    return int(episodes_lib.slot_quotas(quota, width)[:, a:b].sum())
+
+
 def merge(units: Sequence[tuple[int | None, Call]], recs: Sequence[list[dict]]) -> list[dict]:
     """One call's records from its units' (:func:`split`, in that order): per condition, its
     blocks' records one after the other, i.e. ordered by slot then episode as a whole run."""
@@ -138,7 +149,13 @@ OnDone = Callable[[int, list, dict], None]
 """``on_done(i, records, line)``: called in the driver as call i finishes (any order on Ray);
 ``line``: :func:`call_line`."""
 OnStart = Callable[[int], None]
-"""``on_start(i)``: called in the driver as unit i starts (locally) or is submitted (Ray)."""
+"""``on_start(i)``: called in the driver as call i starts (locally) or is submitted (Ray)."""
+OnUnit = Callable[[int, int, list, dict], None]
+"""``on_unit(i, u, records, line)``: called in the driver as unit u of call i (:func:`split`)
+finishes, when the call runs as units (Ray with ``block``, or a call with cached units)."""
+Cached = dict
+"""``{(i, u): (records, line)}``: units of calls already made (a resumed run's unit cache);
+they are not run again, and their call is merged with them."""
 
 
 class _Executor:
@@ -149,7 +166,8 @@ class _Executor:
     tasks: list[dict]
 
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
-            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
+            progress: bool = False, on_start: OnStart | None = None,
+            on_unit: OnUnit | None = None, cached: Cached | None = None) -> list[list[dict]]:
         raise NotImplementedError
 
     def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
@@ -180,20 +198,41 @@ class Local(_Executor):
         self.tasks: list[dict] = []
 
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
-            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
-        """Every unit's records, in order (:func:`jaxguard.campaign.run_conditions` on each)."""
+            progress: bool = False, on_start: OnStart | None = None,
+            on_unit: OnUnit | None = None, cached: Cached | None = None) -> list[list[dict]]:
+        """Every call's records, in order (:func:`jaxguard.campaign.run_conditions` on each,
+        in one batch; a call with ``cached`` units runs only its other units, one by one,
+        which gives the same bits: :func:`split`)."""
+        cached = cached or {}
         out = []
         for i, call in enumerate(calls):
             if on_start:
                 on_start(i)
-            t0 = time.time()
-            recs = campaign.run_conditions(policy, call.conditions, call.episodes,
-                                           workers=self.workers, progress=progress,
-                                           **call.kwargs)
-            line = _task_line("local", recs, time.time() - t0)
-            self.tasks.append(line)
+            units = split(call)
+            have = {u: cached[(i, u)] for u in range(len(units)) if (i, u) in cached}
+            if not have:
+                t0 = time.time()
+                recs = campaign.run_conditions(policy, call.conditions, call.episodes,
+                                               workers=self.workers, progress=progress,
+                                               **call.kwargs)
+                line = _task_line("local", recs, time.time() - t0)
+                self.tasks.append(line)
+                lines = [line]
+            else:
+                for u, (_, unit) in enumerate(units):
+                    if u in have:
+                        continue
+                    t0 = time.time()
+                    r = campaign.run_conditions(policy, unit.conditions, unit.episodes,
+                                                workers=self.workers, **unit.kwargs)
+                    have[u] = (r, _task_line("local", r, time.time() - t0))
+                    self.tasks.append(have[u][1])
+                    if on_unit:
+                        on_unit(i, u, *have[u])
+                recs = merge(units, [have[u][0] for u in range(len(units))])
+                lines = [have[u][1] for u in range(len(units))]
             if on_done:
-                on_done(i, recs, call_line([line]))
+                on_done(i, recs, call_line(lines))
             out.append(recs)
         return out
 
@@ -279,26 +318,42 @@ class Ray(_Executor):
         self._remote = ray.remote(num_cpus=1, max_retries=self.max_retries)(_run_unit)
 
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
-            progress: bool = False, on_start: OnStart | None = None) -> list[list[dict]]:
-        """Every unit's records, in order; the units run as Ray tasks, side by side."""
+            progress: bool = False, on_start: OnStart | None = None,
+            on_unit: OnUnit | None = None, cached: Cached | None = None) -> list[list[dict]]:
+        """Every call's records, in order; the units run as Ray tasks, side by side (those in
+        ``cached`` are not run again)."""
+        cached = cached or {}
         ray = self._ray
         blob = ray.put(policy_to_bytes(policy))
         # one bar over all workers, fed by a counter actor as episodes end anywhere; a unit
         # re-run after a worker died counts its episodes again here (not in the results)
         counter = _progress_counter(ray) if progress else None
         units = [split(call) for call in calls]
+        got: list[dict] = [{} for _ in calls]  # per call: unit index -> (records, line)
         refs = {}
         for i, parts in enumerate(units):
             if on_start:
                 on_start(i)
             for u, (_, unit) in enumerate(parts):
-                refs[self._remote.remote(blob, unit, counter)] = (i, u)
-        total = sum(int(np.sum(np.broadcast_to(np.asarray(c.episodes), (len(c.conditions),))))
-                    for c in calls)
+                if (i, u) in cached:
+                    got[i][u] = cached[(i, u)]
+                else:
+                    refs[self._remote.remote(blob, unit, counter)] = (i, u)
+        total = sum(unit_episodes(unit) for i, parts in enumerate(units)
+                    for u, (_, unit) in enumerate(parts) if (i, u) not in cached)
         bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",
                                enabled=progress)
         out: list[Any] = [None] * len(calls)
-        got: list[dict] = [{} for _ in calls]  # per call: unit index -> (records, line)
+
+        def complete(i: int) -> None:  # the call's last unit is in: merge, hand over
+            parts = [got[i][k] for k in range(len(units[i]))]
+            out[i] = merge(units[i], [r for r, _ in parts])
+            if on_done:
+                on_done(i, out[i], call_line([x for _, x in parts]))
+
+        for i in range(len(calls)):
+            if len(got[i]) == len(units[i]):  # every unit cached
+                complete(i)
         pending, shown = list(refs), 0
         while pending:
             ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
@@ -307,11 +362,10 @@ class Ray(_Executor):
                 i, u = refs[ref]
                 got[i][u] = (recs, line)
                 self.tasks.append(line)
-                if len(got[i]) == len(units[i]):  # the call's last unit: merge, hand over
-                    parts = [got[i][k] for k in range(len(units[i]))]
-                    out[i] = merge(units[i], [r for r, _ in parts])
-                    if on_done:
-                        on_done(i, out[i], call_line([x for _, x in parts]))
+                if on_unit and len(units[i]) > 1:
+                    on_unit(i, u, recs, line)
+                if len(got[i]) == len(units[i]):
+                    complete(i)
             if counter is not None:
                 n = min(int(ray.get(counter.get.remote())), total)
                 bar.update(n - shown)

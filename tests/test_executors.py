@@ -97,6 +97,39 @@ def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_pa
                                                            else len(units))
 
 
+def test_a_stages_finished_blocks_are_kept_and_reused(local_block_run, tmp_path, capsys):
+    """A run killed in the middle of a stage cut into blocks leaves that stage's finished
+    units in OUT/cache/<stage>.units/; the resumed run reads them instead of running them
+    again (one is planted here, altered, to tell a read from a rerun), runs the rest, and the
+    stage is the whole run's; the unit files go once the stage is saved."""
+    import shutil
+
+    out = tmp_path / "sw"
+    (out / "cache").mkdir(parents=True)
+    shutil.copy(local_block_run / "config.json", out / "config.json")
+    whole = files.load_records(local_block_run / "cache" / "group_speed.npz")[0]
+    first = {k: v[whole[0]["slot"] < 2] for k, v in whole[0].items()}  # unit 0: slots 0, 1
+    planted = {**first, "crashed": ~first["crashed"]}
+    line = {"worker": "earlier", "episodes": len(first["slot"]),
+            "env_steps": int(first["length"].sum()), "wall_s": 1.0}
+    files.save_records(out / "cache" / "group_speed.units" / "0.npz", [planted],
+                       {"made_by": json.dumps(line)})
+    assert sweep_cli.main(SMALL + BLOCK + ["--out", str(out)]) == 0
+    assert "resuming 1 finished unit(s)" in capsys.readouterr().err
+    got = files.load_records(out / "cache" / "group_speed.npz")[0]
+    rows = got[0]["slot"] < 2
+    np.testing.assert_array_equal(got[0]["crashed"][rows], ~whole[0]["crashed"][rows])
+    for k in got[0]:
+        if k != "crashed":
+            np.testing.assert_array_equal(got[0][k], whole[0][k], err_msg=k)
+    np.testing.assert_array_equal(got[0]["crashed"][~rows], whole[0]["crashed"][~rows])
+    for k in got[1]:  # the stage's other condition: run afresh, unit by unit
+        np.testing.assert_array_equal(got[1][k], whole[1][k], err_msg=k)
+    assert not (out / "cache" / "group_speed.units").exists()
+    meta = json.loads((out / "results.json").read_text())["meta"]
+    assert "earlier" in {w["worker"] for w in meta["throughput"]}
+
+
 def test_blocks_alone_give_the_call_records():
     """A call run with ``block`` in one batch gives, row for row, what its condition × block
     units give run one by one and merged (:func:`executors.split`, :func:`executors.merge`):

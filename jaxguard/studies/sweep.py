@@ -41,6 +41,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import time
 from collections.abc import Sequence
@@ -388,7 +389,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         """Each stage's records: read from OUT/cache/<name>.npz, or made by the executor (all
         the missing stages handed over at once: on Ray they run side by side) and saved the
         moment they arrive, so that a run killed later resumes from them."""
-        got, calls = {}, []
+        got, calls, cached = {}, [], {}
         for name, what, call in todo:
             path = cache / f"{name}.npz"
             if path.exists():
@@ -397,19 +398,32 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
                     line = json.loads(str(extra["made_by"]))
                     timings[name] = line["wall_s"]
                     carried.extend(line["tasks"])
-            else:
-                calls.append((name, what, call))
+                continue
+            # a stage cut into blocks keeps each finished unit until the stage is whole
+            for unit in sorted((cache / f"{name}.units").glob("*.npz")):
+                recs, extra = files.load_records(unit)
+                line = json.loads(str(extra["made_by"]))
+                cached[(len(calls), int(unit.stem))] = (recs, line)
+                carried.append(line)  # made by the earlier run: its time counts there
+            calls.append((name, what, call))
+
+        def save_unit(i: int, u: int, recs: list[dict], line: dict) -> None:
+            files.save_records(cache / f"{calls[i][0]}.units" / f"{u}.npz", recs,
+                               {"made_by": json.dumps(line, sort_keys=True)})
 
         def save(i: int, recs: list[dict], line: dict) -> None:
             name = calls[i][0]
             files.save_records(cache / f"{name}.npz", recs,
                                {"made_by": json.dumps(line, sort_keys=True)})
+            shutil.rmtree(cache / f"{name}.units", ignore_errors=True)  # the stage holds them
             timings[name] = line["wall_s"]
             got[name] = recs
 
+        if cached:
+            _log(f"resuming {len(cached)} finished unit(s) of unfinished stages")
         if calls:
             ex.map(policy, [c for *_, c in calls], on_done=save, progress=progress,
-                   on_start=lambda i: _log(calls[i][1]))
+                   on_start=lambda i: _log(calls[i][1]), on_unit=save_unit, cached=cached)
         return got
 
     none = [Condition("none", 0.0)]
