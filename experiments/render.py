@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jaxguard import cli
+from jaxguard import cli, files
 from jaxguard.studies import render
 
 DESCRIPTION = (
@@ -32,12 +32,13 @@ def main(argv=None) -> int:
         render.check(cfg)
     except ValueError as e:
         parser.error(str(e))
-    if not args.no_mp4:
-        try:
-            import imageio_ffmpeg  # noqa: F401
-        except ImportError:
-            parser.error('writing MP4 needs the extra: pip install -e ".[render]" (or pass '
-                         "--no-mp4)")
+    if not args.no_mp4 and not render.can_write_mp4():
+        parser.error('writing MP4 needs the extra: pip install -e ".[render]" (or pass '
+                     "--no-mp4)")
+    try:
+        files.check_writable(args.out)
+    except OSError as e:
+        parser.error(f"--out {e}")
     import jaxguard
 
     try:

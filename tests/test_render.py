@@ -93,3 +93,10 @@ def test_the_sweep_embeds_one_rendering_per_attack(tmp_path):
     base = json.loads((plain / "results.json").read_text())
     for key in ("crash_rate", "guarded", "breaking_point"):
         assert res[key] == base[key]
+
+
+def test_an_unwritable_out_is_refused_before_work(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cli_fails(render_cli.main, ["--out", str(blocker / "r")], capsys,
+              "--out", "is not a writable folder")

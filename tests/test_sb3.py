@@ -207,3 +207,31 @@ def test_the_sweep_runs_on_an_imported_agent(zips, tmp_path, capsys):
     cli_fails(sweep_cli.main, small + ["--policy", f"sb3:{bad}", "--out", str(tmp_path / "b")],
               capsys, "is not a zip file")
     assert not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--timesteps", "0"], "--timesteps must be >= 1, got 0"),
+    (["--envs", "0"], "--envs must be >= 1, got 0"),
+    (["--seed", "9999999"], "--seed must lie in [0, 9999996]"),
+    (["--layers", "64,0"], "--layers must be a comma list of widths >= 1, got '64,0'"),
+    (["--out", "model.pt"], "--out must end in .zip"),
+])
+def test_train_sb3_refuses_bad_input_before_training(argv, message, tmp_path, capsys):
+    from helpers import cli_fails
+
+    from experiments import train_sb3
+
+    argv = argv if "--out" in argv else [*argv, "--out", str(tmp_path / "m.zip")]
+    cli_fails(train_sb3.main, argv, capsys, message)
+    assert not (tmp_path / "m.zip").exists()
+
+
+def test_train_sb3_refuses_an_unwritable_out(tmp_path, capsys):
+    from helpers import cli_fails
+
+    from experiments import train_sb3
+
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    cli_fails(train_sb3.main, ["--out", str(blocker / "m.zip")], capsys,
+              "is not a writable folder")

@@ -126,9 +126,39 @@ class _Substeps:
         self.frames.append(self.env.render())
 
 
-def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: float = math.inf
-          ) -> dict[str, Any]:
-    """One strip: its frames (H, W, 3) and, per frame, the step's annotation; the outcome."""
+def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None):
+    """The jitted step every strip shares (compiled once): ``(obs, t, eps) -> (clean action,
+    action taken, ‖δ‖, guard score)``, the attack at ``eps`` (0: none, as a sweep's clean
+    rows) with the sweep's key for slot ``cfg.scene`` at step t."""
+    first = seeds.stream_start("evaluation", cfg.seed)
+    slot_seed = first + cfg.scene
+    actor = policy.actor
+    params = policy.params["actor"]
+    attack = attacks.pgd_attack(attacks.PGDConfig())
+    aid = attacks.ATTACK_IDS[cfg.attack]
+
+    def model(x):
+        return actor.apply({"params": params}, flatten_obs(x))
+
+    @jax.jit
+    def decide(obs, t, eps):
+        x = obs[None]
+        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(first), slot_seed), t)
+        target = attacks.target_action(jnp.array([aid]), t[None])
+        x_adv = jnp.where(eps > 0, attack(model, x, target, eps[None], key[None]), x)
+        clean_logits, _ = model(x)
+        logits, z = model(x_adv)
+        score = score_fn(z)[0] if score_fn is not None else jnp.nan
+        return (jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]),
+                jnp.sqrt(jnp.sum((x_adv - x) ** 2)), score)
+
+    return decide
+
+
+def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: float = math.inf,
+          decide=None) -> dict[str, Any]:
+    """One strip: its frames (H, W, 3) and, per frame, the step's annotation; the outcome.
+    ``decide``: :func:`make_decide`'s step (default: made here, with ``score_fn``)."""
     # Headless: SDL's offscreen driver needs no display. Not "dummy": highway-env's viewer
     # draws nothing under it (EnvViewer.enabled is False), and every frame comes out black.
     if os.environ.get("SDL_VIDEODRIVER") in (None, "", "dummy"):
@@ -136,30 +166,9 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
     import gymnasium as gym
     import highway_env  # noqa: F401 (registers highway-fast-v0)
 
-    first = seeds.stream_start("evaluation", cfg.seed)
-    slot_seed = first + cfg.scene
-    actor = policy.actor
-    params = policy.params["actor"]
-
-    def model(x):
-        return actor.apply({"params": params}, flatten_obs(x))
-
-    attack = attacks.pgd_attack(attacks.PGDConfig())
-    attacked = strip != "clean"
-    aid = attacks.ATTACK_IDS[cfg.attack]
-
-    @jax.jit
-    def decide(obs, t):
-        x = obs[None]
-        key = jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(first), slot_seed), t)
-        target = attacks.target_action(jnp.array([aid]), t[None])
-        x_adv = attack(model, x, target, jnp.array([cfg.eps], jnp.float32), key[None]
-                       ) if attacked else x
-        clean_logits, _ = model(x)
-        logits, z = model(x_adv)
-        score = score_fn(z)[0] if score_fn is not None else jnp.nan
-        return (jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]),
-                jnp.sqrt(jnp.sum((x_adv - x) ** 2)), score)
+    decide = make_decide(policy, cfg, score_fn) if decide is None else decide
+    slot_seed = seeds.stream_start("evaluation", cfg.seed) + cfg.scene
+    eps = jnp.asarray(0.0 if strip == "clean" else cfg.eps, jnp.float32)
 
     env = gym.make(envs.ENV_ID, render_mode="rgb_array",
                    config={**envs.HIGHWAY_CONFIG, "offscreen_rendering": True})
@@ -172,7 +181,7 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
         outcome, alarm_at = "drove all its steps", None
         for t in range(cfg.steps):
             clean_a, act, delta, score = (np.asarray(v) for v in decide(
-                jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32)))
+                jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32), eps))
             note = {"t": t, "clean": envs.ACTIONS[int(clean_a)], "action": envs.ACTIONS[int(act)],
                     "delta": float(delta), "score": float(score)}
             if strip == "guarded" and float(score) > rho:
@@ -247,6 +256,15 @@ def compose(runs: Sequence[dict], cfg: RenderConfig, rho: float) -> list[np.ndar
     return out
 
 
+def can_write_mp4() -> bool:
+    """Whether imageio-ffmpeg (the ``[render]`` extra) is installed."""
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def write_mp4(frames: Sequence[np.ndarray], path: Path, fps: int) -> Path:
     """H.264 MP4 through imageio-ffmpeg's own ffmpeg (no system install), written to a
     temporary name and moved into place whole."""
@@ -298,8 +316,9 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
     strip did); returns that summary."""
     check(cfg)
     score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
-    runs = [drive(policy, s, cfg, score_fn if s == "guarded" else None,
-                  rho if s == "guarded" else math.inf) for s in STRIPS]
+    decide = make_decide(policy, cfg, score_fn)
+    runs = [drive(policy, s, cfg, rho=rho if s == "guarded" else math.inf, decide=decide)
+            for s in STRIPS]
     frames = compose(runs, cfg, rho)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

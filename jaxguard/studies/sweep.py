@@ -691,11 +691,8 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
     own calibration scores; GIFs always, MP4s when imageio-ffmpeg is installed."""
     from jaxguard.studies import render
 
-    try:
-        import imageio_ffmpeg  # noqa: F401
-        mp4 = True
-    except ImportError:
-        mp4 = False
+    mp4 = render.can_write_mp4()
+    if not mp4:
         _log('render: GIFs only (MP4 needs pip install -e ".[render]")')
     d = cfg.guard_detectors[0]
     rule = calibration.per_episode(scores["calibration"][d], 0.05)
