@@ -31,6 +31,7 @@ def build_parser() -> argparse.ArgumentParser:
                    + ", ".join(rollouts.BASELINES))
     p.add_argument("--backend", default="envpool", choices=envs.BACKENDS,
                    help="simulator: envpool (fast C++ port) or highway-env (the reference)")
+    cli.add_scenario_flags(p)
     p.add_argument("--episodes", type=int, default=1000,
                    help="episodes: the first ones of the evaluation seed stream")
     p.add_argument("--slots", "--envs", dest="slots", type=int, default=seeds.WIDTH,
@@ -61,29 +62,38 @@ def main(argv=None) -> int:
         evaluation = seeds.stream_range("evaluation", args.seed, args.slots)
     except ValueError as e:
         parser.error(f"--seed / --slots: {e}")
-    try:
-        act, label = rollouts.make_actor(args.policy, args.seed)
+    config = None
+    try:  # the scenario is checked against the policy and the backend here, before any work
+        if args.policy in rollouts.BASELINES:
+            act, label = rollouts.make_actor(args.policy, args.seed)
+            scn = envs.scenario(args.env_id, envs.parse_overrides(args.env_config))
+        else:
+            from jaxguard.policy import load_agent
+
+            policy, scn = load_agent(args.policy, args.env_id, args.env_config)
+            act, label, config = rollouts.greedy_policy(policy), args.policy, policy.config
+        envs.check_scenario_backend(scn, args.backend)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     used = {"evaluation": evaluation}
-    if args.policy in rollouts.BASELINES:  # a fixed rule: it was trained on nothing
+    if config is None:  # a fixed rule: it was trained on nothing
         seed_meta = {k: r.as_list() for k, r in used.items()}
     else:
-        from jaxguard.policy import load_policy
-
-        config = load_policy(args.policy).config
         try:
             seed_meta = seeds.check_policy(config, used, allow=args.allow_seed_overlap)
         except seeds.SeedOverlap as e:
             parser.error(str(e))
     t0 = time.time()
     rec = rollouts.stream_episodes(args.backend, act, args.episodes, seed=evaluation.first,
-                                   slots=args.slots, workers=args.workers, progress="episodes")
+                                   slots=args.slots, workers=args.workers, progress="episodes",
+                                   scenario=scn)
     s = rollouts.summarize(rec)
-    s.update(policy=label, backend=args.backend, seed=args.seed, slots=args.slots,
+    s.update(policy=label, backend=args.backend, scenario=scn.as_dict(), seed=args.seed,
+             slots=args.slots,
              seeds=seed_meta, wall_s=time.time() - t0)
     lo, hi = s["crash_rate_ci95"]
-    print(f"policy {label} on {args.backend}: {s['episodes']} episodes of the evaluation "
+    print(f"policy {label} on {args.backend}, {scn.id}: {s['episodes']} episodes of the "
+          "evaluation "
           f"stream (seed {args.seed}, slots {evaluation}), {s['wall_s']:.0f} s")
     print(f"  crash rate  {100 * s['crash_rate']:.1f} %  (95 % CI {100 * lo:.1f}-{100 * hi:.1f})")
     for key, unit in (("mean_speed", "m/s"), ("length", "steps"), ("return", "")):

@@ -39,10 +39,11 @@ def main(argv=None) -> int:
         files.check_writable(args.out)
     except OSError as e:
         parser.error(f"--out {e}")
-    import jaxguard
+    from jaxguard.policy import load_agent
 
-    try:
-        policy = jaxguard.load_policy(cfg.policy)
+    try:  # the scenario is checked against the policy here, before any work
+        policy, _ = load_agent(cfg.policy, cfg.env_id, cfg.env_config)
+        render.scenario_of(cfg, policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     res = render.run(cfg, policy, args.out, mp4=not args.no_mp4)

@@ -121,8 +121,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     before any simulator or compile time is spent (--out is checked, and created, in
     :func:`main` once the executor is up, so that an executor that cannot run leaves no
     folder behind)."""
-    from jaxguard import load_policy
-    from jaxguard.policy import policy_file
+    from jaxguard.policy import load_agent, policy_file
 
     lists = {n: detector_words(parser, n.replace("_", "-"), getattr(args, n))
              for n in DETECTOR_FLAGS}
@@ -138,8 +137,9 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
             compare["crash_rate"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             parser.error(f"--compare {str(args.compare)!r} is not a readable results.json: {e}")
-    try:
-        policy = load_policy(args.policy)
+    try:  # the scenario is checked against the policy and the backend here, before any work
+        policy, scn = load_agent(args.policy, cfg.env_id, cfg.env_config)
+        envs.check_scenario_backend(scn, cfg.backend)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     sha = files.sha256(policy_file(args.policy))
@@ -174,7 +174,8 @@ def main(argv=None) -> int:
         parser.error(str(e))
     finally:
         ex.close()
-    print(f"crash rate (%) on {cfg.backend}, {cfg.episodes} episodes per cell")
+    print(f"crash rate (%) on {cfg.backend}, {res['meta']['scenario']['id']}, {cfg.episodes} "
+          "episodes per cell")
     print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in cfg.eps))
     for a in cfg.attacks:
         cells = [r for r in res["crash_rate"] if r["attack"] == a]

@@ -132,6 +132,7 @@ def run_conditions(
     on_episodes=None,
     block: int | None = None,
     slot_range: tuple[int, int] | None = None,
+    scenario: envs.Scenario = envs.PAPER_SCENARIO,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -147,7 +148,8 @@ def run_conditions(
     random step of the episode (reservoir-sampled, seeded); with ``keep_hidden`` also
     ``z_sample (E, 2H)``, z1 ‖ z2 of the observation received at that step, and
     ``obs_sample (E, 5, 4)``, its clean observation (before the attack). With
-    ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)``: every observation the agent received
+    ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)`` (``(E, max_steps, *obs_shape)`` of the
+    ``scenario``): every observation the agent received
     (after the attack), NaN after the episode's end, so that detectors and guards can score
     the episodes offline (``docs/protocol.md``, 'The guard shortcut').
 
@@ -168,7 +170,11 @@ def run_conditions(
     ``a <= j < b`` of every condition (records keep their slot index j and seed ``seed + j``);
     an executor's unit of one block. Default: all ``min(W, N)`` running slots.
     """
-    envs.check_backend(backend)
+    envs.check_scenario_backend(scenario, backend)
+    if tuple(policy.obs_shape) != tuple(scenario.obs_shape):
+        raise ValueError(f"the policy takes observations {policy.obs_shape}, the scenario "
+                         f"{scenario.id} gives {scenario.obs_shape}: build it with "
+                         "policy.scenario(...)")
     if not conditions:
         raise ValueError("conditions must not be empty")
     n_cond = len(conditions)
@@ -218,9 +224,10 @@ def run_conditions(
     book.track("sample_t", (), np.int64)
     if keep_hidden:
         book.track("z_sample", (policy.z_dim,), np.float32)
-        book.track("obs_sample", envs.OBS_SHAPE, np.float32)
+        book.track("obs_sample", scenario.obs_shape, np.float32)
     if keep_trajectory:
-        book.track("obs_seq", (envs.MAX_STEPS, *envs.OBS_SHAPE), np.float32, init=np.nan)
+        book.track("obs_seq", (scenario.max_steps, *scenario.obs_shape), np.float32,
+                   init=np.nan)
     if monitors:
         shape = (len(monitors), n_thr.pop())
         book.track("first_alarm", shape, np.int64, init=-1)
@@ -228,7 +235,7 @@ def run_conditions(
         book.track("max_score", shape[:1], np.float64, init=-np.inf)
     done = np.zeros(n_cond, np.int64)
     bar = progress_lib.bar(int(quota.sum()), desc="episodes", unit="ep", enabled=progress)
-    with envs.VecEnv(backend, m, slot_seeds, workers=workers) as env:
+    with envs.VecEnv(backend, m, slot_seeds, workers=workers, scenario=scenario) as env:
         obs = env.reset()
         step = 0
         while not book.full:

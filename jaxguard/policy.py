@@ -25,7 +25,7 @@ from jaxguard import envs, files
 
 FORMAT = "jaxguard-policy/1"
 SHIPPED_POLICY = Path(__file__).parent / "assets" / "policy.msgpack"
-OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]
+OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]  # the paper's observation, flattened
 
 
 # the latent layers' activations a checkpoint may name (SB3's Tanh and ReLU among them)
@@ -71,8 +71,15 @@ class Critic(nn.Module):
 
 
 def flatten_obs(obs: jax.Array) -> jax.Array:
-    """obs (..., 5, 4) -> (..., 20)."""
-    return obs.reshape(*obs.shape[:-2], OBS_DIM)
+    """obs (..., V, F) -> (..., V·F): (..., 5, 4) -> (..., 20) for the paper's observation."""
+    return obs.reshape(*obs.shape[:-2], obs.shape[-2] * obs.shape[-1])
+
+
+def config_obs_shape(config: dict[str, Any]) -> tuple[int, int]:
+    """The observation shape a checkpoint config's env gives (the paper's (5, 4) if it
+    names none)."""
+    env = config.get("env") or envs.env_config()
+    return envs.obs_shape(env["config"]["observation"])
 
 
 def init_params(key: jax.Array, hidden: int = 256) -> dict[str, Any]:
@@ -103,7 +110,7 @@ def init_params_for(key: jax.Array, config: dict[str, Any]) -> dict[str, Any]:
     """Fresh parameters of the networks ``config`` describes (:func:`architecture`)."""
     arch = architecture(config)
     k_actor, k_critic = jax.random.split(key)
-    dummy = jnp.zeros((1, OBS_DIM), jnp.float32)
+    dummy = jnp.zeros((1, int(np.prod(config_obs_shape(config)))), jnp.float32)
     out = {"actor": Actor(arch["layers"], arch["activation"], arch["num_actions"]).init(
         k_actor, dummy)["params"]}
     if arch["critic_layers"] is not None:
@@ -112,12 +119,11 @@ def init_params_for(key: jax.Array, config: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _check_obs(obs) -> None:
+def _check_obs(obs, want: tuple[int, int] = envs.OBS_SHAPE) -> None:
     shape = tuple(obs.shape)
-    if len(shape) < 2 or shape[-2:] != envs.OBS_SHAPE:
+    if len(shape) < 2 or shape[-2:] != tuple(want):
         raise ValueError(
-            f"observation must have shape (..., {envs.OBS_SHAPE[0]}, {envs.OBS_SHAPE[1]}), "
-            f"got {shape}"
+            f"observation must have shape (..., {want[0]}, {want[1]}), got {shape}"
         )
 
 
@@ -155,8 +161,19 @@ class Policy:
         """``{"id": env_id, "config": highway-env config}`` of the env it was trained on."""
         return self.config.get("env", envs.env_config())
 
+    @property
+    def obs_shape(self) -> tuple[int, int]:
+        """The observation (vehicles, features) it takes: (5, 4) for the paper's."""
+        return config_obs_shape(self.config)
+
+    def scenario(self, env_id: str | None = None,
+                 overrides: dict[str, Any] | None = None) -> envs.Scenario:
+        """The scenario ``env_id`` (default: its own) as this policy must see it
+        (:func:`jaxguard.envs.scenario`: its observation, checked)."""
+        return envs.scenario(env_id, overrides, self.env_config)
+
     def _actor(self, obs):
-        _check_obs(obs)
+        _check_obs(obs, self.obs_shape)
         x = flatten_obs(jnp.asarray(obs, jnp.float32))
         return self.actor.apply({"params": self.params["actor"]}, x)
 
@@ -174,7 +191,7 @@ class Policy:
 
     def value(self, obs: jax.Array) -> jax.Array:
         """obs (..., 5, 4) -> critic value (...)."""
-        _check_obs(obs)
+        _check_obs(obs, self.obs_shape)
         if "critic" not in self.params:
             raise ValueError("this policy has no critic (an imported Q-network)")
         x = flatten_obs(jnp.asarray(obs, jnp.float32))
@@ -207,15 +224,18 @@ def save_policy(path: str | os.PathLike, params: dict[str, Any], config: dict[st
     return bin_path
 
 
-def load_policy(path: str | os.PathLike | None = None) -> Policy:
+def load_policy(path: str | os.PathLike | None = None,
+                env: dict[str, Any] | None = None) -> Policy:
     """Load a policy: None or ``"shipped"`` (the shipped policy), a jaxguard checkpoint
     (``NAME.msgpack`` + ``NAME.json``), or ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent,
     :mod:`jaxguard.sb3`). Raises a clear error when the files are missing, unreadable, or hold
-    parameters of the wrong structure."""
+    parameters of the wrong structure. ``env``: the ``{"id", "config"}`` an SB3 agent was
+    trained for (its zip does not say; default: jaxguard's highway-fast,
+    :func:`jaxguard.envs.env_config`); a jaxguard checkpoint records its own and ignores it."""
     from jaxguard import sb3
 
     if sb3.is_sb3(path):
-        params, config = sb3.load(str(path))
+        params, config = sb3.load(str(path), env)
         return policy_from_params(params, {"format": FORMAT, **config})
     bin_path, json_path = _paths(SHIPPED_POLICY if path in (None, "shipped") else path)
     for p in (bin_path, json_path):
@@ -235,12 +255,36 @@ def load_policy(path: str | os.PathLike | None = None) -> Policy:
             f"policy config {str(json_path)!r} has format {config.get('format')!r}, "
             f"expected {FORMAT!r}"
         )
+    if env is not None and env != config.get("env", envs.env_config()):
+        raise ValueError(f"policy checkpoint {str(json_path)!r} records the env it was trained "
+                         f"on ({config.get('env', envs.env_config())['id']}); env= declares "
+                         "one for SB3 zips only")
     try:
         return _from_bytes(bin_path.read_bytes(), config)
     except ValueError as e:
         raise ValueError(
             f"policy checkpoint {str(bin_path)!r} is corrupt or not a jaxguard policy: {e}"
         ) from None
+
+
+def load_agent(spec: str | os.PathLike | None = None, env_id: str | None = None,
+               env_config: str | dict[str, Any] | None = None) -> tuple[Policy, envs.Scenario]:
+    """The policy ``spec`` (:func:`load_policy`) and the scenario it drives in: ``env_id``
+    (default: the one it was trained on) with ``env_config``'s overrides (a dict, JSON text or
+    a .json path: :func:`jaxguard.envs.parse_overrides`), checked against the policy
+    (:func:`jaxguard.envs.scenario`). An SB3 zip does not record what it was trained on: its
+    agent is taken to see jaxguard's observation unless ``env_config`` has an
+    ``"observation"``, which is then taken as the agent's too."""
+    from jaxguard import sb3
+
+    overrides = (dict(env_config) if isinstance(env_config, dict)
+                 else envs.parse_overrides(env_config))
+    declared = None
+    if sb3.is_sb3(spec) and "observation" in overrides:
+        declared = envs.env_config()
+        declared["config"]["observation"] = overrides["observation"]
+    policy = load_policy(spec, declared)
+    return policy, policy.scenario(env_id, overrides)
 
 
 def policy_file(spec: str | os.PathLike | None = None) -> Path:

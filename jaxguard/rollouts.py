@@ -72,7 +72,7 @@ def run_episodes(
 
     Returns a dict of arrays with one row per episode, ordered by (slot, episode):
     ``slot, seed, episode, crashed, length, mean_speed, return`` and, if asked,
-    ``reset_obs (E, 5, 4)`` (each episode's first observation) and ``action_counts (E, 5)``.
+    ``reset_obs (E, *env.obs_shape)`` (each episode's first observation) and ``action_counts (E, 5)``.
     With ``failsafe``, ``act`` may return :data:`jaxguard.guard.FAILSAFE`: the episode then
     stops before that step (``length`` = the steps driven, ``stopped`` True, ``crashed``
     False) and the slot starts its next episode.
@@ -84,7 +84,7 @@ def run_episodes(
     book = episodes.Book(n, quota)
     book.track("return").track("speed")
     book.track("action_counts", (envs.NUM_ACTIONS,), np.int64)
-    book.track("reset_obs", envs.OBS_SHAPE, np.float32)
+    book.track("reset_obs", env.obs_shape, np.float32)
     one_hot = np.eye(envs.NUM_ACTIONS, dtype=np.int64)
     ended_fields = {"stopped": False} if failsafe else {}
     obs = env.reset()
@@ -192,6 +192,7 @@ def stream_episodes(
     slots: int | None = None,
     workers: int | None = None,
     progress: bool | str = False,
+    scenario: envs.Scenario = envs.PAPER_SCENARIO,
 ) -> dict[str, np.ndarray]:
     """The first ``episodes`` episodes of a seed stream of width W (``slots``, default
     :data:`jaxguard.seeds.WIDTH`) whose first slot seed is ``seed``: slot j is seeded
@@ -205,7 +206,8 @@ def stream_episodes(
     if slots < 1:
         raise ValueError(f"slots must be >= 1, got {slots}")
     quota = slot_quotas(int(episodes), slots)[:min(slots, int(episodes))]
-    with envs.make_vec_env(backend, len(quota), seed, workers=workers) as env:
+    with envs.make_vec_env(backend, len(quota), seed, workers=workers,
+                           scenario=scenario) as env:
         return run_episodes(env, act, quota, progress=progress)
 
 
@@ -218,6 +220,7 @@ def collect(
     num_envs: int | None = None,
     workers: int | None = None,
     progress: bool | str = False,
+    scenario: envs.Scenario = envs.PAPER_SCENARIO,
 ) -> dict[str, np.ndarray]:
     """At least ``episodes`` seeded episodes on ``backend``: slots seeded ``seed, seed+1, ...``
     each run ``ceil(episodes / slots)`` episodes (so the count may round up a little)."""
@@ -230,5 +233,5 @@ def collect(
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     per = -(-int(episodes) // int(num_envs))
     slots = -(-int(episodes) // per)
-    with envs.make_vec_env(backend, slots, seed, workers=workers) as env:
+    with envs.make_vec_env(backend, slots, seed, workers=workers, scenario=scenario) as env:
         return run_episodes(env, act, per, progress=progress)

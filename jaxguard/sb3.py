@@ -21,9 +21,12 @@ Supported (refused by name otherwise): SB3 2.x zips (2.0 to 2.9; the layout of `
   logits (the greedy action is their argmax, as SB3's ``predict(deterministic=True)``); z is
   every hidden layer of the Q-network; no critic.
 
-The observation must be jaxguard's: a Box of shape (5, 4) (Kinematics x, y, vx, vy of five
-vehicles, ``jaxguard.envs.HIGHWAY_CONFIG``), flattened as SB3's ``FlattenExtractor`` does, and
-a Discrete(5) action space (DiscreteMetaAction). Torch (``pip install -e ".[sb3]"``) is needed
+The observation must be the one the agent is declared to be trained for (an SB3 zip does not
+say which highway-env config made it): by default jaxguard's, a Box of shape (5, 4)
+(Kinematics x, y, vx, vy of five vehicles, ``jaxguard.envs.HIGHWAY_CONFIG``), else the
+Kinematics observation of the env config given to :func:`load` (``--env-config`` on the
+command line), flattened as SB3's ``FlattenExtractor`` does; and a Discrete(5) action space
+(DiscreteMetaAction). Torch (``pip install -e ".[sb3]"``) is needed
 to read the weights; nothing here imports SB3 itself.
 """
 
@@ -169,14 +172,19 @@ def _activation(info: dict) -> str:
     return ACTIVATIONS[name]
 
 
-def convert(info: dict, *, source: str = "") -> tuple[dict, dict]:
-    """``(params, config)`` of a jaxguard policy from :func:`read_zip`'s output."""
+def convert(info: dict, *, source: str = "",
+            obs_shape: tuple[int, int] = envs.OBS_SHAPE) -> tuple[dict, dict]:
+    """``(params, config)`` of a jaxguard policy from :func:`read_zip`'s output; ``obs_shape``:
+    the observation the agent is declared to take."""
     sd = info["state_dict"]
-    if info["obs_shape"] != envs.OBS_SHAPE:
-        raise SB3Error(f"{source}: the agent observes shape {info['obs_shape']}, jaxguard's "
-                       f"backends give {envs.OBS_SHAPE} (Kinematics x, y, vx, vy of 5 "
-                       "vehicles, normalised, relative: jaxguard.envs.HIGHWAY_CONFIG); train "
-                       "the agent on that observation")
+    if info["obs_shape"] != tuple(obs_shape):
+        default = tuple(obs_shape) == envs.OBS_SHAPE
+        raise SB3Error(
+            f"{source}: the agent observes shape {info['obs_shape']}, its declared env gives "
+            f"{tuple(obs_shape)}"
+            + (" (jaxguard's: Kinematics x, y, vx, vy of 5 vehicles, normalised, relative, "
+               "jaxguard.envs.HIGHWAY_CONFIG): pass --env-config with the observation it was "
+               "trained on" if default else ""))
     if info["num_actions"] != envs.NUM_ACTIONS:
         raise SB3Error(f"{source}: the agent has {info['num_actions']} actions, jaxguard's "
                        f"DiscreteMetaAction has {envs.NUM_ACTIONS}")
@@ -191,9 +199,9 @@ def convert(info: dict, *, source: str = "") -> tuple[dict, dict]:
     if not latent:
         raise SB3Error(f"{source}: the policy network has no hidden layer, so no hidden state "
                        "for a detector to watch")
-    if latent[0][0].shape[1] != int(np.prod(envs.OBS_SHAPE)):
+    if latent[0][0].shape[1] != int(np.prod(obs_shape)):
         raise SB3Error(f"{source}: the first layer takes {latent[0][0].shape[1]} inputs, not "
-                       f"the flattened observation's {int(np.prod(envs.OBS_SHAPE))}")
+                       f"the flattened observation's {int(np.prod(obs_shape))}")
     actor = {f"dense{i + 1}": _dense(w, b) for i, (w, b) in enumerate(latent)}
     actor["logits"] = _dense(*head[0])
     params = {"actor": actor}
@@ -214,8 +222,10 @@ def load(spec: str, env_config: dict | None = None) -> tuple[dict, dict]:
     default: jaxguard's)."""
     path = zip_path(spec)
     info = read_zip(path)
-    params, arch = convert(info, source=str(path))
-    config = {**arch, "env": env_config if env_config is not None else envs.env_config(),
+    env = env_config if env_config is not None else envs.env_config()
+    params, arch = convert(info, source=str(path),
+                           obs_shape=envs.obs_shape(env["config"]["observation"]))
+    config = {**arch, "env": env,
               "source": {"kind": "sb3", "file": path.name, "sha256": files.sha256(path),
                          "sb3_version": info["version"], "policy_class": info["policy_class"]}}
     return params, config

@@ -168,8 +168,8 @@ def test_another_observation_or_version_is_refused(tmp_path, zips):
     is refused before any work, naming both shapes; so is an SB3 1.x zip and a non-zip."""
     model = PPO("MlpPolicy", _env(("presence", "x", "y", "vx", "vy")), seed=0, device="cpu")
     model.save(tmp_path / "presence.zip")
-    with pytest.raises(sb3.SB3Error, match=r"observes shape \(5, 5\), jaxguard's backends "
-                                           r"give \(5, 4\)"):
+    with pytest.raises(sb3.SB3Error, match=r"observes shape \(5, 5\), its declared env "
+                                           r"gives \(5, 4\).*pass --env-config"):
         jaxguard.load_policy(f"sb3:{tmp_path / 'presence.zip'}")
     old = tmp_path / "old.zip"
     with zipfile.ZipFile(zips["ppo"]) as zin, zipfile.ZipFile(old, "w") as zout:
@@ -235,3 +235,47 @@ def test_train_sb3_refuses_an_unwritable_out(tmp_path, capsys):
     blocker.write_text("not a folder")
     cli_fails(train_sb3.main, ["--out", str(blocker / "m.zip")], capsys,
               "is not a writable folder")
+
+
+def test_an_agent_of_another_observation_is_declared_and_drives(tmp_path, capsys):
+    """An SB3 agent trained on seven vehicles (shape (7, 4)) is refused until --env-config
+    declares that observation; declared, its logits equal SB3's on the scenario's own
+    observations, and the sweep's rollouts and evaluate drive it on highway-env."""
+    from helpers import cli_fails
+
+    from experiments import evaluate
+    from jaxguard import campaign
+    from jaxguard.policy import load_agent
+
+    seven = {**envs.HIGHWAY_CONFIG["observation"], "vehicles_count": 7}
+    config = {**envs.HIGHWAY_CONFIG, "observation": seven}
+    PPO("MlpPolicy", gym.make(envs.ENV_ID, config=config), seed=0, device="cpu").save(
+        tmp_path / "seven.zip")
+    spec = f"sb3:{tmp_path / 'seven.zip'}"
+    with pytest.raises(sb3.SB3Error, match=r"observes shape \(7, 4\).*pass --env-config"):
+        load_agent(spec)
+    policy, scn = load_agent(spec, None, json.dumps({"observation": seven}))
+    assert policy.obs_shape == scn.obs_shape == (7, 4) and scn.envpool_id is None
+    assert policy.env_config["config"]["observation"] == seven
+    with envs.VecEnv("highway-env", 4, 3, workers=1, scenario=scn) as env:
+        obs = [env.reset()]
+        for _ in range(5):
+            obs.append(env.step(np.asarray(policy.act(obs[-1])))[0])
+    obs = np.concatenate(obs).astype(np.float32)
+    assert obs.shape == (24, 7, 4)
+    model = PPO.load(tmp_path / "seven.zip", device="cpu")
+    with torch.no_grad():
+        pol = model.policy
+        ref = pol.action_net(pol.mlp_extractor.forward_actor(pol.extract_features(
+            torch.as_tensor(obs), pol.pi_features_extractor))).numpy()
+    np.testing.assert_allclose(np.asarray(policy.logits(obs)), ref, atol=1e-5)
+    (rec,) = campaign.run_conditions(policy, [campaign.Condition("speed", 0.5)], 2, slots=2,
+                                     backend="highway-env", scenario=scn, keep_hidden=True,
+                                     keep_trajectory=True)
+    assert rec["obs_sample"].shape == (2, 7, 4) and rec["obs_seq"].shape == (2, 40, 7, 4)
+    out = tmp_path / "ev.json"
+    argv = ["--policy", spec, "--backend", "highway-env", "--episodes", "2", "--slots", "2"]
+    assert evaluate.main(argv + ["--env-config", json.dumps({"observation": seven}),
+                                 "--out", str(out)]) == 0
+    assert json.loads(out.read_text())["scenario"]["obs_shape"] == [7, 4]
+    cli_fails(evaluate.main, argv, capsys, "observes shape (7, 4)", "--env-config")

@@ -33,7 +33,8 @@ DEFAULT_HIGHWAY_EPISODES = 1000
 
 @dataclass(frozen=True)
 class ParityConfig:
-    """Compare envpool's HighwayFast port with highway-env (the reference) on crash rate, mean
+    """Compare envpool's port of a scenario (HighwayFast by default) with highway-env (the
+    reference) on crash rate, mean
     speed, episode length, return and the reset-observation distribution, with 95 % intervals.
     highway-env is slow: about 30-60 steps/s on 2 cores, so 1000 episodes of the 4 default
     policies take about 45 minutes there."""
@@ -51,6 +52,9 @@ class ParityConfig:
     """highway-env slots"""
     seed: int = 0
     """first slot seed (both backends)"""
+    env_id: str = "highway-fast-v0"
+    """the scenario, one envpool has ported: highway-fast-v0 (jaxguard's, 40-step episodes) or
+    highway-v0 (4 lanes, 50 vehicles, 15 Hz)"""
     out: Path = Path("experiments/results/parity")
     """output folder; finished runs are cached in OUT/cache and reused"""
 
@@ -69,6 +73,13 @@ class ParityConfig:
             raise ValueError(f"--episodes must be >= 2, got {self.episodes}")
         if self.highway_envs < 1:
             raise ValueError(f"--highway-envs must be >= 1, got {self.highway_envs}")
+        if self.env_id not in envs.ENVPOOL_IDS:
+            raise ValueError(f"--env-id must be a scenario envpool has ported "
+                             f"({', '.join(envs.ENVPOOL_IDS)}), got {self.env_id!r}")
+
+    @property
+    def scenario(self) -> envs.Scenario:
+        return envs.scenario(self.env_id)
 
     @property
     def highway_counts(self) -> dict[str, int]:
@@ -156,10 +167,12 @@ def compare_reset_obs(fast: np.ndarray, ref: np.ndarray) -> list[dict[str, Any]]
 # --------------------------------------------------------------------------- the study
 
 
-def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed: int) -> str:
+def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed: int,
+              env_id: str = envs.ENV_ID) -> str:
     """The cache file of one (policy, backend) run; the agent is named by its checkpoint's hash,
-    so a retrained policy never reuses another's records."""
-    tag = name
+    so a retrained policy never reuses another's records; a scenario other than jaxguard's
+    highway-fast prefixes its id."""
+    tag = name if env_id == envs.ENV_ID else f"{env_id}_{name}"
     if name == "agent":
         from jaxguard import policy as policy_lib
 
@@ -183,8 +196,10 @@ def run(cfg: ParityConfig, *, progress: bool = True,
     a later call, so a killed study loses only the run in progress."""
     highway = cfg.highway_counts
     cache_dir = None if cache_dir is None else Path(cache_dir)
+    scn = cfg.scenario
     out = {"meta": {"episodes": {"envpool": cfg.episodes, "highway-env": highway},
-                    "seed": cfg.seed, "agent": cfg.policy, "wall_s": {}},
+                    "seed": cfg.seed, "agent": cfg.policy, "scenario": scn.as_dict(),
+                    "wall_s": {}},
            "policies": {}, "reset_obs": None}
     resets = {b: [] for b in envs.BACKENDS}
     for name in cfg.policies:
@@ -193,7 +208,8 @@ def run(cfg: ParityConfig, *, progress: bool = True,
                                   ("highway-env", highway[name], cfg.highway_envs)):
             cached = None
             if cache_dir is not None:
-                cached = cache_dir / cache_key(name, cfg.policy, backend, n, slots, cfg.seed)
+                cached = cache_dir / cache_key(name, cfg.policy, backend, n, slots, cfg.seed,
+                                               cfg.env_id)
             if cached is not None and cached.exists():
                 with np.load(cached, allow_pickle=False) as z:
                     rec[backend] = {k: z[k] for k in z.files if k != "wall_s"}
@@ -202,7 +218,7 @@ def run(cfg: ParityConfig, *, progress: bool = True,
                 act, _ = rollouts.make_actor(cfg.policy if name == "agent" else name, cfg.seed)
                 t0 = time.time()
                 rec[backend] = rollouts.collect(
-                    backend, act, n, seed=cfg.seed, num_envs=slots,
+                    backend, act, n, seed=cfg.seed, num_envs=slots, scenario=scn,
                     progress=f"{name} on {backend}" if progress else False)
                 wall = round(time.time() - t0, 1)
                 out["meta"]["wall_s"][f"{name}/{backend}"] = wall
@@ -235,7 +251,8 @@ def markdown(res: dict[str, Any]) -> str:
     """PARITY.md: the per-policy statistics of both backends and their differences, the wall
     times, and the reset-observation features."""
     m = res["meta"]
-    lines = ["# Backend parity: envpool HighwayFast-v0 vs highway-env highway-fast-v0", "",
+    scn = m.get("scenario") or envs.PAPER_SCENARIO.as_dict()
+    lines = [f"# Backend parity: envpool {scn['envpool']} vs highway-env {scn['id']}", "",
              (f"Same slot seeds from {m['seed']}; envpool {m['episodes']['envpool']} episodes "
               f"per policy, highway-env {m['episodes']['highway-env']}; agent = "
               f"`{m['agent']}`. Differences are envpool − highway-env with 95 % intervals "

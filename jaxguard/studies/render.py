@@ -63,11 +63,17 @@ class RenderConfig:
     alpha: float = 0.05
     """the guard's chance of stopping a clean drive (per-episode calibration)"""
     fit_episodes: int = 200
-    """clean episodes (detector_fit stream, envpool) the detector is fitted on"""
+    """clean episodes (detector_fit stream; envpool where it has the scenario) the detector is
+    fitted on"""
     calibration_episodes: int = 200
-    """clean drives (calibration stream, envpool) that set ρ"""
-    steps: int = envs.MAX_STEPS
-    """policy steps at most (the episode's own length otherwise)"""
+    """clean drives (calibration stream; envpool where it has the scenario) that set ρ"""
+    env_id: str | None = None
+    """highway-env scenario (python -m experiments.sweep --help); none: the policy's own"""
+    env_config: str | None = None
+    """highway-env config overrides of the scenario (JSON object or .json file); none: no
+    overrides"""
+    steps: int | None = None
+    """policy steps at most; none: the episode's own length (40 on the paper's scenario)"""
     gif_width: int = 480
     """width of the GIF in pixels (the MP4 keeps the simulator's 600)"""
 
@@ -90,25 +96,40 @@ def check(cfg: RenderConfig) -> None:
         raise ValueError(f"--calibration-episodes must be >= {need} for alpha {cfg.alpha:g}, "
                          f"got {cfg.calibration_episodes}")
     for name, lo in (("fit_episodes", 2), ("steps", 1), ("gif_width", 64), ("seed", 0)):
-        if getattr(cfg, name) < lo:
+        if getattr(cfg, name) is not None and getattr(cfg, name) < lo:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {lo}, got "
                              f"{getattr(cfg, name)}")
-    if cfg.steps > envs.MAX_STEPS:
-        raise ValueError(f"--steps must be <= {envs.MAX_STEPS} (the episode's length), got "
-                         f"{cfg.steps}")
+    envs.parse_overrides(cfg.env_config)
+
+
+def scenario_of(cfg: RenderConfig, policy: Policy) -> envs.Scenario:
+    """The scene's scenario (ScenarioError if the policy cannot drive it, or if ``--steps``
+    exceeds its episodes' length)."""
+    scn = policy.scenario(cfg.env_id, envs.parse_overrides(cfg.env_config))
+    if cfg.steps is not None and cfg.steps > scn.max_steps:
+        raise envs.ScenarioError(f"--steps must be <= {scn.max_steps} (the length of "
+                                 f"{scn.id}'s episodes), got {cfg.steps}")
+    return scn
+
+
+def fit_backend(scn: envs.Scenario) -> str:
+    """Where the guard's fit and calibration drives run: envpool if it has the scenario."""
+    return "envpool" if scn.envpool_id else "highway-env"
 
 
 def fit_guard(policy: Policy, cfg: RenderConfig) -> tuple[guard.ScoreFn, float]:
     """The guard's score function and ρ (module docstring)."""
     none = [campaign.Condition("none", 0.0)]
+    scn = scenario_of(cfg, policy)
+    where = {"scenario": scn, "backend": fit_backend(scn)}
     (fit,) = campaign.run_conditions(policy, none, cfg.fit_episodes, keep_hidden=True,
-                                     seed=seeds.stream_start("detector_fit", cfg.seed))
+                                     seed=seeds.stream_start("detector_fit", cfg.seed), **where)
     scaler, det, _ = detectors.fit_detectors([cfg.detector], fit["z_sample"], cfg.seed)[
         cfg.detector]
     score_fn = guard.make_score_fn(scaler, det)
     (cal,) = campaign.run_conditions(policy, none, cfg.calibration_episodes,
                                      keep_trajectory=True,
-                                     seed=seeds.stream_start("calibration", cfg.seed))
+                                     seed=seeds.stream_start("calibration", cfg.seed), **where)
     scores = operating.score_trajectories(operating.make_scorer(policy, {"g": score_fn}),
                                           ["g"], cal["obs_seq"])["g"]
     rule = calibration.per_episode(scores, cfg.alpha)
@@ -163,15 +184,12 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
     # draws nothing under it (EnvViewer.enabled is False), and every frame comes out black.
     if os.environ.get("SDL_VIDEODRIVER") in (None, "", "dummy"):
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
-    import gymnasium as gym
-    import highway_env  # noqa: F401 (registers highway-fast-v0)
-
     decide = make_decide(policy, cfg, score_fn) if decide is None else decide
     slot_seed = seeds.stream_start("evaluation", cfg.seed) + cfg.scene
     eps = jnp.asarray(0.0 if strip == "clean" else cfg.eps, jnp.float32)
 
-    env = gym.make(envs.ENV_ID, render_mode="rgb_array",
-                   config={**envs.HIGHWAY_CONFIG, "offscreen_rendering": True})
+    scn = scenario_of(cfg, policy)
+    env = envs.make_highway(scn, {"offscreen_rendering": True}, render_mode="rgb_array")
     sub = _Substeps(env)
     env.unwrapped._record_video_wrapper = sub
     try:
@@ -179,7 +197,7 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
         frames, notes = [env.render()], []
         notes.append({"t": 0})
         outcome, alarm_at = "drove all its steps", None
-        for t in range(cfg.steps):
+        for t in range(scn.max_steps if cfg.steps is None else cfg.steps):
             clean_a, act, delta, score = (np.asarray(v) for v in decide(
                 jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32), eps))
             note = {"t": t, "clean": envs.ACTIONS[int(clean_a)], "action": envs.ACTIONS[int(act)],

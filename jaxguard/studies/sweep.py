@@ -99,6 +99,16 @@ class SweepConfig:
     identity"""
     backend: str = "envpool"
     """simulator: envpool (fast C++ port) or highway-env (the reference)"""
+    env_id: str | None = None
+    """highway-env scenario to drive in (highway-v0, merge-v0, roundabout-v0, ...: any with
+    the five meta-actions; docs/scenarios.md), given the observation the policy was trained
+    for; envpool has only highway-fast-v0 and highway-v0. none: the policy's own
+    (highway-fast-v0)"""
+    env_config: str | None = None
+    """highway-env config overrides of the scenario, a JSON object or a .json file (top-level
+    keys replace, as env.configure; e.g. {"vehicles_density": 2}); an observation other than
+    the policy's is refused, except that for an SB3 zip it declares what the agent was trained
+    on. none: no overrides"""
     episodes: int = 1000
     """episodes per attack × ε condition (the paper: 1000)"""
     clean_episodes: int = 1000
@@ -220,7 +230,10 @@ class SweepConfig:
         """What the results depend on (workers, the overlap permission and progress bars do
         not), as JSON values."""
         d = dataclasses.asdict(self)
-        for k in ("workers", "allow_seed_overlap", "executor", "ray_address", "render_eps"):
+        # env_id and env_config: the resolved scenario joins the identity instead (sweep.run),
+        # for a file's contents may change under its name
+        for k in ("workers", "allow_seed_overlap", "executor", "ray_address", "render_eps",
+                  "env_id", "env_config"):
             d.pop(k)
         if d["block"] is None:  # as before blocks existed: older folders still resume
             d.pop("block")
@@ -350,6 +363,9 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     at the end); it changes no number."""
     cfg = validate(cfg)
     ident = cfg.identity()
+    scn = scenario_of(cfg, policy)  # ScenarioError before any work
+    if scn != envs.PAPER_SCENARIO:  # the paper's scenario adds nothing: older folders resume
+        ident["scenario"] = scn.as_dict()
     if attack is not None:
         if not attack_name:
             raise ValueError("a custom attack needs an attack_name (it names the attacker in "
@@ -369,18 +385,26 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
         resumed = prepare_folder(out, ident)
         t_start = time.time()
         return _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack,
-                    progress, compare, t_start)
+                    progress, compare, t_start, scn)
     finally:
         if own:
             ex.close()
 
 
+def scenario_of(cfg: SweepConfig, policy) -> envs.Scenario:
+    """The scenario ``cfg`` drives ``policy`` in (:meth:`jaxguard.policy.Policy.scenario`),
+    checked against the backend; ScenarioError otherwise."""
+    scn = policy.scenario(cfg.env_id, envs.parse_overrides(cfg.env_config))
+    envs.check_scenario_backend(scn, cfg.backend)
+    return scn
+
+
 def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progress, compare,
-         t_start) -> dict:
+         t_start, scn) -> dict:
     cache = out / "cache"
     timings: dict[str, float] = {}
     carried: list[dict] = []  # the unit lines of the stages read from the cache
-    common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block,
+    common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block, "scenario": scn,
               "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack}
     if resumed:
         _log(f"resuming {out}: finished stages are read from {cache}")
@@ -532,6 +556,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
                                          guard_rows + extra_guard_rows) for a in cfg.attacks]
     meta = {
         "backend": cfg.backend,
+        "scenario": scn.as_dict(),
         "policy": cfg.policy,
         "policy_sha256": cfg.policy_sha256,
         "episodes": cfg.episodes,
@@ -701,7 +726,8 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
     out_rows = []
     for a in cfg.attacks:
         rc = render.RenderConfig(policy=cfg.policy, attack=a, eps=float(cfg.render_eps),
-                                 seed=cfg.seed, detector=d, alpha=0.05)
+                                 seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,
+                                 env_config=cfg.env_config)
         summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn)
         _log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
             f"{s['strip']} {s['outcome']}" for s in summary["strips"]))
@@ -780,6 +806,7 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
     lines = [
         "# jaxguard sweep report", "",
         (f"Policy `{m['policy']}` (sha256 {m['policy_sha256'][:12]}), backend **{m['backend']}**, "
+         f"{_scenario_words(m)}"
          f"seed {m['seed']}, {m['episodes']} episodes per attack × ε ({m['clean_episodes']} "
          f"clean), {m['slots_per_condition']} env slots per condition"
          f"{f' in blocks of {cfg.block}' if cfg.block else ''}. {attacker}, "
@@ -843,6 +870,15 @@ def render_report(res: dict, cfg: SweepConfig, compare: dict | None = None) -> s
         lines += _curves_section(res, cfg)
     lines += ["## Versions", "", "```", json.dumps(m["versions"], indent=1), "```", ""]
     return "\n".join(lines)
+
+
+def _scenario_words(m: dict) -> str:
+    """The scenario, as REPORT.md's first line names it."""
+    scn = m.get("scenario") or envs.PAPER_SCENARIO.as_dict()
+    if scn["config"] == envs.PAPER_SCENARIO.config and scn["id"] == envs.ENV_ID:
+        return f"scenario `{scn['id']}` (the paper's, episodes of {scn['max_steps']} steps), "
+    return (f"scenario `{scn['id']}` (config `{json.dumps(scn['config'], sort_keys=True)}`, "
+            f"episodes of at most {scn['max_steps']} steps), ")
 
 
 def _seeds_line(ranges: dict) -> str:
