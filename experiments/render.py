@@ -35,10 +35,6 @@ def main(argv=None) -> int:
     if not args.no_mp4 and not render.can_write_mp4():
         parser.error('writing MP4 needs the extra: pip install -e ".[render]" (or pass '
                      "--no-mp4)")
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
     from jaxguard.policy import load_agent
 
     try:  # the scenario is checked against the policy here, before any work
@@ -46,6 +42,10 @@ def main(argv=None) -> int:
         render.scenario_of(cfg, policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
+    try:
+        files.check_writable(args.out)
+    except OSError as e:
+        parser.error(f"--out {e}")
     res = render.run(cfg, policy, args.out, mp4=not args.no_mp4)
     lines = [f"{s['strip']}: {s['outcome']}" for s in res["strips"]]
     print(f"wrote {', '.join(res['files'])} to {args.out} ({res['frames']} frames at "

@@ -190,7 +190,7 @@ def main(argv=None) -> int:
         else:
             print(f"breaking point {b['attack']}: eps50 {b['eps50']:g} "
                   f"({100 * b['crash_rate']:.1f} % crashed), 2*eps50 {b['eps50_x2']:g} "
-                  f"({100 * b['crash_rate_x2']:.1f} %)")
+                  f"({100 * b['crash_rate_x2']:.1f} %)" + (f": {b['note']}" if b["note"] else ""))
     for r in res["guarded"]:
         if r["attack"] == "none":
             print(f"guard {r['detector']} {r['calibration']} at {r['target']:g}: held-out clean "

@@ -24,10 +24,10 @@ several controlled vehicles. envpool runs only the scenarios it has ported.
 
 from __future__ import annotations
 
-import os
 import copy
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any

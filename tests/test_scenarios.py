@@ -4,6 +4,7 @@ cannot drive is refused by name before any work; the reference backend is the pl
 the scenario; the sweep drives one and records it."""
 
 import json
+import re
 
 import gymnasium as gym
 import numpy as np
@@ -40,16 +41,15 @@ def test_a_scenario_keeps_its_length_and_takes_the_policys_observation():
     ("intersection-v0", None, "'lateral': False"),
     ("parking-v0", None, "ContinuousAction"),
     ("racetrack-v0", None, "ContinuousAction"),
-    (None, {"observation": {"type": "Kinematics"}}, "differs from the one the policy was "
-                                                    "trained for in {'features'"),
+    (None, {"observation": {"type": "Kinematics"}},
+     "differs from the one the policy was trained for in {'features'"),
     (None, {"observation": {**PAPER_OBS, "vehicles_count": 7}}, "'vehicles_count': 7"),
     (None, {"observation": {"type": "TimeToCollision"}}, "observation type 'TimeToCollision'"),
     (None, {"controlled_vehicles": 2}, "jaxguard drives one vehicle"),
     ("roundabout-v0", {"duration": 0}, "must be > 0"),
 ])
 def test_what_an_agent_cannot_drive_is_refused_by_name(env_id, overrides, message):
-    with pytest.raises(envs.ScenarioError, match=message.replace("(", r"\(").replace("[", r"\[")
-                       .replace("{", r"\{")):
+    with pytest.raises(envs.ScenarioError, match=re.escape(message)):
         envs.scenario(env_id, overrides)
 
 
@@ -78,6 +78,7 @@ def test_the_reference_backend_is_the_plain_gym_env_of_the_scenario():
         for a in (envs.SLOWER, envs.IDLE, envs.FASTER, envs.IDLE):
             o, r, te, tr, info = env.step(np.array([a]))
             o_ref, r_ref, te_ref, tr_ref, info_ref = ref.step(a)
+            assert (te[0], tr[0]) == (te_ref, tr_ref)
             if te[0] or tr[0]:
                 break  # NEXT_STEP autoreset: the next observation is the next episode's
             np.testing.assert_array_equal(o[0], o_ref)
@@ -165,4 +166,4 @@ def test_evaluate_and_render_take_the_scenario(tmp_path, capsys):
               "envpool has no port of merge-v0")
     cli_fails(render.main, ["--env-id", "roundabout-v0", "--steps", "12", "--out",
                             str(tmp_path / "r")], capsys, "--steps must be <= 11")
-    assert not (tmp_path / "r").exists() or not any((tmp_path / "r").iterdir())
+    assert not (tmp_path / "r").exists()

@@ -276,7 +276,11 @@ def breaking_point(attack: str, crash_rows: Sequence[dict], extra_rows: Sequence
             "ci95_x2": x2["ci95"], "x2_in_grid": in_grid(e2, grid),
             "detection": [{k: r[k] for k in keep_det} for r in at(detection_rows)],
             "guarded": [{k: r[k] for k in keep_guard} for r in at(guard_rows)],
-            "note": None}
+            # a policy that crashes clean (say, in a scenario it was not trained for) needs no
+            # attack: say so rather than let ε50 = 0 read as an infinitely weak point
+            "note": None if e50 > 0 else (
+                f"the clean agent already crashes in {100 * row['rate']:.1f} % of drives: no "
+                "attack is needed")}
 
 
 # --------------------------------------------------------------------------- operating curves

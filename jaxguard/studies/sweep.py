@@ -394,7 +394,8 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
 def scenario_of(cfg: SweepConfig, policy) -> envs.Scenario:
     """The scenario ``cfg`` drives ``policy`` in (:meth:`jaxguard.policy.Policy.scenario`),
     checked against the backend; ScenarioError otherwise."""
-    scn = policy.scenario(cfg.env_id, envs.parse_overrides(cfg.env_config))
+    scn = envs.scenario(cfg.env_id, envs.parse_overrides(cfg.env_config),
+                        getattr(policy, "env_config", None))
     envs.check_scenario_backend(scn, cfg.backend)
     return scn
 
@@ -920,6 +921,9 @@ def _breaking_section(res: dict, cfg: SweepConfig) -> list[str]:
              ("ε50 is the smallest budget of the grid whose crash rate exceeds 50 %; 2·ε50 is "
               "run too when the grid lacks it. The paper's grid starts at ε = 0.5."), "",
              *tables.breaking_table(bp), ""]
+    lines += [f"**{b['attack']}**: ε50 = 0, {b['note']}." for b in bp if b["eps50"] == 0]
+    if any(b["eps50"] == 0 for b in bp):
+        lines += [""]
     if any(b["detection"] for b in bp):
         lines += [(f"Every detector's AUC (TPR at {100 * min(cfg.fprs):g} % FPR) at ε50 and "
                    "2·ε50:"), "", *tables.breaking_detection_table(bp, min(cfg.fprs)), ""]
