@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxguard import envs, episodes, files, rollouts, seeds
+from jaxguard import envs, episodes, files, rollouts, sappo, seeds
 from jaxguard import policy as policy_lib
 from jaxguard import progress as progress_lib
 
@@ -90,6 +90,19 @@ class PPOConfig:
     init_from: str = ""
     """start from this policy checkpoint's actor and critic instead of a fresh init (fine-tuning,
     e.g. a discount curriculum: a fast low-γ policy refined with a higher γ); empty: fresh"""
+    sa_coef: float = 0.0
+    """SA-PPO (jaxguard.sappo): weight κ of the smoothness regulariser
+    max_{‖δ‖₂ ≤ ε_train} KL(π(x) ‖ π(x + δ)) added to the loss; 0: plain PPO (not computed)"""
+    sa_eps: float = 0.05
+    """SA-PPO: the final ε_train, an ℓ2 budget in the normalised observation space (the attacks'
+    units; the shipped policy breaks at 0.02-0.05)"""
+    sa_eps_warmup: float = 0.5
+    """SA-PPO: fraction of the updates over which ε_train ramps linearly from 0 to --sa-eps
+    (0: the full ε from the first update)"""
+    sa_steps: int = 10
+    """SA-PPO: PGD steps of the inner maximisation (from a random start in the ε-ball)"""
+    sa_step_size: float = 0.25
+    """SA-PPO: the inner PGD's step, as a fraction of the current ε_train"""
 
     @property
     def batch_size(self) -> int:
@@ -121,7 +134,31 @@ class PPOConfig:
         for name in ("ent_coef", "vf_coef", "eval_every", "eval_episodes", "seed"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        for name in ("sa_coef", "sa_eps"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {getattr(self, name)}")
+        if not 0.0 <= self.sa_eps_warmup <= 1.0:
+            raise ValueError(f"sa_eps_warmup must lie in [0, 1] (a fraction of the updates), "
+                             f"got {self.sa_eps_warmup}")
+        if self.sa_steps < 1:
+            raise ValueError(f"sa_steps must be >= 1, got {self.sa_steps}")
+        if not (math.isfinite(self.sa_step_size) and self.sa_step_size > 0):
+            raise ValueError(f"sa_step_size must be finite and > 0 (a fraction of ε_train), "
+                             f"got {self.sa_step_size}")
+        if self.sa_coef > 0 and self.sa_eps == 0:
+            # the regulariser would be exactly 0 at every update: all cost, no effect
+            raise ValueError("sa_coef > 0 needs sa_eps > 0 (at ε_train = 0 the SA-PPO "
+                             "regulariser is 0)")
         return self
+
+    @property
+    def sa(self) -> bool:
+        """Whether the SA-PPO regulariser is on (``sa_coef > 0``)."""
+        return self.sa_coef > 0
+
+    def sa_eps_at(self, update: int) -> float:
+        """ε_train of update ``update`` (0-based): :func:`jaxguard.sappo.eps_at`."""
+        return sappo.eps_at(update, self.num_updates, self.sa_eps, self.sa_eps_warmup)
 
 
 class Batch(NamedTuple):
@@ -143,9 +180,15 @@ class Batch(NamedTuple):
 def actor_critic(params, obs, hidden: int = 256):
     """obs (..., 5, 4) -> (logits (..., A), value (...))."""
     x = policy_lib.flatten_obs(obs)
-    logits, _ = policy_lib.Actor((hidden, hidden)).apply({"params": params["actor"]}, x)
     value = policy_lib.Critic((hidden, hidden)).apply({"params": params["critic"]}, x)
-    return logits, value
+    return actor_logits(params, obs, hidden), value
+
+
+def actor_logits(params, obs, hidden: int = 256):
+    """obs (..., 5, 4) -> logits (..., A): the actor alone (what SA-PPO's inner PGD
+    differentiates, without the critic)."""
+    x = policy_lib.flatten_obs(obs)
+    return policy_lib.Actor((hidden, hidden)).apply({"params": params["actor"]}, x)[0]
 
 
 def sample_action(params, obs, key, hidden: int = 256):
@@ -201,6 +244,18 @@ def ppo_loss(params, mb, cfg: PPOConfig):
     return loss, stats
 
 
+def sa_ppo_loss(params, mb, cfg: PPOConfig, eps, key):
+    """:func:`ppo_loss` + κ · the SA-PPO regulariser (:func:`jaxguard.sappo.regulariser`) at
+    ε_train = ``eps`` (a traced scalar), its inner PGD's random start drawn from ``key``; the
+    regulariser and ε_train join the stats as ``sa_kl`` and ``sa_eps``."""
+    loss, stats = ppo_loss(params, mb, cfg)
+    obs, w = mb[0], mb[-1]
+    kl = sappo.regulariser(lambda p, x: actor_logits(p, x, cfg.hidden), params, obs, eps, key,
+                           steps=cfg.sa_steps, step_size=cfg.sa_step_size)
+    reg = _wmean(kl, w)  # NEXT_STEP reset rows (w = 0) are not states the policy acts in
+    return loss + cfg.sa_coef * reg, {**stats, "sa_kl": reg, "sa_eps": jnp.asarray(eps)}
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     lr = cfg.lr
     if cfg.anneal_lr:
@@ -210,11 +265,17 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
 
 
 def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
-    """Build ``update(params, opt_state, batch, last_value, key) -> (params, opt_state, stats)``:
-    GAE, then ``cfg.epochs`` × ``cfg.minibatches`` clipped-PPO steps, as one pure function (the
-    caller jits it)."""
+    """Build ``update(params, opt_state, batch, last_value, key, sa_eps=0.0) -> (params,
+    opt_state, stats)``: GAE, then ``cfg.epochs`` × ``cfg.minibatches`` clipped-PPO steps, as
+    one pure function (the caller jits it).
 
-    def update(params, opt_state, batch: Batch, last_value, key):
+    With ``cfg.sa_coef > 0`` each step's loss is :func:`sa_ppo_loss` at ε_train = ``sa_eps``, an
+    argument (not part of ``cfg``) so that a schedule of ε does not recompile; pass it as a
+    ``jnp.float32`` every time (a Python float is a differently typed argument). With
+    ``sa_coef = 0`` the regulariser is not built at all and ``sa_eps`` is ignored: the update is
+    plain PPO's, bit for bit, with the same key stream."""
+
+    def update(params, opt_state, batch: Batch, last_value, key, sa_eps=0.0):
         next_value = jnp.concatenate([batch.value[1:], last_value[None]], 0)
         adv, ret = compute_gae(batch.reward, batch.value, next_value, batch.terminated,
                                batch.done, cfg.gamma, cfg.gae_lambda)
@@ -227,7 +288,12 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
             ret.reshape(n),
             batch.valid.reshape(n),
         )
-        grad_fn = jax.value_and_grad(ppo_loss, has_aux=True)
+        if cfg.sa:
+            sa_grad = jax.value_and_grad(sa_ppo_loss, has_aux=True)
+            grad_fn = lambda p, xs: sa_grad(p, xs[0], cfg, sa_eps, xs[1])  # noqa: E731
+        else:
+            ppo_grad = jax.value_and_grad(ppo_loss, has_aux=True)
+            grad_fn = lambda p, mb: ppo_grad(p, mb, cfg)  # noqa: E731
 
         def epoch(carry, k):
             params, opt_state = carry
@@ -236,10 +302,14 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
                 lambda x: x[perm].reshape(cfg.minibatches, n // cfg.minibatches, *x.shape[1:]),
                 flat,
             )
+            if cfg.sa:
+                # the inner PGD's random starts come from a key folded off the epoch's, so the
+                # minibatch permutations are plain PPO's (same seed, same minibatches)
+                mbs = (mbs, jax.random.split(jax.random.fold_in(k, 1), cfg.minibatches))
 
             def minibatch(carry, mb):
                 params, opt_state = carry
-                (_, stats), grads = grad_fn(params, mb, cfg)
+                (_, stats), grads = grad_fn(params, mb)
                 updates, opt_state = tx.update(grads, opt_state, params)
                 return (optax.apply_updates(params, updates), opt_state), stats
 
@@ -375,8 +445,10 @@ def train(
                     "it, or choose another --run-dir"
                 )
             old = json.loads((run_dir / "config.json").read_text())
-            diff = {k: (old.get(k), v) for k, v in dataclasses.asdict(cfg).items()
-                    if old.get(k) != v}
+            # a field the run's config predates (e.g. sa_*) had its default value then
+            default = dataclasses.asdict(PPOConfig())
+            diff = {k: (old.get(k, default[k]), v) for k, v in dataclasses.asdict(cfg).items()
+                    if old.get(k, default[k]) != v}
             # a constant learning rate does not depend on the length of the run, so such a run
             # may be extended (or cut short) on resume; an annealed one may not
             if not cfg.anneal_lr and not old.get("anneal_lr", True):
@@ -432,7 +504,11 @@ def train(
             last_value = value_fn(params, obs)
             key, k = jax.random.split(key)
             batch = Batch(**{f: jnp.asarray(buf[f]) for f in Batch._fields})
-            params, opt_state, stats = update(params, opt_state, batch, last_value, k)
+            if cfg.sa:
+                params, opt_state, stats = update(params, opt_state, batch, last_value, k,
+                                                  jnp.float32(cfg.sa_eps_at(u)))
+            else:
+                params, opt_state, stats = update(params, opt_state, batch, last_value, k)
             stats = {k_: float(v) for k_, v in stats.items()}
             bar.update(cfg.batch_size)
             row = {"update": u + 1, "steps": (u + 1) * cfg.batch_size,
