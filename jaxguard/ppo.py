@@ -290,10 +290,10 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
         )
         if cfg.sa:
             sa_grad = jax.value_and_grad(sa_ppo_loss, has_aux=True)
-            grad_fn = lambda p, xs: sa_grad(p, xs[0], cfg, sa_eps, xs[1])  # noqa: E731
+            grad_fn = lambda p, xs: sa_grad(p, xs[0], cfg, sa_eps, xs[1])
         else:
             ppo_grad = jax.value_and_grad(ppo_loss, has_aux=True)
-            grad_fn = lambda p, mb: ppo_grad(p, mb, cfg)  # noqa: E731
+            grad_fn = lambda p, mb: ppo_grad(p, mb, cfg)
 
         def epoch(carry, k):
             params, opt_state = carry

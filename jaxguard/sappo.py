@@ -95,3 +95,15 @@ def regulariser(logits_fn: ParamLogitsFn, params: Any, obs: jax.Array, eps: jax.
         bounds=bounds))
     clean = jax.lax.stop_gradient(logits_fn(params, obs))
     return policy_kl(clean, logits_fn(params, x_adv))
+
+
+def attacked_kl(logits_fn: Callable[[jax.Array], jax.Array], obs: jax.Array, eps: jax.Array,
+                key: jax.Array, *, steps: int = 20, step_size: float = 0.25,
+                bounds: tuple[float, float] = (-1.0, 1.0)) -> tuple[jax.Array, jax.Array]:
+    """The measure the regulariser trains down, for evaluating a policy: ``(KL(π(x) ‖ π(x +
+    δ*)) (R,), x + δ* (R, 5, 4))`` with δ* from :func:`worst_case_obs` (default: 20 steps,
+    twice the training default, so a policy is judged by a stronger search than it trained
+    against). Traceable; no gradients intended."""
+    x_adv = worst_case_obs(logits_fn, obs, eps, key, steps=steps, step_size=step_size,
+                           bounds=bounds)
+    return policy_kl(logits_fn(obs), logits_fn(x_adv)), x_adv
