@@ -22,7 +22,9 @@ def build_parser() -> argparse.ArgumentParser:
         "train_state.msgpack and log.jsonl. The best policy is the fastest greedy evaluation "
         "with mean speed >= --select-min-speed and crash rate <= --select-max-crash (or the "
         "nearest to both). Speed on 2 cores: about 3k env-steps/s on envpool (3M steps: about "
-        "17 minutes), about 40 on highway-env.",
+        "17 minutes), about 40 on highway-env. --sa-coef > 0 adds SA-PPO's smoothness regulariser (robust "
+        "training against ℓ2 observation attacks of budget --sa-eps): with 10 inner PGD steps "
+        "about 2.7× slower per env-step on envpool.",
         formatter_class=cli.HelpFormatter,
     )
     cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS))

@@ -4,6 +4,11 @@ The rollout is a Python loop over ``VecEnv.step`` (highway-env is Python and env
 neither runs inside ``jit``) with one jitted ``policy_step`` per env step. Everything after the
 rollout, GAE and all epochs × minibatches, is a single jitted ``update``.
 
+With ``sa_coef > 0`` the loss adds SA-PPO's smoothness regulariser (:mod:`jaxguard.sappo`):
+κ · max_{‖δ‖₂ ≤ ε_train} KL(π(x) ‖ π(x + δ)), the inner maximisation by the attacks' PGD loop,
+ε_train ramped over the first ``sa_eps_warmup`` of the updates. With the default ``sa_coef = 0``
+it is not built and training is plain PPO, bit for bit.
+
 Every saved policy records the slot seeds whose scenes it has seen (``jaxguard.seeds``): its
 JSON's ``train_seeds`` (the training slots of every segment of a resumed run, and those of the
 policy it was fine-tuned from) and ``select_seeds`` (the slots of the greedy evaluations that

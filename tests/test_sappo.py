@@ -162,9 +162,8 @@ def test_train_follows_the_eps_schedule_and_resumes_an_older_run(tmp_path):
     np.testing.assert_allclose([h["sa_eps"] for h in hist], [0.05, 0.1, 0.1, 0.1], rtol=1e-6)
     assert all(np.isfinite(h["sa_kl"]) for h in hist)
     # a run whose config.json predates the SA-PPO fields resumes (they had their defaults)
-    plain = ppo.PPOConfig(num_envs=4, num_steps=8, epochs=1,
-                                minibatches=1, anneal_lr=False, total_steps=4 * 8,
-                                eval_every=0)
+    plain = ppo.PPOConfig(num_envs=4, num_steps=8, epochs=1, minibatches=1, anneal_lr=False,
+                          total_steps=4 * 8, eval_every=0)
     env = lambda: ProbeEnv(4, sign_obs, lambda o, a, t: o[:, 0, 0])
     ppo.train(plain, tmp_path / "run", env=env(), progress=False)
     path = tmp_path / "run" / "config.json"
