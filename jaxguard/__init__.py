@@ -26,10 +26,11 @@ __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "attacks", "episodes", "adaptive", "guard", "rollouts",
-           "campaign", "executors", "ppo", "tables", "figures", "studies")
+           "campaign", "executors", "ppo", "sappo", "tables", "figures", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "detectors", "envs", "episodes", "executors", "figures", "files", "guard", "load_policy",
-           "metrics", "policy", "ppo", "progress", "rollouts", "sb3", "seeds", "studies", "tables"]
+           "metrics", "policy", "ppo", "progress", "rollouts", "sappo", "sb3", "seeds", "studies",
+           "tables"]
 
 
 def load_policy(path=None):

@@ -23,7 +23,7 @@ LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
         "calibration", "sb3"),
     1: ("attacks", "episodes"),
-    2: ("adaptive", "guard", "rollouts", "campaign", "executors", "ppo"),
+    2: ("adaptive", "guard", "rollouts", "campaign", "executors", "ppo", "sappo"),
     3: ("tables", "figures"),
     4: ("studies",),
 }
