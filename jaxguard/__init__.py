@@ -25,11 +25,12 @@ import importlib
 __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
-           "calibration", "sb3", "attacks", "episodes", "adaptive", "guard", "rollouts",
-           "campaign", "executors", "ppo", "tables", "figures", "studies")
+           "calibration", "sb3", "noise", "dynamics", "attacks", "episodes", "adaptive", "guard",
+           "rollouts", "campaign", "consistency", "executors", "ppo", "tables", "figures", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
-           "detectors", "envs", "episodes", "executors", "figures", "files", "guard", "load_policy",
-           "metrics", "policy", "ppo", "progress", "rollouts", "sb3", "seeds", "studies", "tables"]
+           "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
+           "files", "guard", "load_policy", "metrics", "noise", "policy", "ppo", "progress",
+           "rollouts", "sb3", "seeds", "studies", "tables"]
 
 
 def load_policy(path=None):

@@ -34,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import attacks, envs, seeds
+from jaxguard import noise as noise_lib
 from jaxguard import progress as progress_lib
 from jaxguard.episodes import Book, slot_quotas
 from jaxguard.policy import Actor, Policy, flatten_obs
@@ -71,7 +72,8 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
 
 
 def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
-                 keep_trajectory: bool = False):
+                 keep_trajectory: bool = False,
+                 sensor_noise: noise_lib.SensorNoise | None = None):
     """``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots (pure:
     the caller jits it).
 
@@ -79,8 +81,11 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
     z1 ‖ z2)``) and one PRNG key per row. ``monitors``: ``{name: (score_fn, thresholds (F,))}``;
     each scores z1 ‖ z2 of the received observation and compares it with its thresholds (output
     ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
-    the agent received."""
+    the agent received. ``sensor_noise``: noise on every observation before the attack (the
+    attacker perturbs what the sensor measured; :mod:`jaxguard.noise`), drawn from the row's
+    key folded with 2; None (the default) or zero noise: the observation as the env gave it."""
     monitors = monitors or {}
+    noisy = sensor_noise is not None and not sensor_noise.is_zero
 
     def step_fn(params, obs, attack_id, t, eps, seeds, step, key):
         def model(x):
@@ -88,6 +93,8 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
 
         target = attacks.target_action(attack_id, t)
         row_keys = jax.vmap(lambda s: jax.random.fold_in(jax.random.fold_in(key, s), step))(seeds)
+        if noisy:  # fold_in 2: a stream apart from the attack's keys and the reservoir's (1)
+            obs = sensor_noise.apply(obs, jax.vmap(lambda k: jax.random.fold_in(k, 2))(row_keys))
         # The clean rows (ε = 0: the clean agent, and every stage that fits or calibrates a
         # detector) are never the attack's to touch, whatever attack it is handed. PGD returns x
         # exactly at ε = 0, so this changes no number of the paper's attacker.
@@ -126,6 +133,8 @@ def run_conditions(
     attack: attacks.AttackFn | None = None,
     keep_hidden: bool = False,
     keep_trajectory: bool = False,
+    keep_actions: bool = False,
+    sensor_noise: noise_lib.SensorNoise | None = None,
     monitors: dict | None = None,
     workers: int | None = None,
     progress: bool = False,
@@ -151,7 +160,15 @@ def run_conditions(
     ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)`` (``(E, max_steps, *obs_shape)`` of the
     ``scenario``): every observation the agent received
     (after the attack), NaN after the episode's end, so that detectors and guards can score
-    the episodes offline (``docs/protocol.md``, 'The guard shortcut').
+    the episodes offline (``docs/protocol.md``, 'The guard shortcut'). With ``keep_actions``
+    also ``action_seq (E, 40)`` int64: the action the agent took at each step (on what it
+    received), −1 after the episode's end, for scores that need the action, such as the
+    consistency guard's (:mod:`jaxguard.consistency`).
+
+    ``sensor_noise`` (:class:`jaxguard.noise.SensorNoise`, default None: none): Gaussian noise on
+    every observation, before the attack, so that the agent, the attacker and every record
+    (``obs_seq``, ``z_sample``, ``delta`` measured from the noisy observation) see a noisy
+    sensor; ``obs_sample`` stays the env's noiseless observation.
 
     With ``monitors`` (``{name: (score_fn, thresholds (F,))}``, see :mod:`jaxguard.guard`) every
     step of every episode is scored, and each record also has ``first_alarm (E, n, F)`` (the
@@ -192,6 +209,9 @@ def run_conditions(
         raise ValueError(f"every monitor must have the same number of thresholds, got {n_thr}")
     if attack is None:
         attack = attacks.pgd_attack(attacks.PGDConfig())
+    if sensor_noise is not None and not isinstance(sensor_noise, noise_lib.SensorNoise):
+        raise TypeError(f"sensor_noise must be a jaxguard.noise.SensorNoise or None, got "
+                        f"{type(sensor_noise).__name__}")
     if block is not None and int(block) < 1:
         raise ValueError(f"block must be >= 1 (or None: one batch), got {block}")
     # the slots that keep an episode: min(W, N) per condition (slot j keeps N // W + (j < N % W))
@@ -212,7 +232,7 @@ def run_conditions(
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     step_fn = jax.jit(make_step_fn(policy.actor, attack, keep_hidden, monitors,
-                                   keep_trajectory))
+                                   keep_trajectory, sensor_noise))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
     per_block = [(slice(a, b), jnp.asarray(attack_id[a:b]), jnp.asarray(eps[a:b]),
@@ -228,6 +248,8 @@ def run_conditions(
     if keep_trajectory:
         book.track("obs_seq", (scenario.max_steps, *scenario.obs_shape), np.float32,
                    init=np.nan)
+    if keep_actions:
+        book.track("action_seq", (scenario.max_steps,), np.int64, init=-1)
     if monitors:
         shape = (len(monitors), n_thr.pop())
         book.track("first_alarm", shape, np.int64, init=-1)
@@ -246,6 +268,8 @@ def run_conditions(
             out = outs[0] if len(outs) == 1 else {
                 k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
             action = np.asarray(out["action"])
+            if keep_actions:
+                book.write("action_seq", action)
             book.add("hit", action == np.asarray(out["target"]))
             book.add("delta", np.asarray(out["delta"], np.float64))
             if keep_trajectory:
@@ -297,8 +321,8 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
             "mean_speed": rec["speed"] / length, "return": rec["return"],
             "target_frac": rec["hit"] / length, "mean_delta": rec["delta"] / length,
             "sample_t": rec["sample_t"]}
-    extra = [k for k in ("z_sample", "obs_sample", "obs_seq", "first_alarm", "flagged",
-                         "max_score") if k in rec]
+    extra = [k for k in ("z_sample", "obs_sample", "obs_seq", "action_seq", "first_alarm",
+                         "flagged", "max_score") if k in rec]
     base.update({k: rec[k] for k in extra})
     out = []
     for c, cond in enumerate(conditions):

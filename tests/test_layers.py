@@ -21,9 +21,9 @@ PKG = ROOT / "jaxguard"
 
 LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
-        "calibration", "sb3"),
+        "calibration", "sb3", "noise", "dynamics"),
     1: ("attacks", "episodes"),
-    2: ("adaptive", "guard", "rollouts", "campaign", "executors", "ppo"),
+    2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo"),
     3: ("tables", "figures"),
     4: ("studies",),
 }
