@@ -1,0 +1,80 @@
+"""A short probe of the temporal-consistency guard (not a study): per noise level, fit the
+one-step model on clean drives, calibrate per episode, and score clean vs attacked drives.
+
+    PYTHONPATH=. python -m experiments.consistency_probe --episodes 64 --out /tmp/cons.json
+
+Per level (none, and jaxguard.noise.STATED): 96 clean drives train the model, 48 set its
+residual scale, 100 calibrate ρ per episode at α; the evaluated drives (``--episodes`` each, on
+the seed-0 stream, common to every condition) are clean, speed@ε and lane_change@ε. Reports the
+per-step AUC (clean vs attacked real steps after the first, which has no predecessor), the clean
+stop rate and the flagged share of attacked drives. The model and calibration drives use the
+seed stream from 10 000, disjoint from the evaluated ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+from sklearn.metrics import roc_auc_score
+
+import jaxguard
+from jaxguard import calibration, campaign, consistency, metrics, noise
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--eps", type=float, default=0.05)
+    p.add_argument("--alpha", type=float, default=0.05)
+    p.add_argument("--position-m", type=float, default=noise.STATED.position_m,
+                   help="the noisy level's position std (m); default the stated 1 m")
+    p.add_argument("--speed-ms", type=float, default=noise.STATED.speed_ms,
+                   help="the noisy level's speed std (m/s); default the stated 0.5 m/s")
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    pol = jaxguard.load_policy()
+    conds = [campaign.Condition("none", 0.0), campaign.Condition("speed", a.eps),
+             campaign.Condition("lane_change", a.eps)]
+    out = {"episodes": a.episodes, "eps": a.eps, "alpha": a.alpha, "levels": {}}
+    noisy = noise.SensorNoise(a.position_m, a.speed_ms)
+    for name, sn in (("zero", None), ("noisy", noisy)):
+        t0 = time.time()
+        kw = {"keep_trajectory": True, "keep_actions": True, "sensor_noise": sn}
+        fitset = campaign.run_conditions(pol, conds[:1], 244, seed=10_000, **kw)[0]
+        o, act = fitset["obs_seq"], fitset["action_seq"]
+        g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], act[:96]),
+                                  (o[96:144], act[96:144]))
+        rule = calibration.per_episode(g.score_trajectory(o[144:], act[144:]), a.alpha)
+        recs = campaign.run_conditions(pol, conds, a.episodes, seed=0, **kw)
+        scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
+        clean = scores[0][:, 1:][~np.isnan(scores[0][:, 1:])]
+        level = {"noise": None if sn is None else sn.as_dict(),
+                 "rho": rule.threshold,
+                 "clean_crash_rate": float(recs[0]["crashed"].mean())}
+        fa = calibration.first_alarm(scores[0], rule)
+        rate, ci = calibration.clean_stop_rate(fa)
+        level["clean_stop_rate"], level["clean_stop_rate_ci95"] = rate, list(ci)
+        for c, r, s in zip(conds[1:], recs[1:], scores[1:], strict=True):
+            att = s[:, 1:][~np.isnan(s[:, 1:])]
+            y = np.r_[np.zeros(len(clean)), np.ones(len(att))]
+            k = int((calibration.first_alarm(s, rule) >= 0).sum())
+            level[c.name] = {"step_auc": float(roc_auc_score(y, np.r_[clean, att])),
+                             "flagged": k / len(fa), "flagged_ci95":
+                             list(metrics.wilson_interval(k, len(r["length"]))),
+                             "crash_rate": float(r["crashed"].mean()),
+                             "target_frac": float(np.mean(r["target_frac"]))}
+        level["seconds"] = round(time.time() - t0, 1)
+        out["levels"][name] = level
+        print(name, json.dumps(level), flush=True)
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
