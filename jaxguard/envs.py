@@ -80,6 +80,11 @@ KINEMATICS_DEFAULTS: dict[str, Any] = {
 # end of the road) are cut at this many seconds, so that every episode fits the records'
 # fixed length (a stopped car would otherwise drive forever).
 DEFAULT_DURATION = 40
+# Scenarios highway-env registers but cannot run: refused by name with the reason, before any
+# work (found by running them, highway-env 1.12).
+BROKEN = {"two-way-v0": "its reward divides by zero once the ego car is on a road with one lane "
+                        "(highway_env/envs/two_way_env.py, _rewards: left_lane_reward / "
+                        "(len(neighbours) - 1)), which ends the worker process"}
 # envpool's C++ ports: highway-env id -> envpool task id. Only with jaxguard's observation and
 # the env's own defaults (the duration aside): envpool's options are not highway-env's config.
 ENVPOOL_IDS = {"highway-fast-v0": "HighwayFast-v0", "highway-v0": "Highway-v0"}
@@ -176,6 +181,8 @@ def scenario(env_id: str | None = None, overrides: dict[str, Any] | None = None,
     overrides = dict(overrides or {})
     if env_id == ENV_ID and not overrides and trained_for == env_config():
         return PAPER_SCENARIO  # no highway-env import for the common case
+    if env_id in BROKEN:
+        raise ScenarioError(f"{env_id} cannot be driven: {BROKEN[env_id]}")
     defaults = default_config(env_id)
     base = (copy.deepcopy(trained_for["config"]) if env_id == trained_for["id"]
             else {"observation": copy.deepcopy(trained_for["config"]["observation"])})

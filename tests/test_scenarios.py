@@ -41,6 +41,7 @@ def test_a_scenario_keeps_its_length_and_takes_the_policys_observation():
     ("intersection-v0", None, "'lateral': False"),
     ("parking-v0", None, "ContinuousAction"),
     ("racetrack-v0", None, "ContinuousAction"),
+    ("two-way-v0", None, "two-way-v0 cannot be driven: its reward divides by zero"),
     (None, {"observation": {"type": "Kinematics"}},
      "differs from the one the policy was trained for in {'features'"),
     (None, {"observation": {**PAPER_OBS, "vehicles_count": 7}}, "'vehicles_count': 7"),
