@@ -26,7 +26,7 @@ def build_parser() -> argparse.ArgumentParser:
         "2 cores (500 episodes of a good policy: about 8 minutes); envpool about 20k.",
         formatter_class=cli.HelpFormatter)
     p.add_argument("--policy", default="shipped",
-                   help="a .msgpack checkpoint, 'shipped', sb3:PATH.zip (a Stable-Baselines3 "
+                   help="a .msgpack checkpoint, 'shipped', 'robust', sb3:PATH.zip (a Stable-Baselines3 "
                    "agent), or a baseline: "
                    + ", ".join(rollouts.BASELINES))
     p.add_argument("--backend", default="envpool", choices=envs.BACKENDS,

@@ -35,7 +35,8 @@ __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign"
 
 
 def load_policy(path=None):
-    """Load a policy: ``None`` or ``"shipped"`` (the shipped policy), a checkpoint path, or
+    """Load a policy: ``None`` or ``"shipped"`` (the shipped policy), ``"robust"`` (the robust,
+    SA-PPO one), a checkpoint path, or
     ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent). See ``jaxguard.policy``."""
     from jaxguard.policy import load_policy as _load
 

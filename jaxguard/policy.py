@@ -25,6 +25,9 @@ from jaxguard import envs, files
 
 FORMAT = "jaxguard-policy/1"
 SHIPPED_POLICY = Path(__file__).parent / "assets" / "policy.msgpack"
+# the robust policy (SA-PPO, experiments/train_robust.sh), shipped beside it
+ROBUST_POLICY = Path(__file__).parent / "assets" / "robust.msgpack"
+NAMED = {None: SHIPPED_POLICY, "shipped": SHIPPED_POLICY, "robust": ROBUST_POLICY}
 OBS_DIM = envs.OBS_SHAPE[0] * envs.OBS_SHAPE[1]  # the paper's observation, flattened
 
 
@@ -226,7 +229,8 @@ def save_policy(path: str | os.PathLike, params: dict[str, Any], config: dict[st
 
 def load_policy(path: str | os.PathLike | None = None,
                 env: dict[str, Any] | None = None) -> Policy:
-    """Load a policy: None or ``"shipped"`` (the shipped policy), a jaxguard checkpoint
+    """Load a policy: None or ``"shipped"`` (the shipped policy), ``"robust"`` (the shipped
+    robust policy, SA-PPO: ``experiments/train_robust.sh``), a jaxguard checkpoint
     (``NAME.msgpack`` + ``NAME.json``), or ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent,
     :mod:`jaxguard.sb3`). Raises a clear error when the files are missing, unreadable, or hold
     parameters of the wrong structure. ``env``: the ``{"id", "config"}`` an SB3 agent was
@@ -237,7 +241,10 @@ def load_policy(path: str | os.PathLike | None = None,
     if sb3.is_sb3(path):
         params, config = sb3.load(str(path), env)
         return policy_from_params(params, {"format": FORMAT, **config})
-    bin_path, json_path = _paths(SHIPPED_POLICY if path in (None, "shipped") else path)
+    bin_path, json_path = _paths(_named(path))
+    if path == "robust" and not bin_path.is_file():
+        raise FileNotFoundError(f"the robust policy {str(bin_path)!r} is not in this checkout: "
+                                "train it with bash experiments/train_robust.sh")
     for p in (bin_path, json_path):
         if not p.is_file():
             raise FileNotFoundError(
@@ -294,7 +301,12 @@ def policy_file(spec: str | os.PathLike | None = None) -> Path:
 
     if sb3.is_sb3(spec):
         return sb3.zip_path(str(spec))
-    return _paths(SHIPPED_POLICY if spec in (None, "shipped") else spec)[0]
+    return _paths(_named(spec))[0]
+
+
+def _named(spec):
+    """The checkpoint a policy name stands for (None, 'shipped', 'robust'), else ``spec``."""
+    return NAMED.get(spec, spec) if spec is None or isinstance(spec, str) else spec
 
 
 def _template(config: dict[str, Any]):

@@ -178,7 +178,7 @@ def make_actor(spec: str, seed: int = 0) -> tuple[ActFn, str]:
     try:
         policy = load_policy(spec)
     except FileNotFoundError as e:
-        raise FileNotFoundError(f"{e}; the other choices: 'shipped', "
+        raise FileNotFoundError(f"{e}; the other choices: 'shipped', 'robust', "
                                 f"{', '.join(BASELINES)}") from None
     return greedy_policy(policy), spec
 

@@ -92,8 +92,8 @@ class SweepConfig:
     ``meta.config``), plus ``workers`` and ``allow_seed_overlap``, which change no number."""
 
     policy: str = "shipped"
-    """policy checkpoint (.msgpack with its .json), 'shipped', or sb3:PATH.zip (a
-    Stable-Baselines3 PPO/A2C/DQN MlpPolicy, pip install -e ".[sb3]")"""
+    """policy checkpoint (.msgpack with its .json), 'shipped', 'robust' (SA-PPO), or
+    sb3:PATH.zip (a Stable-Baselines3 PPO/A2C/DQN MlpPolicy, pip install -e ".[sb3]")"""
     policy_sha256: str = ""
     """SHA-256 of the policy's .msgpack (or SB3 zip): names the exact weights in the cache
     identity"""
