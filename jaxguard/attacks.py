@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -216,6 +217,27 @@ def pgd(loss_fn: LossFn, x0: jax.Array, eps: jax.Array, alpha: jax.Array, *, ste
 # ``attack(model, obs (R, 5, 4), target (R,), eps (R,), keys (R, 2)) -> x_adv (R, 5, 4)``:
 # traceable; one PRNG key per row, so a row's random start does not depend on its batch.
 AttackFn = Callable[[Model, jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+
+
+class History(NamedTuple):
+    """What a history-aware attacker remembers of each row's episode, carried across steps by
+    the batched rollouts (``jaxguard.campaign.run_conditions`` with ``history=True``): the
+    observation the agent received at the previous step (after the attack) and the action it
+    then took, and whether there is a previous step in this episode (False at each episode's
+    first step, where ``obs`` and ``action`` are stale or zeros and must not be used)."""
+
+    obs: jax.Array
+    """(R, 5, 4): the previous received (perturbed) observation."""
+    action: jax.Array
+    """(R,) int32: the action the agent took on it."""
+    has_prev: jax.Array
+    """(R,) bool: the row's episode has a previous step."""
+
+
+# ``attack(model, obs, target, eps, keys, history) -> x_adv``: an :data:`AttackFn` that also
+# reads each row's :class:`History` (traceable, per row as an AttackFn).
+HistoryAttackFn = Callable[[Model, jax.Array, jax.Array, jax.Array, jax.Array, History],
+                           jax.Array]
 
 
 def pgd_attack(cfg: PGDConfig = PGDConfig(), objective: Objective = targeted_ce_objective, *,

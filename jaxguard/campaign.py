@@ -73,9 +73,9 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
 
 def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
                  keep_trajectory: bool = False,
-                 sensor_noise: noise_lib.SensorNoise | None = None):
-    """``(params, obs, attack_id, t, eps, seeds, step, key) -> outputs`` for all slots (pure:
-    the caller jits it).
+                 sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False):
+    """``(params, obs, attack_id, t, eps, seeds, step, key[, hist]) -> outputs`` for all slots
+    (pure: the caller jits it).
 
     ``attack`` receives the agent as a :data:`jaxguard.attacks.Model` (``x -> (logits,
     z1 ‖ z2)``) and one PRNG key per row. ``monitors``: ``{name: (score_fn, thresholds (F,))}``;
@@ -83,11 +83,14 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
     ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
     the agent received. ``sensor_noise``: noise on every observation before the attack (the
     attacker perturbs what the sensor measured; :mod:`jaxguard.noise`), drawn from the row's
-    key folded with 2; None (the default) or zero noise: the observation as the env gave it."""
+    key folded with 2; None (the default) or zero noise: the observation as the env gave it.
+    ``history``: ``attack`` is a :data:`jaxguard.attacks.HistoryAttackFn`, called with the
+    step's ``hist`` (:class:`jaxguard.attacks.History`, one row per slot), and ``x_adv`` is
+    always output (the caller carries it to the next step)."""
     monitors = monitors or {}
     noisy = sensor_noise is not None and not sensor_noise.is_zero
 
-    def step_fn(params, obs, attack_id, t, eps, seeds, step, key):
+    def step_fn(params, obs, attack_id, t, eps, seeds, step, key, hist=None):
         def model(x):
             return actor.apply({"params": params}, flatten_obs(x))
 
@@ -98,15 +101,18 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
         # The clean rows (ε = 0: the clean agent, and every stage that fits or calibrates a
         # detector) are never the attack's to touch, whatever attack it is handed. PGD returns x
         # exactly at ε = 0, so this changes no number of the paper's attacker.
-        x_adv = jnp.where((eps > 0)[:, None, None], attack(model, obs, target, eps, row_keys),
-                          obs)
+        if history:
+            x_att = attack(model, obs, target, eps, row_keys, hist)
+        else:
+            x_att = attack(model, obs, target, eps, row_keys)
+        x_adv = jnp.where((eps > 0)[:, None, None], x_att, obs)
         logits, z = model(x_adv)
         out = {
             "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),
             "target": target,
             "delta": jnp.sqrt(jnp.sum((x_adv - obs).reshape(obs.shape[0], -1) ** 2, axis=-1)),
         }
-        if keep_trajectory:
+        if keep_trajectory or history:
             out["x_adv"] = x_adv
         if monitors:
             scores = jnp.stack([f(z) for f, _ in monitors.values()], axis=1)
@@ -130,7 +136,8 @@ def run_conditions(
     backend: str = "envpool",
     slots: int | None = None,
     seed: int = 0,
-    attack: attacks.AttackFn | None = None,
+    attack: attacks.AttackFn | attacks.HistoryAttackFn | None = None,
+    history: bool = False,
     keep_hidden: bool = False,
     keep_trajectory: bool = False,
     keep_actions: bool = False,
@@ -175,6 +182,13 @@ def run_conditions(
     first step whose score exceeded the threshold, −1 if none), ``flagged (E, n, F)`` (how many
     steps did) and ``max_score (E, n)``: the guarded outcome of each episode follows exactly.
 
+    ``history`` (default False): ``attack`` is a :data:`jaxguard.attacks.HistoryAttackFn`
+    (e.g. :func:`jaxguard.history.history_attack`), and each row carries a
+    :class:`jaxguard.attacks.History` from step to step: the observation the agent received at
+    its previous step (after the attack and any ``sensor_noise``: what a consistency guard
+    sees), the action it took, and ``has_prev``, False at each episode's first step (``t`` 0).
+    Off, the step is the one it always was (the same records, bit for bit).
+
     ``on_episodes(k)``, if given, is called whenever k recorded episodes have just ended (a
     progress count for a bar elsewhere: ``jaxguard.executors``); it changes nothing.
 
@@ -208,6 +222,10 @@ def run_conditions(
     if len(n_thr) > 1:
         raise ValueError(f"every monitor must have the same number of thresholds, got {n_thr}")
     if attack is None:
+        if history:
+            raise ValueError("history=True needs an attack that reads the history "
+                             "(an attacks.HistoryAttackFn, e.g. history.history_attack); "
+                             "the default attacker does not")
         attack = attacks.pgd_attack(attacks.PGDConfig())
     if sensor_noise is not None and not isinstance(sensor_noise, noise_lib.SensorNoise):
         raise TypeError(f"sensor_noise must be a jaxguard.noise.SensorNoise or None, got "
@@ -232,7 +250,7 @@ def run_conditions(
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     step_fn = jax.jit(make_step_fn(policy.actor, attack, keep_hidden, monitors,
-                                   keep_trajectory, sensor_noise))
+                                   keep_trajectory, sensor_noise, bool(history)))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
     per_block = [(slice(a, b), jnp.asarray(attack_id[a:b]), jnp.asarray(eps[a:b]),
@@ -257,17 +275,37 @@ def run_conditions(
         book.track("max_score", shape[:1], np.float64, init=-np.inf)
     done = np.zeros(n_cond, np.int64)
     bar = progress_lib.bar(int(quota.sum()), desc="episodes", unit="ep", enabled=progress)
+    if history:
+        # zeros before the first step: an all-zero observation has no vehicle present, and
+        # has_prev is False there anyway
+        prev_obs = np.zeros((m, *scenario.obs_shape), np.float32)
+        prev_action = np.zeros(m, np.int32)
     with envs.VecEnv(backend, m, slot_seeds, workers=workers, scenario=scenario) as env:
         obs = env.reset()
         step = 0
         while not book.full:
             t = book.t
-            outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
-                            jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key)
-                    for rows, j_attack, j_eps, j_seeds in per_block]
+            if history:
+                # t > 0 on a live step: the row's previous loop step was step t − 1 of this
+                # episode (t only moves on live steps and restarts at 0 after a reset step)
+                has_prev = (t > 0) & book.live
+                hists = [attacks.History(jnp.asarray(prev_obs[rows]),
+                                         jnp.asarray(prev_action[rows]),
+                                         jnp.asarray(has_prev[rows]))
+                         for rows, *_ in per_block]
+                outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
+                                jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key, h)
+                        for (rows, j_attack, j_eps, j_seeds), h in zip(per_block, hists)]
+            else:
+                outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
+                                jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key)
+                        for rows, j_attack, j_eps, j_seeds in per_block]
             out = outs[0] if len(outs) == 1 else {
                 k: np.concatenate([np.asarray(o[k]) for o in outs]) for k in outs[0]}
             action = np.asarray(out["action"])
+            if history:
+                prev_obs = np.asarray(out["x_adv"], np.float32)
+                prev_action = action.astype(np.int32)
             if keep_actions:
                 book.write("action_seq", action)
             book.add("hit", action == np.asarray(out["target"]))
