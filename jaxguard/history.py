@@ -13,7 +13,8 @@ first step of an episode has no predecessor and scores 0, so there is nothing to
 (and the row's remembered observation is stale or zeros). It is an objective handed to the one
 PGD loop :func:`jaxguard.attacks.pgd` through :func:`jaxguard.attacks.pgd_attack` (Foolbox's
 loss hook): the same random start, steps, projection and box as the paper's attacker, so at
-λ = 0 it IS the paper's attacker, bit for bit (``tests/test_history.py``).
+λ = 0 it IS the paper's attacker, bit for bit (:func:`history_attack` says how;
+``tests/test_history.py``).
 
 The rollouts carry each row's :class:`jaxguard.attacks.History` from step to step
 (``jaxguard.campaign.run_conditions(..., history=True)``); everything here is per row and
@@ -36,8 +37,8 @@ absolute 0.1, which at ε = 0.05 is twice the ball's radius: CE alone does not m
 minimum lies on the sphere and the projection lands there), but the surprise is a narrow
 quadratic in x (per-feature clean residuals of 0.002 to 0.2, the ego's vy narrowest), and a
 normalised step of 2ε overshoots its minimum at every iterate, so that the last iterate is
-MORE surprising than the plain attack's (measured: HISTORY_NOTES, mean surprise 30 to 50
-against 4). Relative steps also keep the schedule the same at every ε."""
+MORE surprising than the plain attack's (on 16 drives at ε = 0.05: a mean surprise of 30 to
+50 against the plain attack's 4 to 6, and about 1 with these steps). Relative steps also keep the schedule the same at every ε."""
 PENALTIES = ("raw", "log", "hinge")
 KAPPA = 0.1
 """Margin of the hinge penalty, in units of σ below ρ (as :data:`jaxguard.adaptive.KAPPA`)."""
@@ -92,6 +93,12 @@ class Consistent:
                                     self.rho, self.sigma)
 
 
+def weights(lam, history: attacks.History) -> jax.Array:
+    """``(R,)``: each row's weight of the consistency term, λ where the row has a previous
+    step in its episode, else 0 (the guard scores an episode's first step 0)."""
+    return jnp.where(history.has_prev, jnp.asarray(lam, jnp.float32), 0.0)
+
+
 def consistent_objective(surprise_fn, lam, history: attacks.History, form: str = "log",
                          rho: float = 1.0, sigma: float = 1.0) -> attacks.Objective:
     """CE(target) + λ·1[has_prev]·p(surprise(history.obs, history.action, x)) per row as a loss
@@ -99,8 +106,8 @@ def consistent_objective(surprise_fn, lam, history: attacks.History, form: str =
     paper's objective: the attacker cannot see the guard's per-episode verdict from one step).
     ``surprise_fn(obs_prev, act_prev, obs) -> (R,)``: :meth:`ConsistencyGuard.surprise`."""
     # λ masked per row, outside the loss: at λ = 0 or a first step the consistency term and its
-    # gradient are exact zeros, and CE + 0 is CE to the bit
-    w = jnp.where(history.has_prev, jnp.asarray(lam, jnp.float32), 0.0)
+    # gradient are exact zeros, and the row's loss is CE to the bit
+    w = weights(lam, history)
 
     def objective(model, target):
         def loss_fn(x):
@@ -122,8 +129,18 @@ def history_attack(cfg: attacks.PGDConfig, consistent: Consistent) -> attacks.Hi
         raise TypeError(f"consistent must be a history.Consistent, got "
                         f"{type(consistent).__name__}")
 
+    plain = attacks.pgd_attack(cfg)
+
     def attack(model, obs, target, eps, keys, history):
-        return attacks.pgd_attack(cfg, consistent.objective(history))(model, obs, target,
-                                                                      eps, keys)
+        aware = attacks.pgd_attack(cfg, consistent.objective(history))
+        # CE + 0·p is CE, and its gradient CE's, but XLA fuses the larger graph otherwise: the
+        # gradient's reductions change order in the last bits, and PGD on a trained policy
+        # amplifies them (measured: 1e-4 after 20 steps). So a batch in which no row weighs
+        # the term (λ = 0, or every row at its episode's first step) runs the paper's attack
+        # itself: λ = 0 IS the plain attacker, bit for bit. A row at its first step beside
+        # rows that are not gets the same loss and, up to that round-off, the same x_adv.
+        return jax.lax.cond(jnp.any(weights(consistent.lam, history) > 0),
+                            lambda: aware(model, obs, target, eps, keys),
+                            lambda: plain(model, obs, target, eps, keys))
 
     return attack

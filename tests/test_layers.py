@@ -24,7 +24,7 @@ LAYERS = {
         "calibration", "sb3", "noise", "dynamics"),
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo"),
+        "sappo", "history"),
     3: ("tables", "figures"),
     4: ("studies",),
 }
