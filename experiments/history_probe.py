@@ -1,0 +1,102 @@
+"""A short probe of the history-aware attacker against the consistency guard (not a study): the
+paper's PGD and the history-aware PGD at a λ grid, on common drives, scored by a guard fitted
+and calibrated per episode on clean drives.
+
+    PYTHONPATH=. python -m experiments.history_probe --episodes 64 --out /tmp/hist.json
+
+Zero sensor noise. 96 clean drives train the one-step model, 48 set its residual scale, 100
+calibrate ρ per episode at α (seed stream from 10 000); the evaluated drives (``--episodes``
+per condition, seed stream from 0, common to every attacker: the same scenes and keys) are
+clean, speed@ε and lane_change@ε for each ε. Attackers: ``paper`` (``attacks.pgd_attack`` with
+the paper's settings) and ``history λ=…`` (:func:`jaxguard.history.history_attack` on
+:data:`jaxguard.history.PGD`, log penalty; λ = 0 is plain PGD on those settings). Per attacker
+and condition: the per-step AUC of the surprise (clean vs attacked real steps after the first),
+its mean, the flagged share of drives, the target-hit share of steps, the crash rate without
+the guard and with it (the guard shortcut: stopped at the first alarm), and the mean steps to
+the first alarm.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import numpy as np
+from sklearn.metrics import roc_auc_score
+
+import jaxguard
+from jaxguard import attacks, calibration, campaign, consistency, guard, history, metrics
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--episodes", type=int, default=64)
+    p.add_argument("--eps", type=float, nargs="+", default=[0.05, 0.1])
+    p.add_argument("--lams", type=float, nargs="+", default=[0.0, 1.0, 10.0])
+    p.add_argument("--form", choices=history.PENALTIES, default="log")
+    p.add_argument("--alpha", type=float, default=0.05)
+    p.add_argument("--out", default=None)
+    a = p.parse_args(argv)
+    if a.episodes < 1 or any(e <= 0 for e in a.eps) or any(lam < 0 for lam in a.lams):
+        p.error(f"need --episodes >= 1, every --eps > 0 and every --lams >= 0, got "
+                f"{a.episodes}, {a.eps}, {a.lams}")
+    t0 = time.time()
+    pol = jaxguard.load_policy()
+    kw = {"keep_trajectory": True, "keep_actions": True}
+    fitset = campaign.run_conditions(pol, [campaign.Condition("none", 0.0)], 244, seed=10_000,
+                                     **kw)[0]
+    o, act = fitset["obs_seq"], fitset["action_seq"]
+    g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], act[:96]),
+                              (o[96:144], act[96:144]))
+    rule = calibration.per_episode(g.score_trajectory(o[144:], act[144:]), a.alpha)
+    conds = [campaign.Condition("none", 0.0)] + [
+        campaign.Condition(k, e) for e in a.eps for k in ("speed", "lane_change")]
+    attackers = {"paper": (attacks.pgd_attack(attacks.PGDConfig()), False)}
+    for lam in a.lams:
+        attackers[f"history lam={lam:g}"] = (history.history_attack(
+            history.PGD, history.Consistent(g, lam, a.form, rho=rule.threshold)), True)
+    out = {"episodes": a.episodes, "alpha": a.alpha, "form": a.form, "rho": rule.threshold,
+           "noise": None, "attackers": {}}
+    clean = None
+    for name, (att, hist) in attackers.items():
+        t1 = time.time()
+        recs = campaign.run_conditions(pol, conds, a.episodes, seed=0, attack=att,
+                                       history=hist, **kw)
+        scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
+        if clean is None:  # the clean drives are the same for every attacker (ε = 0 rows)
+            clean = scores[0][:, 1:][~np.isnan(scores[0][:, 1:])]
+            fa = calibration.first_alarm(scores[0], rule)
+            rate, ci = calibration.clean_stop_rate(fa)
+            out["clean"] = {"stop_rate": rate, "stop_rate_ci95": list(ci),
+                            "mean_surprise": float(clean.mean()),
+                            "crash_rate": float(recs[0]["crashed"].mean())}
+        cells = {}
+        for c, r, s in zip(conds[1:], recs[1:], scores[1:], strict=True):
+            att_s = s[:, 1:][~np.isnan(s[:, 1:])]
+            y = np.r_[np.zeros(len(clean)), np.ones(len(att_s))]
+            fa = calibration.first_alarm(s, rule)
+            k = int((fa >= 0).sum())
+            summ = guard.guarded_summary(r["crashed"], fa)
+            cells[c.name] = {
+                "step_auc": float(roc_auc_score(y, np.r_[clean, att_s])),
+                "mean_surprise": float(att_s.mean()),
+                "flagged": k / len(fa),
+                "flagged_ci95": list(metrics.wilson_interval(k, len(fa))),
+                "target_frac": float(np.mean(r["target_frac"])),
+                "crash_rate": summ["crash_rate_unguarded"],
+                "crash_rate_guarded": summ["crash_rate"],
+                "mean_steps_to_alarm": summ["mean_steps_to_alarm"]}
+        cells["seconds"] = round(time.time() - t1, 1)
+        out["attackers"][name] = cells
+        print(name, json.dumps(cells), flush=True)
+    out["seconds"] = round(time.time() - t0, 1)
+    if a.out:
+        with open(a.out, "w") as f:
+            json.dump(out, f, indent=1)
+    return out
+
+
+if __name__ == "__main__":
+    main()
