@@ -26,12 +26,12 @@ __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "noise", "dynamics", "attacks", "episodes", "adaptive", "guard",
-           "rollouts", "campaign", "consistency", "executors", "ppo", "sappo", "tables", "figures",
-           "studies")
+           "rollouts", "campaign", "consistency", "history", "executors", "ppo", "sappo", "tables",
+           "figures", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
-           "files", "guard", "load_policy", "metrics", "noise", "policy", "ppo", "progress",
-           "rollouts", "sappo", "sb3", "seeds", "studies", "tables"]
+           "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
+           "progress", "rollouts", "sappo", "sb3", "seeds", "studies", "tables"]
 
 
 def load_policy(path=None):

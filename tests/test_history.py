@@ -29,7 +29,7 @@ def guard(policy):
                                 keep_trajectory=True, keep_actions=True)[0]
     o, a = r["obs_seq"], r["action_seq"]
     g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], a[:96]), (o[96:], a[96:]))
-    return g, dict(obs=o[96:], act=a[96:])
+    return g, {"obs": o[96:], "act": a[96:]}
 
 
 def _pairs(drives, n):
@@ -45,7 +45,10 @@ def _model(policy):
     return lambda x: policy.actor.apply({"params": policy.params["actor"]}, flatten_obs(x))
 
 
-def _run_both(policy, g, lam, has_prev, drives, cfg=attacks.PGDConfig()):
+PAPER = attacks.PGDConfig()
+
+
+def _run_both(policy, g, lam, has_prev, drives, cfg=PAPER):
     prev, act, x = _pairs(drives, 64)
     n = x.shape[0]
     target = attacks.target_action(jnp.full(n, attacks.ATTACK_IDS["lane_change"]),
@@ -62,7 +65,7 @@ def _run_both(policy, g, lam, has_prev, drives, cfg=attacks.PGDConfig()):
 
 def test_lambda_zero_is_the_plain_attack_bit_for_bit(policy, guard):
     g, drives = guard
-    for cfg in (attacks.PGDConfig(), history.PGD):
+    for cfg in (PAPER, history.PGD):
         mine, plain, _ = _run_both(policy, g, 0.0, np.ones(64, bool), drives, cfg)
         np.testing.assert_array_equal(mine, plain)
         assert np.abs(plain - np.asarray(_pairs(drives, 64)[2])).max() > 0.01  # it did attack
@@ -131,7 +134,7 @@ def test_the_rollouts_carry_each_rows_history_and_reset_it_per_episode(policy, b
 def test_the_default_run_is_unchanged_and_lambda_zero_drives_as_the_paper(policy, guard):
     g, _ = guard
     conds = [Condition("none", 0.0), Condition("lane_change", 0.05)]
-    kw = dict(slots=3, seed=2, keep_trajectory=True, keep_actions=True)
+    kw = {"slots": 3, "seed": 2, "keep_trajectory": True, "keep_actions": True}
     default = campaign.run_conditions(policy, conds, 3, **kw)
     off = campaign.run_conditions(policy, conds, 3, history=False,
                                   attack=attacks.pgd_attack(attacks.PGDConfig()), **kw)
@@ -151,7 +154,8 @@ def test_the_history_aware_attacker_lowers_the_consistency_score(policy, guard):
     history-aware attacker (λ = 1, log penalty), both on history.PGD at ε = 0.05."""
     g, _ = guard
     conds = [Condition("speed", 0.05), Condition("lane_change", 0.05)]
-    kw = dict(slots=16, seed=0, history=True, keep_trajectory=True, keep_actions=True)
+    kw = {"slots": 16, "seed": 0, "history": True, "keep_trajectory": True,
+          "keep_actions": True}
     out = {}
     for lam in (0.0, 1.0):
         att = history.history_attack(history.PGD, history.Consistent(g, lam, "log"))
