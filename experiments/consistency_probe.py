@@ -26,16 +26,23 @@ from jaxguard import calibration, campaign, consistency, metrics, noise
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=64)
-    p.add_argument("--eps", type=float, default=0.05)
-    p.add_argument("--alpha", type=float, default=0.05)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--episodes", type=int, default=64,
+                   help="evaluated drives per condition (the same scenes for every condition)")
+    p.add_argument("--eps", type=float, default=0.05,
+                   help="l2 budget of the speed and lane-change attacks")
+    p.add_argument("--alpha", type=float, default=0.05,
+                   help="the guard's per-episode chance of stopping a clean drive")
     p.add_argument("--position-m", type=float, default=noise.STATED.position_m,
                    help="the noisy level's position std (m); default the stated 1 m")
     p.add_argument("--speed-ms", type=float, default=noise.STATED.speed_ms,
                    help="the noisy level's speed std (m/s); default the stated 0.5 m/s")
-    p.add_argument("--out", default=None)
+    p.add_argument("--out", default=None, help="also write the results as JSON here")
     a = p.parse_args(argv)
+    if a.episodes < 1 or not a.eps > 0 or not 0 < a.alpha < 1 or a.position_m < 0 or a.speed_ms < 0:
+        p.error(f"need --episodes >= 1, --eps > 0, --alpha in (0, 1) and noise sizes >= 0, got "
+                f"{a.episodes}, {a.eps}, {a.alpha}, {a.position_m}, {a.speed_ms}")
     pol = jaxguard.load_policy()
     conds = [campaign.Condition("none", 0.0), campaign.Condition("speed", a.eps),
              campaign.Condition("lane_change", a.eps)]

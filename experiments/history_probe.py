@@ -31,17 +31,24 @@ from jaxguard import attacks, calibration, campaign, consistency, guard, history
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=64)
-    p.add_argument("--eps", type=float, nargs="+", default=[0.05, 0.1])
-    p.add_argument("--lams", type=float, nargs="+", default=[0.0, 1.0, 10.0])
-    p.add_argument("--form", choices=history.PENALTIES, default="log")
-    p.add_argument("--alpha", type=float, default=0.05)
-    p.add_argument("--out", default=None)
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("--episodes", type=int, default=64,
+                   help="evaluated drives per condition (the same scenes for every attacker)")
+    p.add_argument("--eps", type=float, nargs="+", default=[0.05, 0.1],
+                   help="l2 budgets of the speed and lane-change attacks")
+    p.add_argument("--lams", type=float, nargs="+", default=[0.0, 1.0, 10.0],
+                   help="weights of the consistency term (0: the paper's PGD)")
+    p.add_argument("--form", choices=history.PENALTIES, default="log",
+                   help="the penalty on the guard's surprise")
+    p.add_argument("--alpha", type=float, default=0.05,
+                   help="the guard's per-episode chance of stopping a clean drive")
+    p.add_argument("--out", default=None, help="also write the results as JSON here")
     a = p.parse_args(argv)
-    if a.episodes < 1 or any(e <= 0 for e in a.eps) or any(lam < 0 for lam in a.lams):
-        p.error(f"need --episodes >= 1, every --eps > 0 and every --lams >= 0, got "
-                f"{a.episodes}, {a.eps}, {a.lams}")
+    if (a.episodes < 1 or any(e <= 0 for e in a.eps) or any(lam < 0 for lam in a.lams)
+            or not 0 < a.alpha < 1):
+        p.error(f"need --episodes >= 1, every --eps > 0, every --lams >= 0 and --alpha in "
+                f"(0, 1), got {a.episodes}, {a.eps}, {a.lams}, {a.alpha}")
     t0 = time.time()
     pol = jaxguard.load_policy()
     kw = {"keep_trajectory": True, "keep_actions": True}
