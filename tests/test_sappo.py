@@ -198,3 +198,18 @@ def test_sa_coef_without_a_budget_is_refused(tmp_path, capsys):
     cli_fails(train_cli.main, ["--sa-coef", "0.1", "--sa-eps", "0", "--run-dir",
                                str(tmp_path / "r")], capsys, "sa_eps > 0")
     assert not (tmp_path / "r").exists()
+
+
+def test_the_shipped_robust_policy_is_smoother_under_attack(shipped, states):
+    """``load_policy("robust")`` (experiments/train_robust.sh): on the fixed batch of real
+    states its worst-case KL in the ε-ball is a small fraction of the shipped policy's, and its
+    checkpoint records the SA-PPO training it came from."""
+    robust = jaxguard.load_policy("robust")
+    kl_robust = _attacked_kl(jax.tree_util.tree_map(jnp.asarray, robust.params), states)
+    kl_shipped = _attacked_kl(shipped, states)
+    assert kl_robust < 0.25 * kl_shipped, (kl_robust, kl_shipped)
+    assert robust.config["ppo"]["sa_coef"] > 0 and robust.config["ppo"]["sa_eps"] == EPS
+    # its scenes stay disjoint from the evaluation streams (the seed check passes)
+    from jaxguard import seeds
+
+    seeds.check_policy(robust.config, {"evaluation": seeds.stream_range("evaluation", 0, 64)})
