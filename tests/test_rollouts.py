@@ -50,7 +50,7 @@ def test_records_and_actors():
     assert list(rec["slot"]) == [0, 0, 0, 1, 1, 1] and list(rec["episode"]) == [0, 1, 2] * 2
     s = rollouts.summarize(rec)
     assert s["episodes"] == 6 and s["action_hist"]["SLOWER"] == 1.0
-    with pytest.raises(FileNotFoundError, match="'fast.msgpack' not found.*'shipped', slower"):
+    with pytest.raises(FileNotFoundError, match="'fast.msgpack' not found.*'shipped', 'robust', slower"):
         rollouts.make_actor("fast")
     with pytest.raises(ValueError, match="unknown baseline policy 'fast'"):
         rollouts.baseline_policy("fast")
