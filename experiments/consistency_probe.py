@@ -1,14 +1,15 @@
 """A short probe of the temporal-consistency guard (not a study): per noise level, fit the
 one-step model on clean drives, calibrate per episode, and score clean vs attacked drives.
 
-    PYTHONPATH=. python -m experiments.consistency_probe --episodes 64 --out /tmp/cons.json
+    python -m experiments.consistency_probe --episodes 64 --out /tmp/cons.json
 
-Per level (none, and jaxguard.noise.STATED): 96 clean drives train the model, 48 set its
-residual scale, 100 calibrate ρ per episode at α; the evaluated drives (``--episodes`` each, on
-the seed-0 stream, common to every condition) are clean, speed@ε and lane_change@ε. Reports the
-per-step AUC (clean vs attacked real steps after the first, which has no predecessor), the clean
-stop rate and the flagged share of attacked drives. The model and calibration drives use the
-seed stream from 10 000, disjoint from the evaluated ones.
+Per level (none, and jaxguard.noise.STATED): 96 clean drives of the detector_fit stream train
+the model, 48 more set its residual scale, 100 of the calibration stream calibrate ρ per episode
+at α (:func:`jaxguard.consistency.fit_on_clean_drives`); the evaluated drives (``--episodes``
+each, of the evaluation stream, common to every condition) are clean, speed@ε and
+lane_change@ε. The streams are disjoint from each other and from the policy's training slots.
+Reports the per-step AUC (clean vs attacked real steps after the first, which has no
+predecessor), the clean stop rate and the flagged share of attacked drives.
 """
 
 from __future__ import annotations
@@ -17,12 +18,11 @@ import argparse
 import json
 import time
 
-import jax
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
 import jaxguard
-from jaxguard import calibration, campaign, consistency, metrics, noise
+from jaxguard import calibration, campaign, consistency, files, metrics, noise, seeds
 
 
 def main(argv=None) -> dict:
@@ -51,12 +51,9 @@ def main(argv=None) -> dict:
     for name, sn in (("zero", None), ("noisy", noisy)):
         t0 = time.time()
         kw = {"keep_trajectory": True, "keep_actions": True, "sensor_noise": sn}
-        fitset = campaign.run_conditions(pol, conds[:1], 244, seed=10_000, **kw)[0]
-        o, act = fitset["obs_seq"], fitset["action_seq"]
-        g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], act[:96]),
-                                  (o[96:144], act[96:144]))
-        rule = calibration.per_episode(g.score_trajectory(o[144:], act[144:]), a.alpha)
-        recs = campaign.run_conditions(pol, conds, a.episodes, seed=0, **kw)
+        g, rule = consistency.fit_on_clean_drives(pol, a.alpha, sensor_noise=sn)
+        recs = campaign.run_conditions(pol, conds, a.episodes,
+                                       seed=seeds.stream_start("evaluation", 0), **kw)
         scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
         clean = scores[0][:, 1:][~np.isnan(scores[0][:, 1:])]
         level = {"noise": None if sn is None else sn.as_dict(),
@@ -78,8 +75,7 @@ def main(argv=None) -> dict:
         out["levels"][name] = level
         print(name, json.dumps(level), flush=True)
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(out, f, indent=1)
+        files.write_json(a.out, out)
     return out
 
 

@@ -2,11 +2,12 @@
 paper's PGD and the history-aware PGD at a λ grid, on common drives, scored by a guard fitted
 and calibrated per episode on clean drives.
 
-    PYTHONPATH=. python -m experiments.history_probe --episodes 64 --out /tmp/hist.json
+    python -m experiments.history_probe --episodes 64 --out /tmp/hist.json
 
-Zero sensor noise. 96 clean drives train the one-step model, 48 set its residual scale, 100
-calibrate ρ per episode at α (seed stream from 10 000); the evaluated drives (``--episodes``
-per condition, seed stream from 0, common to every attacker: the same scenes and keys) are
+Zero sensor noise. The guard: :func:`jaxguard.consistency.fit_on_clean_drives` (96 + 48
+drives of the detector_fit stream, 100 of the calibration stream, ρ per episode at α); the
+evaluated drives (``--episodes`` per condition, of the evaluation stream, held out from the
+guard and the policy's training, common to every attacker: the same scenes and keys) are
 clean, speed@ε and lane_change@ε for each ε. Attackers: ``paper`` (``attacks.pgd_attack`` with
 the paper's settings) and ``history λ=…`` (:func:`jaxguard.history.history_attack` on
 :data:`jaxguard.history.PGD`, log penalty; λ = 0 is plain PGD on those settings). Per attacker
@@ -22,12 +23,21 @@ import argparse
 import json
 import time
 
-import jax
 import numpy as np
 from sklearn.metrics import roc_auc_score
 
 import jaxguard
-from jaxguard import attacks, calibration, campaign, consistency, guard, history, metrics
+from jaxguard import (
+    attacks,
+    calibration,
+    campaign,
+    consistency,
+    files,
+    guard,
+    history,
+    metrics,
+    seeds,
+)
 
 
 def main(argv=None) -> dict:
@@ -52,12 +62,7 @@ def main(argv=None) -> dict:
     t0 = time.time()
     pol = jaxguard.load_policy()
     kw = {"keep_trajectory": True, "keep_actions": True}
-    fitset = campaign.run_conditions(pol, [campaign.Condition("none", 0.0)], 244, seed=10_000,
-                                     **kw)[0]
-    o, act = fitset["obs_seq"], fitset["action_seq"]
-    g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], act[:96]),
-                              (o[96:144], act[96:144]))
-    rule = calibration.per_episode(g.score_trajectory(o[144:], act[144:]), a.alpha)
+    g, rule = consistency.fit_on_clean_drives(pol, a.alpha)
     conds = [campaign.Condition("none", 0.0)] + [
         campaign.Condition(k, e) for e in a.eps for k in ("speed", "lane_change")]
     attackers = {"paper": (attacks.pgd_attack(attacks.PGDConfig()), False)}
@@ -69,7 +74,8 @@ def main(argv=None) -> dict:
     clean = None
     for name, (att, hist) in attackers.items():
         t1 = time.time()
-        recs = campaign.run_conditions(pol, conds, a.episodes, seed=0, attack=att,
+        recs = campaign.run_conditions(pol, conds, a.episodes,
+                                       seed=seeds.stream_start("evaluation", 0), attack=att,
                                        history=hist, **kw)
         scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
         if clean is None:  # the clean drives are the same for every attacker (ε = 0 rows)
@@ -100,8 +106,7 @@ def main(argv=None) -> dict:
         print(name, json.dumps(cells), flush=True)
     out["seconds"] = round(time.time() - t0, 1)
     if a.out:
-        with open(a.out, "w") as f:
-            json.dump(out, f, indent=1)
+        files.write_json(a.out, out)
     return out
 
 

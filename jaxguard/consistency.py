@@ -116,6 +116,32 @@ def fit_guard(key: jax.Array, train: tuple[Any, Any], held_out: tuple[Any, Any],
     return ConsistencyGuard(params, scale, dict(meta or {}))
 
 
+def fit_on_clean_drives(policy, alpha: float, *, seed: int = 0, train: int = 96,
+                        held_out: int = 48, calibration_drives: int = 100, sensor_noise=None,
+                        key: jax.Array | None = None
+                        ) -> tuple[ConsistencyGuard, calibration.Calibration]:
+    """A guard for ``policy`` and its per-episode rule at ``alpha``, from clean drives of the
+    held-out seed streams of user seed ``seed`` (:mod:`jaxguard.seeds`): ``train`` +
+    ``held_out`` drives of the detector_fit stream fit the model and its residual scale, and
+    ``calibration_drives`` of the calibration stream set ρ, so that drives of the evaluation
+    stream are scored by a guard that saw none of them (nor the policy's training slots).
+    ``sensor_noise``: the noise the drives are made with (the guard is fitted at the level it
+    is judged at)."""
+    from jaxguard import campaign, seeds
+
+    clean = [campaign.Condition("none", 0.0)]
+    kw = {"keep_trajectory": True, "keep_actions": True, "sensor_noise": sensor_noise}
+    fit = campaign.run_conditions(policy, clean, train + held_out,
+                                  seed=seeds.stream_start("detector_fit", seed), **kw)[0]
+    cal = campaign.run_conditions(policy, clean, calibration_drives,
+                                  seed=seeds.stream_start("calibration", seed), **kw)[0]
+    o, a = fit["obs_seq"], fit["action_seq"]
+    g = fit_guard(jax.random.PRNGKey(seed) if key is None else key, (o[:train], a[:train]),
+                  (o[train:], a[train:]))
+    rule = calibration.per_episode(g.score_trajectory(cal["obs_seq"], cal["action_seq"]), alpha)
+    return g, rule
+
+
 def load_guard(path) -> ConsistencyGuard:
     """A :class:`ConsistencyGuard` from a checkpoint written by :meth:`ConsistencyGuard.save`."""
     params, scale, _, meta = dynamics.load(path)

@@ -250,3 +250,21 @@ def test_checkpoint_round_trip(guard, split, tmp_path):
                                                                        "layers": [64]}}))
     with pytest.raises(ValueError, match="does not match its config|other shapes"):
         consistency.load_guard(path)
+
+
+def test_fit_on_clean_drives_uses_the_held_out_streams(policy):
+    """The probes' guard: fitted on the detector_fit stream and calibrated on the calibration
+    stream of the user seed, so its ρ is the per-episode quantile of those drives' scores
+    (recomputed here from the calibration stream itself) and another seed gives another fit."""
+    from jaxguard import seeds
+
+    g, rule = consistency.fit_on_clean_drives(policy, 0.1, train=24, held_out=12,
+                                              calibration_drives=20)
+    cal = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 20,
+                                  seed=seeds.stream_start("calibration", 0),
+                                  keep_trajectory=True, keep_actions=True)[0]
+    want = calibration.per_episode(g.score_trajectory(cal["obs_seq"], cal["action_seq"]), 0.1)
+    assert rule.threshold == want.threshold
+    g1, _ = consistency.fit_on_clean_drives(policy, 0.1, seed=1, train=24, held_out=12,
+                                            calibration_drives=20)
+    assert not np.array_equal(np.asarray(g.scale), np.asarray(g1.scale))
