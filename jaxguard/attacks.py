@@ -159,14 +159,35 @@ def unit_ball_start(noise: jax.Array, dim: int) -> jax.Array:
 # --------------------------------------------------------------------------- the PGD loop
 
 
+def random_start(x0: jax.Array, eps: jax.Array, noise: jax.Array,
+                 bounds: tuple[float, float] = (-1.0, 1.0),
+                 start_scale: jax.Array | None = None) -> jax.Array:
+    """The paper attacker's random start ``clip(x0 + ε·u)`` (Foolbox's), for rows ``x0 (R, *S)``
+    with budgets ``eps (R,)``, ``u`` uniform in the unit ℓ2 ball from ``noise (R, D + 2)``
+    (:func:`unit_ball_start`), its radius shrunk per row by ``start_scale (R,)``. The same ops
+    :func:`pgd` starts from, so an attacker that mixes starts per row (and hands them to
+    :func:`pgd` as ``start``) reproduces this one's bits."""
+    rows = x0.shape[0]
+    flat0 = x0.reshape(rows, -1)
+    eps_c = eps[:, None]
+    radius = eps_c if start_scale is None else eps_c * start_scale[:, None]
+    lo, hi = bounds
+    return jnp.clip(flat0 + radius * unit_ball_start(noise, flat0.shape[1]), lo, hi
+                    ).reshape(x0.shape)
+
+
 def pgd(loss_fn: LossFn, x0: jax.Array, eps: jax.Array, alpha: jax.Array, *, steps: int,
         bounds: tuple[float, float] = (-1.0, 1.0), noise: jax.Array | None = None,
-        start_scale: jax.Array | None = None, keep_best: bool = False) -> jax.Array:
+        start_scale: jax.Array | None = None, start: jax.Array | None = None,
+        keep_best: bool = False) -> jax.Array:
     """The one step–project–clip loop (Foolbox's ``gradient_descent_base``), on any loss.
 
     Rows ``x0 (R, *S)`` with per-row budget ``eps (R,)`` and step ``alpha (R,)``; ``noise
-    (R, D + 2)`` draws the random start (None: start at x0), ``start_scale (R,)`` shrinks its
-    radius per row (0: start at x0). Each of ``steps`` steps descends the ℓ2-normalised gradient
+    (R, D + 2)`` draws the random start (:func:`random_start`), ``start_scale (R,)`` shrinks its
+    radius per row (0: start at x0); or ``start (R, *S)`` is the first iterate itself (an
+    attacker's own guess, e.g. a learned model's prediction), projected onto the ε-ball around
+    x0 (a row already inside it is kept as it is, to the bit) and clipped to ``bounds``; with
+    neither, PGD starts at x0. Each of ``steps`` steps descends the ℓ2-normalised gradient
     of the per-row loss, projects onto the ε-ball around x0, then clips to ``bounds``. Returns
     the last iterate, or with ``keep_best`` each row's first iterate whose success flag was set
     (an attacker who can query its goal stops when it wins; rows that never succeed keep the
@@ -175,6 +196,13 @@ def pgd(loss_fn: LossFn, x0: jax.Array, eps: jax.Array, alpha: jax.Array, *, ste
     shape = x0.shape
     rows = shape[0]
     lo, hi = bounds
+    if start is not None:
+        if noise is not None or start_scale is not None:
+            raise ValueError("pass either start (the first iterate) or noise / start_scale (the "
+                             "random start), not both")
+        if tuple(start.shape) != tuple(shape):
+            raise ValueError(f"start must have the shape of x0 {tuple(shape)}, got "
+                             f"{tuple(start.shape)}")
     flat0 = x0.reshape(rows, -1)
     eps_c, alpha_c = eps[:, None], alpha[:, None]
 
@@ -184,11 +212,18 @@ def pgd(loss_fn: LossFn, x0: jax.Array, eps: jax.Array, alpha: jax.Array, *, ste
         return jnp.sum(loss), ok
 
     grad = jax.grad(total, has_aux=True)
-    if noise is None:
+    if start is not None:
+        s = start.reshape(rows, -1).astype(flat0.dtype)
+        d = s - flat0
+        n = row_norm(d)
+        # inside the ball the start is kept as it is: x0 + (s − x0) is not s to the bit, and an
+        # attacker that hands in the paper's random start for some rows must get its iterates
+        x = jnp.clip(jnp.where(n <= eps_c, s, flat0 + d * (eps_c / jnp.maximum(n, 1e-12))),
+                     lo, hi)
+    elif noise is None:
         x = flat0
     else:
-        radius = eps_c if start_scale is None else eps_c * start_scale[:, None]
-        x = jnp.clip(flat0 + radius * unit_ball_start(noise, flat0.shape[1]), lo, hi)
+        x = random_start(flat0, eps, noise, bounds, start_scale)
 
     def move(x, g):
         g = g / jnp.maximum(row_norm(g), 1e-12)

@@ -138,6 +138,47 @@ def test_invariants(shipped, batch, rel):
     assert 0 < ok[1] < ok[2] and ok[-1] > 0.5
 
 
+def test_start_is_projected_onto_the_ball_and_clipped(shipped, batch):
+    """``pgd(start=...)``: a start 3ε away from x0 is pulled onto the sphere, then the box; a
+    start inside the ball is kept to the bit (the paper's random start handed in as ``start``
+    runs the paper's iterates); ``start`` and ``noise`` together are refused."""
+    obs, target = batch
+    n = len(obs)
+    eps, alpha = jnp.full(n, 0.5), jnp.full(n, 0.1)
+    loss_fn = attacks.targeted_ce_objective(attacks.logits_model(shipped.logits), target)
+    v = jax.random.normal(jax.random.PRNGKey(2), obs.shape)
+    v = v / jnp.linalg.norm(v.reshape(n, -1), axis=-1)[:, None, None] * 3 * eps[:, None, None]
+    x_first = np.asarray(attacks.pgd(loss_fn, obs, eps, alpha, steps=0, start=obs + v))
+    dist = np.linalg.norm((x_first - np.asarray(obs)).reshape(n, -1), axis=-1)
+    assert np.all(dist <= 0.5 * (1 + 1e-6)), dist.max()
+    # steps = 0: the projected (x0 + v/3, on the sphere), clipped start itself
+    np.testing.assert_allclose(x_first, np.clip(np.asarray(obs + v / 3), -1, 1), rtol=0,
+                               atol=1e-6)
+    assert np.abs(np.asarray(obs + v / 3)).max() > 1  # the box did clip some features
+    # every later iterate stays in the ball and the box too
+    x = np.asarray(attacks.pgd(loss_fn, obs, eps, alpha, steps=5, start=obs + v))
+    dist = np.linalg.norm((x - np.asarray(obs)).reshape(n, -1), axis=-1)
+    assert np.all(dist <= 0.5 * (1 + 1e-5)) and x.min() >= -1 and x.max() <= 1
+    # a start inside the ball is kept as it is: the random start handed in gives PGD's bits
+    noise = attacks.row_noise(jax.vmap(jax.random.PRNGKey)(jnp.arange(n)), obs[0].size)
+    inside = attacks.random_start(obs, eps, noise)
+    np.testing.assert_array_equal(
+        np.asarray(attacks.pgd(loss_fn, obs, eps, alpha, steps=0, start=inside)),
+        np.asarray(inside))
+    # (in one jitted call: eager ops round the start's norm otherwise than XLA's fused ones,
+    # and 20 steps on the trained policy amplify the last bit)
+    run = jax.jit(lambda z: (
+        attacks.pgd(loss_fn, obs, eps, alpha, steps=20, start=attacks.random_start(obs, eps, z)),
+        attacks.pgd(loss_fn, obs, eps, alpha, steps=20, noise=z)))
+    a, b = run(noise)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="either start .* or noise"):
+        attacks.pgd(loss_fn, obs, eps, alpha, steps=1, start=obs, noise=noise)
+    with pytest.raises(ValueError, match=r"start must have the shape of x0 \(64, 5, 4\), got "
+                                         r"\(3, 5, 4\)"):
+        attacks.pgd(loss_fn, obs, eps, alpha, steps=1, start=obs[:3])
+
+
 def test_scalar_eps_and_rows(fresh, batch):
     # the untrained actor: exact comparisons across batch sizes need a non-chaotic problem
     obs, target = batch
