@@ -179,3 +179,186 @@ def test_errors_name_the_bad_value(guard):
         history.Consistent(g, -1.0)
     with pytest.raises(TypeError, match="guard must be a consistency.ConsistencyGuard"):
         history.Consistent("guard", 1.0)
+
+
+# --------------------------------------------------------------------------- the illusory
+# attacker and the detector term
+
+
+def _batch(drives, has_prev, eps=0.05):
+    """The fixed episode state batch of _run_both, as arguments of a HistoryAttackFn."""
+    prev, act, x = _pairs(drives, 64)
+    n = x.shape[0]
+    target = attacks.target_action(jnp.full(n, attacks.ATTACK_IDS["lane_change"]),
+                                   jnp.arange(n))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(n))
+    hist = attacks.History(prev, act, jnp.asarray(has_prev))
+    return x, target, jnp.full(n, eps, jnp.float32), keys, hist
+
+
+def _run(attack, model, args):
+    """One jitted call of an attack (an AttackFn or a HistoryAttackFn) on ``args``."""
+    return np.asarray(jax.jit(lambda *a: attack(model, *a))(*args))
+
+
+def _hit(policy, x, target):
+    return np.asarray(jnp.argmax(_model(policy)(x)[0], -1) == target)
+
+
+def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising(policy, guard):
+    """On 64 real transitions at ε = 0.05: the illusory start is the one-step prediction
+    projected into the ball (surprise far below the paper's random start), and after PGD
+    (λ = 1, history.PGD) its observations are less surprising than the paper's attacker's
+    (measured: 0.93 against 2.66, the history-aware attacker from the random start 1.01) at
+    the paper's share of targets reached (0.31 against 0.31)."""
+    g, drives = guard
+    x, target, eps, keys, hist = _batch(drives, np.ones(64, bool))
+    model = _model(policy)
+    prev, act = hist.obs, hist.action
+
+    def run(fn):
+        return jax.jit(lambda *a: fn(model, *a))
+
+    # steps = 0: the first iterate, the prediction pulled into the ball (and the box)
+    first = run(history.illusory_attack(attacks.PGDConfig(steps=0), history.Consistent(g, 1.0)))(
+        x, target, eps, keys, hist)
+    pred = history.illusory_start(attacks.PGDConfig(), g, x, eps, keys, hist)
+    np.testing.assert_allclose(np.asarray(first), np.asarray(attacks.pgd(
+        lambda v: (jnp.zeros(64), jnp.zeros(64, bool)), x, eps, eps, steps=0, start=pred)),
+        rtol=0, atol=1e-6)
+    d = np.linalg.norm(np.asarray(first - x).reshape(64, -1), axis=-1)
+    assert np.all(d <= 0.05 * (1 + 1e-5))
+    rand = attacks.random_start(x, eps, attacks.row_noise(keys, 20))
+    s_first, s_rand = (float(g.surprise(prev, act, v).mean()) for v in (first, rand))
+    assert s_first < 0.5 * s_rand, (s_first, s_rand)  # measured 0.57 against 3.03
+    # after PGD
+    c = history.Consistent(g, 1.0)
+    ill = run(history.illusory_attack(history.PGD, c))(x, target, eps, keys, hist)
+    paper = run(attacks.pgd_attack(attacks.PGDConfig()))(x, target, eps, keys)
+    s_ill, s_paper = (float(g.surprise(prev, act, v).mean()) for v in (ill, paper))
+    assert s_ill < 0.5 * s_paper, (s_ill, s_paper)
+    hit_ill, hit_paper = _hit(policy, ill, target).mean(), _hit(policy, paper, target).mean()
+    assert hit_ill >= 0.8 * hit_paper and hit_ill > 0.2, (hit_ill, hit_paper)
+    # at λ = 0 it is plain PGD on CE from that start (not the paper's attacker), up to the
+    # round-off of another compiled program (measured: 6e-8 after 50 steps)
+    lam0 = run(history.illusory_attack(history.PGD, history.Consistent(g, 0.0)))(
+        x, target, eps, keys, hist)
+    ce = jax.jit(lambda: attacks.pgd(
+        attacks.targeted_ce_objective(model, target), x, eps, history.PGD.alpha(eps),
+        steps=history.PGD.steps, bounds=history.PGD.bounds,
+        start=history.illusory_start(history.PGD, g, x, eps, keys, hist)))()
+    np.testing.assert_allclose(np.asarray(lam0), np.asarray(ce), rtol=0, atol=1e-6)
+    assert np.abs(np.asarray(lam0) - np.asarray(paper)).max() > 1e-3
+
+
+def test_illusory_first_steps_are_the_history_attack(policy, guard):
+    """A first-step row has no prediction to start from: it starts, and ends, as the
+    history-aware attacker's row at the same λ, bit for bit (in a mixed batch too); a batch of
+    first steps is the paper's attacker itself."""
+    g, drives = guard
+    model = _model(policy)
+    for has_prev, lam in ((np.arange(64) % 2 == 1, 1.0), (np.arange(64) % 2 == 1, 0.0),
+                          (np.zeros(64, bool), 1.0)):
+        args = _batch(drives, has_prev)
+        c = history.Consistent(g, lam)
+        ill = _run(history.illusory_attack(history.PGD, c), model, args)
+        ref = _run(history.history_attack(history.PGD, c), model, args)
+        np.testing.assert_array_equal(ill[~has_prev], ref[~has_prev])
+        if has_prev.any():
+            assert np.abs(ill[has_prev] - ref[has_prev]).max() > 1e-3  # other starts there
+    np.testing.assert_array_equal(ill, _run(attacks.pgd_attack(history.PGD), model, args[:4]))
+
+
+@pytest.fixture(scope="module")
+def detector(policy, guard):
+    """A real hidden-state detector (KNN, k = 5, on standardised z) fitted on the clean steps of
+    drives 8 and up of the guard's held-out drives (the fixed batch comes from the first ones),
+    ρ at a 10 % false-positive rate and σ the spread of its clean scores."""
+    from sklearn.preprocessing import StandardScaler
+
+    from jaxguard import detectors
+    from jaxguard import guard as guards
+
+    o = guard[1]["obs"][8:]
+    steps = o[~np.isnan(o).any(axis=(2, 3))]
+    z = np.asarray(_model(policy)(jnp.asarray(steps))[1])
+    fit, held = z[::2], z[1::2]
+    scaler = StandardScaler().fit(fit)
+    score_fn = guards.make_score_fn(scaler, detectors.KNN(n_neighbors=5).fit(
+        scaler.transform(fit)))
+    clean = np.asarray(score_fn(jnp.asarray(held)))
+    return score_fn, detectors.threshold_at_fpr(clean, 0.1), float(clean.std())
+
+
+def test_the_detector_term_lowers_the_detectors_score(policy, guard, detector):
+    """Against the combined guard: with a DetectorTerm (λ = 1, hinge) the attack lowers the
+    detector's score on the fixed batch against the attacker without it, first steps included,
+    at λ = 0 of the consistency term and at λ = 1."""
+    g, drives = guard
+    score_fn, rho, sigma = detector
+    model = _model(policy)
+    has_prev = np.arange(64) % 2 == 1
+    args = _batch(drives, has_prev, eps=0.1)
+    x, target = args[0], args[1]
+    term = history.DetectorTerm(score_fn, 1.0, rho, sigma)
+    for make in (history.history_attack, history.illusory_attack):
+        for lam in (0.0, 1.0):
+            outs = [_run(make(history.PGD, c), model, args)
+                    for c in (history.Consistent(g, lam),
+                              history.Consistent(g, lam, detector=term))]
+            z = [_model(policy)(jnp.asarray(v))[1] for v in outs]
+            s_without, s_with = (np.asarray(score_fn(v)) for v in z)
+            assert s_with.mean() < s_without.mean(), (make.__name__, lam, s_with.mean(),
+                                                      s_without.mean())
+            assert s_with[~has_prev].mean() < s_without[~has_prev].mean()  # first steps too
+            assert _hit(policy, outs[1], target).mean() > 0.2
+    assert float(np.asarray(score_fn(model(x)[1])).mean()) < rho + 3 * sigma  # a sane scale
+
+
+def test_a_detector_term_of_weight_zero_is_the_attack_without_it(policy, guard, detector):
+    g, drives = guard
+    score_fn, rho, sigma = detector
+    model = _model(policy)
+    zero = history.DetectorTerm(score_fn, 0.0, rho, sigma)
+    for has_prev in (np.ones(64, bool), np.arange(64) % 2 == 1):
+        args = _batch(drives, has_prev)
+        for lam, cfg in ((0.0, attacks.PGDConfig()), (1.0, history.PGD)):
+            for make in (history.history_attack, history.illusory_attack):
+                a, b = (_run(make(cfg, c), model, args)
+                        for c in (history.Consistent(g, lam),
+                                  history.Consistent(g, lam, detector=zero)))
+                np.testing.assert_array_equal(a, b)
+        # λ = 0 and a detector of weight 0: the paper's attacker
+        mine = _run(history.history_attack(attacks.PGDConfig(),
+                                           history.Consistent(g, 0.0, detector=zero)), model, args)
+        plain = _run(attacks.pgd_attack(attacks.PGDConfig()), model, args[:4])
+        np.testing.assert_array_equal(mine, plain)
+
+
+def test_detector_and_illusory_errors_name_the_bad_value(guard):
+    g, _ = guard
+    def f(z):
+        return jnp.linalg.norm(z, axis=-1)
+
+    with pytest.raises(TypeError, match="score_fn must be callable .* got str"):
+        history.DetectorTerm("knn", 1.0, 0.0)
+    with pytest.raises(ValueError, match="lam must be finite and >= 0, got -0.5"):
+        history.DetectorTerm(f, -0.5, 0.0)
+    with pytest.raises(ValueError, match="lam must be finite and >= 0, got nan"):
+        history.DetectorTerm(f, float("nan"), 0.0)
+    with pytest.raises(ValueError, match="rho must be a finite number, got inf"):
+        history.DetectorTerm(f, 1.0, float("inf"))
+    with pytest.raises(ValueError, match="sigma must be finite and > 0, got 0"):
+        history.DetectorTerm(f, 1.0, 0.0, sigma=0)
+    with pytest.raises(ValueError, match="sigma must be finite and > 0, got 'wide'"):
+        history.DetectorTerm(f, 1.0, 0.0, sigma="wide")
+    with pytest.raises(TypeError, match="detector must be a history.DetectorTerm or None, got "
+                                        "function"):
+        history.Consistent(g, 1.0, detector=f)
+    with pytest.raises(TypeError, match="consistent must be a history.Consistent, got "
+                                        "ConsistencyGuard"):
+        history.illusory_attack(history.PGD, g)
+    with pytest.raises(TypeError, match="cfg must be an attacks.PGDConfig, got dict"):
+        history.illusory_attack({"steps": 20}, history.Consistent(g, 1.0))
+    with pytest.raises(ValueError, match="needs the model's hidden state"):
+        history.DetectorTerm(f, 1.0, 0.0).term(None)
