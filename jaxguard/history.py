@@ -16,6 +16,19 @@ loss hook): the same random start, steps, projection and box as the paper's atta
 λ = 0 it IS the paper's attacker, bit for bit (:func:`history_attack` says how;
 ``tests/test_history.py``).
 
+Two more attackers on the same loop. The illusory ("consistent") attacker of Franzmeyer et al.
+2023, "Illusory attacks" (:func:`illusory_attack`), starts PGD, on a row with a previous step,
+from the guard's own one-step prediction given x′_{t−1} and a_{t−1} (surprise 0), projected
+onto the ε-ball around x_t, instead of a random point: the perturbation follows the learned
+dynamics from the first iterate on (at λ = 0 it is plain PGD from that start, not the paper's
+attacker). And an attacker facing the COMBINED guard (the max of this score and a hidden-state
+detector's, :func:`jaxguard.consistency.combined`) adds a :class:`DetectorTerm`, λ_d ·
+max((s(z(x_t + δ)) − ρ_d)/σ_d + κ, 0) on every row (the hinge of
+:func:`jaxguard.adaptive.evasion_loss`; a hidden-state detector scores first steps too), to
+either attacker's loss. A batch that weighs no term (λ = 0 or first steps only, no detector of
+weight > 0) runs the paper's attack itself (the illusory attacker: where no row has a previous
+step).
+
 The rollouts carry each row's :class:`jaxguard.attacks.History` from step to step
 (``jaxguard.campaign.run_conditions(..., history=True)``); everything here is per row and
 traceable, one jitted call per step for all rows.

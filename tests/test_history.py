@@ -320,7 +320,8 @@ def test_a_detector_term_of_weight_zero_is_the_attack_without_it(policy, guard, 
     score_fn, rho, sigma = detector
     model = _model(policy)
     zero = history.DetectorTerm(score_fn, 0.0, rho, sigma)
-    for has_prev in (np.ones(64, bool), np.arange(64) % 2 == 1):
+    # a mixed batch: rows with and without a previous step (each attacker's every start)
+    for has_prev in (np.arange(64) % 2 == 1,):
         args = _batch(drives, has_prev)
         for lam, cfg in ((0.0, attacks.PGDConfig()), (1.0, history.PGD)):
             for make in (history.history_attack, history.illusory_attack):
