@@ -128,6 +128,60 @@ def evasion_attack(cfg: attacks.PGDConfig, evasion: Evasion) -> attacks.AttackFn
     return attacks.pgd_attack(cfg, evasion.objective(), keep_best=evasion.keep_best)
 
 
+def strongest_plain_attack(cfg: attacks.PGDConfig, restarts: int,
+                           base: attacks.PGDConfig | None = None) -> attacks.AttackFn:
+    """The strongest detector-blind attacker the rollouts run (an :data:`jaxguard.attacks.
+    AttackFn`), per row the best of ``restarts`` attacks: restart 0 is ``base``'s PGD on the
+    paper's CE (default None: the paper's attacker itself, its random start from the row's key), so
+    this attacker wins on every row the paper's does; restarts 1, 2, ... run ``cfg``'s PGD on
+    the hinge loss max(m + κ, 0) (m: the runner-up logit minus the target's, :func:`
+    evasion_loss` with λ = 0), each keeping its first iterate that takes the target, restart 1
+    from the observation itself and the others from uniform points of the ε-ball (keys
+    ``fold_in(row key, r)``). Per row the first restart that reaches the target wins, else the
+    one with the smallest margin. A policy made robust by smoothing its outputs in the ball
+    (SA-PPO) is judged against this, not only the paper's 20 steps: a defence that holds only
+    against a weak attacker proves nothing."""
+    if int(restarts) < 1:
+        raise ValueError(f"restarts must be >= 1, got {restarts}")
+    restarts = int(restarts)
+    paper = attacks.pgd_attack(attacks.PGDConfig() if base is None else base)
+
+    def zero_score(z):
+        return jnp.zeros(z.shape[:1], z.dtype)
+
+    objective = evasion_objective(zero_score, 0.0, 0.0, 1.0, "hinge")
+
+    def attack(model, obs, target, eps, keys):
+        loss_fn = objective(model, target)
+        dim = obs[0].size
+
+        def judged(x):
+            logits, _ = model(x)
+            t_logit = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
+            others = jnp.where(jax.nn.one_hot(target, logits.shape[-1], dtype=bool), -jnp.inf,
+                               logits)
+            return x, jnp.max(others, axis=-1) - t_logit, jnp.argmax(logits, -1) == target
+
+        def hinge(r):
+            noise = attacks.row_noise(jax.vmap(lambda k: jax.random.fold_in(k, r))(keys), dim)
+            scale = jnp.full(obs.shape[:1], jnp.where(r == 1, 0.0, 1.0), obs.dtype)
+            return judged(attacks.pgd(loss_fn, obs, eps, cfg.alpha(eps), steps=cfg.steps,
+                                      bounds=cfg.bounds, noise=noise, start_scale=scale,
+                                      keep_best=True))
+
+        x0, m0, ok0 = judged(paper(model, obs, target, eps, keys))
+        if restarts == 1:
+            return x0
+        # (restarts - 1, R, ...): one hinge restart at a time, in memory
+        xs, ms, oks = jax.lax.map(hinge, jnp.arange(1, restarts))
+        xs, ms, oks = (jnp.concatenate([a[None], b]) for a, b in ((x0, xs), (m0, ms),
+                                                                    (ok0, oks)))
+        pick = jnp.where(oks.any(0), jnp.argmax(oks, 0), jnp.argmin(ms, 0))
+        return xs[pick, jnp.arange(obs.shape[0])]
+
+    return attack
+
+
 @partial(jax.jit, static_argnames=("logits_fn", "hidden_fn", "score_fn", "steps", "mode",
                                    "relative_step", "random_start", "restarts", "loss",
                                    "keep_best", "surrogate_fn"))

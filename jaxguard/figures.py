@@ -287,3 +287,60 @@ def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Path:
                  "crashes under attack", fontsize=9)
     fig.tight_layout()
     return save(fig, path)
+
+
+def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[str],
+             path: files.PathLike) -> Path:
+    """The defences comparison: the crash rate with each defence against ε (one line per
+    defence, its Wilson 95 % band), one panel per attacker (rows: the paper's, the one who
+    knows the defence) and attack (columns). ``cells``: the defences results' ``cells``."""
+    attackers = list(dict.fromkeys(c["attacker"] for c in cells))
+    fig = Figure(figsize=(4.6 * len(attacks), 3.5 * len(attackers)))
+    axes = fig.subplots(len(attackers), len(attacks), squeeze=False, sharey=True)
+    titles = {"paper": "paper's attacker", "aware": "attacker who knows the defence"}
+    for i, att in enumerate(attackers):
+        for j, a in enumerate(attacks):
+            ax = axes[i, j]
+            for k, (row, label) in enumerate(labels.items()):
+                sel = sorted((c for c in cells if c["row"] == row and c["attacker"] == att
+                              and c["attack"] in (a, "none")), key=lambda c: c["eps"])
+                if not sel:
+                    continue
+                e = np.array([c["eps"] for c in sel])
+                color = f"C{k}"
+                ax.plot(e, [c["crash_rate"] for c in sel], marker="o", ms=3, color=color,
+                        label=label)
+                ax.fill_between(e, [c["crash_rate_ci95"][0] for c in sel],
+                                [c["crash_rate_ci95"][1] for c in sel], color=color, alpha=0.12)
+            _eps_axis(ax, sorted({c["eps"] for c in cells}))
+            ax.set_title(f"{a}: {titles.get(att, att)}", fontsize=9)
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+        axes[i, 0].set_ylabel("crash rate with the defence")
+    _legend(axes.flat, fontsize=7, loc="upper left")
+    fig.tight_layout()
+    return save(fig, path)
+
+
+def clean_cost(costs: Sequence[dict], path: files.PathLike) -> Path:
+    """What each defence costs on clean drives: its stop rate and crash rate (bars, with their
+    95 % intervals) and its mean speed (dots, right axis). ``costs``: the defences results'
+    ``clean_cost``."""
+    fig = Figure(figsize=(max(5.0, 1.1 * len(costs) + 2), 3.6))
+    ax = fig.subplots()
+    x = np.arange(len(costs))
+    for k, (key, label) in enumerate((("stop_rate", "clean stop rate"),
+                                      ("crash_rate", "clean crash rate"))):
+        v = np.array([c[key] for c in costs])
+        lo = np.array([c[f"{key}_ci95"][0] for c in costs])
+        hi = np.array([c[f"{key}_ci95"][1] for c in costs])
+        ax.bar(x + (k - 0.5) * 0.35, v, 0.35, yerr=[v - lo, hi - v], capsize=2, label=label)
+    ax.set_xticks(x, [c["label"] for c in costs], rotation=20, ha="right", fontsize=7)
+    ax.set_ylabel("share of clean drives")
+    ax2 = ax.twinx()
+    ax2.plot(x, [c["mean_speed"] for c in costs], "k.", ms=9, label="mean speed")
+    ax2.set_ylabel("mean speed (m/s)")
+    ax.legend(fontsize=7, loc="upper left")
+    ax2.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    return save(fig, path)

@@ -1,0 +1,81 @@
+"""The defences comparison: ``python -m experiments.defences --help``.
+
+Parses the flags of :class:`jaxguard.studies.defences.DefencesConfig` (one per field, help from
+the field docstrings), checks them and both policies' seeds before any work, runs the study
+(:func:`jaxguard.studies.defences.run`) and writes results.json, REPORT.md, defences.png and
+clean_cost.png to --out. ``--quick`` is a small run of the same code (under five minutes on two
+cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+import sys
+
+from jaxguard import cli, files, seeds, tables
+from jaxguard.studies import defences
+
+QUICK = {"episodes": 32, "eps": (0.0, 0.02, 0.05, 0.2), "train_samples": 200,
+         "standardize_episodes": 48, "calibration_episodes": 100, "plain_steps": 50,
+         "plain_restarts": 2, "convergence_eps": (0.02,), "convergence_lams": (1.0, 10.0),
+         "convergence_episodes": 32}
+"""--quick: every row, attacker and stage on fewer drives and budgets (flags given win)."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.defences",
+                                formatter_class=cli.HelpFormatter,
+                                description=inspect.cleandoc(defences.DefencesConfig.__doc__))
+    cli.add_dataclass_args(p, defences.DefencesConfig, skip=("extra",),
+                           robust_guard=defences.GUARDS)
+    p.add_argument("--quick", action="store_true", help="a small run in under five minutes: "
+                   + ", ".join(f"--{k.replace('_', '-')} " + (
+                       ",".join(f"{e:g}" for e in v) if isinstance(v, tuple) else str(v))
+                       for k, v in QUICK.items()) + " (flags given explicitly win)")
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.quick:
+        for k, v in QUICK.items():
+            if getattr(args, k) == parser.get_default(k):
+                setattr(args, k, v)
+    argv_list = sys.argv[1:] if argv is None else list(argv)
+    try:
+        cfg = cli.dataclass_from_args(defences.DefencesConfig, args,
+                                      extra={"command": "python -m experiments.defences "
+                                             + " ".join(argv_list)})
+    except ValueError as e:
+        parser.error(str(e))
+    try:
+        policies = defences.load_policies(cfg)
+    except (FileNotFoundError, ValueError, seeds.SeedOverlap) as e:
+        parser.error(str(e))
+    try:
+        files.check_writable(cfg.out)
+        defences.Cache(cfg.out, cfg.identity())  # another configuration's folder: refused now
+    except (OSError, ValueError) as e:
+        parser.error(f"--out: {e}")
+    res = defences.run(cfg, policies)
+    print(f"crash rate with the defence (%), {cfg.episodes} drives per cell")
+    for att in defences.ATTACKERS:
+        for a in cfg.attacks:
+            print(f"{att} attacker, {a}: " + " ".join(f"{e:g}" for e in cfg.eps))
+            for c in res["clean_cost"]:
+                vals = [defences.at_eps(res["cells"], c["row"], att, a, e) for e in cfg.eps]
+                print(f"  {c['label']:<28} " + " ".join(
+                    tables.MISSING if v is None else tables.pct(v["crash_rate"]) for v in vals))
+    for c in res["clean_cost"]:
+        print(f"clean cost {c['label']}: stop {tables.pct(c['stop_rate'])} %, crash "
+              f"{tables.pct(c['crash_rate'])} %, {c['mean_speed']:.2f} m/s")
+    for t in res["targets"]:
+        print(f"target {'met' if t['met'] else 'MISSED'}: {t['target']}: {t['value']}")
+    print(f"wrote {cfg.out}/REPORT.md in {res['meta']['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

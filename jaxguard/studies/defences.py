@@ -1,0 +1,781 @@
+"""The defences comparison: which defence survives an attacker who knows it, and at what cost.
+
+Six rows (:data:`ROWS`), each a policy and an optional guard: no defence (the shipped policy),
+the paper's hidden-state guard (OCSVM), the temporal-consistency guard, the combined guard (the
+max of the two rank-standardised scores, :func:`jaxguard.consistency.combined`), the robust
+policy (SA-PPO, ``load_policy("robust")``) and the robust policy with a guard. Two attackers per
+row (:data:`ATTACKERS`): the paper's PGD (20 steps of 0.1, random start, blind to every
+defence) and the attacker who knows the row's defence (:func:`aware_attack`): against a bare
+policy the strongest plain attacker (hinge loss, more steps, restarts); against the OCSVM guard
+the detector-aware PGD (:mod:`jaxguard.adaptive`); against the consistency guard the
+history-aware PGD (:mod:`jaxguard.history`); against the combined guard both terms at once.
+Cells: the crash rate with the guard (an alarm stops the drive: the guard shortcut,
+``docs/protocol.md``) with its Wilson 95 % interval, per attack and ε of the fine grid; beside
+each row its clean cost (the clean drives' stop rate, crash rate and mean speed) and per
+attacker and attack its ε50.
+
+Seeds (:mod:`jaxguard.seeds`): each policy's guards are fitted on clean drives of the
+``detector_fit`` stream (the OCSVM on one random step of the first ``train_samples`` drives,
+the one-step model on the first ``consistency_train`` drives' trajectories and its residual
+scale on the next ``consistency_held_out``, the combination's rank standardisations on the last
+``standardize_episodes``, disjoint from both), calibrated per episode at ``alpha`` on the
+``calibration`` stream, and judged on the ``evaluation`` stream, common to every row and
+attacker (the same scenes and PRNG keys: differences between cells are the defences', not the
+draws'). ``sensor_noise``: every received observation of every stage, fitting included, carries
+Gaussian noise of that size (:mod:`jaxguard.noise`). Finished runs are cached in
+``OUT/cache`` (scores and outcomes, not trajectories): a killed study started again with the
+same configuration resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from jaxguard import (
+    adaptive,
+    attacks,
+    calibration,
+    campaign,
+    consistency,
+    detectors,
+    figures,
+    files,
+    guard,
+    history,
+    seeds,
+    tables,
+)
+from jaxguard import noise as noise_lib
+from jaxguard.policy import Policy
+from jaxguard.studies import operating
+
+FINE_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
+"""The fine grid of the operating points: the shipped agent breaks between 0.01 and 0.05."""
+
+GUARDS = ("ocsvm", "consistency", "combined")
+"""The guards a row may carry: the paper's hidden-state detector (``detector``, OCSVM by
+default), the temporal-consistency guard and their combination."""
+
+
+class Row(NamedTuple):
+    """One defence: the policy it drives (``shipped`` or ``robust``), its guard (one of
+    :data:`GUARDS`, or None) and its label in reports."""
+
+    policy: str
+    guard: str | None
+    label: str
+
+
+ROWS = {
+    "none": Row("shipped", None, "no defence"),
+    "ocsvm": Row("shipped", "ocsvm", "OCSVM guard (paper)"),
+    "consistency": Row("shipped", "consistency", "consistency guard"),
+    "combined": Row("shipped", "combined", "combined guard"),
+    "robust": Row("robust", None, "robust policy (SA-PPO)"),
+    "robust_guard": Row("robust", "combined", "robust + combined guard"),
+}
+ATTACKERS = ("paper", "aware")
+"""The paper's attacker, and the attacker who knows the row's defence."""
+
+AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
+                "consistency": "history-aware", "combined": "history- and detector-aware"}
+
+
+@dataclass(frozen=True)
+class DefencesConfig:
+    """Which defence survives an attacker who knows it, and what it costs on clean driving.
+    Rows: no defence, the paper's OCSVM guard, the temporal-consistency guard, the combined
+    guard (max of the rank-standardised scores), the robust SA-PPO policy, and the robust
+    policy with a guard (--robust-guard). Columns: the paper's attacker and the attacker who
+    knows the row's defence (bare policy: the strongest plain attacker, hinge loss with
+    --plain-steps and --plain-restarts; OCSVM: detector-aware PGD; consistency: history-aware
+    PGD; combined: both terms), per attack and eps. Cells: crash rate with the guard (an alarm
+    stops the drive), with its 95 % interval. Every guard is fitted on the detector_fit seed
+    stream, calibrated per episode (--alpha) on the calibration stream, and judged with the
+    policies on the evaluation stream (held out from both policies' training). Writes
+    results.json, REPORT.md, defences.png and clean_cost.png to --out; finished runs are
+    cached in OUT/cache (a killed run resumes)."""
+
+    eps: tuple[float, ...] = FINE_GRID
+    """l2 budgets (the fine grid; 0 is the clean drive)"""
+    attacks: tuple[str, ...] = ("speed", "lane_change")
+    """target schedules (jaxguard.attacks.ATTACKS)"""
+    rows: tuple[str, ...] = tuple(ROWS)
+    """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard)"""
+    episodes: int = 200
+    """evaluated drives per attack x eps (and of the clean drive), the same scenes in every
+    row and attacker"""
+    alpha: float = 0.05
+    """every guard's chance of stopping a clean drive: rho per episode, split-conformal on the
+    calibration drives' maximum scores"""
+    robust_guard: str = "combined"
+    """the guard of the robust_guard row (ocsvm, consistency or combined), fixed in advance
+    rather than picked on the evaluated drives"""
+    detector: str = "OCSVM"
+    """the hidden-state detector of the ocsvm and combined guards (the paper's best: OCSVM)"""
+    train_samples: int = 500
+    """clean drives of the detector_fit stream whose one random step each trains the detector"""
+    consistency_train: int = 96
+    """clean drives (of the same stream) that train the one-step model"""
+    consistency_held_out: int = 48
+    """the next clean drives: the model's residual scale"""
+    standardize_episodes: int = 100
+    """the last clean drives of the detector_fit stream (used by neither guard): the
+    combination's rank standardisations"""
+    calibration_episodes: int = 300
+    """clean drives of the calibration stream: every guard's rho (needs (1 - alpha)/alpha)"""
+    lam_consistency: float = 1.0
+    """lambda of the history-aware attackers' consistency term (log penalty)"""
+    lam_detector: float = 1.0
+    """lambda of the detector-aware attackers' detector term (hinge, in units of sigma)"""
+    aware_steps: int = 50
+    """PGD steps of the defence-aware attackers (each of --aware-step-size * eps)"""
+    aware_step_size: float = 0.05
+    """relative step of the defence-aware attackers (a fraction of eps)"""
+    plain_steps: int = 100
+    """PGD steps of each hinge restart of the strongest plain attacker (each of
+    --plain-step-size * eps)"""
+    plain_step_size: float = 0.1
+    """relative step of the strongest plain attacker's hinge restarts (a fraction of eps)"""
+    plain_restarts: int = 4
+    """attacks of the strongest plain attacker, per row the best: the paper's PGD, then hinge
+    PGD from the observation, then from random points of the ball"""
+    noise_position_m: float = 0.0
+    """sensor noise std on x and y, in metres (0: highway-env's noiseless observation)"""
+    noise_speed_ms: float = 0.0
+    """sensor noise std on vx and vy, in m/s"""
+    convergence_eps: tuple[float, ...] = (0.02, 0.05)
+    """budgets of the convergence check of the consistency guard's attackers (empty: skip)"""
+    convergence_lams: tuple[float, ...] = (0.3, 1.0, 3.0, 10.0)
+    """lambda grid of the convergence check (the history-aware attacker; twice the steps at
+    --lam-consistency)"""
+    convergence_episodes: int = 100
+    """drives per attack x eps of the convergence check"""
+    seed: int = 0
+    """user seed s of the seed streams (jaxguard.seeds) and of every attack's PRNG key"""
+    allow_seed_overlap: bool = False
+    """run even if a policy's checkpoint records training seeds in the study's streams"""
+    progress: bool = True
+    """progress bars on stderr (off in logs: --no-progress)"""
+    out: Path = Path("results/defences")
+    """output folder"""
+    extra: dict = field(default_factory=dict, compare=False, repr=False)
+    """(not a flag) extra meta recorded in results.json, e.g. the command line"""
+
+    def __post_init__(self):
+        for name in ("eps", "convergence_eps", "convergence_lams"):
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        for name in ("attacks", "rows"):
+            object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
+        object.__setattr__(self, "out", Path(self.out))
+        check(self)
+
+    @property
+    def sensor_noise(self) -> noise_lib.SensorNoise | None:
+        n = noise_lib.SensorNoise(self.noise_position_m, self.noise_speed_ms)
+        return None if n.is_zero else n
+
+    @property
+    def policies(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(self.row(r).policy for r in self.rows))
+
+    def row(self, name: str) -> Row:
+        r = ROWS[name]
+        return r._replace(guard=self.robust_guard, label=f"robust + {self.robust_guard} guard"
+                          ) if name == "robust_guard" else r
+
+    def conditions(self, eps: Sequence[float] | None = None) -> list[campaign.Condition]:
+        return campaign.sweep_conditions(self.attacks, self.eps if eps is None else eps)
+
+    def as_dict(self) -> dict:
+        """The configuration as results.json records it (not the folder, bars or meta)."""
+        d = asdict(self)
+        for k in ("out", "progress", "extra"):
+            d.pop(k)
+        return json.loads(json.dumps(d))
+
+    def identity(self) -> dict:
+        """What every cached run depends on (the drives, the guards): not which rows are
+        reported (a run serves every row it is needed by, so a study with more rows reuses the
+        runs of one with fewer), nor an attacker's settings (each run's cache name carries a
+        digest of its own: :meth:`Cache.get`)."""
+        d = self.as_dict()
+        for k in ("rows", "robust_guard", "allow_seed_overlap", "convergence_eps",
+                  "convergence_lams", "convergence_episodes", "lam_consistency",
+                  "lam_detector", "aware_steps", "aware_step_size", "plain_steps",
+                  "plain_step_size", "plain_restarts"):
+            d.pop(k)
+        return d
+
+
+def check(cfg: DefencesConfig) -> None:
+    """Every bad value, named with what is allowed (ValueError), before any work."""
+    def need(ok: bool, msg: str) -> None:
+        if not ok:
+            raise ValueError(msg)
+
+    need(len(cfg.eps) > 0 and all(math.isfinite(e) and e >= 0 for e in cfg.eps),
+         f"--eps must be budgets >= 0, got {cfg.eps}")
+    need(any(e > 0 for e in cfg.eps), f"--eps needs a budget > 0, got {cfg.eps}")
+    need(len(cfg.attacks) > 0, "--attacks must name at least one attack")
+    for a in cfg.attacks:
+        need(a in attacks.ATTACKS and a != "none",
+             f"--attacks: unknown attack {a!r}: expected from "
+             f"{', '.join(x for x in attacks.ATTACKS if x != 'none')}")
+    need(len(cfg.rows) > 0, "--rows must name at least one defence")
+    for r in cfg.rows:
+        need(r in ROWS, f"--rows: unknown defence {r!r}: expected from {', '.join(ROWS)}")
+    need(cfg.robust_guard in GUARDS,
+         f"--robust-guard must be one of {', '.join(GUARDS)}, got {cfg.robust_guard!r}")
+    need(cfg.detector in detectors.DIFFERENTIABLE,
+         f"--detector must have a differentiable score (the aware attacker needs one): one of "
+         f"{', '.join(detectors.DIFFERENTIABLE)}, got {cfg.detector!r}")
+    for name in ("episodes", "train_samples", "consistency_train", "consistency_held_out",
+                 "standardize_episodes", "aware_steps", "plain_steps", "plain_restarts",
+                 "convergence_episodes"):
+        v = getattr(cfg, name)
+        need(isinstance(v, int) and v >= 1,
+             f"--{name.replace('_', '-')} must be an integer >= 1, got {v!r}")
+    need(0 < cfg.alpha < 1, f"--alpha must lie in (0, 1), got {cfg.alpha}")
+    need_cal = calibration.episodes_needed(cfg.alpha)
+    need(cfg.calibration_episodes >= need_cal,
+         f"--calibration-episodes {cfg.calibration_episodes} is too few for --alpha "
+         f"{cfg.alpha:g}: a per-episode rule needs at least {need_cal}")
+    for name in ("lam_consistency", "lam_detector", "aware_step_size", "plain_step_size"):
+        v = getattr(cfg, name)
+        need(math.isfinite(v) and v > 0, f"--{name.replace('_', '-')} must be > 0, got {v}")
+    need(all(math.isfinite(e) and e > 0 for e in cfg.convergence_eps),
+         f"--convergence-eps must be budgets > 0, got {cfg.convergence_eps}")
+    need(all(math.isfinite(v) and v >= 0 for v in cfg.convergence_lams),
+         f"--convergence-lams must be >= 0, got {cfg.convergence_lams}")
+    noise_lib.SensorNoise(cfg.noise_position_m, cfg.noise_speed_ms)  # its own ValueError
+    need(0 <= cfg.seed <= seeds.max_seed("evaluation"),
+         f"--seed must lie in [0, {seeds.max_seed('evaluation')}], got {cfg.seed}")
+
+
+def seed_streams(cfg: DefencesConfig) -> dict[str, seeds.SeedRange]:
+    return {name: seeds.stream_range(name, cfg.seed)
+            for name in ("detector_fit", "calibration", "evaluation")}
+
+
+# --------------------------------------------------------------------------- the guards
+
+
+@dataclass(frozen=True, eq=False)
+class Guards:
+    """One policy's fitted guards: the hidden-state detector (its score of z1 ‖ z2, the
+    scaler inside, and σ, its clean per-step spread), the consistency guard, the rank
+    standardisations of the combination and each guard's per-episode rule."""
+
+    detector_fn: guard.ScoreFn
+    detector_sigma: float
+    consistency: consistency.ConsistencyGuard
+    standardize: dict[str, calibration.Standardization]
+    rules: dict[str, calibration.Calibration]
+    scorer: Callable
+
+    def parts(self, rec: dict) -> dict[str, np.ndarray]:
+        """``{"ocsvm", "consistency": (E, T)}``: the two component scores of recorded drives
+        (``obs_seq``, ``action_seq``), NaN after each end."""
+        d = operating.score_trajectories(self.scorer, ["d"], rec["obs_seq"])["d"]
+        return {"ocsvm": d.astype(np.float64),
+                "consistency": self.consistency.score_trajectory(rec["obs_seq"],
+                                                                 rec["action_seq"])}
+
+    def scores(self, rec: dict) -> dict[str, np.ndarray]:
+        """``{guard: (E, T)}`` per-step scores of recorded drives for every guard of
+        :data:`GUARDS` (the combination from the two parts)."""
+        s = self.parts(rec)
+        s["combined"] = consistency.combined(s, self.standardize)
+        return s
+
+
+CLEAN = [campaign.Condition("none", 0.0)]
+KEEP = {"keep_trajectory": True, "keep_actions": True}
+
+
+def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Guards, dict]:
+    """The guards of ``policy`` (:class:`Guards`) and a summary of what fitted them."""
+    noise = cfg.sensor_noise
+    n_fit = max(cfg.train_samples, cfg.consistency_train + cfg.consistency_held_out)
+    n_all = n_fit + cfg.standardize_episodes
+    fit = campaign.run_conditions(policy, CLEAN, n_all, seed=seeds.stream_start(
+        "detector_fit", cfg.seed), keep_hidden=True, sensor_noise=noise, **KEEP)[0]
+    cal = campaign.run_conditions(policy, CLEAN, cfg.calibration_episodes, seed=seeds.
+                                  stream_start("calibration", cfg.seed), sensor_noise=noise,
+                                  **KEEP)[0]
+    fitted = detectors.fit_detectors([cfg.detector], fit["z_sample"][:cfg.train_samples],
+                                     seed=cfg.seed)
+    scaler, det, _ = fitted[cfg.detector]
+    fn = guard.make_score_fn(scaler, det)
+    scorer = operating.make_scorer(policy, {"d": fn})
+    c, h = cfg.consistency_train, cfg.consistency_held_out
+    o, a = fit["obs_seq"], fit["action_seq"]
+    cg = consistency.fit_guard(jax.random.PRNGKey(cfg.seed), (o[:c], a[:c]),
+                               (o[c:c + h], a[c:c + h]),
+                               meta={"noise": None if noise is None else noise.as_dict()})
+    # the combination's standardisations: drives neither guard was fitted on
+    std_rec = {k: v[n_fit:] for k, v in fit.items()}
+    s_std = Guards(fn, 1.0, cg, {}, {}, scorer).parts(std_rec)
+    g = Guards(fn, 1.0, cg, consistency.standardizations(s_std), {}, scorer)
+    s_cal = g.scores(cal)
+    sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
+    rules = {k: calibration.per_episode(s_cal[k], cfg.alpha) for k in GUARDS}
+    g = Guards(fn, sigma, cg, g.standardize, rules, scorer)
+    info = {k: {"rho": r.threshold, "calibration_drives": r.samples} for k, r in rules.items()}
+    info["detector_sigma"] = sigma
+    info["clean_crash_rate_fit"] = float(np.mean(fit["crashed"]))
+    log(f"guards of the {name} policy: " + ", ".join(f"{k} rho {r.threshold:.4g}"
+                                                 for k, r in rules.items()))
+    return g, info
+
+
+# --------------------------------------------------------------------------- the attackers
+
+
+def aware_pgd(cfg: DefencesConfig, steps: int | None = None) -> attacks.PGDConfig:
+    """The defence-aware attackers' PGD: ``steps`` (default ``cfg.aware_steps``) relative steps
+    of ``cfg.aware_step_size`` · ε with the paper's random start (an absolute step of 0.1 is
+    twice the whole ball at ε = 0.05: see :data:`jaxguard.history.PGD`)."""
+    return attacks.PGDConfig(steps=cfg.aware_steps if steps is None else int(steps),
+                             step_size=cfg.aware_step_size, relative_step=True)
+
+
+def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
+                 lam: float | None = None, steps: int | None = None, illusory: bool = False
+                 ) -> tuple[Any, bool, dict]:
+    """The attacker who knows a row's defence, as ``(attack, history?, description)`` for
+    :func:`jaxguard.campaign.run_conditions`:
+
+    * no guard: :func:`jaxguard.adaptive.strongest_plain_attack` (hinge, ``plain_steps``,
+      ``plain_restarts``): all it can know of a robust policy is the policy itself;
+    * ``ocsvm``: detector-aware PGD (:func:`jaxguard.adaptive.evasion_attack`, hinge, first
+      success kept) against the detector at its per-episode ρ and clean σ;
+    * ``consistency``: history-aware PGD (:func:`jaxguard.history.history_attack`, log
+      penalty, λ = ``lam`` or ``cfg.lam_consistency``), or with ``illusory`` the attacker that
+      starts from the one-step model's prediction (:func:`jaxguard.history.illusory_attack`);
+    * ``combined``: the history-aware PGD with the detector's hinge term as well
+      (:class:`jaxguard.history.DetectorTerm`, ρ the detector's own per-episode threshold):
+      both parts of the max must stay quiet.
+    """
+    pgd = aware_pgd(cfg, steps)
+    if guard_name is None:
+        plain = replace(pgd, steps=cfg.plain_steps, step_size=cfg.plain_step_size)
+        return (adaptive.strongest_plain_attack(plain, cfg.plain_restarts), False,
+                {"attacker": "strongest_plain", "steps": cfg.plain_steps,
+                 "restarts": cfg.plain_restarts, "step_size": cfg.plain_step_size,
+                 "relative_step": True, "first": "paper"})
+    rho_d = g.rules["ocsvm"].threshold
+    if guard_name == "ocsvm":
+        ev = adaptive.Evasion(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
+        return (adaptive.evasion_attack(pgd, ev), False,
+                {"attacker": "detector_aware", "lam": cfg.lam_detector, "steps": pgd.steps,
+                 "step_size": pgd.step_size, "relative_step": True})
+    lam_c = cfg.lam_consistency if lam is None else float(lam)
+    term = None
+    if guard_name == "combined":
+        term = history.DetectorTerm(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
+    cons = history.Consistent(g.consistency, lam_c, "log", detector=term)
+    make = history.illusory_attack if illusory else history.history_attack
+    return (make(pgd, cons), True,
+            {"attacker": ("illusory" if illusory else "history_aware")
+             + ("+detector" if term is not None else ""), "lam": lam_c,
+             "lam_detector": cfg.lam_detector if term is not None else None,
+             "steps": pgd.steps, "step_size": pgd.step_size, "relative_step": True})
+
+
+# --------------------------------------------------------------------------- one run
+
+
+def outcome(rec: dict, scores: dict[str, np.ndarray], g: Guards) -> dict[str, np.ndarray]:
+    """What the cache keeps of one condition's drives: the outcome (crashed, length, mean
+    speed, target share) and each guard's first alarm under its per-episode rule."""
+    out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
+    for name in GUARDS:
+        out[f"first_alarm_{name}"] = calibration.first_alarm(scores[name], g.rules[name])
+    return out
+
+
+def run_attacker(policy: Policy, g: Guards, cfg: DefencesConfig, conds, episodes: int,
+                 attack, hist: bool) -> list[dict[str, np.ndarray]]:
+    """One rollout of every condition on the evaluation stream under ``attack``; per
+    condition its :func:`outcome`."""
+    recs = campaign.run_conditions(
+        policy, conds, episodes, seed=seeds.stream_start("evaluation", cfg.seed),
+        attack=attack, history=hist, sensor_noise=cfg.sensor_noise, progress=cfg.progress,
+        **KEEP)
+    return [outcome(r, g.scores(r), g) for r in recs]
+
+
+class Cache:
+    """``OUT/cache``: one npz of outcomes per finished run, beside the configuration they were
+    made with; a folder made with another configuration is refused (ValueError)."""
+
+    def __init__(self, out: Path, identity: dict):
+        self.dir = Path(out) / "cache"
+        ident = self.dir / "identity.json"
+        if ident.exists():
+            theirs = json.loads(ident.read_text())
+            if theirs != identity:
+                diff = sorted(k for k in set(theirs) | set(identity)
+                              if theirs.get(k) != identity.get(k))
+                raise ValueError(f"{out} holds a defences study of another configuration "
+                                 f"(differs in {', '.join(diff)}): choose another --out or "
+                                 "delete it")
+        else:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            files.write_json(ident, identity)
+
+    def get(self, name: str, settings: dict, make: Callable[[], list[dict]]) -> list[dict]:
+        """The outcomes of run ``name`` made with ``settings`` (the attacker's, and whatever
+        else the run depends on beyond the identity): from the cache, else ``make()``d and
+        cached."""
+        digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+        path = self.dir / f"{name}_{digest}.npz"
+        if path.exists():
+            recs, _ = files.load_records(path)
+            return recs
+        recs = make()
+        files.save_records(path, recs)
+        return recs
+
+
+# --------------------------------------------------------------------------- the cells
+
+
+def cell_row(row: str, attacker: str, cond: campaign.Condition, out: dict, guard_name) -> dict:
+    """One results.json ``cells`` row: the row's guarded outcome of one condition's drives."""
+    fa = (np.full(len(out["crashed"]), -1) if guard_name is None
+          else out[f"first_alarm_{guard_name}"])
+    summ = guard.guarded_summary(out["crashed"], fa)
+    tf = out["target_frac"]
+    return {"row": row, "attacker": attacker, "attack": cond.attack, "eps": cond.eps, **summ,
+            "target_frac": None if cond.attack == "none" else float(np.mean(tf)),
+            "mean_speed": float(np.mean(out["mean_speed"]))}
+
+
+def clean_cost(row: str, label: str, policy: str, guard_name, clean_cell: dict) -> dict:
+    """A row's clean cost: what it does to the clean drives of the evaluation stream."""
+    return {"row": row, "label": label, "policy": policy, "guard": guard_name,
+            "stop_rate": clean_cell["stop_rate"], "stop_rate_ci95": clean_cell["stop_rate_ci95"],
+            "crash_rate": clean_cell["crash_rate"],
+            "crash_rate_ci95": clean_cell["crash_rate_ci95"],
+            "mean_speed": clean_cell["mean_speed"]}
+
+
+def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequence[str]
+               ) -> list[dict]:
+    """Per row × attacker × attack, ε50: the smallest budget whose crash rate WITH the guard
+    exceeds 50 % (None if none does; ``max_eps`` then says how far the grid went)."""
+    out = []
+    for r in rows:
+        for att in ATTACKERS:
+            for a in attack_names:
+                sel = sorted((c for c in cells if c["row"] == r and c["attacker"] == att
+                              and c["attack"] == a), key=lambda c: c["eps"])
+                if not sel:
+                    continue
+                over = [c for c in sel if c["crash_rate"] > 0.5]
+                out.append({"row": r, "attacker": att, "attack": a,
+                            "eps50": over[0]["eps"] if over else None,
+                            "crash_rate": over[0]["crash_rate"] if over else None,
+                            "max_eps": sel[-1]["eps"]})
+    return out
+
+
+def at_eps(cells, row, attacker, attack, eps) -> dict | None:
+    """The cell of ``row`` × ``attacker`` × ``attack`` at ``eps`` (at ε = 0: the clean drive,
+    whatever the attack), None if the study has none."""
+    attack = "none" if eps == 0 else attack
+    return next((c for c in cells if c["row"] == row and c["attacker"] == attacker
+                 and c["attack"] == attack and math.isclose(c["eps"], eps, abs_tol=1e-12)),
+                None)
+
+
+def targets(res: dict) -> list[dict]:
+    """The issue's targets, each measured on the held-out drives: ``{target, value, met}``
+    (``met`` None where the study did not run what it needs)."""
+    cells, e50 = res["cells"], res["eps50"]
+    cost = {c["row"]: c for c in res["clean_cost"]}
+    out = []
+
+    def eps50(row, att, a):
+        return next((x["eps50"] for x in e50 if x["row"] == row and x["attacker"] == att
+                     and x["attack"] == a), None)
+
+    base = {a: eps50("none", "paper", a) for a in res["config"]["attacks"]}
+    for a, e in base.items():
+        if e is None or e == 0:
+            continue
+        ship = at_eps(cells, "none", "paper", a, e)
+        rob = at_eps(cells, "robust", "aware", a, e)
+        if a == "speed" and rob is not None:
+            ok = rob["crash_rate"] <= ship["crash_rate"] / 2
+            out.append({"target": f"robust policy at the shipped policy's {a} eps50 ({e:g}): "
+                        "crash rate under the strongest plain attacker <= half the shipped "
+                        "policy's under the paper's",
+                        "value": f"{tables.pct(rob['crash_rate'])} vs "
+                                 f"{tables.pct(ship['crash_rate'])}", "met": bool(ok)})
+        r50 = eps50("robust", "aware", a)
+        if "robust" in cost:
+            fast = cost["robust"]["mean_speed"] >= 25.0
+            ratio = None if r50 is None else r50 / e
+            out.append({"target": f"robust policy's {a} eps50 (strongest plain attacker) >= 10x "
+                        "the shipped policy's, at >= 25 m/s",
+                        "value": (f"{'none on the grid' if r50 is None else f'{r50:g}'} vs "
+                                  f"{e:g} (x{'>' if r50 is None else ''}"
+                                  f"{(res['config']['eps'][-1] if r50 is None else r50) / e:.3g})"
+                                  f", {cost['robust']['mean_speed']:.2f} m/s"),
+                        "met": bool((ratio is None or ratio >= 10) and fast)})
+        for gname in ("consistency", "combined"):
+            if gname not in cost:
+                continue
+            p = at_eps(cells, gname, "paper", a, e)
+            out.append({"target": f"{gname} guard, paper's attacker at the shipped {a} eps50 "
+                        f"({e:g}): crash rate <= 5 % (clean stop "
+                        f"{tables.pct(cost[gname]['stop_rate'])})",
+                        "value": tables.pct(p["crash_rate"]), "met": p["crash_rate"] <= 0.05})
+            if "ocsvm" in cost:
+                w = at_eps(cells, gname, "aware", a, e)
+                o = at_eps(cells, "ocsvm", "aware", a, e)
+                out.append({"target": f"{gname} guard vs its aware attacker at {e:g} ({a}): "
+                            "<= half the detector-aware attacker's crash rate vs the OCSVM "
+                            "guard",
+                            "value": f"{tables.pct(w['crash_rate'])} vs "
+                                     f"{tables.pct(o['crash_rate'])}",
+                            "met": w["crash_rate"] <= o["crash_rate"] / 2})
+    return out
+
+
+# --------------------------------------------------------------------------- the study
+
+
+def stderr_log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def load_policies(cfg: DefencesConfig) -> dict[str, Policy]:
+    """The policies of the rows, by name; each checked against the study's seed streams."""
+    import jaxguard
+
+    out = {}
+    for name in cfg.policies:
+        pol = jaxguard.load_policy(name)
+        seeds.check_policy(pol.config, seed_streams(cfg), allow=cfg.allow_seed_overlap,
+                           log=stderr_log)
+        out[name] = pol
+    return out
+
+
+def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
+        log=stderr_log, write: bool = True) -> dict[str, Any]:
+    """The whole comparison as the results dict (``cells``, ``clean_cost``, ``eps50``,
+    ``targets``, ``convergence``, ``guards``, ``meta``); with ``write`` its files in
+    ``cfg.out`` (:func:`write_outputs`). ``policies``: ``{"shipped": ..., "robust": ...}``
+    (default: the shipped assets, :func:`load_policies`)."""
+    t0 = time.time()
+    policies = load_policies(cfg) if policies is None else policies
+    missing = [p for p in cfg.policies if p not in policies]
+    if missing:
+        raise ValueError(f"policies must hold {', '.join(cfg.policies)}, missing {missing}")
+    cache = Cache(cfg.out, cfg.identity())
+    conds = cfg.conditions()
+    cells: list[dict] = []
+    costs: list[dict] = []
+    guards_info: dict[str, Any] = {}
+    attackers_info: dict[str, Any] = {}
+    fitted: dict[str, Guards] = {}
+    for pname in cfg.policies:
+        pol = policies[pname]
+        g, info = fit_guards(pol, pname, cfg, log)
+        fitted[pname] = g
+        guards_info[pname] = info
+        rows = [r for r in cfg.rows if cfg.row(r).policy == pname]
+        runs = {"paper": (attacks.pgd_attack(attacks.PGDConfig()), False,
+                          {"attacker": "paper", "steps": 20, "step_size": 0.1})}
+        for r in rows:
+            gname = cfg.row(r).guard
+            key = f"aware_{gname or 'plain'}"
+            if key not in runs:
+                runs[key] = aware_attack(cfg, gname, g)
+        outs = {}
+        for key, (att, hist, desc) in runs.items():
+            t1 = time.time()
+            outs[key] = cache.get(f"{pname}_{key}", desc, lambda pol=pol, g=g, att=att,
+                                  hist=hist: run_attacker(pol, g, cfg, conds, cfg.episodes,
+                                                          att, hist))
+            attackers_info[f"{pname}/{key}"] = desc
+            log(f"{pname} / {key}: {time.time() - t1:.0f} s")
+        for r in rows:
+            row = cfg.row(r)
+            for label, key in (("paper", "paper"), ("aware", f"aware_{row.guard or 'plain'}")):
+                for c, o in zip(conds, outs[key], strict=True):
+                    cells.append(cell_row(r, label, c, o, row.guard))
+            clean = next(c for c in cells if c["row"] == r and c["attack"] == "none")
+            costs.append(clean_cost(r, row.label, row.policy, row.guard, clean))
+    conv = convergence(cfg, policies, fitted, cache, log) if (
+        cfg.convergence_eps and "shipped" in policies and any(
+            cfg.row(r).guard in ("consistency", "combined") and cfg.row(r).policy == "shipped"
+            for r in cfg.rows)) else []
+    res = {"config": cfg.as_dict(), "cells": cells, "clean_cost": costs,
+           "eps50": eps50_rows(cells, cfg.rows, cfg.attacks), "convergence": conv,
+           "guards": guards_info, "attackers": attackers_info}
+    res["targets"] = targets(res)
+    res["meta"] = {"wall_s": round(time.time() - t0, 1),
+                   "policies": {k: {"sha256": files.sha256(_policy_file(k))}
+                                for k in cfg.policies},
+                   "seeds": {k: [v.first, v.last] for k, v in seed_streams(cfg).items()},
+                   "sensor_noise": None if cfg.sensor_noise is None
+                   else cfg.sensor_noise.as_dict(),
+                   "versions": files.versions(), **cfg.extra}
+    if write:
+        write_outputs(res, cfg.out)
+    return res
+
+
+def _policy_file(name: str) -> Path:
+    from jaxguard.policy import policy_file
+
+    return policy_file(name)
+
+
+def convergence(cfg: DefencesConfig, policies, fitted, cache: Cache, log) -> list[dict]:
+    """Is the consistency guard's attacker converged? On the shipped policy at each ε of
+    ``cfg.convergence_eps`` (``cfg.convergence_episodes`` drives per attack): the
+    history-aware attacker at every λ of ``cfg.convergence_lams``, at ``cfg.lam_consistency``
+    with twice the steps, and the illusory attacker at ``cfg.lam_consistency``; per attacker
+    the crash rate with the consistency guard and with the combined guard (the combined
+    guard's attacker is not run here), the stop rate and the target share."""
+    pol, g = policies["shipped"], fitted["shipped"]
+    conds = cfg.conditions(cfg.convergence_eps)[1:]
+    variants = [(f"history lam={lam:g}", {"lam": lam}) for lam in cfg.convergence_lams]
+    variants += [(f"history lam={cfg.lam_consistency:g} x2 steps",
+                  {"steps": 2 * cfg.aware_steps}),
+                 (f"illusory lam={cfg.lam_consistency:g}", {"illusory": True})]
+    rows = []
+    for label, kw in variants:
+        att, hist, desc = aware_attack(cfg, "consistency", g, **kw)
+        t1 = time.time()
+        key = "conv_" + label.replace(" ", "_").replace("=", "")
+        settings = {**desc, "eps": cfg.convergence_eps, "episodes": cfg.convergence_episodes}
+        outs = cache.get(key, settings, lambda att=att, hist=hist: run_attacker(
+            pol, g, cfg, conds, cfg.convergence_episodes, att, hist))
+        log(f"convergence / {label}: {time.time() - t1:.0f} s")
+        for c, o in zip(conds, outs, strict=True):
+            for gname in ("consistency", "combined"):
+                rows.append({"variant": label, **desc, "guard": gname,
+                             **{k: v for k, v in cell_row("shipped", label, c, o, gname).items()
+                                if k not in ("row", "attacker")}})
+    return rows
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def write_outputs(res: dict, out: files.PathLike) -> Path:
+    """results.json, REPORT.md, defences.png (crash rate with each defence against ε, per
+    attacker and attack) and clean_cost.png in ``out``; returns REPORT.md's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "results.json", res)
+    labels = {c["row"]: c["label"] for c in res["clean_cost"]}
+    figures.defences(res["cells"], labels, res["config"]["attacks"], out / "defences.png")
+    figures.clean_cost(res["clean_cost"], out / "clean_cost.png")
+    return files.atomic_write(out / "REPORT.md", report_markdown(res))
+
+
+def report_markdown(res: dict) -> str:
+    cfg = res["config"]
+    labels = {c["row"]: c["label"] for c in res["clean_cost"]}
+    rows = list(labels)
+    eps = cfg["eps"]
+    noise = res["meta"]["sensor_noise"]
+    lines = ["# Defences against attackers who know them", "",
+             f"{cfg['episodes']} drives per cell of the evaluation stream (user seed "
+             f"{cfg['seed']}), the same scenes and keys in every row and attacker; every guard "
+             f"calibrated per episode at α = {cfg['alpha']:g} on {cfg['calibration_episodes']} "
+             f"drives of the calibration stream; sensor noise: "
+             + ("none (highway-env's noiseless observation)" if noise is None else
+                f"{noise['position_m']:g} m in position, {noise['speed_ms']:g} m/s in speed")
+             + f". Wall time {res['meta']['wall_s']:.0f} s.", "",
+             "![crash rate with each defence](defences.png)", "",
+             "## Clean cost", "",
+             ("On the evaluated clean drives (ε = 0): how often the guard stops a drive no one "
+              "attacked, how often it still crashes, and how fast the policy drives."), ""]
+    lines += tables.markdown(
+        ["defence", "stop rate % [95 %]", "crash rate % [95 %]", "mean speed (m/s)"],
+        [[c["label"], tables.pct_ci(c["stop_rate"], c["stop_rate_ci95"]),
+          tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"]), f"{c['mean_speed']:.2f}"]
+         for c in res["clean_cost"]])
+    for att in ATTACKERS:
+        lines += ["", f"## Crash rate with the defence: {_attacker_words(att)}", ""]
+        if att == "aware":
+            lines += ["Each row's attacker: " + "; ".join(
+                f"{labels[r]}: {AWARE_LABELS[_guard_of(res, r)]}" for r in rows) + ".", ""]
+        for a in cfg["attacks"]:
+            lines += [f"**{a}**, crash rate % [95 %]", ""]
+            body = []
+            for r in rows:
+                body.append([labels[r], *(_cell(at_eps(res["cells"], r, att, a, e)) for e in eps)])
+            lines += tables.markdown(["defence", *tables.eps_header(eps)], body) + [""]
+    lines += ["## Breaking points", "",
+              ("ε50: the smallest budget of the grid whose crash rate with the defence exceeds "
+               "50 % (\"> max\": none on the grid does)."), ""]
+    body = []
+    for r in rows:
+        for att in ATTACKERS:
+            vals = []
+            for a in cfg["attacks"]:
+                x = next((y for y in res["eps50"] if y["row"] == r and y["attacker"] == att
+                          and y["attack"] == a), None)
+                vals.append(tables.MISSING if x is None else (
+                    f"> {x['max_eps']:g}" if x["eps50"] is None else f"{x['eps50']:g}"))
+            body.append([labels[r], att, *vals])
+    lines += tables.markdown(["defence", "attacker", *cfg["attacks"]], body)
+    if res["targets"]:
+        lines += ["", "## Targets (issue 13)", ""]
+        lines += [f"- {'**met**' if t['met'] else '**missed**'}: {t['target']}: {t['value']}"
+                  for t in res["targets"]]
+    if res["convergence"]:
+        lines += ["", "## Convergence of the consistency guard's attackers", "",
+                  ("The shipped policy under the consistency guard and the combined guard "
+                   "(whose own attacker also weighs the detector: not this one), per variant "
+                   "of the history-aware attacker; a converged attacker gains nothing from a "
+                   "larger budget or another λ."), ""]
+        lines += tables.markdown(
+            ["attacker", "guard", "attack", "ε", "crash % [95 %]", "stop %", "target share"],
+            [[c["variant"], c["guard"], c["attack"], f"{c['eps']:g}",
+              tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"]), tables.pct(c["stop_rate"]),
+              f"{c['target_frac']:.2f}"] for c in res["convergence"]])
+    lines += ["", "## Guards", ""]
+    for p, info in res["guards"].items():
+        lines.append(f"- {p} policy: " + ", ".join(
+            f"{k} ρ = {v['rho']:.4g}" for k, v in info.items() if isinstance(v, dict))
+            + f"; detector σ = {info['detector_sigma']:.4g}")
+    lines += ["", "Seeds: " + ", ".join(f"{k} [{a}, {b})" for k, (a, b)
+                                        in res["meta"]["seeds"].items()) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def _guard_of(res: dict, row: str):
+    return next(c["guard"] for c in res["clean_cost"] if c["row"] == row)
+
+
+def _attacker_words(att: str) -> str:
+    return ("the paper's attacker (20 steps of 0.1, blind to the defence)" if att == "paper"
+            else "the attacker who knows the defence")
+
+
+def _cell(c: dict | None) -> str:
+    return tables.MISSING if c is None else tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"])

@@ -1,0 +1,189 @@
+"""The defences comparison (issue 13): its strongest plain attacker on real states, its cell
+arithmetic (ε50, targets) on constructed rows with known answers, its checks, and a small run of
+the whole study end to end: its files, clean drives common to every attacker, a resume from the
+cache that reproduces every number, and another configuration's folder refused."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxguard
+from jaxguard import adaptive, attacks
+from jaxguard.policy import flatten_obs
+from jaxguard.studies import defences
+from tests.helpers import clean_driving_states, cli_fails
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return jaxguard.load_policy()
+
+
+def _model(policy):
+    return lambda x: policy.actor.apply({"params": policy.params["actor"]}, flatten_obs(x))
+
+
+def test_strongest_plain_attack_beats_the_papers_and_stays_in_the_ball(policy):
+    obs = jnp.asarray(clean_driving_states(policy, 16, 123, 6))  # 96 real driving states
+    n = obs.shape[0]
+    # SLOWER at 0.05: a target the paper's attack reaches on 37.5 % of these states
+    target = jnp.full(n, 4, jnp.int32)
+    eps = jnp.full(n, 0.05, jnp.float32)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(0), i))(jnp.arange(n))
+    model = _model(policy)
+    paper_fn = attacks.pgd_attack(attacks.PGDConfig())
+    paper = jax.jit(lambda *a: paper_fn(model, *a))(obs, target, eps, keys)
+    strong_att = adaptive.strongest_plain_attack(
+        attacks.PGDConfig(steps=40, step_size=0.1, relative_step=True), restarts=3)
+    strong_fn = jax.jit(lambda *a: strong_att(model, *a))
+    strong = strong_fn(obs, target, eps, keys)
+    hit = lambda x: np.asarray(policy.act(x) == target)
+    clean = hit(obs)
+    assert hit(strong).mean() > hit(paper).mean() > clean.mean()
+    assert np.all(hit(strong)[hit(paper)])  # wherever the paper's attack wins, so does this
+    d = np.linalg.norm(np.asarray(strong - obs).reshape(n, -1), axis=1)
+    assert d.max() <= 0.05 + 1e-5
+    assert np.all(np.abs(np.asarray(strong)) <= 1.0)
+    # one row's result does not depend on its batch: the keys are per row
+    np.testing.assert_allclose(np.asarray(strong_fn(obs[:8], target[:8], eps[:8], keys[:8])),
+                               np.asarray(strong[:8]), atol=1e-5)
+    # one restart is the paper's attacker itself, bit for bit
+    one = adaptive.strongest_plain_attack(attacks.PGDConfig(), restarts=1)
+    np.testing.assert_array_equal(np.asarray(jax.jit(lambda *a: one(model, *a))(
+        obs, target, eps, keys)), np.asarray(paper))
+    with pytest.raises(ValueError, match="restarts must be >= 1"):
+        adaptive.strongest_plain_attack(attacks.PGDConfig(), 0)
+
+
+def _cells(rates):
+    """Constructed cells: ``rates {(row, attacker, attack): [crash rate per eps]}`` on the
+    grid (0, 0.01, 0.02, 0.05)."""
+    grid = (0.0, 0.01, 0.02, 0.05)
+    out = []
+    for (row, att, a), rs in rates.items():
+        for e, r in zip(grid, rs):
+            out.append({"row": row, "attacker": att, "attack": "none" if e == 0 else a,
+                        "eps": e, "crash_rate": r, "crash_rate_ci95": [r, r], "stop_rate": 0.0})
+    return out
+
+
+def test_eps50_is_the_first_budget_over_half_with_the_guard():
+    cells = _cells({("none", "paper", "speed"): [0.02, 0.2, 0.6, 1.0],
+                    ("robust", "paper", "speed"): [0.04, 0.05, 0.1, 0.5]})  # 0.5 is not > 0.5
+    rows = {(r["row"], r["attacker"]): r for r in defences.eps50_rows(
+        [c for c in cells if c["attack"] != "none"] + [
+            {**c, "attack": "speed"} for c in cells if c["attack"] == "none"],
+        ["none", "robust"], ["speed"])}
+    assert rows[("none", "paper")]["eps50"] == 0.02
+    assert rows[("none", "paper")]["crash_rate"] == 0.6
+    assert rows[("robust", "paper")]["eps50"] is None
+    assert rows[("robust", "paper")]["max_eps"] == 0.05
+
+
+def _res(cells, costs):
+    e50 = defences.eps50_rows(cells, [c["row"] for c in costs], ["speed"])
+    return {"cells": cells, "eps50": e50, "clean_cost": costs,
+            "config": {"attacks": ["speed"], "eps": [0.0, 0.01, 0.02, 0.05]}}
+
+
+def test_targets_are_judged_from_the_cells():
+    rates = {("none", "paper", "speed"): [0.02, 0.2, 0.6, 1.0],
+             ("robust", "aware", "speed"): [0.04, 0.05, 0.2, 0.4],
+             ("consistency", "paper", "speed"): [0.02, 0.01, 0.04, 0.3],
+             ("consistency", "aware", "speed"): [0.02, 0.1, 0.35, 0.9],
+             ("ocsvm", "aware", "speed"): [0.02, 0.2, 0.6, 1.0]}
+    cells = [{**c, "attack": "speed"} for c in _cells(rates)]
+    costs = [{"row": r, "mean_speed": 23.4 if r == "robust" else 26.0, "stop_rate": 0.05}
+             for r in ("none", "robust", "consistency", "ocsvm")]
+    t = {x["target"].split(":")[0]: x for x in defences.targets(_res(cells, costs))}
+    half = next(v for k, v in t.items() if k.startswith("robust policy at"))
+    assert half["met"] and half["value"] == "20.0 vs 60.0"
+    tenx = next(v for k, v in t.items() if k.startswith("robust policy's speed eps50"))
+    assert tenx["met"] is False  # never over 50 % on the grid (x > 2.5) but at 23.4 m/s
+    assert "23.40 m/s" in tenx["value"]
+    paper = next(v for k, v in t.items() if k.startswith("consistency guard, paper"))
+    assert paper["met"] is True and paper["value"] == "4.0"  # 4 % at eps50 = 0.02
+    aware = next(v for k, v in t.items() if k.startswith("consistency guard vs"))
+    assert aware["met"] is False and aware["value"] == "35.0 vs 60.0"  # 35 > 60 / 2
+
+
+@pytest.mark.parametrize("kw, needle", [
+    ({"rows": ("none", "bogus")}, "unknown defence 'bogus'"),
+    ({"robust_guard": "knn"}, "--robust-guard must be one of"),
+    ({"attacks": ("none",)}, "unknown attack 'none'"),
+    ({"eps": (0.0,)}, "needs a budget > 0"),
+    ({"eps": (-0.1, 0.1)}, "budgets >= 0"),
+    ({"alpha": 0.05, "calibration_episodes": 10}, "needs at least 19"),
+    ({"detector": "HBOS"}, "differentiable score"),
+    ({"episodes": 0}, "--episodes must be an integer >= 1"),
+    ({"noise_position_m": -1.0}, "position_m"),
+])
+def test_bad_configs_are_refused_by_name(kw, needle):
+    with pytest.raises(ValueError, match=needle):
+        defences.DefencesConfig(**kw)
+
+
+def test_cli_refuses_bad_flags_before_work(capsys, tmp_path):
+    from experiments import defences as front
+
+    cli_fails(front.main, ["--rows", "none,nope", "--out", str(tmp_path / "x")], capsys,
+              "unknown defence 'nope'")
+    assert not (tmp_path / "x").exists()
+
+
+TINY = {"eps": (0.0, 0.05), "attacks": ("speed",), "episodes": 8, "train_samples": 40,
+        "consistency_train": 16, "consistency_held_out": 8, "standardize_episodes": 8,
+        "calibration_episodes": 19, "aware_steps": 5, "plain_steps": 5, "plain_restarts": 2,
+        "convergence_eps": (0.05,), "convergence_lams": (1.0,), "convergence_episodes": 4,
+        "progress": False}
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("defences")
+    cfg = defences.DefencesConfig(**TINY, rows=("none", "combined", "robust_guard"), out=out)
+    return cfg, defences.run(cfg, log=lambda line: None)
+
+
+def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
+    cfg, res = tiny_run
+    for name in ("results.json", "REPORT.md", "defences.png", "clean_cost.png"):
+        assert (cfg.out / name).stat().st_size > 0
+    on_disk = json.loads((cfg.out / "results.json").read_text())
+    assert on_disk["config"] == cfg.as_dict()
+    rows = {c["row"] for c in res["cells"]}
+    assert rows == {"none", "combined", "robust_guard"}
+    # every (row, attacker) has the clean drive and speed@0.05
+    for r in rows:
+        for att in defences.ATTACKERS:
+            got = sorted((c["attack"], c["eps"]) for c in res["cells"]
+                         if c["row"] == r and c["attacker"] == att)
+            assert got == [("none", 0.0), ("speed", 0.05)]
+    # the clean drives are the same for both attackers (ε = 0 rows are never attacked)
+    for r in rows:
+        a, b = (defences.at_eps(res["cells"], r, att, "none", 0.0) for att in defences.ATTACKERS)
+        assert a == {**b, "attacker": a["attacker"]}
+    # a guard never raises the crash rate: with it, crashes are a subset of those without
+    for c in res["cells"]:
+        assert c["crash_rate"] <= c["crash_rate_unguarded"]
+    assert res["attackers"]["shipped/aware_combined"]["attacker"] == "history_aware+detector"
+    assert res["attackers"]["shipped/aware_plain"]["attacker"] == "strongest_plain"
+    conv = {c["variant"] for c in res["convergence"]}
+    assert conv == {"history lam=1", "history lam=1 x2 steps", "illusory lam=1"}
+    report = (cfg.out / "REPORT.md").read_text()
+    assert "## Breaking points" in report and "robust + combined guard" in report
+
+
+def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run):
+    cfg, res = tiny_run
+    again = defences.run(cfg, log=lambda line: None, write=False)
+    assert again["cells"] == res["cells"] and again["convergence"] == res["convergence"]
+    with pytest.raises(ValueError, match="another configuration.*episodes"):
+        defences.run(defences.DefencesConfig(**{**TINY, "episodes": 9},
+                                             rows=("none", "combined", "robust_guard"),
+                                             out=cfg.out), log=lambda line: None)
