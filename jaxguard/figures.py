@@ -217,6 +217,43 @@ def security_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
     return save(fig, path)
 
 
+def security_breaking_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
+    """The security study on the fine ε grid: :func:`security_curves`' panels on the ε axis of
+    :func:`_eps_axis` (symmetric-log when the grid holds budgets below 0.5, so that the small
+    budgets where the agent breaks do not pile up at 0), with the 50 % level whose first
+    crossing is each attacker's ε50 (thin grey)."""
+    dets = list(dict.fromkeys(c["detector"] for c in curves))
+    attackers = list(dict.fromkeys(c["attacker"] for c in curves))
+    eps = sorted({c["eps"] for c in curves})
+    ncols = min(4, len(dets))
+    nrows = -(-len(dets) // ncols)
+    fig = Figure(figsize=(3.6 * ncols, 3.4 * nrows))
+    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
+    for ax in axes.flat[len(dets):]:
+        ax.set_visible(False)
+    for ax, d in zip(axes.flat, dets):
+        for a in attackers:
+            sel = sorted((c for c in curves if c["detector"] == d and c["attacker"] == a
+                          and c["attack"] == "all"), key=lambda c: c["eps"])
+            noise = a == "gaussian_noise"
+            ax.plot([c["eps"] for c in sel], [c["alarm_rate" if noise else "success"] for c in sel],
+                    marker=".", ls=":" if noise else "-",
+                    label="noise: alarm rate" if noise else a)
+        bare = sorted((c for c in curves if c["detector"] == d and c["attacker"] == "plain"
+                       and c["attack"] == "all"), key=lambda c: c["eps"])
+        ax.plot([c["eps"] for c in bare], [c["target_rate"] for c in bare], color="grey",
+                lw=0.8, ls="--", label="plain, no detector")
+        ax.axhline(0.5, color="grey", lw=0.5)
+        ax.set_title(d)
+        _eps_axis(ax, eps)
+        ax.set_ylim(-0.02, 1.02)
+    for row in axes:
+        row[0].set_ylabel("success (target, no alarm)")
+    axes.flat[len(dets) - 1].legend(fontsize=7)
+    fig.tight_layout()
+    return save(fig, path)
+
+
 def parity(res: dict, path: files.PathLike) -> Path:
     """Backend parity: crash rate, mean speed and episode length per policy on envpool and on
     highway-env side by side, with 95 % intervals (Wilson for the crash rate, normal for the

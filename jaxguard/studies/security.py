@@ -9,7 +9,11 @@ hinge loss, each row stops at its first success, every λ tried per row: the one
 feature matching, and, as a control, the alarm rate of Gaussian sensor noise of the same norm.
 Then a convergence check (the strongest attacker with 2× and 4× the budget), a sanity check on
 the bare policy (no detector), and the closed loop: the guarded agent driving under the plain
-and the strongest attacker. ``python -m experiments.adaptive`` is the command line;
+and the strongest attacker. Per detector and attacker, the breaking point ε50 (the smallest
+budget of the grid where the success exceeds 50 %, :func:`breaking_points`) beside the bare
+policy's; the default grid is the operating points' fine one (:data:`FINE_EPS`), and the
+adaptive attackers' step is scaled to the budget. ``python -m experiments.adaptive`` is the
+command line;
 :func:`run` the whole study, :func:`write_report` its files (results.json, curves.csv,
 security_curves.png, REPORT.md).
 
@@ -61,6 +65,17 @@ PLAIN = (("plain", 20), ("plain100", 100))
 BUDGETS = (1, 2, 4)
 """Multiples of the steps and restarts of the convergence check."""
 
+FINE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
+"""The default ε grid: the fine grid of the operating-points work. The shipped agent already
+crashes in half of its drives at ε = 0.02 under the speed attack, so a grid that starts at 0.5
+sees every detector only after the policy has long broken."""
+
+OLD_GRID_FLAGS = ("--eps 0,0.5,1,1.5,2,3,4,6 --no-relative-step --step-size 0.1 "
+                  "--closed-loop-eps 1,2,3 --convergence-eps 1,3")
+"""The flags that give back the study's earlier defaults (the coarse grid and the absolute step
+α = 0.1 of the adaptive attackers): what experiments/results/adaptive/ was run with
+(docs/reproducing.md)."""
+
 CSV_COLUMNS = ("detector", "attacker", "attack", "eps", "rows", "target_rate", "success",
                "alarm_rate", "lam")
 
@@ -73,7 +88,8 @@ class SecurityConfig:
     step of each clean episode of the evaluation seed stream) are attacked towards each
     attack's target action; success = the agent takes the target AND the guard (score > rho at
     per-step --fpr, set on the calibration stream's clean drives) stays silent. Attackers:
-    'plain' (the paper's PGD: 20 steps, alpha 0.1, detector-blind), 'plain100' (100 steps),
+    'plain' (the paper's PGD: 20 steps, absolute alpha 0.1, detector-blind), 'plain100' (100
+    steps),
     'adaptive_ce' (min CE + lambda * (s - rho) / sigma, last iterate, the best single lambda of
     --lams), 'adaptive' (the hinge form of the same loss, each row stops at its first success,
     every lambda of --lams tried per row: the attacker to quote), 'features' (match the nearest
@@ -81,8 +97,10 @@ class SecurityConfig:
     successful single lambda with 1x, 2x and 4x the steps and restarts at --convergence-eps.
     Noise rows: the guard's alarm rate on Gaussian noise of norm eps. Closed loop: the guarded
     agent driving under the plain and the adaptive attacker, one run per guard, the guard
-    calibrated per episode (--closed-loop-alpha: the chance that it stops a clean drive). About
-    40 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10)."""
+    calibrated per episode (--closed-loop-alpha: the chance that it stops a clean drive).
+    Breaking point: per detector and attacker eps50, the smallest budget of --eps where the
+    success exceeds one half, beside the bare policy's (the plain attacker's target rate).
+    About 40 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10-20)."""
 
     policy: str = "shipped"
     """policy checkpoint, 'shipped', or sb3:PATH.zip (a Stable-Baselines3 agent)"""
@@ -96,8 +114,10 @@ class SecurityConfig:
     surrogate_temperature: float = 0.1
     """temperature of the HBOS/IForest surrogates (HBOS: x bin width; IForest: in standardised
     feature units); smaller = closer to the real score, less informative gradient"""
-    eps: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
-    """l2 budgets"""
+    eps: tuple[float, ...] = FINE_EPS
+    """l2 budgets: the fine grid of the operating points (the agent breaks near 0.02); each
+    detector's eps50 (the smallest budget where an attacker succeeds on over half the rows) is
+    read off it. The earlier coarse grid: --eps 0,0.5,1,1.5,2,3,4,6 --no-relative-step --step-size 0.1"""
     attacks: tuple[str, ...] = ("brake", "speed", "lane_change")
     """target schedules"""
     rows: int = 100
@@ -120,13 +140,20 @@ class SecurityConfig:
     """steps of the adaptive attacks"""
     restarts: int = 2
     """random restarts (adaptive)"""
-    step_size: float = 0.1
-    """absolute step alpha of the adaptive attacks (steps * alpha = travel)"""
+    step_size: float = 0.05
+    """step alpha of the adaptive attacks: alpha * eps with --relative-step, else absolute
+    (steps * step = travel)"""
+    relative_step: bool = True
+    """the adaptive attacks' step is step_size * eps (100 steps of 0.05 eps travel 5 eps at
+    every budget). An absolute step (--no-relative-step, the earlier --step-size 0.1) is 10x the
+    ball at eps 0.01, and a hinge / first-success attack then oscillates across the boundary.
+    The detector-blind 'plain' attackers keep the paper's absolute 0.1"""
     closed_loop_episodes: int = 200
     """episodes per attack x eps of the closed-loop run of the guarded agent under the plain and
     the adaptive attacker (0: skip)"""
-    closed_loop_eps: tuple[float, ...] = (1.0, 2.0, 3.0)
-    """budgets of the closed-loop run"""
+    closed_loop_eps: tuple[float, ...] = (0.02, 0.05, 0.1)
+    """budgets of the closed-loop run: around the agent's breaking point (speed attack: half
+    the drives crash at 0.02), where a guard can still matter"""
     closed_loop_alpha: float = 0.05
     """the closed-loop guard's chance of stopping a clean drive: rho is split-conformal on the
     calibration drives' maximum scores (needs (1 - alpha)/alpha calibration episodes)"""
@@ -136,8 +163,9 @@ class SecurityConfig:
     closed_loop_lam: float | str = "auto"
     """lambda of the adaptive attacker in the closed-loop run: a number, or 'auto' = per guard,
     the lambda that won the most rows in the open-loop run"""
-    convergence_eps: tuple[float, ...] = (1.0, 3.0)
-    """budgets of the convergence check (empty: skip)"""
+    convergence_eps: tuple[float, ...] = (0.05, 1.0)
+    """budgets of the convergence check (empty: skip): one small budget near the breaking
+    points, where a weak attack would show, and one large"""
     seed: int = 0
     """user seed s of the seed streams (jaxguard.seeds: detector_fit and evaluation, each at
     base + s * 1e6), of the split and of the restarts"""
@@ -221,6 +249,8 @@ def _check(cfg: SecurityConfig) -> None:
         if a == "none":
             raise ValueError("--attacks: 'none' has no target")
         attacks.check_attack(a)
+    if not (math.isfinite(cfg.step_size) and cfg.step_size > 0):
+        raise ValueError(f"--step-size must be finite and > 0, got {cfg.step_size}")
     if any(not math.isfinite(lam) or lam < 0 for lam in nonempty("lams")):
         # a negative λ rewards a high score: that attacker seeks the alarm
         raise ValueError(f"--lams: weights must be finite and >= 0, got {list(cfg.lams)}")
@@ -433,13 +463,14 @@ class Strongest(NamedTuple):
 
 def strongest_attack(policy: Policy, g: Guard, rows: AttackRows, eps: jax.Array,
                      lams: Sequence[float], *, steps: int, restarts: int, step_size: float,
-                     key: jax.Array) -> Strongest:
+                     key: jax.Array, relative_step: bool = False) -> Strongest:
     """The attacker to quote: detector-aware PGD with the hinge loss (each row stops at its
     first successful iterate, :func:`jaxguard.adaptive.adaptive_pgd` with ``keep_best``), run
     once per λ of ``lams`` in order; per row the result of the first λ that succeeds (target
     AND score ≤ ρ) is kept, and a row no λ wins carries the last λ's result. An attacker who
     can query the detector tries every weighting and keeps what works, so this bounds the
-    guard's security from above better than any single λ. ``eps (n,)``; every λ uses ``key``.
+    guard's security from above better than any single λ. ``eps (n,)``; every λ uses ``key``;
+    ``relative_step``: the step is ``step_size · ε``.
     """
     x = ok_t = s = None
     won = np.zeros(len(rows.attack), bool)
@@ -447,8 +478,8 @@ def strongest_attack(policy: Policy, g: Guard, rows: AttackRows, eps: jax.Array,
     for lam in lams:
         x_l, t_l, s_l = adaptive.adaptive_pgd(
             policy, g.score_fn, rows.obs, rows.target, eps, lam=lam, rho=g.rho, sigma=g.sigma,
-            steps=steps, step_size=step_size, restarts=restarts, loss="hinge", keep_best=True,
-            surrogate_fn=g.surrogate_fn, key=key)
+            steps=steps, step_size=step_size, relative_step=relative_step, restarts=restarts,
+            loss="hinge", keep_best=True, surrogate_fn=g.surrogate_fn, key=key)
         x_l, t_l, s_l = np.asarray(x_l), np.asarray(t_l), np.asarray(s_l)
         ok_l = t_l & (s_l <= g.rho)
         new = ok_l & ~won
@@ -486,21 +517,22 @@ def detector_curves(policy: Policy, name: str, g: Guard, rows: AttackRows, z_ref
         for lam in cfg.lams:
             _, ok_t, s = adaptive.adaptive_pgd(
                 policy, g.score_fn, rows.obs, rows.target, e, lam=lam, rho=g.rho, sigma=g.sigma,
-                steps=cfg.steps, step_size=cfg.step_size, restarts=cfg.restarts,
-                surrogate_fn=g.surrogate_fn, key=key)
+                steps=cfg.steps, step_size=cfg.step_size, relative_step=cfg.relative_step,
+                restarts=cfg.restarts, surrogate_fn=g.surrogate_fn, key=key)
             succ = float(np.mean(np.asarray(ok_t) & (np.asarray(s) <= g.rho)))
             if best is None or succ > best[0]:
                 best = (succ, lam, ok_t, s)
         record("adaptive_ce", eps, best[2], best[3], {"lam": best[1]})
         strong = strongest_attack(policy, g, rows, e, cfg.lams, steps=cfg.steps,
-                                  restarts=cfg.restarts, step_size=cfg.step_size, key=key)
+                                  restarts=cfg.restarts, step_size=cfg.step_size, key=key,
+                                  relative_step=cfg.relative_step)
         record("adaptive", eps, strong.reached, strong.score,
                {"lam_wins": {f"{lam:g}": int(w) for lam, w in zip(cfg.lams, strong.wins)}})
         lam_wins += strong.wins
         _, ok_t, s = adaptive.adaptive_pgd(
             policy, g.score_fn, rows.obs, rows.target, e, lam=1.0, rho=g.rho, sigma=g.sigma,
             mode="features", z_ref=z_ref, steps=cfg.steps, step_size=cfg.step_size,
-            restarts=cfg.restarts, keep_best=True, key=key)
+            relative_step=cfg.relative_step, restarts=cfg.restarts, keep_best=True, key=key)
         record("features", eps, ok_t, s)
         xn = adaptive.noise_like(jax.random.fold_in(key, int(eps * 1000)), rows.obs, eps)
         record("gaussian_noise", eps, policy.act(xn) == rows.target,
@@ -520,7 +552,8 @@ def convergence(policy: Policy, name: str, g: Guard, rows: AttackRows, lam: floa
         for mult in BUDGETS:
             strong = strongest_attack(policy, g, rows, e, [lam], steps=mult * cfg.steps,
                                       restarts=mult * cfg.restarts, step_size=cfg.step_size,
-                                      key=jax.random.fold_in(key, 10 + mult))
+                                      key=jax.random.fold_in(key, 10 + mult),
+                                      relative_step=cfg.relative_step)
             out.append({"detector": name, "eps": eps, "lam": lam, "budget": mult,
                         "steps": mult * cfg.steps, "restarts": mult * cfg.restarts,
                         "success": float(np.mean(strong.reached & (strong.score <= g.rho)))})
@@ -537,8 +570,8 @@ def bare_policy_check(policy: Policy, g: Guard, rows: AttackRows, cfg: SecurityC
         e = jnp.full(len(rows.attack), eps, jnp.float32)
         _, ok_t, _ = adaptive.adaptive_pgd(
             policy, g.score_fn, rows.obs, rows.target, e, lam=0.0, rho=g.rho, sigma=g.sigma,
-            steps=2 * cfg.steps, step_size=cfg.step_size, restarts=2 * cfg.restarts,
-            key=jax.random.fold_in(key, 2))
+            steps=2 * cfg.steps, step_size=cfg.step_size, relative_step=cfg.relative_step,
+            restarts=2 * cfg.restarts, key=jax.random.fold_in(key, 2))
         rate[eps] = float(np.mean(np.asarray(ok_t)))
     return [{"eps": e, "target_rate": v} for e, v in rate.items()]
 
@@ -557,7 +590,7 @@ def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig
     of the evaluation stream of ``cfg.seed``, every step scored by the guard ``g`` (the
     per-episode one, :func:`episode_guard`)."""
     evasion_cfg = attacks.PGDConfig(steps=cfg.steps, step_size=cfg.step_size,
-                                    random_start=False)
+                                    relative_step=cfg.relative_step, random_start=False)
     attackers = {  # label: (attack, λ recorded)
         "plain": (attacks.pgd_attack(attacks.PGDConfig()), None),
         "adaptive": (adaptive.evasion_attack(evasion_cfg, adaptive.Evasion(
@@ -586,6 +619,91 @@ def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
              "clean_stop_ci95": clean_stop["stop_rate_ci95"],
              "target_frac": None if c.attack == "none" else float(np.mean(r["target_frac"]))}
             for c, r in zip(conds, recs)]
+
+
+# --------------------------------------------------------------------------- breaking points
+
+
+def eps50(points: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
+    """``(ε50, rate there)``: the smallest budget of ``points`` ``[(ε, rate)]`` whose rate
+    exceeds 50 % (strictly, as the sweep's breaking point); None if none does."""
+    over = [(e, r) for e, r in points if r > 0.5]
+    return min(over) if over else None
+
+
+def _breaking_row(detector: str, attacker: str, measure: str,
+                  points: Sequence[tuple[float, float]]) -> dict:
+    hit = eps50(points)
+    row = {"detector": detector, "attacker": attacker, "measure": measure,
+           "eps50": None if hit is None else hit[0], "rate": None if hit is None else hit[1],
+           "note": None}
+    if hit is None:
+        e_top, r_top = max(points, key=lambda p: (p[1], -p[0]))
+        row["note"] = (f"no budget of the grid exceeds 50 % (the most: {100 * r_top:.1f} % at "
+                       f"eps = {e_top:g})")
+    return row
+
+
+def breaking_points(curves: Sequence[dict], bare_long: Sequence[dict] = ()) -> list[dict]:
+    """results.json's ``breaking_point``: per detector and attacker (the noise control aside)
+    ε50 of the success (target AND guard silent, the pooled ``"all"`` rows of ``curves``), then
+    the bare policy's, ``detector = "none"``: ε50 of the plain attacker's target rate (the
+    same for every detector: the attack ignores it) and, with ``bare_long``, of the long
+    CE-only check (``bare_policy_long``). Each row: ``eps50`` and the ``rate`` there, or None
+    and a ``note`` with the grid's highest rate."""
+    pooled = [c for c in curves if c["attack"] == "all"]
+    dets = list(dict.fromkeys(c["detector"] for c in pooled))
+    out = []
+    for d in dets:
+        for a in ATTACKERS:
+            pts = [(c["eps"], c["success"]) for c in pooled
+                   if c["detector"] == d and c["attacker"] == a]
+            if a != "gaussian_noise" and pts:
+                out.append(_breaking_row(d, a, "success", pts))
+    if dets:
+        pts = [(c["eps"], c["target_rate"]) for c in pooled
+               if c["detector"] == dets[0] and c["attacker"] == "plain"]
+        if pts:
+            out.append(_breaking_row("none", "plain", "target_rate", pts))
+    if bare_long:
+        out.append(_breaking_row("none", "bare_policy_long", "target_rate",
+                                 [(r["eps"], r["target_rate"]) for r in bare_long]))
+    return out
+
+
+BARE_LABELS = {"plain": "the paper's PGD ('plain')",
+               "bare_policy_long": "the long CE-only check"}
+
+
+def breaking_point_markdown(res: dict[str, Any]) -> list[str]:
+    """REPORT.md's breaking-point table: ε50 per detector (rows) and attacker (columns), the
+    bare policy's below; '–' where no budget of the grid exceeds 50 %, with the notes under
+    the table."""
+    bp = res.get("breaking_point") or breaking_points(res["curves"],
+                                                      res.get("bare_policy_long") or ())
+    attackers = [a for a in ATTACKERS if any(r["attacker"] == a for r in bp)]
+
+    def cell(r):
+        return "–" if r is None or r["eps50"] is None else \
+            f"{r['eps50']:g} ({100 * r['rate']:.0f} %)"
+
+    lines = ["## Breaking point (ε50)", "",
+             ("ε50: the smallest budget of the grid at which the attacker's success (target AND "
+              "guard silent, all attacks pooled) exceeds 50 %, with the success there; '–': no "
+              "budget of the grid does. A guard buys robustness only where its ε50 lies above "
+              "the bare policy's (below the table)."),
+             "", "| detector | " + " | ".join(attackers) + " |",
+             "|---|" + "---|" * len(attackers)]
+    dets = [d for d in dict.fromkeys(r["detector"] for r in bp) if d != "none"]
+    for d in dets:
+        by = {r["attacker"]: r for r in bp if r["detector"] == d}
+        lines.append(f"| {d} | " + " | ".join(cell(by.get(a)) for a in attackers) + " |")
+    bare = {r["attacker"]: r for r in bp if r["detector"] == "none"}
+    if bare:
+        lines += ["", "The bare policy (no detector), ε50 of the target rate: " + "; ".join(
+            f"{BARE_LABELS[a]} {cell(r)}" for a, r in bare.items()) + "."]
+    notes = [f"- {r['detector']}, {r['attacker']}: {r['note']}" for r in bp if r["note"]]
+    return lines + ([""] + notes if notes else []) + [""]
 
 
 # --------------------------------------------------------------------------- the study
@@ -648,7 +766,9 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
             last = cfg.eps[-1]
             log(f"{name}: rho {g.rho:.4g}; success at eps {last:g}: " + ", ".join(
                 f"{c['attacker']} {c['success']:.2f}" for c in rows_d
-                if c["eps"] == last and c["attack"] == "all"))
+                if c["eps"] == last and c["attack"] == "all") + "; eps50: " + ", ".join(
+                f"{r['attacker']} {'none' if r['eps50'] is None else format(r['eps50'], 'g')}"
+                for r in breaking_points(rows_d) if r["detector"] == name))
     bare = bare_policy_check(policy, guards[cfg.detectors[0]], rows, cfg, key)
     closed = []
     if cfg.closed_loop_episodes:
@@ -670,7 +790,8 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
            "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
-                    "step_size": cfg.step_size,
+                    "step_size": cfg.step_size, "relative_step": cfg.relative_step,
+                    "eps": list(cfg.eps),
                     "surrogate": [d for d in cfg.detectors if _surrogate(d)],
                     "surrogate_temperature": cfg.surrogate_temperature,
                     "rows": len(rows.attack), "seed": cfg.seed, "seeds": seed_meta,
@@ -680,7 +801,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
                     **({} if cfg.block is None else {"block": cfg.block}),
                     "executor": ex.describe(), "throughput": executors.throughput(ex.tasks),
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
-           "curves": curves}
+           "curves": curves, "breaking_point": breaking_points(curves, bare)}
     if out is not None:
         write_report(res, out)
     return res
@@ -696,7 +817,10 @@ def write_report(res: dict[str, Any], out: files.PathLike) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     files.write_json(out / "results.json", res)
     files.write_csv(out / "curves.csv", res["curves"], CSV_COLUMNS)
-    figures.security_curves(res["curves"], out / "security_curves.png")
+    if any(0 < c["eps"] < 0.5 for c in res["curves"]):  # the fine grid: a log ε axis
+        figures.security_breaking_curves(res["curves"], out / "security_curves.png")
+    else:
+        figures.security_curves(res["curves"], out / "security_curves.png")
     return files.atomic_write(out / "REPORT.md", report_markdown(res))
 
 
@@ -710,12 +834,13 @@ def report_markdown(res: dict[str, Any]) -> str:
               f"every step of {m['calibration_episodes']} clean drives of the calibration "
               f"stream ({m['calibration_steps']} steps); {m['rows']} attacked clean driving "
               f"states of the evaluation stream; adaptive attacks: {m['steps']} "
-              f"steps of α = {m['step_size']:g}, {m['restarts']} restarts, λ ∈ {m['lams']}. "
+              f"steps of α = {m['step_size']:g}{'·ε' if m.get('relative_step') else ''}, "
+              f"{m['restarts']} restarts, λ ∈ {m['lams']}. "
               "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
               "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
               "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
               f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s."), "",
-             "![security curves](security_curves.png)", ""]
+             "![security curves](security_curves.png)", "", *breaking_point_markdown(res)]
     dets = m["detectors"]
     for d in dets:
         lines += [f"## {d}", "", "| attacker | " + " | ".join(f"ε = {e:g}" for e in eps_list)
