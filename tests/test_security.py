@@ -3,6 +3,7 @@ the attack states, the strongest attacker's bookkeeping against an independent r
 the whole study at toy size through ``python -m experiments.adaptive``."""
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -15,6 +16,8 @@ from experiments import adaptive as adaptive_cli
 from jaxguard import adaptive, detectors, envs, guard, seeds
 from jaxguard.studies import security
 from jaxguard.studies.security import SecurityConfig
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def _fails(argv, capsys, *needles):
@@ -71,6 +74,66 @@ def test_help_keeps_every_flag():
                      "--closed-loop-eps", "--closed-loop-detectors", "--closed-loop-lam",
                      "--convergence-eps", "--seed", "--out", "--calibration-episodes",
                      "--closed-loop-alpha", "--allow-seed-overlap"}
+
+
+def test_defaults_are_the_fine_grid():
+    """The study's defaults are the operating points' fine grid and a step scaled to the
+    budget; the help names the grid, and the docs give the flags that bring back the coarse
+    grid of experiments/results/adaptive/, which do give back the earlier defaults."""
+    cfg = SecurityConfig()
+    assert cfg.eps == security.FINE_EPS == (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
+    assert cfg.relative_step and cfg.step_size == 0.05
+    assert cfg.closed_loop_eps == (0.02, 0.05, 0.1) and cfg.convergence_eps == (0.05, 1.0)
+    assert all(e in cfg.eps for e in cfg.convergence_eps)
+    helptext = " ".join(adaptive_cli.build_parser().format_help().split())
+    assert "(default: 0,0.01,0.02,0.05,0.1,0.2,0.5,1,3)" in helptext
+    assert "--relative-step, --no-relative-step" in helptext
+    old = adaptive_cli.build_parser().parse_args(security.OLD_GRID_FLAGS.split())
+    assert old.eps == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0) and old.step_size == 0.1
+    assert old.relative_step is False and old.closed_loop_eps == (1.0, 2.0, 3.0)
+    assert old.convergence_eps == (1.0, 3.0)
+    docs = {f: " ".join((ROOT / "docs" / f).read_text().split())
+            for f in ("attacks.md", "reproducing.md")}
+    assert security.OLD_GRID_FLAGS in docs["reproducing.md"]
+    for text in docs.values():
+        assert "0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 3" in text and "ε50" in text
+
+
+def _curve(det, attacker, eps, success, target_rate=None):
+    return {"detector": det, "attacker": attacker, "attack": "all", "eps": eps,
+            "success": success, "target_rate": success if target_rate is None else target_rate}
+
+
+def test_eps50_is_the_first_budget_over_half():
+    """ε50 on constructed curves with a known answer: the smallest budget whose success
+    exceeds 50 % (strictly: 0.5 itself does not count, and a later dip does not matter), None
+    with a note naming the grid's best where none does; the bare policy's row reads the plain
+    attacker's target rate, and the long check its own rows."""
+    assert security.eps50([(0.0, 0.0), (0.01, 0.5), (0.02, 0.51), (0.05, 0.9)]) == (0.02, 0.51)
+    assert security.eps50([(0.1, 0.7), (0.05, 0.6), (0.0, 0.0)]) == (0.05, 0.6)  # any order
+    assert security.eps50([(0.0, 0.0), (1.0, 0.5)]) is None
+    grid = (0.0, 0.01, 0.02, 0.05)
+    curves = [_curve("KNN", "plain", e, s, t) for e, s, t in
+              zip(grid, (0, 0.1, 0.2, 0.3), (0, 0.4, 0.8, 1.0))]
+    curves += [_curve("KNN", "adaptive", e, s) for e, s in zip(grid, (0, 0.3, 0.6, 0.4))]
+    curves += [_curve("KNN", "gaussian_noise", e, 1.0) for e in grid]  # a control: left out
+    curves += [{**_curve("KNN", "adaptive", 0.01, 1.0), "attack": "speed"}]  # not pooled
+    bp = security.breaking_points(curves, [{"eps": e, "target_rate": t}
+                                           for e, t in zip(grid, (0, 0.2, 0.3, 0.45))])
+    by = {(r["detector"], r["attacker"]): r for r in bp}
+    assert set(by) == {("KNN", "plain"), ("KNN", "adaptive"), ("none", "plain"),
+                       ("none", "bare_policy_long")}
+    assert (by["KNN", "adaptive"]["eps50"], by["KNN", "adaptive"]["rate"]) == (0.02, 0.6)
+    assert by["KNN", "adaptive"]["note"] is None
+    plain = by["KNN", "plain"]
+    assert plain["eps50"] is None and plain["rate"] is None
+    assert plain["note"] == "no budget of the grid exceeds 50 % (the most: 30.0 % at eps = 0.05)"
+    bare = by["none", "plain"]
+    assert (bare["measure"], bare["eps50"], bare["rate"]) == ("target_rate", 0.02, 0.8)
+    assert by["none", "bare_policy_long"]["eps50"] is None
+    md = "\n".join(security.breaking_point_markdown({"curves": curves, "breaking_point": bp}))
+    assert "| KNN | – | 0.02 (60 %) |" in md
+    assert "the paper's PGD ('plain') 0.02 (80 %)" in md and "KNN, plain: no budget" in md
 
 
 # --------------------------------------------------------------------------- the pieces
@@ -176,6 +239,10 @@ def test_small_run_writes_every_part(toy_run):
     assert all(r["episodes"] == 2 for r in res["closed_loop"])
     report = (out / "REPORT.md").read_text()
     assert "Convergence" in report and "{" not in report  # no unformatted placeholder
+    assert "## Breaking point (ε50)" in report
+    assert res["breaking_point"] == security.breaking_points(res["curves"],
+                                                             res["bare_policy_long"])
+    assert res["meta"]["relative_step"] is True and res["meta"]["eps"] == [0.0, 1.0]
     assert len((out / "curves.csv").read_text().splitlines()) == 1 + len(res["curves"])
 
 

@@ -100,7 +100,9 @@ class SecurityConfig:
     calibrated per episode (--closed-loop-alpha: the chance that it stops a clean drive).
     Breaking point: per detector and attacker eps50, the smallest budget of --eps where the
     success exceeds one half, beside the bare policy's (the plain attacker's target rate).
-    About 40 minutes on 2 cores with the defaults (--detectors KNN,OCSVM: about 10-20)."""
+    The eight default detectors took 42 minutes on 2 shared cores on the earlier coarse grid;
+    --detectors KNN,OCSVM on the fine grid 27 minutes, a third of it the closed loop's
+    adaptive runs."""
 
     policy: str = "shipped"
     """policy checkpoint, 'shipped', or sb3:PATH.zip (a Stable-Baselines3 agent)"""
