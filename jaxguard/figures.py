@@ -354,8 +354,10 @@ def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[st
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
         axes[i, 0].set_ylabel("crash rate with the defence")
-    _legend(axes.flat, fontsize=7, loc="upper left")
-    fig.tight_layout()
+    # below the panels: inside one, the legend would hide the curves where they rise
+    handles, names = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))
     return save(fig, path)
 
 

@@ -177,6 +177,9 @@ def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
     assert conv == {"history lam=1", "history lam=1 x2 steps", "illusory lam=1"}
     report = (cfg.out / "REPORT.md").read_text()
     assert "## Breaking points" in report and "robust + combined guard" in report
+    assert "## Control: Gaussian noise" in report and "## Stops and steps" in report
+    assert {c["row"] for c in res["noise_control"]} == rows
+    assert all(c["eps"] > 0 and c["attack"] == "gaussian_noise" for c in res["noise_control"])
 
 
 def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run):
@@ -187,3 +190,16 @@ def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run):
         defences.run(defences.DefencesConfig(**{**TINY, "episodes": 9},
                                              rows=("none", "combined", "robust_guard"),
                                              out=cfg.out), log=lambda line: None)
+
+
+def test_noise_control_has_the_budgets_norm_and_a_key_per_row():
+    obs = jnp.zeros((6, 5, 4)).at[:, :, 0].set(0.3)
+    eps = jnp.array([0.0, 0.01, 0.05, 0.1, 0.5, 1.0], jnp.float32)
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(6))
+    x = defences.noise_attack(None, obs, None, eps, keys)
+    d = np.linalg.norm(np.asarray(x - obs).reshape(6, -1), axis=1)
+    np.testing.assert_allclose(d, np.asarray(eps), rtol=1e-5, atol=1e-7)
+    # a row's noise is its key's alone
+    np.testing.assert_array_equal(np.asarray(defences.noise_attack(None, obs[2:3], None,
+                                                                   eps[2:3], keys[2:3])),
+                                  np.asarray(x[2:3]))

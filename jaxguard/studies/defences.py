@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import (
@@ -196,7 +197,13 @@ class DefencesConfig:
                           ) if name == "robust_guard" else r
 
     def conditions(self, eps: Sequence[float] | None = None) -> list[campaign.Condition]:
-        return campaign.sweep_conditions(self.attacks, self.eps if eps is None else eps)
+        return self.conditions_for(self.attacks, eps)
+
+    def conditions_for(self, attack_names, eps: Sequence[float] | None = None
+                       ) -> list[campaign.Condition]:
+        """The clean drive, then each of ``attack_names`` at every ε > 0 of ``eps`` (default
+        the grid)."""
+        return campaign.sweep_conditions(attack_names, self.eps if eps is None else eps)
 
     def as_dict(self) -> dict:
         """The configuration as results.json records it (not the folder, bars or meta)."""
@@ -393,6 +400,18 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
              + ("+detector" if term is not None else ""), "lam": lam_c,
              "lam_detector": cfg.lam_detector if term is not None else None,
              "steps": pgd.steps, "step_size": pgd.step_size, "relative_step": True})
+
+
+def noise_attack(model, obs, target, eps, keys):
+    """The control (an :data:`jaxguard.attacks.AttackFn` that ignores the model and the
+    target): Gaussian noise of ℓ2 norm exactly ε on each row, then clipped to the box, drawn
+    from the row's key. A guard that stops these drives as often as attacked ones detects any
+    change, not attacks (the security study's noise rows, in closed loop)."""
+    d = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 3), obs.shape[1:],
+                                             obs.dtype))(keys)
+    flat = d.reshape(obs.shape[0], -1)
+    flat = flat / jnp.maximum(attacks.row_norm(flat), 1e-12) * eps[:, None]
+    return jnp.clip(obs + flat.reshape(obs.shape), -1.0, 1.0)
 
 
 # --------------------------------------------------------------------------- one run
@@ -592,6 +611,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     cache = Cache(cfg.out, cfg.identity())
     conds = cfg.conditions()
     cells: list[dict] = []
+    noise_rows: list[dict] = []
     costs: list[dict] = []
     guards_info: dict[str, Any] = {}
     attackers_info: dict[str, Any] = {}
@@ -617,6 +637,19 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
                                                           att, hist))
             attackers_info[f"{pname}/{key}"] = desc
             log(f"{pname} / {key}: {time.time() - t1:.0f} s")
+        # the control: same-norm Gaussian noise (its target is never used: one attack's
+        # conditions carry every ε)
+        noise_conds = cfg.conditions_for(cfg.attacks[:1])
+        t1 = time.time()
+        noise_outs = cache.get(f"{pname}_noise", {"attacker": "gaussian_noise"},
+                               lambda pol=pol, g=g, nc=noise_conds: run_attacker(
+                                   pol, g, cfg, nc, cfg.episodes, noise_attack, False))
+        log(f"{pname} / noise: {time.time() - t1:.0f} s")
+        for r in rows:
+            for c, o in zip(noise_conds, noise_outs, strict=True):
+                if c.attack != "none":
+                    noise_rows.append({**cell_row(r, "gaussian_noise", c, o, cfg.row(r).guard),
+                                       "attack": "gaussian_noise"})
         for r in rows:
             row = cfg.row(r)
             for label, key in (("paper", "paper"), ("aware", f"aware_{row.guard or 'plain'}")):
@@ -630,6 +663,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
             for r in cfg.rows)) else []
     res = {"config": cfg.as_dict(), "cells": cells, "clean_cost": costs,
            "eps50": eps50_rows(cells, cfg.rows, cfg.attacks), "convergence": conv,
+           "noise_control": noise_rows,
            "guards": guards_info, "attackers": attackers_info}
     res["targets"] = targets(res)
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
@@ -729,6 +763,39 @@ def report_markdown(res: dict) -> str:
             for r in rows:
                 body.append([labels[r], *(_cell(at_eps(res["cells"], r, att, a, e)) for e in eps)])
             lines += tables.markdown(["defence", *tables.eps_header(eps)], body) + [""]
+    lines += ["## Stops and steps to the first alarm", "",
+              ("Per guarded row and attacker: the share of drives the guard stopped, and the "
+               "mean number of steps up to and including its first alarm over those drives "
+               "(speed / lane change; a drive lasts at most 40 steps)."), ""]
+    guarded = [r for r in rows if _guard_of(res, r) is not None]
+    show = [e for e in eps if e > 0]
+    body = []
+    for r in guarded:
+        for att in ATTACKERS:
+            vals = []
+            for e in show:
+                pair = [at_eps(res["cells"], r, att, a, e) for a in cfg["attacks"]]
+                vals.append(" / ".join(tables.MISSING if c is None else (
+                    f"{tables.pct(c['stop_rate'])} %" + (
+                        "" if c["mean_steps_to_alarm"] is None
+                        else f" ({c['mean_steps_to_alarm']:.1f})")) for c in pair))
+            body.append([labels[r], att, *vals])
+    if body:
+        lines += tables.markdown(["defence", "attacker", *tables.eps_header(show)], body) + [""]
+    if res.get("noise_control"):
+        lines += ["## Control: Gaussian noise of the same norm", "",
+                  ("Every received observation moved by Gaussian noise of ℓ2 norm exactly ε "
+                   "(no attacker): the share of drives each guard stops, and the crash rate "
+                   "with the defence. A guard that stops these as often as attacked drives "
+                   "detects any change, not attacks."), ""]
+        body = []
+        for r in rows:
+            sel = {c["eps"]: c for c in res["noise_control"] if c["row"] == r}
+            body.append([labels[r], *(tables.MISSING if e not in sel else
+                                      f"{tables.pct(sel[e]['stop_rate'])} / "
+                                      f"{tables.pct(sel[e]['crash_rate'])}" for e in show)])
+        lines += tables.markdown(["defence (stop % / crash %)", *tables.eps_header(show)],
+                                 body) + [""]
     lines += ["## Breaking points", "",
               ("ε50: the smallest budget of the grid whose crash rate with the defence exceeds "
                "50 % (\"> max\": none on the grid does)."), ""]
