@@ -426,15 +426,15 @@ class FeatureBagging(Detector):
 # --------------------------------------------------------------------------- ABOD (fast)
 
 
-def _abod_pure(state: dict, X: jax.Array, *, k: int) -> jax.Array:
+def _abod_pure(state: dict, X: jax.Array, *, k: int, exclude_self: bool = False) -> jax.Array:
     Xt = state["X"]
-    _, idx = _nearest(X, Xt, k)
+    _, idx = _nearest(X, Xt, k, exclude_self=exclude_self)
     nb = Xt[idx]  # (n, k, p)
     A = nb - X[:, None, :]
     G = jnp.einsum("nkp,nlp->nkl", A, A, precision=_HI)
     sq = jnp.diagonal(G, axis1=1, axis2=2)
-    # PyOD skips every pair that contains the point itself (array_equal): at fit time that is
-    # the query's own row, which kneighbors(X_train) returns first.
+    # PyOD skips every pair that contains a copy of the point itself (array_equal): a duplicate
+    # training row, or the query's own row if a neighbour search returns it.
     same = jnp.all(nb == X[:, None, :], -1)
     sq = jnp.where(same, 1.0, sq)
     iu, ju = np.triu_indices(k, 1)
@@ -450,7 +450,11 @@ class ABOD(Detector):
     """Fast angle-based outlier factor over the 5 nearest training points (PyOD ``ABOD``).
 
     score = −Var_{(a, b)} ⟨a − x, b − x⟩ / (‖a − x‖² ‖b − x‖²) over neighbour pairs that do not
-    contain x itself; training scores therefore use 6 pairs of 4 true neighbours (PyOD ≥ 2.0.7).
+    contain x itself. Training scores use the 5 nearest OTHER training points, as new points
+    do (PyOD ≥ 3.6.9, whose fit queries ``kneighbors()`` without X; 2.0.7–3.6.7 queried
+    ``kneighbors(X_train)``, counted each point as its own first neighbour and scored it on 6
+    pairs of 4 neighbours). Only ``decision_scores_``, ``threshold_`` and ``labels_`` of the
+    training set depend on it; no study uses them.
     """
 
     differentiable = True
@@ -472,10 +476,15 @@ class ABOD(Detector):
         self.n_neighbors_ = min(self.n_neighbors, X.shape[0] - 1)  # PyOD clips to n − 1
         Xj = self._to_jnp(X)
         self.state_ = {"X": Xj}
-        self.decision_scores_ = self._score(Xj)
+        self.decision_scores_ = _abod_fit(self.state_, Xj, k=self.n_neighbors_)
 
     def _static(self) -> dict:
         return {"k": self.n_neighbors_}
+
+
+@partial(jax.jit, static_argnames=("k",))
+def _abod_fit(state: dict, X: jax.Array, *, k: int) -> jax.Array:
+    return _abod_pure(state, X, k=k, exclude_self=True)
 
 
 # --------------------------------------------------------------------------- HBOS
