@@ -65,8 +65,9 @@ FINE_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
 """The fine grid of the operating points: the shipped agent breaks between 0.01 and 0.05."""
 
 GUARDS = ("ocsvm", "consistency", "combined")
-"""The guards a row may carry: the paper's hidden-state detector (``detector``, OCSVM by
-default), the temporal-consistency guard and their combination."""
+"""The guards a row may carry: the hidden-state detector (``"ocsvm"``: the paper's OCSVM by
+default, whichever ``detector`` names otherwise), the temporal-consistency guard and their
+combination."""
 
 
 class Row(NamedTuple):
@@ -192,9 +193,15 @@ class DefencesConfig:
         return tuple(dict.fromkeys(self.row(r).policy for r in self.rows))
 
     def row(self, name: str) -> Row:
+        """Row ``name`` of :data:`ROWS` as this configuration builds it: the robust row's guard
+        is ``robust_guard``, and the hidden-state guard is named after ``detector``."""
         r = ROWS[name]
-        return r._replace(guard=self.robust_guard, label=f"robust + {self.robust_guard} guard"
-                          ) if name == "robust_guard" else r
+        if name == "robust_guard":
+            r = r._replace(guard=self.robust_guard, label=f"robust + {self.robust_guard} guard")
+        if self.detector != "OCSVM":  # the "ocsvm" guard is whichever detector was chosen
+            r = r._replace(label=r.label.replace("OCSVM guard (paper)", f"{self.detector} guard")
+                           .replace("ocsvm guard", f"{self.detector} guard"))
+        return r
 
     def conditions(self, eps: Sequence[float] | None = None) -> list[campaign.Condition]:
         return self.conditions_for(self.attacks, eps)
