@@ -29,20 +29,14 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=inspect.cleandoc(defences.DefencesConfig.__doc__))
     cli.add_dataclass_args(p, defences.DefencesConfig, skip=("extra",),
                            robust_guard=defences.GUARDS)
-    p.add_argument("--quick", action="store_true", help="a small run in under five minutes: "
-                   + ", ".join(f"--{k.replace('_', '-')} " + (
-                       ",".join(f"{e:g}" for e in v) if isinstance(v, tuple) else str(v))
-                       for k, v in QUICK.items()) + " (flags given explicitly win)")
+    cli.add_quick_flag(p, QUICK, "a small run in under five minutes")
     return p
 
 
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.quick:
-        for k, v in QUICK.items():
-            if getattr(args, k) == parser.get_default(k):
-                setattr(args, k, v)
+    cli.apply_quick(parser, args, QUICK)
     argv_list = sys.argv[1:] if argv is None else list(argv)
     try:
         cfg = cli.dataclass_from_args(defences.DefencesConfig, args,

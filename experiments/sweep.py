@@ -85,11 +85,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results.json of the same sweep (same policy) on the other backend: "
                    "REPORT.md shows both crash-rate tables and every cell's difference with its "
                    "95 %% interval (also results.json parity, parity.csv, crash_parity.png)")
-    p.add_argument("--quick", action="store_true",
-                   help="a small run in under a minute: " + ", ".join(
-                       f"--{k.replace('_', '-')} "
-                       + (",".join(f"{e:g}" for e in v) if isinstance(v, tuple) else str(v))
-                       for k, v in QUICK.items()) + " (flags given explicitly win)")
+    cli.add_quick_flag(p, QUICK, "a small run in under a minute")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -154,10 +150,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    if args.quick:
-        for k, v in QUICK.items():
-            if getattr(args, k) == parser.get_default(k):
-                setattr(args, k, v)
+    cli.apply_quick(parser, args, QUICK)
     cfg, policy, compare = check_args(parser, args)
     try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
         ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)

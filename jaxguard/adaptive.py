@@ -64,6 +64,14 @@ class Evasion:
                                  self.surrogate_fn)
 
 
+def target_margin(logits: jax.Array, target: jax.Array) -> jax.Array:
+    """``(R,)``: the runner-up logit minus the target's (< 0: the target is the greedy
+    action, up to ties)."""
+    t_logit = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
+    others = jnp.where(jax.nn.one_hot(target, logits.shape[-1], dtype=bool), -jnp.inf, logits)
+    return jnp.max(others, axis=-1) - t_logit
+
+
 def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
     """Per-row objective of the detector-aware attack (lower is better for the attacker).
 
@@ -75,9 +83,7 @@ def evasion_loss(logits, z, target, score_fn, lam, rho, sigma, loss):
     s = (score_fn(z) - rho) / sigma
     if loss == "ce":
         return attacks.targeted_ce(logits, target) + lam * s
-    t_logit = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
-    others = jnp.where(jax.nn.one_hot(target, logits.shape[-1], dtype=bool), -jnp.inf, logits)
-    margin = jnp.max(others, axis=-1) - t_logit
+    margin = target_margin(logits, target)
     return jax.nn.relu(margin + KAPPA) + lam * jax.nn.relu(s + KAPPA)
 
 
@@ -157,10 +163,7 @@ def strongest_plain_attack(cfg: attacks.PGDConfig, restarts: int,
 
         def judged(x):
             logits, _ = model(x)
-            t_logit = jnp.take_along_axis(logits, target[:, None], axis=-1)[:, 0]
-            others = jnp.where(jax.nn.one_hot(target, logits.shape[-1], dtype=bool), -jnp.inf,
-                               logits)
-            return x, jnp.max(others, axis=-1) - t_logit, jnp.argmax(logits, -1) == target
+            return x, target_margin(logits, target), jnp.argmax(logits, -1) == target
 
         def hinge(r):
             noise = attacks.row_noise(jax.vmap(lambda k: jax.random.fold_in(k, r))(keys), dim)

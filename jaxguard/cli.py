@@ -182,3 +182,20 @@ def add_scenario_flags(parser: argparse.ArgumentParser) -> None:
                         "(top-level keys replace, as env.configure); an observation other than "
                         "the policy's is refused, except that for an SB3 zip it declares what "
                         "the agent was trained on (default: none)")
+
+
+def add_quick_flag(parser: argparse.ArgumentParser, quick: dict, what: str) -> None:
+    """``--quick``: a small run whose flag values are ``quick`` (``{field: value}``); ``what``
+    opens its help (e.g. "a small run in under a minute")."""
+    parser.add_argument("--quick", action="store_true", help=f"{what}: " + ", ".join(
+        f"--{k.replace('_', '-')} " + (",".join(_show(e) for e in v) if isinstance(v, tuple)
+                                       else str(v))
+        for k, v in quick.items()) + " (flags given explicitly win)")
+
+
+def apply_quick(parser: argparse.ArgumentParser, args: argparse.Namespace, quick: dict) -> None:
+    """With ``--quick``, each flag of ``quick`` left at its default takes the quick value."""
+    if args.quick:
+        for k, v in quick.items():
+            if getattr(args, k) == parser.get_default(k):
+                setattr(args, k, v)

@@ -185,43 +185,11 @@ def guarded(rows: Sequence[dict], detector: str, targets: Sequence[float],
 def security_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
     """The security study: per detector (one panel each, up to four per row), the success
     (target taken AND no alarm) of every attacker against ε, the alarm rate of Gaussian noise
-    of the same norm (dotted) and the detector-blind PGD's target rate on the bare policy
-    (grey, dashed). ``curves``: the security results' ``curves`` (pooled ``"all"`` rows)."""
-    dets = list(dict.fromkeys(c["detector"] for c in curves))
-    attackers = list(dict.fromkeys(c["attacker"] for c in curves))
-    ncols = min(4, len(dets))
-    nrows = -(-len(dets) // ncols)
-    fig = Figure(figsize=(3.6 * ncols, 3.4 * nrows))
-    axes = fig.subplots(nrows, ncols, squeeze=False, sharey=True)
-    for ax in axes.flat[len(dets):]:
-        ax.set_visible(False)
-    for ax, d in zip(axes.flat, dets):
-        for a in attackers:
-            sel = sorted((c for c in curves if c["detector"] == d and c["attacker"] == a
-                          and c["attack"] == "all"), key=lambda c: c["eps"])
-            noise = a == "gaussian_noise"
-            ax.plot([c["eps"] for c in sel], [c["alarm_rate" if noise else "success"] for c in sel],
-                    marker=".", ls=":" if noise else "-",
-                    label="noise: alarm rate" if noise else a)
-        bare = sorted((c for c in curves if c["detector"] == d and c["attacker"] == "plain"
-                       and c["attack"] == "all"), key=lambda c: c["eps"])
-        ax.plot([c["eps"] for c in bare], [c["target_rate"] for c in bare], color="grey",
-                lw=0.8, ls="--", label="plain, no detector")
-        ax.set_title(d)
-        ax.set_xlabel("ε")
-        ax.set_ylim(-0.02, 1.02)
-    for row in axes:
-        row[0].set_ylabel("success (target, no alarm)")
-    axes.flat[len(dets) - 1].legend(fontsize=7)
-    fig.tight_layout()
-    return save(fig, path)
-
-
-def security_breaking_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
-    """The security study on the fine ε grid: :func:`security_curves`' panels on the ε axis of
-    :func:`_eps_axis` (symmetric-log when the grid holds budgets below 0.5, so that the small
-    budgets where the agent breaks do not pile up at 0), with the 50 % level whose first
-    crossing is each attacker's ε50 (thin grey)."""
+    of the same norm (dotted), the detector-blind PGD's target rate on the bare policy (grey,
+    dashed) and the 50 % level whose first crossing is each attacker's ε50 (thin grey). The ε
+    axis is :func:`_eps_axis`'s (symmetric-log on the fine grid, so that the small budgets
+    where the agent breaks do not pile up at 0). ``curves``: the security results' ``curves``
+    (pooled ``"all"`` rows)."""
     dets = list(dict.fromkeys(c["detector"] for c in curves))
     attackers = list(dict.fromkeys(c["attacker"] for c in curves))
     eps = sorted({c["eps"] for c in curves})

@@ -58,7 +58,7 @@ from jaxguard import (
     tables,
 )
 from jaxguard import noise as noise_lib
-from jaxguard.policy import Policy
+from jaxguard.policy import Policy, policy_file
 from jaxguard.studies import operating
 
 FINE_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
@@ -387,15 +387,13 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
     if guard_name is None:
         plain = replace(pgd, steps=cfg.plain_steps, step_size=cfg.plain_step_size)
         return (adaptive.strongest_plain_attack(plain, cfg.plain_restarts), False,
-                {"attacker": "strongest_plain", "steps": cfg.plain_steps,
-                 "restarts": cfg.plain_restarts, "step_size": cfg.plain_step_size,
-                 "relative_step": True, "first": "paper"})
+                {"attacker": "strongest_plain", **asdict(plain), "restarts": cfg.plain_restarts,
+                 "first": asdict(attacks.PGDConfig())})
     rho_d = g.rules["ocsvm"].threshold
     if guard_name == "ocsvm":
         ev = adaptive.Evasion(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
         return (adaptive.evasion_attack(pgd, ev), False,
-                {"attacker": "detector_aware", "lam": cfg.lam_detector, "steps": pgd.steps,
-                 "step_size": pgd.step_size, "relative_step": True})
+                {"attacker": "detector_aware", "lam": cfg.lam_detector, **asdict(pgd)})
     lam_c = cfg.lam_consistency if lam is None else float(lam)
     term = None
     if guard_name == "combined":
@@ -406,7 +404,7 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
             {"attacker": ("illusory" if illusory else "history_aware")
              + ("+detector" if term is not None else ""), "lam": lam_c,
              "lam_detector": cfg.lam_detector if term is not None else None,
-             "steps": pgd.steps, "step_size": pgd.step_size, "relative_step": True})
+             **asdict(pgd)})
 
 
 def noise_attack(model, obs, target, eps, keys):
@@ -629,8 +627,9 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         fitted[pname] = g
         guards_info[pname] = info
         rows = [r for r in cfg.rows if cfg.row(r).policy == pname]
-        runs = {"paper": (attacks.pgd_attack(attacks.PGDConfig()), False,
-                          {"attacker": "paper", "steps": 20, "step_size": 0.1})}
+        paper = attacks.PGDConfig()  # its settings name the cached run: a change reruns it
+        runs = {"paper": (attacks.pgd_attack(paper), False, {"attacker": "paper",
+                                                              **asdict(paper)})}
         for r in rows:
             gname = cfg.row(r).guard
             key = f"aware_{gname or 'plain'}"
@@ -674,7 +673,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
            "guards": guards_info, "attackers": attackers_info}
     res["targets"] = targets(res)
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
-                   "policies": {k: {"sha256": files.sha256(_policy_file(k))}
+                   "policies": {k: {"sha256": files.sha256(policy_file(k))}
                                 for k in cfg.policies},
                    "seeds": {k: [v.first, v.last] for k, v in seed_streams(cfg).items()},
                    "sensor_noise": None if cfg.sensor_noise is None
@@ -683,12 +682,6 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     if write:
         write_outputs(res, cfg.out)
     return res
-
-
-def _policy_file(name: str) -> Path:
-    from jaxguard.policy import policy_file
-
-    return policy_file(name)
 
 
 def convergence(cfg: DefencesConfig, policies, fitted, cache: Cache, log) -> list[dict]:

@@ -819,10 +819,7 @@ def write_report(res: dict[str, Any], out: files.PathLike) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     files.write_json(out / "results.json", res)
     files.write_csv(out / "curves.csv", res["curves"], CSV_COLUMNS)
-    if any(0 < c["eps"] < 0.5 for c in res["curves"]):  # the fine grid: a log ε axis
-        figures.security_breaking_curves(res["curves"], out / "security_curves.png")
-    else:
-        figures.security_curves(res["curves"], out / "security_curves.png")
+    figures.security_curves(res["curves"], out / "security_curves.png")
     return files.atomic_write(out / "REPORT.md", report_markdown(res))
 
 
