@@ -61,6 +61,7 @@ def make_env():
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     if args.timesteps < 1:
@@ -93,6 +94,7 @@ def main(argv=None) -> int:
                 gamma=0.8, seed=args.seed, device="cpu", verbose=0)
     t0 = time.time()
     model.learn(total_timesteps=args.timesteps, progress_bar=False)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)  # written whole at the end: an interrupted run leaves no zip
     vec.close()
     print(f"wrote {args.out} ({args.timesteps} steps in {time.time() - t0:.0f} s); attack it: "

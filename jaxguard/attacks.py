@@ -25,6 +25,7 @@ objective), so they know no attacker.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import partial
@@ -278,8 +279,19 @@ HistoryAttackFn = Callable[[Model, jax.Array, jax.Array, jax.Array, jax.Array, H
 def pgd_attack(cfg: PGDConfig = PGDConfig(), objective: Objective = targeted_ce_objective, *,
                keep_best: bool = False) -> AttackFn:
     """An :data:`AttackFn`: ``cfg``'s PGD on ``objective`` (default: the paper's targeted CE),
-    with a random start drawn from each row's own key."""
+    with a random start drawn from each row's own key.
 
+    The same (``cfg``, ``objective``, ``keep_best``) gives the same function object, so that
+    the rollout engine's compiled step (memoised per attack,
+    :func:`jaxguard.campaign.jitted_step`) is reused by every run of one attacker."""
+    try:
+        return _pgd_attack(cfg, objective, bool(keep_best))
+    except TypeError:  # an unhashable setting (e.g. bounds as a list): built, not memoised
+        return _pgd_attack.__wrapped__(cfg, objective, bool(keep_best))
+
+
+@functools.lru_cache(maxsize=128)
+def _pgd_attack(cfg: PGDConfig, objective: Objective, keep_best: bool) -> AttackFn:
     def attack(model, obs, target, eps, keys):
         noise = row_noise(keys, obs[0].size) if cfg.random_start else None
         return pgd(objective(model, target), obs, eps, cfg.alpha(eps), steps=cfg.steps,

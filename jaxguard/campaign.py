@@ -27,6 +27,7 @@ units.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import jax
@@ -71,26 +72,27 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
     return conds
 
 
-def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=None,
+def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=(),
                  keep_trajectory: bool = False,
                  sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False):
-    """``(params, obs, attack_id, t, eps, seeds, step, key[, hist]) -> outputs`` for all slots
-    (pure: the caller jits it).
+    """``(params, thr, obs, attack_id, t, eps, seeds, step, key[, hist]) -> outputs`` for all
+    slots (pure: the caller jits it, :func:`jitted_step`).
 
     ``attack`` receives the agent as a :data:`jaxguard.attacks.Model` (``x -> (logits,
-    z1 ‖ z2)``) and one PRNG key per row. ``monitors``: ``{name: (score_fn, thresholds (F,))}``;
-    each scores z1 ‖ z2 of the received observation and compares it with its thresholds (output
-    ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
+    z1 ‖ z2)``) and one PRNG key per row. ``monitors``: a tuple of score functions; each scores
+    z1 ‖ z2 of the received observation and compares it with its row of thresholds ``thr
+    (n_monitors, F)`` (an argument, not a constant: new thresholds reuse the compiled step;
+    output ``alarm (M, n_monitors, F)``). ``keep_trajectory``: also output ``x_adv``, the observation
     the agent received. ``sensor_noise``: noise on every observation before the attack (the
     attacker perturbs what the sensor measured; :mod:`jaxguard.noise`), drawn from the row's
     key folded with 2; None (the default) or zero noise: the observation as the env gave it.
     ``history``: ``attack`` is a :data:`jaxguard.attacks.HistoryAttackFn`, called with the
     step's ``hist`` (:class:`jaxguard.attacks.History`, one row per slot), and ``x_adv`` is
     always output (the caller carries it to the next step)."""
-    monitors = monitors or {}
+    monitors = tuple(monitors)
     noisy = sensor_noise is not None and not sensor_noise.is_zero
 
-    def step_fn(params, obs, attack_id, t, eps, seeds, step, key, hist=None):
+    def step_fn(params, thr, obs, attack_id, t, eps, seeds, step, key, hist=None):
         def model(x):
             return actor.apply({"params": params}, flatten_obs(x))
 
@@ -115,8 +117,7 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
         if keep_trajectory or history:
             out["x_adv"] = x_adv
         if monitors:
-            scores = jnp.stack([f(z) for f, _ in monitors.values()], axis=1)
-            thr = jnp.stack([jnp.asarray(t, jnp.float32) for _, t in monitors.values()])
+            scores = jnp.stack([f(z) for f in monitors], axis=1)
             out["score"] = scores
             out["alarm"] = scores[:, :, None] > thr[None]
         if keep_hidden:
@@ -126,6 +127,21 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
         return out
 
     return step_fn
+
+
+@functools.lru_cache(maxsize=64)
+def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
+                keep_trajectory: bool = False,
+                sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False):
+    """:func:`make_step_fn` jitted, memoised per (actor, attack, score functions, flags): every
+    run of one attacker reuses one compiled step instead of tracing and compiling its own (about
+    a second a call; the sweep's stages and the tests call it hundreds of times). The attack
+    and the score functions are keyed by identity (:func:`jaxguard.attacks.pgd_attack` returns
+    one function per configuration); the policy's parameters and the thresholds are arguments,
+    so new weights or thresholds compile nothing. Bounded, so that the closures it holds (and
+    the fitted detectors inside them) do not live on without limit."""
+    return jax.jit(make_step_fn(actor, attack, keep_hidden, monitors, keep_trajectory,
+                                sensor_noise, history))
 
 
 def run_conditions(
@@ -249,8 +265,11 @@ def run_conditions(
     blocks = row_blocks(cond_of, slot_in, block)
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
-    step_fn = jax.jit(make_step_fn(policy.actor, attack, keep_hidden, monitors,
-                                   keep_trajectory, sensor_noise, bool(history)))
+    step_fn = jitted_step(policy.actor, attack, bool(keep_hidden),
+                          tuple(f for f, _ in monitors.values()), bool(keep_trajectory),
+                          sensor_noise, bool(history))
+    thr = (jnp.stack([jnp.asarray(np.atleast_1d(t), jnp.float32) for _, t in monitors.values()])
+           if monitors else jnp.zeros((0, 0), jnp.float32))
     params = policy.params["actor"]
     key = jax.random.PRNGKey(seed)
     per_block = [(slice(a, b), jnp.asarray(attack_id[a:b]), jnp.asarray(eps[a:b]),
@@ -293,11 +312,11 @@ def run_conditions(
                                          jnp.asarray(prev_action[rows]),
                                          jnp.asarray(has_prev[rows]))
                          for rows, *_ in per_block]
-                outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
+                outs = [step_fn(params, thr, jnp.asarray(obs[rows]), j_attack,
                                 jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key, h)
                         for (rows, j_attack, j_eps, j_seeds), h in zip(per_block, hists)]
             else:
-                outs = [step_fn(params, jnp.asarray(obs[rows]), j_attack,
+                outs = [step_fn(params, thr, jnp.asarray(obs[rows]), j_attack,
                                 jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key)
                         for rows, j_attack, j_eps, j_seeds in per_block]
             out = outs[0] if len(outs) == 1 else {

@@ -193,9 +193,69 @@ def add_quick_flag(parser: argparse.ArgumentParser, quick: dict, what: str) -> N
         for k, v in quick.items()) + " (flags given explicitly win)")
 
 
-def apply_quick(parser: argparse.ArgumentParser, args: argparse.Namespace, quick: dict) -> None:
-    """With ``--quick``, each flag of ``quick`` left at its default takes the quick value."""
+def given_flags(parser: argparse.ArgumentParser, argv=None) -> set[str]:
+    """The destinations that the command line ``argv`` (default ``sys.argv[1:]``) sets
+    explicitly, whatever their values: ``--episodes 1000`` counts even when 1000 is the
+    default. (argparse writes every default into the namespace first, so the parsed namespace
+    alone cannot tell; the line is parsed once more with no defaults.)"""
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    saved = [(a, a.default) for a in parser._actions]
+    saved_defaults = dict(parser._defaults)
+    try:
+        for a, _ in saved:
+            a.default = argparse.SUPPRESS
+        parser._defaults.clear()
+        given, _ = parser.parse_known_args(argv)
+    finally:
+        for a, d in saved:
+            a.default = d
+        parser._defaults.update(saved_defaults)
+    return set(vars(given))
+
+
+def apply_quick(parser: argparse.ArgumentParser, args: argparse.Namespace, quick: dict,
+                argv=None) -> None:
+    """With ``--quick``, each flag of ``quick`` that the command line ``argv`` (default
+    ``sys.argv[1:]``) does not give takes the quick value: a flag given explicitly wins, even
+    at its default value (``--quick --episodes 1000`` runs 1000 episodes)."""
     if args.quick:
+        given = given_flags(parser, argv)
         for k, v in quick.items():
-            if getattr(args, k) == parser.get_default(k):
+            if k not in given:
                 setattr(args, k, v)
+
+
+CACHE_ENV = "JAXGUARD_XLA_CACHE"
+"""Where the front doors keep JAX's persistent compilation cache (default
+``~/.cache/jaxguard/xla``; ``off`` turns it off). JAX's own ``JAX_COMPILATION_CACHE_DIR``, when
+set, wins."""
+
+
+def compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for this process and the processes it starts
+    (Ray workers, simulator workers), unless ``JAX_COMPILATION_CACHE_DIR`` already names one or
+    :data:`CACHE_ENV` is ``off``; returns the folder in use (None: off).
+
+    A compiled program is stored under a hash of the program, the jaxlib version and the
+    compiler flags, so a second run of the same command loads what the first compiled instead
+    of compiling it again (``docs/reproducing.md``, 'Compilation cache'); it never changes a
+    number, only the time to the first step. Called first thing by every front door."""
+    import os
+
+    where = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if not where:
+        where = os.environ.get(CACHE_ENV) or str(Path.home() / ".cache" / "jaxguard" / "xla")
+        if where.strip().lower() in ("off", "none", "0", "false"):
+            return None
+        # an environment variable, read by JAX at import here and in every child process
+        os.environ["JAX_COMPILATION_CACHE_DIR"] = where
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+    import jax
+
+    # JAX read the variables when it was imported: if that happened before, say so again
+    jax.config.update("jax_compilation_cache_dir", where)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                      float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
+    return where

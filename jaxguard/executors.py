@@ -51,8 +51,9 @@ EXECUTORS = ("local", "ray")
 INSTALL = 'pip install -e ".[ray]"'
 
 FAULT_ONCE = "JAXGUARD_FAULT_ONCE"
-"""Test hook: when this environment variable names a file that does not exist yet, the first
-Ray task to see it creates the file and kills its own worker process (as a crashed machine
+"""Test hook: when this environment variable (of the driver, read as :meth:`Ray.map` starts)
+names a file that does not exist yet, the first Ray task to see it creates the file and kills
+its own worker process (as a crashed machine
 would), so that a test can check that the retry yields the same records."""
 
 # Each worker drives its unit single-threaded: the cluster's parallelism is its workers, and
@@ -240,10 +241,11 @@ class Local(_Executor):
         return {"name": self.name, "workers": self.workers}
 
 
-def _run_unit(blob: tuple[bytes, str], call: Call, counter=None):
+def _run_unit(blob: tuple[bytes, str], call: Call, counter=None, marker: str | None = None):
     """One Ray task: rebuild the policy, run one unit, return its records and its line;
-    ``counter``: a :func:`_progress_counter` actor told of every finished episode."""
-    marker = os.environ.get(FAULT_ONCE)
+    ``counter``: a :func:`_progress_counter` actor told of every finished episode; ``marker``:
+    the driver's :data:`FAULT_ONCE` file, if set (an argument rather than the worker's
+    environment, so that a cluster started before the variable was set obeys it too)."""
     if marker and not os.path.exists(marker):
         with open(marker, "w") as f:  # the first task to get here dies once, as a machine would
             f.write("killed\n")
@@ -279,6 +281,26 @@ def _progress_counter(ray):
     return Counter.remote()
 
 
+def worker_env() -> dict[str, str]:
+    """The environment of Ray's worker processes: one thread each (:data:`WORKER_ENV`), and the
+    driver's persistent compilation cache, if it has one (:func:`jaxguard.cli.compilation_cache`),
+    so that a worker loads what another compiled."""
+    env = dict(WORKER_ENV)
+    for name in ("JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"):
+        if os.environ.get(name):
+            env[name] = os.environ[name]
+    return env
+
+
+def start_cluster(ray, workers: int, address: str | None = None) -> None:
+    """``ray.init`` as the executor starts a cluster: ``workers`` CPUs of a local one (or the
+    one at ``address``), no dashboard, workers in :func:`worker_env`. A process that calls it
+    first (a test session, a notebook) keeps one cluster for every :class:`Ray` it makes."""
+    ray.init(address=address, num_cpus=None if address else int(workers),
+             include_dashboard=False, configure_logging=False, log_to_driver=False,
+             runtime_env={"env_vars": worker_env()})
+
+
 class Ray(_Executor):
     """Each unit a Ray task (module docstring). ``workers``: the CPUs of the local cluster
     started here (``address`` None; default one per core); with ``address`` (e.g. ``"auto"``,
@@ -300,17 +322,14 @@ class Ray(_Executor):
         self.workers, self.address, self.max_retries = workers, address, int(max_retries)
         self.tasks: list[dict] = []
         self.counted: int | None = None  # episodes the last progress counter saw
-        env = dict(WORKER_ENV)
-        if os.environ.get(FAULT_ONCE):
-            env[FAULT_ONCE] = os.environ[FAULT_ONCE]
-        self._started = not ray.is_initialized()
-        if address and self._started:
+        # an address is checked even when this process is already connected to a cluster:
+        # a typo must not fall back on whatever cluster happens to be up
+        if address:
             check_reachable(address)
+        self._started = not ray.is_initialized()
         try:
             if self._started:
-                ray.init(address=address, num_cpus=None if address else workers,
-                         include_dashboard=False, configure_logging=False,
-                         log_to_driver=False, runtime_env={"env_vars": env})
+                start_cluster(ray, workers, address)
         except Exception as e:  # noqa: BLE001 (ray raises ConnectionError, RuntimeError, ...)
             where = f"the Ray cluster at {address!r}" if address else "a local Ray cluster"
             raise ExecutorError(f"--ray-address: cannot reach {where}: {e}") from None
@@ -324,6 +343,7 @@ class Ray(_Executor):
         ``cached`` are not run again)."""
         cached = cached or {}
         ray = self._ray
+        marker = os.environ.get(FAULT_ONCE) or None
         blob = ray.put(policy_to_bytes(policy))
         # one bar over all workers, fed by a counter actor as episodes end anywhere; a unit
         # re-run after a worker died counts its episodes again here (not in the results)
@@ -338,7 +358,7 @@ class Ray(_Executor):
                 if (i, u) in cached:
                     got[i][u] = cached[(i, u)]
                 else:
-                    refs[self._remote.remote(blob, unit, counter)] = (i, u)
+                    refs[self._remote.remote(blob, unit, counter, marker)] = (i, u)
         total = sum(unit_episodes(unit) for i, parts in enumerate(units)
                     for u, (_, unit) in enumerate(parts) if (i, u) not in cached)
         bar = progress_lib.bar(total, desc="episodes (all workers)", unit="ep",

@@ -10,6 +10,7 @@ file that other tools parse.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import hashlib
 import io
@@ -115,9 +116,13 @@ def versions() -> dict[str, str]:
 
 
 def check_writable(folder: PathLike) -> Path:
-    """Create ``folder`` if needed and check a file can be written there (before any work);
-    raises OSError naming the folder."""
+    """Check that ``folder`` can be created (if it is missing) and written to, before any work;
+    raises OSError naming the folder. It leaves nothing behind: the folders it had to create
+    for the probe are removed again, so that a run refused later (a seed overlap, a cluster
+    that cannot be reached) leaves no empty ``--out``; the run creates its folder when it
+    writes."""
     folder = Path(folder)
+    missing = [p for p in (folder, *folder.parents) if not p.exists()]
     try:
         folder.mkdir(parents=True, exist_ok=True)
         probe = folder / f".write-test{os.getpid()}"
@@ -125,4 +130,8 @@ def check_writable(folder: PathLike) -> Path:
         probe.unlink()
     except OSError as e:
         raise OSError(f"{str(folder)!r} is not a writable folder: {e}") from None
+    finally:
+        for p in missing:  # deepest first
+            with contextlib.suppress(OSError):
+                p.rmdir()
     return folder

@@ -58,7 +58,13 @@ FLAG = "--allow-seed-overlap"
 Log = Callable[[str], None]
 
 
-class SeedOverlap(ValueError):
+class SeedError(ValueError):
+    """A run's seeds cannot be checked or used: a policy's checkpoint JSON that records
+    malformed seed ranges (e.g. past 2**31), or an overlap (:class:`SeedOverlap`). Raised
+    before any work; a command line reports it with exit 2."""
+
+
+class SeedOverlap(SeedError):
     """Two named seed ranges that must be disjoint overlap (the message names both)."""
 
 
@@ -187,8 +193,8 @@ def policy_ranges(config: Mapping) -> tuple[dict[str, list[SeedRange]], str | No
         try:
             out[stream] = merge(SeedRange(*r) for r in v)
         except (TypeError, ValueError) as e:
-            raise ValueError(f"the policy's {key!r} must be a list of [first, last) seed "
-                             f"ranges, got {v!r}: {e}") from None
+            raise SeedError(f"the policy's checkpoint JSON: {key!r} must be a list of "
+                            f"[first, last) seed ranges, got {v!r}: {e}") from None
     if "policy_train" not in out:
         return out, ("its checkpoint JSON records no training seeds (train_seeds: an older "
                      "checkpoint, or one not trained by jaxguard)")

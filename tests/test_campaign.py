@@ -112,6 +112,43 @@ def test_the_step_compiles_once_per_run(policy, monkeypatch):
     assert sum(r["length"].sum() for r in recs) > 40  # many steps, one trace
 
 
+def test_runs_of_one_attacker_share_one_compiled_step(policy, monkeypatch):
+    """A second run with the same actor, attacker, score functions and batch shape, but other
+    thresholds, seeds and episode counts, reuses the first run's compiled step (chex raises on
+    a second trace), and its records are those of a step compiled afresh."""
+    make, built = campaign.make_step_fn, []
+
+    def counted(*a, **k):
+        built.append(a)
+        return chex.assert_max_traces(make(*a, **k), n=1)
+
+    monkeypatch.setattr(campaign, "make_step_fn", counted)
+
+    def score(z):
+        return z[:, 3]
+
+    conds = [Condition("none", 0.0), Condition("speed", 0.5)]
+    attack = attacks.pgd_attack(attacks.PGDConfig(steps=3))
+    assert attacks.pgd_attack(attacks.PGDConfig(steps=3)) is attack  # one per configuration
+    first = campaign.run_conditions(policy, conds, 2, slots=2, attack=attack,
+                                    monitors={"m": (score, np.array([0.1], np.float32))})
+    second = campaign.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
+                                     monitors={"m": (score, np.array([0.9], np.float32))})
+    assert len(built) == 1  # one step built (and traced) for both runs
+    campaign.jitted_step.cache_clear()  # compiled afresh: the same records
+    monkeypatch.setattr(campaign, "make_step_fn", make)
+    fresh = campaign.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
+                                    monitors={"m": (score, np.array([0.9], np.float32))})
+    for a, b in zip(second, fresh, strict=True):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert first[0]["first_alarm"].shape == (2, 1, 1)
+    # the thresholds are the run's own: 0.9 alarms on fewer steps than 0.1
+    assert second[1]["flagged"].sum() < campaign.run_conditions(
+        policy, conds, 3, slots=2, seed=7, attack=attack,
+        monitors={"m": (score, np.array([0.1], np.float32))})[1]["flagged"].sum()
+
+
 def test_monitor_records_agree(policy):
     """first_alarm, flagged and max_score are three accumulators of the same per-step alarms:
     they must tell the same story, episode by episode."""

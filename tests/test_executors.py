@@ -64,23 +64,42 @@ def local_block_run(tmp_path_factory):
     return out
 
 
+def last_first(ray, monkeypatch) -> list[int]:
+    """Make ``ray.wait`` adversarial: it waits until every pending task is done, then hands
+    them back one at a time, the last submitted first (the opposite of the order a merge in
+    submission order would need). Returns a list that counts, per call, the tasks that were
+    pending, so that a test can check the reversal had something to reverse."""
+    real, pending = ray.wait, []
+
+    def wait(refs, num_returns=1, timeout=None):
+        real(list(refs), num_returns=len(refs))
+        pending.append(len(refs))
+        return [refs[-1]], list(refs[:-1])
+
+    monkeypatch.setattr(ray, "wait", wait)
+    return pending
+
+
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_path,
-                                     monkeypatch):
-    """Bit for bit: every stage's records and results.json (where and how fast aside). With 2
-    workers one task's worker is killed at its start (the FAULT_ONCE hook): Ray re-runs it,
-    and the records are still those of the local run, none lost or counted twice. With 3
-    workers every condition's slots run in blocks (``--block 2``), each block a task of its
-    own: the records are those of the local run with the same blocks, made in one batch."""
+                                     monkeypatch, ray_cluster):
+    """Bit for bit: every stage's records and results.json (where and how fast aside), with
+    the tasks' results arriving in the reverse of the order they were sent. With 2 workers one
+    task's worker is killed at its start (the FAULT_ONCE hook): Ray re-runs it, and the
+    records are still those of the local run, none lost or counted twice. With 3 workers every
+    condition's slots run in blocks (``--block 2``), each block a task of its own: the records
+    are those of the local run with the same blocks, made in one batch."""
     marker = tmp_path / "killed-once"
     if workers == 2:
         monkeypatch.setenv(executors.FAULT_ONCE, str(marker))
+    pending = last_first(ray_cluster, monkeypatch)
     blocks = workers == 3
     local = local_block_run if blocks else local_run
     out = tmp_path / "sw"
     assert sweep_cli.main(SMALL + (BLOCK if blocks else []) + [
         "--out", str(out), "--executor", "ray", "--workers", str(workers)]) == 0
     assert marker.exists() == (workers == 2)
+    assert max(pending) > 1  # some results did come back out of order
     _same_records(_records(local), _records(out))
     assert _results(local) == _results(out)
     meta = json.loads((out / "results.json").read_text())["meta"]
@@ -227,7 +246,7 @@ def test_throughput_sums_per_worker():
          "steps_per_s": 60.0}]
 
 
-def test_one_progress_count_over_all_workers():
+def test_one_progress_count_over_all_workers(ray_cluster):
     """With a bar asked for, every episode that ends on any worker reaches the driver's one
     counter: after the run it has counted each recorded episode once."""
     import jaxguard

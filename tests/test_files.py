@@ -57,7 +57,13 @@ def test_sha256_and_writable(tmp_path):
     p = tmp_path / "b"
     p.write_bytes(b"abc")
     assert files.sha256(p) == "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
-    assert files.check_writable(tmp_path / "new" / "dir").is_dir()
+    # the probe leaves nothing behind: a run refused after it leaves no empty --out
+    assert files.check_writable(tmp_path / "new" / "dir") == tmp_path / "new" / "dir"
+    assert not (tmp_path / "new").exists()
+    kept = tmp_path / "kept"
+    kept.mkdir()
+    (kept / "a").write_text("x")
+    assert files.check_writable(kept) == kept and sorted(kept.iterdir()) == [kept / "a"]
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(OSError, match="not a writable folder"):

@@ -1,0 +1,38 @@
+"""The suite's shared set-up: one persistent compilation cache, one Ray cluster, one small sweep.
+
+Set here, before any test module imports JAX: the compilation cache (``.cache/xla`` in the
+checkout, ignored by git) lets a test that builds the same program as an earlier one, in this
+process, a subprocess or a Ray worker, load it instead of compiling it again; it changes no
+number (the program is keyed by its own hash).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "xla"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+
+# The Ray cluster's CPUs: as many as the executor tests' largest worker count, so that every
+# test's tasks can run side by side on one cluster started once.
+RAY_CPUS = 3
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """One local Ray cluster for the whole session (each start costs seconds, and each new
+    worker imports JAX and compiles): the executors find it running and leave it up. Ray is
+    part of what the suite installs (tests/run.sh), so its absence fails the tests that use it
+    rather than skipping them."""
+    import ray
+
+    from jaxguard import executors
+
+    if not ray.is_initialized():
+        executors.start_cluster(ray, RAY_CPUS)
+    yield ray
+    ray.shutdown()
