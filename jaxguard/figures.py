@@ -3,8 +3,9 @@
 A figure is built on a ``matplotlib.figure.Figure`` (no pyplot, no global backend switch: a
 library must not change the backend of the program that imports it), rendered to PNG bytes in
 memory and written atomically by :func:`save`, so a killed run never leaves half an image. Each
-plotting function takes the rows of a results file (``docs/protocol.md``) and a path, and returns
-the path written.
+plotting function takes the rows of a results file (``docs/protocol.md``) and a path, writes the
+figure there and returns the ``Figure`` it drew, so that a caller (a test) can read back what
+was plotted.
 
 The sweep's figures come first (crash rate against ε, the paper's Figure 2 ROC curves, AUC
 against ε, Figure 3 the guarded agent); the security study's figures follow.
@@ -48,7 +49,7 @@ def _eps_axis(ax, eps: Sequence[float]) -> None:
         ax.set_xlim(0, 1.15 * max(eps))
 
 
-def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Path:
+def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Figure:
     """Crash rate against ε, one line per attack, with its Wilson 95 % band, and the clean rate
     as a dotted line (the paper's Figure 3, solid lines). ``rows``: results.json ``crash_rate``."""
     fig = Figure(figsize=(5.5, 3.8))
@@ -67,11 +68,12 @@ def crash_rate(rows: Sequence[dict], path: files.PathLike, title: str) -> Path:
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
 def crash_parity(rows: Sequence[dict], other: Sequence[dict], path: files.PathLike,
-                 this: str, other_name: str) -> Path:
+                 this: str, other_name: str) -> Figure:
     """One panel per attack: crash rate against ε on both backends, each with its Wilson 95 %
     band (solid: this sweep; dashed: the other). ``rows``, ``other``: ``crash_rate`` rows."""
     attacks_ = list(dict.fromkeys(r["attack"] for r in rows if r["attack"] != "none"))
@@ -92,11 +94,12 @@ def crash_parity(rows: Sequence[dict], other: Sequence[dict], path: files.PathLi
     axes[0].set_ylabel("crash rate")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
 def roc(rocs: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]], eps: float,
-        attacks: Sequence[str], path: files.PathLike) -> Path:
+        attacks: Sequence[str], path: files.PathLike) -> Figure:
     """The paper's Figure 2: ROC curves of every detector, one panel per attack, at one ε.
     ``rocs``: ``{(detector, attack, eps): (fpr, tpr)}``."""
     fig = Figure(figsize=(4.2 * len(attacks), 4))
@@ -113,10 +116,11 @@ def roc(rocs: dict[tuple[str, str, float], tuple[np.ndarray, np.ndarray]], eps: 
         ax.set_ylabel("TPR")
     _legend(axes, fontsize=7, loc="lower right")
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
-def auc_vs_eps(rows: Sequence[dict], attacks: Sequence[str], path: files.PathLike) -> Path:
+def auc_vs_eps(rows: Sequence[dict], attacks: Sequence[str], path: files.PathLike) -> Figure:
     """AUC against ε per detector, one panel per attack: how early each detector sees the
     attack. ``rows``: results.json ``detection``."""
     fig = Figure(figsize=(4.2 * len(attacks), 3.8))
@@ -136,11 +140,12 @@ def auc_vs_eps(rows: Sequence[dict], attacks: Sequence[str], path: files.PathLik
         ax.set_ylim(0.4, 1.02)
     _legend(axes, fontsize=7, loc="lower right")
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
 def guarded(rows: Sequence[dict], detector: str, targets: Sequence[float],
-            attacks: Sequence[str], path: files.PathLike, calibration: str = "per_step") -> Path:
+            attacks: Sequence[str], path: files.PathLike, calibration: str = "per_step") -> Figure:
     """The paper's Figure 3: crash rate against ε without (solid) and with the guard (dashed),
     per attack, for one guard detector, one panel per target rate of one calibration mode (the
     paper's: ``per_step``, a per-step FPR; ``per_episode``: a chance α of stopping a clean
@@ -176,13 +181,14 @@ def guarded(rows: Sequence[dict], detector: str, targets: Sequence[float],
     axes[0].set_ylabel("crash rate")
     _legend(axes, fontsize=7)
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
 # --------------------------------------------------------------------------- security study
 
 
-def security_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
+def security_curves(curves: Sequence[dict], path: files.PathLike) -> Figure:
     """The security study: per detector (one panel each, up to four per row), the success
     (target taken AND no alarm) of every attacker against ε, the alarm rate of Gaussian noise
     of the same norm (dotted), the detector-blind PGD's target rate on the bare policy (grey,
@@ -219,10 +225,11 @@ def security_curves(curves: Sequence[dict], path: files.PathLike) -> Path:
         row[0].set_ylabel("success (target, no alarm)")
     axes.flat[len(dets) - 1].legend(fontsize=7)
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
-def parity(res: dict, path: files.PathLike) -> Path:
+def parity(res: dict, path: files.PathLike) -> Figure:
     """Backend parity: crash rate, mean speed and episode length per policy on envpool and on
     highway-env side by side, with 95 % intervals (Wilson for the crash rate, normal for the
     means). ``res``: the parity study's results (parity.json)."""
@@ -245,13 +252,14 @@ def parity(res: dict, path: files.PathLike) -> Path:
     axes[0].legend()
     fig.suptitle("envpool vs highway-env (95 % intervals)")
     fig.tight_layout()
-    return save(fig, path, dpi=110)
+    save(fig, path, dpi=110)
+    return fig
 
 
 # --------------------------------------------------------------------------- operating points
 
 
-def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Path:
+def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Figure:
     """The operating curve of every detector: the clean stop rate per drive (x, measured on the
     evaluated clean drives) against the crash rate with the guard (y), as the per-episode α of
     the guard's calibration sweeps; one row of panels per ε, pooled over the attacks (left) and
@@ -291,11 +299,12 @@ def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Path:
     fig.suptitle("Per-episode guard, α from 0.5 % to 50 %: cost on clean drives against "
                  "crashes under attack", fontsize=9)
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
 def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[str],
-             path: files.PathLike) -> Path:
+             path: files.PathLike) -> Figure:
     """The defences comparison: the crash rate with each defence against ε (one line per
     defence, its Wilson 95 % band), one panel per attacker (rows: the paper's, the one who
     knows the defence) and attack (columns). ``cells``: the defences results' ``cells``."""
@@ -326,10 +335,11 @@ def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[st
     handles, names = axes[0, 0].get_legend_handles_labels()
     fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    return save(fig, path)
+    save(fig, path)
+    return fig
 
 
-def clean_cost(costs: Sequence[dict], path: files.PathLike) -> Path:
+def clean_cost(costs: Sequence[dict], path: files.PathLike) -> Figure:
     """What each defence costs on clean drives: its stop rate and crash rate (bars, with their
     95 % intervals) and its mean speed (dots, right axis). ``costs``: the defences results'
     ``clean_cost``."""
@@ -350,4 +360,5 @@ def clean_cost(costs: Sequence[dict], path: files.PathLike) -> Path:
     ax.legend(fontsize=7, loc="upper left")
     ax2.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
-    return save(fig, path)
+    save(fig, path)
+    return fig

@@ -1,5 +1,5 @@
-"""Shared test helpers: real driving states, the closed-loop guard check, and a command line
-that must fail with exit 2."""
+"""Shared test helpers: real driving states, the closed-loop guard check, a command line
+that must fail with exit 2, and what a figure plotted."""
 
 from __future__ import annotations
 
@@ -53,3 +53,39 @@ def cli_fails(main, argv, capsys, *needles) -> str:
     for n in needles:
         assert n in err, err
     return err
+
+
+def plotted(ax) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """``{label: (x, y)}``: the data of every labelled line of a matplotlib ``Axes`` (the
+    unlabelled ones, such as reference diagonals, left out); a label drawn twice fails."""
+    lines = [ln for ln in ax.get_lines() if not ln.get_label().startswith("_")]
+    labels = [ln.get_label() for ln in lines]
+    assert len(set(labels)) == len(labels), f"a label drawn twice: {labels}"
+    return {ln.get_label(): (np.asarray(ln.get_xdata(), float), np.asarray(ln.get_ydata(), float))
+            for ln in lines}
+
+
+def band(collection) -> set[tuple[float, float]]:
+    """The (x, y) vertices of a ``fill_between`` band, rounded to 1e-9: its lower and upper
+    edge points."""
+    return {(round(float(x), 9), round(float(y), 9))
+            for path in collection.get_paths() for x, y in path.vertices}
+
+
+def record_figures(monkeypatch) -> dict:
+    """Have ``jaxguard.figures.save`` also record each figure it writes: the returned dict
+    fills with ``{file name: Figure}`` as the code under test draws (the files are still
+    written)."""
+    from pathlib import Path
+
+    from jaxguard import figures
+
+    got: dict = {}
+    save = figures.save
+
+    def recording(fig, path, **kwargs):
+        got[Path(path).name] = fig
+        return save(fig, path, **kwargs)
+
+    monkeypatch.setattr(figures, "save", recording)
+    return got

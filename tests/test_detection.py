@@ -6,6 +6,7 @@ from sklearn.metrics import auc as trapezoid_auc
 
 from jaxguard import detectors
 from jaxguard.studies import detection
+from tests.helpers import plotted, record_figures
 
 
 def test_split_clean_is_a_seeded_partition_of_episodes():
@@ -77,9 +78,10 @@ def test_roc_is_thinned(fitted_and_samples):
         assert fpr[0] == 0 and fpr[-1] == 1 and tpr[-1] == 1
 
 
-def test_write_outputs(fitted_and_samples, tmp_path):
+def test_write_outputs(fitted_and_samples, tmp_path, monkeypatch):
     fitted, z_test, z_att = fitted_and_samples
     rows, rocs = detection.evaluate(fitted, z_test, z_att, fprs=(0.01, 0.1))
+    figs = record_figures(monkeypatch)
     detection.write_outputs(rows, rocs, 3.0, ("brake", "speed"), tmp_path)
     table = (tmp_path / "auc_table.md").read_text().splitlines()
     assert table[:2] == ["| detector | brake | speed |", "|---|---|---|"]
@@ -90,5 +92,14 @@ def test_write_outputs(fitted_and_samples, tmp_path):
     csv = (tmp_path / "detection.csv").read_text().splitlines()
     assert csv[0] == ("detector,attack,eps,auc,n_clean,n_attacked,tpr_at_fpr_0.01,"
                       "tpr_at_fpr_0.1") and len(csv) == 1 + len(rows)
-    for name in ("roc.png", "auc_vs_eps.png"):
-        assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+    # the figures, written, draw the ROC curves at ε = 3 and each detector's AUC against ε
+    assert set(figs) == {"roc.png", "auc_vs_eps.png"}
+    assert all((tmp_path / name).is_file() for name in figs)
+    brake, speed = figs["roc.png"].axes
+    assert set(plotted(brake)) == {"KNN", "PCA"} and plotted(speed) == {}  # no speed rows
+    for d in ("KNN", "PCA"):
+        for got, want in zip(plotted(brake)[d], rocs[(d, "brake", 3.0)], strict=True):
+            np.testing.assert_array_equal(got, want)
+        x, y = plotted(figs["auc_vs_eps.png"].axes[0])[d]
+        assert x.tolist() == [1.0, 3.0]
+        assert y.tolist() == [r["auc"] for r in rows if r["detector"] == d]

@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 from helpers import cli_fails
+from matplotlib.container import BarContainer
 
 from experiments import parity as parity_cli
 from jaxguard import figures
@@ -31,9 +32,15 @@ def test_small_parity_study(tmp_path):
     for r in range(1, 5):  # cars ahead in single file, ~20-27 m apart, on both backends
         assert abs(feats[(r, "x")]["diff"]) < 0.03
     parity.write_markdown(res, tmp_path / "PARITY.md")
-    figures.parity(res, tmp_path / "parity.png")
+    fig = figures.parity(res, tmp_path / "parity.png")
     assert "| slower | crash_rate |" in (tmp_path / "PARITY.md").read_text()
-    assert (tmp_path / "parity.png").stat().st_size > 10_000
+    assert (tmp_path / "parity.png").is_file()
+    # the figure's bars are the study's numbers: per panel, each backend's value per policy
+    for ax, key in zip(fig.axes, ("crash_rate", "mean_speed", "length"), strict=True):
+        bars = {b.get_label(): [p.get_height() for p in b]
+                for b in ax.containers if isinstance(b, BarContainer)}
+        assert bars == {b: [res["policies"][n][key][tag] for n in ("slower", "idle")]
+                        for b, tag in (("envpool", "fast"), ("highway-env", "ref"))}, key
     # written as the CLI writes it, and read back unchanged (no NaN, no numpy types)
     parity.write_report(res, tmp_path / "report")
     assert json.loads((tmp_path / "report" / "parity.json").read_text()) == res
