@@ -11,12 +11,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from matplotlib.container import BarContainer
 
 import jaxguard
-from jaxguard import adaptive, attacks
+from jaxguard import adaptive, attacks, files
 from jaxguard.policy import flatten_obs
 from jaxguard.studies import defences
-from tests.helpers import clean_driving_states, cli_fails
+from tests.helpers import clean_driving_states, cli_fails, plotted, record_figures
 
 
 @pytest.fixture(scope="module")
@@ -147,11 +148,14 @@ TINY = {"eps": (0.0, 0.05), "attacks": ("speed",), "episodes": 8, "train_samples
 def tiny_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("defences")
     cfg = defences.DefencesConfig(**TINY, rows=("none", "combined", "robust_guard"), out=out)
-    return cfg, defences.run(cfg, log=lambda line: None)
+    with pytest.MonkeyPatch.context() as mp:
+        figs = record_figures(mp)
+        res = defences.run(cfg, log=lambda line: None)
+    return cfg, res, figs
 
 
 def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
-    cfg, res = tiny_run
+    cfg, res, figs = tiny_run
     for name in ("results.json", "REPORT.md", "defences.png", "clean_cost.png"):
         assert (cfg.out / name).stat().st_size > 0
     on_disk = json.loads((cfg.out / "results.json").read_text())
@@ -168,9 +172,32 @@ def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
     for r in rows:
         a, b = (defences.at_eps(res["cells"], r, att, "none", 0.0) for att in defences.ATTACKERS)
         assert a == {**b, "attacker": a["attacker"]}
-    # a guard never raises the crash rate: with it, crashes are a subset of those without
-    for c in res["cells"]:
-        assert c["crash_rate"] <= c["crash_rate_unguarded"]
+    # each cell is its run's drives as the cache holds them, episode by episode: the paper's
+    # attacker's drives on the shipped policy serve both the unguarded row and the guarded one
+    # (that attacker ignores the guard); a drive crashes unless the row's guard stopped it
+    (paper_run,) = (cfg.out / "cache").glob("shipped_paper_*.npz")
+    recs, _ = files.load_records(paper_run)
+    for cond, rec in zip(cfg.conditions(), recs, strict=True):
+        bare, comb = (defences.at_eps(res["cells"], r, "paper", cond.attack, cond.eps)
+                      for r in ("none", "combined"))
+        crashed, stopped = rec["crashed"].astype(bool), rec["first_alarm_combined"] >= 0
+        assert bare["episodes"] == comb["episodes"] == len(crashed) == TINY["episodes"]
+        assert bare["crash_rate"] == bare["crash_rate_unguarded"] == crashed.mean()
+        assert comb["crash_rate_unguarded"] == crashed.mean() and bare["stop_rate"] == 0
+        assert comb["stop_rate"] == stopped.mean()
+        assert comb["crash_rate"] == (crashed & ~stopped).mean()
+    # the figures draw those cells: per attacker, each row's crash rate against ε
+    labels = {c["row"]: c["label"] for c in res["clean_cost"]}
+    for ax, att in zip(figs["defences.png"].axes, ("paper", "aware"), strict=True):
+        lines = plotted(ax)
+        assert set(lines) == set(labels.values())
+        for r, label in labels.items():
+            want = [defences.at_eps(res["cells"], r, att, "speed", e) for e in (0.0, 0.05)]
+            np.testing.assert_array_equal(lines[label][1], [c["crash_rate"] for c in want])
+    bars = {b.get_label(): [p.get_height() for p in b]
+            for b in figs["clean_cost.png"].axes[0].containers if isinstance(b, BarContainer)}
+    assert bars == {"clean stop rate": [c["stop_rate"] for c in res["clean_cost"]],
+                    "clean crash rate": [c["crash_rate"] for c in res["clean_cost"]]}
     assert res["attackers"]["shipped/aware_combined"]["attacker"] == "history_aware+detector"
     assert res["attackers"]["shipped/aware_plain"]["attacker"] == "strongest_plain"
     conv = {c["variant"] for c in res["convergence"]}
@@ -182,10 +209,28 @@ def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
     assert all(c["eps"] > 0 and c["attack"] == "gaussian_noise" for c in res["noise_control"])
 
 
-def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run):
-    cfg, res = tiny_run
+def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run, monkeypatch):
+    """Run again on its folder, every attacked run comes from the cache: no rollout of an
+    attacker, no cache file rewritten, and the same numbers."""
+    cfg, res, _ = tiny_run
+    cache = cfg.out / "cache"
+
+    def stamps():
+        return {p.name: p.stat().st_mtime_ns for p in cache.glob("*.npz")}
+
+    before = stamps()
+    # shipped: the paper's, the two aware attackers and the noise; robust: the paper's, its
+    # aware attacker and the noise; the three convergence variants
+    assert len(before) == 4 + 3 + 3
+
+    def no_rollout(*args, **kwargs):
+        raise AssertionError("a cached run was rolled out again")
+
+    monkeypatch.setattr(defences, "run_attacker", no_rollout)
     again = defences.run(cfg, log=lambda line: None, write=False)
+    assert stamps() == before
     assert again["cells"] == res["cells"] and again["convergence"] == res["convergence"]
+    assert again["noise_control"] == res["noise_control"]
     with pytest.raises(ValueError, match="another configuration.*episodes"):
         defences.run(defences.DefencesConfig(**{**TINY, "episodes": 9},
                                              rows=("none", "combined", "robust_guard"),

@@ -78,9 +78,10 @@ def fitted_pyod(name, case):
     return _cache[key]
 
 
-def assert_close(ours, ref, rtol=1e-6):
+def assert_close(ours, ref, rtol=1e-6, err_msg=""):
     # atol relative to the scale: IForest / OCSVM scores cross zero.
-    np.testing.assert_allclose(ours, ref, rtol=rtol, atol=rtol * np.max(np.abs(ref)))
+    np.testing.assert_allclose(ours, ref, rtol=rtol, atol=rtol * np.max(np.abs(ref)),
+                               err_msg=err_msg)
 
 
 # --------------------------------------------------------------------------- PyOD parity
@@ -193,16 +194,18 @@ def test_randomised_exact_given_pyod_pieces(x64, case):
         "FeatureBagging": D.FeatureBagging.from_fitted(X, fb.estimators_features_),
         "IForest": D.IForest.from_fitted(X, ifo.detector_),
     }
-    for name, ref in zip(FROM_PIECES, (cb, fb, ifo)):
-        assert_close(ours[name].decision_scores_, ref.decision_scores_), name
-        assert_close(ours[name].decision_function(T), ref.decision_function(T)), name
-    # Drawing the pieces ourselves with the same seed reproduces PyOD's (same RNG calls).
-    assert all(
-        np.array_equal(a, b)
-        for a, b in zip(D.feature_bagging_subsets(X.shape[1], random_state=1), fb.estimators_features_)
-    )
-    for name, ref in zip(FROM_PIECES, (cb, fb, ifo)):
-        assert_close(D.make(name, random_state=1).fit(X).decision_function(T), ref.decision_function(T))
+    for name, ref in zip(FROM_PIECES, (cb, fb, ifo), strict=True):
+        assert_close(ours[name].decision_scores_, ref.decision_scores_, err_msg=name)
+        assert_close(ours[name].decision_function(T), ref.decision_function(T), err_msg=name)
+    # Drawing the pieces ourselves with the same seed reproduces PyOD's (same RNG calls): as
+    # many subsets as PyOD's estimators (10), each the same features in the same order.
+    subsets = D.feature_bagging_subsets(X.shape[1], random_state=1)
+    assert len(subsets) == len(fb.estimators_features_) == fb.n_estimators == 10
+    for i, (a, b) in enumerate(zip(subsets, fb.estimators_features_, strict=True)):
+        np.testing.assert_array_equal(a, b, err_msg=f"subset {i}")
+    for name, ref in zip(FROM_PIECES, (cb, fb, ifo), strict=True):
+        assert_close(D.make(name, random_state=1).fit(X).decision_function(T),
+                     ref.decision_function(T), err_msg=name)
 
 
 def test_randomised_auc_matches_pyod_across_seeds():

@@ -1,5 +1,6 @@
 import json
 
+import flax.traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,10 +11,20 @@ from jaxguard import envs
 from jaxguard import policy as policy_lib
 
 
+def _randomised(params, seed):
+    """``params`` with every weight and bias drawn at random (a fresh init's biases are all
+    zero, so a dropped or swapped bias would go unseen), weights scaled by 1/sqrt(fan-in)."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [
+        jax.random.normal(k, a.shape) / (np.sqrt(a.shape[0]) if a.ndim == 2 else 2.0)
+        for k, a in zip(keys, leaves, strict=True)])
+
+
 @pytest.fixture(scope="module")
 def pol(tmp_path_factory):
     path = tmp_path_factory.mktemp("pol") / "p.msgpack"
-    params = policy_lib.init_params(jax.random.PRNGKey(1))
+    params = _randomised(policy_lib.init_params(jax.random.PRNGKey(1)), 3)
     policy_lib.save_policy(path, params, {"note": "test"})
     return jaxguard.load_policy(path), params, path
 
@@ -43,13 +54,35 @@ def test_jax_traceable(pol):
     np.testing.assert_array_equal(np.asarray(jax.jit(p.act)(obs)), np.asarray(p.act(obs)))
 
 
-def test_save_load_identical_actions(pol, tmp_path):
-    p, _, path = pol
-    obs = jax.random.uniform(jax.random.PRNGKey(2), (64, 5, 4), minval=-1, maxval=1)
-    again = jaxguard.load_policy(path)
-    np.testing.assert_array_equal(np.asarray(p.act(obs)), np.asarray(again.act(obs)))
-    np.testing.assert_array_equal(np.asarray(p.logits(obs)), np.asarray(again.logits(obs)))
+def test_load_gives_back_the_saved_parameters(pol):
+    """The loaded policy holds exactly the parameters that were saved (every leaf, by name),
+    and computes the paper's networks from them: an independent NumPy forward pass of the
+    saved parameters gives its z1 ‖ z2, logits, actions and value."""
+    p, params, path = pol
+    saved = flax.traverse_util.flatten_dict(params)
+    loaded = flax.traverse_util.flatten_dict(p.params)
+    assert set(loaded) == set(saved)
+    for k, v in saved.items():
+        np.testing.assert_array_equal(np.asarray(loaded[k]), np.asarray(v), err_msg=str(k))
+    obs = np.asarray(jax.random.uniform(jax.random.PRNGKey(2), (64, 5, 4), minval=-1, maxval=1))
+    np_params = jax.tree_util.tree_map(lambda a: np.asarray(a, np.float64), params)
+
+    def mlp(layers, x):
+        zs = []
+        for w in layers[:-1]:
+            x = np.tanh(x @ w["kernel"] + w["bias"])
+            zs.append(x)
+        return x @ layers[-1]["kernel"] + layers[-1]["bias"], zs
+
+    a, c = np_params["actor"], np_params["critic"]
+    logits, zs = mlp([a["dense1"], a["dense2"], a["logits"]], obs.reshape(64, 20))
+    value, _ = mlp([c["Dense_0"], c["Dense_1"], c["Dense_2"]], obs.reshape(64, 20))
+    np.testing.assert_allclose(np.asarray(p.hidden(obs)), np.concatenate(zs, 1), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(p.logits(obs)), logits, rtol=1e-4, atol=1e-5)
+    np.testing.assert_array_equal(np.asarray(p.act(obs)), logits.argmax(1))
+    np.testing.assert_allclose(np.asarray(p.value(obs)), value[:, 0], rtol=1e-4, atol=1e-5)
     assert json.loads(path.with_suffix(".json").read_text())["note"] == "test"
+    assert p.config["note"] == "test"
 
 
 def test_wrong_observation_shape(pol):

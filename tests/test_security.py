@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import clean_driving_states, cli_fails
+from helpers import clean_driving_states, cli_fails, plotted, record_figures
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
@@ -207,8 +207,10 @@ TOY = ["--detectors", "KNN", "--eps", "0,1", "--attacks", "brake,speed", "--rows
 @pytest.fixture(scope="module")
 def toy_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("security") / "adv"
-    assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
-    return out, json.loads((out / "results.json").read_text())
+    with pytest.MonkeyPatch.context() as mp:
+        figs = record_figures(mp)
+        assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
+    return out, json.loads((out / "results.json").read_text()), figs
 
 
 def test_ray_executor_gives_the_same_study(toy_run, tmp_path):
@@ -227,9 +229,21 @@ def test_ray_executor_gives_the_same_study(toy_run, tmp_path):
 
 
 def test_small_run_writes_every_part(toy_run):
-    out, res = toy_run
+    out, res, figs = toy_run
     for f in ("results.json", "curves.csv", "security_curves.png", "REPORT.md"):
         assert (out / f).stat().st_size > 0, f
+    # the figure draws the results' pooled rows: each attacker's success against ε
+    (ax,) = [a for a in figs["security_curves.png"].axes if a.get_visible()]
+    lines = plotted(ax)
+    assert ax.get_title() == "KNN"
+    for a in ("plain", "adaptive"):
+        sel = sorted((c for c in res["curves"] if c["attacker"] == a and c["attack"] == "all"),
+                     key=lambda c: c["eps"])
+        np.testing.assert_array_equal(lines[a][1], [c["success"] for c in sel])
+    np.testing.assert_array_equal(lines["noise: alarm rate"][1], [
+        c["alarm_rate"] for c in sorted((c for c in res["curves"] if c["attack"] == "all"
+                                         and c["attacker"] == "gaussian_noise"),
+                                        key=lambda c: c["eps"])])
     got = {(c["attacker"], c["eps"]) for c in res["curves"] if c["attack"] == "all"}
     assert got == {(a, e) for a in security.ATTACKERS for e in (0.0, 1.0)}
     assert [c["budget"] for c in res["convergence"]] == [1, 2, 4]
@@ -240,8 +254,25 @@ def test_small_run_writes_every_part(toy_run):
     report = (out / "REPORT.md").read_text()
     assert "Convergence" in report and "{" not in report  # no unformatted placeholder
     assert "## Breaking point (ε50)" in report
-    assert res["breaking_point"] == security.breaking_points(res["curves"],
-                                                             res["bare_policy_long"])
+    # the breaking points, read off the pooled rows by hand: per (detector, attacker) the
+    # first budget of the grid over 50 % (of the success; of the target rate for the bare
+    # policy, the plain attacker's and the long check's), else None and the grid's best
+    pooled = [c for c in res["curves"] if c["attack"] == "all"]
+    series = {("KNN", a): [(c["eps"], c["success"]) for c in pooled if c["attacker"] == a]
+              for a in ("plain", "plain100", "adaptive_ce", "adaptive", "features")}
+    series["none", "plain"] = [(c["eps"], c["target_rate"]) for c in pooled
+                               if c["attacker"] == "plain"]
+    series["none", "bare_policy_long"] = [(r["eps"], r["target_rate"])
+                                          for r in res["bare_policy_long"]]
+    bp = {(r["detector"], r["attacker"]): r for r in res["breaking_point"]}
+    assert len(bp) == len(res["breaking_point"]) and set(bp) == set(series)
+    for key, pts in series.items():
+        assert sorted(e for e, _ in pts) == [0.0, 1.0], key
+        over = sorted((e, r) for e, r in pts if r > 0.5)
+        row = bp[key]
+        assert (row["eps50"], row["rate"]) == (over[0] if over else (None, None)), key
+        assert (row["note"] is None) == bool(over), key
+        assert row["measure"] == ("success" if key[0] == "KNN" else "target_rate"), key
     assert res["meta"]["relative_step"] is True and res["meta"]["eps"] == [0.0, 1.0]
     assert len((out / "curves.csv").read_text().splitlines()) == 1 + len(res["curves"])
 
@@ -252,7 +283,7 @@ def test_small_run_numbers_hang_together(toy_run):
     not the target, and ε = 0 leaves x as it is), nor does the bare-policy check; the pooled
     row is the row-weighted mean of the per-attack ones; the strongest attacker's successes
     are exactly the rows some λ won first."""
-    _, res = toy_run
+    _, res, _ = toy_run
     curves = res["curves"]
     for c in curves:
         if c["eps"] == 0:
@@ -276,7 +307,7 @@ def test_guards_come_from_the_calibration_stream(toy_run):
     of the open loop is set on every step of the calibration drives (at least 10/fpr), and
     the closed-loop guard is the per-episode one, its clean stop rate measured on the
     evaluated drives and carried by every row."""
-    _, res = toy_run
+    _, res, _ = toy_run
     m = res["meta"]
     ranges = seeds.from_meta(m["seeds"])
     assert set(ranges) >= {"detector_fit", "calibration", "evaluation"}

@@ -13,6 +13,7 @@ from jaxguard import calibration, cli, detectors, files, guard, seeds
 from jaxguard.policy import SHIPPED_POLICY
 from jaxguard.studies import operating, sweep
 from jaxguard.studies.sweep import ConfigError, SweepConfig
+from tests.helpers import plotted, record_figures
 
 # --------------------------------------------------------------------------- the config
 
@@ -195,8 +196,9 @@ def _numbers(res):
                                 "operating_curves")}
 
 
-def test_small_run(tmp_path):
+def test_small_run(tmp_path, monkeypatch):
     out = tmp_path / "sw"
+    figs = record_figures(monkeypatch)
     assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert set(res) >= {"meta", "crash_rate", "breaking_point", "detection", "guarded",
@@ -295,7 +297,9 @@ def test_small_run(tmp_path):
         on_eval = np.mean(s_clean[~np.isnan(s_clean)] > c["rho"])
         on_cal = np.mean(s_cal[~np.isnan(s_cal)] > c["rho"])
         assert c["realised_step_fpr"] == pytest.approx(on_eval)
-        assert on_eval != on_cal or on_eval == 0
+        if mode == "per_step":  # ρ is exceeded on about the target's share of the calibration
+            # steps, so a rate measured on those would show: the two differ
+            assert on_cal > 0 and on_eval != on_cal
         # a clean drive is stopped exactly when its highest score exceeds ρ
         stopped = np.nanmax(s_clean, axis=1) > c["rho"]
         assert c["stop_rate"] == c["clean_stop_rate"] == pytest.approx(stopped.mean())
@@ -320,9 +324,37 @@ def test_small_run(tmp_path):
 
     csv = (out / "crash_rate.csv").read_text().splitlines()
     assert csv[0].startswith("attack,eps,episodes,crashes,rate") and len(csv) == 8
-    for name in ("crash_rate.png", "roc.png", "auc_vs_eps.png", "guarded.png",
-                 "guarded_per_episode.png", "operating_curves.png"):
-        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+    # every figure written, each drawing the results' rows
+    names = ("crash_rate.png", "roc.png", "auc_vs_eps.png", "guarded.png",
+             "guarded_per_episode.png", "operating_curves.png")
+    assert set(figs) == set(names) and all((out / name).is_file() for name in names)
+
+    def by_eps(rows, key):
+        rows = sorted(rows, key=lambda r: r["eps"])
+        return [r["eps"] for r in rows], [r[key] for r in rows]
+
+    lines = plotted(figs["crash_rate.png"].axes[0])
+    assert set(lines) == {"brake", "lane_change", "clean"}
+    for a in ("brake", "lane_change"):
+        for got, want in zip(lines[a], by_eps([r for r in res["crash_rate"] if r["attack"] == a],
+                                              "rate"), strict=True):
+            np.testing.assert_array_equal(got, want)
+    for ax, a in zip(figs["auc_vs_eps.png"].axes, ("brake", "lane_change"), strict=True):
+        lines = plotted(ax)
+        assert set(lines) == {"KNN", "PCA"}
+        for d in lines:
+            sel = [r for r in res["detection"] if r["detector"] == d and r["attack"] == a]
+            np.testing.assert_array_equal(lines[d][1], by_eps(sel, "auc")[1])
+    for name, mode in (("guarded.png", "per_step"), ("guarded_per_episode.png", "per_episode")):
+        targets = list(dict.fromkeys(r["target"] for r in g if r["calibration"] == mode))
+        assert len(figs[name].axes) == len(targets)
+        for ax, target in zip(figs[name].axes, targets, strict=True):
+            lines = plotted(ax)
+            for a in ("brake", "lane_change"):
+                sel = [r for r in g if (r["calibration"], r["target"], r["attack"]) ==
+                       (mode, target, a)]
+                np.testing.assert_array_equal(lines[a][1], by_eps(sel, "crash_rate_unguarded")[1])
+                np.testing.assert_array_equal(lines[f"{a} + KNN"][1], by_eps(sel, "crash_rate")[1])
     for name in ("detection.csv", "guarded.csv", "auc_table.md", "auc_table.csv", "REPORT.md",
                  "breaking_point.csv", "operating_curves.csv"):
         assert (out / name).stat().st_size > 0, name
