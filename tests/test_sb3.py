@@ -1,10 +1,13 @@
 """Stable-Baselines3 agents imported as jaxguard policies (jaxguard/sb3.py), against SB3's own
-forward pass (torch): logits (or Q-values) and values to 1e-5, the same greedy actions, on
-random and on real observations; unsupported zips are refused by name, and a pickled object
-where the weights should be is refused without being run."""
+forward pass (torch) on agents with every parameter randomised: logits (or Q-values) and values
+to 1e-5, the same greedy actions, on random and on real observations; unsupported zips are
+refused by name, a pickled object where the weights should be is refused without being run,
+and pickled payloads in the data JSON are never run."""
 
+import base64
 import io
 import json
+import pickle
 import zipfile
 
 import gymnasium as gym
@@ -36,14 +39,28 @@ def _env(features=("x", "y", "vx", "vy")):
     return gym.make(envs.ENV_ID, config=config)
 
 
+def _randomise(model, seed):
+    """Every parameter of an SB3 agent (each layer's weight and bias, the action, value and Q
+    heads, DQN's target net) drawn at random: a fresh PPO/A2C agent's biases are all zero
+    (orthogonal init), so a dropped or swapped bias would go unseen against it."""
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.policy.parameters():
+            scale = 1 / np.sqrt(p.shape[1]) if p.ndim == 2 else 0.5
+            p.copy_(scale * torch.randn(p.shape, generator=gen))
+    return model
+
+
 @pytest.fixture(scope="module")
 def zips(tmp_path_factory):
-    """Freshly initialised SB3 agents (seeded), saved as SB3 saves them."""
+    """SB3 agents (seeded) with every parameter randomised, saved as SB3 saves them."""
     root = tmp_path_factory.mktemp("sb3")
     env = _env()
     out = {}
-    for name, (algo, kwargs) in AGENTS.items():
-        model = algo("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kwargs)
+    for k, (name, (algo, kwargs)) in enumerate(AGENTS.items()):
+        model = _randomise(algo("MlpPolicy", env, seed=0, device="cpu", policy_kwargs=kwargs), k)
+        sd = model.policy.state_dict()
+        assert all(torch.count_nonzero(v) == v.numel() for v in sd.values()), name
         model.save(root / f"{name}.zip")
         out[name] = root / f"{name}.zip"
     return out
@@ -161,6 +178,45 @@ def test_a_pickled_object_instead_of_weights_is_refused_unrun(zips, tmp_path):
     # the payload is live: a plain torch.load would have run it
     torch.load(io.BytesIO(buf.getvalue()), weights_only=False)
     assert marker.exists()
+
+
+def test_payloads_in_the_data_json_are_never_run(zips, tmp_path):
+    """Every cloudpickled entry of the zip's ``data`` (the policy class, the spaces, the
+    schedules, ``policy_kwargs``), and one more under a new key, replaced by a live payload
+    (each creates its own file when unpickled): the zip imports as the clean one does, from
+    the readable attributes beside them, and no payload runs; SB3's own reading of that
+    ``data`` runs every one."""
+    planted = {}
+
+    def plant(d):
+        d["extra_object"] = {":type:": "<class 'object'>", ":serialized:": ""}
+        for key, entry in d.items():
+            if isinstance(entry, dict) and ":serialized:" in entry:
+                planted[key] = tmp_path / f"ran_{key}"
+                blob = pickle.dumps(_Payload(planted[key]))
+                entry[":serialized:"] = base64.b64encode(blob).decode()
+        return d
+
+    for name in ("ppo_relu_asym", "dqn"):
+        planted.clear()
+        evil = _rewrite(zips[name], tmp_path / f"evil_{name}.zip", data=plant)
+        assert {"policy_class", "observation_space", "action_space", "extra_object"} <= set(
+            planted)
+        if name == "ppo_relu_asym":  # its policy_kwargs (net_arch, ReLU) are serialized too
+            assert "policy_kwargs" in planted
+        got = jaxguard.load_policy(f"sb3:{evil}")
+        assert not any(m.exists() for m in planted.values())
+        clean = jaxguard.load_policy(f"sb3:{zips[name]}")
+        assert {k: v for k, v in got.config.items() if k != "source"} == {
+            k: v for k, v in clean.config.items() if k != "source"}
+        obs = np.random.default_rng(3).normal(size=(32, 5, 4)).astype(np.float32)
+        np.testing.assert_array_equal(np.asarray(got.logits(obs)), np.asarray(clean.logits(obs)))
+    # the payloads are live: SB3's own reading of the data unpickles (runs) every one
+    from stable_baselines3.common.save_util import json_to_data
+
+    with zipfile.ZipFile(evil) as z:
+        json_to_data(z.read("data").decode())
+    assert all(m.exists() for m in planted.values())
 
 
 def test_another_observation_or_version_is_refused(tmp_path, zips):
