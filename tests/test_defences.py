@@ -141,7 +141,8 @@ TINY = {"eps": (0.0, 0.05), "attacks": ("speed",), "episodes": 8, "train_samples
         "consistency_train": 16, "consistency_held_out": 8, "standardize_episodes": 8,
         "calibration_episodes": 19, "aware_steps": 5, "plain_steps": 5, "plain_restarts": 2,
         "convergence_eps": (0.05,), "convergence_lams": (1.0,), "convergence_episodes": 4,
-        "progress": False}
+        "progress": False,
+        "alpha": 0.25}  # guards that stop some of 8 drives (at 5 %, 19 drives' ρ stops none)
 
 
 @pytest.fixture(scope="module")
@@ -174,18 +175,25 @@ def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
         assert a == {**b, "attacker": a["attacker"]}
     # each cell is its run's drives as the cache holds them, episode by episode: the paper's
     # attacker's drives on the shipped policy serve both the unguarded row and the guarded one
-    # (that attacker ignores the guard); a drive crashes unless the row's guard stopped it
-    (paper_run,) = (cfg.out / "cache").glob("shipped_paper_*.npz")
-    recs, _ = files.load_records(paper_run)
-    for cond, rec in zip(cfg.conditions(), recs, strict=True):
-        bare, comb = (defences.at_eps(res["cells"], r, "paper", cond.attack, cond.eps)
-                      for r in ("none", "combined"))
-        crashed, stopped = rec["crashed"].astype(bool), rec["first_alarm_combined"] >= 0
-        assert bare["episodes"] == comb["episodes"] == len(crashed) == TINY["episodes"]
-        assert bare["crash_rate"] == bare["crash_rate_unguarded"] == crashed.mean()
-        assert comb["crash_rate_unguarded"] == crashed.mean() and bare["stop_rate"] == 0
-        assert comb["stop_rate"] == stopped.mean()
-        assert comb["crash_rate"] == (crashed & ~stopped).mean()
+    # (that attacker ignores the guard), each row's aware attacker has its own; a drive
+    # crashes unless the row's guard (none, or the combined one) stopped it
+    runs = {("none", "paper"): "paper", ("combined", "paper"): "paper",
+            ("none", "aware"): "aware_plain", ("combined", "aware"): "aware_combined"}
+    n_stopped = 0
+    for (row, att), run in runs.items():
+        (path,) = (cfg.out / "cache").glob(f"shipped_{run}_*.npz")
+        recs, _ = files.load_records(path)
+        for cond, rec in zip(cfg.conditions(), recs, strict=True):
+            c = defences.at_eps(res["cells"], row, att, cond.attack, cond.eps)
+            crashed = rec["crashed"].astype(bool)
+            stopped = (rec["first_alarm_combined"] >= 0 if row == "combined"
+                       else np.zeros(len(crashed), bool))
+            n_stopped += stopped.sum()
+            assert c["episodes"] == len(crashed) == TINY["episodes"], (row, att, cond)
+            assert c["crash_rate_unguarded"] == crashed.mean(), (row, att, cond)
+            assert c["stop_rate"] == stopped.mean(), (row, att, cond)
+            assert c["crash_rate"] == (crashed & ~stopped).mean(), (row, att, cond)
+    assert n_stopped > 0  # the guard did stop drives: the check above sees it
     # the figures draw those cells: per attacker, each row's crash rate against ε
     labels = {c["row"]: c["label"] for c in res["clean_cost"]}
     for ax, att in zip(figs["defences.png"].axes, ("paper", "aware"), strict=True):
