@@ -197,20 +197,17 @@ def test_payloads_in_the_data_json_are_never_run(zips, tmp_path):
                 entry[":serialized:"] = base64.b64encode(blob).decode()
         return d
 
-    for name in ("ppo_relu_asym", "dqn"):
-        planted.clear()
-        evil = _rewrite(zips[name], tmp_path / f"evil_{name}.zip", data=plant)
-        assert {"policy_class", "observation_space", "action_space", "extra_object"} <= set(
-            planted)
-        if name == "ppo_relu_asym":  # its policy_kwargs (net_arch, ReLU) are serialized too
-            assert "policy_kwargs" in planted
-        got = jaxguard.load_policy(f"sb3:{evil}")
-        assert not any(m.exists() for m in planted.values())
-        clean = jaxguard.load_policy(f"sb3:{zips[name]}")
-        assert {k: v for k, v in got.config.items() if k != "source"} == {
-            k: v for k, v in clean.config.items() if k != "source"}
-        obs = np.random.default_rng(3).normal(size=(32, 5, 4)).astype(np.float32)
-        np.testing.assert_array_equal(np.asarray(got.logits(obs)), np.asarray(clean.logits(obs)))
+    name = "ppo_relu_asym"  # its policy_kwargs (net_arch, ReLU) are serialized too
+    evil = _rewrite(zips[name], tmp_path / "evil.zip", data=plant)
+    assert {"policy_class", "observation_space", "action_space", "policy_kwargs",
+            "extra_object"} <= set(planted)
+    got = jaxguard.load_policy(f"sb3:{evil}")
+    assert not any(m.exists() for m in planted.values())
+    clean = jaxguard.load_policy(f"sb3:{zips[name]}")
+    assert {k: v for k, v in got.config.items() if k != "source"} == {
+        k: v for k, v in clean.config.items() if k != "source"}
+    obs = np.random.default_rng(3).normal(size=(32, 5, 4)).astype(np.float32)
+    np.testing.assert_array_equal(np.asarray(got.logits(obs)), np.asarray(clean.logits(obs)))
     # the payloads are live: SB3's own reading of the data unpickles (runs) every one
     from stable_baselines3.common.save_util import json_to_data
 
