@@ -4,8 +4,18 @@
 # local one; sb3: tests/test_sb3.py checks imported agents against SB3's own forward pass;
 # render: tests/test_render.py reads its MP4 back), lint with the repository's ruff config,
 # run the suite. (.ci/run calls exactly this.)
+#
+# The suite runs on JAXGUARD_TEST_PROCS processes (default 2, one per core of the reference
+# machine; 1 runs it in this process), a test file to a process so that its fixtures are
+# built once; every test has a time limit (pyproject.toml, pytest-timeout) and the slowest
+# are listed at the end. Extra arguments go to pytest (e.g. -m "not slow", -k NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 python -m pip install --quiet --disable-pip-version-check -e ".[dev,ray,sb3,render]"
 python -m ruff check .
-python -m pytest tests "$@"
+procs="${JAXGUARD_TEST_PROCS:-2}"
+parallel=()
+if [ "$procs" -gt 1 ]; then
+  parallel=(-n "$procs" --dist loadfile)
+fi
+python -m pytest tests "${parallel[@]}" --durations=15 "$@"
