@@ -13,7 +13,7 @@ import argparse
 import sys
 
 from jaxguard import cli, executors, files, seeds
-from jaxguard.studies import security
+from jaxguard.studies import pipeline, security
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -23,10 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    try:
+    with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
         cfg = cli.dataclass_from_args(security.SecurityConfig, args)
-    except ValueError as e:
-        parser.error(str(e))
     import jaxguard
 
     try:
@@ -42,7 +40,7 @@ def main(argv=None) -> int:
             files.check_writable(cfg.out)
         except OSError as e:
             parser.error(f"--out: {e}")
-        res = security.run(cfg, policy, cfg.out, log=security.stderr_log, executor=ex)
+        res = security.run(cfg, policy, cfg.out, log=pipeline.log, executor=ex)
     except seeds.SeedOverlap as e:  # raised before any work
         parser.error(str(e))
     finally:

@@ -14,7 +14,7 @@ import inspect
 import sys
 
 from jaxguard import cli, files, seeds, tables
-from jaxguard.studies import defences
+from jaxguard.studies import defences, pipeline
 
 QUICK = {"episodes": 32, "eps": (0.0, 0.02, 0.05, 0.2), "train_samples": 200,
          "standardize_episodes": 48, "calibration_episodes": 100, "plain_steps": 50,
@@ -38,12 +38,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     cli.apply_quick(parser, args, QUICK)
     argv_list = sys.argv[1:] if argv is None else list(argv)
-    try:
+    with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
         cfg = cli.dataclass_from_args(defences.DefencesConfig, args,
                                       extra={"command": "python -m experiments.defences "
                                              + " ".join(argv_list)})
-    except ValueError as e:
-        parser.error(str(e))
     try:
         policies = defences.load_policies(cfg)
     except (FileNotFoundError, ValueError, seeds.SeedOverlap) as e:

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from jaxguard import cli, files
-from jaxguard.studies import render
+from jaxguard.studies import pipeline, render
 
 DESCRIPTION = (
     "One seeded highway-env scene driven three times, one strip above the other: the clean "
@@ -27,11 +27,8 @@ def main(argv=None) -> int:
     parser.add_argument("--no-mp4", action="store_true",
                         help="write the GIF only (no imageio-ffmpeg needed)")
     args = parser.parse_args(argv)
-    try:
-        cfg = cli.dataclass_from_args(render.RenderConfig, args)
-        render.check(cfg)
-    except ValueError as e:
-        parser.error(str(e))
+    with pipeline.cli_errors(parser):  # a bad field: exit 2 naming its flag
+        cfg = render.validate(cli.dataclass_from_args(render.RenderConfig, args))
     if not args.no_mp4 and not render.can_write_mp4():
         parser.error('writing MP4 needs the extra: pip install -e ".[render]" (or pass '
                      "--no-mp4)")

@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 from jaxguard import attacks, cli, detectors, envs, executors, files, seeds
-from jaxguard.studies import sweep
+from jaxguard.studies import pipeline, sweep
 from jaxguard.studies.sweep import SweepConfig
 
 DESCRIPTION = (
@@ -62,7 +62,7 @@ QUICK = {"episodes": 40, "clean_episodes": 160, "train_samples": 60, "calibratio
 # run's scoring plan does not hang on its own detection results.
 DETECTOR_FLAGS = {"detectors": "all", "guard_detectors": "OCSVM,MCD,ABOD"}
 # --eps takes a word too: 'paper' is the paper's grid alone
-EPS_WORDS = {"paper": sweep.PAPER_EPS}
+EPS_WORDS = {"paper": pipeline.PAPER_EPS}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
     docs = cli.field_docs(SweepConfig)
     p.add_argument("--eps", type=eps_words, default=SweepConfig.eps, metavar="EPS,...|paper",
                    help=f"{docs['eps']}; comma-separated, or 'paper' (the paper's grid alone: "
-                   f"{','.join(f'{e:g}' for e in sweep.PAPER_EPS)}) (default: "
+                   f"{','.join(f'{e:g}' for e in pipeline.PAPER_EPS)}) (default: "
                    f"{','.join(f'{e:g}' for e in SweepConfig.eps)})")
     for name, default in DETECTOR_FLAGS.items():
         p.add_argument("--" + name.replace("_", "-"), default=default, metavar="NAME,...",
@@ -122,10 +122,8 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     lists = {n: detector_words(parser, n.replace("_", "-"), getattr(args, n))
              for n in DETECTOR_FLAGS}
     cfg = cli.dataclass_from_args(SweepConfig, args, **lists)
-    try:
+    with pipeline.cli_errors(parser):  # a bad field: exit 2 naming its flag
         sweep.validate(cfg)
-    except sweep.ConfigError as e:
-        parser.error(f"--{e.field.replace('_', '-')}{e.rest}")
     compare = None
     if args.compare is not None:
         try:

@@ -303,21 +303,3 @@ def nearest_profile(z: np.ndarray, target: np.ndarray, profiles: dict, fallback)
         d = ((z[rows, None, :] - bank[None]) ** 2).sum(-1)
         out[rows] = bank[np.argmin(d, 1)]
     return out
-
-
-def noise_like(key: jax.Array, obs, eps, kind: str = "gaussian"):
-    """Random sensor noise of ℓ2 norm exactly ε per row (then clipped to the box): Gaussian
-    direction, or uniform in the box directions ("uniform"), to tell 'detects attacks' from
-    'detects any change'."""
-    obs = jnp.asarray(obs, jnp.float32)
-    n = obs.shape[0]
-    flat = obs.reshape(n, -1)
-    if kind == "gaussian":
-        d = jax.random.normal(key, flat.shape)
-    elif kind == "uniform":
-        d = jax.random.uniform(key, flat.shape, minval=-1.0, maxval=1.0)
-    else:
-        raise ValueError(f"kind must be 'gaussian' or 'uniform', got {kind!r}")
-    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (n,))[:, None]
-    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12) * eps
-    return jnp.clip(flat + d, -1.0, 1.0).reshape(obs.shape)

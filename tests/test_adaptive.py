@@ -87,11 +87,9 @@ def test_score_fn_gradient_through_scaler(setup):
         jax.config.update("jax_enable_x64", False)
 
 
-def test_noise_norm_and_errors(setup):
+def test_bad_modes_are_refused(setup):
+    """(The same-norm noise control is jaxguard.studies.pipeline's: tests/test_pipeline.py.)"""
     pol, sfn, rho, _, x0, tgt = setup
-    xn = adaptive.noise_like(jax.random.PRNGKey(0), x0, 0.5)
-    d = np.linalg.norm(np.asarray(xn - x0).reshape(64, -1), axis=1)
-    assert np.all(d <= 0.5 + 1e-5) and np.median(d) > 0.4  # clipping can only shorten it
     with pytest.raises(ValueError, match="mode"):
         adaptive.adaptive_pgd(pol, sfn, x0, tgt, 1.0, rho=rho, mode="other")
     with pytest.raises(ValueError, match="z_ref"):

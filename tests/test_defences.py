@@ -115,13 +115,13 @@ def test_targets_are_judged_from_the_cells():
 
 @pytest.mark.parametrize("kw, needle", [
     ({"rows": ("none", "bogus")}, "unknown defence 'bogus'"),
-    ({"robust_guard": "knn"}, "--robust-guard must be one of"),
+    ({"robust_guard": "knn"}, "robust_guard must be one of"),
     ({"attacks": ("none",)}, "unknown attack 'none'"),
     ({"eps": (0.0,)}, "needs a budget > 0"),
     ({"eps": (-0.1, 0.1)}, "budgets >= 0"),
     ({"alpha": 0.05, "calibration_episodes": 10}, "needs at least 19"),
     ({"detector": "HBOS"}, "differentiable score"),
-    ({"episodes": 0}, "--episodes must be an integer >= 1"),
+    ({"episodes": 0}, "episodes must be an integer >= 1"),
     ({"noise_position_m": -1.0}, "position_m"),
 ])
 def test_bad_configs_are_refused_by_name(kw, needle):
@@ -244,15 +244,3 @@ def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run, 
                                              rows=("none", "combined", "robust_guard"),
                                              out=cfg.out), log=lambda line: None)
 
-
-def test_noise_control_has_the_budgets_norm_and_a_key_per_row():
-    obs = jnp.zeros((6, 5, 4)).at[:, :, 0].set(0.3)
-    eps = jnp.array([0.0, 0.01, 0.05, 0.1, 0.5, 1.0], jnp.float32)
-    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(6))
-    x = defences.noise_attack(None, obs, None, eps, keys)
-    d = np.linalg.norm(np.asarray(x - obs).reshape(6, -1), axis=1)
-    np.testing.assert_allclose(d, np.asarray(eps), rtol=1e-5, atol=1e-7)
-    # a row's noise is its key's alone
-    np.testing.assert_array_equal(np.asarray(defences.noise_attack(None, obs[2:3], None,
-                                                                   eps[2:3], keys[2:3])),
-                                  np.asarray(x[2:3]))

@@ -15,7 +15,7 @@ import jaxguard
 from jaxguard import calibration, campaign, detectors, guard, metrics
 from jaxguard.campaign import Condition
 from jaxguard.policy import Policy, init_params
-from jaxguard.studies import operating
+from jaxguard.studies import operating, pipeline
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +40,9 @@ def test_scores_are_the_detector_on_each_received_step(policy):
     length = np.array([40, 1, 13, 40, 2, 39, 5])
     seq[np.arange(40) >= length[:, None]] = np.nan
     fns = {"a": lambda z: z[:, 3] - z[:, 400], "b": lambda z: jnp.sum(z ** 2, axis=1)}
-    scorer = operating.make_scorer(policy, fns)
-    small = operating.score_trajectories(scorer, list(fns), seq, batch=16)  # many padded chunks
-    big = operating.score_trajectories(scorer, list(fns), seq, batch=1024)
+    scorer = pipeline.make_scorer(policy, fns)
+    small = pipeline.score_trajectories(scorer, list(fns), seq, batch=16)  # many padded chunks
+    big = pipeline.score_trajectories(scorer, list(fns), seq, batch=1024)
     real = np.arange(40) < length[:, None]
     for name, f in fns.items():
         want = np.asarray(f(policy.hidden(seq[real])))
@@ -51,7 +51,7 @@ def test_scores_are_the_detector_on_each_received_step(policy):
         np.testing.assert_allclose(small[name], big[name], rtol=1e-5, atol=1e-6)
         assert small[name].shape == (7, 40) and np.all(np.isnan(small[name][~real]))
     with pytest.raises(ValueError, match=r"obs_seq must have shape \(E, T, 5, 4\)"):
-        operating.score_trajectories(scorer, list(fns), seq[:, :, 0])
+        pipeline.score_trajectories(scorer, list(fns), seq[:, :, 0])
 
 
 # --------------------------------------------------------------------------- guarded rows
@@ -96,7 +96,7 @@ def test_sequential_modes_name_their_standardisation():
     modes = ("cusum", "window_mean", "cusum_moments", "window_mean_moments")
     rules, skipped = operating.guard_rules(calib, modes, (), (0.1,))
     assert not skipped and [r.rule for r in rules] == list(modes)
-    ref = calib[::operating.STANDARDIZE_EVERY]
+    ref = calib[::pipeline.STANDARDIZE_EVERY]
     ref = ref[~np.isnan(ref)]
     for r in rules:
         p = r.params
@@ -131,7 +131,7 @@ def test_guarded_rows_equal_a_direct_computation():
                and r["target"] == rule.target}
         stat = rule.params if rule.rule == "cusum" else None
         # the sequential rule's reference: every STANDARDIZE_EVERY-th calibration drive
-        ref = calib[::operating.STANDARDIZE_EVERY]
+        ref = calib[::pipeline.STANDARDIZE_EVERY]
         ref = ref[~np.isnan(ref)]
         clean_direct = direct_outcome(clean, clean_crashed, rule.threshold, stat, ref)
         for (attack, eps), r in sel.items():
@@ -222,13 +222,13 @@ def test_breaking_point_is_the_smallest_budget_over_half():
              "lane_change": dict(zip(grid, (0.05, 0.1, 0.3, 0.7, 0.6, 0.98))),
              "brake": dict(zip(grid, (0.05, 0.04, 0.1, 0.2, 0.3, 0.45)))}
     rows = crash_rows(rates)
+    extra = crash_rows({"lane_change": {0.1: 0.6}})[1:]
     for attack, by_eps in rates.items():  # an independent reading of the same rows
         over = [e for e in grid if by_eps[e] > 0.5]
-        got = operating.breaking_eps(rows, attack)
-        assert (got["eps"] if got else None) == (min(over) if over else None)
+        got = operating.breaking_point(attack, rows, extra, [], [])["eps50"]
+        assert got == (min(over) if over else None)
     # both 2·ε50 are in the grid: nothing more to run
     assert operating.extra_budgets(rows, list(rates), grid) == []
-    extra = crash_rows({"lane_change": {0.1: 0.6}})[1:]
     det = [{"detector": "KNN", "attack": a, "eps": e, "auc": 0.5 + e, "tpr_at_fpr": {"0.01": e}}
            for a in rates for e in grid[1:]]
     bp = operating.breaking_point("speed", rows, extra, det, [])
@@ -306,12 +306,12 @@ def test_closed_loop_guard_equals_the_shortcut_per_episode():
                                     keep_trajectory=True, keep_hidden=True)[0]
     fitted = detectors.fit_detectors(["PCA"], calib["z_sample"], 0)
     score_fn = guard.make_score_fn(*fitted["PCA"][:2])
-    scorer = operating.make_scorer(pol, {"PCA": score_fn})
-    calib_scores = operating.score_trajectories(scorer, ["PCA"], calib["obs_seq"])["PCA"]
+    scorer = pipeline.make_scorer(pol, {"PCA": score_fn})
+    calib_scores = pipeline.score_trajectories(scorer, ["PCA"], calib["obs_seq"])["PCA"]
     rule = calibration.per_episode(calib_scores, 0.3)
     rec = campaign.run_conditions(pol, [Condition("none", 0.0)], len(seeds) * per_slot,
                                   slots=len(seeds), seed=seeds[0], keep_trajectory=True)[0]
-    scores = operating.score_trajectories(scorer, ["PCA"], rec["obs_seq"])["PCA"]
+    scores = pipeline.score_trajectories(scorer, ["PCA"], rec["obs_seq"])["PCA"]
     first_alarm = calibration.first_alarm(scores, rule)
     _, shortcut = closed_loop_matches_shortcut(pol, score_fn, rule.threshold, seeds, per_slot,
                                                rec, first_alarm)

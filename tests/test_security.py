@@ -14,7 +14,7 @@ from helpers import clean_driving_states, cli_fails, plotted, record_figures
 import jaxguard
 from experiments import adaptive as adaptive_cli
 from jaxguard import adaptive, detectors, envs, guard, seeds
-from jaxguard.studies import security
+from jaxguard.studies import pipeline, security
 from jaxguard.studies.security import SecurityConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,9 +60,9 @@ def test_config_normalises_and_checks():
                           ).closed_loop_guards == ("PCA",)
     # the closed-loop guards need not be attacked when there is no closed loop
     SecurityConfig(detectors=("KNN",), closed_loop_detectors=("PCA",), closed_loop_episodes=0)
-    with pytest.raises(ValueError, match="--fpr must lie in"):
+    with pytest.raises(ValueError, match="fpr must lie in"):
         SecurityConfig(fpr=1.0)
-    with pytest.raises(ValueError, match="--rows must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="rows must be >= 1, got 0"):
         SecurityConfig(rows=0)
 
 
@@ -81,7 +81,7 @@ def test_defaults_are_the_fine_grid():
     budget; the help names the grid, and the docs give the flags that bring back the coarse
     grid of experiments/results/adaptive/, which do give back the earlier defaults."""
     cfg = SecurityConfig()
-    assert cfg.eps == security.FINE_EPS == (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
+    assert cfg.eps == pipeline.FINE_EPS == (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
     assert cfg.relative_step and cfg.step_size == 0.05
     assert cfg.closed_loop_eps == (0.02, 0.05, 0.1) and cfg.convergence_eps == (0.05, 1.0)
     assert all(e in cfg.eps for e in cfg.convergence_eps)
@@ -109,9 +109,9 @@ def test_eps50_is_the_first_budget_over_half():
     exceeds 50 % (strictly: 0.5 itself does not count, and a later dip does not matter), None
     with a note naming the grid's best where none does; the bare policy's row reads the plain
     attacker's target rate, and the long check its own rows."""
-    assert security.eps50([(0.0, 0.0), (0.01, 0.5), (0.02, 0.51), (0.05, 0.9)]) == (0.02, 0.51)
-    assert security.eps50([(0.1, 0.7), (0.05, 0.6), (0.0, 0.0)]) == (0.05, 0.6)  # any order
-    assert security.eps50([(0.0, 0.0), (1.0, 0.5)]) is None
+    assert pipeline.eps50([(0.0, 0.0), (0.01, 0.5), (0.02, 0.51), (0.05, 0.9)])[:2] == (0.02, 0.51)
+    assert pipeline.eps50([(0.1, 0.7), (0.05, 0.6), (0.0, 0.0)])[:2] == (0.05, 0.6)  # any order
+    assert pipeline.eps50([(0.0, 0.0), (1.0, 0.5)]).eps is None
     grid = (0.0, 0.01, 0.02, 0.05)
     curves = [_curve("KNN", "plain", e, s, t) for e, s, t in
               zip(grid, (0, 0.1, 0.2, 0.3), (0, 0.4, 0.8, 1.0))]

@@ -11,8 +11,9 @@ from experiments import evaluate as evaluate_cli
 from experiments import sweep as sweep_cli
 from jaxguard import calibration, cli, detectors, files, guard, seeds
 from jaxguard.policy import SHIPPED_POLICY
-from jaxguard.studies import operating, sweep
-from jaxguard.studies.sweep import ConfigError, SweepConfig
+from jaxguard.studies import pipeline, sweep
+from jaxguard.studies.pipeline import ConfigError
+from jaxguard.studies.sweep import SweepConfig
 from tests.helpers import plotted, record_figures
 
 # --------------------------------------------------------------------------- the config
@@ -56,12 +57,12 @@ def test_the_budget_grids():
     """The default grid is the paper's plus the small budgets where the agent breaks; ``--eps
     paper`` is the paper's alone; ``--quick`` keeps a grid with budgets below 0.5."""
     parser = sweep_cli.build_parser()
-    assert parser.parse_args([]).eps == SweepConfig.eps == sweep.DEFAULT_EPS == (
+    assert parser.parse_args([]).eps == SweepConfig.eps == pipeline.DEFAULT_EPS == (
         0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
-    assert parser.parse_args(["--eps", "paper"]).eps == sweep.PAPER_EPS == (
+    assert parser.parse_args(["--eps", "paper"]).eps == pipeline.PAPER_EPS == (
         0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
     assert parser.parse_args(["--eps", "0,0.05"]).eps == (0.0, 0.05)
-    assert set(sweep.PAPER_EPS) < set(sweep.DEFAULT_EPS)
+    assert set(pipeline.PAPER_EPS) < set(pipeline.DEFAULT_EPS)
     quick = sweep_cli.QUICK["eps"]
     assert min(e for e in quick if e > 0) < 0.5 and {0.5, 3.0} <= set(quick)
     assert "paper" in parser.format_help()
@@ -271,10 +272,10 @@ def test_small_run(tmp_path, monkeypatch):
     # episodes and score the cached trajectories again), their cost is measured on the
     # evaluated clean drives, and each row's outcome is a direct per-episode computation.
     knn = detectors.fit_detectors(["KNN"], fit["z_sample"], 0)
-    scorer = operating.make_scorer(jaxguard.load_policy(), {
+    scorer = pipeline.make_scorer(jaxguard.load_policy(), {
         "KNN": guard.make_score_fn(*knn["KNN"][:2])})
-    s_cal = operating.score_trajectories(scorer, ["KNN"], cal["obs_seq"])["KNN"]
-    s_clean = operating.score_trajectories(scorer, ["KNN"], clean["obs_seq"])["KNN"]
+    s_cal = pipeline.score_trajectories(scorer, ["KNN"], cal["obs_seq"])["KNN"]
+    s_clean = pipeline.score_trajectories(scorer, ["KNN"], clean["obs_seq"])["KNN"]
     g = [r for r in res["guarded"] if r["detector"] == "KNN"]
     # 30 calibration drives: too few for a per-step 0.1 % or a per-episode 1 %
     assert {(r["calibration"], r["target"]) for r in g} == {
@@ -306,7 +307,7 @@ def test_small_run(tmp_path, monkeypatch):
         assert c["crash_rate"] == pytest.approx((clean["crashed"] & ~stopped).mean())
         for r in sel:  # every attacked cell, episode by episode
             rec = clean if r["eps"] == 0 else groups[r["attack"]][[1.0, 3.0].index(r["eps"])]
-            s_cell = operating.score_trajectories(scorer, ["KNN"], rec["obs_seq"])["KNN"]
+            s_cell = pipeline.score_trajectories(scorer, ["KNN"], rec["obs_seq"])["KNN"]
             first = np.array([next((t for t, x in enumerate(row) if x > c["rho"]), -1)
                               for row in s_cell])
             assert r["stop_rate"] == pytest.approx(np.mean(first >= 0))

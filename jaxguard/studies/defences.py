@@ -32,7 +32,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
@@ -40,7 +39,6 @@ from pathlib import Path
 from typing import Any, NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import (
@@ -59,10 +57,8 @@ from jaxguard import (
 )
 from jaxguard import noise as noise_lib
 from jaxguard.policy import Policy, policy_file
-from jaxguard.studies import operating
-
-FINE_GRID = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
-"""The fine grid of the operating points: the shipped agent breaks between 0.01 and 0.05."""
+from jaxguard.studies import pipeline
+from jaxguard.studies.pipeline import ConfigError
 
 GUARDS = ("ocsvm", "consistency", "combined")
 """The guards a row may carry: the hidden-state detector (``"ocsvm"``: the paper's OCSVM by
@@ -109,7 +105,7 @@ class DefencesConfig:
     results.json, REPORT.md, defences.png and clean_cost.png to --out; finished runs are
     cached in OUT/cache (a killed run resumes)."""
 
-    eps: tuple[float, ...] = FINE_GRID
+    eps: tuple[float, ...] = pipeline.FINE_EPS
     """l2 budgets (the fine grid; 0 is the clean drive)"""
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """target schedules (jaxguard.attacks.ATTACKS)"""
@@ -181,7 +177,7 @@ class DefencesConfig:
         for name in ("attacks", "rows"):
             object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
         object.__setattr__(self, "out", Path(self.out))
-        check(self)
+        validate(self)
 
     @property
     def sensor_noise(self) -> noise_lib.SensorNoise | None:
@@ -233,54 +229,60 @@ class DefencesConfig:
         return d
 
 
-def check(cfg: DefencesConfig) -> None:
-    """Every bad value, named with what is allowed (ValueError), before any work."""
-    def need(ok: bool, msg: str) -> None:
-        if not ok:
-            raise ValueError(msg)
-
-    need(len(cfg.eps) > 0 and all(math.isfinite(e) and e >= 0 for e in cfg.eps),
-         f"--eps must be budgets >= 0, got {cfg.eps}")
-    need(any(e > 0 for e in cfg.eps), f"--eps needs a budget > 0, got {cfg.eps}")
-    need(len(cfg.attacks) > 0, "--attacks must name at least one attack")
+def validate(cfg: DefencesConfig) -> DefencesConfig:
+    """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
+    naming the first bad field, its value and what is allowed (raised before any work: the
+    config calls it on construction)."""
+    if not (len(cfg.eps) > 0 and all(math.isfinite(e) and e >= 0 for e in cfg.eps)):
+        raise ConfigError("eps", f" must be budgets >= 0, got {cfg.eps}")
+    if not any(e > 0 for e in cfg.eps):
+        raise ConfigError("eps", f" needs a budget > 0, got {cfg.eps}")
+    if not cfg.attacks:
+        raise ConfigError("attacks", " must name at least one attack")
     for a in cfg.attacks:
-        need(a in attacks.ATTACKS and a != "none",
-             f"--attacks: unknown attack {a!r}: expected from "
-             f"{', '.join(x for x in attacks.ATTACKS if x != 'none')}")
-    need(len(cfg.rows) > 0, "--rows must name at least one defence")
+        if a not in attacks.ATTACKS or a == "none":
+            raise ConfigError("attacks", f": unknown attack {a!r}: expected from "
+                              f"{', '.join(x for x in attacks.ATTACKS if x != 'none')}")
+    if not cfg.rows:
+        raise ConfigError("rows", " must name at least one defence")
     for r in cfg.rows:
-        need(r in ROWS, f"--rows: unknown defence {r!r}: expected from {', '.join(ROWS)}")
-    need(cfg.robust_guard in GUARDS,
-         f"--robust-guard must be one of {', '.join(GUARDS)}, got {cfg.robust_guard!r}")
-    need(cfg.detector in detectors.DIFFERENTIABLE,
-         f"--detector must have a differentiable score (the aware attacker needs one): one of "
-         f"{', '.join(detectors.DIFFERENTIABLE)}, got {cfg.detector!r}")
+        if r not in ROWS:
+            raise ConfigError("rows", f": unknown defence {r!r}: expected from {', '.join(ROWS)}")
+    if cfg.robust_guard not in GUARDS:
+        raise ConfigError("robust_guard", f" must be one of {', '.join(GUARDS)}, got "
+                          f"{cfg.robust_guard!r}")
+    if cfg.detector not in detectors.DIFFERENTIABLE:
+        raise ConfigError("detector", " must have a differentiable score (the aware attacker "
+                          f"needs one): one of {', '.join(detectors.DIFFERENTIABLE)}, got "
+                          f"{cfg.detector!r}")
     for name in ("episodes", "train_samples", "consistency_train", "consistency_held_out",
                  "standardize_episodes", "aware_steps", "plain_steps", "plain_restarts",
                  "convergence_episodes"):
         v = getattr(cfg, name)
-        need(isinstance(v, int) and v >= 1,
-             f"--{name.replace('_', '-')} must be an integer >= 1, got {v!r}")
-    need(0 < cfg.alpha < 1, f"--alpha must lie in (0, 1), got {cfg.alpha}")
+        if not (isinstance(v, int) and v >= 1):
+            raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
+    if not 0 < cfg.alpha < 1:
+        raise ConfigError("alpha", f" must lie in (0, 1), got {cfg.alpha}")
     need_cal = calibration.episodes_needed(cfg.alpha)
-    need(cfg.calibration_episodes >= need_cal,
-         f"--calibration-episodes {cfg.calibration_episodes} is too few for --alpha "
-         f"{cfg.alpha:g}: a per-episode rule needs at least {need_cal}")
+    if cfg.calibration_episodes < need_cal:
+        raise ConfigError("calibration_episodes", f" {cfg.calibration_episodes} is too few for "
+                          f"--alpha {cfg.alpha:g}: a per-episode rule needs at least {need_cal}")
     for name in ("lam_consistency", "lam_detector", "aware_step_size", "plain_step_size"):
         v = getattr(cfg, name)
-        need(math.isfinite(v) and v > 0, f"--{name.replace('_', '-')} must be > 0, got {v}")
-    need(all(math.isfinite(e) and e > 0 for e in cfg.convergence_eps),
-         f"--convergence-eps must be budgets > 0, got {cfg.convergence_eps}")
-    need(all(math.isfinite(v) and v >= 0 for v in cfg.convergence_lams),
-         f"--convergence-lams must be >= 0, got {cfg.convergence_lams}")
-    noise_lib.SensorNoise(cfg.noise_position_m, cfg.noise_speed_ms)  # its own ValueError
-    need(0 <= cfg.seed <= seeds.max_seed("evaluation"),
-         f"--seed must lie in [0, {seeds.max_seed('evaluation')}], got {cfg.seed}")
-
-
-def seed_streams(cfg: DefencesConfig) -> dict[str, seeds.SeedRange]:
-    return {name: seeds.stream_range(name, cfg.seed)
-            for name in ("detector_fit", "calibration", "evaluation")}
+        if not (math.isfinite(v) and v > 0):
+            raise ConfigError(name, f" must be > 0, got {v}")
+    if not all(math.isfinite(e) and e > 0 for e in cfg.convergence_eps):
+        raise ConfigError("convergence_eps", f" must be budgets > 0, got {cfg.convergence_eps}")
+    if not all(math.isfinite(v) and v >= 0 for v in cfg.convergence_lams):
+        raise ConfigError("convergence_lams", f" must be >= 0, got {cfg.convergence_lams}")
+    for name in ("noise_position_m", "noise_speed_ms"):  # jaxguard.noise.SensorNoise's sizes
+        v = getattr(cfg, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+            raise ConfigError(name, f" must be a finite number >= 0, got {v!r}")
+    if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
+        raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
+                          f"{cfg.seed}")
+    return cfg
 
 
 # --------------------------------------------------------------------------- the guards
@@ -302,7 +304,7 @@ class Guards:
     def parts(self, rec: dict) -> dict[str, np.ndarray]:
         """``{"ocsvm", "consistency": (E, T)}``: the two component scores of recorded drives
         (``obs_seq``, ``action_seq``), NaN after each end."""
-        d = operating.score_trajectories(self.scorer, ["d"], rec["obs_seq"])["d"]
+        d = pipeline.score_trajectories(self.scorer, ["d"], rec["obs_seq"])["d"]
         return {"ocsvm": d.astype(np.float64),
                 "consistency": self.consistency.score_trajectory(rec["obs_seq"],
                                                                  rec["action_seq"])}
@@ -315,7 +317,6 @@ class Guards:
         return s
 
 
-CLEAN = [campaign.Condition("none", 0.0)]
 KEEP = {"keep_trajectory": True, "keep_actions": True}
 
 
@@ -324,16 +325,13 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     noise = cfg.sensor_noise
     n_fit = max(cfg.train_samples, cfg.consistency_train + cfg.consistency_held_out)
     n_all = n_fit + cfg.standardize_episodes
-    fit = campaign.run_conditions(policy, CLEAN, n_all, seed=seeds.stream_start(
-        "detector_fit", cfg.seed), keep_hidden=True, sensor_noise=noise, **KEEP)[0]
-    cal = campaign.run_conditions(policy, CLEAN, cfg.calibration_episodes, seed=seeds.
-                                  stream_start("calibration", cfg.seed), sensor_noise=noise,
-                                  **KEEP)[0]
-    fitted = detectors.fit_detectors([cfg.detector], fit["z_sample"][:cfg.train_samples],
-                                     seed=cfg.seed)
-    scaler, det, _ = fitted[cfg.detector]
-    fn = guard.make_score_fn(scaler, det)
-    scorer = operating.make_scorer(policy, {"d": fn})
+    (fit,) = pipeline.run_call(policy, pipeline.clean_call(
+        "detector_fit", n_all, cfg.seed, keep_hidden=True, sensor_noise=noise, **KEEP))
+    (cal,) = pipeline.run_call(policy, pipeline.clean_call(
+        "calibration", cfg.calibration_episodes, cfg.seed, sensor_noise=noise, **KEEP))
+    fn = pipeline.fit_detectors([cfg.detector], fit["z_sample"][:cfg.train_samples],
+                                cfg.seed)[cfg.detector].score_fn
+    scorer = pipeline.make_scorer(policy, {"d": fn})
     c, h = cfg.consistency_train, cfg.consistency_held_out
     o, a = fit["obs_seq"], fit["action_seq"]
     cg = consistency.fit_guard(jax.random.PRNGKey(cfg.seed), (o[:c], a[:c]),
@@ -345,7 +343,7 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     g = Guards(fn, 1.0, cg, consistency.standardizations(s_std), {}, scorer)
     s_cal = g.scores(cal)
     sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
-    rules = {k: calibration.per_episode(s_cal[k], cfg.alpha) for k in GUARDS}
+    rules = {k: pipeline.calibrate(s_cal[k], "per_episode", cfg.alpha) for k in GUARDS}
     g = Guards(fn, sigma, cg, g.standardize, rules, scorer)
     info = {k: {"rho": r.threshold, "calibration_drives": r.samples} for k, r in rules.items()}
     info["detector_sigma"] = sigma
@@ -405,18 +403,6 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
              + ("+detector" if term is not None else ""), "lam": lam_c,
              "lam_detector": cfg.lam_detector if term is not None else None,
              **asdict(pgd)})
-
-
-def noise_attack(model, obs, target, eps, keys):
-    """The control (an :data:`jaxguard.attacks.AttackFn` that ignores the model and the
-    target): Gaussian noise of ℓ2 norm exactly ε on each row, then clipped to the box, drawn
-    from the row's key. A guard that stops these drives as often as attacked ones detects any
-    change, not attacks (the security study's noise rows, in closed loop)."""
-    d = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 3), obs.shape[1:],
-                                             obs.dtype))(keys)
-    flat = d.reshape(obs.shape[0], -1)
-    flat = flat / jnp.maximum(attacks.row_norm(flat), 1e-12) * eps[:, None]
-    return jnp.clip(obs + flat.reshape(obs.shape), -1.0, 1.0)
 
 
 # --------------------------------------------------------------------------- one run
@@ -510,11 +496,9 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
                               and c["attack"] == a), key=lambda c: c["eps"])
                 if not sel:
                     continue
-                over = [c for c in sel if c["crash_rate"] > 0.5]
-                out.append({"row": r, "attacker": att, "attack": a,
-                            "eps50": over[0]["eps"] if over else None,
-                            "crash_rate": over[0]["crash_rate"] if over else None,
-                            "max_eps": sel[-1]["eps"]})
+                hit = pipeline.eps50([(c["eps"], c["crash_rate"]) for c in sel])
+                out.append({"row": r, "attacker": att, "attack": a, "eps50": hit.eps,
+                            "crash_rate": hit.rate, "max_eps": hit.max_eps})
     return out
 
 
@@ -585,10 +569,6 @@ def targets(res: dict) -> list[dict]:
 # --------------------------------------------------------------------------- the study
 
 
-def stderr_log(line: str) -> None:
-    print(line, file=sys.stderr, flush=True)
-
-
 def load_policies(cfg: DefencesConfig) -> dict[str, Policy]:
     """The policies of the rows, by name; each checked against the study's seed streams."""
     import jaxguard
@@ -596,14 +576,14 @@ def load_policies(cfg: DefencesConfig) -> dict[str, Policy]:
     out = {}
     for name in cfg.policies:
         pol = jaxguard.load_policy(name)
-        seeds.check_policy(pol.config, seed_streams(cfg), allow=cfg.allow_seed_overlap,
-                           log=stderr_log)
+        seeds.check_policy(pol.config, pipeline.seed_streams(cfg.seed),
+                           allow=cfg.allow_seed_overlap, log=pipeline.log)
         out[name] = pol
     return out
 
 
 def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
-        log=stderr_log, write: bool = True) -> dict[str, Any]:
+        log: pipeline.Log = pipeline.log, write: bool = True) -> dict[str, Any]:
     """The whole comparison as the results dict (``cells``, ``clean_cost``, ``eps50``,
     ``targets``, ``convergence``, ``guards``, ``meta``); with ``write`` its files in
     ``cfg.out`` (:func:`write_outputs`). ``policies``: ``{"shipped": ..., "robust": ...}``
@@ -649,7 +629,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         t1 = time.time()
         noise_outs = cache.get(f"{pname}_noise", {"attacker": "gaussian_noise"},
                                lambda pol=pol, g=g, nc=noise_conds: run_attacker(
-                                   pol, g, cfg, nc, cfg.episodes, noise_attack, False))
+                                   pol, g, cfg, nc, cfg.episodes, pipeline.noise_attack,
+                                   False))
         log(f"{pname} / noise: {time.time() - t1:.0f} s")
         for r in rows:
             for c, o in zip(noise_conds, noise_outs, strict=True):
@@ -675,7 +656,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
                    "policies": {k: {"sha256": files.sha256(policy_file(k))}
                                 for k in cfg.policies},
-                   "seeds": {k: [v.first, v.last] for k, v in seed_streams(cfg).items()},
+                   "seeds": {k: [v.first, v.last]
+                             for k, v in pipeline.seed_streams(cfg.seed).items()},
                    "sensor_noise": None if cfg.sensor_noise is None
                    else cfg.sensor_noise.as_dict(),
                    "versions": files.versions(), **cfg.extra}

@@ -21,7 +21,8 @@ from jaxguard import detectors, figures, files, tables
 
 FPRS = (0.01, 0.05, 0.1)
 
-# ``{name: (scaler, fitted detector, fit seconds)}``, as ``detectors.fit_detectors`` returns
+# ``{name: (scaler, fitted detector, ...)}``, as ``detectors.fit_detectors`` or
+# ``pipeline.fit_detectors`` return
 Fitted = dict[str, tuple]
 
 
@@ -38,7 +39,7 @@ def split_clean(z_clean: np.ndarray, n_train: int = 500,
 
 def score(fitted: Fitted, name: str, z: np.ndarray) -> np.ndarray:
     """Detector ``name``'s anomaly scores ``(n,)`` of the hidden states ``z: (n, 2H)``."""
-    scaler, det, _ = fitted[name]
+    scaler, det = fitted[name][:2]
     return np.asarray(det.decision_function(scaler.transform(z)), np.float64)
 
 

@@ -5,18 +5,17 @@ end); detectors and guards are offline analysis of those trajectories (``docs/pr
 guard shortcut': a guarded episode is the unguarded one cut at its first alarm). This module turns
 them into the sweep's operating points:
 
-* :func:`score_trajectories`: every real step's z1 ‖ z2 (``policy.hidden``), scored by each
-  detector (``jaxguard.guard.make_score_fn``), in large fixed-size batches: ``scores (E, 40)``,
-  NaN-padded like the trajectories;
 * :func:`guard_rules`: each guard's thresholds, calibrated on held-out clean calibration drives
-  (``jaxguard.calibration``): ``per_step`` at per-step rates, ``per_episode`` (split-conformal on
-  the drives' maxima) and a sequential statistic at chances α of stopping a clean drive;
+  (their every real step scored by :func:`jaxguard.studies.pipeline.score_trajectories`, each
+  rule set by :func:`jaxguard.studies.pipeline.calibrator`): ``per_step`` at per-step rates,
+  ``per_episode`` (split-conformal on the drives' maxima) and a sequential statistic at chances
+  α of stopping a clean drive;
 * :func:`guarded_rows`: for every rule and every cell (the clean agent, each attack × ε), the crash
   rate with the guard, its stop rate, steps to the first alarm, the flagged share of steps, and its
   cost measured on the EVALUATED clean drives (never the calibration ones): the realised per-step
   false-alarm rate and the clean stop rate with its interval;
-* :func:`breaking_point`: per attack, ε50, the smallest budget of the grid whose crash rate
-  exceeds 50 %, and 2·ε50;
+* :func:`breaking_point`: per attack, ε50 (:func:`jaxguard.studies.pipeline.eps50`: the
+  smallest budget of the grid whose crash rate exceeds 50 %), and 2·ε50;
 * :func:`operating_curves`: per detector, the clean stop rate against the crash rate with the guard
   as the per-episode α sweeps (:data:`CURVE_ALPHAS`), pooled over the attacks and per attack.
 """
@@ -24,78 +23,18 @@ them into the sweep's operating points:
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import calibration, guard, metrics
-
-SEQUENTIAL = {
-    "cusum": (calibration.cusum, calibration.rank_standardization),
-    "window_mean": (calibration.window_mean, calibration.rank_standardization),
-    "cusum_moments": (calibration.cusum, calibration.standardization),
-    "window_mean_moments": (calibration.window_mean, calibration.standardization),
-}
-"""The sequential calibration modes: (statistic, standardisation). Ranks by default (they work
-for every detector; see :data:`STANDARDIZE_EVERY`); ``*_moments`` standardise by μ and σ, which
-lets one step far beyond the clean range decide alone but never fires on a score whose ceiling
-lies within the drift of its clean mean."""
-CALIBRATIONS = ("per_step", "per_episode", *SEQUENTIAL)
+from jaxguard.studies import pipeline
 
 CURVE_ALPHAS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 """The per-episode α values of the operating curves: 0.5 % to 50 % of clean drives stopped
 (the guard's α values among them)."""
 
-STANDARDIZE_EVERY = 4
-"""A sequential statistic standardises scores by the ranks of every 4th calibration drive's
-steps (``jaxguard.calibration.rank_standardization``) and is calibrated on the others: a
-standardisation fitted on the calibration drives themselves would treat them slightly unlike a
-new drive (``jaxguard.calibration.sequential``). Ranks, not μ and σ: a score with a ceiling
-close above its clean mean (ABOD's) never makes a moment-standardised CUSUM rise."""
-
 Cell = tuple[str, float]  # (attack, eps); ("none", 0.0) is the clean agent
-
-
-# --------------------------------------------------------------------------- scoring
-
-
-def make_scorer(policy, score_fns: Mapping[str, guard.ScoreFn]) -> Callable:
-    """A jitted ``x (B, 5, 4) -> scores (B, n_detectors)``: the agent's hidden state of each
-    received observation, scored by every detector of ``score_fns`` (in its order)."""
-    fns = list(score_fns.values())
-
-    @jax.jit
-    def scorer(x):
-        z = policy.hidden(x)
-        return jnp.stack([f(z) for f in fns], axis=1)
-
-    return scorer
-
-
-def score_trajectories(scorer: Callable, names: Sequence[str], obs_seq: np.ndarray,
-                       batch: int = 1024) -> dict[str, np.ndarray]:
-    """``{name: scores (E, T)}`` of received trajectories ``obs_seq (E, T, 5, 4)`` (NaN after each
-    episode's end, where the scores are NaN too). Real steps are scored in batches of ``batch``
-    rows (the last one padded), so the scorer compiles once whatever E."""
-    obs_seq = np.asarray(obs_seq, np.float32)
-    if obs_seq.ndim != 4 or obs_seq.shape[2:] != (5, 4):
-        raise ValueError(f"obs_seq must have shape (E, T, 5, 4), got {obs_seq.shape}")
-    real = ~np.isnan(obs_seq).any(axis=(2, 3))
-    x = obs_seq[real]
-    out = np.empty((len(x), len(names)), np.float32)
-    for i in range(0, len(x), batch):
-        chunk = x[i:i + batch]
-        pad = np.zeros((batch, *x.shape[1:]), np.float32)
-        pad[:len(chunk)] = chunk
-        out[i:i + len(chunk)] = np.asarray(scorer(pad))[:len(chunk)]
-    scores = {}
-    for j, name in enumerate(names):
-        s = np.full(real.shape, np.nan, np.float32)
-        s[real] = out[:, j]
-        scores[name] = s
-    return scores
 
 
 # --------------------------------------------------------------------------- calibration
@@ -110,25 +49,15 @@ def guard_rules(calib_scores: np.ndarray, calibrations: Sequence[str],
     skipped)``: a rule whose calibration set is too small for its rate (``per_step`` needs
     10/fpr steps, ``per_episode`` (1 − α)/α drives) is left out, with the reason in ``skipped``
     (``{calibration, target, reason}``), rather than reported at a rate it cannot have."""
-    todo = []  # (mode, target, calibrate, its arguments)
-    for mode in calibrations:
-        if mode == "per_step":
-            todo += [(mode, f, calibration.per_step, (calib_scores, f)) for f in fprs]
-        elif mode == "per_episode":
-            todo += [(mode, a, calibration.per_episode, (calib_scores, a)) for a in alphas]
-        elif mode in SEQUENTIAL:
-            statistic, standardize = SEQUENTIAL[mode]
-            std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
-            stat = statistic(standardize(calib_scores[std]))._replace(name=mode)
-            todo += [(mode, a, calibration.sequential, (stat, calib_scores[~std], a))
-                     for a in alphas]
-        else:
-            raise ValueError(f"unknown calibration {mode!r}: expected one of "
-                             f"{', '.join(CALIBRATIONS)}")
+    # every rule's calibrator first (a sequential statistic standardised once per mode), so
+    # that an unknown mode is refused before any rule is set
+    at = {mode: pipeline.calibrator(calib_scores, mode) for mode in calibrations}
+    todo = [(mode, t, at[mode]) for mode in calibrations
+            for t in (fprs if mode == "per_step" else alphas)]
     rules, skipped = [], []
-    for mode, target, calibrate, args in todo:
+    for mode, target, calibrate in todo:
         try:
-            rules.append(calibrate(*args))
+            rules.append(calibrate(target))
         except ValueError as e:
             skipped.append({"calibration": mode, "target": float(target), "reason": str(e)})
     return rules, skipped
@@ -218,11 +147,12 @@ def guarded_rows(detector: str, rules: Sequence[calibration.Calibration],
 # --------------------------------------------------------------------------- breaking point
 
 
-def breaking_eps(crash_rows: Sequence[dict], attack: str) -> dict | None:
-    """The crash row of ``attack`` at its breaking point ε50, the smallest budget of the grid
-    whose crash rate exceeds 50 %; None if none does."""
-    over = [r for r in crash_rows if r["attack"] == attack and r["rate"] > 0.5]
-    return min(over, key=lambda r: r["eps"]) if over else None
+def _eps50(crash_rows: Sequence[dict], attack: str) -> tuple[pipeline.Eps50, list[dict]]:
+    """ε50 of ``attack`` on its crash rows (the ε = 0 cell included: a policy that crashes
+    clean breaks at 0), and those rows."""
+    rows = [r for r in crash_rows if r["attack"] == attack]
+    return pipeline.eps50([(r["eps"], r["rate"]) for r in rows],
+                          over="crashes more than 50 % of drives"), rows
 
 
 def in_grid(eps: float, grid: Sequence[float]) -> bool:
@@ -235,9 +165,9 @@ def extra_budgets(crash_rows: Sequence[dict], attacks: Sequence[str],
     conditions the breaking-point stage runs."""
     out = []
     for a in attacks:
-        row = breaking_eps(crash_rows, a)
-        if row is not None and not in_grid(2 * row["eps"], grid):
-            out.append((a, 2 * row["eps"]))
+        e50, _ = _eps50(crash_rows, a)
+        if e50.eps is not None and not in_grid(2 * e50.eps, grid):
+            out.append((a, 2 * e50.eps))
     return out
 
 
@@ -249,14 +179,12 @@ def breaking_point(attack: str, crash_rows: Sequence[dict], extra_rows: Sequence
     TPR (``detection``) and each guard's crash rate, stop rate and clean cost (``guarded``).
     Without a budget that crashes more than half the drives, ``eps50`` is None and ``note``
     says so."""
-    row = breaking_eps(crash_rows, attack)
-    if row is None:
-        top = max((r for r in crash_rows if r["attack"] == attack), key=lambda r: r["rate"])
+    found, rows = _eps50(crash_rows, attack)
+    if found.eps is None:
         return {"attack": attack, "eps50": None, "crash_rate": None, "ci95": None,
                 "episodes": None, "eps50_x2": None, "crash_rate_x2": None, "ci95_x2": None,
-                "x2_in_grid": None, "detection": [], "guarded": [],
-                "note": (f"no budget of the grid crashes more than 50 % of drives (the most: "
-                         f"{100 * top['rate']:.1f} % at eps = {top['eps']:g})")}
+                "x2_in_grid": None, "detection": [], "guarded": [], "note": found.note}
+    row = rows[found.index]
     e50, e2 = row["eps"], 2 * row["eps"]
     grid = [r["eps"] for r in crash_rows if r["attack"] == attack]
     x2 = next(r for r in (*crash_rows, *extra_rows)
@@ -299,7 +227,7 @@ def operating_curves(detector: str, calib_scores: np.ndarray, clean_scores: np.n
     rows = []
     for a in alphas:
         try:
-            rule = calibration.per_episode(calib_scores, a)
+            rule = pipeline.calibrate(calib_scores, "per_episode", a)
         except ValueError:
             continue
         fa_clean, _ = _alarms(clean_scores, rule)

@@ -33,9 +33,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, calibration, campaign, detectors, envs, files, guard, seeds
+from jaxguard import attacks, calibration, detectors, envs, files, guard, seeds
 from jaxguard.policy import Policy, flatten_obs
-from jaxguard.studies import operating
+from jaxguard.studies import pipeline
+from jaxguard.studies.pipeline import ConfigError
 
 STRIPS = ("clean", "attacked", "guarded")
 RED, WHITE, BLACK, GREY = (220, 30, 30), (255, 255, 255), (0, 0, 0), (235, 235, 235)
@@ -78,28 +79,38 @@ class RenderConfig:
     """width of the GIF in pixels (the MP4 keeps the simulator's 600)"""
 
 
-def check(cfg: RenderConfig) -> None:
-    """ValueError naming the field, before any work."""
-    attacks.check_attack(cfg.attack)
+def validate(cfg: RenderConfig) -> RenderConfig:
+    """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
+    naming the first bad field, its value and what is allowed (before any work)."""
+    try:
+        attacks.check_attack(cfg.attack)
+    except ValueError as e:
+        raise ConfigError("attack", f": {e}") from None
     if cfg.attack == "none":
-        raise ValueError("--attack must be an attack schedule (brake, speed, lane_change), got "
-                         "'none'")
+        raise ConfigError("attack", " must be an attack schedule (brake, speed, lane_change), "
+                          "got 'none'")
     if not math.isfinite(cfg.eps) or cfg.eps <= 0:
-        raise ValueError(f"--eps must be finite and > 0, got {cfg.eps}")
+        raise ConfigError("eps", f" must be finite and > 0, got {cfg.eps}")
     if not 0 <= cfg.scene < seeds.WIDTH:
-        raise ValueError(f"--scene must lie in [0, {seeds.WIDTH}), got {cfg.scene}")
-    detectors.check_names([cfg.detector])
+        raise ConfigError("scene", f" must lie in [0, {seeds.WIDTH}), got {cfg.scene}")
+    try:
+        detectors.check_names([cfg.detector])
+    except ValueError as e:
+        raise ConfigError("detector", f": {e}") from None
     if not 0 < cfg.alpha < 1:
-        raise ValueError(f"--alpha must lie in (0, 1), got {cfg.alpha}")
+        raise ConfigError("alpha", f" must lie in (0, 1), got {cfg.alpha}")
     need = calibration.episodes_needed(cfg.alpha)
     if cfg.calibration_episodes < need:
-        raise ValueError(f"--calibration-episodes must be >= {need} for alpha {cfg.alpha:g}, "
-                         f"got {cfg.calibration_episodes}")
+        raise ConfigError("calibration_episodes", f" must be >= {need} for alpha "
+                          f"{cfg.alpha:g}, got {cfg.calibration_episodes}")
     for name, lo in (("fit_episodes", 2), ("steps", 1), ("gif_width", 64), ("seed", 0)):
         if getattr(cfg, name) is not None and getattr(cfg, name) < lo:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= {lo}, got "
-                             f"{getattr(cfg, name)}")
-    envs.parse_overrides(cfg.env_config)
+            raise ConfigError(name, f" must be >= {lo}, got {getattr(cfg, name)}")
+    try:
+        envs.parse_overrides(cfg.env_config)
+    except ValueError as e:
+        raise ConfigError("env_config", f": {e}") from None
+    return cfg
 
 
 def scenario_of(cfg: RenderConfig, policy: Policy) -> envs.Scenario:
@@ -118,22 +129,18 @@ def fit_backend(scn: envs.Scenario) -> str:
 
 
 def fit_guard(policy: Policy, cfg: RenderConfig) -> tuple[guard.ScoreFn, float]:
-    """The guard's score function and ρ (module docstring)."""
-    none = [campaign.Condition("none", 0.0)]
+    """The guard's score function and ρ (module docstring): ``cfg.detector`` fitted on the
+    first ``fit_episodes`` clean drives of the detector_fit stream, ρ per episode at
+    ``cfg.alpha`` on ``calibration_episodes`` drives of the calibration stream."""
     scn = scenario_of(cfg, policy)
     where = {"scenario": scn, "backend": fit_backend(scn)}
-    (fit,) = campaign.run_conditions(policy, none, cfg.fit_episodes, keep_hidden=True,
-                                     seed=seeds.stream_start("detector_fit", cfg.seed), **where)
-    scaler, det, _ = detectors.fit_detectors([cfg.detector], fit["z_sample"], cfg.seed)[
-        cfg.detector]
-    score_fn = guard.make_score_fn(scaler, det)
-    (cal,) = campaign.run_conditions(policy, none, cfg.calibration_episodes,
-                                     keep_trajectory=True,
-                                     seed=seeds.stream_start("calibration", cfg.seed), **where)
-    scores = operating.score_trajectories(operating.make_scorer(policy, {"g": score_fn}),
-                                          ["g"], cal["obs_seq"])["g"]
-    rule = calibration.per_episode(scores, cfg.alpha)
-    return score_fn, float(rule.threshold)
+    (fit,) = pipeline.run_call(policy, pipeline.clean_call(
+        "detector_fit", cfg.fit_episodes, cfg.seed, keep_hidden=True, **where))
+    (cal,) = pipeline.run_call(policy, pipeline.clean_call(
+        "calibration", cfg.calibration_episodes, cfg.seed, keep_trajectory=True, **where))
+    g = pipeline.fit_guards(policy, [cfg.detector], fit["z_sample"], cal["obs_seq"],
+                            cfg.seed)[cfg.detector]
+    return g.score_fn, float(g.rule("per_episode", cfg.alpha).threshold)
 
 
 class _Substeps:
@@ -332,7 +339,7 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
     """Fit the guard (or take ``guard_fn = (score_fn, rho)``, e.g. a sweep's), drive the three
     strips, write ``out/attack_<attack>_<eps>.gif`` (and ``.mp4``) and ``.json`` (what each
     strip did); returns that summary."""
-    check(cfg)
+    validate(cfg)
     score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
     decide = make_decide(policy, cfg, score_fn)
     runs = [drive(policy, s, cfg, rho=rho if s == "guarded" else math.inf, decide=decide)

@@ -11,7 +11,8 @@ Then a convergence check (the strongest attacker with 2× and 4× the budget), a
 the bare policy (no detector), and the closed loop: the guarded agent driving under the plain
 and the strongest attacker. Per detector and attacker, the breaking point ε50 (the smallest
 budget of the grid where the success exceeds 50 %, :func:`breaking_points`) beside the bare
-policy's; the default grid is the operating points' fine one (:data:`FINE_EPS`), and the
+policy's; the default grid is the operating points' fine one
+(:data:`jaxguard.studies.pipeline.FINE_EPS`), and the
 adaptive attackers' step is scaled to the budget. ``python -m experiments.adaptive`` is the
 command line;
 :func:`run` the whole study, :func:`write_report` its files (results.json, curves.csv,
@@ -29,9 +30,8 @@ results.json's ``meta.seeds`` gives every range.
 from __future__ import annotations
 
 import math
-import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -54,7 +54,8 @@ from jaxguard import (
     seeds,
 )
 from jaxguard.policy import Policy
-from jaxguard.studies import operating
+from jaxguard.studies import pipeline
+from jaxguard.studies.pipeline import ConfigError
 
 ATTACKERS = ("plain", "plain100", "adaptive_ce", "adaptive", "features", "gaussian_noise")
 """The attackers of the per-detector curves, in the order they are run and reported."""
@@ -65,11 +66,6 @@ PLAIN = (("plain", 20), ("plain100", 100))
 BUDGETS = (1, 2, 4)
 """Multiples of the steps and restarts of the convergence check."""
 
-FINE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
-"""The default ε grid: the fine grid of the operating-points work. The shipped agent already
-crashes in half of its drives at ε = 0.02 under the speed attack, so a grid that starts at 0.5
-sees every detector only after the policy has long broken."""
-
 OLD_GRID_FLAGS = ("--eps 0,0.5,1,1.5,2,3,4,6 --no-relative-step --step-size 0.1 "
                   "--closed-loop-eps 1,2,3 --convergence-eps 1,3")
 """The flags that give back the study's earlier defaults (the coarse grid and the absolute step
@@ -78,9 +74,6 @@ OLD_GRID_FLAGS = ("--eps 0,0.5,1,1.5,2,3,4,6 --no-relative-step --step-size 0.1 
 
 CSV_COLUMNS = ("detector", "attacker", "attack", "eps", "rows", "target_rate", "success",
                "alarm_rate", "lam")
-
-Log = Callable[[str], None]
-
 
 @dataclass(frozen=True)
 class SecurityConfig:
@@ -116,7 +109,7 @@ class SecurityConfig:
     surrogate_temperature: float = 0.1
     """temperature of the HBOS/IForest surrogates (HBOS: x bin width; IForest: in standardised
     feature units); smaller = closer to the real score, less informative gradient"""
-    eps: tuple[float, ...] = FINE_EPS
+    eps: tuple[float, ...] = pipeline.FINE_EPS
     """l2 budgets: the fine grid of the operating points (the agent breaks near 0.02); each
     detector's eps50 (the smallest budget where an attacker succeeds on over half the rows) is
     read off it. The earlier coarse grid: --eps 0,0.5,1,1.5,2,3,4,6 --no-relative-step --step-size 0.1"""
@@ -200,10 +193,10 @@ class SecurityConfig:
             try:
                 object.__setattr__(self, "closed_loop_lam", float(self.closed_loop_lam))
             except ValueError:
-                raise ValueError(f"--closed-loop-lam must be a number or 'auto', got "
-                                 f"{self.closed_loop_lam!r}") from None
+                raise ConfigError("closed_loop_lam", f" must be a number or 'auto', got "
+                                  f"{self.closed_loop_lam!r}") from None
         object.__setattr__(self, "out", Path(self.out))
-        _check(self)
+        validate(self)
 
     @property
     def closed_loop_guards(self) -> tuple[str, ...]:
@@ -227,99 +220,96 @@ def _attackable(name: str) -> bool:
     return det.differentiable or det.surrogate
 
 
-def _check(cfg: SecurityConfig) -> None:
-    """Every bad value named with its flag and what is allowed (raised before any work)."""
+def validate(cfg: SecurityConfig) -> SecurityConfig:
+    """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
+    naming the first bad field, its value and what is allowed (raised before any work: the
+    config calls it on construction)."""
     def nonempty(name: str) -> tuple:
         if not getattr(cfg, name):
-            raise ValueError(f"--{name.replace('_', '-')} is empty")
+            raise ConfigError(name, " is empty")
         return getattr(cfg, name)
 
     try:  # a typo is a typo, not "not attackable"
         detectors.check_names(nonempty("detectors"))
     except ValueError as e:
-        raise ValueError(f"--detectors: {e}") from None
+        raise ConfigError("detectors", f": {e}") from None
     bad = [d for d in cfg.detectors if not _attackable(d)]
     if bad:
         allowed = detectors.DIFFERENTIABLE + detectors.SURROGATE
-        raise ValueError(f"--detectors: {bad} have neither a differentiable nor a surrogate "
-                         f"score; choose from {', '.join(allowed)}")
+        raise ConfigError("detectors", f": {bad} have neither a differentiable nor a surrogate "
+                          f"score; choose from {', '.join(allowed)}")
     if not cfg.surrogate_temperature > 0:
-        raise ValueError(f"--surrogate-temperature must be > 0, got {cfg.surrogate_temperature}")
+        raise ConfigError("surrogate_temperature",
+                          f" must be > 0, got {cfg.surrogate_temperature}")
     if any(not math.isfinite(e) or e < 0 for e in nonempty("eps")):
-        raise ValueError(f"--eps: budgets must be finite and >= 0, got {list(cfg.eps)}")
+        raise ConfigError("eps", f": budgets must be finite and >= 0, got {list(cfg.eps)}")
     for a in nonempty("attacks"):
         if a == "none":
-            raise ValueError("--attacks: 'none' has no target")
-        attacks.check_attack(a)
+            raise ConfigError("attacks", ": 'none' has no target")
+        try:
+            attacks.check_attack(a)
+        except ValueError as e:
+            raise ConfigError("attacks", f": {e}") from None
     if not (math.isfinite(cfg.step_size) and cfg.step_size > 0):
-        raise ValueError(f"--step-size must be finite and > 0, got {cfg.step_size}")
+        raise ConfigError("step_size", f" must be finite and > 0, got {cfg.step_size}")
     if any(not math.isfinite(lam) or lam < 0 for lam in nonempty("lams")):
         # a negative λ rewards a high score: that attacker seeks the alarm
-        raise ValueError(f"--lams: weights must be finite and >= 0, got {list(cfg.lams)}")
+        raise ConfigError("lams", f": weights must be finite and >= 0, got {list(cfg.lams)}")
     if not 0 < cfg.fpr < 1:
-        raise ValueError(f"--fpr must lie in (0, 1), got {cfg.fpr}")
+        raise ConfigError("fpr", f" must lie in (0, 1), got {cfg.fpr}")
     for name in ("rows", "clean_episodes", "steps", "restarts"):
         if getattr(cfg, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+            raise ConfigError(name, f" must be >= 1, got {getattr(cfg, name)}")
     if cfg.train_samples < 2:
-        raise ValueError(f"--train-samples must be >= 2, got {cfg.train_samples}")
+        raise ConfigError("train_samples", f" must be >= 2, got {cfg.train_samples}")
     # a drive lasts at most 40 steps: fewer drives than this cannot reach 10/fpr steps
     need = math.ceil(calibration.steps_needed(cfg.fpr) / envs.MAX_STEPS)
     if cfg.calibration_episodes < need:
-        raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: per-step rho at "
-                         f"--fpr {cfg.fpr:g} needs {calibration.MIN_SAMPLES_PER_RATE}/fpr clean "
-                         f"steps, at least {need} drives of at most {envs.MAX_STEPS} steps")
+        raise ConfigError("calibration_episodes",
+                          f" {cfg.calibration_episodes}: per-step rho at --fpr {cfg.fpr:g} "
+                          f"needs {calibration.MIN_SAMPLES_PER_RATE}/fpr clean steps, at least "
+                          f"{need} drives of at most {envs.MAX_STEPS} steps")
     if not 0 < cfg.closed_loop_alpha < 1:
-        raise ValueError(f"--closed-loop-alpha must lie in (0, 1), got {cfg.closed_loop_alpha}")
+        raise ConfigError("closed_loop_alpha", f" must lie in (0, 1), got "
+                          f"{cfg.closed_loop_alpha}")
     need = calibration.episodes_needed(cfg.closed_loop_alpha)
     if cfg.closed_loop_episodes and cfg.calibration_episodes < need:
-        raise ValueError(f"--calibration-episodes {cfg.calibration_episodes}: the per-episode "
-                         f"rho at --closed-loop-alpha {cfg.closed_loop_alpha:g} needs at least "
-                         f"(1 - alpha)/alpha = {need} calibration drives")
+        raise ConfigError("calibration_episodes",
+                          f" {cfg.calibration_episodes}: the per-episode rho at "
+                          f"--closed-loop-alpha {cfg.closed_loop_alpha:g} needs at least "
+                          f"(1 - alpha)/alpha = {need} calibration drives")
     if any(not math.isfinite(e) or e <= 0 for e in nonempty("closed_loop_eps")):
-        raise ValueError(f"--closed-loop-eps: budgets must be finite and > 0, got "
-                         f"{list(cfg.closed_loop_eps)}")
+        raise ConfigError("closed_loop_eps", f": budgets must be finite and > 0, got "
+                          f"{list(cfg.closed_loop_eps)}")
     if cfg.closed_loop_episodes < 0:
-        raise ValueError(f"--closed-loop-episodes must be >= 0, got {cfg.closed_loop_episodes}")
+        raise ConfigError("closed_loop_episodes",
+                          f" must be >= 0, got {cfg.closed_loop_episodes}")
     nonempty("closed_loop_detectors")
     if cfg.closed_loop_episodes and any(d not in cfg.detectors for d in cfg.closed_loop_guards):
-        raise ValueError(f"--closed-loop-detectors {','.join(cfg.closed_loop_detectors)!r}: "
-                         f"each must be one of --detectors ({', '.join(cfg.detectors)})")
+        raise ConfigError("closed_loop_detectors",
+                          f" {','.join(cfg.closed_loop_detectors)!r}: each must be one of "
+                          f"--detectors ({', '.join(cfg.detectors)})")
     if cfg.closed_loop_lam != "auto" and (not math.isfinite(cfg.closed_loop_lam)
                                           or cfg.closed_loop_lam < 0):
-        raise ValueError(f"--closed-loop-lam must be finite and >= 0, got {cfg.closed_loop_lam}")
+        raise ConfigError("closed_loop_lam",
+                          f" must be finite and >= 0, got {cfg.closed_loop_lam}")
     if any(not math.isfinite(e) or e <= 0 for e in cfg.convergence_eps):
-        raise ValueError(f"--convergence-eps: budgets must be finite and > 0, got "
-                         f"{list(cfg.convergence_eps)}")
-    if cfg.executor not in executors.EXECUTORS:
-        raise ValueError(f"--executor must be one of {', '.join(executors.EXECUTORS)}, got "
-                         f"{cfg.executor!r}")
-    if cfg.ray_address and cfg.executor != "ray":
-        raise ValueError("--ray-address needs --executor ray")
-    if cfg.workers is not None and cfg.workers < 1:
-        raise ValueError(f"--workers must be >= 1, got {cfg.workers}")
-    if cfg.block is not None and cfg.block < 1:
-        raise ValueError(f"--block must be >= 1, got {cfg.block}")
+        raise ConfigError("convergence_eps", f": budgets must be finite and > 0, got "
+                          f"{list(cfg.convergence_eps)}")
+    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block)
     try:
-        seed_streams(cfg)
+        pipeline.seed_streams(cfg.seed)
     except ValueError as e:
-        raise ValueError(f"--seed: {e}") from None
-
-
-def seed_streams(cfg: SecurityConfig) -> dict[str, seeds.SeedRange]:
-    """The study's slot seeds: ``detector_fit`` (the detectors' training states),
-    ``calibration`` (ρ and σ) and ``evaluation`` (the attacked states and the closed loop),
-    :data:`jaxguard.seeds.WIDTH` slots each."""
-    return {name: seeds.stream_range(name, cfg.seed)
-            for name in ("detector_fit", "calibration", "evaluation")}
+        raise ConfigError("seed", f": {e}") from None
+    return cfg
 
 
 def check_seeds(cfg: SecurityConfig, policy: Policy) -> dict:
     """``meta.seeds`` of the study, after checking its streams against the policy's training
     and selection seeds (:func:`jaxguard.seeds.check_policy`: a :class:`jaxguard.seeds.
     SeedOverlap` unless ``cfg.allow_seed_overlap``; warnings on stderr)."""
-    return seeds.check_policy(policy.config, seed_streams(cfg), allow=cfg.allow_seed_overlap,
-                              log=stderr_log)
+    return seeds.check_policy(policy.config, pipeline.seed_streams(cfg.seed),
+                              allow=cfg.allow_seed_overlap, log=pipeline.log)
 
 
 # --------------------------------------------------------------------------- the states
@@ -358,20 +348,11 @@ class Guard(NamedTuple):
     rule: calibration.Calibration
 
 
-CLEAN = [campaign.Condition("none", 0.0)]
-
-
-def clean_call(stream: str, episodes: int, seed: int, **keep) -> executors.Call:
-    """The rollout of the first ``episodes`` clean episodes of the seed stream ``stream`` for
-    user seed ``seed`` (:mod:`jaxguard.seeds`), with what ``keep`` asks the records to hold."""
-    return executors.Call(CLEAN, episodes, {"seed": seeds.stream_start(stream, seed), **keep})
-
-
 def clean_states(clean: dict, train_samples: int, seed: int) -> CleanStates:
     """One uniformly random step of each clean episode of the records ``clean`` (a
-    :func:`clean_call` with ``keep_hidden``), split by a permutation of the episodes seeded
-    ``seed`` into the first ``train_samples`` and the rest, as the sweep does
-    (``train_samples = 0``: every state is held out)."""
+    :func:`jaxguard.studies.pipeline.clean_call` with ``keep_hidden``), split by a permutation
+    of the episodes seeded ``seed`` into the first ``train_samples`` and the rest, as the sweep
+    does (``train_samples = 0``: every state is held out)."""
     episodes = len(clean["length"])
     order = np.random.default_rng(seed).permutation(episodes)
     tr, te = order[:train_samples], order[train_samples:]
@@ -400,17 +381,6 @@ def attack_states(policy: Policy, obs: np.ndarray, t: np.ndarray, attack_names: 
                       jnp.asarray(np.concatenate(rows_tgt), jnp.int32), np.array(rows_att))
 
 
-def calibration_scores(policy: Policy, fitted: dict, names: Sequence[str], rec: dict
-                       ) -> dict[str, np.ndarray]:
-    """``{detector: scores (E, 40)}``: every step of the clean calibration drives ``rec`` (a
-    :func:`clean_call` of the calibration stream with ``keep_trajectory``), scored by each
-    fitted detector of ``names`` (NaN after each drive's end), as the sweep's calibration stage
-    scores its drives."""
-    scorer = operating.make_scorer(policy, {n: guard.make_score_fn(*fitted[n][:2])
-                                            for n in names})
-    return operating.score_trajectories(scorer, list(names), rec["obs_seq"])
-
-
 def make_guard(scaler, detector, calib_scores: np.ndarray, fpr: float, surrogate: bool,
                temperature: float) -> Guard:
     """The open-loop guard of a fitted detector: ρ at per-step ``fpr``
@@ -419,7 +389,7 @@ def make_guard(scaler, detector, calib_scores: np.ndarray, fpr: float, surrogate
     ``temperature``."""
     sfn = guard.make_score_fn(scaler, detector)
     afn = guard.make_surrogate_fn(scaler, detector, temperature) if surrogate else None
-    rule = calibration.per_step(calib_scores, fpr)
+    rule = pipeline.calibrate(calib_scores, "per_step", fpr)
     sigma = float(np.nanstd(calib_scores)) or 1.0
     return Guard(sfn, rule.threshold, sigma, afn, rule)
 
@@ -428,7 +398,7 @@ def episode_guard(g: Guard, calib_scores: np.ndarray, alpha: float) -> Guard:
     """``g`` with ρ calibrated per episode (:func:`jaxguard.calibration.per_episode` on the
     maximum score of each clean calibration drive of ``calib_scores (E, T)``): the closed-loop
     guard, which stops a clean drive with probability ≤ ``alpha``. σ stays the per-step one."""
-    rule = calibration.per_episode(calib_scores, alpha)
+    rule = pipeline.calibrate(calib_scores, "per_episode", alpha)
     return g._replace(rho=rule.threshold, rule=rule)
 
 
@@ -536,7 +506,7 @@ def detector_curves(policy: Policy, name: str, g: Guard, rows: AttackRows, z_ref
             mode="features", z_ref=z_ref, steps=cfg.steps, step_size=cfg.step_size,
             relative_step=cfg.relative_step, restarts=cfg.restarts, keep_best=True, key=key)
         record("features", eps, ok_t, s)
-        xn = adaptive.noise_like(jax.random.fold_in(key, int(eps * 1000)), rows.obs, eps)
+        xn = pipeline.gaussian_noise(jax.random.fold_in(key, int(eps * 1000)), rows.obs, eps)
         record("gaussian_noise", eps, policy.act(xn) == rows.target,
                g.score_fn(policy.hidden(xn)))
     return curves, lam_wins
@@ -580,7 +550,7 @@ def bare_policy_check(policy: Policy, g: Guard, rows: AttackRows, cfg: SecurityC
 
 def closed_loop_conditions(cfg: SecurityConfig) -> list[campaign.Condition]:
     """The clean run, then every attack × ε of ``cfg.closed_loop_eps``."""
-    return CLEAN + [campaign.Condition(a, float(e)) for a in cfg.attacks
+    return pipeline.CLEAN + [campaign.Condition(a, float(e)) for a in cfg.attacks
                     for e in cfg.closed_loop_eps]
 
 
@@ -599,7 +569,7 @@ def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig
             g.score_fn, lam, g.rho, g.sigma, surrogate_fn=g.surrogate_fn)), lam),
     }
     monitors = {"guard": (g.score_fn, np.array([g.rho], np.float32))}
-    first = seed_streams(cfg)["evaluation"].first
+    first = pipeline.seed_streams(cfg.seed)["evaluation"].first
     return [(label, lam_used, executors.Call(
         closed_loop_conditions(cfg), cfg.closed_loop_episodes,
         {"seed": first, "attack": attack, "monitors": monitors, "block": cfg.block}))
@@ -626,24 +596,11 @@ def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
 # --------------------------------------------------------------------------- breaking points
 
 
-def eps50(points: Sequence[tuple[float, float]]) -> tuple[float, float] | None:
-    """``(ε50, rate there)``: the smallest budget of ``points`` ``[(ε, rate)]`` whose rate
-    exceeds 50 % (strictly, as the sweep's breaking point); None if none does."""
-    over = [(e, r) for e, r in points if r > 0.5]
-    return min(over) if over else None
-
-
 def _breaking_row(detector: str, attacker: str, measure: str,
                   points: Sequence[tuple[float, float]]) -> dict:
-    hit = eps50(points)
-    row = {"detector": detector, "attacker": attacker, "measure": measure,
-           "eps50": None if hit is None else hit[0], "rate": None if hit is None else hit[1],
-           "note": None}
-    if hit is None:
-        e_top, r_top = max(points, key=lambda p: (p[1], -p[0]))
-        row["note"] = (f"no budget of the grid exceeds 50 % (the most: {100 * r_top:.1f} % at "
-                       f"eps = {e_top:g})")
-    return row
+    hit = pipeline.eps50(points)
+    return {"detector": detector, "attacker": attacker, "measure": measure, "eps50": hit.eps,
+            "rate": hit.rate, "note": hit.note}
 
 
 def breaking_points(curves: Sequence[dict], bare_long: Sequence[dict] = ()) -> list[dict]:
@@ -712,7 +669,7 @@ def breaking_point_markdown(res: dict[str, Any]) -> list[str]:
 
 
 def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, *,
-        log: Log | None = None, executor=None) -> dict[str, Any]:
+        log: pipeline.Log | None = None, executor=None) -> dict[str, Any]:
     """The whole security study of ``policy`` as the results dict (what results.json holds:
     ``curves``, ``convergence``, ``bare_policy_long``, ``closed_loop``, ``meta``); with ``out``,
     its files are written there too (:func:`write_report`). ``log`` receives a line per
@@ -730,22 +687,25 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
             ex.close()
 
 
-def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_meta: dict
+def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
+         seed_meta: dict
          ) -> dict[str, Any]:
     t0 = time.time()
     # the three clean rollouts do not depend on each other: the detectors' training states,
     # the calibration drives (every step kept) and the candidate attack states
     (fit_rec,), (cal_rec,), (eval_rec,) = ex.map(policy, [
-        clean_call("detector_fit", cfg.train_samples, cfg.seed, block=cfg.block,
-                   keep_hidden=True),
-        clean_call("calibration", cfg.calibration_episodes, cfg.seed, block=cfg.block,
-                   keep_trajectory=True),
-        clean_call("evaluation", cfg.clean_episodes, cfg.seed, block=cfg.block,
-                   keep_hidden=True)])
+        pipeline.clean_call("detector_fit", cfg.train_samples, cfg.seed, block=cfg.block,
+                            keep_hidden=True),
+        pipeline.clean_call("calibration", cfg.calibration_episodes, cfg.seed, block=cfg.block,
+                            keep_trajectory=True),
+        pipeline.clean_call("evaluation", cfg.clean_episodes, cfg.seed, block=cfg.block,
+                            keep_hidden=True)])
     clean = clean_states(fit_rec, cfg.train_samples, cfg.seed)
-    fitted = detectors.fit_detectors(cfg.detectors, clean.z_train, cfg.seed)
+    # the guards: fitted on the detector_fit states, every calibration step scored
+    fitted = pipeline.fit_guards(policy, cfg.detectors, clean.z_train, cal_rec["obs_seq"],
+                                 cfg.seed)
+    calib = {name: f.calib_scores for name, f in fitted.items()}
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
-    calib = calibration_scores(policy, fitted, cfg.detectors, cal_rec)
     # the attacked states: one random step of each clean episode of the evaluation stream
     held = clean_states(eval_rec, 0, cfg.seed)
     rows = attack_states(policy, held.obs_test, held.t_test, cfg.attacks, cfg.rows, cfg.seed)
@@ -756,7 +716,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: Log | None, ex, seed_met
                                                  clean.z_train.mean(0)))
     guards, curves, conv, lam_best = {}, [], [], {}
     for name in cfg.detectors:
-        scaler, det, _ = fitted[name]
+        scaler, det = fitted[name].fitted[:2]
         g = guards[name] = make_guard(scaler, det, calib[name], cfg.fpr,
                                       _surrogate(name), cfg.surrogate_temperature)
         rows_d, lam_wins = detector_curves(policy, name, g, rows, z_ref, cfg, key)
@@ -910,7 +870,3 @@ def report_markdown(res: dict[str, Any]) -> str:
         lines.append("")
     return "\n".join(lines)
 
-
-def stderr_log(line: str) -> None:
-    """A :data:`Log` that prints to stderr (the command line's progress lines)."""
-    print(line, file=sys.stderr)

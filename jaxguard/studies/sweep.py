@@ -42,7 +42,6 @@ import dataclasses
 import json
 import math
 import shutil
-import sys
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -58,32 +57,20 @@ from jaxguard import (
     executors,
     figures,
     files,
-    guard,
     metrics,
     seeds,
     tables,
 )
 from jaxguard.campaign import Condition
-from jaxguard.studies import detection, operating
+from jaxguard.studies import detection, operating, pipeline
+from jaxguard.studies.pipeline import ConfigError
 
-PAPER_EPS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
-# the paper's grid and the small budgets below it, where the shipped agent already breaks
-DEFAULT_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, *PAPER_EPS[1:])
 CLEAN = ("none", 0.0)  # the clean agent's cell
 PAPER_ATTACKS = ("brake", "speed", "lane_change")
 
 
 class ConfigMismatch(ValueError):
     """The output folder holds a run of another configuration."""
-
-
-class ConfigError(ValueError):
-    """A bad :class:`SweepConfig` value. ``field`` names it and the message is
-    ``field + rest``, so a command line can name the flag instead (``--{field} + rest``)."""
-
-    def __init__(self, field: str, rest: str):
-        self.field, self.rest = field, rest
-        super().__init__(field + rest)
 
 
 @dataclass(frozen=True)
@@ -115,7 +102,7 @@ class SweepConfig:
     """evaluated clean episodes (evaluation stream): the clean crash rate, the detection
     experiment's clean test samples (one random step of each; the paper: 1000) and the guards'
     held-out clean cost"""
-    eps: tuple[float, ...] = DEFAULT_EPS
+    eps: tuple[float, ...] = pipeline.DEFAULT_EPS
     """ℓ2 budgets (>= 0) on the normalised observation: the paper's grid (0, 0.5, ..., 3) and the
     small budgets below it; at ε = 0 every attack is the clean run"""
     attacks: tuple[str, ...] = PAPER_ATTACKS
@@ -242,13 +229,13 @@ class SweepConfig:
     def seed_streams(self) -> dict[str, seeds.SeedRange]:
         """The slot seeds of the sweep's streams: ``detector_fit`` (stage A), ``calibration``
         (stage A2: the guards' ρ) and ``evaluation`` (stages B and C)."""
-        return {name: seeds.stream_range(name, self.seed, self.slots)
-                for name in ("detector_fit", "calibration", "evaluation")}
+        return pipeline.seed_streams(self.seed, self.slots)
 
 
 def validate(cfg: SweepConfig) -> SweepConfig:
-    """``cfg`` if every value is allowed, else a :class:`ConfigError` naming the first bad
-    field, its value and what is allowed (raised before any simulator or compile time)."""
+    """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
+    naming the first bad field, its value and what is allowed (raised before any simulator or
+    compile time)."""
     for name in ("eps", "attacks", "fprs", "guard_fprs", "calibrations", "guard_alphas"):
         if not getattr(cfg, name):
             raise ConfigError(name, " is empty")
@@ -278,20 +265,15 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         bad = [f for f in getattr(cfg, name) if not 0 < f < 1]
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
-    if cfg.executor not in executors.EXECUTORS:
-        raise ConfigError("executor", f" must be one of {', '.join(executors.EXECUTORS)}, got "
-                          f"{cfg.executor!r}")
-    if cfg.ray_address and cfg.executor != "ray":
-        raise ConfigError("ray_address", " needs --executor ray")
-    bad = [c for c in cfg.calibrations if c not in operating.CALIBRATIONS]
+    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block)
+    bad = [c for c in cfg.calibrations if c not in pipeline.CALIBRATIONS]
     if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
         raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
-                          f"modes from {', '.join(operating.CALIBRATIONS)}")
+                          f"modes from {', '.join(pipeline.CALIBRATIONS)}")
     bad = [e for e in cfg.curve_eps if not math.isfinite(e) or e < 0]
     if bad:
         raise ConfigError("curve_eps", f": budgets must be finite and >= 0, got {bad}")
-    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("workers", 1), ("block", 1),
-                     ("seed", 0),
+    for name, lo in (("episodes", 1), ("steps", 1), ("slots", 1), ("seed", 0),
                      ("clean_episodes", 2), ("calibration_episodes", 2)):
         v = getattr(cfg, name)
         if v is not None and v < lo:
@@ -345,10 +327,6 @@ def prepare_folder(out: Path, ident: dict) -> bool:
 # --------------------------------------------------------------------------- stages
 
 
-def _log(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
-
-
 def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None = None,
         attack_name: str = "", progress: bool = True, compare: dict | None = None,
         executor=None) -> dict:
@@ -377,7 +355,7 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     # in both stages) is refused rather than resumed.
     streams = cfg.seed_streams()
     seed_meta = seeds.check_policy(getattr(policy, "config", None) or {}, streams,
-                                   allow=cfg.allow_seed_overlap, log=_log)
+                                   allow=cfg.allow_seed_overlap, log=pipeline.log)
     ident["seeds"] = {k: r.as_list() for k, r in streams.items()}
     own = executor is None  # made before any file: a cluster that cannot be reached writes none
     ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address) if own else executor
@@ -408,7 +386,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
     common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block, "scenario": scn,
               "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack}
     if resumed:
-        _log(f"resuming {out}: finished stages are read from {cache}")
+        pipeline.log(f"resuming {out}: finished stages are read from {cache}")
 
     def stages(todo: Sequence[tuple[str, str, executors.Call]]) -> dict[str, list[dict]]:
         """Each stage's records: read from OUT/cache/<name>.npz, or made by the executor (all
@@ -445,10 +423,10 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             got[name] = recs
 
         if cached:
-            _log(f"resuming {len(cached)} finished unit(s) of unfinished stages")
+            pipeline.log(f"resuming {len(cached)} finished unit(s) of unfinished stages")
         if calls:
             ex.map(policy, [c for *_, c in calls], on_done=save, progress=progress,
-                   on_start=lambda i: _log(calls[i][1]), on_unit=save_unit, cached=cached)
+                   on_start=lambda i: pipeline.log(calls[i][1]), on_unit=save_unit, cached=cached)
         return got
 
     none = [Condition("none", 0.0)]
@@ -459,14 +437,14 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
     todo = []
     if cfg.needs_clean_stage:
         todo.append(("fit", (f"stage A: {cfg.train_samples} clean episodes (detector_fit stream) "
-                     "to fit the detectors on"), executors.Call(none, cfg.train_samples, dict(
-                         seed=streams["detector_fit"].first, keep_hidden=True, **common))))
+                     "to fit the detectors on"), pipeline.clean_call(
+                         "detector_fit", cfg.train_samples, cfg.seed, keep_hidden=True,
+                         **common)))
     if traj:
         todo.append(("calibration", (f"stage A2: {cfg.calibration_episodes} clean episodes "
-                     "(calibration stream) to set the guards' thresholds on"), executors.Call(
-                         none, cfg.calibration_episodes, dict(
-                             seed=streams["calibration"].first, keep_trajectory=True,
-                             **common))))
+                     "(calibration stream) to set the guards' thresholds on"),
+                     pipeline.clean_call("calibration", cfg.calibration_episodes, cfg.seed,
+                                         keep_trajectory=True, **common)))
     groups = [(g, c) for g, c in [("none", none)] + [(a, cfg.conditions(a))
                                                      for a in cfg.attacks] if c]
     for gname, conds in groups:
@@ -480,7 +458,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         (fit_rec,) = done["fit"]
         t0 = time.time()
         names = list(dict.fromkeys((*cfg.detectors, *cfg.guard_detectors)))
-        fitted = detectors.fit_detectors(names, fit_rec["z_sample"], cfg.seed)
+        fitted = pipeline.fit_detectors(names, fit_rec["z_sample"], cfg.seed)
         timings["fit_detectors"] = time.time() - t0
     if traj:
         (cal_rec,) = done["calibration"]
@@ -524,7 +502,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             scores = load_scores(path)
         else:
             t0 = time.time()
-            _log("scoring every step offline: " + "; ".join(
+            pipeline.log("scoring every step offline: " + "; ".join(
                 f"{', '.join(names)} on {len(keys)} cell(s)" for names, keys in plan))
             obs = {"calibration": cal_rec["obs_seq"],
                    **{k: r["obs_seq"] for k, r in {**recs_by_cond, **extra_recs}.items()}}
@@ -578,7 +556,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         "test_clean_steps": int(recs_by_cond[CLEAN]["length"].sum()) if traj else None,
         "breaking_point_runs": [c.name for c in extra],
         "guard_rules_left_out": skipped,
-        "detector_fit_s": {n: round(v[2], 3) for n, v in fitted.items()},
+        "detector_fit_s": {n: round(v.fit_s, 3) for n, v in fitted.items()},
         "versions": files.versions(),
     }
     res = {"meta": meta, "crash_rate": crash, "breaking_point": breaking,
@@ -622,10 +600,9 @@ def score_cells(policy, fitted: dict, plan: Sequence[tuple[list[str], list]],
     set, over all its cells' steps at once."""
     out: dict = {}
     for names, keys in plan:
-        scorer = operating.make_scorer(policy, {n: guard.make_score_fn(*fitted[n][:2])
-                                                for n in names})
+        scorer = pipeline.make_scorer(policy, {n: fitted[n].score_fn for n in names})
         seq = np.concatenate([obs[k] for k in keys])
-        s = operating.score_trajectories(scorer, names, seq)
+        s = pipeline.score_trajectories(scorer, names, seq)
         at = np.cumsum([0] + [len(obs[k]) for k in keys])
         for i, k in enumerate(keys):
             out.setdefault(k, {}).update({n: s[n][at[i]:at[i + 1]] for n in names})
@@ -719,18 +696,17 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
 
     mp4 = render.can_write_mp4()
     if not mp4:
-        _log('render: GIFs only (MP4 needs pip install -e ".[render]")')
+        pipeline.log('render: GIFs only (MP4 needs pip install -e ".[render]")')
     d = cfg.guard_detectors[0]
-    rule = calibration.per_episode(scores["calibration"][d], 0.05)
-    scaler, det, _ = fitted[d]
-    guard_fn = (guard.make_score_fn(scaler, det), float(rule.threshold))
+    rule = pipeline.calibrate(scores["calibration"][d], "per_episode", 0.05)
+    guard_fn = (fitted[d].score_fn, float(rule.threshold))
     out_rows = []
     for a in cfg.attacks:
         rc = render.RenderConfig(policy=cfg.policy, attack=a, eps=float(cfg.render_eps),
                                  seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,
                                  env_config=cfg.env_config)
         summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn)
-        _log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
+        pipeline.log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
             f"{s['strip']} {s['outcome']}" for s in summary["strips"]))
         out_rows.append({"attack": a, "eps": float(cfg.render_eps), "detector": d,
                          "rho": summary["rho"], "gif": f"render/{summary['files'][0]}",

@@ -1,0 +1,342 @@
+"""The pipeline every study stands on: streams, guard, breaking point, noise control, errors.
+
+Each study (the sweep, the security and defences studies, the renderer) drives the same steps
+before its own work, and they live here once:
+
+* the budget grids (:data:`PAPER_EPS`, :data:`DEFAULT_EPS`, :data:`FINE_EPS`) and the seed
+  streams a study draws its scenes from (:func:`seed_streams`: ``detector_fit``,
+  ``calibration``, ``evaluation``, :mod:`jaxguard.seeds`), with the clean rollout of a stream
+  (:func:`clean_call`, :func:`run_call`);
+* the guard: detectors fitted on hidden states of the ``detector_fit`` stream
+  (:func:`fit_detectors`), every received step of the ``calibration`` stream's drives scored
+  (:func:`make_scorer`, :func:`score_trajectories`, :func:`calibration_scores`) and ρ set by any
+  rule of :mod:`jaxguard.calibration` (:func:`calibrator`, :func:`calibrate`);
+  :func:`fit_guards` is the three at once;
+* the breaking point ε50 (:func:`eps50`): the smallest budget of the grid whose rate exceeds
+  50 %, strictly;
+* the Gaussian-noise control of the same norm as an attack (:func:`gaussian_noise` on a fixed
+  set of states, :func:`noise_attack` as an attack in the rollouts);
+* one log line helper (:func:`log`) and one validation style: a study's checks raise
+  :class:`ConfigError` naming the field, the bad value and what is allowed, and a command line
+  turns it into argparse's exit 2 naming the flag (:func:`cli_errors`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import sys
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import attacks, calibration, campaign, detectors, executors, guard, seeds
+
+# --------------------------------------------------------------------------- the grids
+
+PAPER_EPS = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+"""The paper's ℓ2 grid."""
+
+DEFAULT_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, *PAPER_EPS[1:])
+"""The sweep's grid: the paper's and the small budgets below it, where the shipped agent
+already breaks."""
+
+FINE_EPS = (0.0, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 3.0)
+"""The fine grid of the operating points (the security and defences studies' default): the
+shipped agent crashes in half of its drives at ε = 0.02 under the speed attack, so a grid that
+starts at 0.5 sees every detector only after the policy has long broken."""
+
+# --------------------------------------------------------------------------- validation
+
+
+class ConfigError(ValueError):
+    """A bad config value. ``field`` names it and the message is ``field + rest`` (``rest``
+    says the bad value and what is allowed), so that a command line can name the flag instead
+    (:attr:`flag_message`: ``--{field} + rest``)."""
+
+    def __init__(self, field: str, rest: str):
+        self.field, self.rest = field, rest
+        super().__init__(field + rest)
+
+    @property
+    def flag_message(self) -> str:
+        """The message with the field spelled as its flag (``guard_fprs`` -> ``--guard-fprs``)."""
+        return f"--{self.field.replace('_', '-')}{self.rest}"
+
+
+@contextlib.contextmanager
+def cli_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
+    """Inside the block a :class:`ConfigError` becomes argparse's error (exit 2) naming the
+    flag; any other ValueError (a config's parsing) becomes one with its own message."""
+    try:
+        yield
+    except ConfigError as e:
+        parser.error(e.flag_message)
+    except ValueError as e:
+        parser.error(str(e))
+
+
+def check_executor(executor: str, ray_address: str | None, workers: int | None,
+                   block: int | None) -> None:
+    """The executor fields every study with rollouts shares (:mod:`jaxguard.executors`):
+    ConfigError unless ``executor`` is known, ``ray_address`` comes with ray, and ``workers``
+    and ``block`` are None or >= 1."""
+    if executor not in executors.EXECUTORS:
+        raise ConfigError("executor", f" must be one of {', '.join(executors.EXECUTORS)}, got "
+                          f"{executor!r}")
+    if ray_address and executor != "ray":
+        raise ConfigError("ray_address", " needs --executor ray")
+    for name, v in (("workers", workers), ("block", block)):
+        if v is not None and v < 1:
+            raise ConfigError(name, f" must be >= 1, got {v}")
+
+
+# --------------------------------------------------------------------------- logging
+
+Log = Callable[[str], None]
+
+
+def log(line: str) -> None:
+    """A :data:`Log` that prints to stderr, flushed (progress lines: stdout carries the
+    results a command prints)."""
+    print(line, file=sys.stderr, flush=True)
+
+
+# --------------------------------------------------------------------------- the seed streams
+
+STREAMS = ("detector_fit", "calibration", "evaluation")
+"""The streams of a study: the detectors' training drives, the drives that set ρ, and the
+evaluated ones (:mod:`jaxguard.seeds`)."""
+
+CLEAN = [campaign.Condition("none", 0.0)]
+
+
+def seed_streams(seed: int, slots: int = seeds.WIDTH) -> dict[str, seeds.SeedRange]:
+    """The slot seeds of :data:`STREAMS` for user seed ``seed``, ``slots`` wide each: disjoint,
+    so the evaluated drives are neither those the detectors were fitted on nor those that set
+    ρ (ValueError for a seed beyond the streams' span)."""
+    return {name: seeds.stream_range(name, seed, slots) for name in STREAMS}
+
+
+def clean_call(stream: str, episodes: int, seed: int, **kwargs) -> executors.Call:
+    """The rollout of the first ``episodes`` clean episodes of the seed stream ``stream`` for
+    user seed ``seed``; ``kwargs``: the rest of :func:`jaxguard.campaign.run_conditions`'s
+    arguments (what the records keep, the backend, the scenario, ...)."""
+    return executors.Call(CLEAN, episodes, {"seed": seeds.stream_start(stream, seed), **kwargs})
+
+
+def run_call(policy, call: executors.Call) -> list[dict[str, np.ndarray]]:
+    """``call``'s records, run here (:func:`jaxguard.campaign.run_conditions`), for a study
+    that needs no executor."""
+    return campaign.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
+
+
+# --------------------------------------------------------------------------- the guard
+
+
+class FittedDetector(NamedTuple):
+    """One detector fitted on clean hidden states: the StandardScaler (shared by every
+    detector fitted with it), the detector, its fit time and its score of ``z (n, 2H)``."""
+
+    scaler: Any
+    detector: detectors.Detector
+    fit_s: float
+    score_fn: guard.ScoreFn
+
+
+def fit_detectors(names: Sequence[str], z_fit: Any, seed: int) -> dict[str, FittedDetector]:
+    """``{name: FittedDetector}`` on the clean hidden states ``z_fit (n, 2H)`` of the
+    ``detector_fit`` stream (:func:`jaxguard.detectors.fit_detectors`: one scaler, the
+    randomised detectors seeded ``seed``)."""
+    fitted = detectors.fit_detectors(names, z_fit, seed)
+    return {n: FittedDetector(s, d, t, guard.make_score_fn(s, d)) for n, (s, d, t)
+            in fitted.items()}
+
+
+def make_scorer(policy, score_fns: Mapping[str, guard.ScoreFn]) -> Callable:
+    """A jitted ``x (B, 5, 4) -> scores (B, n_detectors)``: the agent's hidden state of each
+    received observation, scored by every detector of ``score_fns`` (in its order)."""
+    fns = list(score_fns.values())
+
+    @jax.jit
+    def scorer(x):
+        z = policy.hidden(x)
+        return jnp.stack([f(z) for f in fns], axis=1)
+
+    return scorer
+
+
+def score_trajectories(scorer: Callable, names: Sequence[str], obs_seq: np.ndarray,
+                       batch: int = 1024) -> dict[str, np.ndarray]:
+    """``{name: scores (E, T)}`` of received trajectories ``obs_seq (E, T, 5, 4)`` (NaN after each
+    episode's end, where the scores are NaN too). Real steps are scored in batches of ``batch``
+    rows (the last one padded), so the scorer compiles once whatever E."""
+    obs_seq = np.asarray(obs_seq, np.float32)
+    if obs_seq.ndim != 4 or obs_seq.shape[2:] != (5, 4):
+        raise ValueError(f"obs_seq must have shape (E, T, 5, 4), got {obs_seq.shape}")
+    real = ~np.isnan(obs_seq).any(axis=(2, 3))
+    x = obs_seq[real]
+    out = np.empty((len(x), len(names)), np.float32)
+    for i in range(0, len(x), batch):
+        chunk = x[i:i + batch]
+        pad = np.zeros((batch, *x.shape[1:]), np.float32)
+        pad[:len(chunk)] = chunk
+        out[i:i + len(chunk)] = np.asarray(scorer(pad))[:len(chunk)]
+    scores = {}
+    for j, name in enumerate(names):
+        s = np.full(real.shape, np.nan, np.float32)
+        s[real] = out[:, j]
+        scores[name] = s
+    return scores
+
+
+def calibration_scores(policy, fitted: Mapping[str, FittedDetector], obs_seq: np.ndarray
+                       ) -> dict[str, np.ndarray]:
+    """``{detector: scores (E, T)}``: every step of the clean calibration drives ``obs_seq
+    (E, T, 5, 4)`` scored by each detector of ``fitted``, all in one scorer (NaN after each
+    drive's end)."""
+    scorer = make_scorer(policy, {n: f.score_fn for n, f in fitted.items()})
+    return score_trajectories(scorer, list(fitted), obs_seq)
+
+
+SEQUENTIAL = {
+    "cusum": (calibration.cusum, calibration.rank_standardization),
+    "window_mean": (calibration.window_mean, calibration.rank_standardization),
+    "cusum_moments": (calibration.cusum, calibration.standardization),
+    "window_mean_moments": (calibration.window_mean, calibration.standardization),
+}
+"""The sequential calibration modes: (statistic, standardisation). Ranks by default (they work
+for every detector; see :data:`STANDARDIZE_EVERY`); ``*_moments`` standardise by μ and σ, which
+lets one step far beyond the clean range decide alone but never fires on a score whose ceiling
+lies within the drift of its clean mean."""
+CALIBRATIONS = ("per_step", "per_episode", *SEQUENTIAL)
+"""Every calibration mode: ``per_step`` (ρ at a per-step rate), ``per_episode``
+(split-conformal on the drives' maxima) and the sequential ones."""
+
+STANDARDIZE_EVERY = 4
+"""A sequential statistic standardises scores by the ranks of every 4th calibration drive's
+steps (``jaxguard.calibration.rank_standardization``) and is calibrated on the others: a
+standardisation fitted on the calibration drives themselves would treat them slightly unlike a
+new drive (``jaxguard.calibration.sequential``). Ranks, not μ and σ: a score with a ceiling
+close above its clean mean (ABOD's) never makes a moment-standardised CUSUM rise."""
+
+
+def calibrator(calib_scores: np.ndarray, mode: str
+               ) -> Callable[[float], calibration.Calibration]:
+    """The rule ``mode`` of :data:`CALIBRATIONS` on clean calibration trajectories
+    ``calib_scores (E, T)``, as a function of its target (the per-step rate for ``per_step``,
+    the chance α of stopping a clean drive otherwise) returning the
+    :class:`jaxguard.calibration.Calibration`. A sequential statistic is standardised here,
+    once for every target (on every :data:`STANDARDIZE_EVERY`-th drive, calibrated on the
+    others); a target the calibration set is too small for raises ValueError when asked."""
+    if mode == "per_step":
+        return lambda fpr: calibration.per_step(calib_scores, fpr)
+    if mode == "per_episode":
+        return lambda alpha: calibration.per_episode(calib_scores, alpha)
+    if mode in SEQUENTIAL:
+        statistic, standardize = SEQUENTIAL[mode]
+        std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
+        stat = statistic(standardize(calib_scores[std]))._replace(name=mode)
+        return lambda alpha: calibration.sequential(stat, calib_scores[~std], alpha)
+    raise ValueError(f"unknown calibration {mode!r}: expected one of {', '.join(CALIBRATIONS)}")
+
+
+def calibrate(calib_scores: np.ndarray, mode: str, target: float) -> calibration.Calibration:
+    """ρ of rule ``mode`` at ``target`` on clean calibration trajectories ``calib_scores (E,
+    T)`` (:func:`calibrator`)."""
+    return calibrator(calib_scores, mode)(target)
+
+
+class FittedGuard(NamedTuple):
+    """A guard detector fitted on the ``detector_fit`` stream (:class:`FittedDetector`) with
+    its scores on every step of the ``calibration`` stream's drives, ``calib_scores (E, T)``:
+    enough to set ρ by any rule (:meth:`rule`)."""
+
+    fitted: FittedDetector
+    calib_scores: np.ndarray
+
+    @property
+    def score_fn(self) -> guard.ScoreFn:
+        return self.fitted.score_fn
+
+    def rule(self, mode: str, target: float) -> calibration.Calibration:
+        """The calibrated rule ``mode`` at ``target`` (:func:`calibrate`)."""
+        return calibrate(self.calib_scores, mode, target)
+
+
+def fit_guards(policy, names: Sequence[str], z_fit: Any, calib_obs_seq: np.ndarray, seed: int
+               ) -> dict[str, FittedGuard]:
+    """Every detector of ``names`` fitted on the clean hidden states ``z_fit (n, 2H)`` of the
+    ``detector_fit`` stream (:func:`fit_detectors`, seeded ``seed``) and scored on every step
+    of the clean calibration drives ``calib_obs_seq (E, T, 5, 4)`` (:func:`calibration_scores`,
+    one scorer for all)."""
+    fitted = fit_detectors(names, z_fit, seed)
+    scores = calibration_scores(policy, fitted, calib_obs_seq)
+    return {n: FittedGuard(f, scores[n]) for n, f in fitted.items()}
+
+
+# --------------------------------------------------------------------------- ε50
+
+
+class Eps50(NamedTuple):
+    """The breaking point of one curve: ``eps`` (ε50) and the ``rate`` there, and ``index``,
+    the point's position in the curve (None, None, None when no budget's rate exceeds 50 %);
+    ``max_eps``, the curve's largest budget; ``note``, why there is none (the curve's highest
+    rate and where), else None."""
+
+    eps: float | None
+    rate: float | None
+    index: int | None
+    max_eps: float | None
+    note: str | None
+
+
+def eps50(points: Sequence[tuple[float, float]], over: str = "exceeds 50 %") -> Eps50:
+    """ε50 of a curve ``points [(ε, rate)]`` (any order): the smallest budget whose rate exceeds
+    50 %, strictly (a rate of exactly 0.5 does not count, and a later dip below does not
+    matter); of two points at one budget, the first. Where none does, ``note`` reads "no
+    budget of the grid {over} (the most: X % at eps = Y)", the highest rate (at its smallest
+    budget)."""
+    if not points:
+        return Eps50(None, None, None, None, f"no budget of the grid {over} (no budget)")
+    max_eps = max(e for e, _ in points)
+    hits = [i for i, (_, r) in enumerate(points) if r > 0.5]
+    if hits:
+        i = min(hits, key=lambda j: points[j][0])  # min keeps the first of equal budgets
+        return Eps50(points[i][0], points[i][1], i, max_eps, None)
+    e_top, r_top = max(points, key=lambda p: (p[1], -p[0]))
+    return Eps50(None, None, None, max_eps,
+                 f"no budget of the grid {over} (the most: {100 * r_top:.1f} % at "
+                 f"eps = {e_top:g})")
+
+
+# --------------------------------------------------------------------------- the noise control
+
+
+def gaussian_noise(key: jax.Array, obs, eps) -> jax.Array:
+    """The control on a fixed set of states ``obs (n, 5, 4)``: each row moved by Gaussian noise
+    of ℓ2 norm exactly ``eps`` (a scalar or ``(n,)``), then clipped to the box (which can only
+    shorten it), one ``key`` for the whole batch. A guard that flags these as often as attacked
+    states detects any change, not attacks."""
+    obs = jnp.asarray(obs, jnp.float32)
+    n = obs.shape[0]
+    flat = obs.reshape(n, -1)
+    d = jax.random.normal(key, flat.shape)
+    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (n,))[:, None]
+    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12) * eps
+    return jnp.clip(flat + d, -1.0, 1.0).reshape(obs.shape)
+
+
+def noise_attack(model, obs, target, eps, keys):
+    """The control as an :data:`jaxguard.attacks.AttackFn` for the rollouts (it ignores the
+    model and the target): Gaussian noise of ℓ2 norm exactly ``eps (n,)`` on each row of ``obs
+    (n, 5, 4)``, then clipped to the box, drawn from the row's own key of ``keys (n, 2)``, so
+    that a row's noise does not depend on the batch it runs in."""
+    d = jax.vmap(lambda k: jax.random.normal(jax.random.fold_in(k, 3), obs.shape[1:],
+                                             obs.dtype))(keys)
+    flat = d.reshape(obs.shape[0], -1)
+    flat = flat / jnp.maximum(attacks.row_norm(flat), 1e-12) * eps[:, None]
+    return jnp.clip(obs + flat.reshape(obs.shape), -1.0, 1.0)
