@@ -21,6 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
@@ -41,7 +42,7 @@ def main(argv=None) -> int:
         except OSError as e:
             parser.error(f"--out: {e}")
         res = security.run(cfg, policy, cfg.out, log=pipeline.log, executor=ex)
-    except seeds.SeedOverlap as e:  # raised before any work
+    except seeds.SeedError as e:  # raised before any work
         parser.error(str(e))
     finally:
         ex.close()

@@ -13,14 +13,8 @@ import argparse
 import inspect
 import sys
 
-from jaxguard import cli, files, seeds, tables
+from jaxguard import cli, files, tables
 from jaxguard.studies import defences, pipeline
-
-QUICK = {"episodes": 32, "eps": (0.0, 0.02, 0.05, 0.2), "train_samples": 200,
-         "standardize_episodes": 48, "calibration_episodes": 100, "plain_steps": 50,
-         "plain_restarts": 2, "convergence_eps": (0.02,), "convergence_lams": (1.0, 10.0),
-         "convergence_episodes": 32}
-"""--quick: every row, attacker and stage on fewer drives and budgets (flags given win)."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -29,14 +23,15 @@ def build_parser() -> argparse.ArgumentParser:
                                 description=inspect.cleandoc(defences.DefencesConfig.__doc__))
     cli.add_dataclass_args(p, defences.DefencesConfig, skip=("extra",),
                            robust_guard=defences.GUARDS)
-    cli.add_quick_flag(p, QUICK, "a small run in under five minutes")
+    cli.add_quick_flag(p, defences.DefencesConfig.QUICK, "a small run in under five minutes")
     return p
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, QUICK)
+    cli.apply_quick(parser, args, defences.DefencesConfig.QUICK, argv)
     argv_list = sys.argv[1:] if argv is None else list(argv)
     with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
         cfg = cli.dataclass_from_args(defences.DefencesConfig, args,
@@ -44,7 +39,7 @@ def main(argv=None) -> int:
                                              + " ".join(argv_list)})
     try:
         policies = defences.load_policies(cfg)
-    except (FileNotFoundError, ValueError, seeds.SeedOverlap) as e:
+    except (FileNotFoundError, ValueError) as e:  # seeds.SeedError is a ValueError
         parser.error(str(e))
     try:
         files.check_writable(cfg.out)

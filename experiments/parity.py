@@ -20,6 +20,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

@@ -21,6 +21,7 @@ DESCRIPTION = (
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = cli.parser_for(render.RenderConfig, "python -m experiments.render", DESCRIPTION)
     parser.add_argument("--out", type=Path, default=Path("results/render"),
                         help="output folder")

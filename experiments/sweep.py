@@ -50,17 +50,15 @@ DESCRIPTION = (
     "--clean-episodes 100 --train-samples 40 took 11 minutes (648 s) on 2 cores, and the time "
     "grows about linearly with both counts.")
 
-# --quick: a small run that still shows a breaking point and both curve budgets; flags given
-# explicitly win. 300 calibration drives hold the 10 000 steps a per-step 0.1 % needs.
-QUICK = {"episodes": 40, "clean_episodes": 160, "train_samples": 60, "calibration_episodes": 300,
-         "eps": (0.0, 0.02, 0.1, 0.5, 3.0)}
-# The detector lists take a word on the command line ('all', 'none') and default to the
-# protocol there, while the config's default (no detectors) suits a library caller. The
-# guards: the paper's OCSVM and the two others with the best AUC at the breaking point in the
-# default sweep of the shipped policy (MCD 0.60 / 0.84, ABOD 0.56 / 0.73 on speed /
-# lane_change at their ε50; OCSVM 0.52 / 0.57). Fixed rather than picked per run, so that a
-# run's scoring plan does not hang on its own detection results.
-DETECTOR_FLAGS = {"detectors": "all", "guard_detectors": "OCSVM,MCD,ABOD"}
+
+def _word(names: tuple[str, ...]) -> str:
+    return "all" if names == tuple(detectors.NAMES) else ",".join(names) or "none"
+
+
+# The detector lists take a word on the command line ('all', 'none'); their defaults are the
+# config's (the protocol), in that spelling.
+DETECTOR_FLAGS = {name: _word(getattr(SweepConfig, name))
+                  for name in ("detectors", "guard_detectors")}
 # --eps takes a word too: 'paper' is the paper's grid alone
 EPS_WORDS = {"paper": pipeline.PAPER_EPS}
 
@@ -85,7 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="results.json of the same sweep (same policy) on the other backend: "
                    "REPORT.md shows both crash-rate tables and every cell's difference with its "
                    "95 %% interval (also results.json parity, parity.csv, crash_parity.png)")
-    cli.add_quick_flag(p, QUICK, "a small run in under a minute")
+    cli.add_quick_flag(p, SweepConfig.QUICK, "a small run in under a minute")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
@@ -146,9 +144,10 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
 
 
 def main(argv=None) -> int:
+    cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, QUICK)
+    cli.apply_quick(parser, args, SweepConfig.QUICK, argv)
     cfg, policy, compare = check_args(parser, args)
     try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
         ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)
@@ -161,7 +160,7 @@ def main(argv=None) -> int:
             parser.error(f"--out {e}")
         res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare,
                         executor=ex)
-    except (sweep.ConfigMismatch, seeds.SeedOverlap) as e:  # both raised before any work
+    except (sweep.ConfigMismatch, seeds.SeedError) as e:  # both raised before any work
         parser.error(str(e))
     finally:
         ex.close()

@@ -1,7 +1,10 @@
 import pytest
 from helpers import cli_fails
 
-from experiments import adaptive, evaluate, parity, train
+from experiments import adaptive, defences, evaluate, parity, sweep, train
+from jaxguard import cli
+from jaxguard.studies.defences import DefencesConfig
+from jaxguard.studies.sweep import SweepConfig
 
 _fails = cli_fails
 
@@ -11,6 +14,39 @@ def test_evaluate_bad_input(capsys, tmp_path):
     _fails(evaluate.main, ["--episodes", "0"], capsys, "--episodes must be >= 1, got 0")
     _fails(evaluate.main, ["--policy", str(tmp_path / "x.msgpack")], capsys, "not found")
     _fails(evaluate.main, ["--policy", "fastest"], capsys, "fastest")
+    _fails(evaluate.main, ["--slots", "0"], capsys, "--slots must be >= 1, got 0")
+    _fails(evaluate.main, ["--seed", "-1"], capsys, "--seed / --slots")
+    _fails(evaluate.main, ["--workers", "0"], capsys, "--workers must be >= 1, got 0")
+
+
+def test_evaluate_keeps_its_old_flag_and_the_configs_defaults():
+    from jaxguard.studies.evaluate import EvaluateConfig
+
+    p = evaluate.build_parser()
+    assert p.parse_args(["--envs", "5"]).slots == 5  # --envs: the old name of --slots
+    args = p.parse_args([])
+    assert cli.dataclass_from_args(EvaluateConfig, args) == EvaluateConfig()
+    # the same scenes as a sweep's clean condition, by default
+    assert EvaluateConfig().episodes == SweepConfig().clean_episodes
+
+
+@pytest.mark.parametrize("mod, cfg", [(sweep, SweepConfig), (defences, DefencesConfig)])
+def test_quick_gives_way_to_every_flag_given(mod, cfg):
+    """``--quick`` fills in the config's QUICK preset, except for the flags the command line
+    gives, even when a given value is the default (``--quick --episodes 1000`` runs 1000)."""
+    parser = mod.build_parser()
+    default = parser.get_default("episodes")
+    argv = ["--quick", "--episodes", str(default)]
+    args = parser.parse_args(argv)
+    cli.apply_quick(parser, args, cfg.QUICK, argv)
+    assert args.episodes == default != cfg.QUICK["episodes"]
+    for k, v in cfg.QUICK.items():
+        if k != "episodes":
+            assert getattr(args, k) == v, k
+    plain = parser.parse_args(["--episodes", "7"])
+    cli.apply_quick(parser, plain, cfg.QUICK, ["--episodes", "7"])  # no --quick: untouched
+    assert plain.episodes == 7 and plain.eps == parser.get_default("eps")
+    assert parser.get_default("episodes") == default  # the parser's defaults are restored
 
 
 def test_train_bad_input(capsys, tmp_path):

@@ -155,6 +155,7 @@ def tiny_run(tmp_path_factory):
     return cfg, res, figs
 
 
+@pytest.mark.slow
 def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
     cfg, res, figs = tiny_run
     for name in ("results.json", "REPORT.md", "defences.png", "clean_cost.png"):

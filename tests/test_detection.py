@@ -72,7 +72,7 @@ def test_evaluate_rows_and_rocs(fitted_and_samples):
 
 def test_roc_is_thinned(fitted_and_samples):
     fitted, z_test, z_att = fitted_and_samples
-    _, rocs = detection.evaluate(fitted, z_test, z_att, roc_points=12)
+    _, rocs = detection.evaluate(fitted, z_test, z_att, fprs=(0.1,), roc_points=12)
     for fpr, tpr in rocs.values():
         assert len(fpr) == len(tpr) <= 12
         assert fpr[0] == 0 and fpr[-1] == 1 and tpr[-1] == 1

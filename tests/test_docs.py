@@ -32,6 +32,7 @@ def test_python_blocks_are_found(tmp_path):
     assert python_blocks(path) == ["x = 1\n", "y = x + 1\n"]
 
 
+@pytest.mark.slow
 def test_extending_runs(monkeypatch, tmp_path):
     """Every ```python block of docs/extending.md, in order, in one namespace."""
     blocks = python_blocks(DOCS / "extending.md")

@@ -80,6 +80,7 @@ def last_first(ray, monkeypatch) -> list[int]:
     return pending
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2, 3])
 def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_path,
                                      monkeypatch, ray_cluster):
@@ -116,6 +117,7 @@ def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_pa
                                                            else len(units))
 
 
+@pytest.mark.slow
 def test_a_stages_finished_blocks_are_kept_and_reused(local_block_run, tmp_path, capsys):
     """A run killed in the middle of a stage cut into blocks leaves that stage's finished
     units in OUT/cache/<stage>.units/; the resumed run reads them instead of running them
@@ -214,6 +216,7 @@ def test_bad_executor_input_fails_before_work(tmp_path, capsys):
 NO_RAY = "import sys; sys.modules['ray'] = None; from experiments import sweep; "
 
 
+@pytest.mark.slow
 def test_without_the_extra(tmp_path):
     """``--executor ray`` fails at once with the install command; the default runs, and never
     imports Ray."""

@@ -13,6 +13,7 @@ from jaxguard.studies import parity
 from jaxguard.studies.parity import ParityConfig
 
 
+@pytest.mark.slow
 def test_small_parity_study(tmp_path):
     cfg = ParityConfig(policies=("slower", "idle"), episodes=128, highway_episodes=8, seed=0,
                        highway_envs=4)

@@ -69,18 +69,23 @@ def test_bad_input_is_refused_before_work(argv, message, tmp_path, capsys):
     assert not out.exists()
 
 
-def test_the_sweep_embeds_one_rendering_per_attack(tmp_path):
+@pytest.mark.slow
+def test_the_sweep_embeds_one_rendering_per_attack(tmp_path, monkeypatch):
     """``--render-eps``: a GIF per attack under OUT/render, guarded by the sweep's own first
-    guard detector at its per-episode ρ, embedded in REPORT.md; no number moves."""
+    guard detector at its per-episode ρ, attacked with the sweep's own PGD settings
+    (``--steps``), embedded in REPORT.md; no number moves."""
     from experiments import sweep as sweep_cli
 
     small = ["--episodes", "2", "--clean-episodes", "4", "--train-samples", "6", "--eps",
              "0,1", "--attacks", "speed", "--slots", "2", "--detectors", "none",
              "--guard-detectors", "KNN", "--calibration-episodes", "20", "--calibrations",
-             "per_episode", "--no-progress"]
+             "per_episode", "--steps", "7", "--no-progress"]
     plain, rendered = tmp_path / "plain", tmp_path / "rendered"
     assert sweep_cli.main(small + ["--out", str(plain)]) == 0
+    used, make = [], render.make_decide
+    monkeypatch.setattr(render, "make_decide", lambda *a, **k: used.append(a) or make(*a, **k))
     assert sweep_cli.main(small + ["--out", str(rendered), "--render-eps", "1"]) == 0
+    assert [a[3].steps for a in used] == [7]  # the sweep's attacker, not the paper's default
     res = json.loads((rendered / "results.json").read_text())
     assert [r["attack"] for r in res["renders"]] == ["speed"]
     report = (rendered / "REPORT.md").read_text()

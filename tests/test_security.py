@@ -213,7 +213,8 @@ def toy_run(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text()), figs
 
 
-def test_ray_executor_gives_the_same_study(toy_run, tmp_path):
+@pytest.mark.slow
+def test_ray_executor_gives_the_same_study(toy_run, tmp_path, ray_cluster):
     """The three clean rollouts and every closed-loop run as Ray tasks on 2 workers: the same
     results.json, where and how fast aside."""
     out = tmp_path / "adv"

@@ -154,8 +154,7 @@ FRONT_DOORS = {
 @pytest.mark.parametrize("door", FRONT_DOORS)
 def test_overlap_is_refused_before_any_work(door, trained_on_evaluation, tmp_path, capsys):
     main, argv, kind = FRONT_DOORS[door]
-    out = tmp_path / "out"
-    out.mkdir()
+    out = tmp_path / "out"  # not there yet: the refused run must not leave it behind
     dest = out / "summary.json" if kind == "json" else out
     argv = argv + ["--policy", str(trained_on_evaluation), "--out", str(dest)]
     with pytest.raises(SystemExit) as e:
@@ -165,7 +164,7 @@ def test_overlap_is_refused_before_any_work(door, trained_on_evaluation, tmp_pat
     assert "the evaluation seeds [10000000, " in err, err
     assert "overlap the policy's policy_train seeds [10000000, 10000032)" in err, err
     assert "--allow-seed-overlap" in err
-    assert not any(out.iterdir()), list(out.iterdir())  # nothing written
+    assert not out.exists()  # nothing written, not even the folder
     assert main(argv + ["--allow-seed-overlap"]) == 0
     assert "--allow-seed-overlap given" in capsys.readouterr().err
     results = dest if kind == "json" else dest / "results.json"
@@ -175,3 +174,22 @@ def test_overlap_is_refused_before_any_work(door, trained_on_evaluation, tmp_pat
     assert meta["evaluation"][0] == 10_000_000
     if door == "sweep":
         assert "**not held out** (overlap allowed)" in (dest / "REPORT.md").read_text()
+
+
+@pytest.mark.parametrize("door", FRONT_DOORS)
+def test_a_checkpoint_with_malformed_seeds_is_refused_by_name(door, trained_on_evaluation,
+                                                              tmp_path, capsys):
+    """A checkpoint JSON whose training range runs past 2**31 (no slot seed can be there) is a
+    named error with exit 2 before any work, not a traceback."""
+    main, argv, kind = FRONT_DOORS[door]
+    config = json.loads(trained_on_evaluation.with_suffix(".json").read_text())
+    config["train_seeds"] = [[0, 2**31 + 5]]
+    trained_on_evaluation.with_suffix(".json").write_text(json.dumps(config))
+    out = tmp_path / "out"
+    dest = out / "summary.json" if kind == "json" else out
+    with pytest.raises(SystemExit) as e:
+        main(argv + ["--policy", str(trained_on_evaluation), "--out", str(dest)])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "'train_seeds' must be a list of [first, last) seed ranges" in err, err
+    assert str(2**31 + 5) in err and not out.exists()

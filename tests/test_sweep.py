@@ -63,7 +63,7 @@ def test_the_budget_grids():
         0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
     assert parser.parse_args(["--eps", "0,0.05"]).eps == (0.0, 0.05)
     assert set(pipeline.PAPER_EPS) < set(pipeline.DEFAULT_EPS)
-    quick = sweep_cli.QUICK["eps"]
+    quick = SweepConfig.QUICK["eps"]
     assert min(e for e in quick if e > 0) < 0.5 and {0.5, 3.0} <= set(quick)
     assert "paper" in parser.format_help()
 
@@ -82,6 +82,21 @@ def test_the_scoring_plan():
     cfg = dataclasses.replace(cfg, curve_eps=(2.0,))
     assert cfg.curve_detectors == () and cfg.needs_trajectories
     assert sweep.score_plan(cfg, cells, []) == [(["KNN"], ["calibration", *cells])]
+
+
+def test_the_default_config_is_the_protocol():
+    """``SweepConfig()`` is the documented protocol, the command line's defaults included: the
+    paper's eleven detectors and the three guards, on the default grid with 1000 episodes."""
+    cfg = SweepConfig()
+    assert cfg.detectors == tuple(detectors.NAMES) and len(cfg.detectors) == 11
+    assert cfg.guard_detectors == ("OCSVM", "MCD", "ABOD")
+    assert (cfg.episodes, cfg.train_samples, cfg.steps, cfg.step_size) == (1000, 500, 20, 0.1)
+    assert sweep.validate(cfg) == cfg
+    parser = sweep_cli.build_parser()
+    args = parser.parse_args([])
+    lists = {n: sweep_cli.detector_words(parser, n, getattr(args, n))
+             for n in sweep_cli.DETECTOR_FLAGS}
+    assert dataclasses.replace(cli.dataclass_from_args(SweepConfig, args, **lists)) == cfg
 
 
 def test_identity_and_seed_streams():
@@ -139,8 +154,10 @@ def test_validate_names_the_field(change, field, message):
 
 def test_validate_checks_only_what_is_used():
     # without detectors, detect_eps and train_samples are not used, so not checked
-    cfg = SweepConfig(detect_eps=0.7, train_samples=10**6)
+    cfg = SweepConfig(detect_eps=0.7, train_samples=10**6, detectors=(), guard_detectors=())
     assert sweep.validate(cfg) is cfg
+    with pytest.raises(ConfigError, match="detect_eps"):  # the protocol's detectors use it
+        sweep.validate(dataclasses.replace(cfg, detectors=("KNN",)))
 
 
 # --------------------------------------------------------------------------- the command line
@@ -197,6 +214,7 @@ def _numbers(res):
                                 "operating_curves")}
 
 
+@pytest.mark.slow
 def test_small_run(tmp_path, monkeypatch):
     out = tmp_path / "sw"
     figs = record_figures(monkeypatch)
@@ -386,6 +404,7 @@ def test_small_run(tmp_path, monkeypatch):
     assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
 
 
+@pytest.mark.slow
 def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
     import subprocess
     import sys
@@ -473,7 +492,7 @@ def test_a_custom_attack_is_used_and_names_the_run(tmp_path):
 
     policy = jaxguard.load_policy()
     cfg = SweepConfig(episodes=6, clean_episodes=6, eps=(0.0, 2.0), attacks=("lane_change",),
-                      slots=2)
+                      slots=2, detectors=(), guard_detectors=())
 
     def no_op(model, obs, target, eps, keys):
         return obs

@@ -36,7 +36,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import numpy as np
@@ -104,6 +104,14 @@ class DefencesConfig:
     policies on the evaluation stream (held out from both policies' training). Writes
     results.json, REPORT.md, defences.png and clean_cost.png to --out; finished runs are
     cached in OUT/cache (a killed run resumes)."""
+
+    QUICK: ClassVar[dict] = {
+        "episodes": 32, "eps": (0.0, 0.02, 0.05, 0.2), "train_samples": 200,
+        "standardize_episodes": 48, "calibration_episodes": 100, "plain_steps": 50,
+        "plain_restarts": 2, "convergence_eps": (0.02,), "convergence_lams": (1.0, 10.0),
+        "convergence_episodes": 32}
+    """``--quick``: every row, attacker and stage on fewer drives and budgets (flags given
+    win)."""
 
     eps: tuple[float, ...] = pipeline.FINE_EPS
     """l2 budgets (the fine grid; 0 is the clean drive)"""

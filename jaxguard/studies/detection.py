@@ -19,8 +19,6 @@ from sklearn.metrics import roc_auc_score, roc_curve
 
 from jaxguard import detectors, figures, files, tables
 
-FPRS = (0.01, 0.05, 0.1)
-
 # ``{name: (scaler, fitted detector, ...)}``, as ``detectors.fit_detectors`` or
 # ``pipeline.fit_detectors`` return
 Fitted = dict[str, tuple]
@@ -44,9 +42,9 @@ def score(fitted: Fitted, name: str, z: np.ndarray) -> np.ndarray:
 
 
 def tpr_at_fpr(clean_scores: np.ndarray, attack_scores: np.ndarray,
-               fprs: Sequence[float] = FPRS) -> dict[str, float]:
+               fprs: Sequence[float]) -> dict[str, float]:
     """``{f"{fpr:g}": TPR}`` with the threshold at the (1 − FPR) quantile of the clean test
-    scores."""
+    scores, for each rate of ``fprs`` (the sweep's: ``SweepConfig.fprs``)."""
     out = {}
     for f in fprs:
         rho = detectors.threshold_at_fpr(clean_scores, f)
@@ -55,7 +53,7 @@ def tpr_at_fpr(clean_scores: np.ndarray, attack_scores: np.ndarray,
 
 
 def evaluate(fitted: Fitted, z_test_clean: np.ndarray,
-             z_attacked: dict[tuple[str, float], np.ndarray], fprs: Sequence[float] = FPRS,
+             z_attacked: dict[tuple[str, float], np.ndarray], fprs: Sequence[float],
              roc_points: int = 200) -> tuple[list[dict], dict]:
     """Detection rows (one per detector × attack × ε: AUC, TPR at each FPR, sample counts) and
     ROC curves ``{(detector, attack, eps): (fpr, tpr)}``, thinned to at most ``roc_points``."""

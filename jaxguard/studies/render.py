@@ -154,15 +154,17 @@ class _Substeps:
         self.frames.append(self.env.render())
 
 
-def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None):
+def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
+                pgd: attacks.PGDConfig | None = None):
     """The jitted step every strip shares (compiled once): ``(obs, t, eps) -> (clean action,
-    action taken, ‖δ‖, guard score)``, the attack at ``eps`` (0: none, as a sweep's clean
-    rows) with the sweep's key for slot ``cfg.scene`` at step t."""
+    action taken, ‖δ‖, guard score)``, the attack (``pgd``'s, default the paper's) at ``eps``
+    (0: none, as a sweep's clean rows) with the sweep's key for slot ``cfg.scene`` at step
+    t."""
     first = seeds.stream_start("evaluation", cfg.seed)
     slot_seed = first + cfg.scene
     actor = policy.actor
     params = policy.params["actor"]
-    attack = attacks.pgd_attack(attacks.PGDConfig())
+    attack = attacks.pgd_attack(attacks.PGDConfig() if pgd is None else pgd)
     aid = attacks.ATTACK_IDS[cfg.attack]
 
     def model(x):
@@ -335,13 +337,15 @@ def write_gif(frames: Sequence[np.ndarray], path: Path, fps: int, width: int) ->
 
 
 def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
-        guard_fn: tuple[guard.ScoreFn, float] | None = None) -> dict[str, Any]:
+        guard_fn: tuple[guard.ScoreFn, float] | None = None,
+        pgd: attacks.PGDConfig | None = None) -> dict[str, Any]:
     """Fit the guard (or take ``guard_fn = (score_fn, rho)``, e.g. a sweep's), drive the three
-    strips, write ``out/attack_<attack>_<eps>.gif`` (and ``.mp4``) and ``.json`` (what each
-    strip did); returns that summary."""
+    strips under ``pgd``'s attacker (default the paper's; a sweep passes its own), write
+    ``out/attack_<attack>_<eps>.gif`` (and ``.mp4``) and ``.json`` (what each strip did);
+    returns that summary."""
     validate(cfg)
     score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
-    decide = make_decide(policy, cfg, score_fn)
+    decide = make_decide(policy, cfg, score_fn, pgd)
     runs = [drive(policy, s, cfg, rho=rho if s == "guarded" else math.inf, decide=decide)
             for s in STRIPS]
     frames = compose(runs, cfg, rho)

@@ -46,6 +46,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -77,6 +78,11 @@ class ConfigMismatch(ValueError):
 class SweepConfig:
     """Everything the sweep's numbers depend on (its cache identity, recorded in results.json
     ``meta.config``), plus ``workers`` and ``allow_seed_overlap``, which change no number."""
+
+    QUICK: ClassVar[dict] = {"episodes": 40, "clean_episodes": 160, "train_samples": 60,
+                             "calibration_episodes": 300, "eps": (0.0, 0.02, 0.1, 0.5, 3.0)}
+    """``--quick``: a small run that still shows a breaking point and both curve budgets (300
+    calibration drives hold the 10 000 steps a per-step 0.1 % needs); flags given win."""
 
     policy: str = "shipped"
     """policy checkpoint (.msgpack with its .json), 'shipped', 'robust' (SA-PPO), or
@@ -126,9 +132,9 @@ class SweepConfig:
     """the seed streams' width W: a condition's N episodes run on W slots, slot j keeping
     episodes j, j + W, ... of the stream; the same on both backends and for any grid. Like the
     seed, it changes which episodes are evaluated"""
-    detectors: tuple[str, ...] = ()
+    detectors: tuple[str, ...] = tuple(detectors.NAMES)
     """detectors of the detection experiment (Table 1, Figure 2, AUC against ε), from
-    jaxguard.detectors.NAMES (none: no detection experiment)"""
+    jaxguard.detectors.NAMES (the paper's eleven; none: no detection experiment)"""
     train_samples: int = 500
     """clean episodes of the detector_fit stream whose one random step each the scaler and the
     detectors are fitted on (the paper: 500 samples)"""
@@ -136,8 +142,12 @@ class SweepConfig:
     """the ε of Table 1 and Figure 2 (one of the budgets > 0 in eps)"""
     fprs: tuple[float, ...] = (0.01, 0.05, 0.1)
     """false-positive rates at which the detection experiment reports the TPR"""
-    guard_detectors: tuple[str, ...] = ()
-    """detectors guarding the agent (Figure 3; the paper: OCSVM); none: no guarded agent"""
+    guard_detectors: tuple[str, ...] = ("OCSVM", "MCD", "ABOD")
+    """detectors guarding the agent (Figure 3; none: no guarded agent): the paper's OCSVM and
+    the two others with the best AUC at the breaking point in the default sweep of the shipped
+    policy (MCD 0.60 / 0.84, ABOD 0.56 / 0.73 on speed / lane_change at their ε50; OCSVM 0.52 /
+    0.57), fixed rather than picked per run, so that a run's scoring plan does not hang on its
+    own detection results"""
     guard_fprs: tuple[float, ...] = (0.001, 0.01, 0.1)
     """per-step false-positive rates of the per_step calibration (the paper's rule, at 0.1): ρ
     from every step of the calibration episodes; a rate needs 10/rate steps, else it is left
@@ -705,7 +715,7 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
         rc = render.RenderConfig(policy=cfg.policy, attack=a, eps=float(cfg.render_eps),
                                  seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,
                                  env_config=cfg.env_config)
-        summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn)
+        summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn, pgd=cfg.pgd)
         pipeline.log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
             f"{s['strip']} {s['outcome']}" for s in summary["strips"]))
         out_rows.append({"attack": a, "eps": float(cfg.render_eps), "detector": d,
