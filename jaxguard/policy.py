@@ -310,9 +310,10 @@ def _named(spec):
 
 
 def _template(config: dict[str, Any]):
+    # the networks' tree and shapes only (jax.eval_shape: nothing is initialised or compiled;
+    # an eager flax init here cost seconds on a process's first load)
     try:
-        return jax.tree_util.tree_map(np.asarray,
-                                      init_params_for(jax.random.PRNGKey(0), config))
+        return jax.eval_shape(lambda key: init_params_for(key, config), jax.random.PRNGKey(0))
     except ValueError as e:
         raise ValueError(f"the config's network: {e}") from None
 
