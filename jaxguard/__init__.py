@@ -11,7 +11,7 @@ modules follow the paper's pipeline, bottom to top (docs/architecture.md):
 * ``attacks`` (the one PGD loop, losses, schedules) and ``episodes`` (the episode book);
 * ``adaptive`` (detector-aware objectives), ``guard`` (the guarded agent), ``rollouts``
   (seeded episodes), ``campaign`` (batched attacked rollouts), ``ppo`` (training);
-* reporting: ``tables``, ``figures``;
+* reporting: ``tables``, ``figures``, ``reports`` (each study's REPORT.md);
 * ``studies``: the sweep (the paper's protocol), detection, security and parity studies.
 
 Submodules are imported lazily (``jaxguard.attacks`` works after ``import jaxguard``) so that
@@ -27,11 +27,11 @@ __version__ = "0.1.0"
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "noise", "dynamics", "attacks", "episodes", "adaptive", "guard",
            "rollouts", "campaign", "consistency", "history", "executors", "ppo", "sappo", "tables",
-           "figures", "studies")
+           "figures", "reports", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
            "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
-           "progress", "rollouts", "sappo", "sb3", "seeds", "studies", "tables"]
+           "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "studies", "tables"]
 
 
 def load_policy(path=None):

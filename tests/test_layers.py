@@ -25,7 +25,7 @@ LAYERS = {
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
         "sappo", "history"),
-    3: ("tables", "figures"),
+    3: ("tables", "figures", "reports"),
     4: ("studies",),
 }
 LAYER_OF = {m: layer for layer, mods in LAYERS.items() for m in mods}
