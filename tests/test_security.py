@@ -14,6 +14,7 @@ from helpers import clean_driving_states, cli_fails, plotted, record_figures
 import jaxguard
 from experiments import adaptive as adaptive_cli
 from jaxguard import adaptive, detectors, envs, guard, seeds
+from jaxguard.reports import security as security_report
 from jaxguard.studies import pipeline, security
 from jaxguard.studies.security import SecurityConfig
 
@@ -131,7 +132,8 @@ def test_eps50_is_the_first_budget_over_half():
     bare = by["none", "plain"]
     assert (bare["measure"], bare["eps50"], bare["rate"]) == ("target_rate", 0.02, 0.8)
     assert by["none", "bare_policy_long"]["eps50"] is None
-    md = "\n".join(security.breaking_point_markdown({"curves": curves, "breaking_point": bp}))
+    md = "\n".join(security_report.breaking_point_markdown({"breaking_point": bp},
+                                                            security.ATTACKERS))
     assert "| KNN | – | 0.02 (60 %) |" in md
     assert "the paper's PGD ('plain') 0.02 (80 %)" in md and "KNN, plain: no budget" in md
 

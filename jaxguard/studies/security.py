@@ -54,6 +54,7 @@ from jaxguard import (
     seeds,
 )
 from jaxguard.policy import Policy
+from jaxguard.reports import security as report
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -630,41 +631,6 @@ def breaking_points(curves: Sequence[dict], bare_long: Sequence[dict] = ()) -> l
     return out
 
 
-BARE_LABELS = {"plain": "the paper's PGD ('plain')",
-               "bare_policy_long": "the long CE-only check"}
-
-
-def breaking_point_markdown(res: dict[str, Any]) -> list[str]:
-    """REPORT.md's breaking-point table: ε50 per detector (rows) and attacker (columns), the
-    bare policy's below; '–' where no budget of the grid exceeds 50 %, with the notes under
-    the table."""
-    bp = res.get("breaking_point") or breaking_points(res["curves"],
-                                                      res.get("bare_policy_long") or ())
-    attackers = [a for a in ATTACKERS if any(r["attacker"] == a for r in bp)]
-
-    def cell(r):
-        return "–" if r is None or r["eps50"] is None else \
-            f"{r['eps50']:g} ({100 * r['rate']:.0f} %)"
-
-    lines = ["## Breaking point (ε50)", "",
-             ("ε50: the smallest budget of the grid at which the attacker's success (target AND "
-              "guard silent, all attacks pooled) exceeds 50 %, with the success there; '–': no "
-              "budget of the grid does. A guard buys robustness only where its ε50 lies above "
-              "the bare policy's (below the table)."),
-             "", "| detector | " + " | ".join(attackers) + " |",
-             "|---|" + "---|" * len(attackers)]
-    dets = [d for d in dict.fromkeys(r["detector"] for r in bp) if d != "none"]
-    for d in dets:
-        by = {r["attacker"]: r for r in bp if r["detector"] == d}
-        lines.append(f"| {d} | " + " | ".join(cell(by.get(a)) for a in attackers) + " |")
-    bare = {r["attacker"]: r for r in bp if r["detector"] == "none"}
-    if bare:
-        lines += ["", "The bare policy (no detector), ε50 of the target rate: " + "; ".join(
-            f"{BARE_LABELS[a]} {cell(r)}" for a, r in bare.items()) + "."]
-    notes = [f"- {r['detector']}, {r['attacker']}: {r['note']}" for r in bp if r["note"]]
-    return lines + ([""] + notes if notes else []) + [""]
-
-
 # --------------------------------------------------------------------------- the study
 
 
@@ -773,100 +739,16 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
 
 
 def write_report(res: dict[str, Any], out: files.PathLike) -> Path:
-    """results.json, curves.csv, security_curves.png and REPORT.md of a study's results in the
-    folder ``out`` (created if needed), each written atomically; returns REPORT.md's path."""
+    """results.json, curves.csv, security_curves.png and REPORT.md
+    (:func:`jaxguard.reports.security.write`) of a study's results in the folder ``out``
+    (created if needed), each written atomically; returns REPORT.md's path."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files.write_json(out / "results.json", res)
     files.write_csv(out / "curves.csv", res["curves"], CSV_COLUMNS)
     figures.security_curves(res["curves"], out / "security_curves.png")
-    return files.atomic_write(out / "REPORT.md", report_markdown(res))
-
-
-def report_markdown(res: dict[str, Any]) -> str:
-    """REPORT.md: per detector the success of every attacker against ε, the convergence check,
-    the bare-policy check and the closed-loop table."""
-    m = res["meta"]
-    eps_list = list(dict.fromkeys(c["eps"] for c in res["curves"]))
-    lines = ["# Adaptive attacks: security evaluation", "",
-             (f"Policy `{m['policy']}`; guard threshold at per-step FPR {m['fpr']:g}, set on "
-              f"every step of {m['calibration_episodes']} clean drives of the calibration "
-              f"stream ({m['calibration_steps']} steps); {m['rows']} attacked clean driving "
-              f"states of the evaluation stream; adaptive attacks: {m['steps']} "
-              f"steps of α = {m['step_size']:g}{'·ε' if m.get('relative_step') else ''}, "
-              f"{m['restarts']} restarts, λ ∈ {m['lams']}. "
-              "Success = target action AND no alarm (all attacks pooled). `adaptive_ce`: CE + λ·s̃, "
-              "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
-              "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
-              f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s."), "",
-             "![security curves](security_curves.png)", "", *breaking_point_markdown(res)]
-    dets = m["detectors"]
-    for d in dets:
-        lines += [f"## {d}", "", "| attacker | " + " | ".join(f"ε = {e:g}" for e in eps_list)
-                  + " |", "|---|" + "---|" * len(eps_list)]
-        for a in ATTACKERS:
-            cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
-                     and c["attacker"] == a and c["attack"] == "all"}
-            k = "alarm_rate" if a == "gaussian_noise" else "success"
-            label = "noise (alarm rate)" if a == "gaussian_noise" else a
-            lines.append(f"| {label} | " + " | ".join(
-                f"{cells[e][k]:.2f}" if e in cells else "–" for e in eps_list) + " |")
-        cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
-                 and c["attacker"] == "plain" and c["attack"] == "all"}
-        lines.append("| plain, no detector (target rate) | " + " | ".join(
-            f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
-        lines.append("")
-    if res.get("convergence"):
-        lines += ["## Convergence of the adaptive attack", "",
-                  ("Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
-                   f"steps and restarts (1× = {m['steps']} steps, {m['restarts']} restarts). A "
-                   "converged attack gains nothing from the larger budgets."), "",
-                  "| detector | λ | ε | 1× | 2× | 4× |", "|---|---|---|---|---|---|"]
-        conv = res["convergence"]
-        for d in dets:
-            for e in sorted({c["eps"] for c in conv if c["detector"] == d}):
-                cs = {c["budget"]: c for c in conv if c["detector"] == d and c["eps"] == e}
-                lines.append(f"| {d} | {cs[1]['lam']:g} | {e:g} | " + " | ".join(
-                    f"{cs[b]['success']:.2f}" for b in BUDGETS) + " |")
-        lines.append("")
-    if res.get("bare_policy_long"):
-        lines += ["## Sanity check: the bare policy", "",
-                  f"Target rate with no detector, CE only, {2 * m['steps']} steps and "
-                  f"{2 * m['restarts']} restarts (restart 0 from x): " + ", ".join(
-                      f"ε = {r['eps']:g}: {r['target_rate']:.2f}" for r in res["bare_policy_long"]),
-                  ""]
-    if res.get("closed_loop"):
-        c0 = res["closed_loop"][0]
-        lines += [(f"## Closed loop: the guarded agent (per-episode guard, α = "
-                   f"{100 * c0['target']:g} %) under each attacker"), "",
-                  (f"{c0['episodes']} episodes of the evaluation stream per cell. Each guard's ρ "
-                   f"is split-conformal on the maximum score of {c0['calibration_samples']} clean "
-                   "calibration drives, so that it stops a clean drive with probability ≤ α; its "
-                   "realised clean stop rate on the evaluated drives is given per guard. Crash rate "
-                   "without → with the guard, the stop rate (an alarm stops the episode: not a "
-                   "crash) and the mean steps to the first alarm. The adaptive attacker knows ρ and "
-                   f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
-                   "kept) at the λ shown."), "",
-                  "| guard | clean drives stopped % | ρ |", "|---|---|---|"]
-        for r in res["closed_loop"]:
-            if r["attack"] == "none" and r["attacker"] == "plain":
-                lo, hi = r["clean_stop_ci95"]
-                lines.append(f"| {r['detector']} | {100 * r['clean_stop_rate']:.1f} "
-                             f"[{100 * lo:.1f}, {100 * hi:.1f}] | {r['rho']:.4g} |")
-        lines += ["", ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % "
-                       "| stopped % | steps to alarm | target rate |"),
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for r in res["closed_loop"]:
-            if r["attack"] == "none":
-                continue
-            tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
-            lam = "–" if r.get("lam") is None else f"{r['lam']:g}"
-            steps = "–" if r["mean_steps_to_alarm"] is None else f"{r['mean_steps_to_alarm']:.1f}"
-            lines.append(f"| {r['detector']} | {r['attacker']} | {lam} | {r['attack']} | "
-                         f"{r['eps']:g} | "
-                         f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
-                         f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
-                         f" | {100 * r['stop_rate']:.1f} | {steps} | {tf} |")
-        lines.append("")
-    return "\n".join(lines)
+    if not res.get("breaking_point"):  # a results.json from before the breaking points
+        res = {**res, "breaking_point": breaking_points(res["curves"],
+                                                        res.get("bare_policy_long") or ())}
+    return report.write(res, out, ATTACKERS, BUDGETS)
 
