@@ -57,6 +57,8 @@ from jaxguard import (
 )
 from jaxguard import noise as noise_lib
 from jaxguard.policy import Policy, policy_file
+from jaxguard.reports import defences as report
+from jaxguard.reports.defences import at_eps
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -86,8 +88,6 @@ ROWS = {
 ATTACKERS = ("paper", "aware")
 """The paper's attacker, and the attacker who knows the row's defence."""
 
-AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
-                "consistency": "history-aware", "combined": "history- and detector-aware"}
 
 
 @dataclass(frozen=True)
@@ -510,15 +510,6 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
     return out
 
 
-def at_eps(cells, row, attacker, attack, eps) -> dict | None:
-    """The cell of ``row`` × ``attacker`` × ``attack`` at ``eps`` (at ε = 0: the clean drive,
-    whatever the attack), None if the study has none."""
-    attack = "none" if eps == 0 else attack
-    return next((c for c in cells if c["row"] == row and c["attacker"] == attacker
-                 and c["attack"] == attack and math.isclose(c["eps"], eps, abs_tol=1e-12)),
-                None)
-
-
 def targets(res: dict) -> list[dict]:
     """The issue's targets, each measured on the held-out drives: ``{target, value, met}``
     (``met`` None where the study did not run what it needs)."""
@@ -716,123 +707,5 @@ def write_outputs(res: dict, out: files.PathLike) -> Path:
     labels = {c["row"]: c["label"] for c in res["clean_cost"]}
     figures.defences(res["cells"], labels, res["config"]["attacks"], out / "defences.png")
     figures.clean_cost(res["clean_cost"], out / "clean_cost.png")
-    return files.atomic_write(out / "REPORT.md", report_markdown(res))
+    return report.write(res, out, ATTACKERS)
 
-
-def report_markdown(res: dict) -> str:
-    cfg = res["config"]
-    labels = {c["row"]: c["label"] for c in res["clean_cost"]}
-    rows = list(labels)
-    eps = cfg["eps"]
-    noise = res["meta"]["sensor_noise"]
-    lines = ["# Defences against attackers who know them", "",
-             f"{cfg['episodes']} drives per cell of the evaluation stream (user seed "
-             f"{cfg['seed']}), the same scenes and keys in every row and attacker; every guard "
-             f"calibrated per episode at α = {cfg['alpha']:g} on {cfg['calibration_episodes']} "
-             f"drives of the calibration stream; sensor noise: "
-             + ("none (highway-env's noiseless observation)" if noise is None else
-                f"{noise['position_m']:g} m in position, {noise['speed_ms']:g} m/s in speed")
-             + f". Wall time {res['meta']['wall_s']:.0f} s.", "",
-             "![crash rate with each defence](defences.png)", "",
-             "## Clean cost", "",
-             ("On the evaluated clean drives (ε = 0): how often the guard stops a drive no one "
-              "attacked, how often it still crashes, and how fast the policy drives."), ""]
-    lines += tables.markdown(
-        ["defence", "stop rate % [95 %]", "crash rate % [95 %]", "mean speed (m/s)"],
-        [[c["label"], tables.pct_ci(c["stop_rate"], c["stop_rate_ci95"]),
-          tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"]), f"{c['mean_speed']:.2f}"]
-         for c in res["clean_cost"]])
-    for att in ATTACKERS:
-        lines += ["", f"## Crash rate with the defence: {_attacker_words(att)}", ""]
-        if att == "aware":
-            lines += ["Each row's attacker: " + "; ".join(
-                f"{labels[r]}: {AWARE_LABELS[_guard_of(res, r)]}" for r in rows) + ".", ""]
-        for a in cfg["attacks"]:
-            lines += [f"**{a}**, crash rate % [95 %]", ""]
-            body = []
-            for r in rows:
-                body.append([labels[r], *(_cell(at_eps(res["cells"], r, att, a, e)) for e in eps)])
-            lines += tables.markdown(["defence", *tables.eps_header(eps)], body) + [""]
-    lines += ["## Stops and steps to the first alarm", "",
-              ("Per guarded row and attacker: the share of drives the guard stopped, and the "
-               "mean number of steps up to and including its first alarm over those drives "
-               "(speed / lane change; a drive lasts at most 40 steps)."), ""]
-    guarded = [r for r in rows if _guard_of(res, r) is not None]
-    show = [e for e in eps if e > 0]
-    body = []
-    for r in guarded:
-        for att in ATTACKERS:
-            vals = []
-            for e in show:
-                pair = [at_eps(res["cells"], r, att, a, e) for a in cfg["attacks"]]
-                vals.append(" / ".join(tables.MISSING if c is None else (
-                    f"{tables.pct(c['stop_rate'])} %" + (
-                        "" if c["mean_steps_to_alarm"] is None
-                        else f" ({c['mean_steps_to_alarm']:.1f})")) for c in pair))
-            body.append([labels[r], att, *vals])
-    if body:
-        lines += tables.markdown(["defence", "attacker", *tables.eps_header(show)], body) + [""]
-    if res.get("noise_control"):
-        lines += ["## Control: Gaussian noise of the same norm", "",
-                  ("Every received observation moved by Gaussian noise of ℓ2 norm exactly ε "
-                   "(no attacker): the share of drives each guard stops, and the crash rate "
-                   "with the defence. A guard that stops these as often as attacked drives "
-                   "detects any change, not attacks."), ""]
-        body = []
-        for r in rows:
-            sel = {c["eps"]: c for c in res["noise_control"] if c["row"] == r}
-            body.append([labels[r], *(tables.MISSING if e not in sel else
-                                      f"{tables.pct(sel[e]['stop_rate'])} / "
-                                      f"{tables.pct(sel[e]['crash_rate'])}" for e in show)])
-        lines += tables.markdown(["defence (stop % / crash %)", *tables.eps_header(show)],
-                                 body) + [""]
-    lines += ["## Breaking points", "",
-              ("ε50: the smallest budget of the grid whose crash rate with the defence exceeds "
-               "50 % (\"> max\": none on the grid does)."), ""]
-    body = []
-    for r in rows:
-        for att in ATTACKERS:
-            vals = []
-            for a in cfg["attacks"]:
-                x = next((y for y in res["eps50"] if y["row"] == r and y["attacker"] == att
-                          and y["attack"] == a), None)
-                vals.append(tables.MISSING if x is None else (
-                    f"> {x['max_eps']:g}" if x["eps50"] is None else f"{x['eps50']:g}"))
-            body.append([labels[r], att, *vals])
-    lines += tables.markdown(["defence", "attacker", *cfg["attacks"]], body)
-    if res["targets"]:
-        lines += ["", "## Targets (issue 13)", ""]
-        lines += [f"- {'**met**' if t['met'] else '**missed**'}: {t['target']}: {t['value']}"
-                  for t in res["targets"]]
-    if res["convergence"]:
-        lines += ["", "## Convergence of the consistency guard's attackers", "",
-                  ("The shipped policy under the consistency guard and the combined guard "
-                   "(whose own attacker also weighs the detector: not this one), per variant "
-                   "of the history-aware attacker; a converged attacker gains nothing from a "
-                   "larger budget or another λ."), ""]
-        lines += tables.markdown(
-            ["attacker", "guard", "attack", "ε", "crash % [95 %]", "stop %", "target share"],
-            [[c["variant"], c["guard"], c["attack"], f"{c['eps']:g}",
-              tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"]), tables.pct(c["stop_rate"]),
-              f"{c['target_frac']:.2f}"] for c in res["convergence"]])
-    lines += ["", "## Guards", ""]
-    for p, info in res["guards"].items():
-        lines.append(f"- {p} policy: " + ", ".join(
-            f"{k} ρ = {v['rho']:.4g}" for k, v in info.items() if isinstance(v, dict))
-            + f"; detector σ = {info['detector_sigma']:.4g}")
-    lines += ["", "Seeds: " + ", ".join(f"{k} [{a}, {b})" for k, (a, b)
-                                        in res["meta"]["seeds"].items()) + "."]
-    return "\n".join(lines) + "\n"
-
-
-def _guard_of(res: dict, row: str):
-    return next(c["guard"] for c in res["clean_cost"] if c["row"] == row)
-
-
-def _attacker_words(att: str) -> str:
-    return ("the paper's attacker (20 steps of 0.1, blind to the defence)" if att == "paper"
-            else "the attacker who knows the defence")
-
-
-def _cell(c: dict | None) -> str:
-    return tables.MISSING if c is None else tables.pct_ci(c["crash_rate"], c["crash_rate_ci95"])
