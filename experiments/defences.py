@@ -14,7 +14,24 @@ import inspect
 import sys
 
 from jaxguard import cli, files, tables
+from jaxguard.reports.defences import Target
 from jaxguard.studies import defences, pipeline
+
+TARGETS = (
+    Target("crash_ratio", "robust", "aware", "robust policy at the shipped policy's {attack} "
+           "eps50 ({eps}): crash rate under the strongest plain attacker <= half the shipped "
+           "policy's under the paper's", 0.5, other=("none", "paper"), attacks=("speed",)),
+    Target("eps50_ratio", "robust", "aware", "robust policy's {attack} eps50 (strongest plain "
+           "attacker) >= 10x the shipped policy's, at >= 25 m/s", 10, min_speed=25.0),
+    *(t for g in ("consistency", "combined") for t in (
+        Target("crash_at_most", g, "paper", f"{g} guard, paper's attacker at the shipped "
+               "{attack} eps50 ({eps}): crash rate <= 5 % (clean stop {stop})", 0.05),
+        Target("crash_ratio", g, "aware", f"{g} guard vs its aware attacker at {{eps}} "
+               "({attack}): <= half the detector-aware attacker's crash rate vs the OCSVM "
+               "guard", 0.5, other=("ocsvm", "aware")))),
+)
+"""Issue 13's acceptance targets (docs/defences.md, 'Against the issue's targets'), judged on
+every run of this command (results.json's ``targets``, REPORT.md's 'Targets')."""
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -46,7 +63,7 @@ def main(argv=None) -> int:
         defences.Cache(cfg.out, cfg.identity())  # another configuration's folder: refused now
     except (OSError, ValueError) as e:
         parser.error(f"--out: {e}")
-    res = defences.run(cfg, policies)
+    res = defences.run(cfg, policies, targets=TARGETS)
     print(f"crash rate with the defence (%), {cfg.episodes} drives per cell")
     for att in defences.ATTACKERS:
         for a in cfg.attacks:

@@ -6,6 +6,7 @@ cache that reproduces every number, and another configuration's folder refused."
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,10 +15,14 @@ import pytest
 from matplotlib.container import BarContainer
 
 import jaxguard
+from experiments.defences import TARGETS
 from jaxguard import adaptive, attacks, files
 from jaxguard.policy import flatten_obs
+from jaxguard.reports import defences as report
 from jaxguard.studies import defences
 from tests.helpers import clean_driving_states, cli_fails, plotted, record_figures
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +106,7 @@ def test_targets_are_judged_from_the_cells():
     cells = [{**c, "attack": "speed"} for c in _cells(rates)]
     costs = [{"row": r, "mean_speed": 23.4 if r == "robust" else 26.0, "stop_rate": 0.05}
              for r in ("none", "robust", "consistency", "ocsvm")]
-    t = {x["target"].split(":")[0]: x for x in defences.targets(_res(cells, costs))}
+    t = {x["target"].split(":")[0]: x for x in report.judge(_res(cells, costs), TARGETS)}
     half = next(v for k, v in t.items() if k.startswith("robust policy at"))
     assert half["met"] and half["value"] == "20.0 vs 60.0"
     tenx = next(v for k, v in t.items() if k.startswith("robust policy's speed eps50"))
@@ -111,6 +116,26 @@ def test_targets_are_judged_from_the_cells():
     assert paper["met"] is True and paper["value"] == "4.0"  # 4 % at eps50 = 0.02
     aware = next(v for k, v in t.items() if k.startswith("consistency guard vs"))
     assert aware["met"] is False and aware["value"] == "35.0 vs 60.0"  # 35 > 60 / 2
+
+
+@pytest.mark.parametrize("folder", ["defences", "defences_noise"])
+def test_the_committed_studies_were_judged_against_issue_13s_targets(folder):
+    """The committed results.json's ``targets`` are issue 13's (the command line's
+    ``TARGETS``, docs/defences.md 'Against the issue's targets') judged on its own cells, and
+    the study meets only the first (the robust policy's crash rate at the shipped ε50)."""
+    res = json.loads((ROOT / "experiments" / "results" / folder / "results.json").read_text())
+    assert report.judge(res, TARGETS) == res["targets"]
+    if folder == "defences":
+        assert [t["met"] for t in res["targets"]] == [True] + [False] * 10
+
+
+def test_a_study_without_targets_reports_none():
+    rates = {("none", "paper", "speed"): [0.02, 0.2, 0.6, 1.0]}
+    res = _res([{**c, "attack": "speed"} for c in _cells(rates)],
+               [{"row": "none", "mean_speed": 26.0, "stop_rate": 0.0}])
+    assert report.judge(res, ()) == []
+    with pytest.raises(ValueError, match="target kind 'most'"):
+        report.judge(res, [report.Target("most", "none", "paper", "", 1.0)])
 
 
 @pytest.mark.parametrize("kw, needle", [

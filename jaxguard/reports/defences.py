@@ -11,12 +11,77 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NamedTuple
 
 from jaxguard import files, tables
 
 AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
                 "consistency": "history-aware", "combined": "history- and detector-aware"}
 """What the attacker who knows each guard (None: no guard) does, in the report's words."""
+
+
+class Target(NamedTuple):
+    """An acceptance target for a defences study, as data: judged by :func:`judge` for every
+    attack at the attack's baseline budget ``e``, the ε50 of the undefended shipped policy under
+    the paper's attacker (row ``none``, attacker ``paper``).
+
+    ``kind``: ``"crash_ratio"`` (``row`` × ``attacker``'s crash rate at ``e`` at most ``bound``
+    times ``other``'s), ``"crash_at_most"`` (the crash rate at ``e`` at most ``bound``) or
+    ``"eps50_ratio"`` (the row's ε50 under ``attacker`` at least ``bound`` times ``e``, at a
+    clean mean speed of at least ``min_speed``). ``text``: the target in words, with
+    ``{attack}``, ``{eps}`` and ``{stop}`` (the row's clean stop rate %). ``attacks``: the
+    attacks it is judged on (None: all). A target whose rows the study did not run is left
+    out."""
+
+    kind: str
+    row: str
+    attacker: str
+    text: str
+    bound: float
+    other: tuple[str, str] | None = None
+    attacks: tuple[str, ...] | None = None
+    min_speed: float = 0.0
+
+
+def judge(res: dict, targets: Sequence[Target]) -> list[dict]:
+    """results.json's ``targets``: each of ``targets`` measured on the study's held-out drives,
+    attack by attack (in ``config.attacks``' order, those whose baseline ε50 is above 0), as
+    ``{target, value, met}``."""
+    cells, cost = res["cells"], {c["row"]: c for c in res["clean_cost"]}
+
+    def eps50(row, att, a):
+        return next((x["eps50"] for x in res["eps50"] if x["row"] == row
+                     and x["attacker"] == att and x["attack"] == a), None)
+
+    out = []
+    for a in res["config"]["attacks"]:
+        e = eps50("none", "paper", a)
+        if e is None or e == 0:
+            continue
+        for t in targets:
+            if (t.attacks is not None and a not in t.attacks) or t.row not in cost or (
+                    t.other is not None and t.other[0] not in cost):
+                continue
+            text = t.text.format(attack=a, eps=f"{e:g}",
+                                 stop=tables.pct(cost[t.row]["stop_rate"]))
+            c = at_eps(cells, t.row, t.attacker, a, e)
+            if t.kind == "crash_ratio":
+                o = at_eps(cells, *t.other, a, e)
+                value = f"{tables.pct(c['crash_rate'])} vs {tables.pct(o['crash_rate'])}"
+                met = bool(c["crash_rate"] <= o["crash_rate"] * t.bound)
+            elif t.kind == "crash_at_most":
+                value, met = tables.pct(c["crash_rate"]), bool(c["crash_rate"] <= t.bound)
+            elif t.kind == "eps50_ratio":
+                r50, speed = eps50(t.row, t.attacker, a), cost[t.row]["mean_speed"]
+                top = res["config"]["eps"][-1] if r50 is None else r50
+                value = (f"{'none on the grid' if r50 is None else f'{r50:g}'} vs {e:g} "
+                         f"(x{'>' if r50 is None else ''}{top / e:.3g}), {speed:.2f} m/s")
+                met = bool((r50 is None or r50 / e >= t.bound) and speed >= t.min_speed)
+            else:
+                raise ValueError(f"target kind {t.kind!r} is not one of crash_ratio, "
+                                 "crash_at_most, eps50_ratio")
+            out.append({"target": text, "value": value, "met": met})
+    return out
 
 
 def write(res: dict, out: files.PathLike, attackers: Sequence[str]) -> Path:

@@ -53,12 +53,11 @@ from jaxguard import (
     guard,
     history,
     seeds,
-    tables,
 )
 from jaxguard import noise as noise_lib
 from jaxguard.policy import Policy, policy_file
 from jaxguard.reports import defences as report
-from jaxguard.reports.defences import at_eps
+from jaxguard.reports.defences import at_eps  # noqa: F401 (defences.at_eps)
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -510,61 +509,6 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
     return out
 
 
-def targets(res: dict) -> list[dict]:
-    """The issue's targets, each measured on the held-out drives: ``{target, value, met}``
-    (``met`` None where the study did not run what it needs)."""
-    cells, e50 = res["cells"], res["eps50"]
-    cost = {c["row"]: c for c in res["clean_cost"]}
-    out = []
-
-    def eps50(row, att, a):
-        return next((x["eps50"] for x in e50 if x["row"] == row and x["attacker"] == att
-                     and x["attack"] == a), None)
-
-    base = {a: eps50("none", "paper", a) for a in res["config"]["attacks"]}
-    for a, e in base.items():
-        if e is None or e == 0:
-            continue
-        ship = at_eps(cells, "none", "paper", a, e)
-        rob = at_eps(cells, "robust", "aware", a, e)
-        if a == "speed" and rob is not None:
-            ok = rob["crash_rate"] <= ship["crash_rate"] / 2
-            out.append({"target": f"robust policy at the shipped policy's {a} eps50 ({e:g}): "
-                        "crash rate under the strongest plain attacker <= half the shipped "
-                        "policy's under the paper's",
-                        "value": f"{tables.pct(rob['crash_rate'])} vs "
-                                 f"{tables.pct(ship['crash_rate'])}", "met": bool(ok)})
-        r50 = eps50("robust", "aware", a)
-        if "robust" in cost:
-            fast = cost["robust"]["mean_speed"] >= 25.0
-            ratio = None if r50 is None else r50 / e
-            out.append({"target": f"robust policy's {a} eps50 (strongest plain attacker) >= 10x "
-                        "the shipped policy's, at >= 25 m/s",
-                        "value": (f"{'none on the grid' if r50 is None else f'{r50:g}'} vs "
-                                  f"{e:g} (x{'>' if r50 is None else ''}"
-                                  f"{(res['config']['eps'][-1] if r50 is None else r50) / e:.3g})"
-                                  f", {cost['robust']['mean_speed']:.2f} m/s"),
-                        "met": bool((ratio is None or ratio >= 10) and fast)})
-        for gname in ("consistency", "combined"):
-            if gname not in cost:
-                continue
-            p = at_eps(cells, gname, "paper", a, e)
-            out.append({"target": f"{gname} guard, paper's attacker at the shipped {a} eps50 "
-                        f"({e:g}): crash rate <= 5 % (clean stop "
-                        f"{tables.pct(cost[gname]['stop_rate'])})",
-                        "value": tables.pct(p["crash_rate"]), "met": p["crash_rate"] <= 0.05})
-            if "ocsvm" in cost:
-                w = at_eps(cells, gname, "aware", a, e)
-                o = at_eps(cells, "ocsvm", "aware", a, e)
-                out.append({"target": f"{gname} guard vs its aware attacker at {e:g} ({a}): "
-                            "<= half the detector-aware attacker's crash rate vs the OCSVM "
-                            "guard",
-                            "value": f"{tables.pct(w['crash_rate'])} vs "
-                                     f"{tables.pct(o['crash_rate'])}",
-                            "met": w["crash_rate"] <= o["crash_rate"] / 2})
-    return out
-
-
 # --------------------------------------------------------------------------- the study
 
 
@@ -582,11 +526,14 @@ def load_policies(cfg: DefencesConfig) -> dict[str, Policy]:
 
 
 def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
-        log: pipeline.Log = pipeline.log, write: bool = True) -> dict[str, Any]:
+        log: pipeline.Log = pipeline.log, write: bool = True,
+        targets: Sequence[report.Target] = ()) -> dict[str, Any]:
     """The whole comparison as the results dict (``cells``, ``clean_cost``, ``eps50``,
     ``targets``, ``convergence``, ``guards``, ``meta``); with ``write`` its files in
     ``cfg.out`` (:func:`write_outputs`). ``policies``: ``{"shipped": ..., "robust": ...}``
-    (default: the shipped assets, :func:`load_policies`)."""
+    (default: the shipped assets, :func:`load_policies`). ``targets``: what the results are
+    judged against (:func:`jaxguard.reports.defences.judge`; the command line's are issue 13's,
+    ``experiments.defences.TARGETS``), none by default."""
     t0 = time.time()
     policies = load_policies(cfg) if policies is None else policies
     missing = [p for p in cfg.policies if p not in policies]
@@ -651,7 +598,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
            "eps50": eps50_rows(cells, cfg.rows, cfg.attacks), "convergence": conv,
            "noise_control": noise_rows,
            "guards": guards_info, "attackers": attackers_info}
-    res["targets"] = targets(res)
+    res["targets"] = report.judge(res, targets)
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
                    "policies": {k: {"sha256": files.sha256(policy_file(k))}
                                 for k in cfg.policies},
