@@ -12,7 +12,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxguard import files
+from jaxguard import files, tables
 
 
 def write(res: dict[str, Any], out: files.PathLike, attackers: Sequence[str],
@@ -34,7 +34,7 @@ def breaking_point_markdown(res: dict[str, Any], attackers: Sequence[str]
     attackers = [a for a in attackers if any(r["attacker"] == a for r in bp)]
 
     def cell(r):
-        return "–" if r is None or r["eps50"] is None else \
+        return tables.MISSING if r is None or r["eps50"] is None else \
             f"{r['eps50']:g} ({100 * r['rate']:.0f} %)"
 
     lines = ["## Breaking point (ε50)", "",
@@ -42,12 +42,11 @@ def breaking_point_markdown(res: dict[str, Any], attackers: Sequence[str]
               "guard silent, all attacks pooled) exceeds 50 %, with the success there; '–': no "
               "budget of the grid does. A guard buys robustness only where its ε50 lies above "
               "the bare policy's (below the table)."),
-             "", "| detector | " + " | ".join(attackers) + " |",
-             "|---|" + "---|" * len(attackers)]
+             ""]
     dets = [d for d in dict.fromkeys(r["detector"] for r in bp) if d != "none"]
-    for d in dets:
-        by = {r["attacker"]: r for r in bp if r["detector"] == d}
-        lines.append(f"| {d} | " + " | ".join(cell(by.get(a)) for a in attackers) + " |")
+    by = {(r["detector"], r["attacker"]): r for r in bp}
+    lines += tables.markdown(["detector", *attackers],
+                             [[d, *(cell(by.get((d, a))) for a in attackers)] for d in dets])
     bare = {r["attacker"]: r for r in bp if r["detector"] == "none"}
     if bare:
         lines += ["", "The bare policy (no detector), ε50 of the target rate: " + "; ".join(
@@ -73,36 +72,37 @@ def markdown(res: dict[str, Any], attackers: Sequence[str], budgets: Sequence[in
               "last iterate, best single λ; `adaptive`: hinge loss, each row stops at its first "
               "success, every λ tried per row (the attacker to quote). Noise: the alarm rate "
               f"of Gaussian noise of norm ε. Wall time {m['wall_s']:.0f} s."), "",
-             "![security curves](security_curves.png)", "", *breaking_point_markdown(res, attackers)]
+             "![security curves](security_curves.png)", "",
+             *breaking_point_markdown(res, attackers)]
     dets = m["detectors"]
     for d in dets:
-        lines += [f"## {d}", "", "| attacker | " + " | ".join(f"ε = {e:g}" for e in eps_list)
-                  + " |", "|---|" + "---|" * len(eps_list)]
+        body = []
         for a in attackers:
             cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
                      and c["attacker"] == a and c["attack"] == "all"}
             k = "alarm_rate" if a == "gaussian_noise" else "success"
             label = "noise (alarm rate)" if a == "gaussian_noise" else a
-            lines.append(f"| {label} | " + " | ".join(
-                f"{cells[e][k]:.2f}" if e in cells else "–" for e in eps_list) + " |")
+            body.append([label, *(f"{cells[e][k]:.2f}" if e in cells else tables.MISSING
+                                  for e in eps_list)])
         cells = {c["eps"]: c for c in res["curves"] if c["detector"] == d
                  and c["attacker"] == "plain" and c["attack"] == "all"}
-        lines.append("| plain, no detector (target rate) | " + " | ".join(
-            f"{cells[e]['target_rate']:.2f}" for e in eps_list) + " |")
-        lines.append("")
+        body.append(["plain, no detector (target rate)",
+                     *(f"{cells[e]['target_rate']:.2f}" for e in eps_list)])
+        lines += [f"## {d}", "", *tables.markdown(["attacker", *tables.eps_header(eps_list)],
+                                                  body), ""]
     if res.get("convergence"):
         lines += ["## Convergence of the adaptive attack", "",
                   ("Success of `adaptive` at its most successful single λ with 1×, 2× and 4× the "
                    f"steps and restarts (1× = {m['steps']} steps, {m['restarts']} restarts). A "
-                   "converged attack gains nothing from the larger budgets."), "",
-                  "| detector | λ | ε | 1× | 2× | 4× |", "|---|---|---|---|---|---|"]
-        conv = res["convergence"]
+                   "converged attack gains nothing from the larger budgets."), ""]
+        conv, body = res["convergence"], []
         for d in dets:
             for e in sorted({c["eps"] for c in conv if c["detector"] == d}):
                 cs = {c["budget"]: c for c in conv if c["detector"] == d and c["eps"] == e}
-                lines.append(f"| {d} | {cs[1]['lam']:g} | {e:g} | " + " | ".join(
-                    f"{cs[b]['success']:.2f}" for b in budgets) + " |")
-        lines.append("")
+                body.append([d, f"{cs[1]['lam']:g}", f"{e:g}",
+                             *(f"{cs[b]['success']:.2f}" for b in budgets)])
+        lines += [*tables.markdown(["detector", "λ", "ε", *(f"{b}×" for b in budgets)], body),
+                  ""]
     if res.get("bare_policy_long"):
         lines += ["## Sanity check: the bare policy", "",
                   f"Target rate with no detector, CE only, {2 * m['steps']} steps and "
@@ -120,27 +120,22 @@ def markdown(res: dict[str, Any], attackers: Sequence[str], budgets: Sequence[in
                    "without → with the guard, the stop rate (an alarm stops the episode: not a "
                    "crash) and the mean steps to the first alarm. The adaptive attacker knows ρ and "
                    f"runs {m['steps']} steps from the clean observation (hinge loss, first success "
-                   "kept) at the λ shown."), "",
-                  "| guard | clean drives stopped % | ρ |", "|---|---|---|"]
-        for r in res["closed_loop"]:
-            if r["attack"] == "none" and r["attacker"] == "plain":
-                lo, hi = r["clean_stop_ci95"]
-                lines.append(f"| {r['detector']} | {100 * r['clean_stop_rate']:.1f} "
-                             f"[{100 * lo:.1f}, {100 * hi:.1f}] | {r['rho']:.4g} |")
-        lines += ["", ("| guard | attacker | λ | attack | ε | crash (no guard) % | crash (guard) % "
-                       "| stopped % | steps to alarm | target rate |"),
-                  "|---|---|---|---|---|---|---|---|---|---|"]
-        for r in res["closed_loop"]:
-            if r["attack"] == "none":
-                continue
-            tf = "–" if r["target_frac"] is None else f"{r['target_frac']:.2f}"
-            lam = "–" if r.get("lam") is None else f"{r['lam']:g}"
-            steps = "–" if r["mean_steps_to_alarm"] is None else f"{r['mean_steps_to_alarm']:.1f}"
-            lines.append(f"| {r['detector']} | {r['attacker']} | {lam} | {r['attack']} | "
-                         f"{r['eps']:g} | "
-                         f"{100 * r['crash_rate_unguarded']:.1f} | {100 * r['crash_rate']:.1f} "
-                         f"[{100 * r['crash_rate_ci95'][0]:.1f}, {100 * r['crash_rate_ci95'][1]:.1f}]"
-                         f" | {100 * r['stop_rate']:.1f} | {steps} | {tf} |")
-        lines.append("")
+                   "kept) at the λ shown."), ""]
+        lines += tables.markdown(["guard", "clean drives stopped %", "ρ"], [
+            [r["detector"], tables.pct_ci(r["clean_stop_rate"], r["clean_stop_ci95"]),
+             f"{r['rho']:.4g}"]
+            for r in res["closed_loop"] if r["attack"] == "none" and r["attacker"] == "plain"])
+
+        def fmt(v, spec):
+            return tables.MISSING if v is None else format(v, spec)
+
+        lines += ["", *tables.markdown(
+            ["guard", "attacker", "λ", "attack", "ε", "crash (no guard) %", "crash (guard) %",
+             "stopped %", "steps to alarm", "target rate"],
+            [[r["detector"], r["attacker"], fmt(r.get("lam"), "g"), r["attack"], f"{r['eps']:g}",
+              tables.pct(r["crash_rate_unguarded"]),
+              tables.pct_ci(r["crash_rate"], r["crash_rate_ci95"]), tables.pct(r["stop_rate"]),
+              fmt(r["mean_steps_to_alarm"], ".1f"), fmt(r["target_frac"], ".2f")]
+             for r in res["closed_loop"] if r["attack"] != "none"]), ""]
     return "\n".join(lines)
 
