@@ -9,6 +9,7 @@ from matplotlib.container import BarContainer
 
 from experiments import parity as parity_cli
 from jaxguard import figures
+from jaxguard.reports import parity as parity_report
 from jaxguard.studies import parity
 from jaxguard.studies.parity import ParityConfig
 
@@ -32,7 +33,7 @@ def test_small_parity_study(tmp_path):
     assert abs(feats[(0, "x")]["diff"]) < 0.02
     for r in range(1, 5):  # cars ahead in single file, ~20-27 m apart, on both backends
         assert abs(feats[(r, "x")]["diff"]) < 0.03
-    parity.write_markdown(res, tmp_path / "PARITY.md")
+    parity_report.write_markdown(res, tmp_path / "PARITY.md")
     fig = figures.parity(res, tmp_path / "parity.png")
     assert "| slower | crash_rate |" in (tmp_path / "PARITY.md").read_text()
     assert (tmp_path / "parity.png").is_file()
