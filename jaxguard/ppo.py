@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -261,6 +262,21 @@ def sa_ppo_loss(params, mb, cfg: PPOConfig, eps, key):
     return loss + cfg.sa_coef * reg, {**stats, "sa_kl": reg, "sa_eps": jnp.asarray(eps)}
 
 
+# the driver's compiled programs: one per network width (and, for the update, per config) in a
+# process, not a new jax.jit on every train() call (the same programs, so the same numbers)
+_policy_step = jax.jit(sample_action, static_argnames="hidden")
+_value = jax.jit(lambda p, o, hidden: actor_critic(p, o, hidden)[1], static_argnames="hidden")
+_greedy = jax.jit(lambda p, o, hidden: jnp.argmax(actor_critic(p, o, hidden)[0], -1),
+                  static_argnames="hidden")
+
+
+@functools.lru_cache(maxsize=16)
+def _optimizer_and_update(cfg: PPOConfig):
+    """``(make_optimizer(cfg), jax.jit(make_update(cfg, tx)))``, memoised per config."""
+    tx = make_optimizer(cfg)
+    return tx, jax.jit(make_update(cfg, tx))
+
+
 def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     lr = cfg.lr
     if cfg.anneal_lr:
@@ -438,7 +454,7 @@ def train(
         params = jax.tree_util.tree_map(jnp.asarray, start_pol.params)
         # a fine-tuned policy has seen what the policy it starts from has seen
         seen.inherit(start_pol.config, f"init_from {cfg.init_from!r}")
-    tx = make_optimizer(cfg)
+    tx, update = _optimizer_and_update(cfg)
     opt_state = tx.init(params)
     start, best = 0, math.inf
     if run_dir is not None:
@@ -484,10 +500,9 @@ def train(
         # Fixed evaluation seeds, far from the training seeds, identical at every evaluation.
         eval_env_fn = lambda: (envs.make_vec_env(cfg.backend, n_eval, 2**30), per)
 
-    update = jax.jit(make_update(cfg, tx))
-    step_fn = jax.jit(lambda p, o, k: sample_action(p, o, k, cfg.hidden))
-    value_fn = jax.jit(lambda p, o: actor_critic(p, o, cfg.hidden)[1])
-    greedy = jax.jit(lambda p, o: jnp.argmax(actor_critic(p, o, cfg.hidden)[0], -1))
+    step_fn = functools.partial(_policy_step, hidden=cfg.hidden)
+    value_fn = functools.partial(_value, hidden=cfg.hidden)
+    greedy = functools.partial(_greedy, hidden=cfg.hidden)
 
     book = episodes.Book(env.num_envs).track("return")  # streams the finished episodes
     recent = deque(maxlen=200)  # (return, length, crashed) of the last finished episodes

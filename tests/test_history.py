@@ -5,6 +5,8 @@ target. On real envpool drives of the shipped policy."""
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -41,8 +43,30 @@ def _pairs(drives, n):
     return (jnp.asarray(o[e, t]), jnp.asarray(a[e, t], jnp.int32), jnp.asarray(o[e, t + 1]))
 
 
+@functools.cache
 def _model(policy):
+    """The actor as an attack's model: one function per policy, so that an attack jitted on it
+    is the same program in every test (_jitted)."""
     return lambda x: policy.actor.apply({"params": policy.params["actor"]}, flatten_obs(x))
+
+
+@functools.cache
+def _attacker(make, cfg, g, lam, form="log", detector=None):
+    """``make(cfg, history.Consistent(g, lam, form, detector=detector))``, one function per
+    description: the same attacker built in several tests is traced and compiled once."""
+    return make(cfg, history.Consistent(g, lam, form, detector=detector))
+
+
+_JITTED: dict = {}
+
+
+def _jitted(attack, model):
+    """``jax.jit`` of ``attack(model, ...)``, one per (attack, model): the same program is not
+    traced and compiled again for each test that runs it (the programs, hence the bits, are the
+    ones a fresh ``jax.jit`` would build)."""
+    if (attack, model) not in _JITTED:
+        _JITTED[attack, model] = jax.jit(lambda *a: attack(model, *a))
+    return _JITTED[attack, model]
 
 
 PAPER = attacks.PGDConfig()
@@ -57,9 +81,9 @@ def _run_both(policy, g, lam, has_prev, drives, cfg=PAPER):
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(n))
     hist = attacks.History(prev, act, jnp.asarray(has_prev))
     model = _model(policy)
-    mine = jax.jit(lambda *a: history.history_attack(cfg, history.Consistent(g, lam))(
-        model, *a))(x, target, eps, keys, hist)
-    plain = jax.jit(lambda *a: attacks.pgd_attack(cfg)(model, *a))(x, target, eps, keys)
+    mine = _jitted(_attacker(history.history_attack, cfg, g, lam), model)(
+        x, target, eps, keys, hist)
+    plain = _jitted(attacks.pgd_attack(cfg), model)(x, target, eps, keys)
     return np.asarray(mine), np.asarray(plain), (prev, act, x)
 
 
@@ -198,7 +222,7 @@ def _batch(drives, has_prev, eps=0.05):
 
 def _run(attack, model, args):
     """One jitted call of an attack (an AttackFn or a HistoryAttackFn) on ``args``."""
-    return np.asarray(jax.jit(lambda *a: attack(model, *a))(*args))
+    return np.asarray(_jitted(attack, model)(*args))
 
 
 def _hit(policy, x, target):
@@ -217,10 +241,10 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
     prev, act = hist.obs, hist.action
 
     def run(fn):
-        return jax.jit(lambda *a: fn(model, *a))
+        return _jitted(fn, model)
 
     # steps = 0: the first iterate, the prediction pulled into the ball (and the box)
-    first = run(history.illusory_attack(attacks.PGDConfig(steps=0), history.Consistent(g, 1.0)))(
+    first = run(_attacker(history.illusory_attack, attacks.PGDConfig(steps=0), g, 1.0))(
         x, target, eps, keys, hist)
     pred = history.illusory_start(attacks.PGDConfig(), g, x, eps, keys, hist)
     np.testing.assert_allclose(np.asarray(first), np.asarray(attacks.pgd(
@@ -232,8 +256,7 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
     s_first, s_rand = (float(g.surprise(prev, act, v).mean()) for v in (first, rand))
     assert s_first < 0.5 * s_rand, (s_first, s_rand)  # measured 0.57 against 3.03
     # after PGD
-    c = history.Consistent(g, 1.0)
-    ill = run(history.illusory_attack(history.PGD, c))(x, target, eps, keys, hist)
+    ill = run(_attacker(history.illusory_attack, history.PGD, g, 1.0))(x, target, eps, keys, hist)
     paper = run(attacks.pgd_attack(attacks.PGDConfig()))(x, target, eps, keys)
     s_ill, s_paper = (float(g.surprise(prev, act, v).mean()) for v in (ill, paper))
     assert s_ill < 0.5 * s_paper, (s_ill, s_paper)
@@ -241,7 +264,7 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
     assert hit_ill >= 0.8 * hit_paper and hit_ill > 0.2, (hit_ill, hit_paper)
     # at λ = 0 it is plain PGD on CE from that start (not the paper's attacker), up to the
     # round-off of another compiled program (measured: 6e-8 after 50 steps)
-    lam0 = run(history.illusory_attack(history.PGD, history.Consistent(g, 0.0)))(
+    lam0 = run(_attacker(history.illusory_attack, history.PGD, g, 0.0))(
         x, target, eps, keys, hist)
     ce = jax.jit(lambda: attacks.pgd(
         attacks.targeted_ce_objective(model, target), x, eps, history.PGD.alpha(eps),
@@ -260,9 +283,8 @@ def test_illusory_first_steps_are_the_history_attack(policy, guard):
     for has_prev, lam in ((np.arange(64) % 2 == 1, 1.0), (np.arange(64) % 2 == 1, 0.0),
                           (np.zeros(64, bool), 1.0)):
         args = _batch(drives, has_prev)
-        c = history.Consistent(g, lam)
-        ill = _run(history.illusory_attack(history.PGD, c), model, args)
-        ref = _run(history.history_attack(history.PGD, c), model, args)
+        ill = _run(_attacker(history.illusory_attack, history.PGD, g, lam), model, args)
+        ref = _run(_attacker(history.history_attack, history.PGD, g, lam), model, args)
         np.testing.assert_array_equal(ill[~has_prev], ref[~has_prev])
         if has_prev.any():
             assert np.abs(ill[has_prev] - ref[has_prev]).max() > 1e-3  # other starts there
@@ -303,9 +325,8 @@ def test_the_detector_term_lowers_the_detectors_score(policy, guard, detector):
     term = history.DetectorTerm(score_fn, 1.0, rho, sigma)
     for make in (history.history_attack, history.illusory_attack):
         for lam in (0.0, 1.0):
-            outs = [_run(make(history.PGD, c), model, args)
-                    for c in (history.Consistent(g, lam),
-                              history.Consistent(g, lam, detector=term))]
+            outs = [_run(_attacker(make, history.PGD, g, lam, detector=d), model, args)
+                    for d in (None, term)]
             z = [_model(policy)(jnp.asarray(v))[1] for v in outs]
             s_without, s_with = (np.asarray(score_fn(v)) for v in z)
             assert s_with.mean() < s_without.mean(), (make.__name__, lam, s_with.mean(),
@@ -325,13 +346,12 @@ def test_a_detector_term_of_weight_zero_is_the_attack_without_it(policy, guard, 
         args = _batch(drives, has_prev)
         for lam, cfg in ((0.0, attacks.PGDConfig()), (1.0, history.PGD)):
             for make in (history.history_attack, history.illusory_attack):
-                a, b = (_run(make(cfg, c), model, args)
-                        for c in (history.Consistent(g, lam),
-                                  history.Consistent(g, lam, detector=zero)))
+                a, b = (_run(_attacker(make, cfg, g, lam, detector=d), model, args)
+                        for d in (None, zero))
                 np.testing.assert_array_equal(a, b)
         # λ = 0 and a detector of weight 0: the paper's attacker
-        mine = _run(history.history_attack(attacks.PGDConfig(),
-                                           history.Consistent(g, 0.0, detector=zero)), model, args)
+        mine = _run(_attacker(history.history_attack, attacks.PGDConfig(), g, 0.0,
+                              detector=zero), model, args)
         plain = _run(attacks.pgd_attack(attacks.PGDConfig()), model, args[:4])
         np.testing.assert_array_equal(mine, plain)
 

@@ -3,6 +3,7 @@ inner PGD finds much worse perturbations than a random one of the same norm, a f
 updates make the shipped policy smoother under attack, and bad settings are refused."""
 
 import dataclasses
+import functools
 import json
 
 import chex
@@ -53,11 +54,18 @@ def rollout(shipped):
     return batch, ppo.actor_critic(shipped, jnp.asarray(obs))[1]
 
 
+@functools.cache
+def _compiled(cfg):
+    """``(optimiser, jitted update)`` of ``cfg``, one per config: the tests that update with the
+    same config run one program (traced and compiled once) as a fresh ``jax.jit`` would."""
+    tx = ppo.make_optimizer(cfg)
+    return tx, jax.jit(ppo.make_update(cfg, tx))
+
+
 def _updates(cfg, params, rollout, eps, n=1):
     """``n`` jitted updates of ``cfg`` from ``params`` (fresh optimiser) at ε_train ``eps``
     (None: called as plain PPO is, without the argument); returns (params, last stats)."""
-    tx = ppo.make_optimizer(cfg)
-    update = jax.jit(ppo.make_update(cfg, tx))
+    tx, update = _compiled(cfg)
     opt_state, (batch, last_value) = tx.init(params), rollout
     for i in range(n):
         extra = () if eps is None else (jnp.float32(eps),)
@@ -66,11 +74,16 @@ def _updates(cfg, params, rollout, eps, n=1):
     return params, stats
 
 
+@jax.jit
+def _attacked_kl_rows(params, states):
+    # one program for every policy and test (the parameters and states are arguments)
+    return sappo.attacked_kl(lambda x: ppo.actor_logits(params, x), states, EPS,
+                             jax.random.PRNGKey(1))[0]
+
+
 def _attacked_kl(params, states):
     # the same search (key, 20 steps) against each policy: its own worst case in the ball
-    kl, _ = jax.jit(lambda p: sappo.attacked_kl(lambda x: ppo.actor_logits(p, x), states, EPS,
-                                                jax.random.PRNGKey(1)))(params)
-    return float(kl.mean())
+    return float(_attacked_kl_rows(params, states).mean())
 
 
 def test_eps_schedule_ramps_linearly_then_holds():
