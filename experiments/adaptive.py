@@ -13,7 +13,7 @@ import argparse
 import sys
 
 from jaxguard import cli, executors, files, seeds
-from jaxguard.studies import pipeline, security
+from jaxguard.studies import cache, pipeline, security
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -42,7 +42,7 @@ def main(argv=None) -> int:
         except OSError as e:
             parser.error(f"--out: {e}")
         res = security.run(cfg, policy, cfg.out, log=pipeline.log, executor=ex)
-    except seeds.SeedError as e:  # raised before any work
+    except (seeds.SeedError, cache.CacheMismatch) as e:  # both raised before any work
         parser.error(str(e))
     finally:
         ex.close()

@@ -60,9 +60,10 @@ def main(argv=None) -> int:
         parser.error(str(e))
     try:
         files.check_writable(cfg.out)
-        defences.Cache(cfg.out, cfg.identity())  # another configuration's folder: refused now
-    except (OSError, ValueError) as e:
+    except OSError as e:
         parser.error(f"--out: {e}")
+    with pipeline.cli_errors(parser):  # another configuration's folder: refused now, exit 2
+        defences.open_cache(cfg)
     res = defences.run(cfg, policies, targets=TARGETS)
     print(f"crash rate with the defence (%), {cfg.episodes} drives per cell")
     for att in defences.ATTACKERS:

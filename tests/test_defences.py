@@ -269,4 +269,5 @@ def test_tiny_study_resumes_from_its_cache_and_refuses_another_config(tiny_run, 
         defences.run(defences.DefencesConfig(**{**TINY, "episodes": 9},
                                              rows=("none", "combined", "robust_guard"),
                                              out=cfg.out), log=lambda line: None)
+    assert stamps() == before  # the refused run left the folder as it was
 

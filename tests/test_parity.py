@@ -1,6 +1,7 @@
 """The backend parity study (jaxguard/studies/parity.py) and its command line."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from jaxguard import figures
 from jaxguard.reports import parity as parity_report
 from jaxguard.studies import parity
 from jaxguard.studies.parity import ParityConfig
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.mark.slow
@@ -62,6 +65,29 @@ def test_parity_runs_are_cached_and_reused(tmp_path, monkeypatch):
     monkeypatch.setattr(parity.rollouts, "collect", no_rollouts)
     b = parity.run(cfg, progress=False, cache_dir=tmp_path)
     assert a == b
+
+
+def test_the_committed_cache_is_read_as_it_lies(tmp_path):
+    """experiments/results/parity/cache (committed, reused by experiments.parity): each run's
+    arrays as the run cache reads them are np.load's, bit for bit, and a run saved anew is laid
+    out the same way (flat arrays, ``wall_s`` first)."""
+    committed = ROOT / "experiments" / "results" / "parity" / "cache"
+    cache = parity.open_cache(committed)
+    paths = sorted(committed.glob("*.npz"))
+    assert paths and not (committed / "identity.json").exists()
+    for path in paths[:2]:
+        got = cache.load_arrays(path.stem)
+        with np.load(path, allow_pickle=False) as z:
+            assert list(got) == z.files and z.files[0] == "wall_s"
+            for k in z.files:
+                np.testing.assert_array_equal(got[k], z[k], err_msg=f"{path.name}/{k}")
+                assert got[k].dtype == z[k].dtype
+        parity.open_cache(tmp_path).save_arrays(path.stem, got)
+        with np.load(tmp_path / path.name, allow_pickle=False) as a, \
+                np.load(path, allow_pickle=False) as b:
+            assert a.files == b.files
+            for k in a.files:
+                np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
 def test_compare_episodes_flags_a_real_difference():

@@ -15,6 +15,7 @@ import jaxguard
 from experiments import adaptive as adaptive_cli
 from jaxguard import adaptive, detectors, envs, guard, seeds
 from jaxguard.reports import security as security_report
+from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline, security
 from jaxguard.studies.security import SecurityConfig
 
@@ -229,6 +230,79 @@ def test_ray_executor_gives_the_same_study(toy_run, tmp_path, ray_cluster):
     strip = [{**r, "meta": {k: v for k, v in r["meta"].items() if k not in where}}
              for r in (toy_run[1], got)]
     assert strip[0] == strip[1]
+
+
+def _tree(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in folder.rglob("*")
+            if p.is_file()}
+
+
+def _numbers(res: dict) -> dict:
+    """results.json without where and how fast it ran."""
+    where = ("wall_s", "versions", "executor", "throughput")
+    return {**res, "meta": {k: v for k, v in res["meta"].items() if k not in where}}
+
+
+def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, capsys):
+    """Killed after its clean rollouts and the detector's attacks (the bare-policy check
+    raises), the study started again with the same --out reads those stages back (their
+    rollouts and attacks raise if asked) and gives every number of the uninterrupted run; on
+    the finished folder nothing is made again; another configuration is refused with exit 2
+    naming the field, and the folder is left as it was."""
+    from jaxguard import executors
+
+    out = tmp_path / "adv"
+
+    def killed(*args, **kwargs):
+        raise KeyboardInterrupt("killed")
+
+    def made_again(*args, **kwargs):
+        raise AssertionError("a finished stage was made again")
+
+    run_conditions = executors.campaign.run_conditions
+
+    def closed_loop_only(policy, conditions, episodes, **kwargs):
+        if "monitors" not in kwargs:  # a clean rollout: its stage is cached
+            made_again()
+        return run_conditions(policy, conditions, episodes, **kwargs)
+
+    with monkeypatch.context() as mp:
+        mp.setattr(security, "bare_policy_check", killed)
+        with pytest.raises(KeyboardInterrupt):
+            adaptive_cli.main(TOY + ["--out", str(out)])
+    assert not (out / "results.json").exists()
+    assert sorted(p.name for p in (out / "cache").iterdir()) == [
+        "calibration.npz", "detector_KNN.json", "evaluation.npz", "fit.npz", "identity.json"]
+    with monkeypatch.context() as mp:
+        for name in ("detector_curves", "convergence", "strongest_attack"):
+            mp.setattr(security, name, made_again)
+        mp.setattr(executors.campaign, "run_conditions", closed_loop_only)
+        assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
+    assert "resuming" in capsys.readouterr().err
+    res = json.loads((out / "results.json").read_text())
+    assert _numbers(res) == _numbers(toy_run[1])
+    # the finished folder: every stage read back, the closed loop's runs included
+    cached = {p.name: p.stat().st_mtime_ns for p in (out / "cache").iterdir()}
+    assert {"bare_policy.json", "closed_loop_KNN_plain.npz",
+            "closed_loop_KNN_adaptive.npz"} <= set(cached)
+    with monkeypatch.context() as mp:
+        for name in ("detector_curves", "convergence", "bare_policy_check"):
+            mp.setattr(security, name, made_again)
+        mp.setattr(executors.campaign, "run_conditions", made_again)
+        assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
+    assert {p.name: p.stat().st_mtime_ns for p in (out / "cache").iterdir()} == cached
+    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
+    # another configuration: refused before any work, naming the field; nothing touched
+    before = _tree(out)
+    with pytest.raises(SystemExit) as e:
+        adaptive_cli.main(TOY + ["--out", str(out), "--rows", "7"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "another configuration" in err and "'rows': (8, 7)" in err and "--out" in err
+    assert _tree(out) == before
+    with pytest.raises(cache_lib.CacheMismatch):  # the library refuses it too
+        security.run(SecurityConfig(rows=7), jaxguard.load_policy(), out)
+    assert _tree(out) == before
 
 
 def test_small_run_writes_every_part(toy_run):

@@ -41,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -62,6 +61,7 @@ from jaxguard import (
 )
 from jaxguard.campaign import Condition
 from jaxguard.reports import sweep as report
+from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import detection, operating, pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -69,8 +69,8 @@ CLEAN = ("none", 0.0)  # the clean agent's cell
 PAPER_ATTACKS = ("brake", "speed", "lane_change")
 
 
-class ConfigMismatch(ValueError):
-    """The output folder holds a run of another configuration."""
+ConfigMismatch = cache_lib.CacheMismatch
+"""The output folder holds a run of another configuration (the run cache's one error)."""
 
 
 @dataclass(frozen=True)
@@ -314,23 +314,13 @@ def validate(cfg: SweepConfig) -> SweepConfig:
     return cfg
 
 
-def prepare_folder(out: Path, ident: dict) -> bool:
-    """Create ``out`` or check it belongs to the run of identity ``ident``
-    (:meth:`SweepConfig.identity`); True when it already holds this run, a
-    :class:`ConfigMismatch` when it holds another."""
-    out.mkdir(parents=True, exist_ok=True)
-    path = out / "config.json"
-    if path.exists():
-        old = json.loads(path.read_text())
-        if old != ident:
-            diff = {k: (old.get(k), ident.get(k)) for k in dict.fromkeys([*ident, *old])
-                    if old.get(k) != ident.get(k)}
-            raise ConfigMismatch(
-                f"{str(out)!r} holds a sweep with another configuration (old, new): {diff}. "
-                "Use another --out, or delete the folder to start afresh.")
-        return True
-    files.write_json(path, ident)
-    return False
+def open_cache(out: Path, ident: dict) -> cache_lib.RunCache:
+    """The sweep's run cache in ``out``: stages in ``OUT/cache``, the identity ``ident``
+    (:meth:`SweepConfig.identity`) in ``OUT/config.json``; :attr:`~cache_lib.RunCache.resumed`
+    when it already holds this run, a :class:`ConfigMismatch` when it holds another. Nothing
+    is written until the first stage is saved."""
+    return cache_lib.RunCache(out / "cache", ident, identity_file=out / "config.json",
+                              what="sweep")
 
 
 # --------------------------------------------------------------------------- stages
@@ -369,9 +359,9 @@ def run(cfg: SweepConfig, policy, out: Path, *, attack: attacks.AttackFn | None 
     own = executor is None  # made before any file: a cluster that cannot be reached writes none
     ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address) if own else executor
     try:
-        resumed = prepare_folder(out, ident)
+        cache = open_cache(out, ident)
         t_start = time.time()
-        return _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack,
+        return _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack,
                     progress, compare, t_start, scn)
     finally:
         if own:
@@ -387,15 +377,15 @@ def scenario_of(cfg: SweepConfig, policy) -> envs.Scenario:
     return scn
 
 
-def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progress, compare,
+def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progress, compare,
          t_start, scn) -> dict:
-    cache = out / "cache"
+    resumed = cache.resumed
     timings: dict[str, float] = {}
     carried: list[dict] = []  # the unit lines of the stages read from the cache
     common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block, "scenario": scn,
               "attack": attacks.pgd_attack(cfg.pgd) if attack is None else attack}
     if resumed:
-        pipeline.log(f"resuming {out}: finished stages are read from {cache}")
+        pipeline.log(f"resuming {out}: finished stages are read from {cache.folder}")
 
     def stages(todo: Sequence[tuple[str, str, executors.Call]]) -> dict[str, list[dict]]:
         """Each stage's records: read from OUT/cache/<name>.npz, or made by the executor (all
@@ -403,31 +393,26 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         moment they arrive, so that a run killed later resumes from them."""
         got, calls, cached = {}, [], {}
         for name, what, call in todo:
-            path = cache / f"{name}.npz"
-            if path.exists():
-                got[name], extra = files.load_records(path)
+            if cache.has(name):
+                got[name], extra = cache.load(name)
                 if "made_by" in extra:  # how long the stage took, whichever run made it
                     line = json.loads(str(extra["made_by"]))
                     timings[name] = line["wall_s"]
                     carried.extend(line["tasks"])
                 continue
             # a stage cut into blocks keeps each finished unit until the stage is whole
-            for unit in sorted((cache / f"{name}.units").glob("*.npz")):
-                recs, extra = files.load_records(unit)
+            for u, (recs, extra) in cache.units(name).items():
                 line = json.loads(str(extra["made_by"]))
-                cached[(len(calls), int(unit.stem))] = (recs, line)
+                cached[(len(calls), u)] = (recs, line)
                 carried.append(line)  # made by the earlier run: its time counts there
             calls.append((name, what, call))
 
         def save_unit(i: int, u: int, recs: list[dict], line: dict) -> None:
-            files.save_records(cache / f"{calls[i][0]}.units" / f"{u}.npz", recs,
-                               {"made_by": json.dumps(line, sort_keys=True)})
+            cache.save_unit(calls[i][0], u, recs, {"made_by": json.dumps(line, sort_keys=True)})
 
         def save(i: int, recs: list[dict], line: dict) -> None:
             name = calls[i][0]
-            files.save_records(cache / f"{name}.npz", recs,
-                               {"made_by": json.dumps(line, sort_keys=True)})
-            shutil.rmtree(cache / f"{name}.units", ignore_errors=True)  # the stage holds them
+            cache.save(name, recs, {"made_by": json.dumps(line, sort_keys=True)})  # units go
             timings[name] = line["wall_s"]
             got[name] = recs
 
@@ -506,9 +491,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
     guard_rows, extra_guard_rows, curves, skipped = [], [], [], []
     if traj:
         plan = score_plan(cfg, list(recs_by_cond), list(extra_recs))
-        path = cache / "scores.npz"
-        if path.exists():
-            scores = load_scores(path)
+        if cache.has("scores"):
+            scores = load_scores(cache.path("scores"))
         else:
             t0 = time.time()
             pipeline.log("scoring every step offline: " + "; ".join(
@@ -516,7 +500,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
             obs = {"calibration": cal_rec["obs_seq"],
                    **{k: r["obs_seq"] for k, r in {**recs_by_cond, **extra_recs}.items()}}
             scores = score_cells(policy, fitted, plan, obs)
-            save_scores(path, scores)
+            save_scores(cache, scores)
             timings["scores"] = time.time() - t0
         t0 = time.time()
         crashed = {k: r["crashed"] for k, r in {**recs_by_cond, **extra_recs}.items()}
@@ -577,6 +561,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, resumed, attack, progr
         meta["compare"] = {"backend": cm.get("backend"), "episodes": cm.get("episodes"),
                            "policy_sha256": cm.get("policy_sha256")}
         res["parity"] = parity_rows(crash, compare["crash_rate"])
+    out.mkdir(parents=True, exist_ok=True)
     write_outputs(cfg, res, rocs, out, compare)
     return res
 
@@ -622,11 +607,12 @@ def _cell_label(key) -> str:
     return key if isinstance(key, str) else f"{key[0]}@{key[1]!r}"
 
 
-def save_scores(path: Path, scores: dict) -> None:
-    """The offline scores as a record cache: one record per cell, its label in ``extra``."""
+def save_scores(cache: cache_lib.RunCache, scores: dict) -> None:
+    """The offline scores as the stage ``scores``: one record per cell, its label in
+    ``extra``."""
     keys = list(scores)
-    files.save_records(path, [scores[k] for k in keys],
-                       {"cells": np.array([_cell_label(k) for k in keys])})
+    cache.save("scores", [scores[k] for k in keys],
+               {"cells": np.array([_cell_label(k) for k in keys])})
 
 
 def load_scores(path: Path) -> dict:
