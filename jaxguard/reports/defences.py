@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-from jaxguard import files, tables
+from jaxguard import figures, files, tables
 
 AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
                 "consistency": "history-aware", "combined": "history- and detector-aware"}
@@ -82,6 +82,19 @@ def judge(res: dict, targets: Sequence[Target]) -> list[dict]:
                                  "crash_at_most, eps50_ratio")
             out.append({"target": text, "value": value, "met": met})
     return out
+
+
+def write_outputs(res: dict, out: files.PathLike, attackers: Sequence[str]) -> Path:
+    """results.json, defences.png (crash rate with each defence against ε, per attacker and
+    attack), clean_cost.png and REPORT.md (:func:`write`) in ``out``, created if needed;
+    returns REPORT.md's path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "results.json", res)
+    labels = {c["row"]: c["label"] for c in res["clean_cost"]}
+    figures.defences(res["cells"], labels, res["config"]["attacks"], out / "defences.png")
+    figures.clean_cost(res["clean_cost"], out / "clean_cost.png")
+    return write(res, out, attackers)
 
 
 def write(res: dict, out: files.PathLike, attackers: Sequence[str]) -> Path:

@@ -7,7 +7,19 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from jaxguard import envs, files, tables
+from jaxguard import envs, figures, files, tables
+
+
+def write_outputs(res: dict[str, Any], out: files.PathLike) -> Path:
+    """parity.json, PARITY.md (:func:`write_markdown`) and parity.png of the study's results in
+    the folder ``out`` (created if needed), each written atomically; returns PARITY.md's
+    path."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "parity.json", res, indent=2)
+    write_markdown(res, out / "PARITY.md")
+    figures.parity(res, out / "parity.png")
+    return out / "PARITY.md"
 
 
 def markdown(res: dict[str, Any]) -> str:

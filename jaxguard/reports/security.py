@@ -12,7 +12,26 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from jaxguard import files, tables
+from jaxguard import figures, files, tables
+
+CSV_COLUMNS = ("detector", "attacker", "attack", "eps", "rows", "target_rate", "success",
+               "alarm_rate", "lam")
+
+
+def write_outputs(res: dict[str, Any], out: files.PathLike, attackers: Sequence[str],
+                  budgets: Sequence[int], breaking_point: Sequence[dict] | None = None) -> Path:
+    """results.json, curves.csv, security_curves.png and REPORT.md (:func:`write`) of a
+    study's results in the folder ``out`` (created if needed), each written atomically;
+    returns REPORT.md's path. ``breaking_point``: the report's breaking points for a results
+    dict without them (results.json is written as it is)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    files.write_json(out / "results.json", res)
+    files.write_csv(out / "curves.csv", res["curves"], CSV_COLUMNS)
+    figures.security_curves(res["curves"], out / "security_curves.png")
+    if breaking_point is not None:
+        res = {**res, "breaking_point": list(breaking_point)}
+    return write(res, out, attackers, budgets)
 
 
 def write(res: dict[str, Any], out: files.PathLike, attackers: Sequence[str],
