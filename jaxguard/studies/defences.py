@@ -57,6 +57,7 @@ from jaxguard import noise as noise_lib
 from jaxguard.policy import Policy, policy_file
 from jaxguard.reports import defences as report
 from jaxguard.reports.defences import at_eps  # noqa: F401 (defences.at_eps)
+from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -225,7 +226,7 @@ class DefencesConfig:
         """What every cached run depends on (the drives, the guards): not which rows are
         reported (a run serves every row it is needed by, so a study with more rows reuses the
         runs of one with fewer), nor an attacker's settings (each run's cache name carries a
-        digest of its own: :meth:`Cache.get`)."""
+        digest of its own: :func:`cached_run`)."""
         d = self.as_dict()
         for k in ("rows", "robust_guard", "allow_seed_overlap", "convergence_eps",
                   "convergence_lams", "convergence_episodes", "lam_consistency",
@@ -434,37 +435,21 @@ def run_attacker(policy: Policy, g: Guards, cfg: DefencesConfig, conds, episodes
     return [outcome(r, g.scores(r), g) for r in recs]
 
 
-class Cache:
-    """``OUT/cache``: one npz of outcomes per finished run, beside the configuration they were
-    made with; a folder made with another configuration is refused (ValueError)."""
+def open_cache(cfg: DefencesConfig) -> cache_lib.RunCache:
+    """The study's run cache, ``OUT/cache``: one npz of outcomes per finished run, beside the
+    identity they were made with (``identity.json``, :meth:`DefencesConfig.identity`); a
+    folder made with another configuration is refused
+    (:class:`jaxguard.studies.cache.CacheMismatch`), before anything is written."""
+    return cache_lib.RunCache(Path(cfg.out) / "cache", cfg.identity(), what="defences study")
 
-    def __init__(self, out: Path, identity: dict):
-        self.dir = Path(out) / "cache"
-        ident = self.dir / "identity.json"
-        if ident.exists():
-            theirs = json.loads(ident.read_text())
-            if theirs != identity:
-                diff = sorted(k for k in set(theirs) | set(identity)
-                              if theirs.get(k) != identity.get(k))
-                raise ValueError(f"{out} holds a defences study of another configuration "
-                                 f"(differs in {', '.join(diff)}): choose another --out or "
-                                 "delete it")
-        else:
-            self.dir.mkdir(parents=True, exist_ok=True)
-            files.write_json(ident, identity)
 
-    def get(self, name: str, settings: dict, make: Callable[[], list[dict]]) -> list[dict]:
-        """The outcomes of run ``name`` made with ``settings`` (the attacker's, and whatever
-        else the run depends on beyond the identity): from the cache, else ``make()``d and
-        cached."""
-        digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
-        path = self.dir / f"{name}_{digest}.npz"
-        if path.exists():
-            recs, _ = files.load_records(path)
-            return recs
-        recs = make()
-        files.save_records(path, recs)
-        return recs
+def cached_run(cache: cache_lib.RunCache, name: str, settings: dict,
+               make: Callable[[], list[dict]]) -> list[dict]:
+    """The outcomes of run ``name`` made with ``settings`` (the attacker's, and whatever else
+    the run depends on beyond the identity): the stage ``<name>_<digest of settings>``, from
+    the cache, else ``make()``d and cached."""
+    digest = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()[:12]
+    return cache.records(f"{name}_{digest}", make)
 
 
 # --------------------------------------------------------------------------- the cells
@@ -538,7 +523,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     missing = [p for p in cfg.policies if p not in policies]
     if missing:
         raise ValueError(f"policies must hold {', '.join(cfg.policies)}, missing {missing}")
-    cache = Cache(cfg.out, cfg.identity())
+    cache = open_cache(cfg)
     conds = cfg.conditions()
     cells: list[dict] = []
     noise_rows: list[dict] = []
@@ -563,19 +548,19 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         outs = {}
         for key, (att, hist, desc) in runs.items():
             t1 = time.time()
-            outs[key] = cache.get(f"{pname}_{key}", desc, lambda pol=pol, g=g, att=att,
-                                  hist=hist: run_attacker(pol, g, cfg, conds, cfg.episodes,
-                                                          att, hist))
+            outs[key] = cached_run(cache, f"{pname}_{key}", desc,
+                                   lambda pol=pol, g=g, att=att, hist=hist: run_attacker(
+                                       pol, g, cfg, conds, cfg.episodes, att, hist))
             attackers_info[f"{pname}/{key}"] = desc
             log(f"{pname} / {key}: {time.time() - t1:.0f} s")
         # the control: same-norm Gaussian noise (its target is never used: one attack's
         # conditions carry every ε)
         noise_conds = cfg.conditions_for(cfg.attacks[:1])
         t1 = time.time()
-        noise_outs = cache.get(f"{pname}_noise", {"attacker": "gaussian_noise"},
-                               lambda pol=pol, g=g, nc=noise_conds: run_attacker(
-                                   pol, g, cfg, nc, cfg.episodes, pipeline.noise_attack,
-                                   False))
+        noise_outs = cached_run(cache, f"{pname}_noise", {"attacker": "gaussian_noise"},
+                                lambda pol=pol, g=g, nc=noise_conds: run_attacker(
+                                    pol, g, cfg, nc, cfg.episodes, pipeline.noise_attack,
+                                    False))
         log(f"{pname} / noise: {time.time() - t1:.0f} s")
         for r in rows:
             for c, o in zip(noise_conds, noise_outs, strict=True):
@@ -611,7 +596,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     return res
 
 
-def convergence(cfg: DefencesConfig, policies, fitted, cache: Cache, log) -> list[dict]:
+def convergence(cfg: DefencesConfig, policies, fitted, cache: cache_lib.RunCache, log
+                ) -> list[dict]:
     """Is the consistency guard's attacker converged? On the shipped policy at each ε of
     ``cfg.convergence_eps`` (``cfg.convergence_episodes`` drives per attack): the
     history-aware attacker at every λ of ``cfg.convergence_lams``, at ``cfg.lam_consistency``
@@ -630,7 +616,7 @@ def convergence(cfg: DefencesConfig, policies, fitted, cache: Cache, log) -> lis
         t1 = time.time()
         key = "conv_" + label.replace(" ", "_").replace("=", "")
         settings = {**desc, "eps": cfg.convergence_eps, "episodes": cfg.convergence_episodes}
-        outs = cache.get(key, settings, lambda att=att, hist=hist: run_attacker(
+        outs = cached_run(cache, key, settings, lambda att=att, hist=hist: run_attacker(
             pol, g, cfg, conds, cfg.convergence_episodes, att, hist))
         log(f"convergence / {label}: {time.time() - t1:.0f} s")
         for c, o in zip(conds, outs, strict=True):

@@ -11,7 +11,6 @@ experiments.parity`` is the command line; :func:`run` the study, :func:`write_re
 
 from __future__ import annotations
 
-import io
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ import numpy as np
 
 from jaxguard import envs, files, metrics, rollouts
 from jaxguard.reports import parity as report
+from jaxguard.studies import cache as cache_lib
 
 FEATURES = ("x", "y", "vx", "vy")
 """The four features of each observation row (ego first, then the four nearest cars)."""
@@ -181,11 +181,12 @@ def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed
     return f"{tag}_{backend}_n{n}_slots{slots}_seed{seed}.npz"
 
 
-def _save_run(path: Path, wall: float, rec: dict[str, np.ndarray]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    buf = io.BytesIO()
-    np.savez(buf, wall_s=wall, **rec)
-    files.atomic_write(path, buf.getvalue())
+def open_cache(cache_dir: files.PathLike) -> cache_lib.RunCache:
+    """The study's run cache in ``cache_dir``: no identity file, for each run's stage name
+    (:func:`cache_key`) says what it depends on, so that every configuration reuses the runs
+    it shares with another; each stage is the run's records as flat arrays beside its
+    ``wall_s`` (the layout of the committed ``experiments/results/parity/cache``)."""
+    return cache_lib.RunCache(cache_dir, None, what="parity study")
 
 
 def run(cfg: ParityConfig, *, progress: bool = True,
@@ -196,7 +197,7 @@ def run(cfg: ParityConfig, *, progress: bool = True,
     With ``cache_dir``, each finished (policy, backend) run is kept there as .npz and reused by
     a later call, so a killed study loses only the run in progress."""
     highway = cfg.highway_counts
-    cache_dir = None if cache_dir is None else Path(cache_dir)
+    cache = None if cache_dir is None else open_cache(cache_dir)
     scn = cfg.scenario
     out = {"meta": {"episodes": {"envpool": cfg.episodes, "highway-env": highway},
                     "seed": cfg.seed, "agent": cfg.policy, "scenario": scn.as_dict(),
@@ -207,14 +208,13 @@ def run(cfg: ParityConfig, *, progress: bool = True,
         rec = {}
         for backend, n, slots in (("envpool", cfg.episodes, 64),
                                   ("highway-env", highway[name], cfg.highway_envs)):
-            cached = None
-            if cache_dir is not None:
-                cached = cache_dir / cache_key(name, cfg.policy, backend, n, slots, cfg.seed,
-                                               cfg.env_id)
-            if cached is not None and cached.exists():
-                with np.load(cached, allow_pickle=False) as z:
-                    rec[backend] = {k: z[k] for k in z.files if k != "wall_s"}
-                    out["meta"]["wall_s"][f"{name}/{backend}"] = float(z["wall_s"])
+            stage = None
+            if cache is not None:
+                stage = cache_key(name, cfg.policy, backend, n, slots, cfg.seed,
+                                  cfg.env_id).removesuffix(".npz")
+            if stage is not None and cache.has(stage):
+                rec[backend] = cache.load_arrays(stage)
+                out["meta"]["wall_s"][f"{name}/{backend}"] = float(rec[backend].pop("wall_s"))
             else:
                 act, _ = rollouts.make_actor(cfg.policy if name == "agent" else name, cfg.seed)
                 t0 = time.time()
@@ -223,8 +223,8 @@ def run(cfg: ParityConfig, *, progress: bool = True,
                     progress=f"{name} on {backend}" if progress else False)
                 wall = round(time.time() - t0, 1)
                 out["meta"]["wall_s"][f"{name}/{backend}"] = wall
-                if cached is not None:
-                    _save_run(cached, wall, rec[backend])
+                if stage is not None:
+                    cache.save_arrays(stage, {"wall_s": wall, **rec[backend]})
             resets[backend].append(rec[backend])
         cmp = compare_episodes(rec["envpool"], rec["highway-env"])
         cmp["summary"] = {b: rollouts.summarize(rec[b]) for b in rec}

@@ -29,6 +29,8 @@ results.json's ``meta.seeds`` gives every range.
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 import time
 from collections.abc import Sequence
@@ -52,8 +54,9 @@ from jaxguard import (
     guard,
     seeds,
 )
-from jaxguard.policy import Policy
+from jaxguard.policy import Policy, policy_file
 from jaxguard.reports import security as report
+from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -179,7 +182,8 @@ class SecurityConfig:
     """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
     one with --workers CPUs"""
     out: Path = Path("results/adaptive")
-    """output folder"""
+    """output folder; finished stages are cached in OUT/cache (a killed study started again
+    with the same --out resumes from them; another configuration's folder is refused)"""
 
     def __post_init__(self):
         # the command line hands tuples of the right type; Python callers may hand lists or ints
@@ -195,6 +199,14 @@ class SecurityConfig:
                                   f"{self.closed_loop_lam!r}") from None
         object.__setattr__(self, "out", Path(self.out))
         validate(self)
+
+    def identity(self) -> dict:
+        """What the study's numbers depend on, as JSON values (its run cache's identity): every
+        field but where the rollouts run, the overlap permission and the folder."""
+        d = dataclasses.asdict(self)
+        for k in ("executor", "workers", "ray_address", "allow_seed_overlap", "out"):
+            d.pop(k)
+        return json.loads(json.dumps(d))
 
     @property
     def closed_loop_guards(self) -> tuple[str, ...]:
@@ -639,30 +651,56 @@ def run(cfg: SecurityConfig, policy: Policy, out: files.PathLike | None = None, 
     detector and per closed-loop run. Numpy draws: the episode split (``cfg.seed``) and the
     attack states (``cfg.seed + 1``); every attack key derives from ``PRNGKey(cfg.seed)``.
     ``executor``: where the rollouts run (:mod:`jaxguard.executors`; None: the one
-    ``cfg.executor`` names, made here and closed at the end); it changes no number."""
+    ``cfg.executor`` names, made here and closed at the end); it changes no number.
+
+    With ``out``, every finished stage is kept in ``OUT/cache`` (:func:`open_cache`): the three
+    clean rollouts (``fit``, ``calibration``, ``evaluation``, unit by unit with ``block``),
+    each detector's curves and convergence (``detector_<name>``), the bare-policy check
+    (``bare_policy``) and each closed-loop run (``closed_loop_<guard>_<attacker>``); a killed
+    study started again with the same ``out`` reads them back, and a folder of another
+    configuration is refused (:class:`jaxguard.studies.cache.CacheMismatch`) before any
+    work."""
     seed_meta = check_seeds(cfg, policy)  # before any work
+    cache = None if out is None else open_cache(cfg, out)  # another config's folder: refused
     own = executor is None
     ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address) if own else executor
     try:
-        return _run(cfg, policy, out, log, ex, seed_meta)
+        return _run(cfg, policy, out, log, ex, seed_meta, cache)
     finally:
         if own:
             ex.close()
 
 
+def open_cache(cfg: SecurityConfig, out: files.PathLike) -> cache_lib.RunCache:
+    """The study's run cache, ``OUT/cache``, its identity (``identity.json``) the config's
+    (:meth:`SecurityConfig.identity`) and the policy's SHA-256; nothing is written until the
+    first stage is."""
+    ident = {**cfg.identity(), "policy_sha256": files.sha256(policy_file(cfg.policy))}
+    return cache_lib.RunCache(Path(out) / "cache", ident, what="security study")
+
+
+def _json_stage(cache: cache_lib.RunCache | None, name: str, make):
+    """Stage ``name`` as JSON: from the cache (or made and kept there); made alone without one."""
+    return make() if cache is None else cache.json(name, make)
+
+
 def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
-         seed_meta: dict
+         seed_meta: dict, cache: cache_lib.RunCache | None = None
          ) -> dict[str, Any]:
     t0 = time.time()
+    if cache is not None and cache.resumed and log:
+        log(f"resuming {out}: finished stages are read from {cache.folder}")
     # the three clean rollouts do not depend on each other: the detectors' training states,
     # the calibration drives (every step kept) and the candidate attack states
-    (fit_rec,), (cal_rec,), (eval_rec,) = ex.map(policy, [
-        pipeline.clean_call("detector_fit", cfg.train_samples, cfg.seed, block=cfg.block,
-                            keep_hidden=True),
-        pipeline.clean_call("calibration", cfg.calibration_episodes, cfg.seed, block=cfg.block,
-                            keep_trajectory=True),
-        pipeline.clean_call("evaluation", cfg.clean_episodes, cfg.seed, block=cfg.block,
-                            keep_hidden=True)])
+    clean_recs, carried = cache_lib.run_stages(cache, ex, policy, [
+        ("fit", pipeline.clean_call("detector_fit", cfg.train_samples, cfg.seed,
+                                    block=cfg.block, keep_hidden=True)),
+        ("calibration", pipeline.clean_call("calibration", cfg.calibration_episodes, cfg.seed,
+                                            block=cfg.block, keep_trajectory=True)),
+        ("evaluation", pipeline.clean_call("evaluation", cfg.clean_episodes, cfg.seed,
+                                           block=cfg.block, keep_hidden=True))])
+    (fit_rec,), (cal_rec,), (eval_rec,) = (clean_recs[k] for k in
+                                           ("fit", "calibration", "evaluation"))
     clean = clean_states(fit_rec, cfg.train_samples, cfg.seed)
     # the guards: fitted on the detector_fit states, every calibration step scored
     fitted = pipeline.fit_guards(policy, cfg.detectors, clean.z_train, cal_rec["obs_seq"],
@@ -682,11 +720,19 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
         scaler, det = fitted[name].fitted[:2]
         g = guards[name] = make_guard(scaler, det, calib[name], cfg.fpr,
                                       _surrogate(name), cfg.surrogate_temperature)
-        rows_d, lam_wins = detector_curves(policy, name, g, rows, z_ref, cfg, key)
+
+        def attacked(name=name, g=g):
+            rows_d, lam_wins = detector_curves(policy, name, g, rows, z_ref, cfg, key)
+            # the most successful single λ, for the convergence check and the closed loop
+            lam = cfg.lams[int(np.argmax(lam_wins))]
+            return {"curves": rows_d, "lam_wins": [int(w) for w in lam_wins],
+                    "convergence": convergence(policy, name, g, rows, lam, cfg, key)}
+
+        stage = _json_stage(cache, f"detector_{name}", attacked)
+        rows_d = stage["curves"]
         curves += rows_d
-        # the most successful single λ, for the convergence check and the closed loop
-        lam_best[name] = cfg.lams[int(np.argmax(lam_wins))]
-        conv += convergence(policy, name, g, rows, lam_best[name], cfg, key)
+        lam_best[name] = cfg.lams[int(np.argmax(stage["lam_wins"]))]
+        conv += stage["convergence"]
         if log:
             last = cfg.eps[-1]
             log(f"{name}: rho {g.rho:.4g}; success at eps {last:g}: " + ", ".join(
@@ -694,7 +740,8 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
                 if c["eps"] == last and c["attack"] == "all") + "; eps50: " + ", ".join(
                 f"{r['attacker']} {'none' if r['eps50'] is None else format(r['eps50'], 'g')}"
                 for r in breaking_points(rows_d) if r["detector"] == name))
-    bare = bare_policy_check(policy, guards[cfg.detectors[0]], rows, cfg, key)
+    bare = _json_stage(cache, "bare_policy", lambda: bare_policy_check(
+        policy, guards[cfg.detectors[0]], rows, cfg, key))
     closed = []
     if cfg.closed_loop_episodes:
         runs = []  # (guard, its guard, attacker, λ, call): all of them at once, side by side
@@ -704,14 +751,19 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
             runs += [(name, g, label, lam_used, call)
                      for label, lam_used, call in closed_loop_calls(name, g, lam, cfg)]
 
-        def done(i: int, recs: list, line: dict) -> None:
+        names = [f"closed_loop_{name}_{label}" for name, _, label, *_ in runs]
+
+        def done(stage: str, line: dict) -> None:
             if log:
-                name, _, label, *_ = runs[i]
+                name, _, label, *_ = runs[names.index(stage)]
                 log(f"closed loop, {name} guard, {label} attacker: {line['wall_s']:.0f} s")
 
-        recs = ex.map(policy, [r[-1] for r in runs], on_done=done)
-        for (name, g, label, lam_used, call), r in zip(runs, recs):
-            closed += closed_loop_rows(name, g, label, lam_used, call.conditions, r)
+        recs, more = cache_lib.run_stages(cache, ex, policy,
+                                          [(n, r[-1]) for n, r in zip(names, runs)],
+                                          on_done=done)
+        carried += more
+        for n, (name, g, label, lam_used, call) in zip(names, runs):
+            closed += closed_loop_rows(name, g, label, lam_used, call.conditions, recs[n])
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
            "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
@@ -724,7 +776,8 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
                     "calibration_steps": int(np.sum(~np.isnan(calib[cfg.detectors[0]]))),
                     "closed_loop_alpha": cfg.closed_loop_alpha,
                     **({} if cfg.block is None else {"block": cfg.block}),
-                    "executor": ex.describe(), "throughput": executors.throughput(ex.tasks),
+                    "executor": ex.describe(),
+                    "throughput": executors.throughput(carried + ex.tasks),
                     "wall_s": round(time.time() - t0, 1), "versions": files.versions()},
            "curves": curves, "breaking_point": breaking_points(curves, bare)}
     if out is not None:
