@@ -34,7 +34,8 @@ def shipped():
 def fresh():
     """An untrained actor: small logits, so PGD is well conditioned (no saturated softmax) and
     its iterates can be compared with Foolbox's over all 20 steps."""
-    return Policy(init_params(jax.random.PRNGKey(3)), {"hidden": 256})
+    # initialised in one jitted call (the same parameters, bit for bit, as the eager init)
+    return Policy(jax.jit(init_params)(jax.random.PRNGKey(3)), {"hidden": 256})
 
 
 def driving_states(policy, slots: int, seed: int, target_seed: int):
@@ -201,7 +202,9 @@ def test_compiles_once_per_shape(shipped, batch, monkeypatch):
     """New budgets, targets, step sizes and keys of the same shapes reuse one compilation: the
     PGD loop is traced once (chex counts the traces of the loop the front end jits)."""
     obs, target = batch
-    jax.clear_caches()
+    # the front end's compiled programs forgotten (not every cache of the process: the other
+    # tests' programs stay), so that the loop below traces again
+    attacks._pgd_eps_list.clear_cache()
     monkeypatch.setattr(attacks, "pgd", chex.assert_max_traces(attacks.pgd, n=1))
     for seed in range(4):
         pgd_l2(shipped.logits, obs + 0.001 * seed, (target + seed) % 5, EPS * (1 + seed),

@@ -1,3 +1,4 @@
+import functools
 import json
 
 import flax.traverse_util
@@ -12,19 +13,26 @@ from jaxguard import policy as policy_lib
 
 
 def _randomised(params, seed):
-    """``params`` with every weight and bias drawn at random (a fresh init's biases are all
-    zero, so a dropped or swapped bias would go unseen), weights scaled by 1/sqrt(fan-in)."""
+    """``params`` (arrays, or only their shapes) with every weight and bias drawn at random (a
+    fresh init's biases are all zero, so a dropped or swapped bias would go unseen), weights
+    scaled by 1/sqrt(fan-in); drawn in one jitted call (eagerly, each draw compiled its own
+    ops)."""
     leaves, tree = jax.tree_util.tree_flatten(params)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    return jax.tree_util.tree_unflatten(tree, [
-        jax.random.normal(k, a.shape) / (np.sqrt(a.shape[0]) if a.ndim == 2 else 2.0)
-        for k, a in zip(keys, leaves, strict=True)])
+    shapes = [tuple(a.shape) for a in leaves]
+
+    def draw(key):
+        keys = jax.random.split(key, len(shapes))
+        return [jax.random.normal(k, s) / (np.sqrt(s[0]) if len(s) == 2 else 2.0)
+                for k, s in zip(keys, shapes, strict=True)]
+
+    return jax.tree_util.tree_unflatten(tree, jax.jit(draw)(jax.random.PRNGKey(seed)))
 
 
 @pytest.fixture(scope="module")
 def pol(tmp_path_factory):
     path = tmp_path_factory.mktemp("pol") / "p.msgpack"
-    params = _randomised(policy_lib.init_params(jax.random.PRNGKey(1)), 3)
+    # the networks' tree and shapes (every value is drawn anew)
+    params = _randomised(jax.eval_shape(policy_lib.init_params, jax.random.PRNGKey(1)), 3)
     policy_lib.save_policy(path, params, {"note": "test"})
     return jaxguard.load_policy(path), params, path
 
@@ -107,7 +115,10 @@ def test_missing_and_corrupt_checkpoints(pol, tmp_path):
         jaxguard.load_policy(bad)
     # Right format, wrong network: a 64-unit actor in a file whose config says 256.
     small = tmp_path / "small.msgpack"
-    policy_lib.save_policy(small, policy_lib.init_params(jax.random.PRNGKey(0), 64), {})
+    shapes = jax.eval_shape(functools.partial(policy_lib.init_params, hidden=64),
+                            jax.random.PRNGKey(0))  # the values do not matter, the shapes do
+    policy_lib.save_policy(small, jax.tree_util.tree_map(lambda a: np.zeros(a.shape, a.dtype),
+                                                         shapes), {})
     with pytest.raises(ValueError, match="corrupt or not a jaxguard policy"):
         jaxguard.load_policy(small)
 
