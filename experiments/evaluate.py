@@ -14,9 +14,9 @@ import json
 import sys
 
 from jaxguard import cli, envs, files, seeds
+from jaxguard.cli import cli_errors
 from jaxguard.studies import evaluate
 from jaxguard.studies.evaluate import EvaluateConfig
-from jaxguard.studies.pipeline import cli_errors
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import contextlib
 import dataclasses
 import inspect
 import itertools
@@ -18,6 +19,7 @@ import math
 import textwrap
 import types
 import typing
+from collections.abc import Iterator
 from pathlib import Path
 
 
@@ -193,6 +195,33 @@ def add_quick_flag(parser: argparse.ArgumentParser, quick: dict, what: str) -> N
         f"--{k.replace('_', '-')} " + (",".join(_show(e) for e in v) if isinstance(v, tuple)
                                        else str(v))
         for k, v in quick.items()) + " (flags given explicitly win)")
+
+
+class ConfigError(ValueError):
+    """A bad config value. ``field`` names it and the message is ``field + rest`` (``rest``
+    says the bad value and what is allowed), so that a command line can name the flag instead
+    (:attr:`flag_message`: ``--{field} + rest``)."""
+
+    def __init__(self, field: str, rest: str):
+        self.field, self.rest = field, rest
+        super().__init__(field + rest)
+
+    @property
+    def flag_message(self) -> str:
+        """The message with the field spelled as its flag (``guard_fprs`` -> ``--guard-fprs``)."""
+        return f"--{self.field.replace('_', '-')}{self.rest}"
+
+
+@contextlib.contextmanager
+def cli_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
+    """Inside the block a :class:`ConfigError` becomes argparse's error (exit 2) naming the
+    flag; any other ValueError (a config's parsing) becomes one with its own message."""
+    try:
+        yield
+    except ConfigError as e:
+        parser.error(e.flag_message)
+    except ValueError as e:
+        parser.error(str(e))
 
 
 def given_flags(parser: argparse.ArgumentParser, argv=None) -> set[str]:

@@ -38,6 +38,8 @@ BACKENDS = ("highway-env", "envpool")
 ENV_ID = "highway-fast-v0"
 ENVPOOL_ID = "HighwayFast-v0"
 MAX_STEPS = 40
+PAPER_EPISODES = 1000
+"""Episodes per evaluated condition in the paper's protocol (its crash rates: crashed / 1000)."""
 OBS_SHAPE = (5, 4)
 ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)

@@ -13,9 +13,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+# light imports only: highway-env's worker processes re-import the front door (spawn), and this
+# one steps simulators alone (no JAX until a policy is loaded)
 from jaxguard import envs, rollouts, seeds
-from jaxguard.studies.pipeline import ConfigError
-from jaxguard.studies.sweep import SweepConfig
+from jaxguard.cli import ConfigError
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ class EvaluateConfig:
     """highway-env config overrides, a JSON object or a .json file (top-level keys replace, as
     env.configure); an observation other than the policy's is refused, except that for an SB3
     zip it declares what the agent was trained on. none: no overrides"""
-    episodes: int = SweepConfig.clean_episodes
+    episodes: int = envs.PAPER_EPISODES
     """episodes: the first ones of the evaluation seed stream (a sweep's clean condition)"""
     slots: int = seeds.WIDTH
     """the seed stream's width W: slot j is seeded first + j and keeps episodes j, j + W, ...

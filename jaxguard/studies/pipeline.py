@@ -23,10 +23,8 @@ before its own work, and they live here once:
 
 from __future__ import annotations
 
-import argparse
-import contextlib
 import sys
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import jax
@@ -34,6 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import attacks, calibration, campaign, detectors, executors, guard, seeds
+from jaxguard.cli import ConfigError, cli_errors  # noqa: F401 (the studies' validation style)
 
 # --------------------------------------------------------------------------- the grids
 
@@ -52,31 +51,8 @@ starts at 0.5 sees every detector only after the policy has long broken."""
 # --------------------------------------------------------------------------- validation
 
 
-class ConfigError(ValueError):
-    """A bad config value. ``field`` names it and the message is ``field + rest`` (``rest``
-    says the bad value and what is allowed), so that a command line can name the flag instead
-    (:attr:`flag_message`: ``--{field} + rest``)."""
-
-    def __init__(self, field: str, rest: str):
-        self.field, self.rest = field, rest
-        super().__init__(field + rest)
-
-    @property
-    def flag_message(self) -> str:
-        """The message with the field spelled as its flag (``guard_fprs`` -> ``--guard-fprs``)."""
-        return f"--{self.field.replace('_', '-')}{self.rest}"
-
-
-@contextlib.contextmanager
-def cli_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
-    """Inside the block a :class:`ConfigError` becomes argparse's error (exit 2) naming the
-    flag; any other ValueError (a config's parsing) becomes one with its own message."""
-    try:
-        yield
-    except ConfigError as e:
-        parser.error(e.flag_message)
-    except ValueError as e:
-        parser.error(str(e))
+# ConfigError and cli_errors live in jaxguard.cli (no JAX behind them, so that a front door that
+# only steps simulators can use them); every study raises ConfigError from here.
 
 
 def check_executor(executor: str, ray_address: str | None, workers: int | None,

@@ -101,9 +101,9 @@ class SweepConfig:
     keys replace, as env.configure; e.g. {"vehicles_density": 2}); an observation other than
     the policy's is refused, except that for an SB3 zip it declares what the agent was trained
     on. none: no overrides"""
-    episodes: int = 1000
+    episodes: int = envs.PAPER_EPISODES
     """episodes per attack × ε condition (the paper: 1000)"""
-    clean_episodes: int = 1000
+    clean_episodes: int = envs.PAPER_EPISODES
     """evaluated clean episodes (evaluation stream): the clean crash rate, the detection
     experiment's clean test samples (one random step of each; the paper: 1000) and the guards'
     held-out clean cost"""
