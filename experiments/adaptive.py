@@ -17,13 +17,16 @@ from jaxguard.studies import cache, pipeline, security
 
 
 def build_parser() -> argparse.ArgumentParser:
-    return cli.parser_for(security.SecurityConfig, "python -m experiments.adaptive")
+    p = cli.parser_for(security.SecurityConfig, "python -m experiments.adaptive")
+    cli.add_quick_flag(p, security.SecurityConfig.QUICK, "a small run in under a minute")
+    return p
 
 
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
     args = parser.parse_args(argv)
+    cli.apply_quick(parser, args, security.SecurityConfig.QUICK, argv)
     with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
         cfg = cli.dataclass_from_args(security.SecurityConfig, args)
     import jaxguard

@@ -1,9 +1,12 @@
+import dataclasses
+
 import pytest
 from helpers import cli_fails
 
 from experiments import adaptive, defences, evaluate, parity, sweep, train
 from jaxguard import cli
 from jaxguard.studies.defences import DefencesConfig
+from jaxguard.studies.security import SecurityConfig
 from jaxguard.studies.sweep import SweepConfig
 
 _fails = cli_fails
@@ -30,23 +33,27 @@ def test_evaluate_keeps_its_old_flag_and_the_configs_defaults():
     assert EvaluateConfig().episodes == SweepConfig().clean_episodes
 
 
-@pytest.mark.parametrize("mod, cfg", [(sweep, SweepConfig), (defences, DefencesConfig)])
-def test_quick_gives_way_to_every_flag_given(mod, cfg):
+@pytest.mark.parametrize("mod, cfg, field", [(sweep, SweepConfig, "episodes"),
+                                             (defences, DefencesConfig, "episodes"),
+                                             (adaptive, SecurityConfig, "rows")])
+def test_quick_gives_way_to_every_flag_given(mod, cfg, field):
     """``--quick`` fills in the config's QUICK preset, except for the flags the command line
     gives, even when a given value is the default (``--quick --episodes 1000`` runs 1000)."""
     parser = mod.build_parser()
-    default = parser.get_default("episodes")
-    argv = ["--quick", "--episodes", str(default)]
+    flag = "--" + field.replace("_", "-")
+    default = parser.get_default(field)
+    argv = ["--quick", flag, str(default)]
     args = parser.parse_args(argv)
     cli.apply_quick(parser, args, cfg.QUICK, argv)
-    assert args.episodes == default != cfg.QUICK["episodes"]
+    assert getattr(args, field) == default != cfg.QUICK[field]
     for k, v in cfg.QUICK.items():
-        if k != "episodes":
+        if k != field:
             assert getattr(args, k) == v, k
-    plain = parser.parse_args(["--episodes", "7"])
-    cli.apply_quick(parser, plain, cfg.QUICK, ["--episodes", "7"])  # no --quick: untouched
-    assert plain.episodes == 7 and plain.eps == parser.get_default("eps")
-    assert parser.get_default("episodes") == default  # the parser's defaults are restored
+    plain = parser.parse_args([flag, "7"])
+    cli.apply_quick(parser, plain, cfg.QUICK, [flag, "7"])  # no --quick: untouched
+    assert getattr(plain, field) == 7 and plain.eps == parser.get_default("eps")
+    assert parser.get_default(field) == default  # the parser's defaults are restored
+    assert set(cfg.QUICK) <= {f.name for f in dataclasses.fields(cfg)}  # every key a field
 
 
 def test_train_bad_input(capsys, tmp_path):

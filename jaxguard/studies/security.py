@@ -36,7 +36,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -97,6 +97,13 @@ class SecurityConfig:
     The eight default detectors took 42 minutes on 2 shared cores on the earlier coarse grid;
     --detectors KNN,OCSVM on the fine grid 27 minutes, a third of it the closed loop's
     adaptive runs."""
+
+    QUICK: ClassVar[dict] = {
+        "detectors": ("KNN", "OCSVM"), "eps": (0.0, 0.02, 0.1, 1.0), "rows": 32,
+        "clean_episodes": 100, "train_samples": 100, "calibration_episodes": 100, "steps": 40,
+        "closed_loop_episodes": 16, "closed_loop_eps": (0.05,), "convergence_eps": (0.1,)}
+    """``--quick``: every attacker, stage and the closed loop on two detectors, four budgets
+    and fewer states and drives (flags given win)."""
 
     policy: str = "shipped"
     """policy checkpoint, 'shipped', or sb3:PATH.zip (a Stable-Baselines3 agent)"""
