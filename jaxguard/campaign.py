@@ -121,6 +121,7 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
             out["alarm"] = scores[:, :, None] > thr[None]
         if keep_hidden:
             out["z"] = z
+            out["d"] = x_adv - obs  # the perturbation at the reservoir's step, per entry
             # one uniform per row and step for the reservoir sample of a random episode step
             out["u"] = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(row_keys)
         return out
@@ -222,7 +223,8 @@ def run_conditions(
     ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and ``sample_t``, one uniformly
     random step of the episode (reservoir-sampled, seeded); with ``keep_hidden`` also
     ``z_sample (E, 2H)``, z1 ‖ z2 of the observation received at that step, and
-    ``obs_sample (E, 5, 4)``, its clean observation (before the attack). With
+    ``obs_sample (E, 5, 4)``, its clean observation (before the attack), and ``delta_sample
+    (E, 5, 4)``, the attacker's change there (x′ minus the sensor's reading; zeros on clean rows). With
     ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)`` (``(E, max_steps, *obs_shape)`` of the
     ``scenario``): every observation the agent received
     (after the attack), NaN after the episode's end, so that detectors and guards can score
@@ -325,6 +327,7 @@ def run_conditions(
     if keep_hidden:
         book.track("z_sample", (policy.z_dim,), np.float32)
         book.track("obs_sample", scenario.obs_shape, np.float32)
+        book.track("delta_sample", scenario.obs_shape, np.float32)
     if keep_trajectory:
         book.track("obs_seq", (scenario.max_steps, *scenario.obs_shape), np.float32,
                    init=np.nan)
@@ -379,6 +382,7 @@ def run_conditions(
                 take = book.live & (np.asarray(out["u"]) * (t + 1) < 1.0)
                 book.put("z_sample", np.asarray(out["z"]), take)
                 book.put("obs_sample", obs, take)
+                book.put("delta_sample", np.asarray(out["d"]), take)
                 book.put("sample_t", t, take)
             if monitors:
                 alarm = np.asarray(out["alarm"])
@@ -421,8 +425,8 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
             "mean_speed": rec["speed"] / length, "return": rec["return"],
             "target_frac": rec["hit"] / length, "mean_delta": rec["delta"] / length,
             "sample_t": rec["sample_t"]}
-    extra = [k for k in ("z_sample", "obs_sample", "obs_seq", "action_seq", "first_alarm",
-                         "flagged", "max_score") if k in rec]
+    extra = [k for k in ("z_sample", "obs_sample", "delta_sample", "obs_seq", "action_seq",
+                         "first_alarm", "flagged", "max_score") if k in rec]
     base.update({k: rec[k] for k in extra})
     out = []
     for c, cond in enumerate(conditions):

@@ -132,6 +132,29 @@ def breaking_table(rows: Sequence[dict]) -> list[str]:
     return markdown(head, body)
 
 
+def delta_world_table(rows: Sequence[dict]) -> list[str]:
+    """Per attack, its ε50 cell's recorded δ in the world (``breaking_point[].delta_world``,
+    :func:`jaxguard.threats.world_delta`): the median |δ| per feature of the ego and of the
+    largest other vehicle, the largest other vehicle's shift, and the ego's share of ‖δ‖²."""
+    feats = (("x", "m"), ("y", "m"), ("vx", "m/s"), ("vy", "m/s"))
+    body = []
+    for r in rows:
+        w = r["delta_world"]
+        share = w.get("ego_energy_share")
+        for who, key in (("ego", "ego"), ("others (largest)", "others_max")):
+            if key not in w:
+                continue
+            shift = (f"{w['others_shift_m']:.2g} m, {w['others_shift_ms']:.2g} m/s"
+                     if key == "others_max" else MISSING)
+            body.append([r["attack"], f"{w['eps']:g}", who,
+                         *(f"{w[key][f]:.2g}" for f, _ in feats), shift,
+                         MISSING if share is None else
+                         f"{100 * (share if key == 'ego' else 1 - share):.0f}"])
+    head = ["attack", "ε50", "rows", *(f"{f} ({u})" for f, u in feats),
+            "shift (position, velocity)", "share of ‖δ‖² %"]
+    return markdown(head, body)
+
+
 def eps50_interp_cell(r: dict) -> str:
     """The interpolated ε50 with its bootstrap interval (``>`` the grid where an end is
     beyond it), or the missing mark."""

@@ -254,6 +254,33 @@ class ThreatModel:
                 "world_scale": {f: float(v) for f, v in zip(FEATURES, s)}}
 
 
+def world_delta(delta, scale=None) -> dict:
+    """What recorded perturbations ``delta (n, V, 4)`` (normalised units, the ego first) are in
+    the world, for a report: per feature of :data:`FEATURES` (in m and m/s, ``scale`` the
+    road's :func:`world_scale`, default highway-fast's), the median over the n states of the
+    ego's |δ| (``ego``) and of the largest |δ| over the other vehicles (``others_max``); the
+    median over states of the largest other vehicle's shift in position (``others_shift_m``,
+    √(Δx² + Δy²)) and in velocity (``others_shift_ms``); and ``ego_energy_share``, the ego
+    row's part of Σ‖δ‖² over the states in the budget's own (normalised) units. The medians
+    are over states, each its own largest vehicle: the attack spends its budget where one
+    vehicle matters, not spread evenly."""
+    d = np.asarray(delta, np.float64)
+    if d.ndim != 3 or d.shape[1] < 1 or d.shape[2] != len(FEATURES) or not len(d):
+        raise ValueError(f"delta must have shape (n >= 1, V, {len(FEATURES)}), got {d.shape}")
+    s = np.asarray(world_scale() if scale is None else scale, np.float64)
+    u = np.abs(d) * s  # world units per entry
+    total = float(np.sum(d * d))
+    out = {"states": len(d),
+           "ego": {f: float(np.median(u[:, 0, i])) for i, f in enumerate(FEATURES)},
+           "ego_energy_share": float(np.sum(d[:, 0] ** 2) / total) if total > 0 else None}
+    if d.shape[1] > 1:
+        out["others_max"] = {f: float(np.median(u[:, 1:, i].max(axis=1)))
+                             for i, f in enumerate(FEATURES)}
+        out["others_shift_m"] = float(np.median(np.hypot(u[:, 1:, 0], u[:, 1:, 1]).max(1)))
+        out["others_shift_ms"] = float(np.median(np.hypot(u[:, 1:, 2], u[:, 1:, 3]).max(1)))
+    return out
+
+
 class Envelope(NamedTuple):
     """A published perception stack's average error on the attributes the observation has:
     the nuScenes detection benchmark's mean Average Translation Error (mATE: the 2-D centre

@@ -198,6 +198,22 @@ def test_the_trajectory_is_what_the_monitors_scored(policy):
     assert recs[1]["mean_delta"].min() > 0.5
 
 
+def test_the_sampled_perturbation_is_what_the_agent_received(policy):
+    """``delta_sample`` is the received observation minus the clean one at the reservoir's
+    step: the trajectory at ``sample_t`` minus ``obs_sample``; zero on the clean rows, and its
+    ℓ2 norm at most ε."""
+    conds = [Condition("none", 0.0), Condition("speed", 0.05)]
+    recs = campaign.run_conditions(policy, conds, 4, slots=2, keep_hidden=True,
+                                   keep_trajectory=True)
+    for rec, c in zip(recs, conds):
+        e = np.arange(len(rec["crashed"]))
+        got = rec["obs_seq"][e, rec["sample_t"]] - rec["obs_sample"]
+        np.testing.assert_allclose(rec["delta_sample"], got, atol=1e-7)
+        norm = np.linalg.norm(rec["delta_sample"].reshape(len(e), -1), axis=1)
+        assert np.all(norm <= c.eps + 1e-6)
+    assert not recs[0]["delta_sample"].any() and recs[1]["delta_sample"].any()
+
+
 def test_a_streams_episodes_do_not_depend_on_the_grid(policy):
     """The stream's episode i is episode i // W of slot i % W, with W the constant stream width:
     the clean condition gives the same records alone and beside two attacked conditions (other

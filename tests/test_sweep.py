@@ -295,6 +295,14 @@ def test_small_run(tmp_path, monkeypatch):
     assert lane["crash_rate_x2"] == x2["crashed"].mean()
     for k in ("seed", "episode"):  # the same episodes as the grid's conditions
         np.testing.assert_array_equal(x2[k], groups["lane_change"][0][k])
+    # the breaking point's δ in the world: the ε50 cell's recorded changes, in m and m/s
+    d = groups["lane_change"][0]["delta_sample"] * np.array([200.0, 12.0, 80.0, 80.0])
+    w = lane["delta_world"]
+    assert w["eps"] == 1.0 and w["states"] == 4
+    assert w["others_max"]["x"] == pytest.approx(np.median(np.abs(d[:, 1:, 0]).max(1)))
+    assert w["ego"]["vx"] == pytest.approx(np.median(np.abs(d[:, 0, 2])))
+    assert 0 < w["ego_energy_share"] < 1
+    assert "What the attacker changed at ε50, in the world" in (out / "REPORT.md").read_text()
 
     # The guards: ρ is set on the calibration drives (refit the detector on the cached fit
     # episodes and score the cached trajectories again), their cost is measured on the

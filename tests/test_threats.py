@@ -118,6 +118,30 @@ def test_world_scale_is_highway_envs_own(env_id, lanes):
     np.testing.assert_allclose(d, want, rtol=1e-4, atol=1e-7)
 
 
+def test_world_delta_reads_perturbations_in_metres_and_m_per_s():
+    """Known perturbations: the ego moved 0.01 in x (2 m) on every state, one other vehicle
+    0.02 in vx (1.6 m/s) and another 0.03 in y (0.36 m): per-feature medians of the ego and
+    of the largest other vehicle, the shift, and the ego's share of ‖δ‖²; a 4-lane road
+    scales y by 16 m; a malformed array is refused."""
+    d = np.zeros((3, 5, 4), np.float32)
+    d[:, 0, 0] = 0.01
+    d[:, 2, 2] = [0.02, 0.02, 0.0]
+    d[:, 3, 1] = [0.03, 0.0, 0.0]
+    w = threats.world_delta(d)
+    assert w["states"] == 3
+    assert w["ego"]["x"] == pytest.approx(2.0) and w["ego"]["vx"] == 0.0
+    assert w["others_max"]["vx"] == pytest.approx(1.6) and w["others_max"]["y"] == 0.0
+    assert w["others_shift_ms"] == pytest.approx(1.6) and w["others_shift_m"] == 0.0
+    energy = 3 * 0.01**2 + 2 * 0.02**2 + 0.03**2
+    assert w["ego_energy_share"] == pytest.approx(3 * 0.01**2 / energy, rel=1e-5)
+    d[:, 3, 1] = 0.03  # on every state now: 0.36 m on 3 lanes, 0.48 m on 4
+    assert threats.world_delta(d)["others_max"]["y"] == pytest.approx(0.36)
+    assert threats.world_delta(d, threats.world_scale(lanes=4))["others_max"]["y"] == \
+        pytest.approx(0.48)
+    with pytest.raises(ValueError, match=r"delta must have shape"):
+        threats.world_delta(np.zeros((3, 20)))
+
+
 def test_bad_threat_models_are_refused_by_name():
     with pytest.raises(ValueError, match="unknown threat model 'radar': expected one of paper"):
         threats.get("radar")

@@ -234,6 +234,13 @@ def _breaking_section(res: dict, cfg) -> list[str]:
                       f"{b['attack']} breaks at " + ", ".join(
                           f"{v:.2g}× {k}'s" for k, v in b["eps50_envelopes"].items())
                       for b in env) + ".", ""]
+    world = [b for b in bp if b.get("delta_world")]
+    if world:
+        lines += [("What the attacker changed at ε50, in the world: at one random step of each "
+                   "drive of the ε50 cell, |δ| per feature in m and m/s, the median over the "
+                   "drives of the ego's and of the largest over the other vehicles (the "
+                   "recorded perturbations, `breaking_point[].delta_world`):"), "",
+                  *tables.delta_world_table(world), ""]
     lines += [f"**{b['attack']}**: ε50 = 0, {b['note']}." for b in bp if b["eps50"] == 0]
     if any(b["eps50"] == 0 for b in bp):
         lines += [""]

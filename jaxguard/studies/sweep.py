@@ -305,6 +305,12 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
                     if att == a and e > 0}}
         b.update(pipeline.eps50_interpolated(curve, seed=cfg.seed), units=threat.units)
         b["eps50_envelopes"] = threats.envelope_multiples(b["eps50_interp"], threat)
+        # what the breaking point's δ is in the world: the recorded change at each drive's
+        # sampled step of the ε50 cell (a cache from before the record has none: left out)
+        at = {**recs_by_cond, **extra_recs}.get((a, b["eps50"]))
+        if b["eps50"] and at is not None and "delta_sample" in at:
+            b["delta_world"] = {"eps": b["eps50"], **threats.world_delta(
+                at["delta_sample"], threats.scenario_scale(scn))}
     meta = {
         "backend": cfg.backend,
         "scenario": scn.as_dict(),
