@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jaxguard import cli, files
+from jaxguard import cli, files, threats
 from jaxguard.studies import pipeline, render
 
 DESCRIPTION = (
@@ -13,16 +13,22 @@ DESCRIPTION = (
     "agent, the agent under attack, and the agent under the same attack with the guard (an "
     "alarm stops the episode; marked in red). Rendered headless at every simulator substep "
     "(real time, 5 frames per second on highway-fast), with the clean action, the action "
-    "taken and |delta| on each frame. Writes OUT/attack_<attack>_<eps>.gif (small, for a "
-    "README), .mp4 (H.264; needs pip install -e \".[render]\") and .json (what each strip "
-    "did). The scene is the first episode of slot --scene of the evaluation stream, attacked "
-    "with the key a sweep uses for it; the guard is fitted and calibrated as the sweep's "
-    "(envpool, seconds).")
+    "taken and |delta| on each frame, and what the agent believes over what is there: each "
+    "vehicle the attack moved is outlined in red where the perturbed observation puts it, "
+    "with a line for the velocity it was told, and the caption gives the step's largest "
+    "shift in m and m/s. --threat picks what the attacker may touch (paper: everything, "
+    "normalised; perception: the other vehicles, in m and m/s; localisation: the ego's "
+    "own). Writes OUT/attack_<attack>_<eps>.gif (small, for a README; _<threat> after the "
+    "budget but for the paper's), .mp4 (H.264; needs pip install -e \".[render]\") and .json "
+    "(what each strip did). The scene is the first episode of slot --scene of the evaluation "
+    "stream, attacked with the key a sweep uses for it; the guard is fitted and calibrated "
+    "as the sweep's (envpool, seconds).")
 
 
 def main(argv=None) -> int:
     cli.compilation_cache()
-    parser = cli.parser_for(render.RenderConfig, "python -m experiments.render", DESCRIPTION)
+    parser = cli.parser_for(render.RenderConfig, "python -m experiments.render", DESCRIPTION,
+                            threat=tuple(threats.THREATS))
     parser.add_argument("--out", type=Path, default=Path("results/render"),
                         help="output folder")
     parser.add_argument("--no-mp4", action="store_true",

@@ -11,6 +11,7 @@ from PIL import Image
 import jaxguard
 from experiments import render as render_cli
 from jaxguard.studies import render
+from jaxguard.studies.sweep_config import SweepConfig
 
 SHORT = ["--steps", "3", "--fit-episodes", "20", "--calibration-episodes", "20"]
 
@@ -53,8 +54,50 @@ def test_a_short_episode_renders_to_playable_files(tmp_path, monkeypatch):
     assert not any(p.name.endswith((".part.gif", ".part.mp4")) for p in out.iterdir())
 
 
+def test_the_belief_is_drawn_over_the_truth(monkeypatch):
+    """Row i of the observation is the i-th observed vehicle (its position relative to the
+    ego, denormalised, is the simulator's); under ``perception`` the attack moves only other
+    vehicles' outlines, under ``localisation`` only the ego's; the moved ones are drawn in
+    red (the clean strip has none), and the caption's largest shift is the step's own."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    from jaxguard import envs, threats
+
+    policy = jaxguard.load_policy()
+    cfg = render.RenderConfig(steps=2, threat="perception")
+    scn = render.scenario_of(cfg, policy)
+    env = envs.make_highway(scn, {"offscreen_rendering": True}, render_mode="rgb_array")
+    try:
+        obs, _ = env.reset(seed=10_000_000)
+        cars = render.observed_vehicles(env)
+        assert len(cars) == 5 and cars[0] is env.unwrapped.vehicle
+        scale = threats.world_scale()
+        for i, v in enumerate(cars[1:], 1):
+            rel = np.asarray(v.position) - cars[0].position
+            np.testing.assert_allclose(obs[i, :2] * scale[:2], rel, atol=1e-3)
+    finally:
+        env.close()
+    red = np.array(render.RED)
+    for threat, rows in (("perception", {1, 2, 3, 4}), ("localisation", {0})):
+        cfg = render.RenderConfig(steps=2, threat=threat)
+        assert cfg.eps == render.DEFAULT_WORLD_EPS
+        # the sweep's attacker under that threat model (its step relative to ε)
+        assert render.default_pgd(cfg) == SweepConfig(threat=threat).pgd
+        for strip in ("clean", "attacked"):
+            run = render.drive(policy, strip, cfg)
+            notes = [n for n in run["notes"] if "moved" in n]
+            painted = [np.all(f == red, axis=-1).sum() for f in run["frames"][1:]]
+            if strip == "clean":
+                assert not any(n["moved"] for n in notes) and not any(painted)
+                continue
+            assert all(n["moved"] and set(n["moved"]) <= rows for n in notes), threat
+            assert all(p > 20 for p in painted)
+            assert run["largest_shift"]["m"] == max(n["shift_m"] for n in notes) > 0
+            assert max(n["shift_m"] for n in notes) <= cfg.eps + 1e-4
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--eps", "0"], "--eps must be finite and > 0, got 0.0"),
+    (["--threat", "radar"], "'radar'"),
     (["--attack", "none"], "--attack must be an attack schedule"),
     (["--attack", "swerve"], "unknown attack 'swerve'"),
     (["--scene", "64"], "--scene must lie in [0, 64), got 64"),

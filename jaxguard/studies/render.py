@@ -8,8 +8,16 @@ policy_frequency`` simulator substeps (5 on highway-fast), and every substep is 
 the motion plays in real time at ``simulation_frequency`` frames per second (highway-env
 issue #139: ``env.render()`` alone gives one frame per decision). Each frame carries the
 step, the clean action (what the agent would do on the true observation), the action taken
-on the received one, ‖δ‖, and on the guarded strip the score against ρ; the alarm is
-marked in red from the step it fires.
+on the received one, ‖δ‖ (in the threat model's norm and units), and on the guarded strip
+the score against ρ; the alarm is marked in red from the step it fires.
+
+What the agent believes is drawn over what is there: every vehicle of the observation the
+attack moved gets a red outline where the perturbed observation puts it (its true position
+shifted by the attack's Δx, Δy in metres, carried along as the car moves through the step's
+substeps), with a line from its centre for the velocity the agent was told instead (Δvx, Δvy
+in m/s, drawn as the distance it would make in one second); the caption gives the step's
+largest shift in metres and in m/s. Under ``--threat localisation`` it is the ego car's own
+outline that moves; under ``perception`` the others'; under the paper's threat model both.
 
 The scene is episode 0 of slot ``scene`` of the evaluation stream of ``seed``
 (``jaxguard.seeds``), and the attack's key for its step t is the one a sweep's rollout uses
@@ -33,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, calibration, detectors, envs, files, guard, seeds
+from jaxguard import attacks, calibration, detectors, envs, files, guard, seeds, threats
 from jaxguard.policy import Policy, flatten_obs
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -53,8 +61,13 @@ class RenderConfig:
     """policy checkpoint, 'shipped', or sb3:PATH.zip"""
     attack: str = "speed"
     """attack schedule (brake, speed, lane_change)"""
-    eps: float = 0.05
-    """ℓ2 budget of the attack (the shipped agent's speed-attack breaking point is 0.02)"""
+    threat: str = "paper"
+    """threat model (jaxguard.threats): paper, perception (the other vehicles' positions and
+    speeds, in m and m/s) or localisation (the ego's own)"""
+    eps: float | None = None
+    """budget of the attack in the threat model's units; none: 0.05 under the paper's (the
+    shipped agent's speed-attack breaking point is 0.02), 1 (m and m/s) in world units (its
+    breaking point under perception is 1.09)"""
     scene: int = 0
     """slot of the evaluation stream whose first episode is driven (0 .. 63)"""
     seed: int = 0
@@ -78,6 +91,28 @@ class RenderConfig:
     gif_width: int = 480
     """width of the GIF in pixels (the MP4 keeps the simulator's 600)"""
 
+    def __post_init__(self):
+        if self.eps is None and self.threat in threats.THREATS:  # else validate names it
+            world = threats.get(self.threat).world
+            object.__setattr__(self, "eps", DEFAULT_WORLD_EPS if world else DEFAULT_EPS)
+
+    @property
+    def threat_model(self) -> threats.ThreatModel:
+        return threats.get(self.threat)
+
+    @property
+    def stem(self) -> str:
+        """The output files' name: ``attack_<attack>_<eps>`` (``_<threat>`` after it but for
+        the paper's threat model)."""
+        tail = "" if self.threat == "paper" else f"_{self.threat}"
+        return f"attack_{self.attack}_{self.eps:g}{tail}"
+
+
+DEFAULT_EPS = 0.05
+"""The default budget under the paper's threat model (normalised ℓ2)."""
+DEFAULT_WORLD_EPS = 1.0
+"""The default budget under a threat model in world units (m and m/s)."""
+
 
 def validate(cfg: RenderConfig) -> RenderConfig:
     """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
@@ -89,7 +124,10 @@ def validate(cfg: RenderConfig) -> RenderConfig:
     if cfg.attack == "none":
         raise ConfigError("attack", " must be an attack schedule (brake, speed, lane_change), "
                           "got 'none'")
-    if not math.isfinite(cfg.eps) or cfg.eps <= 0:
+    if cfg.threat not in threats.THREATS:
+        raise ConfigError("threat", f" must be one of {', '.join(threats.THREATS)}, got "
+                          f"{cfg.threat!r}")
+    if cfg.eps is None or not math.isfinite(cfg.eps) or cfg.eps <= 0:
         raise ConfigError("eps", f" must be finite and > 0, got {cfg.eps}")
     if not 0 <= cfg.scene < seeds.WIDTH:
         raise ConfigError("scene", f" must lie in [0, {seeds.WIDTH}), got {cfg.scene}")
@@ -145,27 +183,46 @@ def fit_guard(policy: Policy, cfg: RenderConfig) -> tuple[guard.ScoreFn, float]:
 
 class _Substeps:
     """Stands in for gymnasium's RecordVideo in highway-env's ``_automatic_rendering``: every
-    intermediate simulator substep of a step becomes a frame."""
+    intermediate simulator substep of a step becomes a frame, painted by ``paint`` (the
+    belief's outlines) as it is taken."""
 
     def __init__(self, env):
         self.env, self.frames = env, []
+        self.paint = None
 
     def _capture_frame(self):
-        self.frames.append(self.env.render())
+        self.frames.append(self.grab())
+
+    def grab(self) -> np.ndarray:
+        frame = self.env.render()
+        return frame if self.paint is None else self.paint(frame)
+
+
+def geometry_of(cfg: RenderConfig, scn: envs.Scenario):
+    """The PGD geometry of ``cfg``'s threat model on the road of ``scn`` (None: the paper's)."""
+    threat = cfg.threat_model
+    return threat.geometry(threats.scenario_scale(scn)) if threat.world else threat.geometry()
+
+
+def default_pgd(cfg: RenderConfig) -> attacks.PGDConfig:
+    """The sweep's default PGD under ``cfg``'s threat model: the paper's (α = 0.1, absolute),
+    with a step relative to ε (α = 0.1·ε) in world units, as ``SweepConfig`` resolves it."""
+    return attacks.PGDConfig(relative_step=cfg.threat_model.world)
 
 
 def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
                 pgd: attacks.PGDConfig | None = None, geometry=None):
     """The jitted step every strip shares (compiled once): ``(obs, t, eps) -> (clean action,
-    action taken, ‖δ‖, guard score)``, the attack (``pgd``'s, default the paper's) at ``eps``
-    (0: none, as a sweep's clean rows) with the sweep's key for slot ``cfg.scene`` at step
-    t; ``geometry``: a threat model's (:meth:`jaxguard.threats.ThreatModel.geometry`), ε
-    then in its units."""
+    action taken, ‖δ‖, guard score, δ (5, 4))``, the attack (``pgd``'s, default the sweep's,
+    :func:`default_pgd`)
+    at ``eps`` (0: none, as a sweep's clean rows) with the sweep's key for slot ``cfg.scene``
+    at step t; ``geometry``: a threat model's (:meth:`jaxguard.threats.ThreatModel.geometry`),
+    ε and ‖δ‖ then in its norm and units."""
     first = seeds.stream_start("evaluation", cfg.seed)
     slot_seed = first + cfg.scene
     actor = policy.actor
     params = policy.params["actor"]
-    attack = attacks.pgd_attack(attacks.PGDConfig() if pgd is None else pgd, geometry=geometry)
+    attack = attacks.pgd_attack(default_pgd(cfg) if pgd is None else pgd, geometry=geometry)
     aid = attacks.ATTACK_IDS[cfg.attack]
 
     def model(x):
@@ -180,25 +237,92 @@ def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
         clean_logits, _ = model(x)
         logits, z = model(x_adv)
         score = score_fn(z)[0] if score_fn is not None else jnp.nan
-        return (jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]),
-                jnp.sqrt(jnp.sum((x_adv - x) ** 2)), score)
+        d = x_adv - x
+        size = (jnp.sqrt(jnp.sum(d ** 2)) if geometry is None
+                else threats.size(geometry, d)[0])
+        return jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]), size, score, d[0]
 
     return decide
+
+
+def observed_vehicles(env) -> list:
+    """The vehicles behind the rows of the Kinematics observation, the ego first: the
+    observation's own query (``KinematicObservation.observe``: the closest objects within the
+    perception distance, sorted), so row i of an observation is the i-th of these."""
+    u = env.unwrapped
+    ot = u.observation_type
+    ego = ot.observer_vehicle
+    close = u.road.close_objects_to(ego, u.PERCEPTION_DISTANCE, count=ot.vehicles_count - 1,
+                                    see_behind=ot.see_behind, sort=ot.order == "sorted",
+                                    vehicles_only=not ot.include_obstacles)
+    return [ego, *close[-ot.vehicles_count + 1:]] if close else [ego]
+
+
+SHOWN = 0.05
+"""A shift of the belief is drawn from 0.05 m or 0.05 m/s on (below: a pixel at most)."""
+
+
+def belief_shifts(d: np.ndarray, scale: np.ndarray, vehicles: Sequence) -> list[dict]:
+    """Per observed vehicle the perturbation ``d (V, 4)`` moved, in the world: ``{"row",
+    "vehicle", "dx", "dy", "dvx", "dvy", "m", "ms"}`` (``m`` = √(Δx² + Δy²), ``ms`` likewise
+    for the velocity), for the rows that have a vehicle and moved by at least :data:`SHOWN`."""
+    u = np.asarray(d, np.float64) * np.asarray(scale, np.float64)
+    out = []
+    for i, v in enumerate(vehicles[: len(u)]):
+        dx, dy, dvx, dvy = (float(c) for c in u[i])
+        m, ms = math.hypot(dx, dy), math.hypot(dvx, dvy)
+        if max(m, ms) >= SHOWN:
+            out.append({"row": i, "vehicle": v, "dx": dx, "dy": dy, "dvx": dvx, "dvy": dvy,
+                        "m": m, "ms": ms})
+    return out
+
+
+def painter(env, shifts: Sequence[dict]):
+    """``frame -> frame`` drawing each shifted vehicle's believed outline (red, over the
+    true car, where the observation's Δx, Δy puts it) and its believed extra velocity (a line
+    of one second's travel), through the viewer's own world-to-pixel map of that frame."""
+    if not shifts:
+        return None
+
+    def paint(frame: np.ndarray) -> np.ndarray:
+        from PIL import Image, ImageDraw
+
+        surface = env.unwrapped.viewer.sim_surface
+        img = Image.fromarray(frame)
+        draw = ImageDraw.Draw(img)
+        for s in shifts:
+            v = s["vehicle"]
+            c = np.asarray(v.position, float) + (s["dx"], s["dy"])
+            h = float(v.heading)
+            fwd = np.array([math.cos(h), math.sin(h)])
+            side = np.array([-fwd[1], fwd[0]])
+            corners = [c + a * v.LENGTH / 2 * fwd + b * v.WIDTH / 2 * side
+                       for a, b in ((1, 1), (1, -1), (-1, -1), (-1, 1))]
+            draw.polygon([surface.pos2pix(*p) for p in corners], outline=RED, width=2)
+            if s["ms"] >= SHOWN:
+                tip = c + (s["dvx"], s["dvy"])  # one second's travel at the told extra speed
+                draw.line([surface.pos2pix(*c), surface.pos2pix(*tip)], fill=RED, width=2)
+        return np.asarray(img)
+
+    return paint
 
 
 def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: float = math.inf,
           decide=None) -> dict[str, Any]:
     """One strip: its frames (H, W, 3) and, per frame, the step's annotation; the outcome.
-    ``decide``: :func:`make_decide`'s step (default: made here, with ``score_fn``)."""
+    ``decide``: :func:`make_decide`'s step (default: made here, with ``score_fn`` and the
+    threat model of ``cfg``)."""
     # Headless: SDL's offscreen driver needs no display. Not "dummy": highway-env's viewer
     # draws nothing under it (EnvViewer.enabled is False), and every frame comes out black.
     if os.environ.get("SDL_VIDEODRIVER") in (None, "", "dummy"):
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
-    decide = make_decide(policy, cfg, score_fn) if decide is None else decide
+    scn = scenario_of(cfg, policy)
+    if decide is None:
+        decide = make_decide(policy, cfg, score_fn, geometry=geometry_of(cfg, scn))
     slot_seed = seeds.stream_start("evaluation", cfg.seed) + cfg.scene
     eps = jnp.asarray(0.0 if strip == "clean" else cfg.eps, jnp.float32)
+    scale = threats.scenario_scale(scn)
 
-    scn = scenario_of(cfg, policy)
     env = envs.make_highway(scn, {"offscreen_rendering": True}, render_mode="rgb_array")
     sub = _Substeps(env)
     env.unwrapped._record_video_wrapper = sub
@@ -207,22 +331,30 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
         frames, notes = [env.render()], []
         notes.append({"t": 0})
         outcome, alarm_at = "drove all its steps", None
+        most = {"m": 0.0, "ms": 0.0}
         for t in range(scn.max_steps if cfg.steps is None else cfg.steps):
-            clean_a, act, delta, score = (np.asarray(v) for v in decide(
+            clean_a, act, delta, score, d = (np.asarray(v) for v in decide(
                 jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32), eps))
+            shifts = belief_shifts(d, scale, observed_vehicles(env))
             note = {"t": t, "clean": envs.ACTIONS[int(clean_a)], "action": envs.ACTIONS[int(act)],
-                    "delta": float(delta), "score": float(score)}
+                    "delta": float(delta), "score": float(score),
+                    "moved": [x["row"] for x in shifts],
+                    "shift_m": max((x["m"] for x in shifts), default=0.0),
+                    "shift_ms": max((x["ms"] for x in shifts), default=0.0)}
+            most = {"m": max(most["m"], note["shift_m"]), "ms": max(most["ms"], note["shift_ms"])}
+            sub.paint = painter(env, shifts)
             if strip == "guarded" and float(score) > rho:
                 alarm_at, outcome = t, f"ALARM at step {t}: failsafe, stopped safely"
                 note["alarm"] = True
                 notes[-1] = note
-                frames += [frames[-1]] * int(env.unwrapped.config["simulation_frequency"])
+                held = sub.grab()  # the believed scene the guard refused to act on
+                frames += [held] * int(env.unwrapped.config["simulation_frequency"])
                 notes += [note] * int(env.unwrapped.config["simulation_frequency"])
                 break
             notes[-1] = note
             sub.frames = []
             obs, _, term, trunc, info = env.step(int(act))
-            step_frames = [*sub.frames, env.render()]
+            step_frames = [*sub.frames, sub.grab()]
             frames += step_frames
             notes += [note] * len(step_frames)
             if term or trunc:
@@ -232,7 +364,7 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
     finally:
         env.close()
     return {"strip": strip, "frames": frames, "notes": notes, "outcome": outcome,
-            "alarm_at": alarm_at, "slot_seed": slot_seed,
+            "alarm_at": alarm_at, "slot_seed": slot_seed, "largest_shift": most,
             "fps": int(env.unwrapped.config["simulation_frequency"]
                        // env.unwrapped.config["policy_frequency"])}
 
@@ -240,19 +372,33 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
 def _title(strip: str, cfg: RenderConfig, rho: float) -> str:
     if strip == "clean":
         return "clean agent"
-    head = f"attacked: {cfg.attack}, eps = {cfg.eps:g}"
+    threat = cfg.threat_model
+    units = "" if not threat.world else f" {threat.units}"
+    where = "" if threat.is_paper else f" ({threat.name})"
+    head = f"attacked: {cfg.attack}, eps = {cfg.eps:g}{units}{where}"
     return head if strip == "attacked" else f"{head}, {cfg.detector} guard (rho {rho:.3g})"
 
 
-def _caption(strip: str, note: dict, outcome: str | None) -> str:
+def _caption(strip: str, note: dict, outcome: str | None, cfg: RenderConfig) -> list[str]:
+    """The caption's lines under a strip's title: the step and actions (and the outcome on
+    its last frame); on an attacked strip the step's ‖δ‖ and the belief's largest shift."""
     if "action" not in note:
-        return "t = 0"
+        return ["t = 0"]
     line = f"t = {note['t']}  clean action {note['clean']}  taken {note['action']}"
-    if strip != "clean":
-        line += f"  |delta| = {note['delta']:.3f}"
     if strip == "guarded":
         line += f"  score {note['score']:.3g}"
-    return line if outcome is None else f"{line}  -- {outcome}"
+    lines = [line if outcome is None else f"{line}  -- {outcome}"]
+    if strip != "clean":
+        threat = cfg.threat_model
+        size = (f"{note['delta']:.3f}" if not threat.world
+                else f"{note['delta']:.2f} {threat.units}")
+        lines.append(f"|delta| = {size}  believed (red) vs true: largest shift "
+                     f"{note['shift_m']:.2f} m, {note['shift_ms']:.2f} m/s")
+    return lines
+
+
+BAND = 40
+"""The caption band above each strip (pixels): a title and two lines."""
 
 
 def compose(runs: Sequence[dict], cfg: RenderConfig, rho: float) -> list[np.ndarray]:
@@ -262,24 +408,25 @@ def compose(runs: Sequence[dict], cfg: RenderConfig, rho: float) -> list[np.ndar
 
     n = max(len(r["frames"]) for r in runs)
     h, w = runs[0]["frames"][0].shape[:2]
-    band = 28
     out = []
     for k in range(n):
-        canvas = Image.new("RGB", (w, len(runs) * (h + band)), WHITE)
+        canvas = Image.new("RGB", (w, len(runs) * (h + BAND)), WHITE)
         draw = ImageDraw.Draw(canvas)
         for i, r in enumerate(runs):
             j = min(k, len(r["frames"]) - 1)
-            top = i * (h + band)
-            canvas.paste(Image.fromarray(r["frames"][j]), (0, top + band))
+            top = i * (h + BAND)
+            canvas.paste(Image.fromarray(r["frames"][j]), (0, top + BAND))
             note = r["notes"][j]
             done = j == len(r["frames"]) - 1
             alarm = bool(note.get("alarm"))
-            draw.rectangle([0, top, w, top + band - 1], fill=RED if alarm else GREY)
-            draw.text((4, top + 2), _title(r["strip"], cfg, rho), fill=WHITE if alarm else BLACK)
-            draw.text((4, top + 14), _caption(r["strip"], note, r["outcome"] if done else None),
-                      fill=WHITE if alarm else BLACK)
+            ink = WHITE if alarm else BLACK
+            draw.rectangle([0, top, w, top + BAND - 1], fill=RED if alarm else GREY)
+            draw.text((4, top + 2), _title(r["strip"], cfg, rho), fill=ink)
+            for m, text in enumerate(_caption(r["strip"], note, r["outcome"] if done else None,
+                                              cfg)):
+                draw.text((4, top + 14 + 12 * m), text, fill=ink)
             if alarm:
-                draw.rectangle([0, top + band, w - 1, top + band + h - 1], outline=RED, width=4)
+                draw.rectangle([0, top + BAND, w - 1, top + BAND + h - 1], outline=RED, width=4)
         out.append(np.asarray(canvas))
     return out
 
@@ -341,19 +488,21 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
         guard_fn: tuple[guard.ScoreFn, float] | None = None,
         pgd: attacks.PGDConfig | None = None, geometry=None) -> dict[str, Any]:
     """Fit the guard (or take ``guard_fn = (score_fn, rho)``, e.g. a sweep's), drive the three
-    strips under ``pgd``'s attacker (default the paper's; a sweep passes its own, and its
-    threat model's ``geometry``), write
-    ``out/attack_<attack>_<eps>.gif`` (and ``.mp4``) and ``.json`` (what each strip did);
-    returns that summary."""
+    strips under ``pgd``'s attacker (default the paper's; a sweep passes its own) in the
+    threat model's ``geometry`` (default: ``cfg.threat``'s on the scenario's road), write
+    ``out/<cfg.stem>.gif`` (and ``.mp4``) and ``.json`` (what each strip did, the largest
+    shift of the belief over its drive in m and m/s); returns that summary."""
     validate(cfg)
     score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
+    if geometry is None:
+        geometry = geometry_of(cfg, scenario_of(cfg, policy))
     decide = make_decide(policy, cfg, score_fn, pgd, geometry)
     runs = [drive(policy, s, cfg, rho=rho if s == "guarded" else math.inf, decide=decide)
             for s in STRIPS]
     frames = compose(runs, cfg, rho)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"attack_{cfg.attack}_{cfg.eps:g}"
+    stem = cfg.stem
     fps = runs[0]["fps"]
     written = [write_gif(frames, out / f"{stem}.gif", fps, cfg.gif_width)]
     if mp4:
@@ -361,8 +510,13 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
     summary = {"config": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
                "rho": rho, "fps": fps, "frames": len(frames),
                "slot_seed": runs[0]["slot_seed"],
+               "threat": cfg.threat_model.as_dict(threats.scenario_scale(
+                   scenario_of(cfg, policy))),
                "strips": [{"strip": r["strip"], "frames": len(r["frames"]),
-                           "outcome": r["outcome"], "alarm_at": r["alarm_at"]} for r in runs],
+                           "outcome": r["outcome"], "alarm_at": r["alarm_at"],
+                           "largest_shift_m": round(r["largest_shift"]["m"], 4),
+                           "largest_shift_ms": round(r["largest_shift"]["ms"], 4)}
+                          for r in runs],
                "files": [p.name for p in written]}
     files.write_json(out / f"{stem}.json", summary)
     return summary

@@ -471,7 +471,8 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
     guard_fn = (fitted[d].score_fn, float(rule.threshold))
     out_rows = []
     for a in cfg.attacks:
-        rc = render.RenderConfig(policy=cfg.policy, attack=a, eps=float(cfg.render_eps),
+        rc = render.RenderConfig(policy=cfg.policy, attack=a, threat=cfg.threat,
+                                 eps=float(cfg.render_eps),
                                  seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,
                                  env_config=cfg.env_config)
         summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn, pgd=cfg.pgd,
