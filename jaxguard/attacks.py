@@ -420,6 +420,58 @@ def best_of(attempts, judge: Judge = target_judge) -> AttackFn:
     return attempts[0] if len(attempts) == 1 else BestOf(attempts, judge)
 
 
+@dataclass(frozen=True, eq=False)
+class Chunked:
+    """An :data:`AttackFn` run on fixed-size chunks of ``chunk`` rows, one after another
+    (``lax.map`` over the batch cut into chunks, the last one padded with copies of the last
+    row, whose results are dropped): XLA compiles the attack for a ``chunk``-row batch whatever
+    the caller's batch, so a row's result does not depend on how many rows share the call,
+    only on the chunk it falls in (XLA picks kernels by shape: without chunking a row's
+    iterates can differ in the last bits between batches of different sizes, and PGD can
+    amplify them; docs/batching.md). A batch of at most ``chunk`` rows is padded to one chunk.
+    Hashed by identity, as :class:`BestOf`."""
+
+    attack: Callable
+    chunk: int
+
+    def __post_init__(self):
+        if isinstance(self.chunk, bool) or not isinstance(self.chunk, int) or self.chunk < 1:
+            raise ValueError(f"chunk must be an integer >= 1, got {self.chunk!r}")
+
+    def __call__(self, model, obs, target, eps, keys):
+        rows, c = obs.shape[0], self.chunk
+        n = -(-rows // c)
+        pad = n * c - rows
+
+        def cut(a):
+            if pad:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+            return a.reshape(n, c, *a.shape[1:])
+
+        def one(args):
+            return self.attack(model, *args)
+
+        # lax.map, not vmap: vmap would merge the chunks back into one batch-sized GEMM
+        out = jax.lax.map(one, (cut(obs), cut(target), cut(eps), cut(keys)))
+        return out.reshape(n * c, *obs.shape[1:])[:rows]
+
+
+def chunked(attack, chunk: int | None):
+    """``attack`` on fixed chunks of ``chunk`` rows (:class:`Chunked`), memoised per (attack,
+    chunk) so that the engine's compiled step is reused; None: ``attack`` itself, one batch."""
+    if chunk is None:
+        return attack
+    try:
+        return _chunked(attack, chunk)
+    except TypeError:  # an unhashable chunk: Chunked names it
+        return Chunked(attack, chunk)
+
+
+@functools.lru_cache(maxsize=128)
+def _chunked(attack, chunk: int) -> Chunked:
+    return Chunked(attack, chunk)
+
+
 def restarts(cfg: PGDConfig, objective: Objective = targeted_ce_objective, n: int = 1, *,
              judge: Judge = target_judge, keep_best: bool = False,
              geometry: threats.Geometry | None = None) -> AttackFn:

@@ -362,3 +362,43 @@ def clean_cost(costs: Sequence[dict], path: files.PathLike) -> Figure:
     fig.tight_layout()
     save(fig, path)
     return fig
+
+
+def batching(res: dict, path: files.PathLike) -> Figure:
+    """The batching study (:mod:`jaxguard.studies.batching`): throughput (obs·steps/s) and the
+    roofline share against rows per call; the peers' time relative to jaxguard's against rows;
+    chunking's cost against the chunk size."""
+    fig = Figure(figsize=(13, 4), layout="constrained")
+    a, b, c = fig.subplots(1, 3)
+    thr = res["throughput"]
+    rows = [r["rows"] for r in thr]
+    a.plot(rows, [r["obs_steps_per_s"] for r in thr], "o-", label="obs·steps/s")
+    a.set(xscale="log", yscale="log", xlabel="rows per call", ylabel="obs·steps / s",
+          title="PGD throughput")
+    a2 = a.twinx()
+    a2.plot(rows, [100 * r["roofline_share"] for r in thr], "s--", color="tab:orange",
+            label="% of the matmul roofline")
+    a2.set(ylabel="% of the measured fp32 matmul roofline", ylim=(0, 100))
+    knee = res.get("dispatch_knee_rows")
+    if knee:
+        a.axvline(knee, color="grey", lw=0.8, ls=":")
+    a.legend(loc="upper left", fontsize=8)
+    a2.legend(loc="lower right", fontsize=8)
+    peers = sorted({r["contender"] for r in res["contenders"]} - {"jaxguard"})
+    for name in peers:
+        sel = [r for r in res["contenders"] if r["contender"] == name]
+        b.plot([r["rows"] for r in sel], [r["vs_jaxguard"] for r in sel], "o-", label=name)
+    b.axhline(1.0, color="black", lw=0.8)
+    b.set(xscale="log", yscale="log", xlabel="rows per call",
+          ylabel="time / jaxguard's time", title="the peers (> 1: slower than jaxguard)")
+    _legend([b], fontsize=8)
+    ch = [r for r in res["chunking"] if r["chunk"] is not None]
+    c.plot([r["chunk"] for r in ch], [r["cost"] for r in ch], "o-")
+    for r in ch:
+        if all(r["same_bits_alone"]):
+            c.plot(r["chunk"], r["cost"], "o", color="tab:green")
+    c.axhline(1.0, color="black", lw=0.8)
+    c.set(xscale="log", xlabel="chunk size C (rows)", ylabel="time / one batch",
+          title=f"fixed chunks on {ch[0]['rows'] if ch else 0} rows (green: same bits alone)")
+    save(fig, path)
+    return fig

@@ -2,7 +2,8 @@
 # The test command of the README: install the package with its test-only references and the
 # extras the suite exercises (ray: tests/test_executors.py runs the Ray executor against the
 # local one; sb3: tests/test_sb3.py checks imported agents against SB3's own forward pass;
-# render: tests/test_render.py reads its MP4 back), lint with the repository's ruff config,
+# render: tests/test_render.py reads its MP4 back; bench: tests/test_batching.py runs the batching
+# study's peers), lint with the repository's ruff config,
 # run the suite. (.ci/run calls exactly this.)
 #
 # The suite runs on JAXGUARD_TEST_PROCS processes (default 2, one per core of the reference
@@ -11,7 +12,10 @@
 # are listed at the end. Extra arguments go to pytest (e.g. -m "not slow", -k NAME).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-python -m pip install --quiet --disable-pip-version-check -e ".[dev,ray,sb3,render]"
+python -m pip install --quiet --disable-pip-version-check -e ".[dev,ray,sb3,render,bench]"
+# the batching study's fourth peer, without the old requests and the torchvision its metadata asks
+# for (pyproject.toml, the bench extra)
+python -m pip install --quiet --disable-pip-version-check --no-deps torchattacks==3.5.1
 python -m ruff check .
 procs="${JAXGUARD_TEST_PROCS:-2}"
 parallel=()
