@@ -78,7 +78,7 @@ def test_bad_chunk_sizes_are_refused(chunk):
 
 TINY = ["--rows", "1,16", "--steps", "3", "--repeats", "1", "--axis-rows", "16",
         "--axis-counts", "1,2", "--shape-rows", "8,16", "--chunks", "8", "--chunk-rows", "64",
-        "--contender-rows", "16"]
+        "--contender-rows", "16", "--closed-episodes", "4", "--closed-eps", "0.02"]
 
 
 @pytest.mark.slow
@@ -97,6 +97,9 @@ def test_the_study_reports_every_contender(tmp_path):
     assert {(p["rows"], p["inside"]) for p in res["shapes"]["pairs"]} == {(8, 16)}
     ch = {r["chunk"]: r for r in res["chunking"]}
     assert set(ch) == {None, 8} and ch[8]["same_bits_alone"] == [True, True]
+    assert [(r["chunk"], r["eps"]) for r in res["closed_loop"]] == [(None, 0.02), (352, 0.02)]
+    chunked = res["closed_loop"][1]
+    assert chunked["end_differently"] == 0 and "crashed" not in chunked["fields_differ"]
     got = {r["contender"] for r in res["contenders"]}
     assert got == {"jaxguard", *batching.CONTENDERS}
     for r in res["contenders"]:
@@ -126,6 +129,7 @@ def test_a_missing_contender_fails_before_work(tmp_path, capsys, monkeypatch):
     (["--contenders", "art,cleverhans"], "--contenders must be distinct names"),
     (["--eps", "0"], "--eps must be finite and > 0"),
     (["--steps", "0"], "--steps must be >= 1"),
+    (["--closed-eps", "0.03"], "--closed-eps must be budgets of the sweep's grid"),
 ])
 def test_bad_input_is_refused_before_work(tmp_path, capsys, argv, message):
     out = tmp_path / "b"

@@ -66,6 +66,18 @@ def markdown(res: dict) -> str:
             for r in res["chunking"]]
     lines += tables.markdown(["chunk C", "rows", "ms per call", "time / one batch",
                               "alone the same bits as inside"], body)
+    if res.get("closed_loop"):
+        lines += ["", "## In closed loop", "",
+                  ("The speed attack's cells driven alone (64 rows a step) and inside the "
+                   "sweep's group of its 11 budgets (704 rows), on the same episodes:"), ""]
+        body = [[("one batch" if r["chunk"] is None else f"chunks of {r['chunk']}"),
+                 f"{r['eps']:g}", str(r["episodes"]), str(r["end_differently"]),
+                 ", ".join(r["fields_differ"]) or "none",
+                 f"{100 * r['crash_rate_alone']:.1f} / {100 * r['crash_rate_in_group']:.1f}"]
+                for r in res["closed_loop"]]
+        lines += tables.markdown(["PGD", "ε", "episodes", "end differently",
+                                  "record fields not the same bits",
+                                  "crash rate % alone / in the group"], body)
     lines += ["", "## The peers, on the same rows", ""]
     body = [[str(r["rows"]), r["contender"], _g(r["median_s"]), _g(r["obs_steps_per_s"]),
              f"{r['vs_jaxguard']:.2f}", f"{100 * r['success_rate']:.1f}",

@@ -29,7 +29,6 @@ Times are medians of ``repeats`` calls after a warm-up (compilation excluded, re
 
 from __future__ import annotations
 
-import functools
 import math
 import os
 import platform
@@ -73,7 +72,7 @@ class BatchingConfig:
     """the ℓ2 budget (normalised units; the paper's smallest)"""
     step_size: float = 0.1
     """PGD step α (absolute, the paper's reading)"""
-    repeats: int = 3
+    repeats: int = 7
     """timed calls per point (their median is reported)"""
     axis_rows: int = 1000
     """rows N of the budgets-and-restarts comparison"""
@@ -86,6 +85,13 @@ class BatchingConfig:
     """chunk sizes C of fixed-shape chunking"""
     chunk_rows: int = 704
     """the batch chunking is measured on (the sweep's group of 11 budgets × 64 slots)"""
+    closed_episodes: int = 1000
+    """episodes of the closed-loop comparison: the speed attack's cells alone and inside the
+    sweep's group of its 11 budgets (0 skips it)"""
+    closed_eps: tuple[float, ...] = (0.02, 0.05)
+    """the cells run alone (the shipped policy's breaking points)"""
+    closed_chunk: int = 352
+    """the chunk size the closed loop is also run with"""
     contenders: tuple[str, ...] = CONTENDERS
     """peers run beside jaxguard (foolbox_jax, foolbox_torch, art, torchattacks)"""
     contender_rows: tuple[int, ...] = (100, 1000, 10000)
@@ -97,7 +103,8 @@ class BatchingConfig:
 
     QUICK: ClassVar[dict] = {"rows": (1, 10, 100, 1000), "repeats": 2, "axis_rows": 200,
                              "axis_counts": (1, 4), "shape_rows": (1, 64, 256, 704),
-                             "chunks": (64, 256, 704), "contender_rows": (100, 1000)}
+                             "chunks": (64, 256, 704), "contender_rows": (100, 1000),
+                             "closed_episodes": 64}
     """``--quick``: the same questions on fewer and smaller points (under two minutes)."""
 
 
@@ -117,6 +124,14 @@ def validate(cfg: BatchingConfig) -> BatchingConfig:
         raise ConfigError("eps", f" must be finite and > 0, got {cfg.eps}")
     if not (math.isfinite(cfg.step_size) and cfg.step_size > 0):
         raise ConfigError("step_size", f" must be finite and > 0, got {cfg.step_size}")
+    if cfg.closed_episodes < 0:
+        raise ConfigError("closed_episodes", f" must be >= 0, got {cfg.closed_episodes}")
+    if cfg.closed_chunk < 1:
+        raise ConfigError("closed_chunk", f" must be >= 1, got {cfg.closed_chunk}")
+    grid = set(pipeline.DEFAULT_EPS[1:])
+    if not cfg.closed_eps or any(e not in grid for e in cfg.closed_eps):
+        raise ConfigError("closed_eps", f" must be budgets of the sweep's grid "
+                          f"{sorted(grid)}, got {list(cfg.closed_eps)}")
     unknown = [c for c in cfg.contenders if c not in CONTENDERS]
     if unknown or len(set(cfg.contenders)) != len(cfg.contenders):
         raise ConfigError("contenders", f" must be distinct names from {', '.join(CONTENDERS)}, "
@@ -342,26 +357,74 @@ def shapes(cfg: BatchingConfig, policy, obs, target, log=pipeline.log) -> dict:
 
 def chunking(cfg: BatchingConfig, policy, obs, target, log=pipeline.log) -> list[dict]:
     """One batch of ``cfg.chunk_rows`` rows, unchunked (C = None) and in chunks of every C of
-    ``cfg.chunks``: the median call time, its ratio to one batch, and whether rows 0–63 alone
-    and rows 64–199 alone are the same bits as inside the batch."""
+    ``cfg.chunks``: the median call time (the variants alternating, so that load hits all
+    alike), its ratio to one batch, and whether rows 0–63 alone and rows 64–199 alone are the
+    same bits as inside the batch."""
     n = cfg.chunk_rows
     o, t = jnp.asarray(obs[:n]), jnp.asarray(target[:n])
     e, k = jnp.full(n, cfg.eps, jnp.float32), row_keys(cfg.seed, n)
     parts = [(0, min(64, n)), (min(64, n - 1), min(200, n))]
-    out = []
-    for c in (None, *cfg.chunks):
-        attack = _pgd(cfg, c, random_start=True)
+    variants = {c: _pgd(cfg, c, random_start=True) for c in (None, *cfg.chunks)}
+    same = {}
+    for c, attack in variants.items():  # the bits, and every program compiled before timing
         full = np.asarray(_call(policy, attack, o, t, e, k))
-        same = [bool(np.array_equal(full[a:b], np.asarray(
+        same[c] = [bool(np.array_equal(full[a:b], np.asarray(
             _call(policy, attack, o[a:b], t[a:b], e[a:b], k[a:b])))) for a, b in parts]
-        med = _median(functools.partial(_block, policy, attack, o, t, e, k), cfg.repeats)
-        out.append({"chunk": c, "rows": n, "median_s": med, "same_bits_alone": same,
-                    "parts": [list(p) for p in parts]})
-    base = out[0]["median_s"]
-    for r in out:
-        r["cost"] = r["median_s"] / base
-        log(f"chunking: C = {r['chunk']}: {r['cost']:.2f}× one batch, rows alone the same "
-            f"bits: {r['same_bits_alone']}")
+    times = {c: [] for c in variants}
+    for _ in range(cfg.repeats):
+        for c, attack in variants.items():
+            t0 = time.perf_counter()
+            _block(policy, attack, o, t, e, k)
+            times[c].append(time.perf_counter() - t0)
+    base = float(np.median(times[None]))
+    out = []
+    for c in variants:
+        med = float(np.median(times[c]))
+        out.append({"chunk": c, "rows": n, "median_s": med, "cost": med / base,
+                    "same_bits_alone": same[c], "parts": [list(p) for p in parts]})
+        log(f"chunking: C = {c}: {med / base:.2f}× one batch, rows alone the same bits: "
+            f"{same[c]}")
+    return out
+
+
+def closed_loop(cfg: BatchingConfig, policy, log=pipeline.log) -> list[dict]:
+    """The rollouts' view: the speed attack's cells of ``cfg.closed_eps`` driven alone (64
+    rows a step) and inside the sweep's group of all 11 budgets (704 rows), on the same
+    ``closed_episodes`` evaluation-stream episodes, one batch a step and in chunks of
+    ``closed_chunk``: how many episodes end differently (crash or length) and whether every
+    record is the same bits."""
+    from jaxguard import seeds
+    from jaxguard.campaign import Condition
+
+    if not cfg.closed_episodes:
+        return []
+    first = seeds.stream_start("evaluation", cfg.seed)
+    grid_eps = [float(e) for e in pipeline.DEFAULT_EPS[1:]]
+    conds = [Condition("speed", e) for e in grid_eps]
+    pgd_cfg = attacks.PGDConfig(steps=cfg.steps, step_size=cfg.step_size)
+    out = []
+    for chunk in (None, cfg.closed_chunk):
+        attack = attacks.chunked(attacks.pgd_attack(pgd_cfg), chunk)
+        t0 = time.time()
+        grid = campaign.run_conditions(policy, conds, cfg.closed_episodes, seed=first,
+                                       attack=attack)
+        grid_s = time.time() - t0
+        for e in cfg.closed_eps:
+            t0 = time.time()
+            (alone,) = campaign.run_conditions(policy, [Condition("speed", float(e))],
+                                               cfg.closed_episodes, seed=first, attack=attack)
+            g = grid[grid_eps.index(float(e))]
+            ends = (alone["crashed"] != g["crashed"]) | (alone["length"] != g["length"])
+            differ = [k for k in alone if not np.array_equal(alone[k], g[k], equal_nan=True)]
+            row = {"chunk": chunk, "eps": float(e), "episodes": cfg.closed_episodes,
+                   "end_differently": int(ends.sum()), "fields_differ": differ,
+                   "crash_rate_alone": float(alone["crashed"].mean()),
+                   "crash_rate_in_group": float(g["crashed"].mean()),
+                   "group_s": round(grid_s, 2), "alone_s": round(time.time() - t0, 2)}
+            log(f"closed loop: speed@{e:g}, C = {chunk}: {row['end_differently']} of "
+                f"{row['episodes']} episodes end differently alone; fields that differ: "
+                f"{differ or 'none'}")
+            out.append(row)
     return out
 
 
@@ -522,6 +585,7 @@ def run(cfg: BatchingConfig, policy, out: Path, *, policy_sha256: str | None = N
                      ("axes", lambda: axes(cfg, policy, obs, target, log)),
                      ("shapes", lambda: shapes(cfg, policy, obs, target, log)),
                      ("chunking", lambda: chunking(cfg, policy, obs, target, log)),
+                     ("closed_loop", lambda: closed_loop(cfg, policy, log)),
                      ("contenders", lambda: contenders(cfg, policy, obs, target, log))):
         t0 = time.time()
         parts[name] = fn()
