@@ -25,6 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
+# the policy as a torch module, the FLOP count and the roofline: the batching study's own
+from jaxguard.studies.batching import matmul_roofline, pgd_flops, torch_actor
+
 
 def build_parser():
     p = argparse.ArgumentParser(prog="python -m experiments.bench_attacks", description=__doc__,
@@ -62,62 +65,6 @@ def driving_batch(policy, n: int, seed: int = 0):
     clean = np.asarray(policy.act(keep))
     target = ((clean + rng.integers(1, 5, n)) % 5).astype(np.int32)
     return keep, target
-
-
-def torch_actor(policy, freeze: bool):
-    import torch
-
-    p = policy.params["actor"]
-    h = policy.hidden_size
-    net = torch.nn.Sequential(torch.nn.Flatten(), torch.nn.Linear(20, h), torch.nn.Tanh(),
-                              torch.nn.Linear(h, h), torch.nn.Tanh(), torch.nn.Linear(h, 5))
-    with torch.no_grad():
-        for layer, name in zip((net[1], net[3], net[5]), ("dense1", "dense2", "logits")):
-            layer.weight.copy_(torch.from_numpy(np.asarray(p[name]["kernel"]).T.copy()))
-            layer.bias.copy_(torch.from_numpy(np.asarray(p[name]["bias"]).copy()))
-    net.eval()
-    if freeze:
-        for q in net.parameters():
-            q.requires_grad_(False)
-    return net
-
-
-def pgd_flops(hidden: int, rows: int, steps: int) -> float:
-    """Forward + gradient w.r.t. the input: 4 FLOPs per weight per row and step."""
-    weights = 20 * hidden + hidden * hidden + hidden * 5
-    return 4.0 * weights * rows * steps
-
-
-def matmul_gflops(repeats: int, threads: int) -> dict:
-    import jax
-    import jax.numpy as jnp
-
-    n = 2048
-    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
-    f = jax.jit(lambda x, y: x @ y)
-    f(a, a).block_until_ready()
-    jt = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f(a, a).block_until_ready()
-        jt.append(time.perf_counter() - t0)
-    out = {"n": n, "jax_gflops": 2 * n**3 / np.median(jt) / 1e9}
-    try:
-        import torch
-
-        torch.set_num_threads(threads)
-        b = torch.randn(n, n)
-        b @ b
-        tt = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            b @ b
-            tt.append(time.perf_counter() - t0)
-        out["torch_gflops"] = 2 * n**3 / np.median(tt) / 1e9
-    except ImportError:
-        pass
-    out["roofline_gflops"] = max(v for k, v in out.items() if k.endswith("gflops"))
-    return out
 
 
 def main(argv=None) -> int:
@@ -185,7 +132,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             f()
             times[name].append(time.perf_counter() - t0)
-    roof = matmul_gflops(args.repeats, args.threads)
+    roof = matmul_roofline(args.repeats)  # torch's threads: set above, when it runs
     med = {k: float(np.median(v)) for k, v in times.items()}
     pgd = {
         "batch": {"eps": EPS, "obs": args.obs, "steps": steps, "rows": rows,

@@ -399,6 +399,6 @@ def batching(res: dict, path: files.PathLike) -> Figure:
             c.plot(r["chunk"], r["cost"], "o", color="tab:green")
     c.axhline(1.0, color="black", lw=0.8)
     c.set(xscale="log", xlabel="chunk size C (rows)", ylabel="time / one batch",
-          title=f"fixed chunks on {ch[0]['rows'] if ch else 0} rows (green: same bits alone)")
+          title=f"chunks of {ch[0]['rows'] if ch else 0} rows (green: bits as alone)")
     save(fig, path)
     return fig
