@@ -74,7 +74,8 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
 
 def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=(),
                  keep_trajectory: bool = False,
-                 sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False):
+                 sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False,
+                 chunk: int | None = None):
     """``(params, thr, obs, attack_id, t, eps, seeds, step, key[, hist]) -> outputs`` for all
     slots (pure: the caller jits it, :func:`jitted_step`).
 
@@ -88,11 +89,15 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
     key folded with 2; None (the default) or zero noise: the observation as the env gave it.
     ``history``: ``attack`` is a :data:`jaxguard.attacks.HistoryAttackFn`, called with the
     step's ``hist`` (:class:`jaxguard.attacks.History`, one row per slot), and ``x_adv`` is
-    always output (the caller carries it to the next step)."""
+    always output (the caller carries it to the next step). ``chunk``: every per-row
+    computation of the step (the attack, the agent's forward pass, ‖δ‖, the monitors) runs in
+    fixed chunks of ``chunk`` rows (``lax.map``, the last chunk padded with copies of its last
+    row), so that XLA compiles it for ``chunk`` rows whatever the batch and a row's outputs do
+    not depend on what else shares the call (docs/batching.md); None: one batch."""
     monitors = tuple(monitors)
     noisy = sensor_noise is not None and not sensor_noise.is_zero
 
-    def step_fn(params, thr, obs, attack_id, t, eps, seeds, step, key, hist=None):
+    def rows_fn(params, thr, step, key, obs, attack_id, t, eps, seeds, hist):
         model = agent_model(actor, params)
 
         target = attacks.target_action(attack_id, t)
@@ -126,13 +131,31 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
             out["u"] = jax.vmap(lambda k: jax.random.uniform(jax.random.fold_in(k, 1)))(row_keys)
         return out
 
+    def step_fn(params, thr, obs, attack_id, t, eps, seeds, step, key, hist=None):
+        per_row = (obs, attack_id, t, eps, seeds, hist)
+        if chunk is None:
+            return rows_fn(params, thr, step, key, *per_row)
+        rows = obs.shape[0]
+        n = -(-rows // chunk)
+        pad = n * chunk - rows
+
+        def cut(a):
+            if pad:
+                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+            return a.reshape(n, chunk, *a.shape[1:])
+
+        out = jax.lax.map(lambda r: rows_fn(params, thr, step, key, *r),
+                          jax.tree_util.tree_map(cut, per_row))
+        return jax.tree_util.tree_map(lambda a: a.reshape(n * chunk, *a.shape[2:])[:rows], out)
+
     return step_fn
 
 
 @functools.lru_cache(maxsize=64)
 def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
                 keep_trajectory: bool = False,
-                sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False):
+                sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False,
+                chunk: int | None = None):
     """:func:`make_step_fn` jitted, memoised per (actor, attack, score functions, flags): every
     run of one attacker reuses one compiled step instead of tracing and compiling its own (about
     a second a call; the sweep's stages and the tests call it hundreds of times). The attack
@@ -141,7 +164,7 @@ def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
     so new weights or thresholds compile nothing. Bounded, so that the closures it holds (and
     the fitted detectors inside them) do not live on without limit."""
     return jax.jit(make_step_fn(actor, attack, keep_hidden, monitors, keep_trajectory,
-                                sensor_noise, history))
+                                sensor_noise, history, chunk))
 
 
 def agent_model(actor: Actor, params) -> attacks.Model:
@@ -209,6 +232,7 @@ def run_conditions(
     block: int | None = None,
     slot_range: tuple[int, int] | None = None,
     scenario: envs.Scenario = envs.PAPER_SCENARIO,
+    chunk: int | None = None,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -261,6 +285,11 @@ def run_conditions(
     a call by condition × block (module docstring). ``slot_range (a, b)``: run only slots
     ``a <= j < b`` of every condition (records keep their slot index j and seed ``seed + j``);
     an executor's unit of one block. Default: all ``min(W, N)`` running slots.
+
+    ``chunk``: each jitted call computes its rows in fixed chunks of this many
+    (:func:`make_step_fn`), so that a condition's records are the same bits alone, in any grid
+    and in any block (docs/batching.md, 'Fixed-shape chunking'; a call of fewer rows pays for
+    the padding); None (the default): one batch per call.
     """
     envs.check_scenario_backend(scenario, backend)
     if tuple(policy.obs_shape) != tuple(scenario.obs_shape):
@@ -293,6 +322,9 @@ def run_conditions(
                         f"{type(sensor_noise).__name__}")
     if block is not None and int(block) < 1:
         raise ValueError(f"block must be >= 1 (or None: one batch), got {block}")
+    if chunk is not None and (isinstance(chunk, bool) or not isinstance(chunk, int)
+                              or chunk < 1):
+        raise ValueError(f"chunk must be an integer >= 1 (or None: one batch), got {chunk!r}")
     # the slots that keep an episode: min(W, N) per condition (slot j keeps N // W + (j < N % W))
     running = np.minimum(quota, slots)
     lo, hi = (0, slots) if slot_range is None else (int(slot_range[0]), int(slot_range[1]))
@@ -312,7 +344,7 @@ def run_conditions(
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     step_fn = jitted_step(policy.actor, attack, bool(keep_hidden),
                           tuple(f for f, _ in monitors.values()), bool(keep_trajectory),
-                          sensor_noise, bool(history))
+                          sensor_noise, bool(history), chunk)
     thr = (jnp.stack([jnp.asarray(np.atleast_1d(t), jnp.float32) for _, t in monitors.values()])
            if monitors else jnp.zeros((0, 0), jnp.float32))
     params = policy.params["actor"]

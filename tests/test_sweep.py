@@ -187,6 +187,7 @@ def test_validate_checks_only_what_is_used():
     (["--fprs", "0.5,2"], "--fprs: rates must lie in (0, 1), got [2.0]"),
     (["--detect-eps", "0.7"], "--detect-eps 0.7 must be one of the budgets > 0 in eps"),
     (["--train-samples", "1"], "--train-samples must be >= 2"),
+    (["--chunk", "0"], "--chunk must be >= 1, got 0"),
     (["--eps", "papers"], "(a comma list of budgets or one of: paper, none)"),
     (["--calibrations", "per_step,magic"], "--calibrations: 'per_step,magic' must be distinct"),
     (["--backend", "carla"], "invalid choice: 'carla'"),

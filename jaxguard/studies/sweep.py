@@ -147,6 +147,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
     carried: list[dict] = []  # the unit lines of the stages read from the cache
     geometry = geometry_of(cfg, scn)
     common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block, "scenario": scn,
+              **({} if cfg.chunk is None else {"chunk": cfg.chunk}),
               "attack": attacks.pgd_attack(cfg.pgd, geometry=geometry) if attack is None
               else attack}
     if resumed:

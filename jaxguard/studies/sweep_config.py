@@ -140,6 +140,11 @@ class SweepConfig:
     jitted call per block, and an executor may run every condition × block apart (units
     small enough to spread a stage over many Ray workers); the attacked rows' last bits
     depend on it, the sharding then does not. none: each stage one batch and one unit"""
+    chunk: int | None = None
+    """rows per fixed chunk of every jitted step (jaxguard.campaign.make_step_fn): a cell's
+    records are then the same bits alone, in any grid, block or executor (docs/batching.md;
+    352 costs 1.03x on the default grid's 704-row groups, a smaller call pays for its
+    padding); none: one batch per call, whose last bits depend on what shares it"""
     workers: int | None = field(default=None, compare=False)
     """parallel workers: highway-env worker processes with --executor local (none: one per
     core), Ray workers with --executor ray (none: one per core of the local cluster); changes
@@ -216,6 +221,8 @@ class SweepConfig:
             d.pop(k)
         if d["block"] is None:  # as before blocks existed: older folders still resume
             d.pop("block")
+        if d["chunk"] is None:  # as before chunking existed: the same
+            d.pop("chunk")
         if d["threat"] == "paper":  # as before threat models existed: the same
             d.pop("threat")
         if not d["noise_control"]:
@@ -265,6 +272,8 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
     pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block)
+    if cfg.chunk is not None and cfg.chunk < 1:
+        raise ConfigError("chunk", f" must be >= 1, got {cfg.chunk}")
     bad = [c for c in cfg.calibrations if c not in pipeline.CALIBRATIONS]
     if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
         raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
