@@ -167,6 +167,12 @@ def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
                                 sensor_noise, history, chunk))
 
 
+def no_attack(model, obs, target, eps, keys, hist=None):
+    """The attacker of a call with no attacked row: the observation itself (an AttackFn, and a
+    HistoryAttackFn), so that the clean stages compile and run no PGD."""
+    return obs
+
+
 def agent_model(actor: Actor, params) -> attacks.Model:
     """The agent as every attacker sees it, in the closed loop (:func:`make_step_fn`) and the
     open one (:func:`attack_rows`): ``x (R, 5, 4) -> (logits (R, A), z1 ‖ z2 (R, 2H))``."""
@@ -342,6 +348,10 @@ def run_conditions(
     blocks = row_blocks(cond_of, slot_in, block)
     attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
+    if not np.any(eps > 0):
+        # no row of this call is attacked (the clean stages): a step without the attacker,
+        # whose every row is the observation itself, as the attacked step gives clean rows
+        attack = no_attack
     step_fn = jitted_step(policy.actor, attack, bool(keep_hidden),
                           tuple(f for f, _ in monitors.values()), bool(keep_trajectory),
                           sensor_noise, bool(history), chunk)
