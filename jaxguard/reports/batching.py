@@ -35,11 +35,14 @@ def markdown(res: dict) -> str:
              "## Throughput against rows per call", ""]
     body = [[str(r["rows"]), _g(r["median_s"] * 1e3), _g(r["obs_steps_per_s"]),
              f"{r['gflops']:.2f}", f"{100 * r['roofline_share']:.1f}",
+             (f"{r['gemm_chain_gflops']:.1f} ({100 * r['gemm_chain_share']:.0f} %)"
+              if "gemm_chain_gflops" in r else tables.MISSING),
              _g(r["first_call_s"]),
              tables.MISSING if r["temp_bytes"] is None else
              f"{(r['temp_bytes'] + r['argument_bytes'] + r['output_bytes']) / 2**20:.2f}"]
             for r in res["throughput"]]
     lines += tables.markdown(["rows", "ms per call", "obs·steps/s", "GFLOP/s", "% of roofline",
+                              "bare GEMMs of these shapes, GFLOP/s (PGD's share)",
                               "first call (s)", "program memory (MiB)"], body)
     lines += ["", (f"Dispatch stops mattering (throughput at 90 % of the best) from "
                    f"{res['dispatch_knee_rows']} rows per call."), "",

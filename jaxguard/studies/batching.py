@@ -8,8 +8,9 @@ agent's, at a random step of held-out evaluation drives; a batch larger than the
 which changes no cost):
 
 * ``throughput``: observation·steps per second and the share of the machine's measured fp32
-  matmul roofline (the MLP's forward and input-gradient FLOPs) against rows per call, with the
-  compiled program's memory (XLA's own ``memory_analysis``);
+  matmul roofline (the MLP's forward and input-gradient FLOPs) against rows per call, beside
+  the bare matrix products of the same shapes (:func:`gemm_chain`: what PGD's own GEMMs can
+  reach), with the compiled program's memory (XLA's own ``memory_analysis``);
 * ``axes``: K budgets or K restarts on the batch axis (one call of K·N rows) against a Python loop
   of K calls of N rows, and against the combinator jaxguard runs restarts with
   (:class:`jaxguard.attacks.BestOf`, its attempts one after another in one program);
@@ -200,6 +201,33 @@ def matmul_roofline(repeats: int = 5, n: int = 2048) -> dict:
     return out
 
 
+def gemm_chain(hidden: int, rows: int, steps: int, repeats: int, features: int = 20,
+               actions: int = 5) -> float:
+    """GFLOP/s of the bare matrix products one PGD step makes on ``rows`` rows, ``steps``
+    times in one loop (the three forward products and the three of the input gradient, with
+    random weights; no tanh, loss, projection or norm): the roofline of PGD's own shapes, which
+    small products reach less well than the square one."""
+    k = jax.random.split(jax.random.PRNGKey(0), 4)
+    w = [jax.random.normal(k[0], (features, hidden)), jax.random.normal(k[1], (hidden, hidden)),
+         jax.random.normal(k[2], (hidden, actions))]
+    x = jax.random.normal(k[3], (rows, features))
+
+    @jax.jit
+    def run(x):
+        def body(_, x):
+            h1 = x @ w[0]
+            h2 = h1 @ w[1]
+            g = (h2 @ w[2]) @ w[2].T
+            g = g @ w[1].T
+            return x + 1e-6 * (g @ w[0].T)  # a dependency from step to step, as PGD has
+
+        return jax.lax.fori_loop(0, steps, body, x)
+
+    run(x).block_until_ready()
+    med = _median(lambda: run(x).block_until_ready(), repeats)
+    return pgd_flops(hidden, rows, steps, features, actions) / med / 1e9
+
+
 def _median(f: Callable[[], object], repeats: int) -> float:
     ts = []
     for _ in range(repeats):
@@ -254,8 +282,10 @@ def _throughput_point(cfg, policy, attack, obs, target, r: int, roof: dict) -> d
     compile_s = time.perf_counter() - t0
     med = _median(call, cfg.repeats)
     gflops = pgd_flops(policy.hidden_size, r, cfg.steps) / med / 1e9
+    gemm = gemm_chain(policy.hidden_size, r, cfg.steps, cfg.repeats)
     return {"rows": r, "median_s": med, "obs_steps_per_s": r * cfg.steps / med,
             "gflops": gflops, "roofline_share": gflops / roof["roofline_gflops"],
+            "gemm_chain_gflops": gemm, "gemm_chain_share": gflops / gemm,
             "first_call_s": compile_s, **_memory(policy, attack, o, t, e, k)}
 
 
