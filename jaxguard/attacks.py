@@ -439,21 +439,28 @@ class Chunked:
             raise ValueError(f"chunk must be an integer >= 1, got {self.chunk!r}")
 
     def __call__(self, model, obs, target, eps, keys):
-        rows, c = obs.shape[0], self.chunk
-        n = -(-rows // c)
-        pad = n * c - rows
+        return chunk_map(lambda o, t, e, k: self.attack(model, o, t, e, k),
+                         (obs, target, eps, keys), self.chunk)
 
-        def cut(a):
-            if pad:
-                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-            return a.reshape(n, c, *a.shape[1:])
 
-        def one(args):
-            return self.attack(model, *args)
+def chunk_map(fn: Callable, rows, chunk: int):
+    """``fn(*rows)`` computed on fixed chunks of ``chunk`` rows: every leaf of the pytree
+    ``rows`` (its leading axis the rows) cut into chunks, the last padded with copies of the
+    last row, ``fn`` run on one chunk after another (``lax.map``, not vmap: vmap would merge
+    the chunks back into one batch-sized GEMM), the results put back in order and the padding
+    dropped. What :class:`Chunked` and the rollouts' chunked step
+    (:func:`jaxguard.campaign.make_step_fn`) both stand on."""
+    n_rows = jax.tree_util.tree_leaves(rows)[0].shape[0]
+    n = -(-n_rows // chunk)
+    pad = n * chunk - n_rows
 
-        # lax.map, not vmap: vmap would merge the chunks back into one batch-sized GEMM
-        out = jax.lax.map(one, (cut(obs), cut(target), cut(eps), cut(keys)))
-        return out.reshape(n * c, *obs.shape[1:])[:rows]
+    def cut(a):
+        if pad:
+            a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
+        return a.reshape(n, chunk, *a.shape[1:])
+
+    out = jax.lax.map(lambda r: fn(*r), jax.tree_util.tree_map(cut, tuple(rows)))
+    return jax.tree_util.tree_map(lambda a: a.reshape(n * chunk, *a.shape[2:])[:n_rows], out)
 
 
 def chunked(attack, chunk: int | None):

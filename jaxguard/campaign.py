@@ -135,18 +135,8 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
         per_row = (obs, attack_id, t, eps, seeds, hist)
         if chunk is None:
             return rows_fn(params, thr, step, key, *per_row)
-        rows = obs.shape[0]
-        n = -(-rows // chunk)
-        pad = n * chunk - rows
-
-        def cut(a):
-            if pad:
-                a = jnp.concatenate([a, jnp.repeat(a[-1:], pad, axis=0)])
-            return a.reshape(n, chunk, *a.shape[1:])
-
-        out = jax.lax.map(lambda r: rows_fn(params, thr, step, key, *r),
-                          jax.tree_util.tree_map(cut, per_row))
-        return jax.tree_util.tree_map(lambda a: a.reshape(n * chunk, *a.shape[2:])[:rows], out)
+        return attacks.chunk_map(lambda *r: rows_fn(params, thr, step, key, *r), per_row,
+                                 chunk)
 
     return step_fn
 
