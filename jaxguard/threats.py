@@ -245,6 +245,11 @@ class ThreatModel:
         return Geometry(tuple(map(tuple, self.mask(vehicles).tolist())),
                         tuple(float(v) for v in s), self.norm, bool(self.present_only))
 
+    def on(self, scenario) -> Geometry | None:
+        """:meth:`geometry` on the road of ``scenario`` (a :class:`jaxguard.envs.Scenario`:
+        its :func:`scenario_scale`), or None for the paper's threat model."""
+        return self.geometry(scenario_scale(scenario)) if self.world else self.geometry()
+
     def as_dict(self, scale=None) -> dict:
         """For a results file's ``meta.threat``: the name, units and what it touches."""
         s = world_scale() if scale is None else np.asarray(scale)

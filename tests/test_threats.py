@@ -97,6 +97,9 @@ def test_world_scale_is_highway_envs_own(env_id, lanes):
     scn = envs.scenario(env_id)
     scale = threats.scenario_scale(scn)
     assert scale[1] == pytest.approx(4.0 * lanes)
+    # a threat model's geometry on that road carries that scale; the paper's has none
+    assert threats.PERCEPTION.on(scn).scale == tuple(float(v) for v in scale)
+    assert threats.PAPER.on(scn) is None
     env = envs.make_highway(scn)
     try:
         env.reset(seed=3)

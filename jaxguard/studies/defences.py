@@ -141,9 +141,7 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
 def geometry_of(cfg: DefencesConfig):
     """The PGD geometry of ``cfg``'s threat model on the study's road (highway-fast, both
     policies'); None for the paper's."""
-    threat = cfg.threat_model
-    return threat.geometry(threats.scenario_scale(envs.PAPER_SCENARIO)) if threat.world \
-        else threat.geometry()
+    return cfg.threat_model.on(envs.PAPER_SCENARIO)
 
 
 def paper_pgd(cfg: DefencesConfig) -> attacks.PGDConfig:

@@ -200,8 +200,7 @@ class _Substeps:
 
 def geometry_of(cfg: RenderConfig, scn: envs.Scenario):
     """The PGD geometry of ``cfg``'s threat model on the road of ``scn`` (None: the paper's)."""
-    threat = cfg.threat_model
-    return threat.geometry(threats.scenario_scale(scn)) if threat.world else threat.geometry()
+    return cfg.threat_model.on(scn)
 
 
 def default_pgd(cfg: RenderConfig) -> attacks.PGDConfig:

@@ -119,9 +119,7 @@ def knowledge(g: Guard, cfg: SecurityConfig, z_ref, lams: Sequence[float] | None
 def geometry_of(cfg: SecurityConfig, policy: Policy) -> threats.Geometry | None:
     """The PGD geometry of ``cfg``'s threat model on the road ``policy`` drives (None: the
     paper's)."""
-    threat = threats.get(cfg.threat)
-    return threat.geometry(threats.scenario_scale(policy.scenario())) if threat.world \
-        else threat.geometry()
+    return threats.get(cfg.threat).on(policy.scenario())
 
 
 def _aware(loss: str, keep_best: bool) -> Callable[[Knowledge], attacks.AttackFn]:

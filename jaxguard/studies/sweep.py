@@ -136,8 +136,7 @@ def scenario_of(cfg: SweepConfig, policy) -> envs.Scenario:
 
 def geometry_of(cfg: SweepConfig, scn: envs.Scenario):
     """The PGD geometry of ``cfg``'s threat model on the road of ``scn`` (None: the paper's)."""
-    threat = cfg.threat_model
-    return threat.geometry(threats.scenario_scale(scn)) if threat.world else threat.geometry()
+    return cfg.threat_model.on(scn)
 
 
 def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progress, compare,
