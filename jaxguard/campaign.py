@@ -75,7 +75,7 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
 def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, monitors=(),
                  keep_trajectory: bool = False,
                  sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False,
-                 chunk: int | None = None):
+                 chunk: int | None = None, decision=None):
     """``(params, thr, obs, attack_id, t, eps, seeds, step, key[, hist]) -> outputs`` for all
     slots (pure: the caller jits it, :func:`jitted_step`).
 
@@ -93,7 +93,12 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
     computation of the step (the attack, the agent's forward pass, ‖δ‖, the monitors) runs in
     fixed chunks of ``chunk`` rows (``lax.map``, the last chunk padded with copies of its last
     row), so that XLA compiles it for ``chunk`` rows whatever the batch and a row's outputs do
-    not depend on what else shares the call (docs/batching.md); None: one batch."""
+    not depend on what else shares the call (docs/batching.md); None: one batch.
+    ``decision``: how the agent acts on what it received, ``decision(model, x_adv, keys) ->
+    (action (R,), extras {name: (R,)})`` with a key per row from the row's key folded with 3
+    (e.g. :class:`jaxguard.smoothing.Smoothed`: the majority action under noise, and the
+    counts its certificate needs; output as ``extra_<name>``, the names in its ``extras``);
+    None: the greedy action of the agent's logits."""
     monitors = tuple(monitors)
     noisy = sensor_noise is not None and not sensor_noise.is_zero
 
@@ -113,8 +118,13 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
             x_att = attack(model, obs, target, eps, row_keys)
         x_adv = jnp.where((eps > 0)[:, None, None], x_att, obs)
         logits, z = model(x_adv)
+        if decision is None:
+            action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+        else:  # fold_in 3: apart from the attack's keys, the reservoir's and the noise's
+            action, extras = decision(
+                model, x_adv, jax.vmap(lambda k: jax.random.fold_in(k, 3))(row_keys))
         out = {
-            "action": jnp.argmax(logits, axis=-1).astype(jnp.int32),
+            "action": action,
             "target": target,
             "delta": jnp.sqrt(jnp.sum((x_adv - obs).reshape(obs.shape[0], -1) ** 2, axis=-1)),
         }
@@ -124,6 +134,8 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
             scores = jnp.stack([f(z) for f in monitors], axis=1)
             out["score"] = scores
             out["alarm"] = scores[:, :, None] > thr[None]
+        if decision is not None:  # flat keys: a call cut into blocks concatenates them
+            out.update({f"extra_{k}": v for k, v in extras.items()})
         if keep_hidden:
             out["z"] = z
             out["d"] = x_adv - obs  # the perturbation at the reservoir's step, per entry
@@ -145,7 +157,7 @@ def make_step_fn(actor: Actor, attack: attacks.AttackFn, keep_hidden: bool, moni
 def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
                 keep_trajectory: bool = False,
                 sensor_noise: noise_lib.SensorNoise | None = None, history: bool = False,
-                chunk: int | None = None):
+                chunk: int | None = None, decision=None):
     """:func:`make_step_fn` jitted, memoised per (actor, attack, score functions, flags): every
     run of one attacker reuses one compiled step instead of tracing and compiling its own (about
     a second a call; the sweep's stages and the tests call it hundreds of times). The attack
@@ -154,7 +166,7 @@ def jitted_step(actor: Actor, attack, keep_hidden: bool, monitors: tuple = (),
     so new weights or thresholds compile nothing. Bounded, so that the closures it holds (and
     the fitted detectors inside them) do not live on without limit."""
     return jax.jit(make_step_fn(actor, attack, keep_hidden, monitors, keep_trajectory,
-                                sensor_noise, history, chunk))
+                                sensor_noise, history, chunk, decision))
 
 
 def no_attack(model, obs, target, eps, keys, hist=None):
@@ -229,6 +241,7 @@ def run_conditions(
     slot_range: tuple[int, int] | None = None,
     scenario: envs.Scenario = envs.PAPER_SCENARIO,
     chunk: int | None = None,
+    decision=None,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -286,6 +299,11 @@ def run_conditions(
     (:func:`make_step_fn`), so that a condition's records are the same bits alone, in any grid
     and in any block (docs/batching.md, 'Fixed-shape chunking'; a call of fewer rows pays for
     the padding); None (the default): one batch per call.
+
+    ``decision`` (hashable; :func:`make_step_fn`): how the agent acts on what it received,
+    instead of greedily on its logits (a smoothed policy, :class:`jaxguard.smoothing.Smoothed`);
+    each of its per-row extras ``name`` is recorded per step as ``name_seq (E, max_steps)``
+    float32, NaN after the episode's end.
     """
     envs.check_scenario_backend(scenario, backend)
     if tuple(policy.obs_shape) != tuple(scenario.obs_shape):
@@ -344,7 +362,7 @@ def run_conditions(
         attack = no_attack
     step_fn = jitted_step(policy.actor, attack, bool(keep_hidden),
                           tuple(f for f, _ in monitors.values()), bool(keep_trajectory),
-                          sensor_noise, bool(history), chunk)
+                          sensor_noise, bool(history), chunk, decision)
     thr = (jnp.stack([jnp.asarray(np.atleast_1d(t), jnp.float32) for _, t in monitors.values()])
            if monitors else jnp.zeros((0, 0), jnp.float32))
     params = policy.params["actor"]
@@ -365,6 +383,8 @@ def run_conditions(
                    init=np.nan)
     if keep_actions:
         book.track("action_seq", (scenario.max_steps,), np.int64, init=-1)
+    for name in getattr(decision, "extras", ()):
+        book.track(f"{name}_seq", (scenario.max_steps,), np.float32, init=np.nan)
     if monitors:
         shape = (len(monitors), n_thr.pop())
         book.track("first_alarm", shape, np.int64, init=-1)
@@ -405,6 +425,8 @@ def run_conditions(
                 prev_action = action.astype(np.int32)
             if keep_actions:
                 book.write("action_seq", action)
+            for name in getattr(decision, "extras", ()):
+                book.write(f"{name}_seq", np.asarray(out[f"extra_{name}"], np.float32))
             book.add("hit", action == np.asarray(out["target"]))
             book.add("delta", np.asarray(out["delta"], np.float64))
             if keep_trajectory:

@@ -40,7 +40,7 @@ def _attack(policy, attack, rows, a, b):
                                            keys[a:b]))
 
 
-@pytest.mark.parametrize("chunk", [64, 256])
+@pytest.mark.parametrize("chunk", [64, 352])
 def test_a_chunked_row_is_the_same_bits_alone_and_inside_a_batch(policy, rows, chunk):
     """Rows 0–63 alone and inside 704 rows, and rows 64–199 alone (at other positions of their
     chunk): bit for bit, the paper's attacker with its random start; and the chunked result

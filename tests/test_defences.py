@@ -148,6 +148,7 @@ def test_a_study_without_targets_reports_none():
     ({"detector": "HBOS"}, "differentiable score"),
     ({"episodes": 0}, "episodes must be an integer >= 1"),
     ({"noise_position_m": -1.0}, "position_m"),
+    ({"chunk": 0}, "chunk must be >= 1, got 0"),
 ])
 def test_bad_configs_are_refused_by_name(kw, needle):
     with pytest.raises(ValueError, match=needle):

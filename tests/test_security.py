@@ -66,6 +66,13 @@ def test_config_normalises_and_checks():
         SecurityConfig(fpr=1.0)
     with pytest.raises(ValueError, match="rows must be >= 1, got 0"):
         SecurityConfig(rows=0)
+    with pytest.raises(ValueError, match="chunk must be >= 1, got 0"):
+        SecurityConfig(chunk=0)
+    # chunks change the attacked rows' last bits: a chunked study is another cache identity,
+    # one batch per call (the default) the identity studies had before chunking existed
+    assert "chunk" not in SecurityConfig().identity()
+    assert SecurityConfig(chunk=352).identity()["chunk"] == 352
+    assert SecurityConfig(chunk=352).engine == {"block": None, "chunk": 352}
 
 
 def test_help_keeps_every_flag():

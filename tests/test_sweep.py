@@ -101,6 +101,7 @@ def test_the_default_config_is_the_protocol():
     assert cfg.detectors == tuple(detectors.NAMES) and len(cfg.detectors) == 11
     assert cfg.guard_detectors == ("OCSVM", "MCD", "ABOD")
     assert (cfg.episodes, cfg.train_samples, cfg.steps, cfg.step_size) == (1000, 500, 20, 0.1)
+    assert cfg.chunk == 352 and cfg.identity()["chunk"] == 352  # bits that hang on no grid
     assert sweep.validate(cfg) == cfg
     parser = sweep_cli.build_parser()
     args = parser.parse_args([])
@@ -218,6 +219,23 @@ def test_unwritable_out(tmp_path, capsys):
 SMALL = ["--episodes", "4", "--clean-episodes", "24", "--train-samples", "10", "--eps", "0,1,3",
          "--attacks", "brake,lane_change", "--slots", "2", "--detectors", "KNN,PCA",
          "--guard-detectors", "KNN", "--calibration-episodes", "30", "--no-progress"]
+
+
+def test_a_cell_is_the_same_bits_alone_and_inside_the_default_grid(tmp_path):
+    """By default (chunks of 352 rows) the sweep's speed cell at ε = 0.02, run alone (64
+    rows a step) and inside the default grid's eleven budgets (704 rows), records the same
+    drives bit for bit: crash flags, lengths, speeds, ‖δ‖, the sampled δ and hidden state."""
+    common = ["--episodes", "64", "--clean-episodes", "2", "--attacks", "speed",
+              "--detectors", "none", "--guard-detectors", "none", "--no-noise-control",
+              "--no-progress"]
+    recs = {}
+    for name, eps in (("alone", ["--eps", "0,0.02"]), ("grid", [])):
+        assert sweep_cli.main(common + eps + ["--out", str(tmp_path / name)]) == 0
+        group, _ = files.load_records(tmp_path / name / "cache" / "group_speed.npz")
+        recs[name] = group[0] if name == "alone" else group[1]  # the grid's second budget
+    assert len(recs["alone"]["crashed"]) == 64 and recs["alone"]["mean_delta"].any()
+    for key in recs["alone"]:
+        np.testing.assert_array_equal(recs["alone"][key], recs["grid"][key], err_msg=key)
 
 
 def _numbers(res):

@@ -108,9 +108,11 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     n_fit = max(cfg.train_samples, cfg.consistency_train + cfg.consistency_held_out)
     n_all = n_fit + cfg.standardize_episodes
     (fit,) = pipeline.run_call(policy, pipeline.clean_call(
-        "detector_fit", n_all, cfg.seed, keep_hidden=True, sensor_noise=noise, **KEEP))
+        "detector_fit", n_all, cfg.seed, keep_hidden=True, sensor_noise=noise, chunk=cfg.chunk,
+        **KEEP))
     (cal,) = pipeline.run_call(policy, pipeline.clean_call(
-        "calibration", cfg.calibration_episodes, cfg.seed, sensor_noise=noise, **KEEP))
+        "calibration", cfg.calibration_episodes, cfg.seed, sensor_noise=noise, chunk=cfg.chunk,
+        **KEEP))
     fn = pipeline.fit_detectors([cfg.detector], fit["z_sample"][:cfg.train_samples],
                                 cfg.seed)[cfg.detector].score_fn
     scorer = pipeline.make_scorer(policy, {"d": fn})
@@ -250,7 +252,7 @@ def run_attacker(policy: Policy, g: Guards, cfg: DefencesConfig, conds, episodes
     recs = campaign.run_conditions(
         policy, conds, episodes, seed=seeds.stream_start("evaluation", cfg.seed),
         attack=attack, history=hist, sensor_noise=cfg.sensor_noise, progress=cfg.progress,
-        **KEEP)
+        chunk=cfg.chunk, **KEEP)
     return [outcome(r, g.scores(r), g) for r in recs]
 
 

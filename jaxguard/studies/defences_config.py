@@ -128,6 +128,10 @@ class DefencesConfig:
     """drives per attack x eps of the convergence check"""
     seed: int = 0
     """user seed s of the seed streams (jaxguard.seeds) and of every attack's PRNG key"""
+    chunk: int | None = None
+    """rows per fixed chunk of every jitted step (as the sweep's --chunk): a run's records are
+    then the same bits whatever shares its calls; none (the default, with which the committed
+    study was made): one batch per call"""
     allow_seed_overlap: bool = False
     """run even if a policy's checkpoint records training seeds in the study's streams"""
     progress: bool = True
@@ -188,6 +192,8 @@ class DefencesConfig:
             d.pop(k)
         if d["threat"] == "paper":  # as before threat models: earlier folders still resume
             d.pop("threat")
+        if d["chunk"] is None:  # as before chunking: the same
+            d.pop("chunk")
         return json.loads(json.dumps(d))
 
     @property
@@ -279,4 +285,6 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
     if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
         raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
                           f"{cfg.seed}")
+    if cfg.chunk is not None and cfg.chunk < 1:
+        raise ConfigError("chunk", f" must be >= 1, got {cfg.chunk}")
     return cfg

@@ -75,16 +75,16 @@ def grid(threat: str, quick: bool = False) -> tuple[float, ...]:
 
 
 def check_executor(executor: str, ray_address: str | None, workers: int | None,
-                   block: int | None) -> None:
+                   block: int | None, chunk: int | None = None) -> None:
     """The executor fields every study with rollouts shares (:mod:`jaxguard.executors`):
-    ConfigError unless ``executor`` is known, ``ray_address`` comes with ray, and ``workers``
-    and ``block`` are None or >= 1."""
+    ConfigError unless ``executor`` is known, ``ray_address`` comes with ray, and ``workers``,
+    ``block`` and ``chunk`` (:func:`jaxguard.campaign.run_conditions`) are None or >= 1."""
     if executor not in executors.EXECUTORS:
         raise ConfigError("executor", f" must be one of {', '.join(executors.EXECUTORS)}, got "
                           f"{executor!r}")
     if ray_address and executor != "ray":
         raise ConfigError("ray_address", " needs --executor ray")
-    for name, v in (("workers", workers), ("block", block)):
+    for name, v in (("workers", workers), ("block", block), ("chunk", chunk)):
         if v is not None and v < 1:
             raise ConfigError(name, f" must be >= 1, got {v}")
 

@@ -181,7 +181,7 @@ def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig,
     first = pipeline.seed_streams(cfg.seed)["evaluation"].first
     return [(label, lam_used, executors.Call(
         closed_loop_conditions(cfg), cfg.closed_loop_episodes,
-        {"seed": first, "attack": attack, "monitors": monitors, "block": cfg.block}))
+        {"seed": first, "attack": attack, "monitors": monitors, **cfg.engine}))
         for label, (attack, lam_used) in attackers.items()]
 
 
@@ -321,11 +321,11 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
     # the calibration drives (every step kept) and the candidate attack states
     clean_recs, carried = cache_lib.run_stages(cache, ex, policy, [
         ("fit", pipeline.clean_call("detector_fit", cfg.train_samples, cfg.seed,
-                                    block=cfg.block, keep_hidden=True)),
+                                    **cfg.engine, keep_hidden=True)),
         ("calibration", pipeline.clean_call("calibration", cfg.calibration_episodes, cfg.seed,
-                                            block=cfg.block, keep_trajectory=True)),
+                                            **cfg.engine, keep_trajectory=True)),
         ("evaluation", pipeline.clean_call("evaluation", cfg.clean_episodes, cfg.seed,
-                                           block=cfg.block, keep_hidden=True))])
+                                           **cfg.engine, keep_hidden=True))])
     (fit_rec,), (cal_rec,), (eval_rec,) = (clean_recs[k] for k in
                                            ("fit", "calibration", "evaluation"))
     clean = clean_states(fit_rec, cfg.train_samples, cfg.seed)
@@ -405,7 +405,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
                     "calibration_episodes": cfg.calibration_episodes,
                     "calibration_steps": int(np.sum(~np.isnan(calib[cfg.detectors[0]]))),
                     "closed_loop_alpha": cfg.closed_loop_alpha,
-                    **({} if cfg.block is None else {"block": cfg.block}),
+                    **{k: v for k, v in cfg.engine.items() if v is not None},
                     "executor": ex.describe(),
                     "throughput": executors.throughput(carried + ex.tasks),
                     "wall_s": round(time.time() - t0, 1),

@@ -157,6 +157,10 @@ class SecurityConfig:
     """env slots per unit of work: each condition's slots in blocks of this many, one jitted
     call per block, each condition × block a unit an executor may run apart; the attacked
     rows' last bits depend on it, the sharding then does not. none: each rollout one batch"""
+    chunk: int | None = None
+    """rows per fixed chunk of every jitted step (as the sweep's --chunk): a run's records are
+    then the same bits whatever shares its calls; none (the default, with which the committed
+    study was made): one batch per call"""
     ray_address: str | None = None
     """address of an existing Ray cluster (e.g. auto, ray://host:10001); none: start a local
     one with --workers CPUs"""
@@ -195,7 +199,15 @@ class SecurityConfig:
             d.pop(k)
         if d["threat"] == "paper":  # as before threat models: earlier folders still resume
             d.pop("threat")
+        if d["chunk"] is None:  # as before chunking: the same
+            d.pop("chunk")
         return json.loads(json.dumps(d))
+
+    @property
+    def engine(self) -> dict:
+        """How every rollout of the study is cut into jitted calls
+        (:func:`jaxguard.campaign.run_conditions`' ``block`` and ``chunk``)."""
+        return {"block": self.block, "chunk": self.chunk}
 
     @property
     def closed_loop_guards(self) -> tuple[str, ...]:
@@ -299,7 +311,7 @@ def validate(cfg: SecurityConfig) -> SecurityConfig:
     if any(not math.isfinite(e) or e <= 0 for e in cfg.convergence_eps):
         raise ConfigError("convergence_eps", f": budgets must be finite and > 0, got "
                           f"{list(cfg.convergence_eps)}")
-    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block)
+    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block, cfg.chunk)
     try:
         pipeline.seed_streams(cfg.seed)
     except ValueError as e:

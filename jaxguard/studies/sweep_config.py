@@ -140,11 +140,13 @@ class SweepConfig:
     jitted call per block, and an executor may run every condition × block apart (units
     small enough to spread a stage over many Ray workers); the attacked rows' last bits
     depend on it, the sharding then does not. none: each stage one batch and one unit"""
-    chunk: int | None = None
+    chunk: int | None = 352
     """rows per fixed chunk of every jitted step (jaxguard.campaign.make_step_fn): a cell's
-    records are then the same bits alone, in any grid, block or executor (docs/batching.md;
-    352 costs 1.03x on the default grid's 704-row groups, a smaller call pays for its
-    padding); none: one batch per call, whose last bits depend on what shares it"""
+    records are then the same bits alone, in any grid, block or executor. 352 is half the
+    default grid's 704-row groups (11 budgets x 64 slots), where it costs 1.02x the attacker's
+    time in one batch and 1.007x the whole sweep (docs/batching.md); a call of other rows pays
+    for its padding (the world-unit grids' 512-row groups compute 704). none: one batch per
+    call, whose last bits depend on what shares it"""
     workers: int | None = field(default=None, compare=False)
     """parallel workers: highway-env worker processes with --executor local (none: one per
     core), Ray workers with --executor ray (none: one per core of the local cluster); changes
@@ -271,9 +273,7 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         bad = [f for f in getattr(cfg, name) if not 0 < f < 1]
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
-    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block)
-    if cfg.chunk is not None and cfg.chunk < 1:
-        raise ConfigError("chunk", f" must be >= 1, got {cfg.chunk}")
+    pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block, cfg.chunk)
     bad = [c for c in cfg.calibrations if c not in pipeline.CALIBRATIONS]
     if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
         raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
