@@ -1,0 +1,351 @@
+"""A certified guard by randomized smoothing (Cohen, Rosenfeld & Kolter, ICML 2019), in the
+threat model's own geometry.
+
+The smoothed policy takes, at an observation x, the action the base policy f (the agent's
+greedy action) takes most often under Gaussian noise: g(x) = argmax_c P(f(x + η) = c). If the
+top action's probability is at least p_A > 1/2, g is constant on the ℓ2 ball of radius
+R = σ·Φ⁻¹(p_A) around x (their Theorem 1). p_A is a one-sided Clopper–Pearson lower bound at
+1 − β from n noisy draws, the action being picked from n0 other draws (their CERTIFY); a row
+whose bound is not above 1/2 abstains.
+
+The noise is shaped by the threat model (:class:`jaxguard.threats.Geometry`): ξ ~ N(0, σ²) in
+world units (metres and m/s; normalised units for a threat model that is not in world units) on
+the entries the attacker may touch, η = ξ / scale in normalised units, zero elsewhere. In the
+coordinates u = δ·scale of the touched entries the noise is isotropic, so the certificate is
+the ℓ2 ball in world units over those entries: exactly :func:`jaxguard.threats.size` of an
+``"l2"`` threat model, the ball its attacker's budget is measured in, while the entries it
+cannot touch stay as they are in both the noise and the attack. With no geometry (the paper's
+threat model) σ is in normalised units on all entries, the paper's ℓ2 ball. Only ℓ2 threat
+models are certified: the ``"vehicle"`` and ``"box"`` sets are refused rather than silently
+certified through an ℓ2 ball that contains them (a per-vehicle budget ε over k vehicles lies
+in the ℓ2 ball of radius ε·√k, a box over d entries in ε·√d: a caller who wants that weaker
+statement asks for it with the ℓ2 threat model of the same entries and that radius).
+
+Under ``present_only`` the touched entries are the present vehicles' (rows not all zero), read
+off the observation being smoothed. The attacker keeps absent rows zero, so the clean and the
+received observation share that set, and the certificate of one speaks of the other; the one
+exception is an attack that drives a present vehicle's row exactly to all zeros, which the
+threat model's projection does not aim for and float arithmetic does not hit by accident.
+
+The noisy observation is not clipped to the observation box: the theorem is about f on the
+whole space and the agent's network is defined there (f∘clip would be as valid a base policy,
+but a different one).
+
+The guard (:func:`guarded_action`) certifies at the observation it receives, x' = x + δ: where
+R(x') ≥ r it takes g(x'), which then equals g(x) for every clean x with ‖δ‖ ≤ r; elsewhere it
+takes the failsafe (Cohen et al.'s Theorem 1 applied at x', not at x).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import numbers
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import stats
+
+from jaxguard import envs, threats
+from jaxguard.policy import Policy, flatten_obs
+
+BATCH = 1024
+"""Noise draws per forward pass of the base policy (per row): bounds memory whatever n is (an
+n below it still costs one block)."""
+
+# The base policy as smoothing sees it: a Policy, or any traceable ``x (R, V, F) -> logits
+# (R, A)`` (an :data:`jaxguard.attacks.Model` returning ``(logits, hidden)`` too).
+BasePolicy = Policy | Callable[[jax.Array], Any]
+
+
+class Certificate(NamedTuple):
+    """Cohen et al.'s CERTIFY per row of a batch of B observations."""
+
+    action: np.ndarray
+    """(B,) int32: ĉ, the action the n0 selection draws vote for (the smoothed action where
+    the row does not abstain)."""
+    p_lower: np.ndarray
+    """(B,) float64: the one-sided Clopper–Pearson lower bound at 1 − β on P(f(x + η) = ĉ)."""
+    radius: np.ndarray
+    """(B,) float64: σ·Φ⁻¹(p_lower) in σ's units where p_lower > 1/2, else −inf (an abstention
+    certifies nothing, not even r = 0, so the guard fails safe on it)."""
+    abstain: np.ndarray
+    """(B,) bool: p_lower ≤ 1/2."""
+
+
+class Prediction(NamedTuple):
+    """Cohen et al.'s PREDICT per row: the majority action and whether the test abstained."""
+
+    action: np.ndarray
+    """(B,) int32: the action most of the n draws vote for."""
+    abstain: np.ndarray
+    """(B,) bool: the two-sided binomial test of the top two counts is not significant at α
+    (where it is, the action differs from g(x) with probability at most α)."""
+
+
+# --------------------------------------------------------------------------- input checks
+
+
+def _positive(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
+            math.isfinite(value) and value > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}")
+    return float(value)
+
+
+def _count(value, name: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+        raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
+
+
+def _level(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not 0 < value < 1:
+        raise ValueError(f"{name} must be a number in (0, 1), got {value!r}")
+    return float(value)
+
+
+def _radius(value, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or not (
+            math.isfinite(value) and value >= 0):
+        raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+    return float(value)
+
+
+def check_geometry(geometry: threats.Geometry | None) -> threats.Geometry | None:
+    """``geometry`` if smoothing can certify its threat set (None, or an ``"l2"`` norm), else a
+    ValueError naming its norm."""
+    if geometry is not None and geometry.norm != "l2":
+        raise ValueError(f"randomized smoothing certifies l2 balls only; the threat model's norm "
+                         f"is {geometry.norm!r}: use an l2 threat model (or one whose ball "
+                         f"contains this one, with its radius)")
+    return geometry
+
+
+def _check_obs(obs, geometry) -> jax.Array:
+    obs = jnp.asarray(obs, jnp.float32)
+    if obs.ndim != 3:
+        raise ValueError(f"obs must have shape (B, V, F), got {tuple(obs.shape)}")
+    if geometry is not None and np.shape(geometry.mask) != tuple(obs.shape[1:]):
+        raise ValueError(f"obs rows {tuple(obs.shape[1:])} do not match the geometry's mask "
+                         f"{np.shape(geometry.mask)}")
+    return obs
+
+
+def _row_keys(key, rows: int) -> jax.Array:
+    """One PRNG key per row: ``key`` split B ways, or ``key`` itself if it holds B keys (then a
+    row's draws do not depend on the batch it sits in)."""
+    key = jnp.asarray(key)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    single = key.ndim == (0 if typed else 1)
+    if single:
+        return jax.random.split(key, rows)
+    if key.shape[0] != rows or key.ndim != (1 if typed else 2):
+        raise ValueError(f"key must be one PRNG key or one per row of obs ({rows}), got shape "
+                         f"{tuple(key.shape)}")
+    return key
+
+
+# --------------------------------------------------------------------------- the noise
+
+
+class _Shaping(NamedTuple):
+    """A geometry as numbers, so that one compiled vote serves every threat model (and none):
+    ``mask (V, F)``, ``scale (F,)``, ``present_only ()`` bool."""
+
+    mask: jax.Array
+    scale: jax.Array
+    present_only: jax.Array
+
+
+def _shaping(geometry: threats.Geometry | None, rows: tuple[int, int]) -> _Shaping:
+    if geometry is None:  # the paper's: every entry, normalised units
+        return _Shaping(jnp.ones(rows, jnp.float32), jnp.ones(rows[-1:], jnp.float32),
+                        jnp.asarray(False))
+    return _Shaping(jnp.asarray(geometry.mask, jnp.float32),
+                    jnp.asarray(geometry.scale, jnp.float32), jnp.asarray(geometry.present_only))
+
+
+def _noise(key, x0, sigma, draws: int, shaping: _Shaping) -> jax.Array:
+    # the touched entries as Geometry.entries reads them, with present_only traced
+    present = jnp.any(x0 != 0, axis=-1, keepdims=True) | ~shaping.present_only
+    touched = (shaping.mask > 0) & present
+    xi = sigma * jax.random.normal(key, (draws, *x0.shape), x0.dtype)
+    return jnp.where(touched, xi / shaping.scale, 0.0)
+
+
+def draw_noise(key: jax.Array, x0: jax.Array, sigma, draws: int,
+               geometry: threats.Geometry | None = None) -> jax.Array:
+    """``(draws, V, F)``: smoothing noise η for one observation ``x0 (V, F)`` in normalised
+    units: ξ ~ N(0, σ²) in the threat model's units divided by its world scale on the entries
+    ``geometry`` lets an attacker touch at ``x0`` (:meth:`jaxguard.threats.Geometry.entries`:
+    present rows only under ``present_only``), exactly 0 elsewhere; with no geometry,
+    N(0, σ²) on every entry. The noise :func:`vote_counts` draws. Traceable."""
+    x0 = jnp.asarray(x0, jnp.float32)
+    return _noise(key, x0, sigma, draws, _shaping(check_geometry(geometry), x0.shape))
+
+
+# --------------------------------------------------------------------------- the votes
+
+
+@functools.lru_cache(maxsize=64)
+def _actor_apply(actor) -> Callable:
+    # the flax module is hashable: one compilation per architecture, the parameters traced
+    return lambda params, x: actor.apply({"params": params}, flatten_obs(x))[0]
+
+
+@functools.lru_cache(maxsize=64)
+def _fn_apply(fn: Callable) -> Callable:
+    def apply(_, x):
+        out = fn(x)
+        return out[0] if isinstance(out, tuple) else out  # an attacks.Model: (logits, hidden)
+
+    return apply
+
+
+def _base(model: BasePolicy):
+    """``(apply, params)``: the base policy as ``apply(params, x (R, V, F)) -> logits (R, A)``,
+    ``apply`` stable across calls so the compiled vote is reused."""
+    if isinstance(model, Policy):
+        return _actor_apply(model.actor), model.params["actor"]
+    if callable(model):
+        return _fn_apply(model), None
+    raise TypeError(f"model must be a jaxguard Policy or a logits function, got "
+                    f"{type(model).__name__}")
+
+
+@functools.partial(jax.jit, static_argnames=("apply", "block", "actions"))
+def _votes(apply, params, obs, keys, sigma, n, shaping, *, block, actions):
+    # n, σ and the geometry are traced: CERTIFY's n0 and n, and every threat model, share one
+    # compilation per (policy, batch shape, block); each holds the threefry PRNG, about a
+    # second of XLA's time on a CPU core
+    def row(args):
+        # one row at a time (lax.map, not vmap): each forward pass is a (block, V, F) batch
+        # whatever B is, so a row's counts are the same bits in any batch (XLA picks kernels
+        # by shape), and memory is one block's
+        x0, key = args
+
+        def add(j, counts):
+            eta = _noise(jax.random.fold_in(key, j), x0, sigma, block, shaping)
+            top = jnp.argmax(apply(params, x0[None] + eta), axis=-1)
+            live = j * block + jnp.arange(block) < n  # the last block's overhang does not vote
+            return counts + jnp.sum(jax.nn.one_hot(top, actions, dtype=jnp.int32)
+                                    * live[:, None], axis=0)
+
+        return jax.lax.fori_loop(0, (n + block - 1) // block, add,
+                                 jnp.zeros(actions, jnp.int32))
+
+    return jax.lax.map(row, (obs, keys))
+
+
+def vote_counts(model: BasePolicy, obs, key, sigma, n: int,
+                geometry: threats.Geometry | None = None, *, batch: int = BATCH) -> jax.Array:
+    """``(B, A)`` int32: how often the base policy's greedy action is each action over ``n``
+    noise draws (:func:`draw_noise`) per row of ``obs (B, V, F)``, in one jitted call, the
+    draws made and evaluated in blocks of ``batch`` (block j from ``fold_in(row key, j)``, so
+    the first n draws of a row are the same for any larger n). ``model``: a
+    :class:`jaxguard.policy.Policy` or a traceable logits function (static: pass the same
+    object to reuse the compilation); ``key``: one PRNG key (split per row) or one per row
+    ``(B, 2)``, with which a row's counts do not depend on the rest of the batch; ``sigma``
+    in the threat model's units."""
+    sigma = _positive(sigma, "sigma")
+    n = _count(n, "n")
+    batch = _count(batch, "batch")
+    geometry = check_geometry(geometry)
+    obs = _check_obs(obs, geometry)
+    keys = _row_keys(key, obs.shape[0])
+    apply, params = _base(model)
+    out = jax.eval_shape(apply, params, jax.ShapeDtypeStruct((1, *obs.shape[1:]), obs.dtype))
+    if len(out.shape) != 2 or out.shape[0] != 1:
+        raise ValueError(f"the base policy must map (R, V, F) to logits (R, A), got "
+                         f"{tuple(out.shape)} for one row")
+    return _votes(apply, params, obs, keys, jnp.float32(sigma), jnp.int32(n),
+                  _shaping(geometry, obs.shape[1:]), block=batch, actions=int(out.shape[1]))
+
+
+# --------------------------------------------------------------------------- the bounds
+
+
+def clopper_pearson_lower(k, n, beta: float) -> np.ndarray:
+    """The one-sided Clopper–Pearson lower confidence bound at level 1 − ``beta`` on a binomial
+    proportion from ``k`` successes in ``n`` trials (arrays broadcast): the p at which
+    P(X ≥ k) = beta, ``Beta(k, n − k + 1)``'s beta-quantile, and 0 at k = 0."""
+    beta = _level(beta, "beta")
+    k, n = np.asarray(k), np.asarray(n)
+    if not (np.issubdtype(k.dtype, np.integer) and np.issubdtype(n.dtype, np.integer)):
+        raise ValueError(f"k and n must be integers, got dtypes {k.dtype} and {n.dtype}")
+    if np.any(n < 1) or np.any(k < 0) or np.any(k > n):
+        raise ValueError("clopper_pearson_lower needs 0 <= k <= n and n >= 1")
+    k, n = np.broadcast_arrays(k.astype(np.float64), n.astype(np.float64))
+    # the quantile is undefined at k = 0 (Beta(0, ·)); the bound is 0 there
+    return np.where(k > 0, stats.beta.ppf(beta, np.maximum(k, 1), n - k + 1), 0.0)
+
+
+def certified_radius(p_lower, sigma) -> np.ndarray:
+    """σ·Φ⁻¹(p_lower) where p_lower > 1/2, else −inf (nothing certified)."""
+    sigma = _positive(sigma, "sigma")
+    p = np.asarray(p_lower, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(p > 0.5, sigma * stats.norm.ppf(p), -np.inf)
+
+
+# --------------------------------------------------------------------------- CERTIFY, PREDICT
+
+
+def certify(model: BasePolicy, obs, key, sigma, n0: int, n: int, beta: float,
+            geometry: threats.Geometry | None = None, *, batch: int = BATCH) -> Certificate:
+    """Cohen et al.'s CERTIFY on each row of ``obs (B, V, F)``: ``n0`` draws pick the top action
+    ĉ, ``n`` independent ones count it, p_A = :func:`clopper_pearson_lower` (count, n, β) and
+    R = σ·Φ⁻¹(p_A) (σ's units: the threat model's) where p_A > 1/2; with probability at least
+    1 − β per row, g(x) = ĉ on the ℓ2 ball of radius R in the threat model's geometry (module
+    docstring) or the row abstains. ``key``: one PRNG key or one per row (:func:`vote_counts`);
+    the selection and the estimate draw from ``fold_in(row key, 0)`` and ``(…, 1)``."""
+    sigma = _positive(sigma, "sigma")
+    n0, n = _count(n0, "n0"), _count(n, "n")
+    beta = _level(beta, "beta")
+    _count(batch, "batch")
+    geometry = check_geometry(geometry)
+    obs = _check_obs(obs, geometry)
+    keys = _row_keys(key, obs.shape[0])
+    pick, count = (jax.vmap(jax.random.fold_in, (0, None))(keys, i) for i in (0, 1))
+    top = jnp.argmax(vote_counts(model, obs, pick, sigma, n0, geometry, batch=batch), axis=-1)
+    hits = jnp.take_along_axis(vote_counts(model, obs, count, sigma, n, geometry, batch=batch),
+                               top[:, None], axis=-1)[:, 0]
+    p = clopper_pearson_lower(np.asarray(hits, np.int64), n, beta)
+    radius = certified_radius(p, sigma)
+    return Certificate(np.asarray(top, np.int32), p, radius, ~np.isfinite(radius))
+
+
+def predict(model: BasePolicy, obs, key, sigma, n: int, alpha: float,
+            geometry: threats.Geometry | None = None, *, batch: int = BATCH) -> Prediction:
+    """Cohen et al.'s PREDICT on each row of ``obs (B, V, F)``: the majority action of ``n``
+    draws, abstaining unless the two-sided binomial test of its count against the runner-up's
+    rejects equal odds at ``alpha`` (then it is g(x) with probability at least 1 − α)."""
+    alpha = _level(alpha, "alpha")
+    _count(n, "n")
+    counts = np.asarray(vote_counts(model, obs, key, sigma, n, geometry, batch=batch))
+    order = np.argsort(-counts, axis=-1, kind="stable")
+    top, second = (np.take_along_axis(counts, order[:, i:i + 1], -1)[:, 0] for i in (0, 1))
+    # Binomial(nA + nB, 1/2) is symmetric: the two-sided p-value is twice the smaller tail
+    pvalue = np.minimum(1.0, 2.0 * stats.binom.cdf(second, top + second, 0.5))
+    return Prediction(order[:, 0].astype(np.int32), ~(pvalue <= alpha))
+
+
+# --------------------------------------------------------------------------- the guard
+
+
+def guarded_action(cert: Certificate, r, failsafe: int = envs.FAILSAFE) -> np.ndarray:
+    """``(B,)`` int32: the smoothed action where the certified radius is at least ``r`` (the
+    attacker's budget, in the certificate's units), else ``failsafe``. Certified at the received
+    x' = x + δ with ‖δ‖ ≤ r: R(x') ≥ r puts the clean x in the ball on which g is constant, so
+    the guard takes g(x), the action the smoothed policy takes on the clean observation, or
+    pulls over; each step's certificate fails with probability at most its β. An abstention
+    (radius −inf) always pulls over."""
+    r = _radius(r, "r")
+    if isinstance(failsafe, bool) or not isinstance(failsafe, numbers.Integral):
+        raise TypeError(f"failsafe must be an action id (integer), got {failsafe!r}")
+    return np.where(np.asarray(cert.radius) >= r, np.asarray(cert.action), failsafe
+                    ).astype(np.int32)
