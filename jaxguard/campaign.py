@@ -481,6 +481,7 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
             "sample_t": rec["sample_t"]}
     extra = [k for k in ("z_sample", "obs_sample", "delta_sample", "obs_seq", "action_seq",
                          "first_alarm", "flagged", "max_score") if k in rec]
+    extra += [k for k in rec if k.endswith("_seq") and k not in extra]  # a decision's extras
     base.update({k: rec[k] for k in extra})
     out = []
     for c, cond in enumerate(conditions):

@@ -402,3 +402,47 @@ def batching(res: dict, path: files.PathLike) -> Figure:
           title=f"chunks of {ch[0]['rows'] if ch else 0} rows (green: bits as alone)")
     save(fig, path)
     return fig
+
+
+def certify(res: dict, path: files.PathLike) -> Figure:
+    """The certified guard (:mod:`jaxguard.studies.certify`): on clean drives, the stop rate
+    and the guarded crash rate against the radius r the guard defends, with the share of steps
+    certified at r; under attack, the crash and stop rates of each attacker at each budget
+    (the guard at r = ε) beside the clean guarded rates."""
+    units = res["meta"].get("units", "")
+    fig = Figure(figsize=(11.5, 3.8))
+    a, b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
+    curve = res["clean_curve"]
+    r = np.array([c["r"] for c in curve])
+    for key, label, color in (("stop", "clean stop rate", "tab:orange"),
+                              ("crash", "guarded crash rate", "tab:red")):
+        a.plot(r, [c[key]["rate"] for c in curve], "o-", ms=3, color=color, label=label)
+        a.fill_between(r, [c[key]["ci95"][0] for c in curve], [c[key]["ci95"][1] for c in curve],
+                       color=color, alpha=0.15)
+    share = res["smoothed"]["radii"]["certified_share"]
+    a.plot([float(k) for k in share], list(share.values()), "s--", ms=3, color="tab:blue",
+           label="steps certified at r")
+    a.axhline(res["base"]["crash"]["rate"], color="grey", lw=0.8, ls=":",
+              label="base policy's crash rate")
+    a.set(xscale="log", xlabel=f"radius r ({units})", ylabel="rate", ylim=(-0.02, 1.02),
+          title="clean drives of the smoothed policy")
+    a.grid(alpha=0.3)
+    _legend([a], fontsize=7)
+    rows = res["attacked"]
+    labels = [f"{x['attacker']}\n{x['attack']} {x['eps']:g}" for x in rows]
+    pos = np.arange(len(rows))
+    b.bar(pos - 0.2, [x["guarded"]["crash"]["rate"] for x in rows], 0.4, color="tab:red",
+          label="crash (guarded)")
+    b.bar(pos + 0.2, [x["guarded"]["stop"]["rate"] for x in rows], 0.4, color="tab:orange",
+          label="stop")
+    b.plot(pos, [x["clean_guarded"]["crash"]["rate"] for x in rows], "k_", ms=18,
+           label="clean guarded crash at r = ε")
+    b.plot(pos, [x["crash"]["rate"] for x in rows], "x", color="tab:purple",
+           label="crash without the guard")
+    b.set_xticks(pos, labels, fontsize=7)
+    b.set(ylim=(-0.02, 1.02), title="under attack (the guard at r = ε)")
+    b.grid(alpha=0.3, axis="y")
+    _legend([b], fontsize=7)
+    fig.tight_layout()
+    save(fig, path)
+    return fig

@@ -42,14 +42,15 @@ import functools
 import math
 import numbers
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from dataclasses import dataclass
+from typing import Any, ClassVar, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from scipy import stats
 
-from jaxguard import envs, threats
+from jaxguard import attacks, envs, threats
 from jaxguard.policy import Policy, flatten_obs
 
 BATCH = 1024
@@ -217,11 +218,12 @@ def _base(model: BasePolicy):
                     f"{type(model).__name__}")
 
 
-@functools.partial(jax.jit, static_argnames=("apply", "block", "actions"))
-def _votes(apply, params, obs, keys, sigma, n, shaping, *, block, actions):
-    # n, σ and the geometry are traced: CERTIFY's n0 and n, and every threat model, share one
-    # compilation per (policy, batch shape, block); each holds the threefry PRNG, about a
-    # second of XLA's time on a CPU core
+def votes(logits_fn: Callable, obs: jax.Array, keys: jax.Array, sigma, n, shaping: _Shaping,
+          *, block: int, actions: int) -> jax.Array:
+    """``(B, A)`` int32 vote counts of ``logits_fn`` over ``n`` noise draws per row of ``obs``
+    (row i's from ``keys[i]``), in blocks of ``block`` draws: traceable, for callers inside
+    a jitted program (the rollout engine's step, :class:`Smoothed`); :func:`vote_counts` is
+    the checked, jitted entry point."""
     def row(args):
         # one row at a time (lax.map, not vmap): each forward pass is a (block, V, F) batch
         # whatever B is, so a row's counts are the same bits in any batch (XLA picks kernels
@@ -230,7 +232,7 @@ def _votes(apply, params, obs, keys, sigma, n, shaping, *, block, actions):
 
         def add(j, counts):
             eta = _noise(jax.random.fold_in(key, j), x0, sigma, block, shaping)
-            top = jnp.argmax(apply(params, x0[None] + eta), axis=-1)
+            top = jnp.argmax(logits_fn(x0[None] + eta), axis=-1)
             live = j * block + jnp.arange(block) < n  # the last block's overhang does not vote
             return counts + jnp.sum(jax.nn.one_hot(top, actions, dtype=jnp.int32)
                                     * live[:, None], axis=0)
@@ -239,6 +241,15 @@ def _votes(apply, params, obs, keys, sigma, n, shaping, *, block, actions):
                                  jnp.zeros(actions, jnp.int32))
 
     return jax.lax.map(row, (obs, keys))
+
+
+@functools.partial(jax.jit, static_argnames=("apply", "block", "actions"))
+def _votes(apply, params, obs, keys, sigma, n, shaping, *, block, actions):
+    # n, σ and the geometry are traced: CERTIFY's n0 and n, and every threat model, share one
+    # compilation per (policy, batch shape, block); each holds the threefry PRNG, about a
+    # second of XLA's time on a CPU core
+    return votes(lambda x: apply(params, x), obs, keys, sigma, n, shaping, block=block,
+                 actions=actions)
 
 
 def vote_counts(model: BasePolicy, obs, key, sigma, n: int,
@@ -349,3 +360,119 @@ def guarded_action(cert: Certificate, r, failsafe: int = envs.FAILSAFE) -> np.nd
         raise TypeError(f"failsafe must be an action id (integer), got {failsafe!r}")
     return np.where(np.asarray(cert.radius) >= r, np.asarray(cert.action), failsafe
                     ).astype(np.int32)
+
+
+# --------------------------------------------------------------------------- in closed loop
+
+
+@dataclass(frozen=True)
+class Smoothed:
+    """The smoothed policy as the rollout engine's ``decision``
+    (:func:`jaxguard.campaign.run_conditions`): at each step, on the observation the agent
+    received, ``n0`` noise draws pick ĉ (the action taken) and ``n`` independent ones count
+    it (CERTIFY's two samples, from the row's step key folded with 0 and 1), recorded per step
+    as ``top_count_seq``; :func:`radii` turns the counts into each step's certified radius
+    offline, so that one drive serves the guard at every r. Hashable: the engine compiles its
+    step once per setting."""
+
+    sigma: float
+    n0: int = 64
+    n: int = 1024
+    geometry: threats.Geometry | None = None
+    batch: int = BATCH
+
+    extras: ClassVar[tuple[str, ...]] = ("top_count",)
+
+    def __post_init__(self):
+        _positive(self.sigma, "sigma")
+        for name in ("n0", "n", "batch"):
+            _count(getattr(self, name), name)
+        check_geometry(self.geometry)
+
+    def __call__(self, model, x, keys):
+        def logits_fn(a):  # the engine's model: x -> (logits, z1 ‖ z2)
+            return model(a)[0]
+
+        shaping = _shaping(self.geometry, x.shape[1:])
+        actions = jax.eval_shape(logits_fn, x[:1]).shape[-1]
+        pick, count = (jax.vmap(jax.random.fold_in, (0, None))(keys, i) for i in (0, 1))
+        c0 = votes(logits_fn, x, pick, self.sigma, self.n0, shaping,
+                   block=min(self.n0, self.batch), actions=actions)
+        top = jnp.argmax(c0, axis=-1).astype(jnp.int32)
+        c = votes(logits_fn, x, count, self.sigma, self.n, shaping,
+                  block=min(self.n, self.batch), actions=actions)
+        return top, {"top_count": jnp.take_along_axis(c, top[:, None], axis=-1)[:, 0]}
+
+    def as_dict(self) -> dict:
+        return {"sigma": self.sigma, "n0": self.n0, "n": self.n, "batch": self.batch}
+
+
+def radii(top_count_seq, n: int, beta: float, sigma) -> np.ndarray:
+    """Each step's certified radius from a drive's recorded counts ``top_count_seq (E, T)``
+    (:class:`Smoothed`; NaN after the drive's end stays NaN): σ·Φ⁻¹ of the Clopper–Pearson
+    bound at 1 − β, −inf where it is not above 1/2."""
+    c = np.asarray(top_count_seq, np.float64)
+    real = ~np.isnan(c)
+    out = np.full(c.shape, np.nan)
+    p = clopper_pearson_lower(c[real].astype(np.int64), _count(n, "n"), beta)
+    out[real] = certified_radius(p, sigma)
+    return out
+
+
+def first_below(radius_seq: np.ndarray, r: float) -> np.ndarray:
+    """``(E,)``: each drive's first step whose certified radius is below ``r`` (the guard pulls
+    over there), −1 if none."""
+    below = np.nan_to_num(np.asarray(radius_seq), nan=np.inf) < _radius(r, "r")
+    return np.where(below.any(axis=1), below.argmax(axis=1), -1)
+
+
+# --------------------------------------------------------------------------- attackers who know it
+
+
+def _mean_softmax(model, x, eta):
+    """``(R, A)``: the base policy's softmax averaged over the noise ``eta (R, M, V, F)``, the
+    smoothed policy's soft vote (Salman et al. 2019)."""
+    r, m = eta.shape[:2]
+    logits, _ = model((x[:, None] + eta).reshape(r * m, *x.shape[1:]))
+    return jnp.mean(jax.nn.softmax(logits.reshape(r, m, -1), axis=-1), axis=1)
+
+
+def _attack_noise(keys, x0, sigma, draws, geometry):
+    # fold_in 7: apart from the random start's draws on the same row key
+    shaping = _shaping(geometry, x0.shape[1:])
+    return jax.vmap(lambda k, x: _noise(jax.random.fold_in(k, 7), x, sigma, draws, shaping))(
+        keys, x0)
+
+
+@functools.lru_cache(maxsize=32)
+def eot_attack(cfg, sigma: float, draws: int, geometry: threats.Geometry | None = None,
+               aim: str = "target"):
+    """An :data:`jaxguard.attacks.AttackFn` on the smoothed policy through an expectation over
+    its noise (EOT): ``cfg``'s PGD (:class:`jaxguard.attacks.PGDConfig`, in ``geometry``) on
+    the log of the base policy's softmax averaged over ``draws`` noise draws of the smoothing's
+    σ and shape (drawn once per call from each row's key). ``aim``: ``"target"`` raises the
+    schedule's target action (to make the smoothed policy take it); ``"abstain"`` lowers the
+    soft vote of the action the smoothed policy takes on the clean observation, spreading the
+    votes so that the certificate falls below the guard's radius and the car pulls over (an
+    attacker who wants stops, not crashes). Memoised, so the engine's step compiles once."""
+    _positive(sigma, "sigma")
+    _count(draws, "draws")
+    if aim not in ("target", "abstain"):
+        raise ValueError(f"aim must be 'target' or 'abstain', got {aim!r}")
+    geometry = check_geometry(geometry)
+
+    def attack(model, obs, target, eps, keys):
+        eta = _attack_noise(keys, obs, sigma, draws, geometry)
+        if aim == "abstain":
+            target = jnp.argmax(_mean_softmax(model, obs, eta), axis=-1)
+
+        def loss_fn(x):
+            p = jnp.take_along_axis(_mean_softmax(model, x, eta), target[:, None], -1)[:, 0]
+            logp = jnp.log(jnp.maximum(p, 1e-30))
+            return (-logp, p > 0.5) if aim == "target" else (logp, p < 0.5)
+
+        noise = attacks.row_noise(keys, obs[0].size) if cfg.random_start else None
+        return attacks.pgd(loss_fn, obs, eps, cfg.alpha(eps), steps=cfg.steps,
+                           bounds=cfg.bounds, noise=noise, geometry=geometry)
+
+    return attack

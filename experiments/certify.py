@@ -1,0 +1,74 @@
+"""The certified guard: ``python -m experiments.certify --help``.
+
+Parses the flags of :class:`jaxguard.studies.certify.CertifyConfig` (one per field, help from
+the field docstrings), checks them, the policy and its seeds before any work, runs the study
+(:func:`jaxguard.studies.certify.run`) and writes results.json, certify.png and REPORT.md to
+--out; finished runs are cached in OUT/cache (a killed study resumes). ``--quick`` runs every
+run and attacker on fewer drives and draws (under three minutes on two cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+from pathlib import Path
+
+from jaxguard import cli, files, seeds, tables, threats
+from jaxguard.studies import certify, pipeline
+from jaxguard.studies.cache import CacheMismatch
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.certify",
+                                formatter_class=cli.HelpFormatter,
+                                description=inspect.cleandoc(certify.__doc__))
+    cli.add_dataclass_args(p, certify.CertifyConfig, threat=tuple(threats.THREATS))
+    cli.add_quick_flag(p, certify.CertifyConfig.QUICK, "every run and attacker on fewer drives "
+                       "and draws, in under three minutes")
+    p.add_argument("--out", type=Path, default=Path("results/certify"), help="output folder")
+    return p
+
+
+def main(argv=None) -> int:
+    cli.compilation_cache()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    cli.apply_quick(parser, args, certify.CertifyConfig.QUICK, argv)
+    with pipeline.cli_errors(parser):  # a bad field: exit 2, named
+        cfg = cli.dataclass_from_args(certify.CertifyConfig, args)
+    try:
+        files.check_writable(args.out)
+    except OSError as e:
+        parser.error(f"--out {e}")
+    import jaxguard
+    from jaxguard.policy import policy_file
+
+    try:
+        policy = jaxguard.load_policy(cfg.policy)
+        sha = files.sha256(policy_file(cfg.policy))
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(f"--policy: {e}")
+    try:
+        res = certify.run(cfg, policy, args.out, policy_sha256=sha)
+    except (CacheMismatch, seeds.SeedOverlap) as e:  # another config's folder, seeds trained on
+        parser.error(str(e))
+    u = res["meta"]["units"]
+    sm = res["smoothed"]
+    print(f"base: crash {tables.pct(res['base']['crash']['rate'])} %, "
+          f"{res['base']['mean_speed']:.2f} m/s; smoothed (no guard): crash "
+          f"{tables.pct(sm['crash']['rate'])} %, {sm['mean_speed']:.2f} m/s; steps abstaining "
+          f"{100 * sm['radii']['abstain_share']:.1f} %")
+    for c in res["clean_curve"]:
+        print(f"r {c['r']:g} {u}: clean stop {tables.pct(c['stop']['rate'])} %, guarded crash "
+              f"{tables.pct(c['crash']['rate'])} %")
+    for a in res["attacked"]:
+        print(f"{a['attacker']} {a['attack']} @ {a['eps']:g}: crash {tables.pct(a['crash']['rate'])}"
+              f" % unguarded, guarded {tables.pct(a['guarded']['crash']['rate'])} % (clean "
+              f"{tables.pct(a['clean_guarded']['crash']['rate'])}), stop "
+              f"{tables.pct(a['guarded']['stop']['rate'])} %")
+    pipeline.log(f"wrote {args.out}/REPORT.md and results.json in {res['meta']['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

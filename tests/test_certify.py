@@ -1,0 +1,142 @@
+"""The certified guard in closed loop (jaxguard.smoothing.Smoothed as the engine's decision,
+jaxguard/studies/certify.py, experiments/certify.py): a smoothed policy with vanishing noise is
+the base policy, drive for drive, every step certified to the largest radius n draws allow; the
+guard's offline stop and crash rule on known drives; the attackers who know the smoothing stay
+in the threat set and move the soft vote their way; the study writes per r the clean stop rate
+with its interval and per attack the crash and stop rates, resumes from its cache, and refuses
+bad flags by name."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import clean_driving_states, cli_fails
+
+import jaxguard
+from experiments import certify as certify_cli
+from jaxguard import attacks, campaign, seeds, smoothing, threats
+from jaxguard.studies import certify
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return jaxguard.load_policy()
+
+
+def test_a_smoothed_policy_with_vanishing_noise_is_the_base_policy(policy):
+    """σ = 1e-7 m and m/s: every draw votes for the base action, so the smoothed drives are the
+    base policy's, step for step, and each step's count is n (the radius σ·Φ⁻¹(β^(1/n)))."""
+    geo = threats.get("perception").on(policy.scenario())
+    dec = smoothing.Smoothed(1e-7, n0=4, n=16, geometry=geo, batch=16)
+    first = seeds.stream_start("evaluation", 0)
+    conds = [campaign.Condition("none", 0.0)]
+    (base,) = campaign.run_conditions(policy, conds, 6, slots=3, seed=first, keep_actions=True)
+    (sm,) = campaign.run_conditions(policy, conds, 6, slots=3, seed=first, keep_actions=True,
+                                    decision=dec)
+    for k in ("crashed", "length", "mean_speed", "action_seq"):
+        np.testing.assert_array_equal(sm[k], base[k], err_msg=k)
+    c = sm["top_count_seq"]
+    real = np.arange(c.shape[1])[None] < sm["length"][:, None]
+    assert np.all(c[real] == 16) and np.all(np.isnan(c[~real]))
+    R = smoothing.radii(c, 16, 1e-3, 1e-7)
+    np.testing.assert_allclose(R[real], 1e-7 * 0.38365, rtol=1e-4)  # Φ⁻¹(0.001^(1/16))
+    with pytest.raises(ValueError, match="sigma must be a finite number > 0"):
+        smoothing.Smoothed(0.0)
+
+
+def test_the_guard_rule_on_known_drives():
+    """A drive stops at its first step with R < r; it crashes guarded only if it crashed and
+    never stopped; abstentions (−inf) stop at any r; NaN past the end is no step."""
+    R = np.array([[1.0, 0.4, 1.0, np.nan], [1.0, 1.0, 1.0, 1.0], [-np.inf, 1.0, np.nan, np.nan]])
+    rec = {"crashed": np.array([True, True, False])}
+    np.testing.assert_array_equal(smoothing.first_below(R, 0.5), [1, -1, 0])
+    np.testing.assert_array_equal(smoothing.first_below(R, 0.3), [-1, -1, 0])
+    g = certify.guarded(rec, R, 0.5)
+    assert g["stop"]["rate"] == pytest.approx(2 / 3) and g["crash"]["rate"] == pytest.approx(1 / 3)
+    assert g["steps_to_stop"] == pytest.approx(0.5)
+    g = certify.guarded(rec, R, 0.3)
+    assert g["crash"]["rate"] == pytest.approx(2 / 3)
+    assert g["stop"]["ci95"][0] < 1 / 3 < g["stop"]["ci95"][1]
+
+
+def test_the_attackers_who_know_the_smoothing(policy):
+    """On real states, both EOT attackers stay inside the perception threat set (world-unit ℓ2
+    ≤ ε, the ego row untouched) and move the smoothed policy's soft vote their way: towards
+    the target for ``eot``, away from the clean smoothed action for ``abstain``."""
+    obs = jnp.asarray(clean_driving_states(policy, 8, 3, 2))
+    geo = threats.get("perception").on(policy.scenario())
+    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    keys = jax.random.split(jax.random.PRNGKey(0), len(obs))
+    clean = np.asarray(policy.act(obs))
+    target = jnp.asarray((clean + 1) % 5, jnp.int32)
+    eps = jnp.full(len(obs), 1.0, jnp.float32)
+    cfg = attacks.PGDConfig(relative_step=True)
+    eta = smoothing._attack_noise(keys, obs, 0.5, 64, geo)
+    soft0 = np.asarray(smoothing._mean_softmax(model, obs, eta))
+    for aim in ("target", "abstain"):
+        attack = smoothing.eot_attack(cfg, 0.5, 16, geo, aim)
+        assert smoothing.eot_attack(cfg, 0.5, 16, geo, aim) is attack  # memoised
+        x = attack(model, obs, target, eps, keys)
+        size = np.asarray(threats.size(geo, x - obs))
+        assert np.all(size <= 1.0 + 1e-4) and size.max() > 0.5
+        np.testing.assert_array_equal(np.asarray(x)[:, 0], np.asarray(obs)[:, 0])  # the ego
+        soft = np.asarray(smoothing._mean_softmax(model, x, eta))
+        rows = np.arange(len(obs))
+        if aim == "target":
+            gain = soft[rows, np.asarray(target)] - soft0[rows, np.asarray(target)]
+        else:
+            top = soft0.argmax(1)
+            gain = soft0[rows, top] - soft[rows, top]
+        assert np.mean(gain > 0) >= 0.75 and np.median(gain) > 0, (aim, gain)
+    with pytest.raises(ValueError, match="aim must be 'target' or 'abstain'"):
+        smoothing.eot_attack(cfg, 0.5, 4, geo, "crash")
+
+
+TINY = ["--episodes", "4", "--attack-episodes", "4", "--n0", "8", "--n", "64",
+        "--eot-draws", "2", "--steps", "2", "--eps", "1", "--attacks", "speed",
+        "--radii", "0.1,1", "--no-progress"]
+
+
+def test_the_study_writes_its_rates_and_resumes(tmp_path, capsys):
+    out = tmp_path / "c"
+    assert certify_cli.main(TINY + ["--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert {"base", "smoothed", "clean_curve", "attacked", "meta"} <= set(res)
+    assert [c["r"] for c in res["clean_curve"]] == [0.1, 1.0]
+    for c in res["clean_curve"]:
+        assert 0 <= c["stop"]["rate"] <= 1 and len(c["stop"]["ci95"]) == 2
+        assert c["stop"]["ci95"][0] <= c["stop"]["rate"] <= c["stop"]["ci95"][1]
+    assert [(a["attacker"], a["attack"], a["eps"]) for a in res["attacked"]] == [
+        (name, "speed", 1.0) for name in certify.ATTACKERS]
+    for a in res["attacked"]:
+        assert a["episodes"] == 4 and {"crash", "stop"} <= set(a["guarded"])
+        # the guard at r = ε stops where the clean curve at that r would, or more
+        assert a["clean_guarded"] == {k: res["clean_curve"][1][k] for k in ("stop", "crash")}
+    assert res["meta"]["units"] == "m and m/s" and res["meta"]["config"]["n"] == 64
+    for f in ("REPORT.md", "certify.png"):
+        assert (out / f).stat().st_size > 0
+    assert "clean stop" in (out / "REPORT.md").read_text()
+    capsys.readouterr()
+    # a second run reads every run back from the cache: the same numbers
+    assert certify_cli.main(TINY + ["--out", str(out)]) == 0
+    again = json.loads((out / "results.json").read_text())
+    assert again["attacked"] == res["attacked"] and again["meta"]["resumed"]
+    assert again["meta"]["stage_wall_s"] == res["meta"]["stage_wall_s"]
+    # another configuration's folder is refused by name, before any work
+    cli_fails(certify_cli.main, TINY + ["--sigma", "0.3", "--out", str(out)], capsys, "sigma")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--sigma", "0"], "--sigma must be a finite number > 0"),
+    (["--beta", "1.5"], "--beta must lie in (0, 1)"),
+    (["--n", "0"], "--n must be an integer >= 1"),
+    (["--radii", "0,1"], "--radii must be finite budgets > 0"),
+    (["--attackers", "plain,ghost"], "--attackers: ['ghost']"),
+    (["--attacks", "none"], "--attacks: ['none']"),
+    (["--threat", "nowhere"], "invalid choice: 'nowhere'"),
+])
+def test_bad_flags_are_refused_by_name(argv, needle, capsys, tmp_path):
+    cli_fails(certify_cli.main, argv + ["--out", str(tmp_path / "x")], capsys, needle)
+    assert not (tmp_path / "x").exists()
