@@ -23,6 +23,7 @@ before its own work, and they live here once:
 
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -107,6 +108,9 @@ STREAMS = ("detector_fit", "calibration", "evaluation")
 evaluated ones (:mod:`jaxguard.seeds`)."""
 
 CLEAN = [campaign.Condition("none", 0.0)]
+SCORING_THREADS = 2
+"""Batches of the offline scoring in flight at once (:func:`score_trajectories`): the reference
+machine's two cores."""
 
 
 def seed_streams(seed: int, slots: int = seeds.WIDTH) -> dict[str, seeds.SeedRange]:
@@ -175,11 +179,23 @@ def score_trajectories(scorer: Callable, names: Sequence[str], obs_seq: np.ndarr
     real = ~np.isnan(obs_seq).any(axis=(2, 3))
     x = obs_seq[real]
     out = np.empty((len(x), len(names)), np.float32)
-    for i in range(0, len(x), batch):
+
+    def score(i: int) -> None:
         chunk = x[i:i + batch]
         pad = np.zeros((batch, *x.shape[1:]), np.float32)
         pad[:len(chunk)] = chunk
         out[i:i + len(chunk)] = np.asarray(scorer(pad))[:len(chunk)]
+
+    # Two batches in flight from two threads: much of a detector's scoring (top-k, the
+    # elementwise tails) runs on one core, so a second call fills the other (the same compiled
+    # program on the same batches: the same bits, each written to its own rows)
+    starts = range(0, len(x), batch)
+    if len(starts) > 1:
+        with concurrent.futures.ThreadPoolExecutor(SCORING_THREADS) as pool:
+            list(pool.map(score, starts))
+    else:
+        for i in starts:
+            score(i)
     scores = {}
     for j, name in enumerate(names):
         s = np.full(real.shape, np.nan, np.float32)
