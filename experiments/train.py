@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from jaxguard import cli, envs, files, ppo
+from jaxguard import cli, envs, files, ppo, threats
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -24,10 +24,15 @@ def build_parser() -> argparse.ArgumentParser:
         "nearest to both). Speed on 2 cores: about 3k env-steps/s on envpool (3M steps: about "
         "17 minutes), about 40 on highway-env. --sa-coef > 0 adds SA-PPO's smoothness regulariser (robust "
         "training against ℓ2 observation attacks of budget --sa-eps): with 10 inner PGD steps "
-        "about 2.7× slower per env-step on envpool.",
+        "about 2.7× slower per env-step on envpool; --sa-threat perception puts its inner PGD in that "
+        "threat model's geometry (--sa-eps in m and m/s). --noise-coef > 0 adds the "
+        "noise-stability regulariser for a randomized-smoothing base policy (python -m "
+        "experiments.certify): KL(π(x) ‖ π(x + η)) over --noise-draws draws of the smoothing "
+        "noise η (σ = --noise-sigma in --noise-threat's units, on its entries only).",
         formatter_class=cli.HelpFormatter,
     )
-    cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS))
+    cli.add_dataclass_args(p, ppo.PPOConfig, backend=list(envs.BACKENDS),
+                           sa_threat=list(threats.THREATS), noise_threat=list(threats.THREATS))
     p.add_argument("--run-dir", type=Path, default=Path("runs/ppo"),
                    help="output folder of the run")
     p.add_argument("--resume", action="store_true",

@@ -6,8 +6,12 @@ rollout, GAE and all epochs × minibatches, is a single jitted ``update``.
 
 With ``sa_coef > 0`` the loss adds SA-PPO's smoothness regulariser (:mod:`jaxguard.sappo`):
 κ · max_{‖δ‖₂ ≤ ε_train} KL(π(x) ‖ π(x + δ)), the inner maximisation by the attacks' PGD loop,
-ε_train ramped over the first ``sa_eps_warmup`` of the updates. With the default ``sa_coef = 0``
-it is not built and training is plain PPO, bit for bit.
+ε_train ramped over the first ``sa_eps_warmup`` of the updates, in the threat model
+``sa_threat``'s geometry (default ``paper``: the normalised ℓ2 ball). With ``noise_coef > 0`` it
+adds the noise-stability regulariser κ_noise · E_η KL(sg π(x) ‖ π(x + η)) over ``noise_draws``
+draws of randomized smoothing's noise (σ = ``noise_sigma`` in the threat model ``noise_threat``'s
+units, on its entries only): a base policy for :mod:`jaxguard.smoothing`. With the defaults
+(``sa_coef = noise_coef = 0``) neither is built and training is plain PPO, bit for bit.
 
 Every saved policy records the slot seeds whose scenes it has seen (``jaxguard.seeds``): its
 JSON's ``train_seeds`` (the training slots of every segment of a resumed run, and those of the
@@ -44,7 +48,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from jaxguard import envs, episodes, files, rollouts, sappo, seeds
+from jaxguard import envs, episodes, files, rollouts, sappo, seeds, smoothing, threats
 from jaxguard import policy as policy_lib
 from jaxguard import progress as progress_lib
 
@@ -109,6 +113,20 @@ class PPOConfig:
     """SA-PPO: PGD steps of the inner maximisation (from a random start in the ε-ball)"""
     sa_step_size: float = 0.25
     """SA-PPO: the inner PGD's step, as a fraction of the current ε_train"""
+    sa_threat: str = "paper"
+    """SA-PPO: the threat model (jaxguard.threats) of the inner PGD: --sa-eps in its units
+    (metres and m/s for perception), only its entries moved; paper: the normalised l2 ball"""
+    noise_coef: float = 0.0
+    """weight κ_noise of the noise-stability regulariser E_η KL(sg π(x) ‖ π(x + η)), η the
+    randomized-smoothing noise (jaxguard.smoothing); 0: not computed"""
+    noise_sigma: float = 0.5
+    """noise regulariser: σ of the smoothing noise, in --noise-threat's units (m and m/s for
+    perception)"""
+    noise_draws: int = 4
+    """noise regulariser: noise draws per state and minibatch"""
+    noise_threat: str = "perception"
+    """noise regulariser: the threat model (an l2 one) whose entries and units shape the noise,
+    as python -m experiments.certify --threat does"""
 
     @property
     def batch_size(self) -> int:
@@ -151,6 +169,15 @@ class PPOConfig:
         if not (math.isfinite(self.sa_step_size) and self.sa_step_size > 0):
             raise ValueError(f"sa_step_size must be finite and > 0 (a fraction of ε_train), "
                              f"got {self.sa_step_size}")
+        for name in ("sa_threat", "noise_threat"):
+            threats.get(getattr(self, name))  # a ValueError naming the choices
+        if not (math.isfinite(self.noise_coef) and self.noise_coef >= 0):
+            raise ValueError(f"noise_coef must be finite and >= 0, got {self.noise_coef}")
+        if not (math.isfinite(self.noise_sigma) and self.noise_sigma > 0):
+            raise ValueError(f"noise_sigma must be finite and > 0, got {self.noise_sigma}")
+        if self.noise_draws < 1:
+            raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
+        smoothing.check_geometry(self.noise_geometry)
         if self.sa_coef > 0 and self.sa_eps == 0:
             # the regulariser would be exactly 0 at every update: all cost, no effect
             raise ValueError("sa_coef > 0 needs sa_eps > 0 (at ε_train = 0 the SA-PPO "
@@ -161,6 +188,21 @@ class PPOConfig:
     def sa(self) -> bool:
         """Whether the SA-PPO regulariser is on (``sa_coef > 0``)."""
         return self.sa_coef > 0
+
+    @property
+    def noise(self) -> bool:
+        """Whether the noise-stability regulariser is on (``noise_coef > 0``)."""
+        return self.noise_coef > 0
+
+    @property
+    def sa_geometry(self) -> threats.Geometry | None:
+        """The SA-PPO inner PGD's geometry on the training road (None: the paper's)."""
+        return threats.get(self.sa_threat).geometry()
+
+    @property
+    def noise_geometry(self) -> threats.Geometry | None:
+        """The smoothing noise's geometry on the training road (None: every entry)."""
+        return threats.get(self.noise_threat).geometry()
 
     def sa_eps_at(self, update: int) -> float:
         """ε_train of update ``update`` (0-based): :func:`jaxguard.sappo.eps_at`."""
@@ -257,9 +299,27 @@ def sa_ppo_loss(params, mb, cfg: PPOConfig, eps, key):
     loss, stats = ppo_loss(params, mb, cfg)
     obs, w = mb[0], mb[-1]
     kl = sappo.regulariser(lambda p, x: actor_logits(p, x, cfg.hidden), params, obs, eps, key,
-                           steps=cfg.sa_steps, step_size=cfg.sa_step_size)
+                           steps=cfg.sa_steps, step_size=cfg.sa_step_size,
+                           geometry=cfg.sa_geometry)
     reg = _wmean(kl, w)  # NEXT_STEP reset rows (w = 0) are not states the policy acts in
     return loss + cfg.sa_coef * reg, {**stats, "sa_kl": reg, "sa_eps": jnp.asarray(eps)}
+
+
+def regularised_loss(params, mb, cfg: PPOConfig, eps, sa_key, noise_key):
+    """:func:`sa_ppo_loss` (or :func:`ppo_loss` with ``sa_coef = 0``) + κ_noise · the
+    noise-stability regulariser (:func:`jaxguard.sappo.noise_regulariser`, its draws from
+    ``noise_key``) where ``noise_coef > 0``, joining the stats as ``noise_kl``."""
+    if cfg.sa:
+        loss, stats = sa_ppo_loss(params, mb, cfg, eps, sa_key)
+    else:
+        loss, stats = ppo_loss(params, mb, cfg)
+    if not cfg.noise:
+        return loss, stats
+    kl = sappo.noise_regulariser(lambda p, x: actor_logits(p, x, cfg.hidden), params, mb[0],
+                                 noise_key, sigma=cfg.noise_sigma, draws=cfg.noise_draws,
+                                 geometry=cfg.noise_geometry)
+    reg = _wmean(kl, mb[-1])
+    return loss + cfg.noise_coef * reg, {**stats, "noise_kl": reg}
 
 
 # the driver's compiled programs: one per network width (and, for the update, per config) in a
@@ -294,7 +354,9 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
     argument (not part of ``cfg``) so that a schedule of ε does not recompile; pass it as a
     ``jnp.float32`` every time (a Python float is a differently typed argument). With
     ``sa_coef = 0`` the regulariser is not built at all and ``sa_eps`` is ignored: the update is
-    plain PPO's, bit for bit, with the same key stream."""
+    plain PPO's, bit for bit, with the same key stream. With ``cfg.noise_coef > 0`` the loss is
+    :func:`regularised_loss`, the noise drawn from a key folded off each epoch's (2, beside
+    SA-PPO's 1), so the minibatches stay PPO's."""
 
     def update(params, opt_state, batch: Batch, last_value, key, sa_eps=0.0):
         next_value = jnp.concatenate([batch.value[1:], last_value[None]], 0)
@@ -309,7 +371,10 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
             ret.reshape(n),
             batch.valid.reshape(n),
         )
-        if cfg.sa:
+        if cfg.noise:
+            reg_grad = jax.value_and_grad(regularised_loss, has_aux=True)
+            grad_fn = lambda p, xs: reg_grad(p, xs[0], cfg, sa_eps, xs[1], xs[2])
+        elif cfg.sa:
             sa_grad = jax.value_and_grad(sa_ppo_loss, has_aux=True)
             grad_fn = lambda p, xs: sa_grad(p, xs[0], cfg, sa_eps, xs[1])
         else:
@@ -323,7 +388,10 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
                 lambda x: x[perm].reshape(cfg.minibatches, n // cfg.minibatches, *x.shape[1:]),
                 flat,
             )
-            if cfg.sa:
+            if cfg.noise:
+                mbs = (mbs, jax.random.split(jax.random.fold_in(k, 1), cfg.minibatches),
+                       jax.random.split(jax.random.fold_in(k, 2), cfg.minibatches))
+            elif cfg.sa:
                 # the inner PGD's random starts come from a key folded off the epoch's, so the
                 # minibatch permutations are plain PPO's (same seed, same minibatches)
                 mbs = (mbs, jax.random.split(jax.random.fold_in(k, 1), cfg.minibatches))

@@ -19,8 +19,16 @@ clean action means and evaluates the network at a detached perturbed state):
 
 The reference maximises with sign-gradient (ℓ∞) SGLD steps; this module keeps the ℓ2 geometry
 of the project's attacks, so a policy trained at ε is regularised against the attacker it is
-later evaluated on. The random start matters: at δ = 0 the KL is at its minimum (0) and its
-gradient vanishes, so PGD started at x would not move.
+later evaluated on (``geometry``: a threat model's, ε in its units and only its entries moved).
+The random start matters: at δ = 0 the KL is at its minimum (0) and its gradient vanishes, so
+PGD started at x would not move.
+
+A base policy made for randomized smoothing (:mod:`jaxguard.smoothing`) needs its decision to
+hold under the smoothing noise, not only under the worst case in a ball: :func:`noise_regulariser`
+is ``E_η KL(sg π(x) ‖ π(x + η))`` with η exactly the smoothing's noise
+(:func:`jaxguard.smoothing.draw_noise`: σ in the threat model's units, only on the entries it
+may touch), a few draws per state (Gaussian data augmentation, Cohen et al. 2019, as a
+consistency loss to the clean output rather than a second PPO batch).
 """
 
 from __future__ import annotations
@@ -31,7 +39,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from jaxguard import attacks
+from jaxguard import attacks, smoothing, threats
 
 # ``logits_fn(params, obs (R, 5, 4)) -> logits (R, A)``: the actor, parameters explicit so the
 # regulariser can stop their gradient in the inner maximisation and keep it in the outer loss.
@@ -67,12 +75,15 @@ def kl_objective(logits_fn: Callable[[jax.Array], jax.Array],
 
 def worst_case_obs(logits_fn: Callable[[jax.Array], jax.Array], obs: jax.Array, eps: jax.Array,
                    key: jax.Array, *, steps: int, step_size: float,
-                   bounds: tuple[float, float] = (-1.0, 1.0)) -> jax.Array:
+                   bounds: tuple[float, float] = (-1.0, 1.0),
+                   geometry: threats.Geometry | None = None) -> jax.Array:
     """x + δ* with δ* ≈ argmax_{‖δ‖₂ ≤ ε} KL(π(x) ‖ π(x + δ)), for ``obs (R, 5, 4)`` and one
     scalar ``eps`` (traced: a schedule does not recompile), by :func:`attacks.pgd` from a uniform
     random start in the ball (drawn from ``key``), ``steps`` steps of ``step_size · ε`` each (a
     step relative to ε, so the ramp of ε scales the search with it; at ε = 0 it returns ``obs``
-    exactly). Traceable; the caller jits and stops gradients."""
+    exactly). ``geometry``: a threat model's (ε in its units, its threat set and steepest
+    step); None: the paper's ℓ2 ball in normalised units. Traceable; the caller jits and stops
+    gradients."""
     rows = obs.shape[0]
     eps_rows = jnp.full((rows,), eps, jnp.float32)
     clean = logits_fn(obs)
@@ -80,30 +91,60 @@ def worst_case_obs(logits_fn: Callable[[jax.Array], jax.Array], obs: jax.Array, 
     noise = jax.random.normal(key, (rows, obs[0].size + 2))
     return attacks.pgd(kl_objective(logits_fn, clean), obs, eps_rows,
                        attacks.step_sizes(eps_rows, step_size, True), steps=steps,
-                       bounds=bounds, noise=noise)
+                       bounds=bounds, noise=noise, geometry=geometry)
 
 
 def regulariser(logits_fn: ParamLogitsFn, params: Any, obs: jax.Array, eps: jax.Array,
                 key: jax.Array, *, steps: int, step_size: float,
-                bounds: tuple[float, float] = (-1.0, 1.0)) -> jax.Array:
+                bounds: tuple[float, float] = (-1.0, 1.0),
+                geometry: threats.Geometry | None = None) -> jax.Array:
     """SA-PPO's per-row regulariser KL(sg π_θ(x) ‖ π_θ(x + δ*)) (R,) with δ* from
-    :func:`worst_case_obs` on the stop-gradient'ed parameters, held fixed: differentiable in
-    ``params`` through the perturbed branch only (see the module docstring for why)."""
+    :func:`worst_case_obs` (in ``geometry``) on the stop-gradient'ed parameters, held fixed:
+    differentiable in ``params`` through the perturbed branch only (see the module docstring
+    for why)."""
     frozen = jax.lax.stop_gradient(params)
     x_adv = jax.lax.stop_gradient(worst_case_obs(
         lambda x: logits_fn(frozen, x), obs, eps, key, steps=steps, step_size=step_size,
-        bounds=bounds))
+        bounds=bounds, geometry=geometry))
     clean = jax.lax.stop_gradient(logits_fn(params, obs))
     return policy_kl(clean, logits_fn(params, x_adv))
 
 
 def attacked_kl(logits_fn: Callable[[jax.Array], jax.Array], obs: jax.Array, eps: jax.Array,
                 key: jax.Array, *, steps: int = 20, step_size: float = 0.25,
-                bounds: tuple[float, float] = (-1.0, 1.0)) -> tuple[jax.Array, jax.Array]:
+                bounds: tuple[float, float] = (-1.0, 1.0),
+                geometry: threats.Geometry | None = None) -> tuple[jax.Array, jax.Array]:
     """The measure the regulariser trains down, for evaluating a policy: ``(KL(π(x) ‖ π(x +
     δ*)) (R,), x + δ* (R, 5, 4))`` with δ* from :func:`worst_case_obs` (default: 20 steps,
     twice the training default, so a policy is judged by a stronger search than it trained
     against). Traceable; no gradients intended."""
     x_adv = worst_case_obs(logits_fn, obs, eps, key, steps=steps, step_size=step_size,
-                           bounds=bounds)
+                           bounds=bounds, geometry=geometry)
     return policy_kl(logits_fn(obs), logits_fn(x_adv)), x_adv
+
+
+def noisy_obs(obs: jax.Array, key: jax.Array, sigma, draws: int,
+              geometry: threats.Geometry | None = None) -> jax.Array:
+    """``(R, draws, 5, 4)``: each row of ``obs (R, 5, 4)`` plus ``draws`` draws of the smoothing
+    noise (:func:`jaxguard.smoothing.draw_noise`: σ in ``geometry``'s units on the entries it
+    touches at that row, 0 elsewhere; not clipped to the box, as smoothing does not), row i's
+    from ``split(key, R)[i]``. Traceable."""
+    keys = jax.random.split(key, obs.shape[0])
+    eta = jax.vmap(lambda k, x: smoothing.draw_noise(k, x, sigma, draws, geometry))(keys, obs)
+    return obs[:, None] + eta
+
+
+def noise_regulariser(logits_fn: ParamLogitsFn, params: Any, obs: jax.Array, key: jax.Array,
+                      *, sigma, draws: int,
+                      geometry: threats.Geometry | None = None) -> jax.Array:
+    """The noise-stability regulariser per row (R,): ``mean_j KL(sg π_θ(x) ‖ π_θ(x + η_j))``
+    over ``draws`` draws η_j of the smoothing noise (:func:`noisy_obs`) at each row of
+    ``obs (R, 5, 4)``. The clean distribution is a fixed target, as in :func:`regulariser`: the
+    noisy outputs are pulled towards it, so the greedy action the smoothed policy votes with
+    holds under the noise its certificate is drawn from. Zero for a policy that ignores the
+    touched entries; differentiable in ``params`` through the noisy branch only."""
+    rows = obs.shape[0]
+    x = noisy_obs(obs, key, sigma, draws, geometry).reshape(rows * draws, *obs.shape[1:])
+    clean = jax.lax.stop_gradient(logits_fn(params, obs))
+    noisy = logits_fn(params, x).reshape(rows, draws, -1)
+    return jnp.mean(policy_kl(clean[:, None], noisy), axis=1)

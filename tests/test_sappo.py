@@ -16,7 +16,7 @@ from probe_envs import ProbeEnv, sign_obs
 
 import jaxguard
 from experiments import train as train_cli
-from jaxguard import envs, episodes, ppo, sappo
+from jaxguard import envs, episodes, ppo, sappo, smoothing, threats
 
 EPS = 0.05  # where the shipped policy breaks (docs/results.md: ε50 of 0.02-0.05)
 # a real minibatch setting: 256 rollout rows, 2 minibatches, plain lr as in the fine-tuning stages
@@ -226,3 +226,84 @@ def test_the_shipped_robust_policy_is_smoother_under_attack(shipped, states):
     from jaxguard import seeds
 
     seeds.check_policy(robust.config, {"evaluation": seeds.stream_range("evaluation", 0, 64)})
+
+
+# --------------------------------------------------------------------------- the noise-stability
+# regulariser (a base policy for randomized smoothing) and SA-PPO in a threat model's geometry
+
+PERCEPTION = threats.get("perception").geometry()
+SIGMA = 0.5  # m and m/s, the certify study's default
+
+
+def test_noise_only_on_the_touched_entries_at_the_smoothing_scale(states):
+    x = states[:64]
+    noisy = sappo.noisy_obs(x, jax.random.PRNGKey(3), SIGMA, 8, PERCEPTION)
+    assert noisy.shape == (64, 8, 5, 4)
+    eta = np.asarray(noisy - x[:, None])
+    present = np.asarray(jnp.any(x != 0, axis=-1))  # (R, V)
+    touched = np.broadcast_to((present & (np.arange(5) > 0))[:, None, :, None], eta.shape)
+    assert np.all(eta[~touched] == 0)  # the ego row and absent vehicles: exactly untouched
+    assert np.all(eta[touched] != 0)
+    # in world units it is N(0, σ²) on every touched entry: smoothing's own noise
+    u = (eta * np.asarray(PERCEPTION.scale))[touched]
+    assert abs(u.std() / SIGMA - 1) < 0.05 and abs(u.mean()) < 0.05 * SIGMA
+    # the very draws of jaxguard.smoothing.draw_noise (row i from split(key, R)[i])
+    k0 = jax.random.split(jax.random.PRNGKey(3), 64)[0]
+    np.testing.assert_array_equal(noisy[0], x[0] + smoothing.draw_noise(k0, x[0], SIGMA, 8,
+                                                                        PERCEPTION))
+
+
+def test_noise_regulariser_is_zero_for_a_policy_blind_to_the_touched_entries(shipped, states):
+    logits = lambda p, x: ppo.actor_logits(p, x)
+    # the shipped actor on the ego row alone (the other vehicles masked out): perception noise
+    # cannot move it, so the regulariser is exactly 0
+    ego_only = lambda p, x: ppo.actor_logits(p, x.at[:, 1:].set(0.0))
+    key = jax.random.PRNGKey(4)
+    kw = {"sigma": SIGMA, "draws": 4, "geometry": PERCEPTION}
+    assert float(jnp.max(sappo.noise_regulariser(ego_only, shipped, states, key, **kw))) == 0.0
+    kl = sappo.noise_regulariser(logits, shipped, states, key, **kw)
+    # measured: 0.09 on the mean at σ = 0.5 m and m/s, on most rows above 0
+    assert float(kl.mean()) > 0.01 and float((kl > 0).mean()) > 0.5
+
+
+def test_noise_coef_zero_is_plain_ppo_and_on_it_smooths(shipped, rollout, states):
+    # defaults: off, and SA-PPO in the paper's geometry (today's behaviour)
+    assert ppo.PPOConfig().noise_coef == 0 and ppo.PPOConfig().sa_threat == "paper"
+    plain, stats = _updates(CFG, shipped, rollout, None)
+    other = dataclasses.replace(CFG, noise_sigma=2.0, noise_draws=2, noise_threat="paper")
+    same, _ = _updates(other, shipped, rollout, None)
+    assert _leaves_equal(plain, same) and "noise_kl" not in stats
+    plain, _ = _updates(CFG, shipped, rollout, None, n=2)
+    noisy, stats = _updates(dataclasses.replace(CFG, noise_coef=10.0), shipped, rollout, None,
+                            n=2)
+    assert float(stats["noise_kl"]) > 0
+    kl = lambda p: float(sappo.noise_regulariser(
+        lambda q, x: ppo.actor_logits(q, x), p, states, jax.random.PRNGKey(5), sigma=SIGMA,
+        draws=8, geometry=PERCEPTION).mean())
+    # measured: 0.054 (shipped), 0.056 after two PPO updates, 0.047 after two regularised ones
+    assert kl(noisy) < 0.9 * kl(plain) and kl(noisy) < 0.95 * kl(shipped)
+
+
+def test_sa_inner_pgd_in_the_perception_geometry(shipped, states):
+    logits = lambda x: ppo.actor_logits(shipped, x)
+    eps = 0.5  # m and m/s
+    x_adv = sappo.worst_case_obs(logits, states, eps, jax.random.PRNGKey(1), steps=5,
+                                 step_size=0.5, geometry=PERCEPTION)
+    d = x_adv - states
+    size = threats.size(PERCEPTION, d)
+    assert float(size.max()) <= eps * (1 + 1e-4)
+    untouched = 1 - PERCEPTION.entries(states)
+    assert float(jnp.max(jnp.abs(d * untouched))) == 0.0  # the ego and absent rows as they were
+    assert float(sappo.policy_kl(logits(states), logits(x_adv)).mean()) > 0
+
+
+@pytest.mark.parametrize("field,value,match", [
+    ("noise_coef", -1.0, "noise_coef must be finite and >= 0"),
+    ("noise_sigma", 0.0, "noise_sigma must be finite and > 0"),
+    ("noise_draws", 0, "noise_draws must be >= 1, got 0"),
+    ("sa_threat", "nope", "unknown threat model 'nope'"),
+    ("noise_threat", "nope", "unknown threat model 'nope'"),
+])
+def test_bad_noise_settings_are_refused(field, value, match):
+    with pytest.raises(ValueError, match=match):
+        dataclasses.replace(ppo.PPOConfig(), **{field: value}).validate()
