@@ -27,11 +27,12 @@ __version__ = "0.1.0"
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "noise", "dynamics", "threats", "attacks", "episodes",
            "adaptive", "guard", "rollouts", "campaign", "consistency", "history", "executors",
-           "ppo", "sappo", "tables", "figures", "reports", "studies")
+           "ppo", "sappo", "smoothing", "tables", "figures", "reports", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
            "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
-           "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "studies", "tables", "threats"]
+           "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "smoothing", "studies", "tables",
+           "threats"]
 
 
 def load_policy(path=None):

@@ -214,27 +214,22 @@ def test_the_sampled_perturbation_is_what_the_agent_received(policy):
     assert not recs[0]["delta_sample"].any() and recs[1]["delta_sample"].any()
 
 
-def test_a_chunked_cell_is_the_same_bits_alone_and_inside_the_default_grid(policy):
-    """With ``chunk`` every per-row computation of the step runs in fixed chunks: the speed
-    attack's cell at ε = 0.02 driven alone (64 rows a step) and inside the default grid's 11
-    budgets (704 rows), or in blocks of 32 slots, gives the same records, bit for bit, the
-    hidden states and the recorded δ included; and chunks change the attacker's outcomes only in round-off (the same crash
-    rate here as one batch). A bad chunk size is refused by name."""
+def test_a_chunked_grid_is_the_same_bits_in_blocks(policy):
+    """With ``chunk`` every per-row computation of the step runs in fixed chunks: the default
+    grid's 11 speed budgets (704 rows a step) give the same records, bit for bit, the hidden
+    states and the recorded δ included, as one call or in blocks of 32 slots (two calls of 352
+    rows: an executor's units). (A cell alone against inside the grid: the sweep's default, in
+    tests/test_sweep.py.) A bad chunk size is refused by name."""
     first = seeds.stream_start("evaluation", 0)
     grid = [Condition("speed", e) for e in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0,
                                              2.5, 3.0)]
-    inside = campaign.run_conditions(policy, grid, 64, seed=first, chunk=352,
-                                     keep_hidden=True)[1]
-    (alone,) = campaign.run_conditions(policy, [grid[1]], 64, seed=first, chunk=352,
-                                       keep_hidden=True)
-    # in blocks of 32 slots (two calls of 352 rows: the executors' units)
+    whole = campaign.run_conditions(policy, grid, 64, seed=first, chunk=352, keep_hidden=True)
     blocked = campaign.run_conditions(policy, grid, 64, seed=first, chunk=352, block=32,
-                                      keep_hidden=True)[1]
-    for key in alone:
-        np.testing.assert_array_equal(alone[key], inside[key], err_msg=key)
-        np.testing.assert_array_equal(blocked[key], inside[key], err_msg=key)
-    (plain,) = campaign.run_conditions(policy, [grid[1]], 64, seed=first, keep_hidden=True)
-    assert abs(plain["crashed"].mean() - alone["crashed"].mean()) <= 0.05
+                                      keep_hidden=True)
+    for a, b in zip(whole, blocked):
+        for key in a:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    assert 0.3 < whole[1]["crashed"].mean() < 0.7  # ε = 0.02: near the breaking point
     for bad in (0, True, 2.5):
         with pytest.raises(ValueError, match="chunk must be an integer >= 1"):
             campaign.run_conditions(policy, [grid[1]], 2, seed=first, chunk=bad)

@@ -24,7 +24,7 @@ LAYERS = {
         "calibration", "sb3", "noise", "dynamics", "threats"),
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo", "history"),
+        "sappo", "history", "smoothing"),
     3: ("tables", "figures", "reports"),
     4: ("studies",),
 }

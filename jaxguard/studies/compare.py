@@ -1,7 +1,7 @@
 """Two runs of one study, cell by cell, against the first run's intervals: after a change that
 should move numbers only in round-off (a kernel, a chunk size, another machine), is every rate
-of the new run inside the old run's 95 % interval? (``python -m experiments.compare_runs``;
-``../shared/tools/compare_results.py`` is the exact, file-by-file comparison.)
+of the new run inside the old run's 95 % interval? (``python -m experiments.compare_runs``; an exact comparison is a file-by-file diff of the
+two folders.)
 
 Read from the sweep's results.json: the crash rate of every cell (and of the noise control), the
 guarded crash and stop rates of every guard rule and cell, the breaking point's ε50 on the curve
