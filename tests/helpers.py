@@ -8,6 +8,12 @@ import numpy as np
 
 from jaxguard import envs, guard, rollouts
 
+SMALL_CHUNK = ["--chunk", "8"]
+"""For the tests' small sweeps: their calls are a few rows a step, which the default chunk of 352
+rows would pad to 352 rows each (the default's bits are the subject of
+tests/test_sweep.py::test_a_cell_is_the_same_bits_alone_and_inside_the_default_grid; what these
+tests check, resumes, executors, reports, does not hang on the chunk's size)."""
+
 
 def clean_driving_states(policy, slots: int, seed: int, steps: int) -> np.ndarray:
     """The observations of ``slots`` envpool scenes over their first ``steps`` greedy steps,

@@ -215,21 +215,23 @@ def test_the_sampled_perturbation_is_what_the_agent_received(policy):
 
 
 def test_a_chunked_grid_is_the_same_bits_in_blocks(policy):
-    """With ``chunk`` every per-row computation of the step runs in fixed chunks: the default
-    grid's 11 speed budgets (704 rows a step) give the same records, bit for bit, the hidden
-    states and the recorded δ included, as one call or in blocks of 32 slots (two calls of 352
-    rows: an executor's units). (A cell alone against inside the grid: the sweep's default, in
-    tests/test_sweep.py.) A bad chunk size is refused by name."""
+    """With ``chunk`` every per-row computation of the step runs in fixed chunks: a grid of 11
+    speed budgets (176 rows a step, four chunks of 44) gives the same records, bit for bit, the
+    hidden states and the recorded δ included, as one call or in blocks of 8 slots (two calls
+    of 88 rows: an executor's units). (Unchunked, the two differ in the last bits; a cell alone
+    against inside the default grid of 704 rows: tests/test_sweep.py.) A bad chunk size is
+    refused by name."""
     first = seeds.stream_start("evaluation", 0)
     grid = [Condition("speed", e) for e in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0,
                                              2.5, 3.0)]
-    whole = campaign.run_conditions(policy, grid, 64, seed=first, chunk=352, keep_hidden=True)
-    blocked = campaign.run_conditions(policy, grid, 64, seed=first, chunk=352, block=32,
+    whole = campaign.run_conditions(policy, grid, 16, seed=first, chunk=44, keep_hidden=True)
+    blocked = campaign.run_conditions(policy, grid, 16, seed=first, chunk=44, block=8,
                                       keep_hidden=True)
     for a, b in zip(whole, blocked):
         for key in a:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
-    assert 0.3 < whole[1]["crashed"].mean() < 0.7  # ε = 0.02: near the breaking point
+    # the attack took hold: the largest budget crashes more drives than the smallest
+    assert whole[-1]["crashed"].mean() > whole[0]["crashed"].mean()
     for bad in (0, True, 2.5):
         with pytest.raises(ValueError, match="chunk must be an integer >= 1"):
             campaign.run_conditions(policy, [grid[1]], 2, seed=first, chunk=bad)

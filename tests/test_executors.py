@@ -8,14 +8,14 @@ import sys
 
 import numpy as np
 import pytest
-from helpers import cli_fails
+from helpers import SMALL_CHUNK, cli_fails
 
 from experiments import sweep as sweep_cli
 from jaxguard import executors, files
 
 SMALL = ["--episodes", "3", "--clean-episodes", "8", "--train-samples", "6", "--eps", "0,0.5,3",
          "--attacks", "speed,brake", "--slots", "3", "--detectors", "KNN",
-         "--guard-detectors", "KNN", "--calibration-episodes", "20", "--no-progress"]
+         "--guard-detectors", "KNN", "--calibration-episodes", "20", "--no-progress", *SMALL_CHUNK]
 
 # meta entries that say where and how fast the run went, not what it found
 WHERE = ("wall_s", "stage_wall_s", "detector_fit_s", "executor", "throughput", "versions",

@@ -5,7 +5,7 @@ import json
 
 import numpy as np
 import pytest
-from helpers import cli_fails
+from helpers import SMALL_CHUNK, cli_fails
 from PIL import Image
 
 import jaxguard
@@ -122,7 +122,7 @@ def test_the_sweep_embeds_one_rendering_per_attack(tmp_path, monkeypatch):
     small = ["--episodes", "2", "--clean-episodes", "4", "--train-samples", "6", "--eps",
              "0,1", "--attacks", "speed", "--slots", "2", "--detectors", "none",
              "--guard-detectors", "KNN", "--calibration-episodes", "20", "--calibrations",
-             "per_episode", "--steps", "7", "--no-progress"]
+             "per_episode", "--steps", "7", "--no-progress", *SMALL_CHUNK]
     plain, rendered = tmp_path / "plain", tmp_path / "rendered"
     assert sweep_cli.main(small + ["--out", str(plain)]) == 0
     used, make = [], render.make_decide

@@ -242,13 +242,13 @@ def test_the_sweep_runs_on_an_imported_agent(zips, tmp_path, capsys):
     """``--policy sb3:...`` on the front door: the run is named by the zip's sha256, warns
     that the agent's training seeds are unknown, and a zip it cannot import exits 2 before
     any work."""
-    from helpers import cli_fails
+    from helpers import SMALL_CHUNK, cli_fails
 
     from experiments import sweep as sweep_cli
 
     small = ["--episodes", "3", "--clean-episodes", "6", "--train-samples", "6", "--eps",
              "0,1", "--attacks", "speed", "--slots", "3", "--detectors", "KNN", "--detect-eps", "1",
-             "--guard-detectors", "none", "--no-progress"]
+             "--guard-detectors", "none", "--no-progress", *SMALL_CHUNK]
     out = tmp_path / "sw"
     assert sweep_cli.main(small + ["--policy", f"sb3:{zips['ppo']}", "--out", str(out)]) == 0
     meta = json.loads((out / "results.json").read_text())["meta"]

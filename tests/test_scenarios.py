@@ -9,7 +9,7 @@ import re
 import gymnasium as gym
 import numpy as np
 import pytest
-from helpers import cli_fails
+from helpers import SMALL_CHUNK, cli_fails
 
 from jaxguard import envs, load_policy, rollouts
 from jaxguard.studies import parity
@@ -117,7 +117,7 @@ def test_a_policy_and_a_scenario_of_other_observations_do_not_meet():
 SMALL = ["--episodes", "3", "--clean-episodes", "6", "--train-samples", "6",
          "--calibration-episodes", "10", "--eps", "0,1", "--attacks", "speed", "--slots", "3",
          "--detectors", "KNN", "--detect-eps", "1", "--guard-detectors", "OCSVM",
-         "--calibrations", "per_episode", "--guard-alphas", "0.1", "--no-progress"]
+         "--calibrations", "per_episode", "--guard-alphas", "0.1", "--no-progress", *SMALL_CHUNK]
 
 
 def test_the_sweep_drives_another_scenario_and_records_it(tmp_path, capsys):

@@ -5,6 +5,7 @@ import shutil
 
 import numpy as np
 import pytest
+from helpers import SMALL_CHUNK
 
 from experiments import adaptive as adaptive_cli
 from experiments import evaluate as evaluate_cli
@@ -142,7 +143,7 @@ FRONT_DOORS = {
     "evaluate": (evaluate_cli.main, ["--episodes", "4", "--slots", "2"], "json"),
     "sweep": (sweep_cli.main, ["--episodes", "2", "--clean-episodes", "4", "--eps", "0,1",
                                "--attacks", "brake", "--detectors", "none", "--guard-detectors",
-                               "none", "--slots", "2", "--no-progress"], "dir"),
+                               "none", "--slots", "2", "--no-progress", *SMALL_CHUNK], "dir"),
     "adaptive": (adaptive_cli.main, ["--detectors", "KNN", "--eps", "0", "--attacks", "brake",
                                      "--rows", "2", "--clean-episodes", "16",
                                      "--train-samples", "8", "--steps", "1", "--restarts", "1",

@@ -14,7 +14,7 @@ from jaxguard.policy import SHIPPED_POLICY
 from jaxguard.studies import pipeline, sweep
 from jaxguard.studies.pipeline import ConfigError
 from jaxguard.studies.sweep import SweepConfig
-from tests.helpers import plotted, record_figures
+from tests.helpers import SMALL_CHUNK, plotted, record_figures
 
 # --------------------------------------------------------------------------- the config
 
@@ -218,7 +218,7 @@ def test_unwritable_out(tmp_path, capsys):
 
 SMALL = ["--episodes", "4", "--clean-episodes", "24", "--train-samples", "10", "--eps", "0,1,3",
          "--attacks", "brake,lane_change", "--slots", "2", "--detectors", "KNN,PCA",
-         "--guard-detectors", "KNN", "--calibration-episodes", "30", "--no-progress"]
+         "--guard-detectors", "KNN", "--calibration-episodes", "30", "--no-progress", *SMALL_CHUNK]
 
 
 def test_a_cell_is_the_same_bits_alone_and_inside_the_default_grid(tmp_path):

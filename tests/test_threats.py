@@ -172,12 +172,12 @@ def test_the_sweep_runs_under_a_threat_model(tmp_path, capsys):
     folder made under another threat model is refused."""
     import json
 
-    from helpers import cli_fails
+    from helpers import SMALL_CHUNK, cli_fails
 
     from experiments import sweep as sweep_cli
 
     small = ["--episodes", "4", "--clean-episodes", "8", "--eps", "0,1,10", "--attacks", "speed", "--slots", "4",
-             "--detectors", "none", "--guard-detectors", "none", "--no-progress"]
+             "--detectors", "none", "--guard-detectors", "none", "--no-progress", *SMALL_CHUNK]
     out = tmp_path / "sw"
     assert sweep_cli.main(small + ["--threat", "perception", "--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
