@@ -66,6 +66,11 @@ def main(argv=None) -> int:
               f" % unguarded, guarded {tables.pct(a['guarded']['crash']['rate'])} % (clean "
               f"{tables.pct(a['clean_guarded']['crash']['rate'])}), stop "
               f"{tables.pct(a['guarded']['stop']['rate'])} %")
+    for part in res.get("conservative") or ():
+        for a in [{"attacker": "clean", "attack": "", **part["clean"]}, *part["attacked"]]:
+            print(f"conservative r {part['r']:g}: {a['attacker']} {a['attack']}: crash "
+                  f"{tables.pct(a['crash']['rate'])} %, {a['mean_speed']:.2f} m/s, cautious "
+                  f"{tables.pct(a['cautious_share'])} % of steps")
     pipeline.log(f"wrote {args.out}/REPORT.md and results.json in {res['meta']['wall_s']:.0f} s")
     return 0
 

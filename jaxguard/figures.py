@@ -410,8 +410,11 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     certified at r; under attack, the crash and stop rates of each attacker at each budget
     (the guard at r = ε) beside the clean guarded rates."""
     units = res["meta"].get("units", "")
-    fig = Figure(figsize=(11.5, 3.8))
-    a, b = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1, 1.4]})
+    cons = res.get("conservative")
+    fig = Figure(figsize=(17 if cons else 11.5, 3.8))
+    axes = fig.subplots(1, 3 if cons else 2,
+                        gridspec_kw={"width_ratios": [1, 1.4, 1.2] if cons else [1, 1.4]})
+    a, b = axes[:2]
     curve = res["clean_curve"]
     r = np.array([c["r"] for c in curve])
     for key, label, color in (("stop", "clean stop rate", "tab:orange"),
@@ -443,6 +446,23 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     b.set(ylim=(-0.02, 1.02), title="under attack (the guard at r = ε)")
     b.grid(alpha=0.3, axis="y")
     _legend([b], fontsize=7)
+    if cons:  # the conservative policy: crash rate per r and attacker, its clean rate marked
+        c = axes[2]
+        rows = [(p["r"], "clean", "", p["clean"]) for p in cons] + [
+            (p["r"], x["attacker"], x["attack"], x) for p in cons for x in p["attacked"]]
+        rows.sort(key=lambda t: t[0])
+        pos = np.arange(len(rows))
+        c.bar(pos, [x["crash"]["rate"] for *_, x in rows], 0.6,
+              color=["tab:green" if who == "clean" else "tab:red" for _, who, _, _ in rows],
+              label="crash rate")
+        c.errorbar(pos, [x["crash"]["rate"] for *_, x in rows],
+                   yerr=np.abs(np.array([x["crash"]["ci95"] for *_, x in rows]).T
+                               - [x["crash"]["rate"] for *_, x in rows]),
+                   fmt="none", ecolor="k", lw=0.8)
+        c.set_xticks(pos, [f"{who}\n{att} {r:g}".strip() for r, who, att, _ in rows], fontsize=6)
+        c.set(ylim=(-0.02, 1.02), ylabel="crash rate",
+              title="the conservative policy (no stops)")
+        c.grid(alpha=0.3, axis="y")
     fig.tight_layout()
     save(fig, path)
     return fig

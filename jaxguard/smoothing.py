@@ -407,6 +407,108 @@ class Smoothed:
         return {"sigma": self.sigma, "n0": self.n0, "n": self.n, "batch": self.batch}
 
 
+# --------------------------------------------------------------------------- a certificate of what matters
+
+SPEED_RANK = np.array([0, 0, 0, 1, -1], np.int32)
+"""Each meta-action's longitudinal command, ordered from the most cautious: SLOWER −1; IDLE
+and the lane changes 0 (highway-env's lane change keeps the target speed); FASTER +1."""
+
+
+def conservative_thresholds(n: int, beta: float, sigma, r) -> tuple[int, int]:
+    """``(k_lane, k_speed)``: the vote counts out of ``n`` at which :class:`Conservative` acts.
+    A lane change is certified at radius ``r`` when its count k has σ·Φ⁻¹(LB(k)) ≥ r, LB the
+    one-sided Clopper–Pearson lower bound at 1 − β/4 (k_lane: the least such k, n + 1 if
+    none); a speed command v is cautious enough when the upper bound at 1 − β/4 on
+    P(rank ≤ v) reaches Φ(−r/σ) (k_speed: the least count whose upper bound does, the upper
+    bound of k being 1 − LB(n − k))."""
+    n, sigma, r = _count(n, "n"), _positive(sigma, "sigma"), _radius(r, "r")
+    b = _level(beta, "beta") / 4
+    k = np.arange(n + 1)
+    lower = clopper_pearson_lower(k, n, b)
+    with np.errstate(divide="ignore"):
+        certified = sigma * stats.norm.ppf(lower) >= r
+    k_lane = int(k[certified][0]) if certified.any() else n + 1
+    upper = 1.0 - clopper_pearson_lower(n - k, n, b)
+    k_speed = int(k[upper >= stats.norm.cdf(-r / sigma)][0])
+    return k_lane, k_speed
+
+
+def conservative_action(counts, k_lane: int, k_speed: int):
+    """``(B,)`` int32 from vote counts ``(B, 5)`` (traceable): LANE_LEFT or LANE_RIGHT where
+    its count reaches ``k_lane``; else the lane kept with the most cautious speed command v
+    whose count of votes at rank ≤ v reaches ``k_speed`` (SLOWER, else IDLE, else FASTER)."""
+    counts = jnp.asarray(counts)
+    rank = jnp.asarray(SPEED_RANK)
+    slower = counts[:, envs.SLOWER]
+    not_faster = jnp.sum(counts * (rank <= 0), axis=-1)
+    speed = jnp.where(slower >= k_speed, envs.SLOWER,
+                      jnp.where(not_faster >= k_speed, envs.IDLE, envs.FASTER))
+    return jnp.where(counts[:, envs.LANE_LEFT] >= k_lane, envs.LANE_LEFT,
+                     jnp.where(counts[:, envs.LANE_RIGHT] >= k_lane, envs.LANE_RIGHT, speed)
+                     ).astype(jnp.int32)
+
+
+@dataclass(frozen=True)
+class Conservative:
+    """A smoothed policy certified on what matters, the lane and a bound on the speed, that
+    never abstains: the rollout engine's ``decision`` for the five meta-actions.
+
+    At each step ``n`` noise draws of the base policy vote on the received x′. The car changes
+    lanes only where that change is certified at radius ``r`` (Cohen et al.'s bound on its
+    class alone; then the clean smoothed policy's lane decision at every x within r of x′ is
+    that change, more than half its votes); elsewhere it keeps its lane, with the most cautious
+    speed command v whose share of votes at rank ≤ v (:data:`SPEED_RANK`) has an upper bound
+    of at least Φ(−r/σ). By the percentile bound of smoothing (Chiang et al., NeurIPS 2020,
+    median smoothing: the p-th percentile of the votes' rank at x′ is at most the
+    Φ(Φ⁻¹(p) + r/σ)-th at x), that command is no faster than the clean smoothed median's. So
+    under any perturbation of size ≤ r, with probability at least 1 − β per step (four
+    one-sided bounds at β/4), the car changes lanes only as the clean smoothed policy would
+    and commands no more speed than its median: an attacker inside r can make it keep its
+    lane and slow down, nothing else. Per step it records ``lane_certified`` (a lane change
+    taken) and ``cautious`` (the command differs from the votes' majority). Hashable."""
+
+    sigma: float
+    r: float
+    n: int = 1024
+    beta: float = 0.001
+    geometry: threats.Geometry | None = None
+    batch: int = BATCH
+
+    extras: ClassVar[tuple[str, ...]] = ("lane_certified", "cautious")
+
+    def __post_init__(self):
+        _positive(self.sigma, "sigma")
+        _radius(self.r, "r")
+        _level(self.beta, "beta")
+        for name in ("n", "batch"):
+            _count(getattr(self, name), name)
+        check_geometry(self.geometry)
+
+    @property
+    def thresholds(self) -> tuple[int, int]:
+        return conservative_thresholds(self.n, self.beta, self.sigma, self.r)
+
+    def __call__(self, model, x, keys):
+        def logits_fn(a):
+            return model(a)[0]
+
+        actions = jax.eval_shape(logits_fn, x[:1]).shape[-1]
+        if actions != len(SPEED_RANK):
+            raise ValueError(f"Conservative acts on the {len(SPEED_RANK)} meta-actions "
+                             f"{', '.join(envs.ACTIONS)}; the policy has {actions}")
+        c = votes(logits_fn, x, keys, self.sigma, self.n, _shaping(self.geometry, x.shape[1:]),
+                  block=min(self.n, self.batch), actions=actions)
+        action = conservative_action(c, *self.thresholds)
+        lane = (action == envs.LANE_LEFT) | (action == envs.LANE_RIGHT)
+        return action, {"lane_certified": lane,
+                        "cautious": action != jnp.argmax(c, axis=-1)}
+
+    def as_dict(self) -> dict:
+        k_lane, k_speed = self.thresholds
+        return {"sigma": self.sigma, "r": self.r, "n": self.n, "beta": self.beta,
+                "batch": self.batch, "k_lane": k_lane, "k_speed": k_speed}
+
+
 def radii(top_count_seq, n: int, beta: float, sigma) -> np.ndarray:
     """Each step's certified radius from a drive's recorded counts ``top_count_seq (E, T)``
     (:class:`Smoothed`; NaN after the drive's end stays NaN): σ·Φ⁻¹ of the Clopper–Pearson

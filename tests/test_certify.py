@@ -100,8 +100,11 @@ TINY = ["--episodes", "4", "--attack-episodes", "4", "--n0", "8", "--n", "64",
 
 
 def test_the_study_writes_its_rates_and_resumes(tmp_path, capsys):
+    """Every part's rates (the conservative policy's too) in results.json and REPORT.md; a rerun
+    reads every run back; another configuration's folder is refused by name."""
     out = tmp_path / "c"
-    assert certify_cli.main(TINY + ["--out", str(out)]) == 0
+    argv = TINY + ["--conservative"]
+    assert certify_cli.main(argv + ["--out", str(out)]) == 0
     res = json.loads((out / "results.json").read_text())
     assert {"base", "smoothed", "clean_curve", "attacked", "meta"} <= set(res)
     assert [c["r"] for c in res["clean_curve"]] == [0.1, 1.0]
@@ -117,15 +120,24 @@ def test_the_study_writes_its_rates_and_resumes(tmp_path, capsys):
     assert res["meta"]["units"] == "m and m/s" and res["meta"]["config"]["n"] == 64
     for f in ("REPORT.md", "certify.png"):
         assert (out / f).stat().st_size > 0
-    assert "clean stop" in (out / "REPORT.md").read_text()
+    (cons,) = res["conservative"]  # one r = ε = 1: its clean drives and every attacker
+    assert cons["r"] == 1.0 and cons["decision"]["k_lane"] == 65  # n = 64: never certified
+    assert cons["clean"]["episodes"] == 4 and cons["clean"]["lane_share"] == 0
+    assert [a["attacker"] for a in cons["attacked"]] == list(certify.ATTACKERS)
+    for a in cons["attacked"]:
+        assert a["crash_rise"] == a["crash"]["rate"] - cons["clean"]["crash"]["rate"]
+        assert 0 <= a["cautious_share"] <= 1
+    report = (out / "REPORT.md").read_text()
+    assert "clean stop" in report and "The conservative policy" in report
     capsys.readouterr()
     # a second run reads every run back from the cache: the same numbers
-    assert certify_cli.main(TINY + ["--out", str(out)]) == 0
+    assert certify_cli.main(argv + ["--out", str(out)]) == 0
     again = json.loads((out / "results.json").read_text())
     assert again["attacked"] == res["attacked"] and again["meta"]["resumed"]
+    assert again["conservative"] == res["conservative"]
     assert again["meta"]["stage_wall_s"] == res["meta"]["stage_wall_s"]
     # another configuration's folder is refused by name, before any work
-    cli_fails(certify_cli.main, TINY + ["--sigma", "0.3", "--out", str(out)], capsys, "sigma")
+    cli_fails(certify_cli.main, argv + ["--sigma", "0.3", "--out", str(out)], capsys, "sigma")
 
 
 @pytest.mark.parametrize("argv, needle", [

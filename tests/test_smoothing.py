@@ -15,7 +15,7 @@ from helpers import clean_driving_states
 from scipy import stats
 
 import jaxguard
-from jaxguard import attacks, campaign, envs, smoothing, threats
+from jaxguard import attacks, campaign, envs, seeds, smoothing, threats
 
 BETA = 1e-4
 """The certificates' 1 − confidence in the analytic checks: every point must hold."""
@@ -272,3 +272,103 @@ def test_a_rows_votes_do_not_depend_on_its_batch(policy, states):
     c16 = smoothing.certify(policy, states, keys, 1.0, 16, 1500, 1e-3, geo)
     c1 = smoothing.certify(policy, states[3:4], keys[3:4], 1.0, 16, 1500, 1e-3, geo)
     assert c1.action[0] == c16.action[3] and c1.radius[0] == c16.radius[3]
+
+
+# --------------------------------------------------------------------------- the conservative policy
+
+
+@pytest.mark.parametrize("n,beta,sigma,r", [(1024, 1e-3, 0.5, 0.5), (1024, 1e-3, 0.5, 1.09),
+                                            (200, 0.05, 1.0, 0.0), (64, 1e-3, 0.1, 1.0)])
+def test_the_conservative_thresholds_are_the_least_counts_that_pass(n, beta, sigma, r):
+    """k_lane: the least count whose Clopper–Pearson lower bound at 1 − β/4 certifies r
+    (n + 1 where none does); k_speed: the least count whose upper bound reaches Φ(−r/σ);
+    each checked against scipy's beta quantiles directly, on both sides."""
+    k_lane, k_speed = smoothing.conservative_thresholds(n, beta, sigma, r)
+
+    def lower(k):
+        return 0.0 if k == 0 else stats.beta.ppf(beta / 4, k, n - k + 1)
+
+    def lane_ok(k):
+        return k <= n and lower(k) > 0 and sigma * stats.norm.ppf(lower(k)) >= r
+
+    def upper(k):
+        return 1.0 if k == n else stats.beta.ppf(1 - beta / 4, k + 1, n - k)
+
+    assert (k_lane == n + 1 and not lane_ok(n)) or (lane_ok(k_lane) and not lane_ok(k_lane - 1))
+    p = stats.norm.cdf(-r / sigma)
+    assert upper(k_speed) >= p - 1e-12 and (k_speed == 0 or upper(k_speed - 1) < p)
+
+
+def test_the_conservative_action_on_known_counts():
+    """A lane change only at k_lane votes (left before right); else the lane kept with the
+    most cautious command whose votes at rank <= it reach k_speed."""
+    L, I, R, F, S = range(5)
+    counts = np.array([[90, 0, 0, 10, 0],    # left certified
+                       [89, 0, 0, 11, 0],    # left one vote short: 89 not-faster votes -> IDLE
+                       [0, 0, 95, 5, 0],     # right certified
+                       [0, 5, 0, 90, 5],     # 5 SLOWER votes reach k_speed: SLOWER
+                       [0, 4, 0, 92, 4],     # 4 SLOWER short, 8 not-faster: IDLE
+                       [0, 2, 0, 96, 2],     # 4 not-faster short: FASTER
+                       [20, 0, 0, 0, 80]])   # a majority for SLOWER, left not certified
+    got = smoothing.conservative_action(jnp.asarray(counts), 90, 5)
+    np.testing.assert_array_equal(got, [L, I, R, S, I, F, S])
+
+
+def test_the_conservative_policy_inside_r_changes_lanes_and_speeds_only_as_the_clean_one(
+        policy, states):
+    """The shipped policy under ``perception`` (σ = 1 m, m/s), r = 0.5, on 16 real states and the
+    same states pushed by PGD through the smoothing noise (EOT, 32 draws) inside r towards a
+    lane change or FASTER: wherever the conservative policy changes lanes on what it received,
+    more than half of the clean state's votes (8192 draws) are for that change, and its speed
+    command is never above the clean votes' median rank. The attack has teeth: inside r it
+    wins its targets' votes, at 4r it moves the votes' majority of some states."""
+    geo = threats.PERCEPTION.geometry()
+    sigma, r = 1.0, 0.5
+    dec = smoothing.Conservative(sigma, r, n=1024, geometry=geo)
+    k_lane, k_speed = dec.thresholds
+    clean = np.asarray(smoothing.vote_counts(policy, states, jax.random.PRNGKey(11), sigma, 8192,
+                                             geo), np.float64) / 8192
+    rank = smoothing.SPEED_RANK
+    targets = jnp.asarray(np.resize([envs.LANE_LEFT, envs.FASTER, envs.LANE_RIGHT],
+                                    len(states)), jnp.int32)
+    attack = smoothing.eot_attack(attacks.PGDConfig(steps=20, step_size=0.1, relative_step=True),
+                                  sigma, 32, geo)
+    keys = jax.random.split(jax.random.PRNGKey(12), len(states))
+    hits, moved = {}, 0
+    for eps in (0.0, r, 4 * r):
+        x = campaign.attack_rows(policy, attack, states, targets, jnp.full(len(states), eps), keys)
+        assert np.all(np.asarray(threats.size(geo, x - states)) <= eps * (1 + 1e-5) + 1e-4)
+        c = np.asarray(smoothing.vote_counts(policy, x, jax.random.PRNGKey(13), sigma, 1024, geo))
+        hits[eps] = int(np.take_along_axis(c, np.asarray(targets)[:, None], 1).sum())
+        if eps == 4 * r:  # outside the certificate: only the attack's strength is checked
+            moved = int(np.sum(c.argmax(axis=1) != clean.argmax(axis=1)))
+            continue
+        action = np.asarray(smoothing.conservative_action(jnp.asarray(c), k_lane, k_speed))
+        for i, a in enumerate(action):
+            if a in (envs.LANE_LEFT, envs.LANE_RIGHT):
+                assert clean[i, a] > 0.5 - 0.02, (i, a, clean[i])
+            else:  # P_clean(rank <= rank(a) - 1) < 1/2: the command is at most the median
+                assert clean[i][rank <= rank[a] - 1].sum() < 0.5 + 0.02, (i, a, clean[i])
+    assert hits[r] > hits[0.0] and moved > 0, (hits, moved)
+
+
+def test_the_conservative_policy_at_r_zero_and_no_noise_is_the_base_policy(policy):
+    """σ → 0 and r = 0: every vote is the base policy's, so the conservative policy drives
+    exactly its drives (crashes, lengths, speeds), recording a certified lane change where the
+    base policy changes lanes and no cautious step; a bad r is refused by name."""
+    first = seeds.stream_start("evaluation", 0)
+    geo = threats.PERCEPTION.geometry()
+    (base,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, seed=first,
+                                      keep_actions=True)
+    dec = smoothing.Conservative(1e-7, 0.0, n=64, geometry=geo)
+    (cons,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, seed=first,
+                                      decision=dec)
+    for key in ("crashed", "length", "mean_speed"):
+        np.testing.assert_array_equal(base[key], cons[key], err_msg=key)
+    lanes = np.isin(base["action_seq"], (envs.LANE_LEFT, envs.LANE_RIGHT))
+    live = base["action_seq"] >= 0
+    np.testing.assert_array_equal(cons["lane_certified_seq"][live] == 1, lanes[live])
+    assert np.all(cons["cautious_seq"][live] == 0)
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(ValueError, match=r"^r must be a finite number >= 0"):
+            smoothing.Conservative(0.5, bad)

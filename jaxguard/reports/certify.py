@@ -71,4 +71,32 @@ def markdown(res: dict) -> str:
          "received is the one on the clean observation, up to β per step; so under any "
          "attacker inside r the guarded crash rate should not rise above the clean guarded "
          "one by more than its interval and β per step allow, only the stops."), ""]
+    if res.get("conservative"):
+        lines += conservative_markdown(res["conservative"], u)
     return "\n".join(lines)
+
+
+def conservative_markdown(parts: list, u: str) -> list[str]:
+    """The section of the conservative policy (:class:`jaxguard.smoothing.Conservative`)."""
+    lines = ["## The conservative policy (certified lane changes, a bound on the speed)", "",
+             ("At each r it changes lanes only where that change is certified at r (at least "
+              "k_lane of the n votes) and otherwise keeps its lane at the most cautious speed "
+              "command whose votes at that rank or below reach k_speed; it never pulls over. "
+              "Under any attacker inside r it changes lanes only as the clean smoothed policy "
+              "would and commands no more speed than its median, up to β per step. "
+              "'cautious' is the share of steps whose command differs from the votes' "
+              "majority."), ""]
+    rows = []
+    for part in parts:
+        c, d = part["clean"], part["decision"]
+        rows.append([f"{part['r']:g}", f"{d['k_lane']}, {d['k_speed']}", "clean", "–",
+                     _rc(c["crash"]), f"{c['mean_speed']:.2f}", tables.pct(c["cautious_share"]),
+                     tables.pct(c["lane_share"]), "–"])
+        rows += [[f"{part['r']:g}", "", a["attacker"], a["attack"], _rc(a["crash"]),
+                  f"{a['mean_speed']:.2f}", tables.pct(a["cautious_share"]),
+                  tables.pct(a["lane_share"]), f"{100 * a['crash_rise']:+.1f}"]
+                 for a in part["attacked"]]
+    lines += tables.markdown([f"r = ε ({u})", "k_lane, k_speed", "attacker", "attack",
+                              "crash %", "mean speed (m/s)", "cautious steps %",
+                              "lane changes % of steps", "crash rise (pt)"], rows)
+    return lines + [""]

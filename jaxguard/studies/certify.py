@@ -26,6 +26,15 @@ step; a rise beyond that is a hole to explain). The attackers:
 * ``abstain``: the same, aimed at the certificate: it lowers the clean action's soft vote to
   force stops.
 
+With ``conservative`` the study also drives :class:`jaxguard.smoothing.Conservative`, a
+certificate of what matters that never pulls over: at each r = ε the car changes lanes only
+where that change is certified at r and otherwise keeps its lane at the most cautious speed
+command the votes' bound allows, so that under any attacker inside r it changes lanes only as
+the clean smoothed policy would and commands no more speed than its median (up to β per step).
+Its clean drives and every attacker are run at each ε (the decision depends on r); reported
+are the crash rate and speed, how often it was more cautious than the votes' majority, and the
+rise of the crashes above its own clean rate.
+
 Seeds: the drives are the evaluation stream's (held out from the policy's training and
 selection seeds, checked); every noise draw comes from the row's step key.
 """
@@ -85,6 +94,9 @@ class CertifyConfig:
     """PGD steps of every attacker"""
     eot_draws: int = 32
     """noise draws of the EOT attackers' expectation"""
+    conservative: bool = False
+    """also drive the conservative certified policy (certified lane changes, a bound on the
+    speed, no stops; jaxguard.smoothing.Conservative) at each eps, against every attacker"""
     episodes: int = 1000
     """clean drives (the base policy's and the smoothed policy's)"""
     attack_episodes: int = 1000
@@ -138,6 +150,8 @@ def validate(cfg: CertifyConfig) -> CertifyConfig:
             raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
     if not (isinstance(cfg.beta, float) and 0 < cfg.beta < 1):
         raise ConfigError("beta", f" must lie in (0, 1), got {cfg.beta!r}")
+    if not isinstance(cfg.conservative, bool):
+        raise ConfigError("conservative", f" must be True or False, got {cfg.conservative!r}")
     for name in ("radii", "eps"):
         v = getattr(cfg, name)
         if not v or any(not math.isfinite(x) or x <= 0 for x in v):
@@ -268,6 +282,8 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
                 "mean_delta": float(np.mean(rec["mean_delta"])),
                 "target_frac": float(np.nanmean(rec["target_frac"])),
                 "radii": radius_summary(R, [c.eps])})
+    conservative = ([_conservative(cfg, policy, geometry, r, conds, stage, common)
+                     for r in cfg.eps] if cfg.conservative else None)
     threat = cfg.threat_model
     res = {
         "meta": {"config": cfg.identity(), "policy_sha256": policy_sha256,
@@ -281,8 +297,47 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
         "largest_r_at_5pct_stops": _largest_r(curve, 0.05),
         "attacked": attacked,
     }
+    if conservative is not None:
+        res["conservative"] = conservative
     report.write_outputs(res, out)
     return res
+
+
+def _steps_share(rec: dict, name: str) -> float:
+    """The share of a run's live steps on which a per-step extra (0/1) is 1."""
+    v = np.asarray(rec[f"{name}_seq"], np.float64)
+    return float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+
+
+def _conservative(cfg: CertifyConfig, policy, geometry, r: float, conds, stage, common) -> dict:
+    """The conservative policy at radius ``r``: its clean drives and each attacker's drives at
+    ε = r (stages ``conservative_<r>`` and ``conservative_<attacker>_<r>``)."""
+    dec = smoothing.Conservative(cfg.sigma, r, cfg.n, cfg.beta, geometry)
+    clean = [campaign.Condition("none", 0.0)]
+    (rec,) = stage(f"conservative_{r:g}", f"the conservative policy at r {r:g}, "
+                   f"{cfg.episodes} clean drives",
+                   lambda: campaign.run_conditions(policy, clean, cfg.episodes, decision=dec,
+                                                   **common))
+    ref = drive_summary(rec)
+    at_r = [c for c in conds if c.eps == r]
+    rows = []
+    for name in cfg.attackers:
+        recs = stage(f"conservative_{name}_{r:g}", f"attacker {name} against the conservative "
+                     f"policy at r {r:g}: {len(at_r)} condition(s) x {cfg.attack_episodes} "
+                     f"drives", lambda name=name: campaign.run_conditions(
+                         policy, at_r, cfg.attack_episodes, decision=dec,
+                         attack=attacker(name, cfg, geometry), **common))
+        for c, a in zip(at_r, recs):
+            rows.append({"attacker": name, "attack": c.attack, "eps": c.eps, **drive_summary(a),
+                         "crash_rise": float(np.mean(a["crashed"])) - ref["crash"]["rate"],
+                         "cautious_share": _steps_share(a, "cautious"),
+                         "lane_share": _steps_share(a, "lane_certified"),
+                         "target_frac": float(np.nanmean(a["target_frac"])),
+                         "mean_delta": float(np.mean(a["mean_delta"]))})
+    return {"r": r, "decision": dec.as_dict(),
+            "clean": {**ref, "cautious_share": _steps_share(rec, "cautious"),
+                      "lane_share": _steps_share(rec, "lane_certified")},
+            "attacked": rows}
 
 
 def _largest_r(curve, stop: float):
