@@ -411,7 +411,7 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     (the guard at r = ε) beside the clean guarded rates."""
     units = res["meta"].get("units", "")
     cons = res.get("conservative")
-    fig = Figure(figsize=(17 if cons else 11.5, 3.8))
+    fig = Figure(figsize=(17 if cons else 11.5, 4.6))
     axes = fig.subplots(1, 3 if cons else 2,
                         gridspec_kw={"width_ratios": [1, 1.4, 1.2] if cons else [1, 1.4]})
     a, b = axes[:2]
@@ -442,7 +442,7 @@ def certify(res: dict, path: files.PathLike) -> Figure:
            label="clean guarded crash at r = ε")
     b.plot(pos, [x["crash"]["rate"] for x in rows], "x", color="tab:purple",
            label="crash without the guard")
-    b.set_xticks(pos, labels, fontsize=7)
+    b.set_xticks(pos, [s.replace("\n", " ") for s in labels], fontsize=6, rotation=60, ha="right")
     b.set(ylim=(-0.02, 1.02), title="under attack (the guard at r = ε)")
     b.grid(alpha=0.3, axis="y")
     _legend([b], fontsize=7)
@@ -459,7 +459,8 @@ def certify(res: dict, path: files.PathLike) -> Figure:
                    yerr=np.abs(np.array([x["crash"]["ci95"] for *_, x in rows]).T
                                - [x["crash"]["rate"] for *_, x in rows]),
                    fmt="none", ecolor="k", lw=0.8)
-        c.set_xticks(pos, [f"{who}\n{att} {r:g}".strip() for r, who, att, _ in rows], fontsize=6)
+        c.set_xticks(pos, [f"{who} {att} {r:g}".replace("  ", " ") for r, who, att, _ in rows],
+                     fontsize=6, rotation=60, ha="right")
         c.set(ylim=(-0.02, 1.02), ylabel="crash rate",
               title="the conservative policy (no stops)")
         c.grid(alpha=0.3, axis="y")
