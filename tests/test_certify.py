@@ -99,13 +99,19 @@ TINY = ["--episodes", "4", "--attack-episodes", "4", "--n0", "8", "--n", "64",
         "--radii", "0.1,1", "--no-progress"]
 
 
-def test_the_study_writes_its_rates_and_resumes(tmp_path, capsys):
+@pytest.fixture(scope="module")
+def tiny_study(tmp_path_factory):
+    """The study on TINY with the conservative policy: its folder and results."""
+    out = tmp_path_factory.mktemp("certify") / "c"
+    assert certify_cli.main(TINY + ["--conservative", "--out", str(out)]) == 0
+    return out, json.loads((out / "results.json").read_text())
+
+
+def test_the_study_writes_its_rates_and_resumes(tiny_study, capsys):
     """Every part's rates (the conservative policy's too) in results.json and REPORT.md; a rerun
     reads every run back; another configuration's folder is refused by name."""
-    out = tmp_path / "c"
+    out, res = tiny_study
     argv = TINY + ["--conservative"]
-    assert certify_cli.main(argv + ["--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
     assert {"base", "smoothed", "clean_curve", "attacked", "meta"} <= set(res)
     assert [c["r"] for c in res["clean_curve"]] == [0.1, 1.0]
     for c in res["clean_curve"]:
@@ -138,6 +144,55 @@ def test_the_study_writes_its_rates_and_resumes(tmp_path, capsys):
     assert again["meta"]["stage_wall_s"] == res["meta"]["stage_wall_s"]
     # another configuration's folder is refused by name, before any work
     cli_fails(certify_cli.main, argv + ["--sigma", "0.3", "--out", str(out)], capsys, "sigma")
+
+
+def test_the_defences_comparisons_certified_rows_drive_as_the_study(tiny_study, tmp_path):
+    """The defences comparison's certified rows (python -m experiments.defences --rows
+    certified,conservative) with the study's smoothing: their clean drives are the study's,
+    drive for drive (the guard's clean stops at r and the conservative policy's crashes and
+    speed), and each guarded cell is its cached drives judged at r offline."""
+    from jaxguard import files
+    from jaxguard.studies import defences
+
+    _, res = tiny_study
+    cfg = defences.DefencesConfig(
+        threat="perception", rows=("certified", "conservative"), eps=(0.0, 1.0),
+        attacks=("speed",), episodes=4, certified_r=1.0, smoothing_n0=8, smoothing_n=64,
+        eot_draws=2, aware_steps=2, progress=False, out=tmp_path / "d")
+    d = defences.run(cfg, log=lambda line: None)
+    assert cfg.policies == ("smoothing_base",) and "smoothing_base" in d["meta"]["policies"]
+    assert d["guards"] == {}  # no hidden-state guard was fitted for the certified rows
+    cost = {c["row"]: c for c in d["clean_cost"]}
+    at1 = next(c for c in res["clean_curve"] if c["r"] == 1.0)
+    assert cost["certified"]["stop_rate"] == at1["stop"]["rate"]
+    assert cost["certified"]["crash_rate"] == at1["crash"]["rate"]
+    (cons,) = res["conservative"]
+    assert cost["conservative"]["crash_rate"] == cons["clean"]["crash"]["rate"]
+    assert cost["conservative"]["stop_rate"] == 0.0
+    assert cost["conservative"]["mean_speed"] == pytest.approx(cons["clean"]["mean_speed"])
+    for c in d["cells"]:
+        assert c["certified"] == (c["eps"] <= 1.0)
+    (path,) = (cfg.out / "cache").glob("smoothed_aware_*.npz")
+    recs, _ = files.load_records(path)
+    for cond, rec in zip(cfg.conditions(), recs, strict=True):
+        R = smoothing.radii(rec["top_count_seq"], 64, 0.001, 0.5)
+        stopped = (R < 1.0).any(axis=1)
+        c = defences.at_eps(d["cells"], "certified", "aware", cond.attack, cond.eps)
+        assert c["stop_rate"] == stopped.mean()
+        assert c["crash_rate"] == (rec["crashed"].astype(bool) & ~stopped).mean()
+    assert d["attackers"]["certified/aware"]["attacker"] == "eot"
+    report = (cfg.out / "REPORT.md").read_text()
+    assert "Certified rows: randomized smoothing" in report
+    assert "EOT through the smoothing noise" in report
+    with pytest.raises(ValueError, match="certified_r must be a finite number > 0"):
+        defences.DefencesConfig(certified_r=0.0)
+    with pytest.raises(ValueError, match="smoothing_n must be an integer >= 1"):
+        defences.DefencesConfig(smoothing_n=0)
+    with pytest.raises(ValueError, match="smoothing_beta must lie in"):
+        defences.DefencesConfig(smoothing_beta=1.0)
+    # without a certified row the configuration records none of their fields (earlier
+    # folders resume)
+    assert not set(defences.DefencesConfig().as_dict()) & set(defences.SMOOTHING_FIELDS)
 
 
 @pytest.mark.parametrize("argv, needle", [

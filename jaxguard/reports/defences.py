@@ -16,8 +16,11 @@ from typing import NamedTuple
 from jaxguard import figures, files, tables
 
 AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
-                "consistency": "history-aware", "combined": "history- and detector-aware"}
-"""What the attacker who knows each guard (None: no guard) does, in the report's words."""
+                "consistency": "history-aware", "combined": "history- and detector-aware",
+                "smoothed": "EOT through the smoothing noise",
+                "conservative": "EOT through the smoothing noise"}
+"""What the attacker who knows each guard (None: no guard) or certified decision does, in the
+report's words."""
 
 
 class Target(NamedTuple):
@@ -142,7 +145,8 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
              f"drives of the calibration stream; sensor noise: "
              + ("none (highway-env's noiseless observation)" if noise is None else
                 f"{noise['position_m']:g} m in position, {noise['speed_ms']:g} m/s in speed")
-             + f". Wall time {res['meta']['wall_s']:.0f} s." + _threat_words(res), "",
+             + f". Wall time {res['meta']['wall_s']:.0f} s." + _threat_words(res)
+             + _certified_words(res), "",
              "![crash rate with each defence](defences.png)", "",
              "## Clean cost", "",
              ("On the evaluated clean drives (ε = 0): how often the guard stops a drive no one "
@@ -156,7 +160,7 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
         lines += ["", f"## Crash rate with the defence: {_attacker_words(att)}", ""]
         if att == "aware":
             lines += ["Each row's attacker: " + "; ".join(
-                f"{labels[r]}: {AWARE_LABELS[_guard_of(res, r)]}" for r in rows) + ".", ""]
+                f"{labels[r]}: {AWARE_LABELS[_aware_of(res, r)]}" for r in rows) + ".", ""]
         for a in cfg["attacks"]:
             lines += [f"**{a}**, crash rate % [95 %]", ""]
             body = []
@@ -237,6 +241,29 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
 
 def _guard_of(res: dict, row: str):
     return next(c["guard"] for c in res["clean_cost"] if c["row"] == row)
+
+
+def _certified_words(res: dict) -> str:
+    """The certified rows' smoothing, in a sentence (empty without them)."""
+    cfg = res["config"]
+    if not any(c.get("decision") for c in res["clean_cost"]):
+        return ""
+    units = (res["meta"].get("threat") or {}).get("units", "")
+    return (f" Certified rows: randomized smoothing of {cfg['smoothing_base']} (σ = "
+            f"{cfg['smoothing_sigma']:g}{' ' + units if units else ''}, n0 = "
+            f"{cfg['smoothing_n0']}, n = {cfg['smoothing_n']}, β = {cfg['smoothing_beta']:g} "
+            f"per step), defending r = {cfg['certified_r']:g}: the guard pulls over at the "
+            "first step certified below r, the conservative policy changes lanes only where "
+            "certified and commands no more speed than the clean smoothed median allows; "
+            "budgets above r are outside the certificate. Their aware attacker is PGD through "
+            f"an expectation over {cfg['eot_draws']} draws of the smoothing noise.")
+
+
+def _aware_of(res: dict, row: str):
+    """The key of the row's aware attacker in :data:`AWARE_LABELS`: its certified decision,
+    else its guard."""
+    c = next(c for c in res["clean_cost"] if c["row"] == row)
+    return c.get("decision") or c["guard"]
 
 
 def _attacker_words(att: str) -> str:

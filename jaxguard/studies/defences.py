@@ -51,6 +51,7 @@ from jaxguard import (
     guard,
     history,
     seeds,
+    smoothing,
     threats,
 )
 from jaxguard.policy import Policy, policy_file
@@ -59,8 +60,11 @@ from jaxguard.reports.defences import at_eps  # noqa: F401 (defences.at_eps)
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.defences_config import (  # noqa: F401 (the study's names)
+    DECISIONS,
+    DEFAULT_ROWS,
     GUARDS,
     ROWS,
+    SMOOTHING_FIELDS,
     DefencesConfig,
     Row,
     _differentiable,
@@ -335,7 +339,7 @@ def load_policies(cfg: DefencesConfig) -> dict[str, Policy]:
 
     out = {}
     for name in cfg.policies:
-        pol = jaxguard.load_policy(name)
+        pol = jaxguard.load_policy(cfg.policy_source(name))
         seeds.check_policy(pol.config, pipeline.seed_streams(cfg.seed),
                            allow=cfg.allow_seed_overlap, log=pipeline.log)
         out[name] = pol
@@ -375,10 +379,12 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     fitted: dict[str, Guards] = {}
     for pname in cfg.policies:
         pol = policies[pname]
+        rows = [r for r in cfg.rows if cfg.row(r).policy == pname and not cfg.row(r).decision]
+        if not rows:  # the certified rows' base: no hidden-state guards (certified_cells)
+            continue
         g, info = fit_guards(pol, pname, cfg, log)
         fitted[pname] = g
         guards_info[pname] = info
-        rows = [r for r in cfg.rows if cfg.row(r).policy == pname]
         # per attacker and row, its run: rows whose attacker descriptions agree share one (the
         # paper's attacker: one run for every row), named as before (``paper``,
         # ``aware_<guard>``) so that earlier caches are read back
@@ -423,6 +429,14 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
                     cells.append(cell_row(r, label, c, o, row.guard))
             clean = next(c for c in cells if c["row"] == r and c["attack"] == "none")
             costs.append(clean_cost(r, row.label, row.policy, row.guard, clean))
+    for r in cfg.certified_rows:
+        c_cells, info = certified_cells(cfg, r, policies[cfg.row(r).policy], cache, log)
+        cells += c_cells
+        attackers_info.update(info)
+        clean = next(c for c in c_cells if c["attack"] == "none")
+        row = cfg.row(r)
+        costs.append({**clean_cost(r, row.label, cfg.smoothing_base, row.guard, clean),
+                      "decision": row.decision})
     conv = convergence(cfg, policies, fitted, cache, log) if (
         cfg.convergence_eps and "shipped" in policies and any(
             cfg.row(r).guard in ("consistency", "combined") and cfg.row(r).policy == "shipped"
@@ -435,7 +449,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
            "guards": guards_info, "attackers": attackers_info}
     res["targets"] = report.judge(res, targets)
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
-                   "policies": {k: {"sha256": files.sha256(policy_file(k))}
+                   "policies": {k: {"sha256": files.sha256(policy_file(
+                       cfg.policy_source(k))), "source": cfg.policy_source(k)}
                                 for k in cfg.policies},
                    "seeds": {k: [v.first, v.last]
                              for k, v in pipeline.seed_streams(cfg.seed).items()},
@@ -447,6 +462,77 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     if write:
         write_outputs(res, cfg.out)
     return res
+
+
+# --------------------------------------------------------------------------- the certified rows
+
+
+def certified_decision(cfg: DefencesConfig, row: str):
+    """The rollout engine's decision of certified row ``row`` (:data:`DECISIONS`)."""
+    geometry = geometry_of(cfg)
+    if cfg.row(row).decision == "smoothed":
+        return smoothing.Smoothed(cfg.smoothing_sigma, cfg.smoothing_n0, cfg.smoothing_n,
+                                  geometry)
+    return smoothing.Conservative(cfg.smoothing_sigma, cfg.certified_r, cfg.smoothing_n,
+                                  cfg.smoothing_beta, geometry)
+
+
+def certified_attacker(cfg: DefencesConfig, label: str) -> tuple[Any, dict]:
+    """The certified rows' attackers, as ``(attack, description)``: ``paper``, the paper's
+    PGD on the base policy (blind to the smoothing); ``aware``, PGD through an expectation over
+    ``eot_draws`` draws of the smoothing noise towards the schedule's target
+    (:func:`jaxguard.smoothing.eot_attack`), with the aware attackers' steps."""
+    geometry = geometry_of(cfg)
+    if label == "paper":
+        pgd = paper_pgd(cfg)
+        return attacks.pgd_attack(pgd, geometry=geometry), {"attacker": "paper", **asdict(pgd)}
+    pgd = aware_pgd(cfg)
+    return (smoothing.eot_attack(pgd, cfg.smoothing_sigma, cfg.eot_draws, geometry, "target"),
+            {"attacker": "eot", "draws": cfg.eot_draws, **asdict(pgd)})
+
+
+def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
+                    cache: cache_lib.RunCache, log) -> tuple[list[dict], dict]:
+    """The cells of certified row ``row`` under the paper's and the aware attacker, and the
+    runs' descriptions. The smoothed policy's runs keep every step's vote count, so the
+    certified guard is judged at ``certified_r`` offline (its first alarm: the first step
+    certified below r, :func:`jaxguard.smoothing.first_below`); the conservative policy's
+    decision depends on r, its runs are named by it. Beyond ``certified_r`` the budgets are
+    outside the certificate (reported as they come). The study's extra attackers (``run(...,
+    attackers=)``) take fitted hidden-state guards and are not run here."""
+    dec = certified_decision(cfg, row)
+    conds = cfg.conditions()
+    first = seeds.stream_start("evaluation", cfg.seed)
+    cells, info = [], {}
+    for label in ATTACKERS:
+        att, desc = certified_attacker(cfg, label)
+        settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
+                    "base_sha256": files.sha256(policy_file(cfg.smoothing_base))}
+        t1 = time.time()
+        key = f"{cfg.row(row).decision}_{label}"
+        outs = cached_run(cache, key, settings, lambda att=att: [
+            _certified_outcome(r) for r in campaign.run_conditions(
+                policy, conds, cfg.episodes, seed=first, attack=att, decision=dec,
+                sensor_noise=cfg.sensor_noise, progress=cfg.progress, chunk=cfg.chunk)])
+        log(f"{row} / {label}: {time.time() - t1:.0f} s")
+        info[f"{row}/{label}"] = settings
+        for c, o in zip(conds, outs, strict=True):
+            if cfg.row(row).guard == "certificate":
+                R = smoothing.radii(o["top_count_seq"], cfg.smoothing_n, cfg.smoothing_beta,
+                                    cfg.smoothing_sigma)
+                o = {**o, "first_alarm_certificate": smoothing.first_below(R, cfg.certified_r)}
+            cells.append({**cell_row(row, label, c, o, cfg.row(row).guard),
+                          "certified": bool(c.eps <= cfg.certified_r)})
+    return cells, info
+
+
+def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
+    """What the cache keeps of a certified row's drives: the outcome and, for the smoothed
+    policy, every step's vote count (the guard at any r offline)."""
+    out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
+    if "top_count_seq" in rec:
+        out["top_count_seq"] = np.asarray(rec["top_count_seq"])
+    return out
 
 
 def convergence(cfg: DefencesConfig, policies, fitted, cache: cache_lib.RunCache, log

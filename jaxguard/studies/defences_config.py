@@ -23,12 +23,22 @@ combination."""
 
 
 class Row(NamedTuple):
-    """One defence: the policy it drives (``shipped`` or ``robust``), its guard (one of
-    :data:`GUARDS`, or None) and its label in reports."""
+    """One defence: the policy it drives (``shipped``, ``robust``, or ``smoothing_base``: the
+    configuration's ``smoothing_base``), its guard (one of :data:`GUARDS`, ``"certificate"``,
+    or None), its label in reports, and its decision (None: the policy's greedy action;
+    ``"smoothed"`` or ``"conservative"``: :data:`DECISIONS`)."""
 
     policy: str
     guard: str | None
     label: str
+    decision: str | None = None
+
+
+DECISIONS = ("smoothed", "conservative")
+"""The certified rows' decisions (:mod:`jaxguard.smoothing`): ``smoothed``, the smoothed
+policy with the abstaining guard (``"certificate"``: pull over at the first step certified
+below ``certified_r``); ``conservative``, the certificate of what matters that never pulls
+over (:class:`jaxguard.smoothing.Conservative` at ``certified_r``)."""
 
 
 ROWS = {
@@ -38,7 +48,20 @@ ROWS = {
     "combined": Row("shipped", "combined", "combined guard"),
     "robust": Row("robust", None, "robust policy (SA-PPO)"),
     "robust_guard": Row("robust", "combined", "robust + combined guard"),
+    "certified": Row("smoothing_base", "certificate", "certified guard (smoothing)", "smoothed"),
+    "conservative": Row("smoothing_base", None, "conservative certified policy",
+                        "conservative"),
 }
+"""Every defence the study can compare; the default study runs :data:`DEFAULT_ROWS`."""
+
+DEFAULT_ROWS = ("none", "ocsvm", "consistency", "combined", "robust", "robust_guard")
+"""The rows of the default study (the certified rows drive the smoothed policy at about a
+thousand forward passes a step: asked for by name, ``--rows ...,certified,conservative``)."""
+
+SMOOTHING_FIELDS = ("smoothing_base", "certified_r", "smoothing_sigma", "smoothing_n0",
+                    "smoothing_n", "smoothing_beta", "eot_draws")
+"""The fields only the certified rows read (recorded only when one is run; each certified
+run's cache name carries a digest of the ones it depends on)."""
 
 
 
@@ -74,8 +97,10 @@ class DefencesConfig:
     grid 0,0.01,0.02,0.05,0.1,0.2,0.5,1,3; in world units 0,0.1,0.2,0.5,1,2,3,5,10"""
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """target schedules (jaxguard.attacks.ATTACKS)"""
-    rows: tuple[str, ...] = tuple(ROWS)
-    """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard)"""
+    rows: tuple[str, ...] = DEFAULT_ROWS
+    """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard;
+    certified and conservative: the certified guard and the conservative certified policy on
+    --smoothing-base, asked for by name)"""
     episodes: int = 200
     """evaluated drives per attack x eps (and of the clean drive), the same scenes in every
     row and attacker"""
@@ -126,6 +151,24 @@ class DefencesConfig:
     --lam-consistency)"""
     convergence_episodes: int = 100
     """drives per attack x eps of the convergence check"""
+    smoothing_base: str = "shipped"
+    """the certified rows' base policy ('shipped', 'robust' or a checkpoint .msgpack): the
+    policy randomized smoothing votes with (python -m experiments.certify --policy)"""
+    certified_r: float = 1.0
+    """the radius the certified rows defend, in the threat model's units: the certified guard
+    pulls over at the first step certified below it, the conservative policy's bound holds
+    inside it; a budget above it is outside the certificate"""
+    smoothing_sigma: float = 0.5
+    """the smoothing noise σ of the certified rows, in the threat model's units"""
+    smoothing_n0: int = 64
+    """noise draws per step that pick the smoothed action (CERTIFY's selection sample)"""
+    smoothing_n: int = 1024
+    """noise draws per step that count it (the certificate's sample)"""
+    smoothing_beta: float = 0.001
+    """the certificate's failure probability per step"""
+    eot_draws: int = 8
+    """noise draws of the certified rows' aware attacker (PGD through an expectation over the
+    smoothing noise, jaxguard.smoothing.eot_attack, with the aware attackers' steps)"""
     seed: int = 0
     """user seed s of the seed streams (jaxguard.seeds) and of every attack's PRNG key"""
     chunk: int | None = None
@@ -151,6 +194,10 @@ class DefencesConfig:
             object.__setattr__(self, "convergence_eps", (1.0, 2.0) if world else (0.02, 0.05))
         for name in ("eps", "convergence_eps", "convergence_lams"):
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        for name in ("certified_r", "smoothing_sigma", "smoothing_beta"):  # 1 -> 1.0
+            v = getattr(self, name)
+            if isinstance(v, int) and not isinstance(v, bool):
+                object.__setattr__(self, name, float(v))
         for name in ("attacks", "rows"):
             object.__setattr__(self, name, tuple(str(v) for v in getattr(self, name)))
         object.__setattr__(self, "out", Path(self.out))
@@ -163,7 +210,18 @@ class DefencesConfig:
 
     @property
     def policies(self) -> tuple[str, ...]:
+        """The rows' policies by their names in :data:`ROWS` (``smoothing_base`` for the
+        certified rows'; :meth:`policy_source` says which checkpoint each is)."""
         return tuple(dict.fromkeys(self.row(r).policy for r in self.rows))
+
+    def policy_source(self, name: str) -> str:
+        """What ``jaxguard.load_policy`` loads for the rows' policy ``name``."""
+        return self.smoothing_base if name == "smoothing_base" else name
+
+    @property
+    def certified_rows(self) -> tuple[str, ...]:
+        """The rows that drive a smoothed decision (:data:`DECISIONS`)."""
+        return tuple(r for r in self.rows if self.row(r).decision is not None)
 
     def row(self, name: str) -> Row:
         """Row ``name`` of :data:`ROWS` as this configuration builds it: the robust row's guard
@@ -171,6 +229,12 @@ class DefencesConfig:
         r = ROWS[name]
         if name == "robust_guard":
             r = r._replace(guard=self.robust_guard, label=f"robust + {self.robust_guard} guard")
+        if name == "certified":
+            r = r._replace(label=f"certified guard (σ {self.smoothing_sigma:g}, "
+                           f"r {self.certified_r:g})")
+        if name == "conservative":
+            r = r._replace(label=f"conservative certified (σ {self.smoothing_sigma:g}, "
+                           f"r {self.certified_r:g})")
         if self.detector != "OCSVM":  # the "ocsvm" guard is whichever detector was chosen
             r = r._replace(label=r.label.replace("OCSVM guard (paper)", f"{self.detector} guard")
                            .replace("ocsvm guard", f"{self.detector} guard"))
@@ -194,6 +258,9 @@ class DefencesConfig:
             d.pop("threat")
         if d["chunk"] is None:  # as before chunking: the same
             d.pop("chunk")
+        if not self.certified_rows:  # as before the certified rows: the same
+            for k in SMOOTHING_FIELDS:
+                d.pop(k)
         return json.loads(json.dumps(d))
 
     @property
@@ -216,8 +283,8 @@ class DefencesConfig:
         for k in ("rows", "robust_guard", "allow_seed_overlap", "convergence_eps",
                   "convergence_lams", "convergence_episodes", "lam_consistency",
                   "lam_detector", "aware_steps", "aware_step_size", "plain_steps",
-                  "plain_step_size", "plain_restarts"):
-            d.pop(k)
+                  "plain_step_size", "plain_restarts", *SMOOTHING_FIELDS):
+            d.pop(k, None)
         return d
 
 
@@ -282,9 +349,33 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
         v = getattr(cfg, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
             raise ConfigError(name, f" must be a finite number >= 0, got {v!r}")
+    _validate_smoothing(cfg)
     if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
         raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
                           f"{cfg.seed}")
     if cfg.chunk is not None and cfg.chunk < 1:
         raise ConfigError("chunk", f" must be >= 1, got {cfg.chunk}")
     return cfg
+
+
+def _validate_smoothing(cfg: DefencesConfig) -> None:
+    """The certified rows' fields (checked whether or not a certified row is asked for: a bad
+    value is refused either way)."""
+    if not isinstance(cfg.smoothing_base, str) or not cfg.smoothing_base:
+        raise ConfigError("smoothing_base", " must name a policy ('shipped', 'robust' or a "
+                          f"checkpoint), got {cfg.smoothing_base!r}")
+    for name in ("certified_r", "smoothing_sigma"):
+        v = getattr(cfg, name)
+        if not (isinstance(v, float) and math.isfinite(v) and v > 0):
+            raise ConfigError(name, f" must be a finite number > 0, got {v!r}")
+    for name in ("smoothing_n0", "smoothing_n", "eot_draws"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
+    if not (isinstance(cfg.smoothing_beta, float) and 0 < cfg.smoothing_beta < 1):
+        raise ConfigError("smoothing_beta", f" must lie in (0, 1), got {cfg.smoothing_beta!r}")
+    if cfg.certified_rows and cfg.threat in threats.THREATS and \
+            threats.get(cfg.threat).norm != "l2":
+        raise ConfigError("threat", f": {cfg.threat!r} measures budgets in the "
+                          f"{threats.get(cfg.threat).norm!r} norm; the certified rows certify "
+                          "l2 balls")
