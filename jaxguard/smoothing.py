@@ -578,3 +578,55 @@ def eot_attack(cfg, sigma: float, draws: int, geometry: threats.Geometry | None 
                            bounds=cfg.bounds, noise=noise, geometry=geometry)
 
     return attack
+
+
+JUDGE_DRAWS = 64
+"""Noise draws of :func:`eot_judge`'s soft vote."""
+
+
+@functools.lru_cache(maxsize=32)
+def eot_judge(sigma: float, geometry: threats.Geometry | None = None, aim: str = "target",
+              draws: int = JUDGE_DRAWS) -> attacks.Judge:
+    """A :data:`jaxguard.attacks.Judge` of attempts on the smoothed policy, for restarts of
+    :func:`eot_attack` (:class:`jaxguard.attacks.BestOf`): the soft vote over ``draws`` noise
+    draws (one draw set from a fixed key, the same for every row and call, so that a row's
+    pick does not depend on what shares its batch, and independent of the attacks' own draws).
+    ``aim="target"``: won where the target's soft vote exceeds 1/2, rank its negative;
+    ``"abstain"``: won where no action's soft vote reaches 1/2, rank the largest."""
+    _positive(sigma, "sigma")
+    _count(draws, "draws")
+    if aim not in ("target", "abstain"):
+        raise ValueError(f"aim must be 'target' or 'abstain', got {aim!r}")
+    geometry = check_geometry(geometry)
+
+    def judge(model, x, target):
+        key = jax.random.PRNGKey(7)  # fixed: the same draws for every attempt and row
+        shaping = _shaping(geometry, x.shape[1:])
+        eta = jax.vmap(lambda xr: _noise(key, xr, sigma, draws, shaping))(x)
+        soft = _mean_softmax(model, x, eta)
+        if aim == "target":
+            p = jnp.take_along_axis(soft, target[:, None], -1)[:, 0]
+            return p > 0.5, -p
+        top = jnp.max(soft, axis=-1)
+        return top < 0.5, top
+
+    return judge
+
+
+def eot_restarts(cfg, sigma: float, draws: int, geometry: threats.Geometry | None = None,
+                 aim: str = "target", restarts: int = 1):
+    """``restarts`` runs of :func:`eot_attack` (the first on the rows' own keys, the others on
+    :func:`jaxguard.attacks.attempt_keys`: their own random starts and noise draws), per row
+    the best by :func:`eot_judge`; one restart is :func:`eot_attack` itself."""
+    if isinstance(restarts, bool) or not isinstance(restarts, int) or restarts < 1:
+        raise ValueError(f"restarts must be an integer >= 1, got {restarts!r}")
+    one = eot_attack(cfg, sigma, draws, geometry, aim)
+    if restarts == 1:
+        return one
+    return _eot_best_of(one, restarts, eot_judge(sigma, check_geometry(geometry), aim))
+
+
+@functools.lru_cache(maxsize=32)
+def _eot_best_of(one, restarts: int, judge):
+    # memoised: the engine's compiled step is reused per attacker
+    return attacks.best_of((one,) * restarts, judge)

@@ -207,3 +207,41 @@ def test_the_defences_comparisons_certified_rows_drive_as_the_study(tiny_study, 
 def test_bad_flags_are_refused_by_name(argv, needle, capsys, tmp_path):
     cli_fails(certify_cli.main, argv + ["--out", str(tmp_path / "x")], capsys, needle)
     assert not (tmp_path / "x").exists()
+
+
+def test_eot_restarts_keep_per_row_the_best_attempt(policy):
+    """Three EOT runs per row: each row's result is one of the attempts (attempt 0 is the
+    single attacker, to the bit), the one the judge ranks best; the judge's soft vote never
+    does worse than the first attempt's; one restart is the attacker itself."""
+    obs = jnp.asarray(clean_driving_states(policy, 8, 5, 2))
+    geo = threats.get("perception").on(policy.scenario())
+    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    keys = jax.random.split(jax.random.PRNGKey(1), len(obs))
+    target = jnp.asarray((np.asarray(policy.act(obs)) + 1) % 5, jnp.int32)
+    eps = jnp.full(len(obs), 0.5, jnp.float32)
+    cfg = attacks.PGDConfig(steps=5, relative_step=True)
+    one = smoothing.eot_attack(cfg, 0.5, 4, geo, "target")
+    assert smoothing.eot_restarts(cfg, 0.5, 4, geo) is one
+    three = smoothing.eot_restarts(cfg, 0.5, 4, geo, restarts=3)
+    assert smoothing.eot_restarts(cfg, 0.5, 4, geo, restarts=3) is three  # memoised
+    x, pick = three.picked(model, obs, target, eps, keys)
+    tries = [one(model, obs, target, eps, attacks.attempt_keys(keys, i)) for i in range(3)]
+    np.testing.assert_array_equal(np.asarray(tries[0]), np.asarray(
+        one(model, obs, target, eps, keys)))
+    for r, i in enumerate(np.asarray(pick)):
+        np.testing.assert_array_equal(np.asarray(x)[r], np.asarray(tries[i])[r])
+    judge = smoothing.eot_judge(0.5, geo)
+    won, rank = (np.stack(v) for v in zip(*(judge(model, t, target) for t in tries)))
+    best = np.where(won.any(0), np.argmax(won, 0), np.argmin(rank, 0))
+    np.testing.assert_array_equal(np.asarray(pick), best)
+    assert len(set(np.asarray(pick).tolist())) > 1  # the restarts matter on some rows
+    # the judge's direction, on draws of its own: the kept rows carry more of the target's
+    # soft vote than the first attempt's
+    eta = smoothing._attack_noise(jax.random.split(jax.random.PRNGKey(9), len(obs)), obs, 0.5,
+                                  256, geo)
+    rows = np.arange(len(obs))
+    p = [np.asarray(smoothing._mean_softmax(model, v, eta))[rows, np.asarray(target)]
+         for v in (x, tries[0])]
+    assert p[0].mean() > p[1].mean()
+    with pytest.raises(ValueError, match="restarts must be an integer >= 1"):
+        smoothing.eot_restarts(cfg, 0.5, 4, geo, restarts=0)

@@ -60,6 +60,9 @@ def markdown(res: dict) -> str:
          + (tables.MISSING if res["largest_r_at_5pct_stops"] is None
             else f"{res['largest_r_at_5pct_stops']:g} {u}") + "."), "",
         "## Under attack (the guard defends r = ε)", "",
+        (f"Every attacker: {cfg['steps']} PGD steps; the EOT attackers' expectation over "
+         f"{cfg['eot_draws']} noise draws, {cfg.get('restarts', 1)} run(s) per row (the best "
+         "by the soft vote over 64 fixed draws)."), "",
         *tables.markdown(
             ["attacker", "attack", f"ε ({u})", "crash % no guard", "crash % guarded",
              "stop %", "clean guarded crash %", "crash rise (pt)", "target share %"],

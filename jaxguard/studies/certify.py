@@ -94,6 +94,10 @@ class CertifyConfig:
     """PGD steps of every attacker"""
     eot_draws: int = 32
     """noise draws of the EOT attackers' expectation"""
+    restarts: int = 1
+    """runs per row of each EOT attacker (its own random start and noise draws each), the best
+    kept by the soft vote over 64 fixed draws (jaxguard.smoothing.eot_restarts); the plain
+    attacker runs once"""
     conservative: bool = False
     """also drive the conservative certified policy (certified lane changes, a bound on the
     speed, no stops; jaxguard.smoothing.Conservative) at each eps, against every attacker"""
@@ -130,6 +134,8 @@ class CertifyConfig:
         d = dataclasses.asdict(self)
         for k in ("allow_seed_overlap", "progress"):
             d.pop(k)
+        if d["restarts"] == 1:  # as before restarts: earlier folders resume
+            d.pop("restarts")
         return json.loads(json.dumps(d))
 
 
@@ -144,7 +150,7 @@ def validate(cfg: CertifyConfig) -> CertifyConfig:
                           f"{threats.get(cfg.threat).norm!r} norm; smoothing certifies l2 balls")
     if not (isinstance(cfg.sigma, (int, float)) and math.isfinite(cfg.sigma) and cfg.sigma > 0):
         raise ConfigError("sigma", f" must be a finite number > 0, got {cfg.sigma!r}")
-    for name in ("n0", "n", "steps", "eot_draws", "episodes", "attack_episodes"):
+    for name in ("n0", "n", "steps", "eot_draws", "restarts", "episodes", "attack_episodes"):
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
@@ -175,7 +181,8 @@ def attacker(name: str, cfg: CertifyConfig, geometry) -> attacks.AttackFn:
     if name == "plain":
         return attacks.pgd_attack(cfg.pgd(), geometry=geometry)
     aim = "target" if name == "eot" else "abstain"
-    return smoothing.eot_attack(cfg.pgd(), cfg.sigma, cfg.eot_draws, geometry, aim)
+    return smoothing.eot_restarts(cfg.pgd(), cfg.sigma, cfg.eot_draws, geometry, aim,
+                                  cfg.restarts)
 
 
 # --------------------------------------------------------------------------- offline judging
