@@ -3,7 +3,10 @@
 Six rows (:data:`ROWS`), each a policy and an optional guard: no defence (the shipped policy),
 the paper's hidden-state guard (OCSVM), the temporal-consistency guard, the combined guard (the
 max of the two rank-standardised scores, :func:`jaxguard.consistency.combined`), the robust
-policy (SA-PPO, ``load_policy("robust")``) and the robust policy with a guard. Two attackers per
+policy (SA-PPO, ``load_policy("robust")``) and the robust policy with a guard; asked for by
+name, two certified rows on a smoothing base policy (:func:`certified_cells`: the certified
+guard, randomized smoothing pulling over below ``certified_r``, and the conservative certified
+policy, :mod:`jaxguard.smoothing`). Two attackers per
 row (:data:`ATTACKERS`): the paper's PGD (20 steps of 0.1, random start, blind to every
 defence) and the attacker who knows the row's defence (:func:`aware_attack`): against a bare
 policy the strongest plain attacker (hinge loss, more steps, restarts); against the OCSVM guard

@@ -70,10 +70,13 @@ class DefencesConfig:
     """Which defence survives an attacker who knows it, and what it costs on clean driving.
     Rows: no defence, the paper's OCSVM guard, the temporal-consistency guard, the combined
     guard (max of the rank-standardised scores), the robust SA-PPO policy, and the robust
-    policy with a guard (--robust-guard). Columns: the paper's attacker and the attacker who
+    policy with a guard (--robust-guard); by name (--rows ...,certified,conservative) the
+    certified guard (randomized smoothing of --smoothing-base, pulling over at the first step
+    certified below --certified-r) and the conservative certified policy. Columns: the paper's attacker and the attacker who
     knows the row's defence (bare policy: the strongest plain attacker, hinge loss with
     --plain-steps and --plain-restarts; OCSVM: detector-aware PGD; consistency: history-aware
-    PGD; combined: both terms), per attack and eps. Cells: crash rate with the guard (an alarm
+    PGD; combined: both terms; certified rows: PGD through an expectation over the smoothing
+    noise), per attack and eps. Cells: crash rate with the guard (an alarm
     stops the drive), with its 95 % interval. Every guard is fitted on the detector_fit seed
     stream, calibrated per episode (--alpha) on the calibration stream, and judged with the
     policies on the evaluation stream (held out from both policies' training). Writes

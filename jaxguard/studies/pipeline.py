@@ -394,7 +394,8 @@ def eps50_interpolated(curve: Mapping[float, np.ndarray], *, boot: int = 1000,
     if np.isnan(point):
         return {"eps50_interp": None, "eps50_interp_ci95": None}
     beyond = np.where(np.isnan(cross), np.inf, cross)
-    lo, hi = np.percentile(beyond, [2.5, 97.5])
+    with np.errstate(invalid="ignore"):  # inf - inf between two beyond-the-grid resamples:
+        lo, hi = np.percentile(beyond, [2.5, 97.5])  # NaN, read as beyond (None) below
     return {"eps50_interp": float(point),
             "eps50_interp_ci95": [float(lo) if np.isfinite(lo) else None,
                                   float(hi) if np.isfinite(hi) else None]}
