@@ -40,10 +40,11 @@ def _legend(axes, **kwargs) -> None:
         ax.legend(**kwargs)
 
 
-def _eps_axis(ax, eps: Sequence[float]) -> None:
+def _eps_axis(ax, eps: Sequence[float], units: str | None = None) -> None:
     """ε on the x axis: linear for the paper's grid; symmetric-log (linear below 0.01) when the
-    grid holds the small budgets where the agent breaks, so that they do not pile up at 0."""
-    ax.set_xlabel("ε (ℓ2 budget)")
+    grid holds the small budgets where the agent breaks, so that they do not pile up at 0.
+    ``units``: a threat model's in world units (m and m/s), named in the label."""
+    ax.set_xlabel(f"ε (ℓ2 budget, {units})" if units else "ε (ℓ2 budget)")
     if any(0 < e < 0.5 for e in eps):
         ax.set_xscale("symlog", linthresh=0.01, linscale=0.5)
         ax.set_xlim(0, 1.15 * max(eps))
@@ -304,10 +305,11 @@ def operating_curves(rows: Sequence[dict], path: files.PathLike) -> Figure:
 
 
 def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[str],
-             path: files.PathLike) -> Figure:
+             path: files.PathLike, units: str | None = None) -> Figure:
     """The defences comparison: the crash rate with each defence against ε (one line per
     defence, its Wilson 95 % band), one panel per attacker (rows: the paper's, the one who
-    knows the defence) and attack (columns). ``cells``: the defences results' ``cells``."""
+    knows the defence) and attack (columns). ``cells``: the defences results' ``cells``;
+    ``units``: the budgets' under a threat model in world units."""
     attackers = list(dict.fromkeys(c["attacker"] for c in cells))
     fig = Figure(figsize=(4.6 * len(attacks), 3.5 * len(attackers)))
     axes = fig.subplots(len(attackers), len(attacks), squeeze=False, sharey=True)
@@ -326,7 +328,7 @@ def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[st
                         label=label)
                 ax.fill_between(e, [c["crash_rate_ci95"][0] for c in sel],
                                 [c["crash_rate_ci95"][1] for c in sel], color=color, alpha=0.12)
-            _eps_axis(ax, sorted({c["eps"] for c in cells}))
+            _eps_axis(ax, sorted({c["eps"] for c in cells}), units)
             ax.set_title(f"{a}: {titles.get(att, att)}", fontsize=9)
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)

@@ -95,7 +95,10 @@ def write_outputs(res: dict, out: files.PathLike, attackers: Sequence[str]) -> P
     out.mkdir(parents=True, exist_ok=True)
     files.write_json(out / "results.json", res)
     labels = {c["row"]: c["label"] for c in res["clean_cost"]}
-    figures.defences(res["cells"], labels, res["config"]["attacks"], out / "defences.png")
+    threat = res["meta"].get("threat") or {}
+    figures.defences(res["cells"], labels, res["config"]["attacks"], out / "defences.png",
+                     units=threat.get("units") if threat.get("name", "paper") != "paper"
+                     else None)
     figures.clean_cost(res["clean_cost"], out / "clean_cost.png")
     return write(res, out, attackers)
 
