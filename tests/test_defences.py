@@ -149,10 +149,28 @@ def test_a_study_without_targets_reports_none():
     ({"episodes": 0}, "episodes must be an integer >= 1"),
     ({"noise_position_m": -1.0}, "position_m"),
     ({"chunk": 0}, "chunk must be >= 1, got 0"),
+    ({"rows": ("none", "robust_perception")}, "robust_perception_policy must name"),
 ])
 def test_bad_configs_are_refused_by_name(kw, needle):
     with pytest.raises(ValueError, match=needle):
         defences.DefencesConfig(**kw)
+
+
+def test_the_robust_perception_rows_drive_the_named_checkpoint():
+    """The rows of a robust policy given by path: its own policy name, loaded from that file,
+    guarded by --robust-guard; a configuration without them records nothing of it."""
+    path = str(ROOT / "experiments/results/robust_perception/policy_s2.msgpack")
+    cfg = defences.DefencesConfig(rows=("none", "robust_perception", "robust_perception_guard"),
+                                  robust_guard="consistency", robust_perception_policy=path)
+    assert cfg.policies == ("shipped", "robust_perception")
+    assert cfg.policy_source("robust_perception") == path
+    assert cfg.policy_source("robust") == "robust"
+    assert cfg.row("robust_perception_guard").guard == "consistency"
+    assert cfg.as_dict()["robust_perception_policy"] == path
+    assert "robust_perception_policy" not in cfg.identity()  # its runs carry its sha256
+    assert "robust_perception_policy" not in defences.DefencesConfig().as_dict()
+    pols = defences.load_policies(cfg)
+    assert pols["robust_perception"].config == jaxguard.load_policy(path).config
 
 
 def test_cli_refuses_bad_flags_before_work(capsys, tmp_path):

@@ -403,10 +403,14 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
                     by_desc[digest] = key
                     runs[key] = (att, hist, desc)
                 run_of[label, r] = by_desc[digest]
+        # a policy the configuration names by path: its bytes name its runs too (the
+        # identity does not hold it, so another file cannot reuse them)
+        named = {} if cfg.policy_source(pname) == pname else {
+            "policy_sha256": files.sha256(policy_file(cfg.policy_source(pname)))}
         outs = {}
         for key, (att, hist, desc) in runs.items():
             t1 = time.time()
-            outs[key] = cached_run(cache, f"{pname}_{key}", desc,
+            outs[key] = cached_run(cache, f"{pname}_{key}", {**desc, **named},
                                    lambda pol=pol, g=g, att=att, hist=hist: run_attacker(
                                        pol, g, cfg, conds, cfg.episodes, att, hist))
             attackers_info[f"{pname}/{key}"] = desc
@@ -415,7 +419,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         # conditions carry every ε)
         noise_conds = cfg.conditions_for(cfg.attacks[:1])
         t1 = time.time()
-        noise_outs = cached_run(cache, f"{pname}_noise", {"attacker": "gaussian_noise"},
+        noise_outs = cached_run(cache, f"{pname}_noise", {"attacker": "gaussian_noise", **named},
                                 lambda pol=pol, g=g, nc=noise_conds: run_attacker(
                                     pol, g, cfg, nc, cfg.episodes,
                                     pipeline.noise_in(geometry_of(cfg)), False))

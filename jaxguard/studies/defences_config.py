@@ -23,8 +23,9 @@ combination."""
 
 
 class Row(NamedTuple):
-    """One defence: the policy it drives (``shipped``, ``robust``, or ``smoothing_base``: the
-    configuration's ``smoothing_base``), its guard (one of :data:`GUARDS`, ``"certificate"``,
+    """One defence: the policy it drives (``shipped``, ``robust``, ``robust_perception`` or
+    ``smoothing_base``: the configuration's ``robust_perception_policy`` and
+    ``smoothing_base``), its guard (one of :data:`GUARDS`, ``"certificate"``,
     or None), its label in reports, and its decision (None: the policy's greedy action;
     ``"smoothed"`` or ``"conservative"``: :data:`DECISIONS`)."""
 
@@ -48,6 +49,9 @@ ROWS = {
     "combined": Row("shipped", "combined", "combined guard"),
     "robust": Row("robust", None, "robust policy (SA-PPO)"),
     "robust_guard": Row("robust", "combined", "robust + combined guard"),
+    "robust_perception": Row("robust_perception", None, "robust policy in metres"),
+    "robust_perception_guard": Row("robust_perception", "combined",
+                                   "robust in metres + combined guard"),
     "certified": Row("smoothing_base", "certificate", "certified guard (smoothing)", "smoothed"),
     "conservative": Row("smoothing_base", None, "conservative certified policy",
                         "conservative"),
@@ -101,9 +105,10 @@ class DefencesConfig:
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """target schedules (jaxguard.attacks.ATTACKS)"""
     rows: tuple[str, ...] = DEFAULT_ROWS
-    """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard;
-    certified and conservative: the certified guard and the conservative certified policy on
-    --smoothing-base, asked for by name)"""
+    """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard; by
+    name: robust_perception and robust_perception_guard, --robust-perception-policy bare and
+    guarded; certified and conservative, the certified guard and the conservative certified
+    policy on --smoothing-base)"""
     episodes: int = 200
     """evaluated drives per attack x eps (and of the clean drive), the same scenes in every
     row and attacker"""
@@ -154,6 +159,10 @@ class DefencesConfig:
     --lam-consistency)"""
     convergence_episodes: int = 100
     """drives per attack x eps of the convergence check"""
+    robust_perception_policy: str = ""
+    """the policy of the robust_perception rows (asked for by name): a checkpoint .msgpack, e.g.
+    a seed of experiments/train_robust_perception.sh (SA-PPO in the perception geometry);
+    empty: none (those rows are then refused)"""
     smoothing_base: str = "shipped"
     """the certified rows' base policy ('shipped', 'robust' or a checkpoint .msgpack): the
     policy randomized smoothing votes with (python -m experiments.certify --policy)"""
@@ -219,7 +228,8 @@ class DefencesConfig:
 
     def policy_source(self, name: str) -> str:
         """What ``jaxguard.load_policy`` loads for the rows' policy ``name``."""
-        return self.smoothing_base if name == "smoothing_base" else name
+        return {"smoothing_base": self.smoothing_base,
+                "robust_perception": self.robust_perception_policy}.get(name, name)
 
     @property
     def certified_rows(self) -> tuple[str, ...]:
@@ -232,6 +242,9 @@ class DefencesConfig:
         r = ROWS[name]
         if name == "robust_guard":
             r = r._replace(guard=self.robust_guard, label=f"robust + {self.robust_guard} guard")
+        if name == "robust_perception_guard":
+            r = r._replace(guard=self.robust_guard,
+                           label=f"robust in metres + {self.robust_guard} guard")
         if name == "certified":
             r = r._replace(label=f"certified guard (σ {self.smoothing_sigma:g}, "
                            f"r {self.certified_r:g})")
@@ -264,6 +277,8 @@ class DefencesConfig:
         if not self.certified_rows:  # as before the certified rows: the same
             for k in SMOOTHING_FIELDS:
                 d.pop(k)
+        if not d["robust_perception_policy"]:  # as before that row: the same
+            d.pop("robust_perception_policy")
         return json.loads(json.dumps(d))
 
     @property
@@ -286,7 +301,8 @@ class DefencesConfig:
         for k in ("rows", "robust_guard", "allow_seed_overlap", "convergence_eps",
                   "convergence_lams", "convergence_episodes", "lam_consistency",
                   "lam_detector", "aware_steps", "aware_step_size", "plain_steps",
-                  "plain_step_size", "plain_restarts", *SMOOTHING_FIELDS):
+                  "plain_step_size", "plain_restarts", "robust_perception_policy",
+                  *SMOOTHING_FIELDS):
             d.pop(k, None)
         return d
 
@@ -352,6 +368,10 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
         v = getattr(cfg, name)
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
             raise ConfigError(name, f" must be a finite number >= 0, got {v!r}")
+    if any(cfg.row(r).policy == "robust_perception" for r in cfg.rows) and \
+            not cfg.robust_perception_policy:
+        raise ConfigError("robust_perception_policy", " must name the checkpoint of the "
+                          "robust_perception rows (a .msgpack), got none")
     _validate_smoothing(cfg)
     if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
         raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
