@@ -335,7 +335,9 @@ def defences(cells: Sequence[dict], labels: dict[str, str], attacks: Sequence[st
         axes[i, 0].set_ylabel("crash rate with the defence")
     # below the panels: inside one, the legend would hide the curves where they rise
     handles, names = axes[0, 0].get_legend_handles_labels()
-    fig.legend(handles, names, loc="lower center", ncol=3, fontsize=8, frameon=False)
+    # at most three rows of it, so that it stays below the x labels
+    fig.legend(handles, names, loc="lower center", ncol=max(3, -(-len(names) // 3)),
+               fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
     save(fig, path)
     return fig
