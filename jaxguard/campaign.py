@@ -447,7 +447,7 @@ def run_conditions(
             step += 1
             book.add("return", reward)
             book.add("speed", info["speed"])
-            rows = book.end_step(term | trunc, crashed=info["crashed"] | term)
+            rows = book.end_step(term | trunc, crashed=info["crashed"])
             np.add.at(done, cond_of[rows["slot"]], 1)
             bar.update(len(rows["slot"]))
             if on_episodes is not None and len(rows["slot"]):

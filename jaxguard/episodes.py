@@ -23,7 +23,7 @@ One step of a caller reads::
     action = act(obs, book.t)
     obs, reward, term, trunc, info = env.step(action)
     book.add("return", reward)
-    book.end_step(term | trunc, crashed=info["crashed"] | term)
+    book.end_step(term | trunc, crashed=info["crashed"])
 
 An episode may also end before a step, without the env (:meth:`Book.end_now`: the guard's
 failsafe stop); its slot then spends the coming step as a reset step, as after the env's own end.

@@ -59,6 +59,14 @@ class PPOConfig:
 
     backend: str = "envpool"
     """simulator backend to train on: envpool (fast C++ port) or highway-env (reference)"""
+    env_id: str = envs.ENV_ID
+    """highway-env scenario to train in (highway-fast-v0, highway-v0, merge-v0,
+    roundabout-v0, ...): jaxguard's observation, the scenario's own traffic and duration;
+    refused by name where jaxguard cannot drive it, as the sweep refuses it (envpool: only its
+    ports)"""
+    env_config: str = ""
+    """highway-env config overrides for --env-id: a JSON object or a .json file (top-level keys
+    replace the scenario's, e.g. '{"duration": 40}'); empty: none"""
     total_steps: int = 3_000_000
     """environment steps to train for (all slots together)"""
     num_envs: int = 32
@@ -178,11 +186,18 @@ class PPOConfig:
         if self.noise_draws < 1:
             raise ValueError(f"noise_draws must be >= 1, got {self.noise_draws}")
         smoothing.check_geometry(self.noise_geometry)
+        envs.check_scenario_backend(self.scenario, self.backend)  # ScenarioError by name
         if self.sa_coef > 0 and self.sa_eps == 0:
             # the regulariser would be exactly 0 at every update: all cost, no effect
             raise ValueError("sa_coef > 0 needs sa_eps > 0 (at ε_train = 0 the SA-PPO "
                              "regulariser is 0)")
         return self
+
+    @property
+    def scenario(self) -> envs.Scenario:
+        """The scenario it trains in: :func:`jaxguard.envs.scenario` of ``env_id`` with the
+        ``env_config`` overrides, seen through jaxguard's observation."""
+        return _scenario(self.env_id, self.env_config)
 
     @property
     def sa(self) -> bool:
@@ -207,6 +222,13 @@ class PPOConfig:
     def sa_eps_at(self, update: int) -> float:
         """ε_train of update ``update`` (0-based): :func:`jaxguard.sappo.eps_at`."""
         return sappo.eps_at(update, self.num_updates, self.sa_eps, self.sa_eps_warmup)
+
+
+@functools.lru_cache(maxsize=16)
+def _scenario(env_id: str, env_config: str) -> envs.Scenario:
+    # cached: validate() and train() ask for it, and a scenario off the paper's imports
+    # highway-env to read its defaults
+    return envs.scenario(env_id, envs.parse_overrides(env_config))
 
 
 class Batch(NamedTuple):
@@ -559,14 +581,16 @@ def train(
     if own_env:
         # A resumed run draws fresh episodes: the slot seeds move on with the update index.
         base = cfg.seed * 1_000_003 + start * cfg.num_envs
-        env = envs.make_vec_env(cfg.backend, cfg.num_envs, base % (2**31 - cfg.num_envs))
+        env = envs.make_vec_env(cfg.backend, cfg.num_envs, base % (2**31 - cfg.num_envs),
+                                scenario=cfg.scenario)
     if start < cfg.num_updates:
         seen.add("policy_train", env, "training")
     if eval_env_fn is None and cfg.eval_every and env.__class__ is envs.VecEnv:
         n_eval = min(64, cfg.eval_episodes) or 1
         per = max(1, cfg.eval_episodes // n_eval)
         # Fixed evaluation seeds, far from the training seeds, identical at every evaluation.
-        eval_env_fn = lambda: (envs.make_vec_env(cfg.backend, n_eval, 2**30), per)
+        eval_env_fn = lambda: (envs.make_vec_env(cfg.backend, n_eval, 2**30,
+                                                 scenario=cfg.scenario), per)
 
     step_fn = functools.partial(_policy_step, hidden=cfg.hidden)
     value_fn = functools.partial(_value, hidden=cfg.hidden)
@@ -650,15 +674,18 @@ def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int)
     Returns ``(buf, obs, key, finished)``: the time-major NumPy fields of a :class:`Batch`
     (NEXT_STEP reset steps, which ``book`` tracks, get ``valid = 0`` and no reward or episode
     end), the next observation, the advanced key, and per step the episodes that finished then
-    (the book's rows: ``return``, ``length``, ``crashed`` = terminated)."""
+    (the book's rows: ``return``, ``length``, ``crashed``: the env's ``info["crashed"]``, else
+    terminated)."""
     n = env.num_envs
     buf = {f: np.zeros((num_steps, n, *shape), dtype) for f, shape, dtype in _BUFFERS}
     finished = []
     for t in range(num_steps):
         key, k = jax.random.split(key)
         action, logp, value = jax.device_get(step_fn(params, obs, k))
-        next_obs, reward, term, trunc, _ = env.step(action)
+        next_obs, reward, term, trunc, info = env.step(action)
         term, trunc = np.asarray(term, bool), np.asarray(trunc, bool)
+        # a crash is what the simulator says: merge-v0 also terminates at the end of its road
+        crashed = np.asarray((info or {}).get("crashed", term), bool)
         live = book.live
         buf["obs"][t], buf["action"][t], buf["logp"][t] = obs, action, logp
         buf["value"][t], buf["reward"][t] = value, reward * live
@@ -666,7 +693,7 @@ def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int)
         buf["done"][t] = (term | trunc) & live
         buf["valid"][t] = live
         book.add("return", reward)
-        finished.append(book.end_step(term | trunc, crashed=term))
+        finished.append(book.end_step(term | trunc, crashed=crashed))
         obs = next_obs
     return buf, obs, key, finished
 
@@ -693,6 +720,9 @@ def _postfix(row: dict[str, Any], steps: int) -> str:
 
 
 def _meta(cfg: PPOConfig, row: dict[str, Any], seen: SeenSeeds) -> dict[str, Any]:
+    scn = cfg.scenario
     return {"hidden": cfg.hidden, "ppo": dataclasses.asdict(cfg),
+            # the scenario it was trained in: the studies drive it there by default
+            "env": {"id": scn.id, "config": scn.config},
             "trained_steps": row["steps"], "eval": {k: row[k] for k in row if k.startswith("eval")},
             **seen.as_json()}

@@ -104,7 +104,7 @@ def run_episodes(
         book.add("return", reward)
         book.add("speed", info["speed"])
         book.add("action_counts", one_hot[action])
-        rows = book.end_step(term | trunc, crashed=info["crashed"] | term, **ended_fields)
+        rows = book.end_step(term | trunc, crashed=info["crashed"], **ended_fields)
         book.put("reset_obs", obs, book.fresh)
         bar.update(len(rows["slot"]))
     bar.close()

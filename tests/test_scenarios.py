@@ -168,3 +168,59 @@ def test_evaluate_and_render_take_the_scenario(tmp_path, capsys):
     cli_fails(render.main, ["--env-id", "roundabout-v0", "--steps", "12", "--out",
                             str(tmp_path / "r")], capsys, "--steps must be <= 11")
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--env-id", "merge-v0"], "envpool has no port of merge-v0"),
+    (["--env-id", "two-way-v0", "--backend", "highway-env"], "two-way-v0 cannot be driven"),
+    (["--env-id", "intersection-v0", "--backend", "highway-env"], "five meta-actions"),
+    (["--env-id", "no-such-v0"], "unknown env id 'no-such-v0'"),
+    (["--env-config", '{"observation": {"type": "Kinematics"}}'],
+     "differs from the one the policy was trained for"),
+])
+def test_train_refuses_a_scenario_it_cannot_drive_before_work(argv, message, tmp_path, capsys):
+    from experiments import train as train_cli
+
+    cli_fails(train_cli.main, argv + ["--run-dir", str(tmp_path / "r"), "--no-progress"],
+              capsys, message)
+    assert not (tmp_path / "r").exists()
+
+
+def test_train_drives_its_scenario_and_the_policy_keeps_it(tmp_path):
+    """A policy trained with --env-id roundabout-v0 records the scenario; the studies then
+    drive it there by default (its own id, its whole config), on highway-env."""
+    from experiments import train as train_cli
+
+    run = tmp_path / "rb"
+    assert train_cli.main(["--env-id", "roundabout-v0", "--backend", "highway-env",
+                           "--num-envs", "2", "--num-steps", "8", "--minibatches", "2",
+                           "--epochs", "1", "--total-steps", "32", "--eval-every", "0",
+                           "--run-dir", str(run), "--no-progress"]) == 0
+    pol = load_policy(run / "last.msgpack")
+    assert pol.env_config["id"] == "roundabout-v0"
+    scn = pol.scenario()
+    assert (scn.id, scn.max_steps, scn.envpool_id) == ("roundabout-v0", 11, None)
+    assert scn == envs.scenario("roundabout-v0")
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert log[-1]["steps"] == 32
+
+
+def test_a_merge_that_reaches_the_end_of_its_road_is_not_a_crash():
+    """merge-v0 terminates at the end of its road as well as on a crash; only the simulator's
+    ``crashed`` counts (every rollout and training log), so a car that drives the ramp out
+    safely ends terminated and not crashed (braking, 7 of these 8 drives do)."""
+    scn = envs.scenario("merge-v0")
+    with envs.VecEnv("highway-env", 8, 0, workers=1, scenario=scn) as env:
+        env.reset()
+        ended = np.zeros(8, bool)
+        term_only = 0
+        for _ in range(scn.max_steps):
+            _, _, term, trunc, info = env.step(np.full(8, envs.SLOWER))
+            term_only += int((term & ~info["crashed"] & ~ended).sum())
+            ended |= term | trunc
+            if ended.all():
+                break
+    with envs.VecEnv("highway-env", 8, 0, workers=1, scenario=scn) as env:
+        rec = rollouts.run_episodes(env, rollouts.constant_policy(envs.SLOWER), 1)
+    assert term_only >= 1  # the fixture: some drives reach the end of the road
+    assert int(rec["crashed"].sum()) == 8 - term_only - int((rec["length"] == scn.max_steps).sum())
