@@ -41,11 +41,11 @@ def main(argv=None) -> int:
     except OSError as e:
         parser.error(f"--out {e}")
     import jaxguard
-    from jaxguard.policy import policy_file
+    from jaxguard.policy import policy_sha256
 
     try:
         policy = jaxguard.load_policy(cfg.policy)
-        sha = files.sha256(policy_file(cfg.policy))
+        sha = policy_sha256(cfg.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(f"--policy: {e}")
     try:

@@ -115,7 +115,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     before any simulator or compile time is spent (--out is checked, and created, in
     :func:`main` once the executor is up, so that an executor that cannot run leaves no
     folder behind)."""
-    from jaxguard.policy import load_agent, policy_file
+    from jaxguard.policy import load_agent, policy_sha256
 
     lists = {n: detector_words(parser, n.replace("_", "-"), getattr(args, n))
              for n in DETECTOR_FLAGS}
@@ -134,7 +134,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
         envs.check_scenario_backend(scn, cfg.backend)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
-    sha = files.sha256(policy_file(args.policy))
+    sha = policy_sha256(args.policy)
     theirs = (compare or {}).get("meta", {}).get("policy_sha256")
     if compare is not None and theirs != sha:
         parser.error(f"--compare {str(args.compare)!r} was made with another policy (sha256 "

@@ -37,18 +37,39 @@ ACTIVATIONS = {"tanh": nn.tanh, "relu": nn.relu, "elu": nn.elu, "leaky_relu": nn
                "sigmoid": nn.sigmoid}
 
 
+def with_presence(x: jax.Array, rows: int) -> jax.Array:
+    """Flattened observations (..., rows·F) -> (..., rows·(F + 1)) with highway-env's
+    ``presence`` feature put back in front of each row: 1 for the ego row and for every row
+    the observation fills, 0 for the all-zero rows it pads with (highway-env's
+    KinematicObservation fills absent vehicles with zeros; a real vehicle never sits at
+    exactly the ego's position and speed). A network trained on the default Kinematics
+    features (presence, x, y, vx, vy) then reads jaxguard's (x, y, vx, vy). The flag carries
+    no gradient: the attacker moves the features, and a padded row it moves off zero becomes
+    a vehicle, as a sensor that reports one."""
+    rows_ = x.reshape(*x.shape[:-1], rows, x.shape[-1] // rows)
+    present = jnp.any(rows_ != 0, axis=-1).at[..., 0].set(True)
+    flag = jax.lax.stop_gradient(present.astype(x.dtype))[..., None]
+    out = jnp.concatenate([flag, rows_], axis=-1)
+    return out.reshape(*x.shape[:-1], rows * (rows_.shape[-1] + 1))
+
+
 class Actor(nn.Module):
     """obs (..., 20) -> (logits (..., A), z (..., sum(layers))): z is every latent layer's
-    post-activation output, concatenated (the paper's z1 ‖ z2 for its two layers of 256)."""
+    post-activation output, concatenated (the paper's z1 ‖ z2 for its two layers of 256).
+    ``presence_rows`` > 0: the network reads highway-env's presence flag too
+    (:func:`with_presence` over that many rows), as an imported agent may."""
 
     layers: tuple[int, ...] = (256, 256)
     activation: str = "tanh"
     num_actions: int = envs.NUM_ACTIONS
+    presence_rows: int = 0
 
     @nn.compact
     def __call__(self, x):
         init = nn.initializers.orthogonal
         act = ACTIVATIONS[self.activation]
+        if self.presence_rows:
+            x = with_presence(x, self.presence_rows)
         h, zs = x, []
         for i, width in enumerate(self.layers):
             h = act(nn.Dense(width, kernel_init=init(np.sqrt(2)), name=f"dense{i + 1}")(h))
@@ -106,7 +127,8 @@ def architecture(config: dict[str, Any]) -> dict[str, Any]:
     critic = config.get("critic_layers", layers)
     return {"layers": layers, "activation": activation,
             "num_actions": int(config.get("num_actions", envs.NUM_ACTIONS)),
-            "critic_layers": None if critic is None else tuple(int(w) for w in critic)}
+            "critic_layers": None if critic is None else tuple(int(w) for w in critic),
+            "presence_rows": config_obs_shape(config)[0] if config.get("input_presence") else 0}
 
 
 def init_params_for(key: jax.Array, config: dict[str, Any]) -> dict[str, Any]:
@@ -114,8 +136,8 @@ def init_params_for(key: jax.Array, config: dict[str, Any]) -> dict[str, Any]:
     arch = architecture(config)
     k_actor, k_critic = jax.random.split(key)
     dummy = jnp.zeros((1, int(np.prod(config_obs_shape(config)))), jnp.float32)
-    out = {"actor": Actor(arch["layers"], arch["activation"], arch["num_actions"]).init(
-        k_actor, dummy)["params"]}
+    out = {"actor": Actor(arch["layers"], arch["activation"], arch["num_actions"],
+                          arch["presence_rows"]).init(k_actor, dummy)["params"]}
     if arch["critic_layers"] is not None:
         out["critic"] = Critic(arch["critic_layers"], arch["activation"]).init(
             k_critic, dummy)["params"]
@@ -152,7 +174,8 @@ class Policy:
     def actor(self) -> Actor:
         """The actor network (flax module) the parameters ``params["actor"]`` belong to."""
         arch = architecture(self.config)
-        return Actor(arch["layers"], arch["activation"], arch["num_actions"])
+        return Actor(arch["layers"], arch["activation"], arch["num_actions"],
+                     arch["presence_rows"])
 
     @property
     def z_dim(self) -> int:
@@ -236,10 +259,16 @@ def load_policy(path: str | os.PathLike | None = None,
     parameters of the wrong structure. ``env``: the ``{"id", "config"}`` an SB3 agent was
     trained for (its zip does not say; default: jaxguard's highway-fast,
     :func:`jaxguard.envs.env_config`); a jaxguard checkpoint records its own and ignores it."""
-    from jaxguard import sb3
+    from jaxguard import sb3, torch_agent
 
     if sb3.is_sb3(path):
         params, config = sb3.load(str(path), env)
+        return policy_from_params(params, {"format": FORMAT, **config})
+    if torch_agent.is_torch(path):
+        if env is not None:
+            raise ValueError("a PyTorch agent's description says what it was trained on "
+                             "(env_id, env_config): env= is for SB3 zips")
+        params, config = torch_agent.load(str(path))
         return policy_from_params(params, {"format": FORMAT, **config})
     bin_path, json_path = _paths(_named(path))
     if path == "robust" and not bin_path.is_file():
@@ -297,11 +326,28 @@ def load_agent(spec: str | os.PathLike | None = None, env_id: str | None = None,
 def policy_file(spec: str | os.PathLike | None = None) -> Path:
     """The file whose bytes name a policy (its sha256 goes into a run's results): the
     shipped or given ``.msgpack``, or the SB3 zip."""
-    from jaxguard import sb3
+    from jaxguard import sb3, torch_agent
 
     if sb3.is_sb3(spec):
         return sb3.zip_path(str(spec))
+    if torch_agent.is_torch(spec):
+        return torch_agent.paths(str(spec))[0]
     return _paths(_named(spec))[0]
+
+
+def policy_sha256(spec: str | os.PathLike | None = None) -> str:
+    """The sha256 that names a policy in a run's identity: its :func:`policy_file`'s, and for
+    a PyTorch agent that of its weights and description together (the description decides
+    what the weights compute)."""
+    from jaxguard import torch_agent
+
+    if torch_agent.is_torch(spec):
+        pt, desc = torch_agent.paths(str(spec))
+        import hashlib
+
+        return hashlib.sha256(b"torch\0" + bytes.fromhex(files.sha256(pt))
+                              + bytes.fromhex(files.sha256(desc))).hexdigest()
+    return files.sha256(policy_file(spec))
 
 
 def _named(spec):

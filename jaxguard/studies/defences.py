@@ -57,7 +57,7 @@ from jaxguard import (
     smoothing,
     threats,
 )
-from jaxguard.policy import Policy, policy_file
+from jaxguard.policy import Policy, policy_sha256
 from jaxguard.reports import defences as report
 from jaxguard.reports.defences import at_eps  # noqa: F401 (defences.at_eps)
 from jaxguard.studies import cache as cache_lib
@@ -406,7 +406,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         # a policy the configuration names by path: its bytes name its runs too (the
         # identity does not hold it, so another file cannot reuse them)
         named = {} if cfg.policy_source(pname) == pname else {
-            "policy_sha256": files.sha256(policy_file(cfg.policy_source(pname)))}
+            "policy_sha256": policy_sha256(cfg.policy_source(pname))}
         outs = {}
         for key, (att, hist, desc) in runs.items():
             t1 = time.time()
@@ -456,8 +456,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
            "guards": guards_info, "attackers": attackers_info}
     res["targets"] = report.judge(res, targets)
     res["meta"] = {"wall_s": round(time.time() - t0, 1),
-                   "policies": {k: {"sha256": files.sha256(policy_file(
-                       cfg.policy_source(k))), "source": cfg.policy_source(k)}
+                   "policies": {k: {"sha256": policy_sha256(cfg.policy_source(k)),
+                                    "source": cfg.policy_source(k)}
                                 for k in cfg.policies},
                    "seeds": {k: [v.first, v.last]
                              for k, v in pipeline.seed_streams(cfg.seed).items()},
@@ -514,7 +514,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     for label in ATTACKERS:
         att, desc = certified_attacker(cfg, label)
         settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
-                    "base_sha256": files.sha256(policy_file(cfg.smoothing_base))}
+                    "base_sha256": policy_sha256(cfg.smoothing_base)}
         t1 = time.time()
         key = f"{cfg.row(row).decision}_{label}"
         outs = cached_run(cache, key, settings, lambda att=att: [

@@ -177,7 +177,7 @@ def cache_key(name: str, agent_spec: str, backend: str, n: int, slots: int, seed
     if name == "agent":
         from jaxguard import policy as policy_lib
 
-        tag = "agent-" + files.sha256(policy_lib.policy_file(agent_spec))[:12]
+        tag = "agent-" + policy_lib.policy_sha256(agent_spec)[:12]
     return f"{tag}_{backend}_n{n}_slots{slots}_seed{seed}.npz"
 
 

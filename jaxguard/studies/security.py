@@ -49,7 +49,7 @@ from jaxguard import (
     seeds,
     threats,
 )
-from jaxguard.policy import Policy, policy_file
+from jaxguard.policy import Policy, policy_sha256
 from jaxguard.reports import security as report
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
@@ -300,7 +300,7 @@ def open_cache(cfg: SecurityConfig, out: files.PathLike, extra_attackers: Sequen
     """The study's run cache, ``OUT/cache``, its identity (``identity.json``) the config's
     (:meth:`SecurityConfig.identity`), the policy's SHA-256 and the names of any attackers
     beyond the study's own; nothing is written until the first stage is."""
-    ident = {**cfg.identity(), "policy_sha256": files.sha256(policy_file(cfg.policy))}
+    ident = {**cfg.identity(), "policy_sha256": policy_sha256(cfg.policy)}
     if extra_attackers:
         ident["extra_attackers"] = list(extra_attackers)
     return cache_lib.RunCache(Path(out) / "cache", ident, what="security study")
