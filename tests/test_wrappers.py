@@ -21,10 +21,10 @@ def policy():
     return load_policy()
 
 
-def _engine(policy, attack, eps, threat="paper", monitors=None):
+def _engine(policy, attack, eps, threat="paper", monitors=None, episodes=EPISODES):
     geometry = threats.get(threat).on(envs.PAPER_SCENARIO)
     recs = campaign.run_conditions(
-        policy, [campaign.Condition(attack, eps)], EPISODES, backend="highway-env",
+        policy, [campaign.Condition(attack, eps)], episodes, backend="highway-env",
         slots=SLOTS, seed=SEED, chunk=wrappers.DEFAULT_CHUNK, workers=1,
         attack=attacks.pgd_attack(attacks.PGDConfig(), geometry=geometry),
         monitors=monitors)[0]
@@ -84,13 +84,14 @@ def test_sb3_evaluate_policy_meets_the_engines_crashes(policy):
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    rec = _engine(policy, "speed", 0.05)
+    n = SLOTS  # one drive a sub-env
+    rec = _engine(policy, "speed", 0.05, episodes=n)
     env = DummyVecEnv([lambda: wrappers.AttackObservation(
         wrappers.make_env(), policy, "speed", 0.05, key_seed=SEED)] * SLOTS)
     env.seed(SEED)
     crashed = [[] for _ in range(SLOTS)]
     counts = np.zeros(SLOTS, int)
-    quotas = [(EPISODES + i) // SLOTS for i in range(SLOTS)]  # evaluate_policy's split
+    quotas = [(n + i) // SLOTS for i in range(SLOTS)]  # evaluate_policy's split
 
     def callback(locals_, _globals):
         i = locals_["i"]
@@ -99,11 +100,11 @@ def test_sb3_evaluate_policy_meets_the_engines_crashes(policy):
             counts[i] += 1
 
     rewards, lengths = evaluate_policy(wrappers.Predictor(policy), env,
-                                       n_eval_episodes=EPISODES, deterministic=True,
+                                       n_eval_episodes=n, deterministic=True,
                                        return_episode_rewards=True, callback=callback,
                                        warn=False)
     env.close()
-    assert len(rewards) == EPISODES
+    assert len(rewards) == n
     engine = rec["crashed"][np.lexsort((rec["episode"], rec["slot"]))]
     np.testing.assert_array_equal(np.concatenate(crashed), engine)
     np.testing.assert_array_equal(
