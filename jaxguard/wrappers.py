@@ -46,20 +46,70 @@ def _policy(policy) -> Policy:
     return policy if isinstance(policy, Policy) else load_policy(policy)
 
 
-def _check_obs_space(env: gym.Env, policy: Policy) -> None:
-    shape = tuple(getattr(env.observation_space, "shape", None) or ())
-    if shape != tuple(policy.obs_shape):
-        raise ValueError(
-            f"the env's observations have shape {shape}, the policy takes {policy.obs_shape}: "
-            "make the env with the observation the policy was trained on (e.g. gym.make(id, "
-            "config=jaxguard.envs.HIGHWAY_CONFIG) for jaxguard's policies)")
-
-
 def _road_scale(env: gym.Env) -> np.ndarray:
     """The world scale (x, y, vx, vy) of the road the env drives (its highway-env config)."""
     cfg = getattr(env.unwrapped, "config", None) or {}
     lanes = int(cfg.get("lanes_count", threats.LANES))
     return threats.world_scale(lanes, (cfg.get("observation") or {}).get("features_range"))
+
+
+class _Attacker:
+    """What both attack wrappers share: the checked settings and the engine's compiled step."""
+
+    def __init__(self, policy, attack, eps, threat, pgd, attacker, key_seed, chunk, obs_space,
+                 scale):
+        self.policy = _policy(policy)
+        shape = tuple(getattr(obs_space, "shape", None) or ())
+        if shape != tuple(self.policy.obs_shape):
+            raise ValueError(
+                f"the env's observations have shape {shape}, the policy takes "
+                f"{self.policy.obs_shape}: make the env with the observation the policy was "
+                "trained on (e.g. gym.make(id, config=jaxguard.envs.HIGHWAY_CONFIG) for "
+                "jaxguard's policies)")
+        attacks.check_attack(attack)
+        self.attack_name = attack
+        self.eps = threats.check_budget(eps)
+        if attack == "none" and self.eps != 0:
+            raise ValueError(f"attack 'none' takes eps 0, got {eps}")
+        self.threat = threats.get(threat)
+        if isinstance(key_seed, bool) or not isinstance(key_seed, (int, np.integer)) \
+                or not 0 <= int(key_seed) < 2**31:
+            raise ValueError(f"key_seed must be an integer in [0, 2**31), got {key_seed!r}")
+        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
+            raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
+        self.key_seed, self.chunk = int(key_seed), int(chunk)
+        self.geometry = (self.threat.geometry(scale, self.policy.obs_shape[0])
+                         if not self.threat.is_paper else None)
+        if attacker is not None and pgd is not None:
+            raise ValueError("give pgd (the PGD settings) or attacker (an AttackFn), not both")
+        fn = (campaign.no_attack if self.eps == 0 else attacker if attacker is not None
+              else attacks.pgd_attack(pgd or attacks.PGDConfig(), geometry=self.geometry))
+        # the engine's own step: attack, the agent on what it received, ‖δ‖
+        self._step_fn = campaign.jitted_step(self.policy.actor, fn, False, (), True, None,
+                                             False, self.chunk, None)
+        self._key = jax.random.PRNGKey(self.key_seed)
+
+    def __call__(self, obs, t, slot_seeds, step):
+        """Rows ``obs (N, V, F)`` at episode steps ``t (N,)`` of envs seeded ``slot_seeds``, at
+        the engine's vector step ``step``: ``(x_adv (N, V, F), info of (N,) arrays)``."""
+        obs = np.asarray(obs, np.float32)
+        n = len(obs)
+        x = jnp.asarray(obs)
+        out = self._step_fn(self.policy.params["actor"], jnp.zeros((0, 0), jnp.float32), x,
+                            jnp.full((n,), attacks.ATTACK_IDS[self.attack_name], jnp.int32),
+                            jnp.asarray(t, jnp.int32), jnp.full((n,), self.eps, jnp.float32),
+                            jnp.asarray(slot_seeds, jnp.int32), step, self._key)
+        x_adv = np.asarray(out["x_adv"], np.float32)
+        d = x_adv - obs
+        size = (np.sqrt(np.sum(d.astype(np.float64).reshape(n, -1) ** 2, axis=-1))
+                if self.geometry is None else np.asarray(threats.size(self.geometry,
+                                                                      jnp.asarray(d))))
+        return x_adv, {"delta": size.astype(np.float64),
+                       "delta_l2": np.asarray(out["delta"], np.float64),
+                       "clean_action": np.asarray(self.policy.act(x), np.int64),
+                       "attacked_action": np.asarray(out["action"], np.int64),
+                       "target": np.asarray(out["target"], np.int64),
+                       "attack_step": np.asarray(t, np.int64)}
 
 
 class AttackObservation(gym.Wrapper):
@@ -85,33 +135,9 @@ class AttackObservation(gym.Wrapper):
                  pgd: attacks.PGDConfig | None = None, attacker=None, key_seed: int = 0,
                  chunk: int = DEFAULT_CHUNK):
         super().__init__(env)
-        self.policy = _policy(policy)
-        _check_obs_space(env, self.policy)
-        attacks.check_attack(attack)
-        self.attack_name = attack
-        self.eps = threats.check_budget(eps)
-        if attack == "none" and self.eps != 0:
-            raise ValueError(f"attack 'none' takes eps 0, got {eps}")
-        self.threat = threats.get(threat)
-        if isinstance(key_seed, bool) or not isinstance(key_seed, (int, np.integer)) \
-                or not 0 <= int(key_seed) < 2**31:
-            raise ValueError(f"key_seed must be an integer in [0, 2**31), got {key_seed!r}")
-        if isinstance(chunk, bool) or not isinstance(chunk, (int, np.integer)) or chunk < 1:
-            raise ValueError(f"chunk must be an integer >= 1, got {chunk!r}")
-        self.key_seed, self.chunk = int(key_seed), int(chunk)
-        scale = _road_scale(env)
-        self.geometry = (self.threat.geometry(scale, self.policy.obs_shape[0])
-                         if not self.threat.is_paper else None)
-        if attacker is not None and pgd is not None:
-            raise ValueError("give pgd (the PGD settings) or attacker (an AttackFn), not both")
-        fn = (campaign.no_attack if self.eps == 0 else attacker if attacker is not None
-              else attacks.pgd_attack(pgd or attacks.PGDConfig(), geometry=self.geometry))
-        # the engine's own step: attack, the agent on what it received, ‖δ‖
-        self._step_fn = campaign.jitted_step(self.policy.actor, fn, False, (), True, None,
-                                             False, self.chunk, None)
-        self._key = jax.random.PRNGKey(self.key_seed)
-        self._args = (jnp.asarray([attacks.ATTACK_IDS[attack]], jnp.int32),
-                      jnp.asarray([self.eps], jnp.float32))
+        self.attacker = _Attacker(policy, attack, eps, threat, pgd, attacker, key_seed, chunk,
+                                  env.observation_space, _road_scale(env))
+        self.policy = self.attacker.policy
         self._slot_seed: int | None = None
         self._step = -1  # the engine's vector step of the observation last returned
         self._t = 0  # the episode step of the observation last returned
@@ -120,7 +146,7 @@ class AttackObservation(gym.Wrapper):
         obs, info = self.env.reset(seed=seed, options=options)
         if self._slot_seed is None:
             # the env's stream starts here: its seed names its attack keys as a slot's
-            self._slot_seed = self.key_seed if seed is None else int(seed)
+            self._slot_seed = self.attacker.key_seed if seed is None else int(seed)
         self._step += 1  # the first reset: step 0; a later one: the engine's reset step
         self._t = 0
         return self._attack(obs, info)
@@ -133,19 +159,68 @@ class AttackObservation(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
     def _attack(self, obs, info):
-        x = jnp.asarray(np.asarray(obs, np.float32)[None])
-        out = self._step_fn(self.policy.params["actor"], jnp.zeros((0, 0), jnp.float32), x,
-                            self._args[0], jnp.asarray([self._t], jnp.int32), self._args[1],
-                            jnp.asarray([self._slot_seed], jnp.int32), self._step, self._key)
-        x_adv = np.asarray(out["x_adv"][0], np.float32)
-        d = x_adv - np.asarray(obs, np.float32)
-        size = (float(np.sqrt(np.sum(d.astype(np.float64) ** 2))) if self.geometry is None
-                else float(threats.size(self.geometry, jnp.asarray(d[None]))[0]))
-        info = {**info, "delta": size, "delta_units": self.threat.units,
-                "delta_l2": float(out["delta"][0]),
-                "clean_action": int(self.policy.act(x)[0]),
-                "attacked_action": int(out["action"][0]),
-                "target": int(out["target"][0]), "attack_step": self._t}
+        x_adv, extra = self.attacker(np.asarray(obs)[None], [self._t], [self._slot_seed],
+                                     self._step)
+        return x_adv[0], {**info, **{k: v[0].item() for k, v in extra.items()},
+                          "delta_units": self.attacker.threat.units}
+
+
+class AttackVector(gym.vector.VectorWrapper):
+    """:class:`AttackObservation` on a whole gymnasium vector env, every sub-env's observation
+    attacked in one compiled call (in chunks of ``chunk`` rows, so each row gets the bits it
+    gets alone). The vector env must autoreset NEXT_STEP (gymnasium's default): the step after
+    a sub-env's end is its reset step, as in the engine. Sub-env i's attack keys are named by
+    its seed (``seed + i`` for ``reset(seed=seed)``, as gymnasium seeds them); its ``info``
+    entries are arrays over the sub-envs. ``scale``: the road's world scale (x, y, vx, vy) for
+    a threat model in world units (default: the first sub-env's highway-env config, where the
+    vector env exposes it, else highway-fast's)."""
+
+    def __init__(self, env: gym.vector.VectorEnv, policy: Policy | str | None = None,
+                 attack: str = "speed", eps: float = 0.05, *, threat: str = "paper",
+                 pgd: attacks.PGDConfig | None = None, attacker=None, key_seed: int = 0,
+                 chunk: int = DEFAULT_CHUNK, scale=None):
+        super().__init__(env)
+        mode = env.metadata.get("autoreset_mode", gym.vector.AutoresetMode.NEXT_STEP)
+        if mode != gym.vector.AutoresetMode.NEXT_STEP:
+            raise ValueError(f"the vector env autoresets {mode}: AttackVector follows the "
+                             "engine's NEXT_STEP autoreset (autoreset_mode=gym.vector."
+                             "AutoresetMode.NEXT_STEP)")
+        if scale is None:
+            first = getattr(env, "envs", [None])[0]
+            scale = _road_scale(first) if first is not None else threats.world_scale()
+        self.attacker = _Attacker(policy, attack, eps, threat, pgd, attacker, key_seed, chunk,
+                                  env.single_observation_space, scale)
+        self.policy = self.attacker.policy
+        self._seeds = None
+        self._step = -1
+        self._t = np.zeros(self.num_envs, np.int64)
+        self._ended = np.zeros(self.num_envs, bool)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        if self._seeds is None:
+            base = self.attacker.key_seed if seed is None else seed
+            self._seeds = (np.asarray(base, np.int64) if np.ndim(base)
+                           else int(base) + np.arange(self.num_envs))
+        self._step += 1
+        self._t[:] = 0
+        self._ended[:] = False
+        return self._attack(obs, info)
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.env.step(actions)
+        self._step += 1
+        # a sub-env that ended last step has just been reset: its episode step is 0 again
+        self._t = np.where(self._ended, 0, self._t + 1)
+        self._ended = np.asarray(terminated, bool) | np.asarray(truncated, bool)
+        obs, info = self._attack(obs, info)
+        return obs, reward, terminated, truncated, info
+
+    def _attack(self, obs, info):
+        x_adv, extra = self.attacker(obs, self._t, self._seeds, self._step)
+        info = dict(info)
+        for k, v in extra.items():
+            info[k], info[f"_{k}"] = v, np.ones(self.num_envs, bool)
         return x_adv, info
 
 

@@ -61,15 +61,20 @@ def _vec(policy, *layers):
                                     autoreset_mode=gym.vector.AutoresetMode.NEXT_STEP)
 
 
-@pytest.mark.parametrize("attack, eps, threat", [("speed", 0.025, "paper"),
-                                                 ("speed", 1.0, "perception")])
+@pytest.mark.parametrize("attack, eps, threat, batched", [("speed", 0.025, "paper", False),
+                                                          ("speed", 1.0, "perception", True)])
 def test_a_cleanrl_loop_over_a_vector_env_meets_the_engines_crashes(policy, attack, eps,
-                                                                    threat):
+                                                                    threat, batched):
+    """Each sub-env wrapped (AttackObservation), or the vector env wrapped as a whole
+    (AttackVector: one call for every sub-env's row)."""
     rec = _engine(policy, attack, eps, threat)
     quotas = slot_quotas(np.array([EPISODES]), SLOTS)[0]
-    layer = functools.partial(wrappers.AttackObservation, policy=policy, attack=attack,
-                              eps=eps, threat=threat, key_seed=SEED)
-    vec = _vec(policy, layer)
+    settings = {"policy": policy, "attack": attack, "eps": eps, "threat": threat,
+                "key_seed": SEED}
+    if batched:
+        vec = wrappers.AttackVector(_vec(policy), **settings)
+    else:
+        vec = _vec(policy, functools.partial(wrappers.AttackObservation, **settings))
     got, deltas = _cleanrl_loop(vec, policy, quotas)
     vec.close()
     ours = np.array([c for j in range(SLOTS) for c, _ in got[j]])
@@ -152,6 +157,9 @@ def test_bad_settings_are_refused_by_name(policy):
     wide = gym.make("highway-fast-v0")  # highway-env's own observation: presence, 5 features
     with pytest.raises(ValueError, match=r"observations have shape \(5, 5\), the policy takes"):
         wrappers.AttackObservation(wide, policy, "speed", 0.1)
+    with pytest.raises(ValueError, match="autoresets"):
+        wrappers.AttackVector(gym.vector.SyncVectorEnv(
+            [wrappers.make_env], autoreset_mode=gym.vector.AutoresetMode.SAME_STEP), policy)
     with pytest.raises(TypeError, match="alarm"):
         wrappers.GuardedEnv(env, guard=object())
     g = wrappers.GuardedEnv(env, guard.GuardedPolicy(policy, lambda z: z[:, 0] * 0, 1.0))
