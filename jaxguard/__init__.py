@@ -25,20 +25,21 @@ import importlib
 __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
-           "calibration", "sb3", "noise", "dynamics", "threats", "attacks", "episodes",
+           "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats", "attacks", "episodes",
            "adaptive", "guard", "rollouts", "campaign", "consistency", "history", "executors",
-           "ppo", "sappo", "smoothing", "tables", "figures", "reports", "studies")
+           "ppo", "sappo", "smoothing", "wrappers", "tables", "figures", "reports", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
            "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
            "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "smoothing", "studies", "tables",
-           "threats"]
+           "threats", "torch_agent", "wrappers"]
 
 
 def load_policy(path=None):
     """Load a policy: ``None`` or ``"shipped"`` (the shipped policy), ``"robust"`` (the robust,
     SA-PPO one), a checkpoint path, or
-    ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent). See ``jaxguard.policy``."""
+    ``"sb3:PATH.zip"`` (a Stable-Baselines3 agent), or ``"torch:PATH.pt"`` (a described
+    PyTorch agent). See ``jaxguard.policy``."""
     from jaxguard.policy import load_policy as _load
 
     return _load(path)

@@ -21,10 +21,10 @@ PKG = ROOT / "jaxguard"
 
 LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
-        "calibration", "sb3", "noise", "dynamics", "threats"),
+        "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats"),
     1: ("attacks", "episodes"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo", "history", "smoothing"),
+        "sappo", "history", "smoothing", "wrappers"),
     3: ("tables", "figures", "reports"),
     4: ("studies",),
 }
