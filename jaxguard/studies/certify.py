@@ -70,7 +70,8 @@ class CertifyConfig:
     """``--quick``: every run and attacker, on fewer drives and draws (under 3 minutes)."""
 
     policy: str = "shipped"
-    """the base policy: 'shipped', 'robust' (SA-PPO) or a checkpoint (.msgpack with its .json)"""
+    """the base policy: 'shipped', 'robust' (SA-PPO), a checkpoint (.msgpack with its .json),
+    sb3:PATH.zip or torch:PATH.pt"""
     threat: str = "perception"
     """threat model (jaxguard.threats: paper, perception, localisation; an l2 norm): the noise
     and the certificate live in its geometry and units"""

@@ -26,8 +26,8 @@ class EvaluateConfig:
     episodes of a good policy: about 8 minutes); envpool about 20k."""
 
     policy: str = "shipped"
-    """a .msgpack checkpoint, 'shipped', 'robust', sb3:PATH.zip (a Stable-Baselines3 agent), or
-    a baseline: idle, slower, faster, random"""
+    """a .msgpack checkpoint, 'shipped', 'robust', sb3:PATH.zip (a Stable-Baselines3 agent),
+    torch:PATH.pt (a described PyTorch agent), or a baseline: idle, slower, faster, random"""
     backend: str = "envpool"
     """simulator: envpool (fast C++ port) or highway-env (the reference)"""
     env_id: str | None = None

@@ -58,7 +58,7 @@ class RenderConfig:
     """What the video shows (every field is a flag of ``python -m experiments.render``)."""
 
     policy: str = "shipped"
-    """policy checkpoint, 'shipped', or sb3:PATH.zip"""
+    """policy checkpoint, 'shipped', sb3:PATH.zip or torch:PATH.pt"""
     attack: str = "speed"
     """attack schedule (brake, speed, lane_change)"""
     threat: str = "paper"

@@ -69,7 +69,8 @@ class SecurityConfig:
         return {**cls.QUICK, **(cls.WORLD_QUICK if world else {})}
 
     policy: str = "shipped"
-    """policy checkpoint, 'shipped', or sb3:PATH.zip (a Stable-Baselines3 agent)"""
+    """policy checkpoint, 'shipped', sb3:PATH.zip (a Stable-Baselines3 agent) or torch:PATH.pt
+    (a described PyTorch agent)"""
     detectors: tuple[str, ...] = ("ABOD", "CBLOF", "KNN", "AvgKNN", "LOF", "MCD", "OCSVM", "PCA")
     """detectors to attack: any with a differentiable jax score (jaxguard.detectors.DIFFERENTIABLE)
     or a surrogate (SURROGATE). FeatureBagging's gradient steps cost ten LOFs (about 15 minutes

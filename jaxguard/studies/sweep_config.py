@@ -35,8 +35,9 @@ class SweepConfig:
         return {**cls.QUICK, "eps": pipeline.grid(threat, quick=True)}
 
     policy: str = "shipped"
-    """policy checkpoint (.msgpack with its .json), 'shipped', 'robust' (SA-PPO), or
-    sb3:PATH.zip (a Stable-Baselines3 PPO/A2C/DQN MlpPolicy, pip install -e ".[sb3]")"""
+    """policy checkpoint (.msgpack with its .json), 'shipped', 'robust' (SA-PPO),
+    sb3:PATH.zip (a Stable-Baselines3 PPO/A2C/DQN MlpPolicy, pip install -e ".[sb3]"), or
+    torch:PATH.pt (a PyTorch MLP state dict described by PATH.json, docs/loops.md)"""
     policy_sha256: str = ""
     """SHA-256 of the policy's .msgpack (or SB3 zip): names the exact weights in the cache
     identity"""
