@@ -272,6 +272,10 @@ def toy_run(tmp_path_factory):
 
 
 @pytest.mark.slow
+# Ray's start-up and a study on two workers: about 2 minutes on 2 idle cores, past the suite's
+# 300 s limit when the cores are shared with other jobs (measured: 67 s set-up + 234 s); a
+# hung task still fails here
+@pytest.mark.timeout(600)
 def test_ray_executor_gives_the_same_study(toy_run, tmp_path, ray_cluster):
     """The three clean rollouts and every closed-loop run as Ray tasks on 2 workers: the same
     results.json, where and how fast aside."""
