@@ -30,6 +30,21 @@ export_ckpt "$R/merge_ft1/evals/step000010240" merge-v0
 train --backend highway-env --env-id roundabout-v0 --num-envs 16 --num-steps 64 --total-steps 81920 \
     --lr 3e-4 --eval-every 10 --eval-episodes 64 --select-min-speed 0 --run-dir "$R/round_ft1"
 export_ckpt "$R/round_ft1/evals/step000020480" roundabout-v0
+# roundabout-v0, faster (the recommended agent, policy_roundabout-v0_ext): stage 2 with
+# roundabout's high_speed_reward 0.2 -> 0.5 (stopped by hand after 25 of 32 updates; its update
+# 24 is the start of stage 3), stage 3 as the shipped recipe's fast stage (gamma 0.85, no
+# entropy bonus, constant lr), its update 15 exported: the fastest evaluation with <= 6 %
+# crashes (its own best.msgpack, update 20, crashed 12.5 % on 64 drives)
+fast='{"high_speed_reward": 0.5}'
+python -m experiments.train --no-progress --backend highway-env --env-id roundabout-v0 \
+    --env-config "$fast" --num-envs 16 --num-steps 64 --total-steps 32768 --gamma 0.95 --lr 2e-4 \
+    --ent-coef 0.01 --eval-every 8 --eval-episodes 64 --select-min-speed 8 \
+    --init-from "$OUT/policy_roundabout-v0.msgpack" --run-dir "$R/round_ft2"
+python -m experiments.train --no-progress --backend highway-env --env-id roundabout-v0 \
+    --env-config "$fast" --num-envs 16 --num-steps 64 --total-steps 20480 --gamma 0.85 --lr 3e-4 \
+    --no-anneal-lr --ent-coef 0 --eval-every 5 --eval-episodes 64 --select-min-speed 8 \
+    --init-from "$R/round_ft2/evals/step000024576.msgpack" --run-dir "$R/round_ft3"
+export_ckpt "$R/round_ft3/evals/step000015360" roundabout-v0_ext
 
 for id in highway-v0 merge-v0 roundabout-v0; do
   backend=$([ "$id" = highway-v0 ] && echo envpool || echo highway-env)
@@ -38,5 +53,14 @@ for id in highway-v0 merge-v0 roundabout-v0; do
   python -m experiments.sweep --policy "$OUT/policy_$id.msgpack" --backend "$backend" --quick \
       --no-progress --out "$OUT/sweep_${id}_quick"
 done
-# the shipped policy on the same highway-v0 stream, for comparison
+# the extension drives roundabout-v0's own reward (0.2) back: the reward moves no crash or speed
+python -m experiments.evaluate --policy "$OUT/policy_roundabout-v0_ext.msgpack" --backend highway-env \
+    --env-config '{"high_speed_reward": 0.2}' --episodes 200 --out "$OUT/evaluate_roundabout-v0_ext.json"
+python -m experiments.sweep --policy "$OUT/policy_roundabout-v0_ext.msgpack" --backend highway-env \
+    --env-config '{"high_speed_reward": 0.2}' --quick --no-progress --out "$OUT/sweep_roundabout-v0_ext_quick"
+# the shipped policy on the same streams, for comparison
 python -m experiments.evaluate --env-id highway-v0 --episodes 200 --out "$OUT/evaluate_shipped_highway-v0.json"
+for id in merge-v0 roundabout-v0; do
+  python -m experiments.evaluate --env-id "$id" --backend highway-env --episodes 200 \
+      --out "$OUT/evaluate_shipped_$id.json"
+done
