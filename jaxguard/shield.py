@@ -114,12 +114,12 @@ class Rule:
     """s: how long a vehicle ahead may brake at ``front_brake`` within the horizon."""
     rear_accel: float = 1.0
     """m/s²: the most a vehicle behind is assumed to accelerate over the horizon."""
-    buffer: float = 1.0
+    buffer: float = 0.5
     """m: the gap kept between two vehicles in conflict beyond the car length (5 m), for what
     the model leaves out (the ego's heading in a lane change, the frames between samples)."""
-    lateral_margin: float = 0.3
+    lateral_margin: float = 0.1
     """m: added to the width (2 m) within which two vehicles conflict."""
-    lateral_time: float = 1.0
+    lateral_time: float = 0.6
     """s: how long another vehicle is assumed to keep the lateral speed it was seen with
     (a lane change it has begun), after which it holds its lateral position."""
 
@@ -249,6 +249,20 @@ def _tables(road: Road, rule: Rule):
             _progress(road, rule).astype(np.float32))
 
 
+def _amin(x: jax.Array) -> jax.Array:
+    """The minimum over the last axis, its gradient on the element picked (``jnp.min``'s
+    gradient finds the minimum again by equality, which a jitted, fused recomputation can
+    miss by a rounding, leaving a zero gradient for the attackers)."""
+    i = jnp.argmin(x, axis=-1)
+    return jnp.take_along_axis(x, i[..., None], axis=-1)[..., 0]
+
+
+def _sqrt(u: jax.Array) -> jax.Array:
+    """√max(u, 0) with a zero gradient at 0 (attackers differentiate the margins)."""
+    pos = u > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, u, 1.0)), 0.0)
+
+
 def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: jax.Array,
                *, smooth: float | None = None) -> jax.Array:
     """``(R, 5)``: each action's worst-case margin (m) over the threat set of radius ``r``
@@ -326,12 +340,15 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
     # through the controller's A)
     py, pvy, pvy0 = per[1:, 1][:, None], per[1:, 3][:, None], per[0, 3]
     px, pvx, pvx0 = per[1:, 0][:, None], per[1:, 2][:, None], per[0, 2]
-    lat_row = jnp.sqrt(py ** 2 + (pvy * t_lat[None]) ** 2)  # (O, K)
+    lat_row = _sqrt(py ** 2 + (pvy * t_lat[None]) ** 2)  # (O, K)
     lat_ego = pvy0 * t_lat[None]
-    long_row = jnp.sqrt(px ** 2 + (pvx * t[None]) ** 2)
+    long_row = _sqrt(px ** 2 + (pvx * t[None]) ** 2)
     long_ego = jnp.abs(pvx0 * a_tab)[None]  # (1, K)
     rr = jnp.float32(r)
-    if norm == "box":  # every entry its own budget: across and along independent
+    if r == 0:  # the scene itself: nothing to spend (and no sqrt at 0 in the gradient)
+        possible = need_lat <= 0
+        drop = jnp.zeros_like(need_lat)
+    elif norm == "box":  # every entry its own budget: across and along independent
         possible = need_lat <= rr * (py + pvy * t_lat[None] + lat_ego)
         drop = rr * (px + pvx * t[None] + long_ego) * jnp.ones_like(need_lat)
     else:
@@ -340,15 +357,15 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
             n_lat = lat_row
         else:  # ℓ2: across and along share one budget, ‖across‖² + ‖along‖² ≤ r²
             need_row = need_lat
-            n_lat = jnp.sqrt(lat_row ** 2 + lat_ego ** 2)
+            n_lat = _sqrt(lat_row ** 2 + lat_ego ** 2)
         cost = jnp.where(need_row > 0, need_row / jnp.maximum(n_lat, 1e-9), 0.0)
         cost = jnp.where((need_row > 0) & (n_lat <= 0), jnp.inf, cost)
         possible = cost <= rr
-        left = jnp.sqrt(jnp.maximum(rr ** 2 - jnp.minimum(cost, rr) ** 2, 0.0))
+        left = _sqrt(rr ** 2 - jnp.minimum(cost, rr) ** 2)
         if norm == "vehicle":
             drop = left * long_row + rr * long_ego
         else:
-            drop = left * jnp.sqrt(long_row ** 2 + long_ego ** 2)
+            drop = left * _sqrt(long_row ** 2 + long_ego ** 2)
     possible = possible & present[:, None, :, None]  # (R, 5, O, K)
 
     # --- the clearances, ahead and behind: (R, n, 5, O, K), each at its worst over the
@@ -366,7 +383,7 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
     if smooth is None:
         clear = jnp.maximum(front_w, rear_w)
         per_v = jnp.where(possible[:, None], clear, CAP)
-        m = jnp.min(per_v, axis=(-2, -1))
+        m = _amin(per_v.reshape(*per_v.shape[:3], -1))
     else:
         clear = smooth * jnp.logaddexp(front_w / smooth, rear_w / smooth)
         slack = (WIDTH + rule.lateral_margin) - gap_lat
@@ -377,7 +394,7 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
         flat = per_v.reshape(*per_v.shape[:3], -1)
         m = -smooth * jax.nn.logsumexp(-flat / smooth, axis=-1)
     m = jnp.minimum(m, CAP)
-    return jnp.min(jnp.where(cand_ok[:, :, None], m, jnp.inf), axis=1)
+    return _amin(jnp.moveaxis(jnp.where(cand_ok[:, :, None], m, jnp.inf), 1, -1))
 
 
 def choose(margins: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

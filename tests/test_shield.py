@@ -1,0 +1,259 @@
+"""The action shield (jaxguard/shield.py): its worst-case margins are a sound bound of the margin
+of every true scene in the threat set (sampled true states, and the set's own worst case found
+by PGD on the margin, in the perception, localisation and paper threat models), a bound at
+half the radius is broken by the same search (the test has teeth), the bound is exact where the
+clearance is linear (a vehicle dead ahead), the choice follows the preference order, the
+engine's decision records what the shield did, and bad settings are refused by name."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import clean_driving_states
+
+import jaxguard
+from jaxguard import attacks, campaign, envs, shield, threats
+
+# threat model, radius (its units): the perception and localisation ones in m and m/s, the
+# paper's normalised (0.02 is 4 m along the road, 1.6 m/s)
+CASES = [("perception", 0.5), ("perception", 1.09), ("perception", 3.0),
+         ("localisation", 1.0), ("localisation", 2.7), ("paper", 0.01), ("paper", 0.05)]
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return jaxguard.load_policy()
+
+
+@pytest.fixture(scope="module")
+def states(policy):
+    """Real received observations: 24 scenes over their first 12 greedy steps, the ones where
+    some action's margin is below CAP (a vehicle in play)."""
+    obs = clean_driving_states(policy, 24, 7, 12)
+    m = shield.make("perception", 0.0).margins(obs)
+    return obs[np.any(m < shield.CAP, axis=1)][:160]
+
+
+def _geometry(threat):
+    return threats.get(threat).geometry()
+
+
+def true_states(obs, threat, r, n, seed):
+    """``(n, R, V, 4)``: true scenes in the threat set of radius r around each received row
+    (uniform in the ball, and ``n // 2`` of them pushed onto its boundary), the rows of absent
+    vehicles left absent (what the bound assumes)."""
+    rng = np.random.default_rng(seed)
+    geo = _geometry(threat)
+    present = np.any(obs != 0, axis=-1, keepdims=True)
+    out = []
+    for i in range(n):
+        noise = jnp.asarray(rng.normal(size=(len(obs), obs[0].size + 2)), jnp.float32)
+        eps = jnp.full(len(obs), r, jnp.float32)
+        if geo is None:
+            u = attacks.unit_ball_start(noise, obs[0].size).reshape(obs.shape)
+            d = np.asarray(u) * r
+            if i % 2:
+                d = d / np.linalg.norm(d.reshape(len(d), -1), axis=1)[:, None, None] * r
+            x = obs + d * present
+        else:
+            x = np.asarray(threats.start(geo, jnp.asarray(obs), eps, noise))
+            if i % 2:  # onto the boundary: scale the change up, project back
+                x = np.asarray(threats.project(geo, jnp.asarray(obs),
+                                               jnp.asarray(obs + 10 * (x - obs)), eps))
+        out.append(np.clip(x, -1, 1).astype(np.float32))
+    return np.stack(out)
+
+
+def worst_found(obs, threat, r, action, steps=40, seed=0, random_start=True):
+    """The true scenes PGD finds, inside the set, with the smallest margin of ``action``
+    (the exact margin's subgradient, from random starts or the received scene; steps of
+    r/8)."""
+    sh0 = shield.make(threat, 0.0)
+    geo = _geometry(threat)
+    present = jnp.asarray(np.any(obs != 0, axis=-1, keepdims=True), jnp.float32)
+    x0 = jnp.asarray(obs)
+
+    def loss_fn(x):
+        x = x.reshape(x0.shape)
+        x = x0 + (x - x0) * present  # absent rows stay absent
+        m = sh0.margins_jax(x)[:, action]
+        return m, jnp.zeros(m.shape, bool)
+
+    noise = attacks.row_noise(jax.random.split(jax.random.PRNGKey(seed), len(obs)),
+                              obs[0].size) if random_start else None
+    eps = jnp.full(len(obs), r, jnp.float32)
+    x = attacks.pgd(loss_fn, x0, eps, eps / 8, steps=steps, noise=noise, geometry=geo)
+    x = np.asarray(x).reshape(obs.shape)
+    return np.clip(obs + (x - obs) * np.asarray(present), -1, 1).astype(np.float32)
+
+
+def violations(bound, obs, xs, sh0, tol=1e-3):
+    """How many (true scene, action) pairs have a nominal margin below the bound."""
+    nominal = np.stack([sh0.nominal(x) for x in xs])
+    return int(np.sum(nominal < bound[None] - tol))
+
+
+@pytest.mark.parametrize("threat,r", CASES)
+def test_the_bound_holds_for_sampled_and_adversarial_true_states(states, threat, r):
+    sh = shield.make(threat, r)
+    sh0 = sh.at(0.0)
+    bound = sh.margins(states)
+    xs = true_states(states, threat, r, 16, seed=1)
+    assert violations(bound, states, xs, sh0) == 0
+    for a in range(5):
+        x = worst_found(states, threat, r, a)
+        nominal = sh0.nominal(x)[:, a]
+        assert np.all(nominal >= bound[:, a] - 1e-3), (threat, r, a, np.min(nominal - bound[:, a]))
+    # the bound is no lie in the other direction: it is the received scene's own margin at
+    # r = 0 and falls as r grows
+    np.testing.assert_array_equal(shield.make(threat, 0.0).margins(states), sh0.nominal(states))
+    assert np.all(bound <= sh0.nominal(states) + 1e-4)
+    assert np.all(shield.make(threat, 2 * r).margins(states) <= bound + 1e-4)
+
+
+@pytest.mark.parametrize("threat,r", [("perception", 1.09), ("localisation", 2.7),
+                                      ("paper", 0.05)])
+def test_a_bound_at_half_the_radius_is_broken(states, threat, r):
+    """The mutation: the bound computed for r / 2 claimed for r. The same searches find true
+    scenes below it, so the soundness test above can fail."""
+    sh0 = shield.make(threat, 0.0)
+    mutated = shield.make(threat, r / 2).margins(states)
+    found = violations(mutated, states, true_states(states, threat, r, 16, seed=1), sh0)
+    for a in range(5):
+        x = worst_found(states, threat, r, a)
+        found += int(np.sum(sh0.nominal(x)[:, a] < mutated[:, a] - 1e-3))
+    assert found > 0
+
+
+def _scene(dx, dvx, ego_speed=25.0, dy=0.0, vy=0.0, ego_lane=1):
+    """One received observation: the ego in ``ego_lane`` at ``ego_speed`` and one vehicle at
+    (dx, dy) m with relative speeds (dvx, vy) m/s."""
+    s = np.asarray(threats.world_scale())
+    o = np.zeros((1, 5, 4), np.float32)
+    o[0, 0] = np.array([200.0, 4.0 * ego_lane, ego_speed, 0.0]) / s
+    o[0, 1] = np.array([dx, dy, dvx, vy]) / s
+    return o
+
+
+def test_the_bound_is_exact_for_a_vehicle_dead_ahead():
+    """A vehicle in the ego's lane, far enough not to be beside it: every keep-lane clearance
+    is linear in its x and vx, so the worst case is the nominal margin minus r·√(1 + t²) at
+    the binding frame, and PGD on the margin reaches it."""
+    obs = _scene(30.0, -3.0)
+    sh0 = shield.make("perception", 0.0)
+    for r in (0.5, 1.09, 2.0):
+        bound = shield.make("perception", r).margins(obs)[0]
+        # from the received scene: a random start spends budget on y and vy, which no
+        # gradient of the clearance takes back
+        x = worst_found(obs, "perception", r, shield.IDLE, steps=80, random_start=False)
+        reached = sh0.nominal(x)[:, shield.IDLE].min()
+        assert reached >= bound[shield.IDLE] - 1e-3
+        assert reached <= bound[shield.IDLE] + 0.05 * r, (r, reached, bound[shield.IDLE])
+        # and it is below the nominal by at least r (the √(1 + t²) ≥ 1 of the clearance)
+        assert bound[shield.IDLE] <= sh0.nominal(obs)[0, shield.IDLE] - r + 1e-4
+
+
+def test_margins_read_the_scene():
+    """Close behind a slower car in the lane: FASTER is unsafe and SLOWER safer than IDLE; a
+    clear road is CAP everywhere; a car alongside in the left lane blocks LANE_LEFT only."""
+    sh = shield.make("perception", 0.0)
+    m = sh.margins(_scene(12.0, -5.0))[0]
+    assert m[shield.FASTER] < 0 and m[shield.SLOWER] > m[shield.IDLE] > m[shield.FASTER]
+    clear = sh.margins(np.concatenate([_scene(0, 0)[:, :1], np.zeros((1, 4, 4), np.float32)],
+                                      1))[0]
+    np.testing.assert_array_equal(clear, np.full(5, shield.CAP, np.float32))
+    side = sh.margins(_scene(0.0, 0.0, dy=-4.0))[0]
+    assert side[shield.LANE_LEFT] < 0
+    assert np.all(side[[shield.IDLE, shield.LANE_RIGHT, shield.FASTER, shield.SLOWER]] > 0)
+    # a lane change at the road's edge does nothing: it is IDLE's margin
+    edge = sh.margins(_scene(12.0, -5.0, ego_lane=0))[0]
+    assert edge[shield.LANE_LEFT] == edge[shield.IDLE]
+
+
+def test_choose_follows_the_preference_order():
+    m = np.full((6, 5), 10.0, np.float32)
+    m[0, shield.FASTER] = -1  # FASTER unsafe: IDLE
+    m[1, [shield.FASTER, shield.IDLE]] = -1  # then SLOWER
+    m[2, [shield.FASTER, shield.IDLE, shield.SLOWER]] = -1  # then a swerve, left first
+    m[3] = -5.0  # nothing safe, all equal: the agent's own action
+    m[4] = -5.0
+    m[4, shield.LANE_RIGHT] = -1  # nothing safe: the largest margin
+    m[5, shield.LANE_LEFT] = -1  # LANE_LEFT unsafe: keep the lane (IDLE)
+    agent = np.array([3, 3, 3, 3, 3, 0])
+    a, over, none = (np.asarray(v) for v in shield.choose(jnp.asarray(m), jnp.asarray(agent)))
+    np.testing.assert_array_equal(a, [shield.IDLE, shield.SLOWER, shield.LANE_LEFT,
+                                      shield.FASTER, shield.LANE_RIGHT, shield.IDLE])
+    np.testing.assert_array_equal(over, [1, 1, 1, 0, 1, 1])
+    np.testing.assert_array_equal(none, [0, 0, 0, 1, 1, 0])
+
+
+def test_act_keeps_the_kind_of_its_input(states):
+    sh = shield.make("perception", 1.09)
+    agent = np.full(len(states), shield.FASTER)
+    out_np = sh.act(states, agent)
+    assert isinstance(out_np, np.ndarray) and out_np.dtype == np.int32
+    out_jax = sh.act(jnp.asarray(states), jnp.asarray(agent))
+    assert isinstance(out_jax, jax.Array)
+    np.testing.assert_array_equal(out_np, np.asarray(out_jax))
+    assert isinstance(sh.margins(jnp.asarray(states)), jax.Array)
+    # it overrides FASTER somewhere in these scenes, only where FASTER is unsafe, always
+    # where another action is safe, and otherwise for a larger margin
+    m = sh.margins(states)
+    over = out_np != agent
+    assert np.any(over)
+    assert np.all(m[over, shield.FASTER] < 0)
+    some_safe = np.any(m >= 0, axis=1)
+    np.testing.assert_array_equal(over[some_safe], m[some_safe, shield.FASTER] < 0)
+    taken = m[np.arange(len(m)), out_np]
+    assert np.all(taken[over] > m[over, shield.FASTER])
+
+
+def test_the_engine_records_what_the_shield_did(policy):
+    """As the rollout engine's decision: the actions taken are the shield's on what the agent
+    received and its greedy action there, the override flag marks where they differ, and the
+    margins are the shield's on the recorded observations."""
+    sh = shield.make("perception", 1.09)
+    rec = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, slots=8,
+                                  seed=123, decision=sh, keep_trajectory=True,
+                                  keep_actions=True)[0]
+    live = rec["action_seq"] >= 0
+    obs = rec["obs_seq"][live]
+    agent = np.asarray(policy.act(jnp.asarray(obs)))
+    np.testing.assert_array_equal(rec["agent_action_seq"][live].astype(int), agent)
+    np.testing.assert_array_equal(rec["action_seq"][live], sh.act(obs, agent))
+    np.testing.assert_array_equal(rec["overrode_seq"][live].astype(bool),
+                                  rec["action_seq"][live] != agent)
+    m = np.stack([rec[f"margin_{a}_seq"][live] for a in range(5)], -1)
+    np.testing.assert_allclose(m, sh.margins(obs), atol=1e-4)
+    assert np.all(np.isnan(rec["overrode_seq"][~live]))
+
+
+@pytest.mark.parametrize("r", [-0.1, math.nan, math.inf, True, "1"])
+def test_bad_radius_refused_by_name(r):
+    with pytest.raises(ValueError, match="radius r must be a finite number >= 0"):
+        shield.make("perception", r)
+
+
+def test_bad_threat_and_scenario_refused_by_name():
+    with pytest.raises(ValueError, match="unknown threat model 'gps'"):
+        shield.make("gps", 1.0)
+    with pytest.raises(TypeError, match="ThreatModel with a geometry"):
+        shield.make(object(), 1.0)
+    merge = envs.scenario("merge-v0")
+    with pytest.raises(ValueError, match="knows the dynamics of highway-fast-v0, highway-v0, "
+                                         "not 'merge-v0'"):
+        shield.make("perception", 1.0, merge)
+    with pytest.raises(ValueError, match="horizon must be"):
+        shield.Rule(horizon=0)
+    with pytest.raises(ValueError, match="front_brake must be a finite number >= 0"):
+        shield.Rule(front_brake=-1.0)
+    with pytest.raises(ValueError, match=r"obs must be received observations \(R, 5, 4\)"):
+        shield.make("perception", 1.0).margins(np.zeros((3, 20), np.float32))
+
+
+def test_highway_v0_has_its_own_road():
+    road = shield.road_of(envs.scenario("highway-v0"))
+    assert (road.frames, road.lanes) == (15, 4)
+    assert road.scale[1] == 16.0
