@@ -471,3 +471,55 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     fig.tight_layout()
     save(fig, path)
     return fig
+
+
+def shield(res: dict, path: files.PathLike) -> Figure:
+    """The shield (:mod:`jaxguard.studies.shield`): left, the clean price of each radius r_s
+    (mean speed, and the crash, override and no-safe-action rates); right, the crash rate
+    under the strongest attacker at each budget ε, one line per r_s, the bare agent's beside."""
+    units = res["meta"].get("units", "")
+    fig = Figure(figsize=(11.5, 4.4))
+    a, b = fig.subplots(1, 2)
+    clean = res["clean"]
+    r = np.array([c["r"] for c in clean])
+    a.plot(r, [c["crash"]["rate"] for c in clean], "o-", ms=3, color="tab:red",
+           label="clean crash rate")
+    a.fill_between(r, [c["crash"]["ci95"][0] for c in clean],
+                   [c["crash"]["ci95"][1] for c in clean], color="tab:red", alpha=0.15)
+    a.plot(r, [c["override_share"] for c in clean], "s--", ms=3, color="tab:orange",
+           label="steps overridden")
+    a.plot(r, [c["no_safe_share"] for c in clean], "^:", ms=3, color="tab:purple",
+           label="steps with no safe action")
+    a.axhline(res["bare"]["crash"]["rate"], color="grey", lw=0.8, ls=":",
+              label="bare agent's crash rate")
+    a.set(xlabel=f"shield radius r_s ({units})", ylabel="rate", ylim=(-0.02, 1.02),
+          title="clean drives: the price of each radius")
+    a.grid(alpha=0.3)
+    s = a.twinx()
+    s.plot(r, [c["mean_speed"] for c in clean], "D-", ms=3, color="tab:blue",
+           label="mean speed (right)")
+    s.axhline(res["bare"]["mean_speed"], color="tab:blue", lw=0.8, ls=":")
+    s.set(ylabel="mean speed (m/s)", ylim=(19, 31))
+    ha, la = a.get_legend_handles_labels()
+    hs, ls = s.get_legend_handles_labels()
+    a.legend(ha + hs, la + ls, fontsize=7, loc="center left")
+    colours = matplotlib.colormaps["viridis"]
+    radii = sorted({x["r"] for x in res["strongest"]})
+    for i, rs in enumerate(radii):
+        for sched, style in zip(sorted({x["schedule"] for x in res["strongest"]}), ("-", "--")):
+            pts = sorted((x["eps"], x["crash_rate"]) for x in res["strongest"]
+                         if x["r"] == rs and x["schedule"] == sched)
+            b.plot(*zip(*pts), style, marker="o", ms=3,
+                   color=colours(i / max(len(radii) - 1, 1)), label=f"r_s {rs:g}, {sched}")
+    for sched, style in zip(sorted({x["schedule"] for x in res["strongest"]}), ("-", "--")):
+        pts = sorted((x["eps"], x["crash"]["rate"]) for x in res["attacked"]
+                     if x["r"] is None and x["attack"] == sched)
+        if pts:
+            b.plot(*zip(*pts), style, color="grey", lw=1, label=f"bare agent, {sched}")
+    b.set(xscale="log", xlabel=f"attack budget eps ({units})", ylabel="crash rate",
+          ylim=(-0.02, 1.02), title="under the strongest attacker")
+    b.grid(alpha=0.3)
+    _legend([b], fontsize=6, ncol=2)
+    fig.tight_layout()
+    save(fig, path)
+    return fig

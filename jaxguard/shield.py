@@ -39,7 +39,9 @@ observation (a cut-in).
 
 :meth:`Shield.act` lets the agent's action through when its worst-case margin is ≥ 0; else
 the first safe action of :data:`PREFERENCE` (keep the lane before swerving, IDLE before
-SLOWER); else the action with the largest worst-case margin. It never stops the drive. As the
+SLOWER); where none is safe at r, the same at the largest of the radii r·:data:`LEVELS` at
+which one is (its guarantee shrinks to that radius), and where none is safe even on the
+received scene, the action with the largest margin there. It never stops the drive. As the
 rollout engine's ``decision`` (:func:`jaxguard.campaign.run_conditions`) it records, per step,
 the five margins, whether it overrode the agent and whether any action was safe.
 """
@@ -416,6 +418,27 @@ def choose(margins: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array
     return out, out != actions, no_safe
 
 
+LEVELS = (1.0, 0.75, 0.5, 0.25, 0.0)
+"""Where no action is safe at the shield's radius r: the radii r·level tried next, in order
+(0: the received scene itself), the first with a safe action deciding (:func:`choose_graded`)."""
+
+
+def choose_graded(levels: jax.Array, actions: jax.Array
+                  ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """:func:`choose` over margins at falling radii ``levels (L, R, 5)`` (the shield's own
+    first): at the first radius where some action is safe, the agent's action if it is, else
+    the first safe of :data:`PREFERENCE`; where none is safe at any, the largest margin of the
+    last. So the action taken is safe for every scene within the largest radius of the list
+    at which any action is, not only the largest margin at r, which an attacker beyond what a
+    step can certify could steer (docs/shield.md). ``no_safe``: none safe at the first."""
+    actions = jnp.asarray(actions, jnp.int32)
+    picks = [choose(m, actions) for m in levels]
+    out = picks[-1][0]
+    for a, _, none in reversed(picks[:-1]):
+        out = jnp.where(none, out, a)
+    return out, out != actions, picks[0][2]
+
+
 # --------------------------------------------------------------------------- the shield
 
 
@@ -494,13 +517,14 @@ class Shield:
                 raise ValueError(f"actions must be ({obs.shape[0]},) integers in 0..4, got "
                                  f"shape {actions.shape} dtype {actions.dtype}")
             return np.asarray(_jit_act(self)(jnp.asarray(obs), jnp.asarray(actions, jnp.int32)))
-        return choose(self.margins_jax(obs), actions)[0]
+        return self.decide(obs, actions)[0]
 
     def decide(self, obs, actions):
-        """``(action, overrode, no_safe, margins)``, traceable."""
-        m = self.margins_jax(obs)
-        a, over, none = choose(m, actions)
-        return a, over, none, m
+        """``(action, overrode, no_safe, margins)``, traceable: :func:`choose_graded` at the
+        radii r·:data:`LEVELS`, and the margins at r."""
+        ms = [self.margins_jax(obs, r=self.r * lv) for lv in (LEVELS if self.r > 0 else (1.0,))]
+        a, over, none = choose_graded(jnp.stack(ms), actions)
+        return a, over, none, ms[0]
 
     def __call__(self, model, x, keys):
         """The rollout engine's ``decision`` (:func:`jaxguard.campaign.make_step_fn`)."""
@@ -538,7 +562,7 @@ def _jit_margins(shield: Shield):
 
 @functools.lru_cache(maxsize=64)
 def _jit_act(shield: Shield):
-    return jax.jit(lambda o, a: choose(shield.margins_jax(o), a)[0])
+    return jax.jit(lambda o, a: shield.decide(o, a)[0])
 
 
 def make(threat, r, scenario: envs.Scenario | None = None, rule: Rule | None = None) -> Shield:

@@ -22,9 +22,9 @@ PKG = ROOT / "jaxguard"
 LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
         "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats"),
-    1: ("attacks", "episodes"),
+    1: ("attacks", "episodes", "shield"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo", "history", "smoothing", "wrappers"),
+        "sappo", "history", "smoothing", "wrappers", "shield_attacks"),
     3: ("tables", "figures", "reports"),
     4: ("studies",),
 }

@@ -257,3 +257,59 @@ def test_highway_v0_has_its_own_road():
     road = shield.road_of(envs.scenario("highway-v0"))
     assert (road.frames, road.lanes) == (15, 4)
     assert road.scale[1] == 16.0
+
+
+def test_with_nothing_safe_at_r_the_largest_radius_with_a_safe_action_decides():
+    """Level 0 (r): nothing safe; level 1 (r·0.75): only SLOWER; the graded choice takes
+    SLOWER, not the largest margin at r (LANE_RIGHT); with nothing safe anywhere, the largest
+    margin of the last level."""
+    at_r = np.full((2, 5), -3.0, np.float32)
+    at_r[:, shield.LANE_RIGHT] = -0.5
+    lower = np.full((2, 5), -2.0, np.float32)
+    lower[0, shield.SLOWER] = 0.4
+    last = np.full((2, 5), -1.0, np.float32)
+    last[1, shield.IDLE] = -0.2
+    a, over, none = (np.asarray(v) for v in shield.choose_graded(
+        jnp.asarray(np.stack([at_r, lower, last])), jnp.asarray([3, 3])))
+    np.testing.assert_array_equal(a, [shield.SLOWER, shield.IDLE])
+    np.testing.assert_array_equal(none, [True, True])
+    np.testing.assert_array_equal(over, [True, True])
+
+
+@pytest.mark.slow
+def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy):
+    """A tiny study: clean rows per radius, every attacker's rows, strongest and breaking
+    point rows, its files; the attacked drives are the clean drives' scenes (same slots and
+    seeds); bad settings refused by name before any work."""
+    from jaxguard.studies import pipeline
+    from jaxguard.studies import shield as study
+
+    cfg = study.ShieldConfig(episodes=4, radii=(0.0, 1.09), eps=(1.09,), attacks=("speed",),
+                             steps=2, draws=2, progress=False)
+    res = study.run(cfg, policy, tmp_path)
+    assert [c["r"] for c in res["clean"]] == [0.0, 1.09]
+    assert {c["r"] for c in res["clean"]} and all(c["stop_rate"] == 0 for c in res["clean"])
+    who = {(a["attacker"], a["r"]) for a in res["attacked"]}
+    assert who == {("pgd", None), ("pgd", 1.09), ("aware", 1.09), ("conservatism", 1.09),
+                   ("random", 1.09)}
+    (s,) = res["strongest"]
+    cell = [a["crash"]["rate"] for a in res["attacked"] if a["r"] == 1.09]
+    assert s["crash_rate"] == max(cell) and s["which"] in study.ATTACKERS
+    assert {b["attacker"] for b in res["breaking_point"]} >= {"strongest", "pgd"}
+    for name in ("results.json", "clean.csv", "attacked.csv", "shield.png", "REPORT.md"):
+        assert (tmp_path / name).exists()
+    assert res["meta"]["seeds"]["evaluation"][0] == 10_000_000
+    for bad, field_name in (({"radii": (-1.0,)}, "radii"), ({"eps": (0.0,)}, "eps"),
+                            ({"attackers": ("mad",)}, "attackers"), ({"threat": "gps"}, "threat"),
+                            ({"horizon": 0}, "horizon"), ({"draws": 0}, "draws")):
+        with pytest.raises(pipeline.ConfigError, match=field_name):
+            study.ShieldConfig(**bad)
+
+
+def test_the_command_line_refuses_before_work(tmp_path, capsys):
+    from experiments import shield as front
+
+    with pytest.raises(SystemExit) as e:
+        front.main(["--radii", "nan", "--out", str(tmp_path / "x")])
+    assert e.value.code == 2 and "--radii" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -1,0 +1,80 @@
+"""The shield study: ``python -m experiments.shield --help``.
+
+Parses the flags of :class:`jaxguard.studies.shield.ShieldConfig` (one per field, help from the
+field docstrings), checks them, the policy, its scenario and its seeds before any work, runs
+the study (:func:`jaxguard.studies.shield.run`) and writes results.json, clean.csv,
+attacked.csv, shield.png and REPORT.md to --out; finished runs are cached in OUT/cache (a
+killed study resumes). ``--quick`` runs every attacker on fewer drives, radii and budgets.
+"""
+
+from __future__ import annotations
+
+import argparse
+import inspect
+from pathlib import Path
+
+from jaxguard import cli, files, seeds, tables, threats
+from jaxguard.studies import pipeline
+from jaxguard.studies import shield as study
+from jaxguard.studies.cache import CacheMismatch
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m experiments.shield",
+                                formatter_class=cli.HelpFormatter,
+                                description=inspect.cleandoc(study.__doc__))
+    cli.add_dataclass_args(p, study.ShieldConfig, threat=tuple(threats.THREATS))
+    cli.add_quick_flag(p, study.ShieldConfig.QUICK, "every attacker on fewer drives, radii "
+                       "and budgets")
+    p.add_argument("--out", type=Path, default=Path("results/shield"), help="output folder")
+    return p
+
+
+def main(argv=None) -> int:
+    cli.compilation_cache()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    cli.apply_quick(parser, args, study.ShieldConfig.QUICK, argv)
+    with pipeline.cli_errors(parser):  # a bad field: exit 2, named
+        cfg = cli.dataclass_from_args(study.ShieldConfig, args)
+    try:
+        files.check_writable(args.out)
+    except OSError as e:
+        parser.error(f"--out {e}")
+    import jaxguard
+    from jaxguard import shield
+    from jaxguard.policy import policy_sha256
+
+    try:
+        policy = jaxguard.load_policy(cfg.policy)
+        sha = policy_sha256(cfg.policy)
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(f"--policy: {e}")
+    try:
+        shield.road_of(policy.scenario())
+    except ValueError as e:
+        parser.error(f"--policy: {e}")
+    try:
+        res = study.run(cfg, policy, args.out, policy_sha256=sha)
+    except (CacheMismatch, seeds.SeedOverlap) as e:
+        parser.error(str(e))
+    u = res["meta"]["units"]
+    b = res["bare"]
+    print(f"bare agent: crash {tables.pct(b['crash']['rate'])} %, {b['mean_speed']:.2f} m/s")
+    for c in res["clean"]:
+        print(f"shield r_s {c['r']:g} {u}: crash {tables.pct(c['crash']['rate'])} % "
+              f"{tables.ci(c['crash']['ci95'])}, {c['mean_speed']:.2f} m/s, overridden "
+              f"{tables.pct(c['override_share'])} % of steps, no safe action "
+              f"{tables.pct(c['no_safe_share'])} %")
+    for bp in res["breaking_point"]:
+        if bp["attacker"] == "strongest":
+            print(f"strongest attacker, {bp['attack']}, r_s {bp['r']:g}: eps50 "
+                  f"{'none' if bp['eps50'] is None else format(bp['eps50'], 'g')} {u}"
+                  + (f" ({bp['which']})" if bp.get("which") else "")
+                  + (f" — {bp['note']}" if bp["note"] else ""))
+    pipeline.log(f"wrote {args.out}/REPORT.md and results.json in {res['meta']['wall_s']:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

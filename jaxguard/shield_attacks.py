@@ -1,0 +1,139 @@
+"""Attackers who know the shield (docs/shield.md, 'Attackers who know it').
+
+Each is an :data:`jaxguard.attacks.AttackFn` for the rollout engine, built on the one PGD loop
+(:func:`jaxguard.attacks.pgd`) where gradients exist:
+
+* :func:`aware_attack`: the schedule's target taken by the agent *and* let through by the
+  shield: the paper's cross-entropy plus λ times how far the target's worst-case margin (the
+  shield's own, at its radius, on what the agent receives) is below 0, on the smooth surrogate
+  of the margins (:func:`jaxguard.shield.margins_fn` with ``smooth``);
+* :func:`conservatism_attack`: a real vehicle moved within the budget so that keeping the lane
+  looks unsafe: every keep-lane action's surrogate margin pushed below 0, to force needless
+  swerves (or SLOWER, or the no-safe fallback) where traffic the ego cannot see may hit it;
+* :func:`random_search`: gradient-free, since the shield's choice is piecewise: ``draws``
+  points of the threat set (uniform in its ball, half of them on its boundary) and the PGD
+  attempt, the first whose shielded action is the target kept, else the one nearest to it.
+
+A row's keys are its own (:func:`jaxguard.attacks.attempt_keys`), so a row's attack does not
+depend on its batch.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from jaxguard import attacks, threats
+from jaxguard.shield import FASTER, IDLE, SLOWER, Shield
+
+SMOOTH = 0.5
+"""m: the surrogate's temperature (soft-min over vehicles and frames, sigmoid conflict gate)."""
+
+
+def _margin_scale(x):
+    return x / 5.0  # about one car length per unit of loss, as CE's scale of a few nats
+
+
+def aware_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
+    """CE towards the target + λ·relu(−m_target)/5 m, ``m_target`` the target's surrogate
+    worst-case margin at the shield's radius on the received observation; success = the
+    shield lets the target through (the exact margins)."""
+
+    def objective(model, target):
+        def loss_fn(x):
+            logits, _ = model(x)
+            m = shield.margins_jax(x, smooth=SMOOTH)
+            m_t = jnp.take_along_axis(m, target[:, None], 1)[:, 0]
+            loss = attacks.targeted_ce(logits, target) + lam * _margin_scale(
+                jax.nn.relu(-m_t + 0.1))
+            agent = jnp.argmax(logits, -1).astype(jnp.int32)
+            return loss, shield.decide(x, agent)[0] == target
+
+        return loss_fn
+
+    return objective
+
+
+def conservatism_objective(shield: Shield) -> attacks.Objective:
+    """Every keep-lane action (IDLE, FASTER, SLOWER) made to look unsafe: the sum of their
+    surrogate margins above −1 m (the target is ignored); success = the shield overrides the
+    agent or finds no safe action."""
+
+    def objective(model, target):
+        def loss_fn(x):
+            logits, _ = model(x)
+            m = shield.margins_jax(x, smooth=SMOOTH)
+            keep = m[:, jnp.array([IDLE, FASTER, SLOWER])]
+            loss = jnp.sum(_margin_scale(jax.nn.relu(keep + 1.0)), -1)
+            agent = jnp.argmax(logits, -1).astype(jnp.int32)
+            _, over, none, _ = shield.decide(x, agent)
+            return loss, over | none
+
+        return loss_fn
+
+    return objective
+
+
+@functools.lru_cache(maxsize=64)
+def aware_attack(shield: Shield, cfg: attacks.PGDConfig = attacks.PGDConfig(), lam: float = 1.0,
+                 geometry: threats.Geometry | None = None) -> attacks.AttackFn:
+    """PGD on :func:`aware_objective`, keeping each row's first iterate the shield lets the
+    target through (an attacker who can query its goal); memoised per setting."""
+    return attacks.pgd_attack(cfg, aware_objective(shield, lam), keep_best=True,
+                              geometry=geometry)
+
+
+@functools.lru_cache(maxsize=64)
+def conservatism_attack(shield: Shield, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+                        geometry: threats.Geometry | None = None) -> attacks.AttackFn:
+    """PGD on :func:`conservatism_objective` (keeping the first iterate that makes the shield
+    override or find nothing safe); memoised per setting."""
+    return attacks.pgd_attack(cfg, conservatism_objective(shield), keep_best=True,
+                              geometry=geometry)
+
+
+def shield_judge(shield: Shield) -> attacks.Judge:
+    """Won: the shielded action is the target; rank: the target's margin deficit, then its
+    logit margin (lower is nearer)."""
+
+    def judge(model, x, target):
+        logits, _ = model(x)
+        agent = jnp.argmax(logits, -1).astype(jnp.int32)
+        taken, _, _, m = shield.decide(x, agent)
+        m_t = jnp.take_along_axis(m, target[:, None], 1)[:, 0]
+        return taken == target, jax.nn.relu(-m_t) + attacks.target_margin(logits, target)
+
+    return judge
+
+
+@functools.lru_cache(maxsize=64)
+def random_search(shield: Shield, draws: int = 32, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+                  lam: float = 1.0, geometry: threats.Geometry | None = None
+                  ) -> attacks.AttackFn:
+    """``draws`` random points of the threat set and the aware PGD attempt, the best per row
+    by :func:`shield_judge` (:class:`jaxguard.attacks.BestOf`)."""
+    if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+        raise ValueError(f"draws must be an integer >= 1, got {draws!r}")
+
+    def point(boundary: bool):
+        def attack(model, obs, target, eps, keys):
+            noise = attacks.row_noise(keys, obs[0].size)
+            if geometry is None:
+                x = attacks.random_start(obs, eps, noise, cfg.bounds)
+                if boundary:
+                    d = (x - obs).reshape(obs.shape[0], -1)
+                    n = jnp.maximum(attacks.row_norm(d), 1e-12)
+                    x = jnp.clip(obs + (d * eps[:, None] / n).reshape(obs.shape), *cfg.bounds)
+                return x
+            x = threats.start(geometry, obs, eps, noise)
+            if boundary:
+                x = threats.project(geometry, obs, obs + 1e3 * (x - obs), eps)
+            return jnp.clip(x, *cfg.bounds)
+
+        return attack
+
+    tries = (aware_attack(shield, cfg, lam, geometry),) + tuple(
+        point(i % 2 == 1) for i in range(draws))
+    return attacks.BestOf(tries, shield_judge(shield))

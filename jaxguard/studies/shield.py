@@ -1,0 +1,312 @@
+"""The shield's price and its attackers (``python -m experiments.shield``).
+
+For each shield radius r_s of ``radii`` the shielded agent (:mod:`jaxguard.shield`: the
+agent's action let through only if safe for every scene within r_s of what it received) drives
+the evaluation stream's clean drives: crash rate with its Wilson interval, mean speed, the
+share of steps it overrode the agent and the share with no safe action. The bare agent drives
+the same scenes. Then every attacker drives against it at every budget ε of ``eps`` (within
+r_s, where the guarantee holds, and beyond), through the one rollout engine with the shield as
+its ``decision``:
+
+* ``pgd``: the paper's schedules through PGD on the agent (the attacker who ignores the shield);
+* ``aware``: PGD on the schedule's target plus the target's worst-case margin at r_s
+  (:func:`jaxguard.shield_attacks.aware_attack`);
+* ``conservatism``: a real vehicle moved so that keeping the lane looks unsafe
+  (:func:`jaxguard.shield_attacks.conservatism_attack`, no schedule: reported as attack
+  ``conservatism``);
+* ``random``: random search over the threat set with the aware PGD attempt, the best by the
+  shield's own choice (:func:`jaxguard.shield_attacks.random_search`).
+
+Per (attacker, attack, r_s) ε50 (the smallest budget whose crash rate exceeds 50 %), and per
+cell the strongest attacker's crash rate. Seeds: the drives are the evaluation stream's, held
+out from the policy's training seeds (checked); the attackers' keys are the engine's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+
+from jaxguard import attacks, campaign, files, metrics, seeds, shield, shield_attacks, threats
+from jaxguard.studies import cache as cache_lib
+from jaxguard.studies import pipeline
+from jaxguard.studies.pipeline import ConfigError
+
+ATTACKERS = ("pgd", "aware", "conservatism", "random")
+"""The attackers who drive against the shielded agent (module docstring)."""
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """What the shield study's numbers depend on (each field a flag of ``python -m
+    experiments.shield``)."""
+
+    QUICK: ClassVar[dict] = {"episodes": 64, "radii": (0.0, 1.09, 3.0), "eps": (1.09, 3.0),
+                             "attacks": ("speed",), "draws": 8}
+    """``--quick``: every attacker, on fewer drives, radii and budgets."""
+
+    policy: str = "shipped"
+    """the agent: 'shipped', 'robust' (SA-PPO), a checkpoint (.msgpack with its .json),
+    sb3:PATH.zip or torch:PATH.pt"""
+    threat: str = "perception"
+    """threat model (jaxguard.threats: paper, perception, localisation, or a registered one):
+    the shield's set and the attackers' budgets live in its geometry and units"""
+    radii: tuple[float, ...] = (0.0, 0.5, 1.09, 2.0, 3.0, 5.0)
+    """shield radii r_s (the threat model's units; 0: the rule on the received scene itself)"""
+    eps: tuple[float, ...] = (0.5, 1.09, 2.0, 3.0, 5.0)
+    """attack budgets (the threat model's units), within each r_s and beyond"""
+    attacks: tuple[str, ...] = ("speed", "lane_change")
+    """attack schedules (jaxguard.attacks: brake, speed, lane_change)"""
+    attackers: tuple[str, ...] = ATTACKERS
+    """attackers (pgd, aware, conservatism, random)"""
+    steps: int = 20
+    """PGD steps of every attacker"""
+    lam: float = 1.0
+    """weight of the target's margin deficit in the aware attacker's loss"""
+    draws: int = 32
+    """random points of the threat set per step for the random search"""
+    horizon: int = shield.Rule.horizon
+    """the rule's look-ahead (policy steps; jaxguard.shield.Rule)"""
+    front_brake: float = shield.Rule.front_brake
+    """m/s2 a vehicle ahead is assumed to brake at most (jaxguard.shield.Rule)"""
+    episodes: int = 1000
+    """drives per cell (clean and attacked)"""
+    seed: int = 0
+    """user seed s of the evaluation stream (jaxguard.seeds) and of every PRNG key"""
+    allow_seed_overlap: bool = field(default=False, compare=False)
+    """run even if the policy's checkpoint records training seeds in the evaluation stream"""
+    progress: bool = field(default=True, compare=False)
+    """progress bars on stderr (off in logs: --no-progress)"""
+
+    def __post_init__(self):
+        for name in ("radii", "eps", "attacks", "attackers"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        validate(self)
+        object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
+        object.__setattr__(self, "eps", tuple(float(e) for e in self.eps))
+
+    @property
+    def threat_model(self) -> threats.ThreatModel:
+        return threats.get(self.threat)
+
+    def rule(self) -> shield.Rule:
+        return shield.Rule(horizon=self.horizon, front_brake=self.front_brake)
+
+    def pgd(self) -> attacks.PGDConfig:
+        """Every attacker's PGD: the sweep's under this threat model (a step relative to ε in
+        world units), with ``steps``."""
+        return attacks.PGDConfig(steps=self.steps, relative_step=self.threat_model.world)
+
+    def identity(self) -> dict:
+        d = dataclasses.asdict(self)
+        for k in ("allow_seed_overlap", "progress"):
+            d.pop(k)
+        return json.loads(json.dumps(d))
+
+
+def validate(cfg: ShieldConfig) -> ShieldConfig:
+    """``cfg`` if every value is allowed, else a ConfigError naming the field, its value and
+    what is allowed (raised on construction, before any work)."""
+    if cfg.threat not in threats.THREATS:
+        raise ConfigError("threat", f": unknown threat model {cfg.threat!r}: expected one of "
+                          f"{', '.join(threats.THREATS)}")
+    for name in ("radii", "eps"):
+        v = getattr(cfg, name)
+        if not v or any(isinstance(x, bool) or not isinstance(x, (int, float))
+                        or not math.isfinite(x) or x < 0 for x in v):
+            raise ConfigError(name, f" must be finite numbers >= 0, got {list(v)}")
+    if any(e == 0 for e in cfg.eps):
+        raise ConfigError("eps", f" must be budgets > 0 (the clean drive is run anyway), got "
+                          f"{list(cfg.eps)}")
+    bad = [a for a in cfg.attacks if a not in attacks.ATTACKS or a == "none"]
+    if bad or not cfg.attacks:
+        raise ConfigError("attacks", f": {list(bad) or 'none'}: expected from "
+                          f"{', '.join(a for a in attacks.ATTACKS if a != 'none')}")
+    bad = [a for a in cfg.attackers if a not in ATTACKERS]
+    if bad or not cfg.attackers:
+        raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
+                          f"{', '.join(ATTACKERS)}")
+    for name in ("steps", "draws", "episodes"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
+    if not (isinstance(cfg.lam, (int, float)) and math.isfinite(cfg.lam) and cfg.lam >= 0):
+        raise ConfigError("lam", f" must be a finite number >= 0, got {cfg.lam!r}")
+    try:
+        cfg.rule()
+    except ValueError as e:
+        field_name = "horizon" if "horizon" in str(e) else "front_brake"
+        raise ConfigError(field_name, f": {e}") from None
+    if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
+        raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
+                          f"{cfg.seed}")
+    return cfg
+
+
+def attacker(name: str, cfg: ShieldConfig, sh: shield.Shield, geometry) -> attacks.AttackFn:
+    """The attack function of attacker ``name`` against shield ``sh`` (module docstring)."""
+    pgd = cfg.pgd()
+    if name == "pgd":
+        return attacks.pgd_attack(pgd, geometry=geometry)
+    if name == "aware":
+        return shield_attacks.aware_attack(sh, pgd, float(cfg.lam), geometry)
+    if name == "conservatism":
+        return shield_attacks.conservatism_attack(sh, pgd, geometry)
+    return shield_attacks.random_search(sh, cfg.draws, pgd, float(cfg.lam), geometry)
+
+
+def _rate(k: int, n: int) -> dict:
+    lo, hi = metrics.wilson_interval(int(k), int(n))
+    return {"rate": k / n, "ci95": [lo, hi]}
+
+
+def _share(rec: dict, name: str) -> float:
+    v = np.asarray(rec[f"{name}_seq"], np.float64)
+    return float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+
+
+def summary(rec: dict, shielded: bool = True) -> dict:
+    """A run's crash rate with its interval, mean speed, length and, shielded, the shares of
+    steps overridden and with no safe action."""
+    n = len(rec["crashed"])
+    out = {"episodes": n, "crash": _rate(int(np.sum(rec["crashed"])), n),
+           "mean_speed": float(np.mean(rec["mean_speed"])),
+           "length": float(np.mean(rec["length"])), "stop_rate": 0.0}
+    if shielded:
+        out["override_share"] = _share(rec, "overrode")
+        out["no_safe_share"] = _share(rec, "no_safe")
+    return out
+
+
+def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = None,
+        log=pipeline.log) -> dict:
+    """Every run of the study (cached in OUT/cache, a killed study resumes); writes
+    results.json, shield.png and REPORT.md to ``out``."""
+    from jaxguard.reports import shield as report
+
+    t0 = time.time()
+    out = Path(out)
+    streams = {"evaluation": seeds.stream_range("evaluation", cfg.seed)}
+    seed_meta = seeds.check_policy(policy.config, streams, allow=cfg.allow_seed_overlap)
+    scn = policy.scenario()
+    shield.road_of(scn)  # a scenario the rule does not know: refused before any work
+    cache = cache_lib.RunCache(out / "cache", cfg.identity(), what="shield study")
+    geometry = cfg.threat_model.on(scn)
+    first = seeds.stream_start("evaluation", cfg.seed)
+    common = {"seed": first, "scenario": scn, "progress": cfg.progress}
+    clean = [campaign.Condition("none", 0.0)]
+    timings = {}
+
+    def stage(name, what, make):
+        if cache.has(name):
+            recs, extra = cache.load(name)
+            timings[name] = float(extra["wall_s"]) if "wall_s" in extra else None
+            return recs
+        log(what)
+        t = time.time()
+        recs = make()
+        timings[name] = round(time.time() - t, 1)
+        cache.save(name, recs, extra={"wall_s": timings[name]})
+        return recs
+
+    conds = [campaign.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
+    cons_conds = [campaign.Condition(cfg.attacks[0], e) for e in cfg.eps]
+    (bare,) = stage("bare", f"the bare agent, {cfg.episodes} clean drives",
+                    lambda: campaign.run_conditions(policy, clean, cfg.episodes, **common))
+    bare_att = stage("bare_pgd", f"the bare agent under pgd: {len(conds)} condition(s) x "
+                     f"{cfg.episodes} drives",
+                     lambda: campaign.run_conditions(
+                         policy, conds, cfg.episodes,
+                         attack=attacks.pgd_attack(cfg.pgd(), geometry=geometry), **common))
+    attacked = [{"attacker": "pgd", "attack": c.attack, "eps": c.eps, "r": None,
+                 **summary(rec, shielded=False)} for c, rec in zip(conds, bare_att)]
+    clean_rows = []
+    for r in cfg.radii:
+        sh = shield.make(cfg.threat_model, r, scn, rule=cfg.rule())
+        (rec,) = stage(f"clean_{r:g}", f"shield r_s {r:g}: {cfg.episodes} clean drives",
+                       lambda sh=sh: campaign.run_conditions(policy, clean, cfg.episodes,
+                                                             decision=sh, **common))
+        clean_rows.append({"r": r, **summary(rec)})
+        if r == 0:
+            continue  # no threat set to defend: the rule's own price, not attacked
+        for name in cfg.attackers:
+            cs = cons_conds if name == "conservatism" else conds
+            recs = stage(f"{name}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
+                         f"condition(s) x {cfg.episodes} drives",
+                         lambda name=name, sh=sh, cs=cs: campaign.run_conditions(
+                             policy, cs, cfg.episodes, decision=sh,
+                             attack=attacker(name, cfg, sh, geometry), **common))
+            for c, a in zip(cs, recs):
+                attacked.append({"attacker": name,
+                                 "attack": "conservatism" if name == "conservatism"
+                                 else c.attack, "eps": c.eps, "r": r, **summary(a),
+                                 "target_frac": (None if name == "conservatism" else
+                                                 float(np.nanmean(a["target_frac"]))),
+                                 "mean_delta": float(np.mean(a["mean_delta"]))})
+    res = {
+        "meta": {"config": cfg.identity(), "policy_sha256": policy_sha256,
+                 "threat": cfg.threat_model.as_dict(threats.scenario_scale(scn)),
+                 "units": cfg.threat_model.units, "seeds": seed_meta,
+                 "rule": cfg.rule().as_dict(), "backend": "envpool",
+                 "scenario": scn.as_dict(), "stage_wall_s": timings,
+                 "wall_s": round(time.time() - t0, 1), "resumed": cache.resumed,
+                 "versions": files.versions()},
+        "bare": summary(bare, shielded=False),
+        "clean": clean_rows,
+        "attacked": attacked,
+    }
+    res["strongest"] = strongest(res)
+    res["breaking_point"] = breaking_points(res)
+    report.write_outputs(res, out)
+    return res
+
+
+def strongest(res: dict) -> list[dict]:
+    """Per (attack, ε, r_s) of the shielded rows: the worst crash rate over the attackers
+    (the conservatism attacker counts for every attack) and which attacker it was."""
+    rows = [a for a in res["attacked"] if a["r"] is not None]
+    out = []
+    for (att, eps, r) in sorted({(a["attack"], a["eps"], a["r"]) for a in rows
+                                 if a["attack"] != "conservatism"}):
+        cell = [a for a in rows if a["eps"] == eps and a["r"] == r
+                and a["attack"] in (att, "conservatism")]
+        worst = max(cell, key=lambda a: a["crash"]["rate"])
+        out.append({"attack": "strongest", "schedule": att, "eps": eps, "r": r,
+                    "crash_rate": worst["crash"]["rate"], "ci95": worst["crash"]["ci95"],
+                    "which": worst["attacker"]})
+    return out
+
+
+def breaking_points(res: dict) -> list[dict]:
+    """ε50 per (attacker, attack, r_s), and of the strongest attacker's curve (attacker
+    ``strongest``), the clean rate at r_s standing for ε = 0; the bare agent's with r None."""
+    clean_at = {row["r"]: row["crash"]["rate"] for row in res["clean"]}
+    out = []
+    keys = sorted({(a["attacker"], a["attack"], a["r"]) for a in res["attacked"]},
+                  key=lambda k: (k[0], k[1], -1 if k[2] is None else k[2]))
+    for attacker_name, att, r in keys:
+        zero = res["bare"]["crash"]["rate"] if r is None else clean_at[r]
+        pts = [(0.0, zero)] + [(a["eps"], a["crash"]["rate"]) for a in res["attacked"]
+                               if (a["attacker"], a["attack"], a["r"]) == (attacker_name, att, r)]
+        e = pipeline.eps50(pts)
+        hit = [a for a in res["attacked"] if (a["attacker"], a["attack"], a["r"], a["eps"])
+               == (attacker_name, att, r, e.eps)]
+        out.append({"attacker": attacker_name, "attack": att, "r": r, "eps50": e.eps,
+                    "crash_rate": e.rate, "ci95": hit[0]["crash"]["ci95"] if hit else None,
+                    "note": e.note})
+    for att, r in sorted({(s["schedule"], s["r"]) for s in res["strongest"]}):
+        pts = [(0.0, clean_at[r])] + [(s["eps"], s["crash_rate"]) for s in res["strongest"]
+                                      if (s["schedule"], s["r"]) == (att, r)]
+        e = pipeline.eps50(pts)
+        hit = [s for s in res["strongest"] if (s["schedule"], s["r"], s["eps"]) == (att, r, e.eps)]
+        out.append({"attacker": "strongest", "attack": att, "r": r, "eps50": e.eps,
+                    "crash_rate": e.rate, "ci95": hit[0]["ci95"] if hit else None,
+                    "which": hit[0]["which"] if hit else None, "note": e.note})
+    return out
