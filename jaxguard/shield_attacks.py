@@ -28,6 +28,8 @@ import jax.numpy as jnp
 from jaxguard import attacks, threats
 from jaxguard.shield import FASTER, IDLE, SLOWER, Shield
 
+PGD = attacks.PGDConfig()
+"""The attackers' default PGD settings (the paper's)."""
 SMOOTH = 0.5
 """m: the surrogate's temperature (soft-min over vehicles and frames, sigmoid conflict gate)."""
 
@@ -77,7 +79,7 @@ def conservatism_objective(shield: Shield) -> attacks.Objective:
 
 
 @functools.lru_cache(maxsize=64)
-def aware_attack(shield: Shield, cfg: attacks.PGDConfig = attacks.PGDConfig(), lam: float = 1.0,
+def aware_attack(shield: Shield, cfg: attacks.PGDConfig = PGD, lam: float = 1.0,
                  geometry: threats.Geometry | None = None) -> attacks.AttackFn:
     """PGD on :func:`aware_objective`, keeping each row's first iterate the shield lets the
     target through (an attacker who can query its goal); memoised per setting."""
@@ -86,7 +88,7 @@ def aware_attack(shield: Shield, cfg: attacks.PGDConfig = attacks.PGDConfig(), l
 
 
 @functools.lru_cache(maxsize=64)
-def conservatism_attack(shield: Shield, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def conservatism_attack(shield: Shield, cfg: attacks.PGDConfig = PGD,
                         geometry: threats.Geometry | None = None) -> attacks.AttackFn:
     """PGD on :func:`conservatism_objective` (keeping the first iterate that makes the shield
     override or find nothing safe); memoised per setting."""
@@ -109,7 +111,7 @@ def shield_judge(shield: Shield) -> attacks.Judge:
 
 
 @functools.lru_cache(maxsize=64)
-def random_search(shield: Shield, draws: int = 32, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def random_search(shield: Shield, draws: int = 32, cfg: attacks.PGDConfig = PGD,
                   lam: float = 1.0, geometry: threats.Geometry | None = None
                   ) -> attacks.AttackFn:
     """``draws`` random points of the threat set and the aware PGD attempt, the best per row

@@ -80,8 +80,8 @@ def markdown(res: dict) -> str:
                        if e in cells else tables.MISSING for e in eps])
     lines += tables.markdown(["r_s", "attacker", "attack", *[f"ε {e:g}" for e in eps]], body)
     lines += ["", "(* ε ≤ r_s.)", "", "## Breaking points", "",
-              "ε50: the smallest budget of the grid whose crash rate exceeds 50 % (the clean "
-              "rate at r_s for ε = 0); `strongest`: the worst attacker per cell.", ""]
+              ("ε50: the smallest budget of the grid whose crash rate exceeds 50 % (the clean "
+               "rate at r_s for ε = 0); `strongest`: the worst attacker per cell."), ""]
     lines += tables.markdown(
         ["r_s", "attacker", "attack", f"ε50 ({u})", "crash % there", "note"],
         [["bare" if b["r"] is None else f"{b['r']:g}", b["attacker"], b["attack"],
