@@ -288,7 +288,8 @@ def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy
                              steps=2, draws=2, progress=False)
     res = study.run(cfg, policy, tmp_path)
     assert [c["r"] for c in res["clean"]] == [0.0, 1.09]
-    assert {c["r"] for c in res["clean"]} and all(c["stop_rate"] == 0 for c in res["clean"])
+    assert all(c["episodes"] == 4 and c["stop_rate"] == 0 for c in res["clean"])
+    assert all(a["episodes"] == 4 for a in res["attacked"])
     who = {(a["attacker"], a["r"]) for a in res["attacked"]}
     assert who == {("pgd", None), ("pgd", 1.09), ("aware", 1.09), ("conservatism", 1.09),
                    ("random", 1.09)}
