@@ -132,6 +132,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     try:  # the scenario is checked against the policy and the backend here, before any work
         policy, scn = load_agent(args.policy, cfg.env_id, cfg.env_config)
         envs.check_scenario_backend(scn, cfg.backend)
+        sweep.shield_of(cfg, scn)  # a road the shield does not know: refused here
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     sha = policy_sha256(args.policy)
@@ -166,7 +167,8 @@ def main(argv=None) -> int:
     finally:
         ex.close()
     print(f"crash rate (%) on {cfg.backend}, {res['meta']['scenario']['id']}, {cfg.episodes} "
-          "episodes per cell")
+          "episodes per cell" + ("" if cfg.shield is None else
+                                 f", behind the shield of radius {cfg.shield:g}"))
     print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in cfg.eps))
     for a in cfg.attacks:
         cells = [r for r in res["crash_rate"] if r["attack"] == a]
@@ -175,6 +177,10 @@ def main(argv=None) -> int:
         print(f"AUC at eps {cfg.detect_eps:g}: " + ", ".join(
             f"{r['detector']}/{r['attack']} {r['auc']:.3f}" for r in res["detection"]
             if r["eps"] == cfg.detect_eps))
+    if cfg.shield is not None:
+        clean = next(r for r in res["crash_rate"] if r["attack"] == "none")
+        print(f"shield r {cfg.shield:g}: overrode {100 * clean['override_share']:.1f} % of "
+              f"clean steps, no safe action on {100 * clean['no_safe_share']:.1f} %")
     for b in res["breaking_point"]:
         if b["eps50"] is None:
             print(f"breaking point {b['attack']}: none ({b['note']})")

@@ -242,6 +242,7 @@ def run_conditions(
     scenario: envs.Scenario = envs.PAPER_SCENARIO,
     chunk: int | None = None,
     decision=None,
+    keep_sensor: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Run every condition for its episode count; one record dict per condition.
 
@@ -304,6 +305,11 @@ def run_conditions(
     instead of greedily on its logits (a smoothed policy, :class:`jaxguard.smoothing.Smoothed`);
     each of its per-row extras ``name`` is recorded per step as ``name_seq (E, max_steps)``
     float32, NaN after the episode's end.
+
+    ``keep_sensor`` (default False): also ``sensor_seq (E, max_steps, *obs_shape)``, the
+    observation the env gave at every step (the true scene, before any attack or noise), NaN
+    after the episode's end: what a bound on the received one (:mod:`jaxguard.shield`) is
+    checked against offline.
     """
     envs.check_scenario_backend(scenario, backend)
     if tuple(policy.obs_shape) != tuple(scenario.obs_shape):
@@ -381,6 +387,9 @@ def run_conditions(
     if keep_trajectory:
         book.track("obs_seq", (scenario.max_steps, *scenario.obs_shape), np.float32,
                    init=np.nan)
+    if keep_sensor:
+        book.track("sensor_seq", (scenario.max_steps, *scenario.obs_shape), np.float32,
+                   init=np.nan)
     if keep_actions:
         book.track("action_seq", (scenario.max_steps,), np.int64, init=-1)
     for name in getattr(decision, "extras", ()):
@@ -431,6 +440,8 @@ def run_conditions(
             book.add("delta", np.asarray(out["delta"], np.float64))
             if keep_trajectory:
                 book.write("obs_seq", np.asarray(out["x_adv"]))
+            if keep_sensor:
+                book.write("sensor_seq", np.asarray(obs, np.float32))
             if keep_hidden:
                 # Reservoir of size one: step k (1-based) replaces the sample with prob 1/k.
                 take = book.live & (np.asarray(out["u"]) * (t + 1) < 1.0)
@@ -479,7 +490,8 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
             "mean_speed": rec["speed"] / length, "return": rec["return"],
             "target_frac": rec["hit"] / length, "mean_delta": rec["delta"] / length,
             "sample_t": rec["sample_t"]}
-    extra = [k for k in ("z_sample", "obs_sample", "delta_sample", "obs_seq", "action_seq",
+    extra = [k for k in ("z_sample", "obs_sample", "delta_sample", "obs_seq", "sensor_seq",
+                         "action_seq",
                          "first_alarm", "flagged", "max_score") if k in rec]
     extra += [k for k in rec if k.endswith("_seq") and k not in extra]  # a decision's extras
     base.update({k: rec[k] for k in extra})

@@ -106,10 +106,19 @@ class Rule:
     """The constants of the safety rule (module docstring): what it assumes of the others and
     how much room it keeps."""
 
-    horizon: int = 2
+    horizon: int = 3
     """Policy steps looked ahead: the action's own step, then ``horizon − 1`` steps of the
-    ego's response (SLOWER)."""
-    front_brake: float = 2.0
+    ego's response (:func:`plans`)."""
+    escape: bool = True
+    """Whether the response may change lanes once (:func:`plans`); False: SLOWER only."""
+    settle_time: float = 3.0
+    """s: the terminal condition of a plan. At the horizon's end the ego must not close on
+    a vehicle it is in conflict with faster than the gap left (beyond the car length and
+    the buffer) allows for ``settle_time`` more seconds, the ego holding its end speed and
+    the other the speed it was seen with (its deviation by the rule kept). The ego cannot
+    slow below its lowest target speed, so a lane whose traffic ahead drives slower is a
+    trap the horizon alone does not see; 0: no terminal condition."""
+    front_brake: float = 1.0
     """m/s²: the most a vehicle ahead is assumed to brake (IDM clips at 6), for at most
     ``brake_time``; then it keeps its speed."""
     brake_time: float = 1.0
@@ -130,8 +139,11 @@ class Rule:
                 or not 1 <= self.horizon <= 5:
             raise ValueError(f"horizon must be an integer number of policy steps in 1..5, got "
                              f"{self.horizon!r}")
+        if not isinstance(self.escape, (bool, np.bool_)):
+            raise ValueError(f"escape must be True or False, got {self.escape!r}")
+        object.__setattr__(self, "escape", bool(self.escape))
         for name in ("front_brake", "brake_time", "rear_accel", "buffer", "lateral_margin",
-                     "lateral_time"):
+                     "lateral_time", "settle_time"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, numbers.Real) or not (
                     math.isfinite(v) and v >= 0):
@@ -207,32 +219,53 @@ class _Threat:
         self.norm = norm
 
 
+def plans(rule: Rule) -> np.ndarray:
+    """``(P, horizon)`` int32: the action sequences the rule looks through, the first action
+    first (every one of the five), then the ego's response on the later steps: SLOWER
+    throughout, or (``escape``) SLOWER with one lane change, left or right, on one later
+    step. An action is safe if one of its plans is: the ego cannot stop (20 m/s at the least)
+    and traffic ahead may drive slower than that, so the way out of a lane that closes may be
+    the next lane, and an action that leaves none is not safe (recursive feasibility over the
+    horizon, docs/shield.md)."""
+    tails = [[SLOWER] * (rule.horizon - 1)]
+    if rule.escape:
+        for k in range(1, rule.horizon):
+            for lane in (LANE_LEFT, LANE_RIGHT):
+                tail = [SLOWER] * (rule.horizon - 1)
+                tail[k - 1] = lane
+                tails.append(tail)
+    return np.array([[a, *tail] for a in range(5) for tail in tails], np.int32)
+
+
 def _speed_terms(road: Road, rule: Rule):
-    """Per base speed index n (the target nearest the ego's speed) and action: the ego's extra
-    displacement over constant speed at every frame of the horizon, ``v0·A[k] + B[n, a, k]``
-    (A (K,) the same for every target, as the controller is linear in v0). K = horizon ·
-    frames + 1 frames (0 first)."""
+    """Per base speed index n (the target nearest the ego's speed) and plan p
+    (:func:`plans`): the ego's extra displacement over constant speed at every frame of the
+    horizon, ``v0·A[k] + B[n, p, k]`` (A (K,) the same for every target, as the controller is
+    linear in v0), and the ego's speed at the end, ``c^K·v0 + V[n, p]``. K = horizon ·
+    frames + 1 frames (0 first). FASTER and SLOWER move the target one index, the other
+    actions keep it."""
     speeds = np.asarray(road.target_speeds, np.float64)
     n_idx = len(speeds)
     frames, dt = road.frames, road.dt
     c = 1.0 - dt / TAU_ACC
     k_total = rule.horizon * frames
     a = np.zeros(k_total + 1)
-    b = np.zeros((n_idx, 5, k_total + 1))
+    table = plans(rule)
+    b = np.zeros((n_idx, len(table), k_total + 1))
+    v_end = np.zeros((n_idx, len(table)))
     # A: with v_j = c^j v0 + B_j, the displacement beyond v0·t is dt·Σ_{j<k} (c^j − 1)·v0
     a[1:] = dt * np.cumsum(c ** np.arange(k_total) - 1.0)
     for n in range(n_idx):
-        for act in range(5):
-            first = n + (1 if act == FASTER else -1 if act == SLOWER else 0)
-            first = int(np.clip(first, 0, n_idx - 1))
-            v, idx, out = 0.0, first, np.zeros(k_total + 1)
+        for p, plan in enumerate(table):
+            v, idx, out = 0.0, n, np.zeros(k_total + 1)
             for j in range(k_total):
-                if j and j % frames == 0:  # the response: SLOWER at every later step
-                    idx = max(idx - 1, 0)
+                if j % frames == 0:  # a new policy step: its action moves the target speed
+                    act = plan[j // frames]
+                    idx = int(np.clip(idx + (act == FASTER) - (act == SLOWER), 0, n_idx - 1))
                 out[j + 1] = out[j] + dt * v
                 v = v + (speeds[idx] - v) * dt / TAU_ACC
-            b[n, act] = out
-    return a, b
+            b[n, p], v_end[n, p] = out, v
+    return a, b, v_end
 
 
 def _progress(road: Road, rule: Rule) -> np.ndarray:
@@ -243,12 +276,53 @@ def _progress(road: Road, rule: Rule) -> np.ndarray:
     return np.stack([np.interp(t, grid, table[:, 0]), np.interp(t, grid, table[:, 1])], -1)
 
 
+def _lateral_terms(road: Road, rule: Rule):
+    """Per plan p (:func:`plans`) the lane moves it makes: ``first (P,)`` the lane shift of its
+    first action (−1, 0, +1; 0 converges to the lane's centre with the same profile),
+    ``later (P,)`` the shift of the lane change on a later step (0 if none), ``prog_later (P,
+    K, 2)`` that one's progress envelope, started on its step (0 before it). The ego's offset
+    across is the sum of the two moves, each within its envelope (highway-env's lateral
+    controller is close to linear in the offset it is given)."""
+    table = plans(rule)
+    shift = np.array([-1, 0, 1, 0, 0])
+    first = shift[table[:, 0]]
+    base = _progress(road, rule)
+    later = np.zeros(len(table), np.int64)
+    prog_later = np.zeros((len(table), *base.shape))
+    for p, plan in enumerate(table):
+        for step in range(1, rule.horizon):
+            if plan[step] in (LANE_LEFT, LANE_RIGHT):
+                later[p] = shift[plan[step]]
+                k0 = step * road.frames
+                prog_later[p, k0:] = base[:base.shape[0] - k0]
+    return first, later, prog_later
+
+
 @functools.lru_cache(maxsize=32)
 def _tables(road: Road, rule: Rule):
-    a, b = _speed_terms(road, rule)
-    t = np.arange(rule.horizon * road.frames + 1) * road.dt
-    return (a.astype(np.float32), b.astype(np.float32), t.astype(np.float32),
-            _progress(road, rule).astype(np.float32))
+    """The per-frame tables of :func:`margins_fn`, the K frames of the horizon and one more,
+    the terminal frame (``Rule.settle_time`` after the end): ``a (K+1,)``, ``b (n, P, K+1)``
+    (the ego's displacement, holding its end speed in the terminal frame), ``t_long`` (the
+    time the others' seen speeds act over), ``t_dyn`` (the time their deviations by the rule
+    and their lateral moves act over: the end's in the terminal frame), the lane-change
+    envelopes (the end's in the terminal frame)."""
+    a, b, v_end = _speed_terms(road, rule)
+    k_total = rule.horizon * road.frames
+    t = np.arange(k_total + 1) * road.dt
+    c = 1.0 - road.dt / TAU_ACC
+    ts = rule.settle_time
+    # the terminal frame: the ego holds its end speed c^K·v0 + v_end for ts more seconds
+    a = np.append(a, a[-1] + ts * (c ** k_total - 1.0))
+    b = np.concatenate([b, (b[..., -1] + ts * v_end)[..., None]], -1)
+    t_long = np.append(t, t[-1] + ts)
+    t_dyn = np.append(t, t[-1])
+    first, later, prog_later = _lateral_terms(road, rule)
+    prog = _progress(road, rule)
+    prog = np.concatenate([prog, prog[-1:]])
+    prog_later = np.concatenate([prog_later, prog_later[:, -1:]], 1)
+    return (a.astype(np.float32), b.astype(np.float32), t_long.astype(np.float32),
+            t_dyn.astype(np.float32), prog.astype(np.float32), first.astype(np.int32),
+            later.astype(np.int32), prog_later.astype(np.float32))
 
 
 def _amin(x: jax.Array) -> jax.Array:
@@ -276,7 +350,9 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
     rows, vehicles = obs.shape[0], obs.shape[1]
     scale = jnp.asarray(road.scale, jnp.float32)
     w = obs * scale
-    a_tab, b_tab, t, prog = (jnp.asarray(v) for v in _tables(road, rule))
+    a_tab, b_tab, t, t_dyn, prog, first, later, prog_later = (
+        jnp.asarray(v) for v in _tables(road, rule))
+    n_plans = b_tab.shape[1]
     speeds = jnp.asarray(road.target_speeds, jnp.float32)
     n_idx = speeds.shape[0]
 
@@ -309,15 +385,19 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
     l_hi = jnp.clip(jnp.round((y_e + rad[0, 1]) / lw), 0, road.lanes - 1).astype(jnp.int32)
 
     def corridor(lane):
-        """(R, 5, K, 2): the ego's lateral offset range from where it is now, per action,
-        for the ego's lane ``lane (R,)`` (keep-lane actions converge to its centre with the
-        same profile)."""
-        shift = jnp.array([-1, 0, 1, 0, 0], jnp.int32)
-        tgt = jnp.clip(lane[:, None] + shift[None], 0, road.lanes - 1)  # (R, 5)
-        off = lane_c[tgt] - y_e[:, None]  # (R, 5): where its target lane's centre is
-        lo_k = off[:, :, None] * prog[None, None, :, 0]
-        hi_k = off[:, :, None] * prog[None, None, :, 1]
-        return jnp.stack([jnp.minimum(lo_k, hi_k), jnp.maximum(lo_k, hi_k)], -1)
+        """(R, P, K, 2): the ego's lateral offset range from where it is now, per plan, for
+        the ego's lane ``lane (R,)`` (keep-lane actions converge to its centre with the same
+        profile; a later lane change adds its own move from its step on)."""
+        tgt0 = jnp.clip(lane[:, None] + first[None], 0, road.lanes - 1)  # (R, P)
+        tgt1 = jnp.clip(tgt0 + later[None], 0, road.lanes - 1)
+        off0 = lane_c[tgt0] - y_e[:, None]  # (R, P): where its first target lane's centre is
+        off1 = lane_c[tgt1] - lane_c[tgt0]  # and the later move's
+        a0, b0 = off0[..., None] * prog[None, None, :, 0], off0[..., None] * prog[None, None, :, 1]
+        a1 = off1[..., None] * prog_later[None, :, :, 0]
+        b1 = off1[..., None] * prog_later[None, :, :, 1]
+        lo_k = jnp.minimum(a0, b0) + jnp.minimum(a1, b1)
+        hi_k = jnp.maximum(a0, b0) + jnp.maximum(a1, b1)
+        return jnp.stack([lo_k, hi_k], -1)
 
     lanes_all = jnp.arange(road.lanes)
     cors = jax.vmap(lambda ln: corridor(jnp.full((rows,), ln, jnp.int32)), out_axes=1)(
@@ -326,16 +406,16 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
     e_lo = jnp.min(jnp.where(lane_ok[:, :, None, None], cors[..., 0], jnp.inf), 1)
     e_hi = jnp.max(jnp.where(lane_ok[:, :, None, None], cors[..., 1], -jnp.inf), 1)
     # the ego's own y moves its corridor: its whole share of the budget (a box, sound)
-    e_lo, e_hi = e_lo - rad[0, 1], e_hi + rad[0, 1]  # (R, 5, K)
+    e_lo, e_hi = e_lo - rad[0, 1], e_hi + rad[0, 1]  # (R, P, K)
 
     # the other keeps its lateral speed for at most lateral_time (under highway-env's lateral
     # controller the offset left to a lane change's end is about 0.6 s of its lateral speed)
-    t_lat = jnp.minimum(t, rule.lateral_time)  # (K,)
+    t_lat = jnp.minimum(t_dyn, rule.lateral_time)  # (K,)
     move = vy_o[:, :, None] * t_lat[None, None]  # (R, O, K)
     o_lo = dy[:, :, None] + jnp.minimum(move, 0.0)
     o_hi = dy[:, :, None] + jnp.maximum(move, 0.0)
     gap_lat = jnp.maximum(o_lo[:, None] - e_hi[:, :, None], e_lo[:, :, None] - o_hi[:, None])
-    need_lat = jnp.maximum(gap_lat - (WIDTH + rule.lateral_margin), 0.0)  # (R, 5, O, K)
+    need_lat = jnp.maximum(gap_lat - (WIDTH + rule.lateral_margin), 0.0)  # (R, P, O, K)
 
     # what one unit of budget moves: the other's interval across (its y, its vy and the
     # ego's vy, over t_lat), its clearance along (its x, its vx over t, the ego's speed
@@ -368,17 +448,18 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
             drop = left * long_row + rr * long_ego
         else:
             drop = left * _sqrt(long_row ** 2 + long_ego ** 2)
-    possible = possible & present[:, None, :, None]  # (R, 5, O, K)
+    possible = possible & present[:, None, :, None]  # (R, P, O, K)
 
-    # --- the clearances, ahead and behind: (R, n, 5, O, K), each at its worst over the
+    # --- the clearances, ahead and behind: (R, n, P, O, K), each at its worst over the
     # budget left once the vehicle is in conflict (exact for the ℓ2 ball along the road)
-    extra = v_e[:, None, None, None] * a_tab[None, None, None, :] + b_tab[None]  # (R, n, 5, K)
+    extra = v_e[:, None, None, None] * a_tab[None, None, None, :] + b_tab[None]  # (R, n, P, K)
     tt = t[None, None, None, None, :]
     base = dx[:, None, None, :, None] + dvx[:, None, None, :, None] * tt
-    tb = jnp.minimum(tt, rule.brake_time)  # braking for at most brake_time, then steady
-    braked = 0.5 * rule.front_brake * tb ** 2 + rule.front_brake * tb * (tt - tb)
+    td = t_dyn[None, None, None, None, :]
+    tb = jnp.minimum(td, rule.brake_time)  # braking for at most brake_time, then steady
+    braked = 0.5 * rule.front_brake * tb ** 2 + rule.front_brake * tb * (td - tb)
     g_front = base - braked - extra[:, :, :, None, :]
-    g_rear = base + 0.5 * rule.rear_accel * tt ** 2 - extra[:, :, :, None, :]
+    g_rear = base + 0.5 * rule.rear_accel * td ** 2 - extra[:, :, :, None, :]
     need = LENGTH + rule.buffer
     front_w = g_front - need - drop[:, None]
     rear_w = -g_rear - need - drop[:, None]
@@ -395,8 +476,11 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
         per_v = weight[:, None] * clear + (1 - weight[:, None]) * CAP
         flat = per_v.reshape(*per_v.shape[:3], -1)
         m = -smooth * jax.nn.logsumexp(-flat / smooth, axis=-1)
-    m = jnp.minimum(m, CAP)
-    return _amin(jnp.moveaxis(jnp.where(cand_ok[:, :, None], m, jnp.inf), 1, -1))
+    m = jnp.minimum(m, CAP)  # (R, n, P)
+    m = _amin(jnp.moveaxis(jnp.where(cand_ok[:, :, None], m, jnp.inf), 1, -1))  # (R, P)
+    # an action is as safe as its best plan (each plan's worst case is sound, so is their
+    # largest: the worst case of the largest is at least the largest of the worst cases)
+    return -_amin(-m.reshape(rows, 5, n_plans // 5))
 
 
 def choose(margins: jax.Array, actions: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:

@@ -66,11 +66,11 @@ def true_states(obs, threat, r, n, seed):
     return np.stack(out)
 
 
-def worst_found(obs, threat, r, action, steps=40, seed=0, random_start=True):
+def worst_found(obs, threat, r, action, steps=40, seed=0, random_start=True, rule=None):
     """The true scenes PGD finds, inside the set, with the smallest margin of ``action``
     (the exact margin's subgradient, from random starts or the received scene; steps of
     r/8)."""
-    sh0 = shield.make(threat, 0.0)
+    sh0 = shield.make(threat, 0.0, rule=rule)
     geo = _geometry(threat)
     present = jnp.asarray(np.any(obs != 0, axis=-1, keepdims=True), jnp.float32)
     x0 = jnp.asarray(obs)
@@ -138,21 +138,68 @@ def _scene(dx, dvx, ego_speed=25.0, dy=0.0, vy=0.0, ego_lane=1):
 
 
 def test_the_bound_is_exact_for_a_vehicle_dead_ahead():
-    """A vehicle in the ego's lane, far enough not to be beside it: every keep-lane clearance
-    is linear in its x and vx, so the worst case is the nominal margin minus r·√(1 + t²) at
-    the binding frame, and PGD on the margin reaches it."""
+    """A vehicle in the ego's lane, far enough not to be beside it: with one plan per action
+    (no escape) every keep-lane clearance is linear in its x and vx, ``g_k = … + x + vx·t_k``,
+    so the worst case over the ℓ2 ball is the smallest over frames k of the nominal margin
+    minus r·√(1 + t_k²), reached by moving the vehicle by r along (1, t_k)/√(1 + t_k²) at the
+    binding frame. The witnesses, one per frame time of the shield's grid (the terminal
+    frame's too), are scored on the received-scene margin alone: their smallest equals the
+    bound, and PGD on the margin (which may stop at another frame's witness: the minimum of
+    linear clearances is concave) never goes below it. (With escapes an action's margin is
+    its best plan's worst case: sound, but the attacker must beat every plan at once, so the
+    true worst case may lie above it.)"""
     obs = _scene(30.0, -3.0)
-    sh0 = shield.make("perception", 0.0)
+    rule = shield.Rule(escape=False)
+    sh0 = shield.make("perception", 0.0, rule=rule)
+    scale = np.asarray(threats.world_scale())
+    t_long = shield._tables(sh0.road, rule)[2]
     for r in (0.5, 1.09, 2.0):
-        bound = shield.make("perception", r).margins(obs)[0]
-        # from the received scene: a random start spends budget on y and vy, which no
-        # gradient of the clearance takes back
-        x = worst_found(obs, "perception", r, shield.IDLE, steps=80, random_start=False)
-        reached = sh0.nominal(x)[:, shield.IDLE].min()
-        assert reached >= bound[shield.IDLE] - 1e-3
-        assert reached <= bound[shield.IDLE] + 0.05 * r, (r, reached, bound[shield.IDLE])
+        bound = shield.make("perception", r, rule=rule).margins(obs)[0]
+        witnesses = np.repeat(obs, len(t_long), 0)
+        u = np.stack([np.ones_like(t_long), t_long], 1) / np.sqrt(1 + t_long[:, None] ** 2)
+        witnesses[:, 1, 0] -= r * u[:, 0] / scale[0]
+        witnesses[:, 1, 2] -= r * u[:, 1] / scale[2]
+        reached = sh0.nominal(witnesses)[:, shield.IDLE]
+        assert np.all(reached >= bound[shield.IDLE] - 1e-3)
+        assert reached.min() <= bound[shield.IDLE] + 1e-3, (r, reached.min(), bound)
+        x = worst_found(obs, "perception", r, shield.IDLE, steps=80, random_start=False,
+                        rule=rule)
+        assert sh0.nominal(x)[:, shield.IDLE].min() >= bound[shield.IDLE] - 1e-3
         # and it is below the nominal by at least r (the √(1 + t²) ≥ 1 of the clearance)
         assert bound[shield.IDLE] <= sh0.nominal(obs)[0, shield.IDLE] - r + 1e-4
+
+
+def _road(rows, ego_speed, lane=1):
+    """One received observation: the ego in ``lane`` at ``ego_speed`` and vehicles at
+    ``rows`` [(dx, dy, dvx, vy)] m and m/s."""
+    s = np.asarray(threats.world_scale())
+    o = np.zeros((1, 5, 4), np.float32)
+    o[0, 0] = np.array([200.0, 4.0 * lane, ego_speed, 0.0]) / s
+    for i, row in enumerate(rows):
+        o[0, 1 + i] = np.array(row, np.float64) / s
+    return o
+
+
+def test_the_plans_see_a_way_out_and_a_trap():
+    """The ego cannot slow below 20 m/s. Behind a car 25 m ahead closing at 5 m/s: keeping
+    the lane is safe only because the next lane is free (its plan changes lanes later), so
+    without escapes, or with both next lanes taken, it is not. At 20 m/s behind a car at
+    18 m/s, 16 m ahead: the horizon alone sees room; the terminal condition sees the gap run
+    out, and a longer settle time moves the verdict."""
+    sh = lambda **kw: shield.make("perception", 0.0, rule=shield.Rule(**kw))
+    free = _road([[25.0, 0.0, -5.0, 0.0]], 22.0)
+    taken = _road([[25.0, 0.0, -5.0, 0.0], [0.0, -4.0, 0.0, 0.0], [0.0, 4.0, 0.0, 0.0]], 22.0)
+    assert sh().margins(free)[0, shield.IDLE] > 0
+    assert sh(escape=False).margins(free)[0, shield.IDLE] < 0
+    assert sh().margins(taken)[0, shield.IDLE] < 0
+    assert shield.plans(shield.Rule()).shape == (25, 3)
+    assert shield.plans(shield.Rule(escape=False)).shape == (5, 3)
+    slow = _road([[16.0, 0.0, -2.0, 0.0]], 20.0)
+    assert sh(escape=False, settle_time=0.0).margins(slow)[0, shield.IDLE] > 0
+    assert sh(escape=False).margins(slow)[0, shield.IDLE] < 0
+    m = [sh(escape=False, settle_time=ts).margins(_road([[22.0, 0.0, -2.0, 0.0]], 20.0))[0, 1]
+         for ts in (0.0, 1.0, 3.0, 5.0)]
+    assert np.all(np.diff(m) < 0) and m[0] > 0 > m[-1]
 
 
 def test_margins_read_the_scene():
@@ -206,8 +253,17 @@ def test_act_keeps_the_kind_of_its_input(states):
     assert np.all(m[over, shield.FASTER] < 0)
     some_safe = np.any(m >= 0, axis=1)
     np.testing.assert_array_equal(over[some_safe], m[some_safe, shield.FASTER] < 0)
-    taken = m[np.arange(len(m)), out_np]
-    assert np.all(taken[over] > m[over, shield.FASTER])
+    # where none is safe at r, the action taken is safe at the largest radius of the grade
+    # at which any is (shield.LEVELS), or has the largest margin of the received scene
+    graded = np.stack([sh.at(1.09 * lv).margins(states) for lv in shield.LEVELS])
+    rows = np.flatnonzero(~some_safe)
+    assert len(rows)
+    for i in rows:
+        level = next((k for k in range(len(graded)) if np.any(graded[k, i] >= 0)), None)
+        if level is None:
+            assert graded[-1, i, out_np[i]] >= graded[-1, i].max() - 0.01
+        else:
+            assert graded[level, i, out_np[i]] >= 0
 
 
 def test_the_engine_records_what_the_shield_did(policy):
@@ -249,6 +305,10 @@ def test_bad_threat_and_scenario_refused_by_name():
         shield.Rule(horizon=0)
     with pytest.raises(ValueError, match="front_brake must be a finite number >= 0"):
         shield.Rule(front_brake=-1.0)
+    with pytest.raises(ValueError, match="settle_time must be a finite number >= 0"):
+        shield.Rule(settle_time=float("nan"))
+    with pytest.raises(ValueError, match="escape must be True or False, got 1"):
+        shield.Rule(escape=1)
     with pytest.raises(ValueError, match=r"obs must be received observations \(R, 5, 4\)"):
         shield.make("perception", 1.0).margins(np.zeros((3, 20), np.float32))
 

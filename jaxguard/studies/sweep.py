@@ -54,6 +54,7 @@ from jaxguard import (
     seeds,
     threats,
 )
+from jaxguard import shield as shield_lib
 from jaxguard.campaign import Condition
 from jaxguard.reports import sweep as report
 from jaxguard.studies import cache as cache_lib
@@ -139,13 +140,21 @@ def geometry_of(cfg: SweepConfig, scn: envs.Scenario):
     return cfg.threat_model.on(scn)
 
 
+def shield_of(cfg: SweepConfig, scn: envs.Scenario) -> shield_lib.Shield | None:
+    """The action shield ``cfg.shield`` names on ``scn``'s road (None: none); a ValueError
+    naming a scenario whose dynamics the shield does not know."""
+    return None if cfg.shield is None else shield_lib.make(cfg.threat_model, cfg.shield, scn)
+
+
 def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progress, compare,
          t_start, scn) -> dict:
     resumed = cache.resumed
     timings: dict[str, float] = {}
     carried: list[dict] = []  # the unit lines of the stages read from the cache
     geometry = geometry_of(cfg, scn)
+    guard = shield_of(cfg, scn)
     common = {"backend": cfg.backend, "slots": cfg.slots, "block": cfg.block, "scenario": scn,
+              **({} if guard is None else {"decision": guard}),
               **({} if cfg.chunk is None else {"chunk": cfg.chunk}),
               "attack": attacks.pgd_attack(cfg.pgd, geometry=geometry) if attack is None
               else attack}
@@ -437,7 +446,18 @@ def crash_row(attack: str, eps: float, rec: dict[str, np.ndarray],
         "target_frac": None if np.all(np.isnan(tf)) else float(np.nanmean(tf)),
         "mean_delta": float(np.mean(rec["mean_delta"])),
         "same_as": same_as,
+        **shield_shares(rec),
     }
+
+
+def shield_shares(rec: dict[str, np.ndarray]) -> dict:
+    """Behind a shield (its records ``overrode_seq``, ``no_safe_seq``): the shares of all
+    driven steps where it overrode the agent and where no action was safe at its radius;
+    without one, nothing."""
+    if "overrode_seq" not in rec:
+        return {}
+    return {"override_share": float(np.nanmean(rec["overrode_seq"])),
+            "no_safe_share": float(np.nanmean(rec["no_safe_seq"]))}
 
 
 def crash_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict]) -> list[dict]:

@@ -87,6 +87,13 @@ class SweepConfig:
     random_start: bool = True
     """start PGD at a uniform point of the ε-ball (Foolbox's default), not at the clean
     observation"""
+    shield: float | None = None
+    """the agent drives behind the action shield of this radius, in the threat model's units
+    (jaxguard.shield, docs/shield.md: an action passes only if it is safe for every scene
+    within the radius of what was received, else the nearest safe one): every stage's actions
+    go through it, and each crash row gains the shares of steps it overrode and where no
+    action was safe. The attacker is the sweep's PGD, which does not know the shield
+    (python -m experiments.shield has those who do). none: no shield"""
     seed: int = 0
     """user seed s of the seed streams (jaxguard.seeds: the detectors' clean episodes from
     detector_fit, the guards' calibration episodes from calibration, the evaluated ones from
@@ -230,6 +237,8 @@ class SweepConfig:
             d.pop("threat")
         if not d["noise_control"]:
             d.pop("noise_control")
+        if d["shield"] is None:  # as before the shield existed: older folders still resume
+            d.pop("shield")
         return json.loads(json.dumps(d))
 
     def seed_streams(self) -> dict[str, seeds.SeedRange]:
@@ -309,6 +318,10 @@ def validate(cfg: SweepConfig) -> SweepConfig:
     if cfg.detectors and (cfg.detect_eps not in cfg.eps or cfg.detect_eps == 0):
         raise ConfigError("detect_eps", f" {cfg.detect_eps:g} must be one of the budgets > 0 in "
                           f"eps ({','.join(f'{e:g}' for e in cfg.eps)})")
+    if cfg.shield is not None and (isinstance(cfg.shield, bool) or not math.isfinite(
+            cfg.shield) or cfg.shield < 0):
+        raise ConfigError("shield", f" must be a finite radius >= 0 in the threat model's "
+                          f"units (or none), got {cfg.shield!r}")
     if not (math.isfinite(cfg.step_size) and cfg.step_size > 0):
         raise ConfigError("step_size", f" must be > 0, got {cfg.step_size}")
     return cfg
