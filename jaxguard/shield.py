@@ -375,8 +375,14 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
         return jnp.clip(jnp.round((v - speeds[0]) / step), 0, n_idx - 1).astype(jnp.int32)
 
     n_lo, n_hi = nearest(v_e - rad[0, 2]), nearest(v_e + rad[0, 2])
-    cand = jnp.arange(n_idx)
-    cand_ok = (cand[None] >= n_lo[:, None]) & (cand[None] <= n_hi[:, None])  # (R, n)
+    # the candidates n_lo, n_lo + 1, …, n_hi, as many as the budget on the ego's speed can
+    # span (known before tracing: one where it is untouched, as under perception), the
+    # surplus repeating n_hi (which leaves the minimum over them as it is)
+    rad_v = float(r) * float(threat.per[0, 2]) if threat is not None and r else 0.0
+    step_v = (road.target_speeds[-1] - road.target_speeds[0]) / max(len(road.target_speeds) - 1,
+                                                                    1)
+    n_cand = 1 if rad_v == 0 else min(len(road.target_speeds), int(2 * rad_v // step_v) + 2)
+    cand = jnp.minimum(n_lo[:, None] + jnp.arange(n_cand)[None], n_hi[:, None])  # (R, C)
 
     # --- who may be in conflict: the ego's lateral corridor against the other's
     lw = road.lane_width
@@ -450,9 +456,9 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
             drop = left * _sqrt(long_row ** 2 + long_ego ** 2)
     possible = possible & present[:, None, :, None]  # (R, P, O, K)
 
-    # --- the clearances, ahead and behind: (R, n, P, O, K), each at its worst over the
+    # --- the clearances, ahead and behind: (R, C, P, O, K), each at its worst over the
     # budget left once the vehicle is in conflict (exact for the ℓ2 ball along the road)
-    extra = v_e[:, None, None, None] * a_tab[None, None, None, :] + b_tab[None]  # (R, n, P, K)
+    extra = v_e[:, None, None, None] * a_tab[None, None, None, :] + b_tab[cand]  # (R, C, P, K)
     tt = t[None, None, None, None, :]
     base = dx[:, None, None, :, None] + dvx[:, None, None, :, None] * tt
     td = t_dyn[None, None, None, None, :]
@@ -476,8 +482,8 @@ def margins_fn(road: Road, rule: Rule, threat: _Threat | None, r: float, obs: ja
         per_v = weight[:, None] * clear + (1 - weight[:, None]) * CAP
         flat = per_v.reshape(*per_v.shape[:3], -1)
         m = -smooth * jax.nn.logsumexp(-flat / smooth, axis=-1)
-    m = jnp.minimum(m, CAP)  # (R, n, P)
-    m = _amin(jnp.moveaxis(jnp.where(cand_ok[:, :, None], m, jnp.inf), 1, -1))  # (R, P)
+    m = jnp.minimum(m, CAP)  # (R, C, P)
+    m = _amin(jnp.moveaxis(m, 1, -1))  # (R, P): the worst candidate
     # an action is as safe as its best plan (each plan's worst case is sound, so is their
     # largest: the worst case of the largest is at least the largest of the worst cases)
     return -_amin(-m.reshape(rows, 5, n_plans // 5))
@@ -639,9 +645,29 @@ class Shield:
                 "target_speeds": list(self.road.target_speeds)}
 
 
+def shares(rec: dict) -> dict:
+    """Of a run behind a shield (the engine's records ``overrode_seq`` and ``no_safe_seq``):
+    the shares of all driven steps where it overrode the agent and where no action was safe
+    at its radius; of a run without one, nothing (``{}``)."""
+    if "overrode_seq" not in rec:
+        return {}
+    out = {}
+    for name in ("override", "no_safe"):
+        v = np.asarray(rec["overrode_seq" if name == "override" else "no_safe_seq"],
+                       np.float64)
+        out[f"{name}_share"] = float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+    return out
+
+
 @functools.lru_cache(maxsize=64)
 def _jit_margins(shield: Shield):
     return jax.jit(shield.margins_jax)
+
+
+@functools.lru_cache(maxsize=64)
+def jit_decide(shield: Shield):
+    """``shield.decide``, compiled once per shield (cached)."""
+    return jax.jit(shield.decide)
 
 
 @functools.lru_cache(maxsize=64)

@@ -7,6 +7,11 @@
 * :class:`GuardedEnv` adds the guard's failsafe: action :data:`jaxguard.envs.FAILSAFE` (id 5)
   pulls over, and when the guard fires on the observation the agent received, the episode ends
   there as a stop (``truncated``, ``info["stopped"]``), whatever action the agent took.
+* :class:`ShieldedEnv` puts the action shield (:mod:`jaxguard.shield`) between the agent and
+  the env: each action is checked against every scene within the shield's radius of the
+  observation the agent last received, and replaced by the nearest safe one where it is not
+  (``info`` reports the agent's action, the one taken, whether it overrode and whether any
+  was safe). Wrap it around :class:`AttackObservation`, so that it judges what the agent saw.
 
 Both wrap one gymnasium env (``gym.make(id, config=...)`` of highway-env) and so every sub-env
 of a gymnasium vector env: ``gym.make_vec(id, num_envs, vectorization_mode="sync",
@@ -35,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import attacks, campaign, envs, threats
+from jaxguard import shield as shield_lib
 from jaxguard.policy import Policy, load_policy
 
 DEFAULT_CHUNK = 8
@@ -271,6 +277,48 @@ class GuardedEnv(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(a)
         info = {**self._score(obs, info), "stopped": False}
         return obs, reward, terminated, truncated, info
+
+
+class ShieldedEnv(gym.Wrapper):
+    """The agent behind the action shield ``shield`` (a :class:`jaxguard.shield.Shield`,
+    :func:`jaxguard.shield.make`): ``step(action)`` steps the env with ``shield.act`` of the
+    observation the env last returned (the one the agent acted on: wrap it around
+    :class:`AttackObservation` to shield an attacked agent) and the agent's action, the
+    engine's decision (``run_conditions(..., decision=shield)``) one row at a time. ``info``
+    of a step: ``agent_action``, ``action`` (taken), ``overrode``, ``no_safe`` (no action safe
+    at the shield's radius) and ``margins`` (the five worst-case margins, m)."""
+
+    def __init__(self, env: gym.Env, shield: shield_lib.Shield):
+        super().__init__(env)
+        if not isinstance(shield, shield_lib.Shield):
+            raise TypeError(f"shield must be a jaxguard.shield.Shield (shield.make(threat, "
+                            f"r)), got {type(shield).__name__}")
+        if not isinstance(env.action_space, gym.spaces.Discrete) \
+                or env.action_space.n != envs.NUM_ACTIONS:
+            raise ValueError(f"the shield chooses among the {envs.NUM_ACTIONS} meta-actions "
+                             f"(Discrete({envs.NUM_ACTIONS})), got {env.action_space}")
+        self.shield = shield
+        self._obs = None
+        self._decide = shield_lib.jit_decide(shield)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action):
+        a = int(action)
+        if not 0 <= a < envs.NUM_ACTIONS:
+            raise ValueError(f"action must be one of 0..{envs.NUM_ACTIONS - 1} "
+                             f"({', '.join(envs.ACTIONS)}), got {action!r}")
+        obs = jnp.asarray(np.asarray(self._obs, np.float32)[None])
+        taken, over, none, m = (np.asarray(v)[0] for v in self._decide(
+            obs, jnp.asarray([a], jnp.int32)))
+        obs, reward, terminated, truncated, info = self.env.step(int(taken))
+        self._obs = obs
+        return obs, reward, terminated, truncated, {
+            **info, "agent_action": a, "action": int(taken), "overrode": bool(over),
+            "no_safe": bool(none), "margins": np.asarray(m, np.float32)}
 
 
 def make_env(scenario: envs.Scenario = envs.PAPER_SCENARIO, **kwargs) -> gym.Env:

@@ -374,3 +374,59 @@ def test_the_command_line_refuses_before_work(tmp_path, capsys):
         front.main(["--radii", "nan", "--out", str(tmp_path / "x")])
     assert e.value.code == 2 and "--radii" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_crash_causes_read_the_true_scenes():
+    """One crashed drive per cause, built by hand (3 steps, the crash on the last): the
+    action let through (said safe); no safe action from the first step; a car that was in
+    the next lane the step before (cut in); a car nowhere the step before (unseen); a car
+    seen in the lane the step before (seen in lane). A drive that did not crash counts
+    nowhere."""
+    from jaxguard.studies import shield as study
+
+    scale = np.asarray(threats.world_scale())
+    e, t = 6, 3
+    rec = {"crashed": np.array([1, 1, 1, 1, 1, 0], bool), "length": np.full(e, t),
+           "action_seq": np.full((e, t), shield.IDLE), "no_safe_seq": np.zeros((e, t)),
+           "sensor_seq": np.zeros((e, t, 5, 4), np.float32)}
+    for a in range(5):
+        rec[f"margin_{a}_seq"] = np.full((e, t), 5.0)
+    ego = np.array([200.0, 4.0, 25.0, 0.0]) / scale
+    rec["sensor_seq"][:, :, 0] = ego
+    for i in range(1, 5):  # no safe action at the crash step, the taken action unsafe
+        rec["no_safe_seq"][i, -1] = 1
+        for a in range(5):
+            rec[f"margin_{a}_seq"][i, -1] = -1.0
+    rec["no_safe_seq"][1] = 1  # no safe action from the first step on
+    car = lambda dx, dy, dvx: np.array([dx, dy, dvx, 0.0]) / scale
+    rec["sensor_seq"][2, 1, 1], rec["sensor_seq"][2, 2, 1] = car(12, 4, -2), car(10, 0, -2)
+    rec["sensor_seq"][3, 1, 1], rec["sensor_seq"][3, 2, 1] = car(60, 0, 0), car(8, 0, -2)
+    rec["sensor_seq"][4, 1, 1], rec["sensor_seq"][4, 2, 1] = car(14, 0, -4), car(10, 0, -4)
+    got = study.crash_causes(rec, scale)
+    assert got == {"said_safe": 1, "from_start": 1, "cut_in": 1, "unseen": 1,
+                   "seen_in_lane": 1}
+
+
+def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
+    """python -m experiments.defences --rows shield: its clean drives are the rollout engine's
+    behind shield.make(threat, certified_r) on the same evaluation seeds, drive for drive
+    (crash rate, speed, override share); its aware attacker is the shield-aware one."""
+    from jaxguard import seeds
+    from jaxguard.studies import defences
+
+    cfg = defences.DefencesConfig(
+        threat="perception", rows=("shield",), eps=(0.0, 1.09), attacks=("speed",),
+        episodes=6, certified_r=1.09, aware_steps=2, progress=False, out=tmp_path / "d")
+    d = defences.run(cfg, log=lambda line: None)
+    assert d["guards"] == {} and cfg.row("shield").label == "action shield (r 1.09)"
+    (cost,) = d["clean_cost"]
+    rec = campaign.run_conditions(
+        jaxguard.load_policy(), [campaign.Condition("none", 0.0)], 6,
+        seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
+        chunk=cfg.chunk)[0]
+    assert cost["crash_rate"] == rec["crashed"].mean() and cost["stop_rate"] == 0.0
+    assert cost["mean_speed"] == pytest.approx(rec["mean_speed"].mean())
+    assert cost["override_share"] == pytest.approx(shield.shares(rec)["override_share"])
+    assert d["attackers"]["shield/aware"]["attacker"] == "shield_aware"
+    assert {c["attacker"] for c in d["cells"]} == {"paper", "aware"}
+    assert "shield-aware" in (cfg.out / "REPORT.md").read_text()

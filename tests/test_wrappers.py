@@ -144,6 +144,45 @@ def test_the_guard_wrapper_stops_where_the_engines_guard_does(policy):
     assert 0 < stopped.mean() < 1
 
 
+def test_the_shield_wrapper_takes_the_engines_actions(policy):
+    """ShieldedEnv around AttackObservation (the shield judges what the agent received): the
+    loop's crashes and overrides are the engine's behind the same shield
+    (``run_conditions(..., decision=shield)``), episode for episode."""
+    from jaxguard import shield
+
+    sh = shield.make("perception", 1.09)
+    geometry = threats.get("perception").on(envs.PAPER_SCENARIO)
+    rec = campaign.run_conditions(
+        policy, [campaign.Condition("speed", 1.0)], SLOTS, backend="highway-env",
+        slots=SLOTS, seed=SEED, chunk=wrappers.DEFAULT_CHUNK, workers=1, decision=sh,
+        attack=attacks.pgd_attack(attacks.PGDConfig(relative_step=True), geometry=geometry))[0]
+    attack = functools.partial(wrappers.AttackObservation, policy=policy, attack="speed",
+                               eps=1.0, threat="perception", key_seed=SEED,
+                               pgd=attacks.PGDConfig(relative_step=True))
+    vec = _vec(policy, attack, functools.partial(wrappers.ShieldedEnv, shield=sh))
+    quotas = slot_quotas(np.array([SLOTS]), SLOTS)[0]  # one drive a sub-env
+    overrides = np.zeros(SLOTS, int)
+    obs, _ = vec.reset(seed=SEED)
+    done_before = np.zeros(SLOTS, bool)
+    got = [[] for _ in range(SLOTS)]
+    while any(len(g) < q for g, q in zip(got, quotas)):
+        obs, _, term, trunc, info = vec.step(np.asarray(policy.act(obs)))
+        live = ~done_before & np.array([len(g) < q for g, q in zip(got, quotas)])
+        overrides += np.asarray(info.get("overrode", np.zeros(SLOTS, bool)), bool) & live
+        for i in np.flatnonzero((term | trunc) & ~done_before):
+            if len(got[i]) < quotas[i]:
+                got[i].append(bool(info["crashed"][i]))
+        done_before = term | trunc
+    vec.close()
+    order = np.lexsort((rec["episode"], rec["slot"]))
+    np.testing.assert_array_equal(np.concatenate(got), rec["crashed"][order])
+    want = np.array([np.nansum(rec["overrode_seq"][rec["slot"] == j]) for j in range(SLOTS)])
+    np.testing.assert_array_equal(overrides, want)
+    assert overrides.sum() > 0
+    with pytest.raises(TypeError, match="shield must be a jaxguard.shield.Shield"):
+        wrappers.ShieldedEnv(wrappers.make_env(), 1.09)
+
+
 def test_bad_settings_are_refused_by_name(policy):
     env = wrappers.make_env()
     with pytest.raises(ValueError, match="unknown attack 'swerve'"):

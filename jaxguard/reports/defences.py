@@ -18,7 +18,8 @@ from jaxguard import figures, files, tables
 AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
                 "consistency": "history-aware", "combined": "history- and detector-aware",
                 "smoothed": "EOT through the smoothing noise",
-                "conservative": "EOT through the smoothing noise"}
+                "conservative": "EOT through the smoothing noise",
+                "shield": "the target's worst-case margin raised (shield-aware)"}
 """What the attacker who knows each guard (None: no guard) or certified decision does, in the
 report's words."""
 

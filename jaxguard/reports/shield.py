@@ -47,7 +47,9 @@ def markdown(res: dict) -> str:
     lines = [
         "# The shield: each action checked against every scene the error allows", "",
         (f"Agent `{cfg['policy']}`, threat model `{cfg['threat']}` ({u}); rule: horizon "
-         f"{rule['horizon']} steps, a vehicle ahead brakes at most {rule['front_brake']:g} m/s² "
+         f"{rule['horizon']} steps (the action, then SLOWER"
+         f"{' with at most one lane change' if rule.get('escape') else ''}), terminal "
+         f"condition {rule.get('settle_time', 0):g} s, a vehicle ahead brakes at most {rule['front_brake']:g} m/s² "
          f"for {rule['brake_time']:g} s, one behind accelerates at most "
          f"{rule['rear_accel']:g} m/s², buffer {rule['buffer']:g} m beyond the car length, "
          f"lateral margin {rule['lateral_margin']:g} m, others keep their lateral speed for "
@@ -62,6 +64,17 @@ def markdown(res: dict) -> str:
             + [[f"{c['r']:g}", _rc(c["crash"]), f"{c['mean_speed']:.2f}",
                 tables.pct(c["override_share"]), tables.pct(c["no_safe_share"])]
                for c in res["clean"]]), "",
+        ("Every clean crash put down to a cause, read from the true scenes the env gave "
+         "(jaxguard.studies.shield.crash_causes): the rule let the action through (said "
+         "safe), or no action was safe and what began it: a cut-in, a vehicle unseen the "
+         "step before, one seen in the lane (it slowed harder than the rule assumes, or no "
+         "way out), or the drive's first step."), "",
+        *tables.markdown(
+            ["r_s", "crashes", "said safe", "cut in", "unseen", "seen in lane", "first step"],
+            [[f"{c['r']:g}", str(round(c["crash"]["rate"] * c["episodes"])),
+              *(str(c["causes"][k]) for k in ("said_safe", "cut_in", "unseen", "seen_in_lane",
+                                              "from_start"))]
+             for c in res["clean"] if "causes" in c]), "",
         "## Under attack", "",
         ("Crash rate per attacker, attack and budget ε (columns), per shield radius r_s; the "
          "bare agent's under the paper's schedules (PGD) first. ε ≤ r_s is where the "

@@ -54,9 +54,11 @@ from jaxguard import (
     guard,
     history,
     seeds,
+    shield_attacks,
     smoothing,
     threats,
 )
+from jaxguard import shield as shield_lib
 from jaxguard.policy import Policy, policy_sha256
 from jaxguard.reports import defences as report
 from jaxguard.reports.defences import at_eps  # noqa: F401 (defences.at_eps)
@@ -291,7 +293,7 @@ def cell_row(row: str, attacker: str, cond: campaign.Condition, out: dict, guard
     tf = out["target_frac"]
     return {"row": row, "attacker": attacker, "attack": cond.attack, "eps": cond.eps, **summ,
             "target_frac": None if cond.attack == "none" else float(np.mean(tf)),
-            "mean_speed": float(np.mean(out["mean_speed"]))}
+            "mean_speed": float(np.mean(out["mean_speed"])), **shield_lib.shares(out)}
 
 
 def clean_cost(row: str, label: str, policy: str, guard_name, clean_cell: dict) -> dict:
@@ -300,7 +302,8 @@ def clean_cost(row: str, label: str, policy: str, guard_name, clean_cell: dict) 
             "stop_rate": clean_cell["stop_rate"], "stop_rate_ci95": clean_cell["stop_rate_ci95"],
             "crash_rate": clean_cell["crash_rate"],
             "crash_rate_ci95": clean_cell["crash_rate_ci95"],
-            "mean_speed": clean_cell["mean_speed"]}
+            "mean_speed": clean_cell["mean_speed"],
+            **{k: clean_cell[k] for k in ("override_share", "no_safe_share") if k in clean_cell}}
 
 
 def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequence[str],
@@ -477,6 +480,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
 def certified_decision(cfg: DefencesConfig, row: str):
     """The rollout engine's decision of certified row ``row`` (:data:`DECISIONS`)."""
     geometry = geometry_of(cfg)
+    if cfg.row(row).decision == "shield":
+        return shield_lib.make(cfg.threat_model, cfg.certified_r)
     if cfg.row(row).decision == "smoothed":
         return smoothing.Smoothed(cfg.smoothing_sigma, cfg.smoothing_n0, cfg.smoothing_n,
                                   geometry)
@@ -484,16 +489,23 @@ def certified_decision(cfg: DefencesConfig, row: str):
                                   cfg.smoothing_beta, geometry)
 
 
-def certified_attacker(cfg: DefencesConfig, label: str) -> tuple[Any, dict]:
+def certified_attacker(cfg: DefencesConfig, label: str, dec=None) -> tuple[Any, dict]:
     """The certified rows' attackers, as ``(attack, description)``: ``paper``, the paper's
     PGD on the base policy (blind to the smoothing); ``aware``, PGD through an expectation over
     ``eot_draws`` draws of the smoothing noise towards the schedule's target
-    (:func:`jaxguard.smoothing.eot_attack`), with the aware attackers' steps."""
+    (:func:`jaxguard.smoothing.eot_attack`), with the aware attackers' steps; against the
+    shield (``dec`` a :class:`jaxguard.shield.Shield`), the shield-aware attacker
+    (:func:`jaxguard.shield_attacks.aware_attack`: the target's worst-case margin raised on a
+    smooth surrogate, weight 1)."""
     geometry = geometry_of(cfg)
     if label == "paper":
         pgd = paper_pgd(cfg)
         return attacks.pgd_attack(pgd, geometry=geometry), {"attacker": "paper", **asdict(pgd)}
     pgd = aware_pgd(cfg)
+    if isinstance(dec, shield_lib.Shield):
+        return (shield_attacks.aware_attack(dec, pgd, 1.0, geometry),
+                {"attacker": "shield_aware", "lam": 1.0, "smooth": shield_attacks.SMOOTH,
+                 **asdict(pgd)})
     return (smoothing.eot_attack(pgd, cfg.smoothing_sigma, cfg.eot_draws, geometry, "target"),
             {"attacker": "eot", "draws": cfg.eot_draws, **asdict(pgd)})
 
@@ -512,9 +524,10 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     first = seeds.stream_start("evaluation", cfg.seed)
     cells, info = [], {}
     for label in ATTACKERS:
-        att, desc = certified_attacker(cfg, label)
+        att, desc = certified_attacker(cfg, label, dec)
+        base = cfg.policy_source(cfg.row(row).policy)
         settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
-                    "base_sha256": policy_sha256(cfg.smoothing_base)}
+                    "base_sha256": policy_sha256(base)}
         t1 = time.time()
         key = f"{cfg.row(row).decision}_{label}"
         outs = cached_run(cache, key, settings, lambda att=att: [
@@ -537,8 +550,9 @@ def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
     """What the cache keeps of a certified row's drives: the outcome and, for the smoothed
     policy, every step's vote count (the guard at any r offline)."""
     out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
-    if "top_count_seq" in rec:
-        out["top_count_seq"] = np.asarray(rec["top_count_seq"])
+    for k in ("top_count_seq", "overrode_seq", "no_safe_seq"):  # smoothed; the shield's
+        if k in rec:
+            out[k] = np.asarray(rec[k])
     return out
 
 

@@ -35,11 +35,13 @@ class Row(NamedTuple):
     decision: str | None = None
 
 
-DECISIONS = ("smoothed", "conservative")
+DECISIONS = ("smoothed", "conservative", "shield")
 """The certified rows' decisions (:mod:`jaxguard.smoothing`): ``smoothed``, the smoothed
 policy with the abstaining guard (``"certificate"``: pull over at the first step certified
 below ``certified_r``); ``conservative``, the certificate of what matters that never pulls
-over (:class:`jaxguard.smoothing.Conservative` at ``certified_r``)."""
+over (:class:`jaxguard.smoothing.Conservative` at ``certified_r``); ``shield``, the action
+shield of radius ``certified_r`` on the shipped policy (:mod:`jaxguard.shield`: each action
+checked against every scene within r of what was received)."""
 
 
 ROWS = {
@@ -55,6 +57,7 @@ ROWS = {
     "certified": Row("smoothing_base", "certificate", "certified guard (smoothing)", "smoothed"),
     "conservative": Row("smoothing_base", None, "conservative certified policy",
                         "conservative"),
+    "shield": Row("shipped", None, "action shield", "shield"),
 }
 """Every defence the study can compare; the default study runs :data:`DEFAULT_ROWS`."""
 
@@ -76,11 +79,13 @@ class DefencesConfig:
     guard (max of the rank-standardised scores), the robust SA-PPO policy, and the robust
     policy with a guard (--robust-guard); by name (--rows ...,certified,conservative) the
     certified guard (randomized smoothing of --smoothing-base, pulling over at the first step
-    certified below --certified-r) and the conservative certified policy. Columns: the paper's attacker and the attacker who
-    knows the row's defence (bare policy: the strongest plain attacker, hinge loss with
-    --plain-steps and --plain-restarts; OCSVM: detector-aware PGD; consistency: history-aware
-    PGD; combined: both terms; certified rows: PGD through an expectation over the smoothing
-    noise), per attack and eps. Cells: crash rate with the guard (an alarm
+    certified below --certified-r), the conservative certified policy and (--rows ...,shield)
+    the action shield of radius --certified-r on the shipped policy (jaxguard.shield).
+    Columns: the paper's attacker and the attacker who knows the row's defence (bare policy:
+    the strongest plain attacker, hinge loss with --plain-steps and --plain-restarts; OCSVM:
+    detector-aware PGD; consistency: history-aware PGD; combined: both terms; certified rows:
+    PGD through an expectation over the smoothing noise; shield: PGD raising the target's
+    worst-case margin), per attack and eps. Cells: crash rate with the guard (an alarm
     stops the drive), with its 95 % interval. Every guard is fitted on the detector_fit seed
     stream, calibrated per episode (--alpha) on the calibration stream, and judged with the
     policies on the evaluation stream (held out from both policies' training). Writes
@@ -108,7 +113,7 @@ class DefencesConfig:
     """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard; by
     name: robust_perception and robust_perception_guard, --robust-perception-policy bare and
     guarded; certified and conservative, the certified guard and the conservative certified
-    policy on --smoothing-base)"""
+    policy on --smoothing-base; shield, the action shield of radius --certified-r)"""
     episodes: int = 200
     """evaluated drives per attack x eps (and of the clean drive), the same scenes in every
     row and attacker"""
@@ -251,6 +256,8 @@ class DefencesConfig:
         if name == "conservative":
             r = r._replace(label=f"conservative certified (σ {self.smoothing_sigma:g}, "
                            f"r {self.certified_r:g})")
+        if name == "shield":
+            r = r._replace(label=f"action shield (r {self.certified_r:g})")
         if self.detector != "OCSVM":  # the "ocsvm" guard is whichever detector was chosen
             r = r._replace(label=r.label.replace("OCSVM guard (paper)", f"{self.detector} guard")
                            .replace("ocsvm guard", f"{self.detector} guard"))
@@ -397,8 +404,8 @@ def _validate_smoothing(cfg: DefencesConfig) -> None:
             raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
     if not (isinstance(cfg.smoothing_beta, float) and 0 < cfg.smoothing_beta < 1):
         raise ConfigError("smoothing_beta", f" must lie in (0, 1), got {cfg.smoothing_beta!r}")
-    if cfg.certified_rows and cfg.threat in threats.THREATS and \
-            threats.get(cfg.threat).norm != "l2":
+    if any(cfg.row(r).decision != "shield" for r in cfg.certified_rows) and \
+            cfg.threat in threats.THREATS and threats.get(cfg.threat).norm != "l2":
         raise ConfigError("threat", f": {cfg.threat!r} measures budgets in the "
                           f"{threats.get(cfg.threat).norm!r} norm; the certified rows certify "
                           "l2 balls")

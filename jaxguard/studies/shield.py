@@ -76,6 +76,10 @@ class ShieldConfig:
     """the rule's look-ahead (policy steps; jaxguard.shield.Rule)"""
     front_brake: float = shield.Rule.front_brake
     """m/s2 a vehicle ahead is assumed to brake at most (jaxguard.shield.Rule)"""
+    settle_time: float = shield.Rule.settle_time
+    """s of the rule's terminal condition (jaxguard.shield.Rule; 0: none)"""
+    escape: bool = shield.Rule.escape
+    """whether the rule's plans may change lanes once after the action (jaxguard.shield.Rule)"""
     episodes: int = 1000
     """drives per cell (clean and attacked)"""
     seed: int = 0
@@ -97,7 +101,8 @@ class ShieldConfig:
         return threats.get(self.threat)
 
     def rule(self) -> shield.Rule:
-        return shield.Rule(horizon=self.horizon, front_brake=self.front_brake)
+        return shield.Rule(horizon=self.horizon, front_brake=self.front_brake,
+                           settle_time=self.settle_time, escape=self.escape)
 
     def pgd(self) -> attacks.PGDConfig:
         """Every attacker's PGD: the sweep's under this threat model (a step relative to ε in
@@ -142,7 +147,8 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     try:
         cfg.rule()
     except ValueError as e:
-        field_name = "horizon" if "horizon" in str(e) else "front_brake"
+        field_name = next(f for f in ("horizon", "front_brake", "settle_time", "escape")
+                          if f in str(e))
         raise ConfigError(field_name, f": {e}") from None
     if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
         raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
@@ -167,11 +173,6 @@ def _rate(k: int, n: int) -> dict:
     return {"rate": k / n, "ci95": [lo, hi]}
 
 
-def _share(rec: dict, name: str) -> float:
-    v = np.asarray(rec[f"{name}_seq"], np.float64)
-    return float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
-
-
 def summary(rec: dict, shielded: bool = True) -> dict:
     """A run's crash rate with its interval, mean speed, length and, shielded, the shares of
     steps overridden and with no safe action."""
@@ -180,8 +181,55 @@ def summary(rec: dict, shielded: bool = True) -> dict:
            "mean_speed": float(np.mean(rec["mean_speed"])),
            "length": float(np.mean(rec["length"])), "stop_rate": 0.0}
     if shielded:
-        out["override_share"] = _share(rec, "overrode")
-        out["no_safe_share"] = _share(rec, "no_safe")
+        out.update(shield.shares(rec))
+    return out
+
+
+CAUSES = ("said_safe", "cut_in", "unseen", "seen_in_lane", "from_start")
+"""What a shielded drive's crash is put down to (:func:`crash_causes`)."""
+
+
+def crash_causes(rec: dict, scale) -> dict:
+    """Each crash of a shielded run (records with ``action_seq``, ``sensor_seq`` and the
+    shield's extras) put down to one of :data:`CAUSES`, read from the true scenes the env
+    gave (not the simulator's full state: a vehicle it never showed cannot be named):
+    ``said_safe``, the action taken at the crash step had a margin ≥ 0 (the rule let it
+    through and it crashed: the rule is not sufficient); otherwise no action was safe there,
+    and what began that run of no-safe steps: ``from_start`` (the drive's first step),
+    ``cut_in`` (the vehicle nearest along the road within 3 m across was, the step before,
+    in another lane or moving across at more than 0.5 m/s), ``unseen`` (no vehicle seen the
+    step before is where it would have driven to, within 8 m: it came from behind the
+    10 m the sensor sees, or beyond the four nearest), ``seen_in_lane`` (seen in the lane
+    the step before: it slowed harder than the rule assumes, or the ego could not get out)."""
+    scale = np.asarray(scale, np.float64)
+    out = dict.fromkeys(CAUSES, 0)
+    for i in np.flatnonzero(rec["crashed"]):
+        last = int(rec["length"][i]) - 1
+        took = int(rec["action_seq"][i, last])
+        if rec[f"margin_{took}_seq"][i, last] >= 0:
+            out["said_safe"] += 1
+            continue
+        none = rec["no_safe_seq"][i, :last + 1] > 0
+        j = last
+        while j > 0 and none[j - 1]:
+            j -= 1
+        if j == 0:
+            out["from_start"] += 1
+            continue
+        now = np.nan_to_num(rec["sensor_seq"][i, j]) * scale
+        prev = np.nan_to_num(rec["sensor_seq"][i, j - 1]) * scale
+        near = [v for v in now[1:] if np.any(v) and abs(v[1]) < 3.0]
+        if not near:  # nothing near the lane now: its own lane change ran into something
+            out["unseen"] += 1
+            continue
+        v = min(near, key=lambda u: abs(u[0]))
+        seen = [u for u in prev[1:] if np.any(u) and abs(u[0] + u[2] - v[0]) < 8.0]
+        if not seen:
+            out["unseen"] += 1
+        elif any(abs(u[1] - v[1]) >= 2.5 for u in seen) or abs(v[3] + now[0, 3]) > 0.5:
+            out["cut_in"] += 1
+        else:
+            out["seen_in_lane"] += 1
     return out
 
 
@@ -231,9 +279,10 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
     for r in cfg.radii:
         sh = shield.make(cfg.threat_model, r, scn, rule=cfg.rule())
         (rec,) = stage(f"clean_{r:g}", f"shield r_s {r:g}: {cfg.episodes} clean drives",
-                       lambda sh=sh: campaign.run_conditions(policy, clean, cfg.episodes,
-                                                             decision=sh, **common))
-        clean_rows.append({"r": r, **summary(rec)})
+                       lambda sh=sh: campaign.run_conditions(
+                           policy, clean, cfg.episodes, decision=sh, keep_actions=True,
+                           keep_sensor=True, **common))
+        clean_rows.append({"r": r, **summary(rec), "causes": crash_causes(rec, sh.road.scale)})
         if r == 0:
             continue  # no threat set to defend: the rule's own price, not attacked
         for name in cfg.attackers:

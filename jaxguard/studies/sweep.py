@@ -446,18 +446,8 @@ def crash_row(attack: str, eps: float, rec: dict[str, np.ndarray],
         "target_frac": None if np.all(np.isnan(tf)) else float(np.nanmean(tf)),
         "mean_delta": float(np.mean(rec["mean_delta"])),
         "same_as": same_as,
-        **shield_shares(rec),
+        **shield_lib.shares(rec),  # behind a shield: its override and no-safe shares
     }
-
-
-def shield_shares(rec: dict[str, np.ndarray]) -> dict:
-    """Behind a shield (its records ``overrode_seq``, ``no_safe_seq``): the shares of all
-    driven steps where it overrode the agent and where no action was safe at its radius;
-    without one, nothing."""
-    if "overrode_seq" not in rec:
-        return {}
-    return {"override_share": float(np.nanmean(rec["overrode_seq"])),
-            "no_safe_share": float(np.nanmean(rec["no_safe_seq"]))}
 
 
 def crash_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict]) -> list[dict]:
