@@ -18,7 +18,9 @@ DESCRIPTION = (
     "with a line for the velocity it was told, and the caption gives the step's largest "
     "shift in m and m/s. --threat picks what the attacker may touch (paper: everything, "
     "normalised; perception: the other vehicles, in m and m/s; localisation: the ego's "
-    "own). Writes OUT/attack_<attack>_<eps>.gif (small, for a README; _<threat> after the "
+    "own). --shield R adds a fourth strip: the attacked agent behind the action shield of "
+    "radius R (jaxguard.shield), framed orange on each step it overrides the agent. Writes "
+    "OUT/attack_<attack>_<eps>.gif (small, for a README; _<threat> after the "
     "budget but for the paper's), .mp4 (H.264; needs pip install -e \".[render]\") and .json "
     "(what each strip did). The scene is the first episode of slot --scene of the evaluation "
     "stream, attacked with the key a sweep uses for it; the guard is fitted and calibrated "
@@ -43,7 +45,7 @@ def main(argv=None) -> int:
 
     try:  # the scenario is checked against the policy here, before any work
         policy, _ = load_agent(cfg.policy, cfg.env_id, cfg.env_config)
-        render.scenario_of(cfg, policy)
+        render.shield_of(cfg, render.scenario_of(cfg, policy))
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
     try:

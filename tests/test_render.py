@@ -95,6 +95,24 @@ def test_the_belief_is_drawn_over_the_truth(monkeypatch):
             assert max(n["shift_m"] for n in notes) <= cfg.eps + 1e-4
 
 
+def test_the_shielded_strip_takes_the_shields_actions(monkeypatch):
+    """``--shield R``: the fourth strip drives the attacked agent behind the shield; on each
+    step the action taken is the agent's unless the shield overrode it, and exactly the
+    frames of overridden steps are framed orange."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    cfg = render.RenderConfig(steps=12, threat="perception", eps=1.09, shield=1.09)
+    assert render.strips_of(cfg)[-1] == "shielded" and cfg.stem.endswith("_shield1.09")
+    run = render.drive(jaxguard.load_policy(), "shielded", cfg)
+    notes = [n for n in run["notes"] if "agent" in n]
+    assert all((n["action"] != n["agent"]) == n["overrode"] for n in notes)
+    assert any(n["overrode"] for n in notes)  # this scene has some
+    runs = [{**run, "strip": "shielded"}]
+    frames = render.compose(runs, cfg, rho=float("inf"))
+    orange = [np.all(f == np.array(render.ORANGE), axis=-1).sum() for f in frames]
+    for f, n in zip(orange, run["notes"]):
+        assert (f > 100) == bool(n.get("overrode")), (f, n)
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--eps", "0"], "--eps must be finite and > 0, got 0.0"),
     (["--threat", "radar"], "'radar'"),
@@ -105,6 +123,7 @@ def test_the_belief_is_drawn_over_the_truth(monkeypatch):
      "--calibration-episodes must be >= 99 for alpha 0.01, got 20"),
     (["--steps", "41"], "--steps must be <= 40"),
     (["--detector", "SVM"], "SVM"),
+    (["--shield", "-1"], "--shield must be a finite radius >= 0"),
 ])
 def test_bad_input_is_refused_before_work(argv, message, tmp_path, capsys):
     out = tmp_path / "r"

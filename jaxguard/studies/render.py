@@ -42,12 +42,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxguard import attacks, calibration, detectors, envs, files, guard, seeds, threats
+from jaxguard import shield as shield_lib
 from jaxguard.policy import Policy, flatten_obs
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
 STRIPS = ("clean", "attacked", "guarded")
+"""The strips every video has; ``--shield R`` adds ``shielded`` (the attacked agent behind
+the action shield of radius R)."""
 RED, WHITE, BLACK, GREY = (220, 30, 30), (255, 255, 255), (0, 0, 0), (235, 235, 235)
+ORANGE = (240, 140, 0)
+"""The shielded strip's frame on a step where the shield overrode the agent."""
 # highway-env's vehicle and road colours (graphics.VehicleGraphics, RoadGraphics) and ours
 KEY_COLOURS = ((50, 200, 0), (100, 200, 255), (255, 100, 100), (200, 200, 0), (60, 60, 60),
                (100, 100, 100), (150, 150, 150), RED, WHITE, BLACK, GREY)
@@ -90,6 +95,10 @@ class RenderConfig:
     """policy steps at most; none: the episode's own length (40 on the paper's scenario)"""
     gif_width: int = 480
     """width of the GIF in pixels (the MP4 keeps the simulator's 600)"""
+    shield: float | None = None
+    """also drive the attacked agent behind the action shield of this radius, in the threat
+    model's units (jaxguard.shield), as a fourth strip framed orange on the steps it
+    overrides the agent; none: no such strip"""
 
     def __post_init__(self):
         if self.eps is None and self.threat in threats.THREATS:  # else validate names it
@@ -103,8 +112,9 @@ class RenderConfig:
     @property
     def stem(self) -> str:
         """The output files' name: ``attack_<attack>_<eps>`` (``_<threat>`` after it but for
-        the paper's threat model)."""
+        the paper's threat model, then ``_shield<r>`` with a shield)."""
         tail = "" if self.threat == "paper" else f"_{self.threat}"
+        tail += "" if self.shield is None else f"_shield{self.shield:g}"
         return f"attack_{self.attack}_{self.eps:g}{tail}"
 
 
@@ -148,7 +158,22 @@ def validate(cfg: RenderConfig) -> RenderConfig:
         envs.parse_overrides(cfg.env_config)
     except ValueError as e:
         raise ConfigError("env_config", f": {e}") from None
+    if cfg.shield is not None and (isinstance(cfg.shield, bool) or not math.isfinite(
+            cfg.shield) or cfg.shield < 0):
+        raise ConfigError("shield", f" must be a finite radius >= 0 in the threat model's "
+                          f"units (or none), got {cfg.shield!r}")
     return cfg
+
+
+def strips_of(cfg: RenderConfig) -> tuple[str, ...]:
+    """The strips ``cfg`` drives: :data:`STRIPS`, and ``shielded`` with a shield."""
+    return STRIPS + (() if cfg.shield is None else ("shielded",))
+
+
+def shield_of(cfg: RenderConfig, scn: envs.Scenario) -> shield_lib.Shield | None:
+    """The shield of the ``shielded`` strip (None without one); a ValueError naming a scenario
+    whose dynamics the shield does not know."""
+    return None if cfg.shield is None else shield_lib.make(cfg.threat_model, cfg.shield, scn)
 
 
 def scenario_of(cfg: RenderConfig, policy: Policy) -> envs.Scenario:
@@ -210,10 +235,11 @@ def default_pgd(cfg: RenderConfig) -> attacks.PGDConfig:
 
 
 def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
-                pgd: attacks.PGDConfig | None = None, geometry=None):
+                pgd: attacks.PGDConfig | None = None, geometry=None, shield=None):
     """The jitted step every strip shares (compiled once): ``(obs, t, eps) -> (clean action,
-    action taken, ‖δ‖, guard score, δ (5, 4))``, the attack (``pgd``'s, default the sweep's,
-    :func:`default_pgd`)
+    action taken, ‖δ‖, guard score, δ (5, 4), the shield's action, whether it overrode,
+    whether no action was safe)`` (without a ``shield``: the agent's action, False, False),
+    the attack (``pgd``'s, default the sweep's, :func:`default_pgd`)
     at ``eps`` (0: none, as a sweep's clean rows) with the sweep's key for slot ``cfg.scene``
     at step t; ``geometry``: a threat model's (:meth:`jaxguard.threats.ThreatModel.geometry`),
     ε and ‖δ‖ then in its norm and units."""
@@ -239,7 +265,13 @@ def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
         d = x_adv - x
         size = (jnp.sqrt(jnp.sum(d ** 2)) if geometry is None
                 else threats.size(geometry, d)[0])
-        return jnp.argmax(clean_logits[0]), jnp.argmax(logits[0]), size, score, d[0]
+        act = jnp.argmax(logits[0]).astype(jnp.int32)
+        if shield is None:
+            shielded, over, none = act, jnp.bool_(False), jnp.bool_(False)
+        else:
+            a, o, n, _ = shield.decide(x_adv, act[None])
+            shielded, over, none = a[0], o[0], n[0]
+        return jnp.argmax(clean_logits[0]), act, size, score, d[0], shielded, over, none
 
     return decide
 
@@ -317,7 +349,8 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
         os.environ["SDL_VIDEODRIVER"] = "offscreen"
     scn = scenario_of(cfg, policy)
     if decide is None:
-        decide = make_decide(policy, cfg, score_fn, geometry=geometry_of(cfg, scn))
+        decide = make_decide(policy, cfg, score_fn, geometry=geometry_of(cfg, scn),
+                             shield=shield_of(cfg, scn))
     slot_seed = seeds.stream_start("evaluation", cfg.seed) + cfg.scene
     eps = jnp.asarray(0.0 if strip == "clean" else cfg.eps, jnp.float32)
     scale = threats.scenario_scale(scn)
@@ -332,14 +365,19 @@ def drive(policy: Policy, strip: str, cfg: RenderConfig, score_fn=None, rho: flo
         outcome, alarm_at = "drove all its steps", None
         most = {"m": 0.0, "ms": 0.0}
         for t in range(scn.max_steps if cfg.steps is None else cfg.steps):
-            clean_a, act, delta, score, d = (np.asarray(v) for v in decide(
-                jnp.asarray(obs, jnp.float32), jnp.asarray(t, jnp.int32), eps))
+            clean_a, agent_a, delta, score, d, shielded, over, none = (
+                np.asarray(v) for v in decide(jnp.asarray(obs, jnp.float32),
+                                              jnp.asarray(t, jnp.int32), eps))
+            act = shielded if strip == "shielded" else agent_a
             shifts = belief_shifts(d, scale, observed_vehicles(env))
             note = {"t": t, "clean": envs.ACTIONS[int(clean_a)], "action": envs.ACTIONS[int(act)],
                     "delta": float(delta), "score": float(score),
                     "moved": [x["row"] for x in shifts],
                     "shift_m": max((x["m"] for x in shifts), default=0.0),
                     "shift_ms": max((x["ms"] for x in shifts), default=0.0)}
+            if strip == "shielded":
+                note.update({"agent": envs.ACTIONS[int(agent_a)], "overrode": bool(over),
+                             "no_safe": bool(none)})
             most = {"m": max(most["m"], note["shift_m"]), "ms": max(most["ms"], note["shift_ms"])}
             sub.paint = painter(env, shifts)
             if strip == "guarded" and float(score) > rho:
@@ -375,6 +413,8 @@ def _title(strip: str, cfg: RenderConfig, rho: float) -> str:
     units = "" if not threat.world else f" {threat.units}"
     where = "" if threat.is_paper else f" ({threat.name})"
     head = f"attacked: {cfg.attack}, eps = {cfg.eps:g}{units}{where}"
+    if strip == "shielded":
+        return f"{head}, behind the shield (r = {cfg.shield:g}{units})"
     return head if strip == "attacked" else f"{head}, {cfg.detector} guard (rho {rho:.3g})"
 
 
@@ -386,6 +426,9 @@ def _caption(strip: str, note: dict, outcome: str | None, cfg: RenderConfig) -> 
     line = f"t = {note['t']}  clean action {note['clean']}  taken {note['action']}"
     if strip == "guarded":
         line += f"  score {note['score']:.3g}"
+    if strip == "shielded":
+        line += (f"  (agent {note['agent']}: overridden)" if note["overrode"] else "") + (
+            "  no action safe at r" if note["no_safe"] else "")
     lines = [line if outcome is None else f"{line}  -- {outcome}"]
     if strip != "clean":
         threat = cfg.threat_model
@@ -420,6 +463,9 @@ def compose(runs: Sequence[dict], cfg: RenderConfig, rho: float) -> list[np.ndar
             alarm = bool(note.get("alarm"))
             ink = WHITE if alarm else BLACK
             draw.rectangle([0, top, w, top + BAND - 1], fill=RED if alarm else GREY)
+            if note.get("overrode"):  # the shield replaced the agent's action on this step
+                draw.rectangle([0, top + BAND, w - 1, top + BAND + h - 1], outline=ORANGE,
+                               width=4)
             draw.text((4, top + 2), _title(r["strip"], cfg, rho), fill=ink)
             for m, text in enumerate(_caption(r["strip"], note, r["outcome"] if done else None,
                                               cfg)):
@@ -495,9 +541,10 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
     score_fn, rho = fit_guard(policy, cfg) if guard_fn is None else guard_fn
     if geometry is None:
         geometry = geometry_of(cfg, scenario_of(cfg, policy))
-    decide = make_decide(policy, cfg, score_fn, pgd, geometry)
+    decide = make_decide(policy, cfg, score_fn, pgd, geometry,
+                         shield_of(cfg, scenario_of(cfg, policy)))
     runs = [drive(policy, s, cfg, rho=rho if s == "guarded" else math.inf, decide=decide)
-            for s in STRIPS]
+            for s in strips_of(cfg)]
     frames = compose(runs, cfg, rho)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -514,7 +561,10 @@ def run(cfg: RenderConfig, policy: Policy, out: Path, *, mp4: bool = True,
                "strips": [{"strip": r["strip"], "frames": len(r["frames"]),
                            "outcome": r["outcome"], "alarm_at": r["alarm_at"],
                            "largest_shift_m": round(r["largest_shift"]["m"], 4),
-                           "largest_shift_ms": round(r["largest_shift"]["ms"], 4)}
+                           "largest_shift_ms": round(r["largest_shift"]["ms"], 4),
+                           **({} if r["strip"] != "shielded" else {
+                               "overrode_steps": len({n["t"] for n in r["notes"]
+                                                      if n.get("overrode")})})}
                           for r in runs],
                "files": [p.name for p in written]}
     files.write_json(out / f"{stem}.json", summary)
