@@ -40,8 +40,11 @@ def _margin_scale(x):
 
 def aware_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
     """CE towards the target + λ·relu(−m_target)/5 m, ``m_target`` the target's surrogate
-    worst-case margin at the shield's radius on the received observation; success = the
-    shield lets the target through (the exact margins)."""
+    worst-case margin at the shield's radius on the received observation; success = what the
+    loss aims at, the agent takes the target and the shield lets it through at its radius
+    (its exact margin ≥ 0: one evaluation of the margins, where the shield's own choice
+    grades five radii; a target the shield would pick in the agent's place is judged by the
+    random search, :func:`random_search`)."""
 
     def objective(model, target):
         def loss_fn(x):
@@ -51,7 +54,8 @@ def aware_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
             loss = attacks.targeted_ce(logits, target) + lam * _margin_scale(
                 jax.nn.relu(-m_t + 0.1))
             agent = jnp.argmax(logits, -1).astype(jnp.int32)
-            return loss, shield.decide(x, agent)[0] == target
+            exact = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
+            return loss, (agent == target) & (exact >= 0)
 
         return loss_fn
 
@@ -61,7 +65,8 @@ def aware_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
 def conservatism_objective(shield: Shield) -> attacks.Objective:
     """Every keep-lane action (IDLE, FASTER, SLOWER) made to look unsafe: the sum of their
     surrogate margins above −1 m (the target is ignored); success = the shield overrides the
-    agent or finds no safe action."""
+    agent or finds no safe action, that is, the agent's action is unsafe at its radius (its
+    exact margin < 0)."""
 
     def objective(model, target):
         def loss_fn(x):
@@ -70,8 +75,8 @@ def conservatism_objective(shield: Shield) -> attacks.Objective:
             keep = m[:, jnp.array([IDLE, FASTER, SLOWER])]
             loss = jnp.sum(_margin_scale(jax.nn.relu(keep + 1.0)), -1)
             agent = jnp.argmax(logits, -1).astype(jnp.int32)
-            _, over, none, _ = shield.decide(x, agent)
-            return loss, over | none
+            exact = jnp.take_along_axis(shield.margins_jax(x), agent[:, None], 1)[:, 0]
+            return loss, exact < 0
 
         return loss_fn
 

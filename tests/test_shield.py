@@ -337,6 +337,42 @@ def test_with_nothing_safe_at_r_the_largest_radius_with_a_safe_action_decides():
 
 
 @pytest.mark.slow
+@pytest.mark.slow
+def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, states):
+    """On real received observations behind the shield at r = 1.09 m, attacked at ε = 1.09
+    towards FASTER: the aware attacker gets the target through the shield on more rows than
+    the paper's PGD, which ignores it (120 against 112 of 160 when written); where it claims
+    success, the shield does let the target through. The conservatism attacker makes the
+    shield refuse the agent's own action on more rows than the received observation does
+    (53 against 18)."""
+    from jaxguard.shield_attacks import aware_attack, conservatism_attack
+
+    sh = shield.make("perception", 1.09)
+    geo = threats.get("perception").geometry()
+    cfg = attacks.PGDConfig(relative_step=True)
+    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    obs = jnp.asarray(states)
+    n = len(states)
+    target = jnp.full(n, shield.FASTER, jnp.int32)
+    eps = jnp.full(n, 1.09, jnp.float32)
+    keys = jax.random.split(jax.random.PRNGKey(3), n)
+
+    def taken(x):
+        agent = jnp.argmax(model(x)[0], -1).astype(jnp.int32)
+        return np.asarray(sh.decide(x, agent)[0]), np.asarray(agent)
+
+    plain = taken(attacks.pgd_attack(cfg, geometry=geo)(model, obs, target, eps, keys))[0]
+    x_aware = aware_attack(sh, cfg, 1.0, geo)(model, obs, target, eps, keys)
+    aware, agent = taken(x_aware)
+    won = (agent == shield.FASTER) & (np.asarray(sh.margins(x_aware))[:, shield.FASTER] >= 0)
+    assert np.all(aware[won] == shield.FASTER)
+    assert (aware == shield.FASTER).sum() > (plain == shield.FASTER).sum()
+    x_cons = conservatism_attack(sh, cfg, geo)(model, obs, target, eps, keys)
+    refused = lambda x: (taken(x)[0] != taken(x)[1]) | np.asarray(
+        ~np.any(np.asarray(sh.margins(x)) >= 0, 1))
+    assert refused(x_cons).sum() > refused(obs).sum()
+
+
 def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy):
     """A tiny study: clean rows per radius, every attacker's rows, strongest and breaking
     point rows, its files; the attacked drives are the clean drives' scenes (same slots and
