@@ -140,7 +140,7 @@ class Rule:
             raise ValueError(f"horizon must be an integer number of policy steps in 1..5, got "
                              f"{self.horizon!r}")
         if not isinstance(self.escape, (bool, np.bool_)):
-            raise ValueError(f"escape must be True or False, got {self.escape!r}")
+            raise TypeError(f"escape must be True or False, got {self.escape!r}")
         object.__setattr__(self, "escape", bool(self.escape))
         for name in ("front_brake", "brake_time", "rear_accel", "buffer", "lateral_margin",
                      "lateral_time", "settle_time"):

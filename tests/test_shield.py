@@ -307,7 +307,7 @@ def test_bad_threat_and_scenario_refused_by_name():
         shield.Rule(front_brake=-1.0)
     with pytest.raises(ValueError, match="settle_time must be a finite number >= 0"):
         shield.Rule(settle_time=float("nan"))
-    with pytest.raises(ValueError, match="escape must be True or False, got 1"):
+    with pytest.raises(TypeError, match="escape must be True or False, got 1"):
         shield.Rule(escape=1)
     with pytest.raises(ValueError, match=r"obs must be received observations \(R, 5, 4\)"):
         shield.make("perception", 1.0).margins(np.zeros((3, 20), np.float32))

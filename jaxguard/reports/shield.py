@@ -54,7 +54,7 @@ def markdown(res: dict) -> str:
          f"{rule['rear_accel']:g} m/s², buffer {rule['buffer']:g} m beyond the car length, "
          f"lateral margin {rule['lateral_margin']:g} m, others keep their lateral speed for "
          f"{rule['lateral_time']:g} s (docs/shield.md). {cfg['episodes']} held-out evaluation "
-         f"drives a cell (envpool); rates in % with Wilson 95 % intervals. The shield never "
+         f"drives a cell ({m.get('backend', 'envpool')}); rates in % with Wilson 95 % intervals. The shield never "
          f"stops a drive. Wall time {m['wall_s']:.0f} s."), "",
         "![the price of each radius; the strongest attacker](shield.png)", "",
         "## Clean drives: the price of each radius", "",

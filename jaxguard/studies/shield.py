@@ -34,7 +34,17 @@ from typing import ClassVar
 
 import numpy as np
 
-from jaxguard import attacks, campaign, files, metrics, seeds, shield, shield_attacks, threats
+from jaxguard import (
+    attacks,
+    campaign,
+    envs,
+    files,
+    metrics,
+    seeds,
+    shield,
+    shield_attacks,
+    threats,
+)
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -82,6 +92,9 @@ class ShieldConfig:
     """whether the rule's plans may change lanes once after the action (jaxguard.shield.Rule)"""
     episodes: int = 1000
     """drives per cell (clean and attacked)"""
+    backend: str = "envpool"
+    """the simulator: envpool (the fast port) or highway-env (the reference, about 40
+    env-steps/s on 2 cores: a few hundred drives a cell to confirm)"""
     seed: int = 0
     """user seed s of the evaluation stream (jaxguard.seeds) and of every PRNG key"""
     allow_seed_overlap: bool = field(default=False, compare=False)
@@ -113,6 +126,8 @@ class ShieldConfig:
         d = dataclasses.asdict(self)
         for k in ("allow_seed_overlap", "progress"):
             d.pop(k)
+        if d["backend"] == "envpool":  # as before the backend was a field: folders resume
+            d.pop("backend")
         return json.loads(json.dumps(d))
 
 
@@ -122,6 +137,8 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     if cfg.threat not in threats.THREATS:
         raise ConfigError("threat", f": unknown threat model {cfg.threat!r}: expected one of "
                           f"{', '.join(threats.THREATS)}")
+    if cfg.backend not in envs.BACKENDS:
+        raise ConfigError("backend", f": {cfg.backend!r} is not one of {list(envs.BACKENDS)}")
     for name in ("radii", "eps"):
         v = getattr(cfg, name)
         if not v or any(isinstance(x, bool) or not isinstance(x, (int, float))
@@ -146,7 +163,7 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
         raise ConfigError("lam", f" must be a finite number >= 0, got {cfg.lam!r}")
     try:
         cfg.rule()
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         field_name = next(f for f in ("horizon", "front_brake", "settle_time", "escape")
                           if f in str(e))
         raise ConfigError(field_name, f": {e}") from None
@@ -248,7 +265,8 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
     cache = cache_lib.RunCache(out / "cache", cfg.identity(), what="shield study")
     geometry = cfg.threat_model.on(scn)
     first = seeds.stream_start("evaluation", cfg.seed)
-    common = {"seed": first, "scenario": scn, "progress": cfg.progress}
+    envs.check_scenario_backend(scn, cfg.backend)
+    common = {"seed": first, "scenario": scn, "progress": cfg.progress, "backend": cfg.backend}
     clean = [campaign.Condition("none", 0.0)]
     timings = {}
 
@@ -303,7 +321,7 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
         "meta": {"config": cfg.identity(), "policy_sha256": policy_sha256,
                  "threat": cfg.threat_model.as_dict(threats.scenario_scale(scn)),
                  "units": cfg.threat_model.units, "seeds": seed_meta,
-                 "rule": cfg.rule().as_dict(), "backend": "envpool",
+                 "rule": cfg.rule().as_dict(), "backend": cfg.backend,
                  "scenario": scn.as_dict(), "stage_wall_s": timings,
                  "wall_s": round(time.time() - t0, 1), "resumed": cache.resumed,
                  "versions": files.versions()},
