@@ -63,12 +63,12 @@ def main(argv=None) -> int:
         runs.append({"pair": i, "bare_s": round(a, 2), "shielded_s": round(b, 2),
                      "ratio": round(b / a, 4)})
         print(f"pair {i}: bare {a:.1f} s, shielded {b:.1f} s, ratio {b / a:.3f}", flush=True)
-    res = {"sweep_args": args.sweep_args, "shield": args.shield, "runs": runs,
-           "median_bare_s": statistics.median(r["bare_s"] for r in runs),
-           "median_shielded_s": statistics.median(r["shielded_s"] for r in runs),
-           "median_ratio": statistics.median(r["ratio"] for r in runs),
-           "versions": files.versions()}
-    files.write_json(args.out, res, indent=1)
+        res = {"sweep_args": args.sweep_args, "shield": args.shield, "runs": runs,
+               "median_bare_s": statistics.median(r["bare_s"] for r in runs),
+               "median_shielded_s": statistics.median(r["shielded_s"] for r in runs),
+               "median_ratio": statistics.median(r["ratio"] for r in runs),
+               "versions": files.versions()}
+        files.write_json(args.out, res, indent=1)  # after every pair: none is lost
     print(f"median ratio {res['median_ratio']:.3f} (bare {res['median_bare_s']:.1f} s, "
           f"shielded {res['median_shielded_s']:.1f} s); wrote {args.out}")
     return 0

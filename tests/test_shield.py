@@ -5,6 +5,7 @@ half the radius is broken by the same search (the test has teeth), the bound is 
 clearance is linear (a vehicle dead ahead), the choice follows the preference order, the
 engine's decision records what the shield did, and bad settings are refused by name."""
 
+import json
 import math
 
 import jax
@@ -466,3 +467,38 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     assert d["attackers"]["shield/aware"]["attacker"] == "shield_aware"
     assert {c["attacker"] for c in d["cells"]} == {"paper", "aware"}
     assert "shield-aware" in (cfg.out / "REPORT.md").read_text()
+
+
+def test_the_sweep_drives_behind_the_shield(tmp_path, capsys):
+    """python -m experiments.sweep --shield R: every crash row gains the shield's override and
+    no-safe shares, its clean row is the engine's behind shield.make(threat, R) on the same
+    evaluation seeds, the radius joins the folder's identity (none: as before), and a bad
+    radius or a road the shield does not know is refused before work."""
+    from helpers import cli_fails
+
+    from experiments import sweep as sweep_cli
+    from jaxguard import seeds
+    from jaxguard.studies.pipeline import ConfigError
+    from jaxguard.studies.sweep import SweepConfig, validate
+
+    out = tmp_path / "s"
+    argv = ["--threat", "perception", "--eps", "0,1.09", "--attacks", "speed", "--episodes",
+            "4", "--clean-episodes", "4", "--detectors", "none", "--guard-detectors", "none",
+            "--slots", "4", "--shield", "1.09", "--no-progress", "--out", str(out)]
+    assert sweep_cli.main(argv) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["meta"]["config"]["shield"] == 1.09
+    assert all("override_share" in r and "no_safe_share" in r for r in res["crash_rate"])
+    clean = next(r for r in res["crash_rate"] if r["attack"] == "none")
+    rec = campaign.run_conditions(
+        jaxguard.load_policy(), [campaign.Condition("none", 0.0)], 4, slots=4,
+        seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
+        chunk=SweepConfig.chunk)[0]
+    assert clean["crashes"] == int(rec["crashed"].sum())
+    assert clean["override_share"] == pytest.approx(shield.shares(rec)["override_share"])
+    assert "shield" not in SweepConfig().identity()
+    with pytest.raises(ConfigError, match="shield must be a finite radius >= 0"):
+        validate(SweepConfig(shield=float("inf")))
+    cli_fails(sweep_cli.main, ["--env-id", "merge-v0", "--backend", "highway-env", "--shield",
+                               "1", "--out", str(tmp_path / "m")], capsys,
+              "the shield knows the dynamics of")
