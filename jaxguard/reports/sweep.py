@@ -127,10 +127,12 @@ def markdown(res: dict, cfg, compare: dict | None = None) -> str:
     if res.get("renders"):
         lines += [f"## What the attack does (ε = {res['renders'][0]['eps']:g}, rendered)", "",
                   ("The first episode of slot 0 of the evaluation stream on highway-env, driven "
-                   "three times, every simulator substep a frame: clean, under attack, and "
+                   "with every simulator substep a frame: clean; under attack; "
                    f"under attack with the {res['renders'][0]['detector']} guard (per-episode "
-                   "ρ at α = 5 %; an alarm stops the episode). `python -m experiments.render` "
-                   "makes any other scene."), ""]
+                   "ρ at α = 5 %, an alarm stops the episode)"
+                   + ("" if len(res["renders"][0]["strips"]) < 4 else
+                      "; under attack behind the shield (framed orange where it overrides)")
+                   + ". `python -m experiments.render` makes any other scene."), ""]
         for r in res["renders"]:
             outcomes = "; ".join(f"{s['strip']}: {s['outcome']}" for s in r["strips"])
             lines += [f"**{r['attack']}**: {outcomes}.", "",

@@ -470,7 +470,8 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
                    geometry=None) -> list[dict]:
     """One rendered scene per attack at ``cfg.render_eps`` (:mod:`jaxguard.studies.render`),
     guarded by the first guard detector with its per-episode ρ at α = 0.05 from the sweep's
-    own calibration scores; GIFs always, MP4s when imageio-ffmpeg is installed."""
+    own calibration scores, and behind the sweep's shield (``cfg.shield``) a fourth strip of
+    the shielded agent; GIFs always, MP4s when imageio-ffmpeg is installed."""
     from jaxguard.studies import render
 
     mp4 = render.can_write_mp4()
@@ -484,7 +485,7 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
         rc = render.RenderConfig(policy=cfg.policy, attack=a, threat=cfg.threat,
                                  eps=float(cfg.render_eps),
                                  seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,
-                                 env_config=cfg.env_config)
+                                 env_config=cfg.env_config, shield=cfg.shield)
         summary = render.run(rc, policy, out, mp4=mp4, guard_fn=guard_fn, pgd=cfg.pgd,
                              geometry=geometry)
         pipeline.log(f"render {a} at eps {cfg.render_eps:g}: " + "; ".join(
