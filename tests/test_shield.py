@@ -502,3 +502,18 @@ def test_the_sweep_drives_behind_the_shield(tmp_path, capsys):
     cli_fails(sweep_cli.main, ["--env-id", "merge-v0", "--backend", "highway-env", "--shield",
                                "1", "--out", str(tmp_path / "m")], capsys,
               "the shield knows the dynamics of")
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--pairs", "0"], "--pairs must be >= 1, got 0"),
+    (["--shield", "-1"], "--shield must be a radius >= 0, got -1.0"),
+    (["--sweep-args", "--shield 2"], "--sweep-args must not hold --shield or --out"),
+])
+def test_the_cost_benchmark_refuses_bad_settings_before_work(argv, needle, tmp_path, capsys):
+    from helpers import cli_fails
+
+    from experiments import bench_shield
+
+    out = tmp_path / "b.json"
+    cli_fails(bench_shield.main, argv + ["--out", str(out)], capsys, needle)
+    assert not out.exists()
