@@ -12,8 +12,13 @@ with highway-env's own dynamics (highway-env 1.12, ``MDPVehicle`` and ``Controll
   target speeds 20, 25, 30 m/s: FASTER and SLOWER move one index from the speed nearest the
   current one, IDLE and the lane changes keep it (after a step of tracking the speed is within
   1.4 m/s of its target, so the target is the nearest one); **there is no stop**;
-* the action holds for one policy step, then the ego answers (the RSS response) with SLOWER on
-  every later step of the ``horizon``, the lane change, if any, carried on;
+* the action holds for one policy step, then the ego answers (the RSS response) on every
+  later step of the ``horizon`` by one of its plans (:func:`plans`): SLOWER throughout, or
+  SLOWER with one lane change on one of those steps; an action is as safe as its best plan
+  (recursive feasibility over the horizon: an action that leaves no way out is unsafe);
+* a plan ends with a terminal condition (``Rule.settle_time``): the ego must not be closing
+  on a vehicle it is in conflict with faster than the gap left allows for that long, the ego
+  holding its end speed and the other the speed it was seen with;
 * a lane change moves the ego across by the measured profile :data:`LANE_PROGRESS` (most of it
   within one step, all of it within two), between a slowest and a fastest reading;
 * every other vehicle it sees keeps its lateral speed and accelerates by at most ``rear_accel``
@@ -23,11 +28,13 @@ with highway-env's own dynamics (highway-env 1.12, ``MDPVehicle`` and ``Controll
   ``lateral_margin``; while they do, the gap between their centres must stay above 5 m + the
   ``buffer``.
 
-The margin of an action is the smallest of those clearances over the vehicles and the frames
-of the horizon (:data:`CAP` when nothing is in conflict). Each clearance is linear in the
-perturbed entries (the vehicle's x and vx, the ego's own speed), so its worst case over an ℓ2
-ball is exact: ``nominal − r·‖a‖`` (``‖a‖₁`` for a box, per row for the per-vehicle norm); the
-minimum over vehicles and frames of those worst cases is the exact worst case of the minimum.
+The margin of a plan is the smallest of those clearances over the vehicles and the frames
+of the horizon and its terminal frame (:data:`CAP` when nothing is in conflict); an action's
+is its best plan's. Each clearance is linear in the perturbed entries (the vehicle's x and
+vx, the ego's own speed), so its worst case over an ℓ2 ball is exact: ``nominal − r·‖a‖``
+(``‖a‖₁`` for a box, per row for the per-vehicle norm); the minimum over vehicles and frames
+of those worst cases is the exact worst case of a plan's minimum, and the largest over the
+plans of those is a sound bound of the action's (exact with one plan per action).
 Whether a vehicle is in conflict depends on the lateral entries and the lane the ego is in:
 there each entry is moved by its whole share of the budget at once (a box around the ball), a
 sound, looser bound, and so is the ``max`` that picks a vehicle's side (ahead or behind). What
