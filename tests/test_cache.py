@@ -100,6 +100,21 @@ def test_get_or_make_makes_once(tmp_path):
     np.testing.assert_array_equal(a[1]["obs_seq"], b[1]["obs_seq"])
 
 
+def test_timed_records_keep_the_making_runs_time(tmp_path):
+    """A stage made once: announced and timed then; read back by a later run with the time
+    the first one took, not announced again; a stage saved without a time reads as None."""
+    said, t1, t2 = [], {}, {}
+    a = RunCache(tmp_path, IDENT).timed_records("run", lambda: _recs(1), t1,
+                                                lambda: said.append("run"))
+    b = RunCache(tmp_path, IDENT).timed_records("run", lambda: pytest.fail("made again"), t2,
+                                                lambda: said.append("again"))
+    assert said == ["run"] and t1["run"] is not None and t2 == t1
+    np.testing.assert_array_equal(a[1]["obs_seq"], b[1]["obs_seq"])
+    RunCache(tmp_path, IDENT).save("old", _recs(1))
+    RunCache(tmp_path, IDENT).timed_records("old", lambda: pytest.fail("made"), t2)
+    assert t2["old"] is None
+
+
 def test_units_come_back_in_unit_order_and_go_with_the_stage(tmp_path):
     c = RunCache(tmp_path, IDENT)
     for u in (10, 2, 0, 1):  # lexically 10 < 2: the order must be numeric

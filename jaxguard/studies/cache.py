@@ -27,6 +27,7 @@ from __future__ import annotations
 import io
 import json
 import shutil
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -155,6 +156,25 @@ class RunCache:
             return self.load(name)[0]
         recs = make()
         self.save(name, recs)
+        return recs
+
+    def timed_records(self, name: str, make: Callable[[], Records],
+                      timings: dict[str, float | None],
+                      announce: Callable[[], None] | None = None) -> Records:
+        """:meth:`records` that keeps the time each stage took: ``timings[name]`` the wall
+        seconds of the run that made it (saved beside its records as ``wall_s``, so a resumed
+        study reports it too; None for a stage saved without one); ``announce()`` is called
+        before a stage is made, not when it is read back."""
+        if self.has(name):
+            recs, extra = self.load(name)
+            timings[name] = float(extra["wall_s"]) if "wall_s" in extra else None
+            return recs
+        if announce is not None:
+            announce()
+        t = time.time()
+        recs = make()
+        timings[name] = round(time.time() - t, 1)
+        self.save(name, recs, extra={"wall_s": timings[name]})
         return recs
 
     def json(self, name: str, make: Callable[[], Any]) -> Any:

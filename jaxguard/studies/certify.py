@@ -250,16 +250,7 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
 
     def stage(name, what, make):
         """A run's records: from the cache (with the time it took when made), else made."""
-        if cache.has(name):
-            recs, extra = cache.load(name)
-            timings[name] = float(extra["wall_s"]) if "wall_s" in extra else None
-            return recs
-        log(what)
-        t = time.time()
-        recs = make()
-        timings[name] = round(time.time() - t, 1)
-        cache.save(name, recs, extra={"wall_s": timings[name]})
-        return recs
+        return cache.timed_records(name, make, timings, lambda: log(what))
 
     (base,) = stage("base", f"the base policy, {cfg.episodes} clean drives",
                     lambda: campaign.run_conditions(policy, clean, cfg.episodes, **common))

@@ -271,16 +271,7 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
     timings = {}
 
     def stage(name, what, make):
-        if cache.has(name):
-            recs, extra = cache.load(name)
-            timings[name] = float(extra["wall_s"]) if "wall_s" in extra else None
-            return recs
-        log(what)
-        t = time.time()
-        recs = make()
-        timings[name] = round(time.time() - t, 1)
-        cache.save(name, recs, extra={"wall_s": timings[name]})
-        return recs
+        return cache.timed_records(name, make, timings, lambda: log(what))
 
     conds = [campaign.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
     cons_conds = [campaign.Condition(cfg.attacks[0], e) for e in cfg.eps]
