@@ -399,7 +399,9 @@ def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy
     assert res["meta"]["seeds"]["evaluation"][0] == 10_000_000
     for bad, field_name in (({"radii": (-1.0,)}, "radii"), ({"eps": (0.0,)}, "eps"),
                             ({"attackers": ("mad",)}, "attackers"), ({"threat": "gps"}, "threat"),
-                            ({"horizon": 0}, "horizon"), ({"draws": 0}, "draws")):
+                            ({"horizon": 0}, "horizon"), ({"draws": 0}, "draws"),
+                            ({"settle_time": -1.0}, "settle_time"),
+                            ({"backend": "carla"}, "backend")):
         with pytest.raises(pipeline.ConfigError, match=field_name):
             study.ShieldConfig(**bad)
 
