@@ -12,7 +12,11 @@ Each is an :data:`jaxguard.attacks.AttackFn` for the rollout engine, built on th
   swerves (or SLOWER, or the no-safe fallback) where traffic the ego cannot see may hit it;
 * :func:`random_search`: gradient-free, since the shield's choice is piecewise: ``draws``
   points of the threat set (uniform in its ball, half of them on its boundary) and the PGD
-  attempt, the first whose shielded action is the target kept, else the one nearest to it.
+  attempt, the first whose shielded action is the target kept, else the one nearest to it;
+* :func:`adaptive_attack`: the security study's strongest attacker (``studies.security``'s
+  ``adaptive``) with the shield's margin in the detector's place: the hinge form of the loss
+  (a goal met stops pulling), each row's first success kept, every λ of a grid and several
+  restarts tried per row, the first that wins kept.
 
 A row's keys are its own (:func:`jaxguard.attacks.attempt_keys`), so a row's attack does not
 depend on its batch.
@@ -20,16 +24,20 @@ depend on its batch.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 
-from jaxguard import attacks, threats
+from jaxguard import adaptive, attacks, threats
 from jaxguard.shield import FASTER, IDLE, SLOWER, Shield
 
 PGD = attacks.PGDConfig()
 """The attackers' default PGD settings (the paper's)."""
+LAMS = (0.3, 1.0, 3.0)
+"""The adaptive attacker's grid of λ (the weight of the margin deficit against the logit
+margin), every one tried per row."""
 SMOOTH = 0.5
 """m: the surrogate's temperature (soft-min over vehicles and frames, sigmoid conflict gate)."""
 
@@ -53,13 +61,55 @@ def aware_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
             m_t = jnp.take_along_axis(m, target[:, None], 1)[:, 0]
             loss = attacks.targeted_ce(logits, target) + lam * _margin_scale(
                 jax.nn.relu(-m_t + 0.1))
-            agent = jnp.argmax(logits, -1).astype(jnp.int32)
-            exact = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
-            return loss, (agent == target) & (exact >= 0)
+            return loss, passes(shield, logits, x, target)
 
         return loss_fn
 
     return objective
+
+
+def adaptive_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
+    """The hinge form of :func:`aware_objective` (Carlini–Wagner style, as the security
+    study's strongest attacker, :func:`jaxguard.adaptive.evasion_loss`): max(m + κ, 0) +
+    λ·max(0.1 − m_target, 0)/5 m, m the runner-up logit minus the target's and m_target the
+    target's surrogate worst-case margin; a goal met stops pulling, so the normalised step
+    serves the unmet one alone. Success as :func:`aware_objective`'s."""
+
+    def objective(model, target):
+        def loss_fn(x):
+            logits, _ = model(x)
+            m = shield.margins_jax(x, smooth=SMOOTH)
+            m_t = jnp.take_along_axis(m, target[:, None], 1)[:, 0]
+            loss = jax.nn.relu(attacks.target_margin(logits, target) + adaptive.KAPPA) + (
+                lam * _margin_scale(jax.nn.relu(-m_t + 0.1)))
+            return loss, passes(shield, logits, x, target)
+
+        return loss_fn
+
+    return objective
+
+
+def passes(shield: Shield, logits, x, target):
+    """``(R,) bool``: the agent takes the target and the shield lets it through at its radius
+    (the target's exact worst-case margin ≥ 0; one evaluation of the margins)."""
+    agent = jnp.argmax(logits, -1).astype(jnp.int32)
+    exact = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
+    return (agent == target) & (exact >= 0)
+
+
+def pass_judge(shield: Shield) -> attacks.Judge:
+    """Won: :func:`passes`; rank: the target's exact margin deficit, then its logit margin
+    (lower is nearer). The adaptive attacker's judge between its λ and restarts: one margin
+    evaluation per attempt, where :func:`shield_judge` grades the shield's five radii."""
+
+    def judge(model, x, target):
+        logits, _ = model(x)
+        m_t = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
+        agent = jnp.argmax(logits, -1).astype(jnp.int32)
+        return ((agent == target) & (m_t >= 0),
+                jax.nn.relu(-m_t) + jax.nn.relu(attacks.target_margin(logits, target)))
+
+    return judge
 
 
 def conservatism_objective(shield: Shield) -> attacks.Objective:
@@ -90,6 +140,23 @@ def aware_attack(shield: Shield, cfg: attacks.PGDConfig = PGD, lam: float = 1.0,
     target through (an attacker who can query its goal); memoised per setting."""
     return attacks.pgd_attack(cfg, aware_objective(shield, lam), keep_best=True,
                               geometry=geometry)
+
+
+@functools.lru_cache(maxsize=64)
+def adaptive_attack(shield: Shield, cfg: attacks.PGDConfig = PGD, lams: tuple = LAMS,
+                    restarts: int = 2, geometry: threats.Geometry | None = None
+                    ) -> attacks.AttackFn:
+    """The strongest gradient attacker on the shield: per λ of ``lams``, ``restarts`` runs of
+    PGD on :func:`adaptive_objective` (the first from the observation itself, the others from
+    uniform points of the set, each keeping its first success), the first of all that wins
+    kept per row, else the nearest by :func:`pass_judge` (:func:`jaxguard.adaptive.lam_grid`
+    of :func:`jaxguard.attacks.restarts`); memoised per setting."""
+    judge = pass_judge(shield)
+    start = dataclasses.replace(cfg, random_start=False)
+    return adaptive.lam_grid(
+        lambda lam: attacks.restarts(start, adaptive_objective(shield, lam), int(restarts),
+                                     judge=judge, keep_best=True, geometry=geometry),
+        tuple(lams), judge)
 
 
 @functools.lru_cache(maxsize=64)

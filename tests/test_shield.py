@@ -338,15 +338,21 @@ def test_with_nothing_safe_at_r_the_largest_radius_with_a_safe_action_decides():
 
 
 @pytest.mark.slow
-@pytest.mark.slow
 def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, states):
     """On real received observations behind the shield at r = 1.09 m, attacked at ε = 1.09
     towards FASTER: the aware attacker gets the target through the shield on more rows than
     the paper's PGD, which ignores it (120 against 112 of 160 when written); where it claims
-    success, the shield does let the target through. The conservatism attacker makes the
-    shield refuse the agent's own action on more rows than the received observation does
-    (53 against 18)."""
-    from jaxguard.shield_attacks import aware_attack, conservatism_attack
+    success, the shield does let the target through. The adaptive attacker (hinge loss, λ
+    grid, restarts) passes the target on more rows than the aware one (127 against 119), each
+    such row inside the ε-ball and let through. The conservatism attacker makes the shield
+    refuse the agent's own action on more rows than the received observation does (53
+    against 18)."""
+    from jaxguard.shield_attacks import (
+        adaptive_attack,
+        aware_attack,
+        conservatism_attack,
+        pass_judge,
+    )
 
     sh = shield.make("perception", 1.09)
     geo = threats.get("perception").geometry()
@@ -368,6 +374,12 @@ def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, sta
     won = (agent == shield.FASTER) & (np.asarray(sh.margins(x_aware))[:, shield.FASTER] >= 0)
     assert np.all(aware[won] == shield.FASTER)
     assert (aware == shield.FASTER).sum() > (plain == shield.FASTER).sum()
+    x_adaptive = adaptive_attack(sh, cfg, (0.3, 1.0, 3.0), 2, geo)(model, obs, target, eps, keys)
+    passed = lambda x: np.asarray(pass_judge(sh)(model, x, target)[0])
+    assert passed(x_adaptive).sum() > passed(x_aware).sum()
+    adaptive_taken, _ = taken(x_adaptive)
+    assert np.all(adaptive_taken[passed(x_adaptive)] == shield.FASTER)
+    assert np.all(np.asarray(threats.size(geo, x_adaptive - obs)) <= 1.09 * (1 + 1e-4))
     x_cons = conservatism_attack(sh, cfg, geo)(model, obs, target, eps, keys)
     refused = lambda x: (taken(x)[0] != taken(x)[1]) | np.asarray(
         ~np.any(np.asarray(sh.margins(x)) >= 0, 1))
@@ -401,9 +413,15 @@ def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy
                             ({"attackers": ("mad",)}, "attackers"), ({"threat": "gps"}, "threat"),
                             ({"horizon": 0}, "horizon"), ({"draws": 0}, "draws"),
                             ({"settle_time": -1.0}, "settle_time"),
-                            ({"backend": "carla"}, "backend")):
+                            ({"backend": "carla"}, "backend"), ({"lams": ()}, "lams"),
+                            ({"lams": (float("nan"),)}, "lams"), ({"restarts": 0}, "restarts")):
         with pytest.raises(pipeline.ConfigError, match=field_name):
             study.ShieldConfig(**bad)
+    # the adaptive attacker's settings name a folder only when it runs (older folders resume)
+    assert "lams" not in cfg.identity() and "restarts" not in cfg.identity()
+    with_adaptive = study.ShieldConfig(attackers=("adaptive",), lams=(1.0,), restarts=3)
+    assert with_adaptive.identity()["lams"] == [1.0]
+    assert with_adaptive.identity()["restarts"] == 3
 
 
 def test_the_command_line_refuses_before_work(tmp_path, capsys):

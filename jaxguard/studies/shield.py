@@ -15,7 +15,11 @@ its ``decision``:
   (:func:`jaxguard.shield_attacks.conservatism_attack`, no schedule: reported as attack
   ``conservatism``);
 * ``random``: random search over the threat set with the aware PGD attempt, the best by the
-  shield's own choice (:func:`jaxguard.shield_attacks.random_search`).
+  shield's own choice (:func:`jaxguard.shield_attacks.random_search`);
+* ``adaptive``: the security study's strongest attacker with the shield's margin in the
+  detector's place: the hinge loss, every λ of ``lams`` and ``restarts`` restarts per row
+  (:func:`jaxguard.shield_attacks.adaptive_attack`; not in the default set: it costs about
+  ``len(lams) * restarts`` aware attackers).
 
 Per (attacker, attack, r_s) ε50 (the smallest budget whose crash rate exceeds 50 %), and per
 cell the strongest attacker's crash rate. Seeds: the drives are the evaluation stream's, held
@@ -49,8 +53,10 @@ from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
-ATTACKERS = ("pgd", "aware", "conservatism", "random")
-"""The attackers who drive against the shielded agent (module docstring)."""
+ATTACKERS = ("pgd", "aware", "conservatism", "random", "adaptive")
+"""The attackers who can drive against the shielded agent (module docstring)."""
+DEFAULT_ATTACKERS = ATTACKERS[:4]
+"""Those the study runs unless told (the adaptive attacker costs six aware ones)."""
 
 
 @dataclass(frozen=True)
@@ -74,14 +80,18 @@ class ShieldConfig:
     """attack budgets (the threat model's units), within each r_s and beyond"""
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """attack schedules (jaxguard.attacks: brake, speed, lane_change)"""
-    attackers: tuple[str, ...] = ATTACKERS
-    """attackers (pgd, aware, conservatism, random)"""
+    attackers: tuple[str, ...] = DEFAULT_ATTACKERS
+    """attackers (pgd, aware, conservatism, random, adaptive)"""
     steps: int = 20
     """PGD steps of every attacker"""
     lam: float = 1.0
     """weight of the target's margin deficit in the aware attacker's loss"""
     draws: int = 32
     """random points of the threat set per step for the random search"""
+    lams: tuple[float, ...] = shield_attacks.LAMS
+    """the adaptive attacker's grid of lambda, every one tried per row"""
+    restarts: int = 2
+    """the adaptive attacker's restarts per lambda (the first from the observation itself)"""
     horizon: int = shield.Rule.horizon
     """the rule's look-ahead (policy steps; jaxguard.shield.Rule)"""
     front_brake: float = shield.Rule.front_brake
@@ -103,11 +113,12 @@ class ShieldConfig:
     """progress bars on stderr (off in logs: --no-progress)"""
 
     def __post_init__(self):
-        for name in ("radii", "eps", "attacks", "attackers"):
+        for name in ("radii", "eps", "attacks", "attackers", "lams"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         validate(self)
         object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
         object.__setattr__(self, "eps", tuple(float(e) for e in self.eps))
+        object.__setattr__(self, "lams", tuple(float(v) for v in self.lams))
 
     @property
     def threat_model(self) -> threats.ThreatModel:
@@ -128,6 +139,9 @@ class ShieldConfig:
             d.pop(k)
         if d["backend"] == "envpool":  # as before the backend was a field: folders resume
             d.pop("backend")
+        if "adaptive" not in d["attackers"]:  # the adaptive attacker's settings, only its
+            d.pop("lams")
+            d.pop("restarts")
         return json.loads(json.dumps(d))
 
 
@@ -155,12 +169,15 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     if bad or not cfg.attackers:
         raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
                           f"{', '.join(ATTACKERS)}")
-    for name in ("steps", "draws", "episodes"):
+    for name in ("steps", "draws", "episodes", "restarts"):
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
     if not (isinstance(cfg.lam, (int, float)) and math.isfinite(cfg.lam) and cfg.lam >= 0):
         raise ConfigError("lam", f" must be a finite number >= 0, got {cfg.lam!r}")
+    if not cfg.lams or any(isinstance(v, bool) or not isinstance(v, (int, float))
+                           or not math.isfinite(v) or v < 0 for v in cfg.lams):
+        raise ConfigError("lams", f" must be finite numbers >= 0, got {list(cfg.lams)}")
     try:
         cfg.rule()
     except (ValueError, TypeError) as e:
@@ -182,6 +199,8 @@ def attacker(name: str, cfg: ShieldConfig, sh: shield.Shield, geometry) -> attac
         return shield_attacks.aware_attack(sh, pgd, float(cfg.lam), geometry)
     if name == "conservatism":
         return shield_attacks.conservatism_attack(sh, pgd, geometry)
+    if name == "adaptive":
+        return shield_attacks.adaptive_attack(sh, pgd, cfg.lams, cfg.restarts, geometry)
     return shield_attacks.random_search(sh, cfg.draws, pgd, float(cfg.lam), geometry)
 
 
