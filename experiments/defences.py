@@ -53,7 +53,7 @@ def main(argv=None) -> int:
     with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
         cfg = cli.dataclass_from_args(defences.DefencesConfig, args,
                                       extra={"command": "python -m experiments.defences "
-                                             + " ".join(argv_list)})
+                                             + files.portable_command(argv_list)})
     try:
         policies = defences.load_policies(cfg)
     except (FileNotFoundError, ValueError) as e:  # seeds.SeedError is a ValueError

@@ -97,6 +97,61 @@ def load_records(path: PathLike) -> tuple[list[dict[str, np.ndarray]], dict[str,
     return [recs[i] for i in sorted(recs)], extra
 
 
+REPO = Path(__file__).resolve().parents[1]
+"""The folder that holds the package (a checkout's root; site-packages for an installed one)."""
+
+
+def portable(path: PathLike | str) -> str:
+    """``path`` as a result records it, so that results travel between machines: a relative
+    path as given; an absolute one relative to the repository (:data:`REPO`) or else to the
+    working directory when it lies inside one of them, else its file name alone (a policy
+    outside both is named by the sha256 the results record beside it)."""
+    s = str(path)
+    if not os.path.isabs(s):
+        return s
+    p = Path(s).resolve()
+    for base in (REPO, Path.cwd().resolve()):
+        if p.is_relative_to(base):
+            return p.relative_to(base).as_posix()
+    return p.name
+
+
+def portable_spec(spec: str) -> str:
+    """A policy spec (a name, a path, ``sb3:PATH``, ``torch:PATH``) with its path made
+    :func:`portable`; a name such as ``shipped`` is kept."""
+    s = str(spec)
+    for prefix in ("sb3:", "torch:"):
+        if s.startswith(prefix):
+            return prefix + portable(s[len(prefix):])
+    return portable(s)
+
+
+POLICY_FIELDS = ("policy", "smoothing_base", "robust_perception_policy", "init_from")
+"""The configuration fields that name a policy by a path."""
+
+
+def portable_fields(d: dict) -> dict:
+    """``d`` with each of :data:`POLICY_FIELDS` it holds (a non-empty string) made
+    :func:`portable_spec` (in place; returned for chaining)."""
+    for k in POLICY_FIELDS:
+        if isinstance(d.get(k), str) and d[k]:
+            d[k] = portable_spec(d[k])
+    return d
+
+
+def portable_command(argv: Sequence[str]) -> str:
+    """A command line as a result records it: each absolute path among ``argv`` (a flag's
+    value, or after ``=``) made :func:`portable`."""
+    out = []
+    for a in argv:
+        flag, eq, value = a.partition("=")
+        if eq and flag.startswith("--"):
+            out.append(f"{flag}={portable_spec(value)}")
+        else:
+            out.append(portable_spec(a))
+    return " ".join(out)
+
+
 def sha256(path: PathLike) -> str:
     """Hex SHA-256 of a file's bytes (names the exact policy a result was made with)."""
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()

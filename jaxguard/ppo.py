@@ -456,7 +456,7 @@ def save_train_state(run_dir: Path, cfg: PPOConfig, params, opt_state, key, upda
     data = flax.serialization.to_bytes(_state_dict(params, opt_state, key, update_idx, best))
     files.atomic_write(run_dir / "train_state.msgpack", data)
     files.atomic_write(run_dir / "config.json",
-                       json.dumps(dataclasses.asdict(cfg), indent=2) + "\n")
+                       json.dumps(files.portable_fields(dataclasses.asdict(cfg)), indent=2) + "\n")
 
 
 class SeenSeeds:
@@ -555,10 +555,11 @@ def train(
                     f"{str(run_dir)!r} already holds a training run: pass --resume to continue "
                     "it, or choose another --run-dir"
                 )
-            old = json.loads((run_dir / "config.json").read_text())
+            old = files.portable_fields(json.loads((run_dir / "config.json").read_text()))
             # a field the run's config predates (e.g. sa_*) had its default value then
             default = dataclasses.asdict(PPOConfig())
-            diff = {k: (old.get(k, default[k]), v) for k, v in dataclasses.asdict(cfg).items()
+            diff = {k: (old.get(k, default[k]), v)
+                    for k, v in files.portable_fields(dataclasses.asdict(cfg)).items()
                     if old.get(k, default[k]) != v}
             # a constant learning rate does not depend on the length of the run, so such a run
             # may be extended (or cut short) on resume; an annealed one may not
@@ -721,7 +722,7 @@ def _postfix(row: dict[str, Any], steps: int) -> str:
 
 def _meta(cfg: PPOConfig, row: dict[str, Any], seen: SeenSeeds) -> dict[str, Any]:
     scn = cfg.scenario
-    return {"hidden": cfg.hidden, "ppo": dataclasses.asdict(cfg),
+    return {"hidden": cfg.hidden, "ppo": files.portable_fields(dataclasses.asdict(cfg)),
             # the scenario it was trained in: the studies drive it there by default
             "env": {"id": scn.id, "config": scn.config},
             "trained_steps": row["steps"], "eval": {k: row[k] for k in row if k.startswith("eval")},

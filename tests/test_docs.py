@@ -79,3 +79,35 @@ def test_docs_stand_on_their_own(path):
     """The project cites the paper and docs/, never files outside the repository."""
     text = path.read_text(encoding="utf-8")
     assert "SPEC §" not in text and "../shared" not in text
+
+
+_ABSOLUTE = re.compile(r"(?<![\w.~])/(?:tmp|work|check|root|home|Users|mnt|private|var|opt)/")
+_TEXT = {".md", ".json", ".jsonl", ".csv", ".txt", ".log", ".py", ".sh", ".toml", ".yaml"}
+
+
+def _absolute_paths(text: str) -> list[int]:
+    return [text.count("\n", 0, m.start()) + 1 for m in _ABSOLUTE.finditer(text)]
+
+
+def test_the_path_finder_finds_what_a_machine_leaves():
+    """The rule the next test applies: a machine's absolute folders are found, a repository
+    path, a unit (m/s) or a URL's path is not."""
+    assert _absolute_paths('"policy": "/work/runs/rp/s0/best.msgpack"') == [1]
+    assert _absolute_paths("ok\nwrote /tmp/x/REPORT.md") == [2]
+    assert _absolute_paths("`--out /home/me/r`, 25 m/s") == [1]
+    assert not _absolute_paths("experiments/results/robust_perception/policy_s0.msgpack, "
+                               "26 m/s, https://example.org/tmp/a, runs/r2/last.msgpack")
+
+
+def test_committed_results_docs_and_assets_record_no_machine_paths():
+    """Results travel: no text file under experiments/results/, docs/ or jaxguard/assets/
+    (a study's cache aside, which is never committed) names a folder of the machine that made
+    it; paths are relative to the repository."""
+    bad = []
+    for top in ("experiments/results", "docs", "jaxguard/assets"):
+        for path in sorted((ROOT / top).rglob("*")):
+            if path.suffix not in _TEXT or "cache" in path.relative_to(ROOT).parts:
+                continue
+            for line in _absolute_paths(path.read_text(encoding="utf-8", errors="replace")):
+                bad.append(f"{path.relative_to(ROOT)}:{line}")
+    assert not bad, f"absolute paths recorded: {bad[:20]}"

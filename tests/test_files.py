@@ -68,3 +68,23 @@ def test_sha256_and_writable(tmp_path):
     blocker.write_text("x")
     with pytest.raises(OSError, match="not a writable folder"):
         files.check_writable(blocker / "sub")
+
+
+def test_portable_paths_name_no_machine_folder(tmp_path, monkeypatch):
+    """What results record: a path inside the repository relative to it, one inside the
+    working directory relative to that, any other its file name alone; names and relative
+    paths as given; a policy spec keeps its prefix; a command line's absolute values too."""
+    inside = files.REPO / "experiments" / "results" / "x" / "p.msgpack"
+    assert files.portable(inside) == "experiments/results/x/p.msgpack"
+    monkeypatch.chdir(tmp_path)
+    assert files.portable(tmp_path / "runs" / "best.msgpack") == "runs/best.msgpack"
+    assert files.portable("/nowhere/else/best.msgpack") == "best.msgpack"
+    assert files.portable("runs/r2/last.msgpack") == "runs/r2/last.msgpack"
+    assert files.portable_spec("shipped") == "shipped"
+    assert files.portable_spec(f"sb3:{inside.with_suffix('.zip')}") == \
+        "sb3:experiments/results/x/p.zip"
+    d = files.portable_fields({"policy": str(inside), "init_from": "", "eps": 1.0})
+    assert d == {"policy": "experiments/results/x/p.msgpack", "init_from": "", "eps": 1.0}
+    assert files.portable_command(["--out", str(tmp_path / "o"), f"--policy={inside}",
+                                   "--eps", "1,2"]) == \
+        "--out o --policy=experiments/results/x/p.msgpack --eps 1,2"

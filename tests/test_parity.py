@@ -68,10 +68,11 @@ def test_parity_runs_are_cached_and_reused(tmp_path, monkeypatch):
 
 
 def test_the_committed_cache_is_read_as_it_lies(tmp_path):
-    """experiments/results/parity/cache (committed, reused by experiments.parity): each run's
-    arrays as the run cache reads them are np.load's, bit for bit, and a run saved anew is laid
-    out the same way (flat arrays, ``wall_s`` first)."""
-    committed = ROOT / "experiments" / "results" / "parity" / "cache"
+    """Two runs of the parity study's cache as it made them (tests/data/parity_cache, from
+    experiments/results/parity/cache): each run's arrays as the run cache reads them are
+    np.load's, bit for bit, and a run saved anew is laid out the same way (flat arrays,
+    ``wall_s`` first)."""
+    committed = ROOT / "tests" / "data" / "parity_cache"
     cache = parity.open_cache(committed)
     paths = sorted(committed.glob("*.npz"))
     assert paths and not (committed / "identity.json").exists()

@@ -132,7 +132,7 @@ class CertifyConfig:
 
     def identity(self) -> dict:
         """What the cached runs depend on (not the overlap permission or the bars)."""
-        d = dataclasses.asdict(self)
+        d = files.portable_fields(dataclasses.asdict(self))
         for k in ("allow_seed_overlap", "progress"):
             d.pop(k)
         if d["restarts"] == 1:  # as before restarts: earlier folders resume

@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, NamedTuple
 
-from jaxguard import attacks, calibration, campaign, detectors, seeds, threats
+from jaxguard import attacks, calibration, campaign, detectors, files, seeds, threats
 from jaxguard import noise as noise_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -274,7 +274,7 @@ class DefencesConfig:
 
     def as_dict(self) -> dict:
         """The configuration as results.json records it (not the folder, bars or meta)."""
-        d = asdict(self)
+        d = files.portable_fields(asdict(self))
         for k in ("out", "progress", "extra"):
             d.pop(k)
         if d["threat"] == "paper":  # as before threat models: earlier folders still resume

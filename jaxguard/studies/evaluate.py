@@ -15,7 +15,7 @@ from pathlib import Path
 
 # light imports only: highway-env's worker processes re-import the front door (spawn), and this
 # one steps simulators alone (no JAX until a policy is loaded)
-from jaxguard import envs, rollouts, seeds
+from jaxguard import envs, files, rollouts, seeds
 from jaxguard.cli import ConfigError
 
 
@@ -86,7 +86,8 @@ def load(cfg: EvaluateConfig):
         from jaxguard.policy import load_agent
 
         policy, scn = load_agent(cfg.policy, cfg.env_id, cfg.env_config)
-        act, label, config = rollouts.greedy_policy(policy), cfg.policy, policy.config
+        act, label, config = (rollouts.greedy_policy(policy), files.portable_spec(cfg.policy),
+                              policy.config)
     envs.check_scenario_backend(scn, cfg.backend)
     return act, label, config, scn
 

@@ -185,7 +185,7 @@ def open_cache(cache_dir: files.PathLike) -> cache_lib.RunCache:
     """The study's run cache in ``cache_dir``: no identity file, for each run's stage name
     (:func:`cache_key`) says what it depends on, so that every configuration reuses the runs
     it shares with another; each stage is the run's records as flat arrays beside its
-    ``wall_s`` (the layout of the committed ``experiments/results/parity/cache``)."""
+    ``wall_s`` (the layout of ``tests/data/parity_cache``, two runs of a parity cache)."""
     return cache_lib.RunCache(cache_dir, None, what="parity study")
 
 

@@ -393,7 +393,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
         for n, (name, g, label, lam_used, call) in zip(names, runs):
             closed += closed_loop_rows(name, g, label, lam_used, call.conditions, recs[n])
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
-           "meta": {"policy": cfg.policy, "detectors": list(cfg.detectors), "fpr": cfg.fpr,
+           "meta": {"policy": files.portable_spec(cfg.policy), "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
                     "step_size": cfg.step_size, "relative_step": cfg.relative_step,
                     "eps": list(cfg.eps),

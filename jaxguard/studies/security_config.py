@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from jaxguard import attacks, calibration, detectors, envs, threats
+from jaxguard import attacks, calibration, detectors, envs, files, threats
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -195,7 +195,7 @@ class SecurityConfig:
     def identity(self) -> dict:
         """What the study's numbers depend on, as JSON values (its run cache's identity): every
         field but where the rollouts run, the overlap permission and the folder."""
-        d = dataclasses.asdict(self)
+        d = files.portable_fields(dataclasses.asdict(self))
         for k in ("executor", "workers", "ray_address", "allow_seed_overlap", "out"):
             d.pop(k)
         if d["threat"] == "paper":  # as before threat models: earlier folders still resume

@@ -134,7 +134,7 @@ class ShieldConfig:
         return attacks.PGDConfig(steps=self.steps, relative_step=self.threat_model.world)
 
     def identity(self) -> dict:
-        d = dataclasses.asdict(self)
+        d = files.portable_fields(dataclasses.asdict(self))
         for k in ("allow_seed_overlap", "progress"):
             d.pop(k)
         if d["backend"] == "envpool":  # as before the backend was a field: folders resume

@@ -324,7 +324,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         "backend": cfg.backend,
         "scenario": scn.as_dict(),
         "threat": cfg.threat_model.as_dict(threats.scenario_scale(scn)),
-        "policy": cfg.policy,
+        "policy": files.portable_spec(cfg.policy),
         "policy_sha256": cfg.policy_sha256,
         "episodes": cfg.episodes,
         "clean_episodes": cfg.clean_episodes,

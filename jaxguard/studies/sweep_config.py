@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from jaxguard import attacks, calibration, detectors, envs, seeds, threats
+from jaxguard import attacks, calibration, detectors, envs, files, seeds, threats
 from jaxguard.campaign import Condition
 from jaxguard.studies import operating, pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -223,7 +223,7 @@ class SweepConfig:
     def identity(self) -> dict:
         """What the results depend on (workers, the overlap permission and progress bars do
         not), as JSON values."""
-        d = dataclasses.asdict(self)
+        d = files.portable_fields(dataclasses.asdict(self))
         # env_id and env_config: the resolved scenario joins the identity instead (sweep.run),
         # for a file's contents may change under its name
         for k in ("workers", "allow_seed_overlap", "executor", "ray_address", "render_eps",
