@@ -9,6 +9,9 @@ import numpy as np
 from jaxguard import envs, guard, rollouts
 
 SMALL_CHUNK = ["--chunk", "8"]
+OUTSIDE = ("SPEC §", "SPEC.md", "../shared", "reference/")
+"""What neither code nor docs may cite: files outside the repository (test_layers.py and
+test_docs.py name them in order to check for them)."""
 """For the tests' small sweeps: their calls are a few rows a step, which the default chunk of 352
 rows would pad to 352 rows each (the default's bits are the subject of
 tests/test_sweep.py::test_a_cell_is_the_same_bits_alone_and_inside_the_default_grid; what these

@@ -11,6 +11,7 @@ import re
 from pathlib import Path
 
 import pytest
+from helpers import OUTSIDE
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
@@ -78,7 +79,8 @@ def test_relative_links_resolve(path):
 def test_docs_stand_on_their_own(path):
     """The project cites the paper and docs/, never files outside the repository."""
     text = path.read_text(encoding="utf-8")
-    assert "SPEC §" not in text and "../shared" not in text
+    for needle in OUTSIDE:
+        assert needle not in text, f"{path.name} cites {needle!r}"
 
 
 _ABSOLUTE = re.compile(r"(?<![\w.~])/(?:tmp|work|check|root|home|Users|mnt|private|var|opt)/")

@@ -91,7 +91,7 @@ def test_highway_worker_pool_matches_single_process():
         a = rollouts.run_episodes(env, pol, 1)
     with envs.make_vec_env("highway-env", 3, seed=0, workers=1) as env:
         b = rollouts.run_episodes(env, pol, 1)
-    for key in ("length", "return", "reset_obs"):
+    for key in ("length", "crashed", "return", "mean_speed", "reset_obs"):
         np.testing.assert_array_equal(a[key], b[key])
 
 

@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import OUTSIDE
 
 import jaxguard
 
@@ -37,23 +38,39 @@ def module_name(path: Path) -> str:
     return rel.parts[0]
 
 
-def imported_concepts(path: Path) -> set[str]:
-    """The top-level jaxguard modules a file imports, anywhere in it."""
+def _absolute(path: Path, module: str | None, level: int) -> list[str]:
+    """The dotted parts of the module ``from <.. level dots><module> import`` names in the
+    file ``path`` (a relative import resolved against the file's package)."""
+    if level == 0:
+        return (module or "").split(".")
+    package = ["jaxguard", *path.relative_to(PKG).parent.parts]
+    base = package[:len(package) - (level - 1)]
+    return [*base, *(module.split(".") if module else [])]
+
+
+def imported_concepts(path: Path, source: str | None = None) -> set[str]:
+    """The top-level jaxguard modules a file imports, anywhere in it: ``import``, ``from``
+    (relative ones too) and ``importlib.import_module`` / ``__import__`` of a literal name."""
     found = set()
-    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+    text = path.read_text(encoding="utf-8") if source is None else source
+    for node in ast.walk(ast.parse(text)):
+        names = []
         if isinstance(node, ast.Import):
-            for a in node.names:
-                parts = a.name.split(".")
-                if parts[0] == "jaxguard" and len(parts) > 1:
-                    found.add(parts[1])
-        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-            parts = node.module.split(".")
+            names = [(a.name.split("."), ()) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [(_absolute(path, node.module, node.level), [a.name for a in node.names])]
+        elif isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant):
+            func = node.func
+            called = func.attr if isinstance(func, ast.Attribute) else getattr(func, "id", "")
+            if called in ("import_module", "__import__") and isinstance(node.args[0].value, str):
+                names = [(node.args[0].value.split("."), ())]
+        for parts, imported in names:
             if parts[0] != "jaxguard":
                 continue
             if len(parts) > 1:
                 found.add(parts[1])
             else:
-                found.update(a.name for a in node.names if a.name in LAYER_OF)
+                found.update(a for a in imported if a in LAYER_OF)
     return found
 
 
@@ -77,6 +94,17 @@ def test_the_checker_sees_lazy_imports(tmp_path):
     f = tmp_path / "m.py"
     f.write_text("def g():\n    from jaxguard import studies, envs\n    import jaxguard.figures\n")
     assert imported_concepts(f) == {"studies", "envs", "figures"}
+
+
+def test_the_checker_sees_relative_and_dynamic_imports():
+    """A relative import resolves against the file's package; import_module and __import__ of a
+    literal name count too."""
+    src = ("from .. import shield\nfrom . import pipeline\nfrom ..reports import sweep\n"
+           "import importlib\nimportlib.import_module('jaxguard.figures')\n"
+           "__import__('jaxguard.tables')\n")
+    assert imported_concepts(PKG / "studies" / "x.py", src) == {
+        "shield", "studies", "reports", "figures", "tables"}
+    assert imported_concepts(PKG / "x.py", "from . import envs\n") == {"envs"}
 
 
 def test_public_face():
@@ -106,17 +134,17 @@ def test_default_path_imports_no_optional_extra():
     subprocess.run([sys.executable, "-c", code], check=True, cwd=ROOT)
 
 
-# test_layers.py and test_docs.py name the forbidden strings in order to check for them
+# test_layers.py, test_docs.py and helpers.py name the forbidden strings to check for them
 CODE = sorted(p for p in [*PKG.rglob("*.py"), *(ROOT / "experiments").glob("*.py"),
                           *(ROOT / "tests").glob("*.py")]
-              if p.name not in ("test_layers.py", "test_docs.py"))
+              if p.name not in ("test_layers.py", "test_docs.py", "helpers.py"))
 
 
 @pytest.mark.parametrize("path", CODE, ids=lambda p: str(p.relative_to(ROOT)))
 def test_code_stands_on_its_own(path):
     """Code cites the paper and docs/, never files outside the repository."""
     text = path.read_text(encoding="utf-8")
-    for needle in ("SPEC §", "SPEC.md", "../shared", "reference/"):
+    for needle in OUTSIDE:
         assert needle not in text, f"{path.relative_to(ROOT)} cites {needle!r}"
 
 

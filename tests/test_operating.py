@@ -317,4 +317,4 @@ def test_closed_loop_guard_equals_the_shortcut_per_episode():
                                                rec, first_alarm)
     stopped, crashed = shortcut["stopped"], rec["crashed"]
     assert np.any(stopped & (first_alarm > 0)) and np.any(stopped & crashed)
-    assert np.any(~stopped & crashed) or np.any(~stopped & ~crashed)
+    assert np.any(~stopped & crashed) and np.any(~stopped & ~crashed)

@@ -242,14 +242,29 @@ def test_open_and_closed_loop_adaptive_attackers_are_one_function(states):
 
 
 def test_an_extra_attacker_joins_the_table(states, tmp_path):
-    """``run(..., attackers=)`` adds an entry beside the study's own; a name of the study's own
-    or an entry of another type is refused."""
+    """``run(..., attackers=)`` adds an entry beside the study's own: a tiny study with the
+    paper's attacker again under a new name reports its curves beside the study's own, equal
+    to the paper's attacker's (the same attack on the same rows and keys); a name of the
+    study's own or an entry of another type is refused."""
     pol, _, _ = states
     cfg = SecurityConfig(detectors=("KNN",), closed_loop_episodes=0)
     with pytest.raises(ValueError, match="'plain'.* the study's own"):
         security.run(cfg, pol, attackers={"plain": security.ATTACKERS["plain"]})
     with pytest.raises(TypeError, match="security.Attacker"):
         security.run(cfg, pol, attackers={"mine": lambda k: None})
+    tiny = SecurityConfig(detectors=("KNN",), eps=(0.0, 1.0), attacks=("speed",), rows=4,
+                          clean_episodes=8, train_samples=16, calibration_episodes=10,
+                          fpr=0.1, steps=2, restarts=1, lams=(1.0,), closed_loop_episodes=0,
+                          convergence_eps=())
+    res = security.run(tiny, pol, attackers={"plain_again": security.ATTACKERS["plain"]})
+
+    def curve(name):
+        rows = [{k: v for k, v in c.items() if k != "attacker"} for c in res["curves"]
+                if c["attacker"] == name]
+        return sorted(rows, key=lambda c: (c["attack"], c["eps"]))
+
+    assert curve("plain_again") and curve("plain_again") == curve("plain")
+    assert [c["attacker"] for c in res["curves"]][-1] == "plain_again"  # after the study's own
 
 
 # --------------------------------------------------------------------------- the whole study

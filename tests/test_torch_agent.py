@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from jaxguard import envs, load_policy, policy, rollouts, torch_agent
+from jaxguard import envs, load_policy, policy, torch_agent
 
 CROP = Path(__file__).parents[1] / "experiments" / "agents" / "crop"
 NAT = f"torch:{CROP / 'dqn_nat.pth'}"
@@ -50,12 +50,11 @@ def test_the_published_agent_equals_torchs_forward_on_real_observations():
     pol = load_policy(NAT)
     assert pol.config["logits_are"] == "q_values" and pol.z_dim == 512
     env = gym.make("highway-fast-v0")
-    obs_rows, seen_padded = [], False
+    obs_rows = []
     for ep in range(3):
         o, _ = env.reset(seed=10_000 + ep)
         for _ in range(8):
             obs_rows.append(o)
-            seen_padded |= bool((o[:, 0] == 0).any())
             o, _, term, trunc, _ = env.step(int(net(torch.as_tensor(o.reshape(1, -1))).argmax()))
             if term or trunc:
                 break
@@ -72,7 +71,17 @@ def test_the_published_agent_equals_torchs_forward_on_real_observations():
     rebuilt = np.asarray(policy.with_presence(jnp.asarray(full[..., 1:].reshape(len(full), -1)),
                                               5)).reshape(full.shape)
     np.testing.assert_array_equal(rebuilt, full)
-    assert seen_padded or full[:, :, 0].all()
+    # padded rows (fewer vehicles than rows: highway-env writes zeros, presence included) are
+    # checked whether or not these drives met one: the last two vehicle rows emptied
+    padded = full.copy()
+    padded[:, 3:, :] = 0.0
+    with torch.no_grad():
+        q_pad = net(torch.as_tensor(padded.reshape(len(padded), -1))).numpy()
+    np.testing.assert_allclose(np.asarray(pol.logits(jnp.asarray(padded[..., 1:]))), q_pad,
+                               atol=1e-5, rtol=0)
+    rebuilt = np.asarray(policy.with_presence(
+        jnp.asarray(padded[..., 1:].reshape(len(padded), -1)), 5)).reshape(padded.shape)
+    np.testing.assert_array_equal(rebuilt, padded)
 
 
 def test_presence_on_envpool_is_the_flag_envpool_drops():
@@ -179,8 +188,13 @@ def test_the_agent_runs_through_the_studies(tmp_path, capsys):
     d = json.loads((tmp_path / "a.json").read_text())
     (tmp_path / "a.json").write_text(json.dumps({**d, "source": "edited"}))
     assert policy.policy_sha256(f"torch:{tmp_path / 'a.pt'}") != sha
-    # evaluate drives it too, on the same seeds as the rollouts engine
-    pol = load_policy(NAT)
-    with envs.VecEnv("envpool", 8, 2**30) as env:
-        rec = rollouts.run_episodes(env, lambda o, _t: np.asarray(pol.act(o)), 1)
-    assert rec["crashed"].shape == (8,)
+    # evaluate drives the swept agent on the sweep's clean scenes: the same crashes and speed
+    from experiments import evaluate as evaluate_cli
+
+    assert evaluate_cli.main(["--policy", f"torch:{tmp_path / 'a.pt'}", "--backend", "envpool",
+                              "--episodes", "6", "--slots", "3",
+                              "--out", str(tmp_path / "ev.json")]) == 0
+    ev = json.loads((tmp_path / "ev.json").read_text())
+    clean = res["crash_rate"][0]
+    assert ev["crashes"] == clean["crashes"] and ev["episodes"] == 6
+    assert abs(ev["mean_speed"] - clean["mean_speed"]) < 1e-6
