@@ -174,22 +174,6 @@ def dataclass_from_args(cls, args: argparse.Namespace, **overrides):
     return cls(**kw)
 
 
-def add_scenario_flags(parser: argparse.ArgumentParser) -> None:
-    """``--env-id`` and ``--env-config`` (:func:`jaxguard.envs.scenario`) for a front door
-    whose flags are not a config dataclass's."""
-    parser.add_argument("--env-id", default=None, metavar="ID",
-                        help="highway-env scenario to drive in (highway-v0, merge-v0, "
-                        "roundabout-v0, ...: any with the five meta-actions; docs/scenarios.md),"
-                        " given the observation the policy was trained for; envpool has only "
-                        "highway-fast-v0 and highway-v0 (default: the policy's own, "
-                        "highway-fast-v0)")
-    parser.add_argument("--env-config", default=None, metavar="JSON|FILE",
-                        help="highway-env config overrides, a JSON object or a .json file "
-                        "(top-level keys replace, as env.configure); an observation other than "
-                        "the policy's is refused, except that for an SB3 zip it declares what "
-                        "the agent was trained on (default: none)")
-
-
 def add_quick_flag(parser: argparse.ArgumentParser, quick: dict, what: str) -> None:
     """``--quick``: a small run whose flag values are ``quick`` (``{field: value}``); ``what``
     opens its help (e.g. "a small run in under a minute")."""

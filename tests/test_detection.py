@@ -1,4 +1,4 @@
-"""The detection experiment (jaxguard.studies.detection): split, AUC, ROC, TPR at FPR, Table 1."""
+"""The detection experiment (jaxguard.studies.detection): AUC, ROC, TPR at FPR, Table 1."""
 
 import numpy as np
 import pytest
@@ -7,22 +7,6 @@ from sklearn.metrics import auc as trapezoid_auc
 from jaxguard import detectors
 from jaxguard.studies import detection
 from tests.helpers import plotted, record_figures
-
-
-def test_split_clean_is_a_seeded_partition_of_episodes():
-    z = np.arange(20, dtype=np.float32)[:, None] * np.ones((1, 4), np.float32)
-    train, test = detection.split_clean(z, 7, seed=3)
-    assert train.shape == (7, 4) and test.shape == (13, 4)
-    got = np.sort(np.r_[train[:, 0], test[:, 0]])
-    np.testing.assert_array_equal(got, np.arange(20))  # disjoint, nothing lost
-    again, _ = detection.split_clean(z, 7, seed=3)
-    other, _ = detection.split_clean(z, 7, seed=4)
-    np.testing.assert_array_equal(train, again)
-    assert not np.array_equal(train, other)
-    assert not np.array_equal(train[:, 0], np.arange(7))  # shuffled, not the first episodes
-    for bad in (0, 20):
-        with pytest.raises(ValueError, match=f"n_train must lie in \\(0, 20\\), got {bad}"):
-            detection.split_clean(z, bad)
 
 
 def test_tpr_at_fpr():

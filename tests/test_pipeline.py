@@ -139,24 +139,6 @@ def test_seed_streams_are_disjoint_and_named():
 # --------------------------------------------------------------------------- the noise control
 
 
-def test_gaussian_noise_has_the_budgets_norm():
-    obs = jnp.zeros((6, 5, 4))  # far from the box: nothing is clipped
-    eps = jnp.array([0.0, 0.01, 0.05, 0.1, 0.5, 1.0], jnp.float32)
-    key = jax.random.PRNGKey(0)
-    x = pipeline.gaussian_noise(key, obs, eps)
-    d = np.linalg.norm(np.asarray(x - obs).reshape(6, -1), axis=1)
-    np.testing.assert_allclose(d, np.asarray(eps), rtol=1e-5, atol=1e-7)
-    np.testing.assert_array_equal(np.asarray(pipeline.gaussian_noise(key, obs, eps)),
-                                  np.asarray(x))  # the key decides
-    one = np.asarray(pipeline.gaussian_noise(key, obs, 0.5) - obs).reshape(6, -1)
-    np.testing.assert_allclose(np.linalg.norm(one, axis=1), 0.5, rtol=1e-5)  # a scalar budget
-    edge = jnp.full((64, 5, 4), 0.99)
-    xe = np.asarray(pipeline.gaussian_noise(key, edge, 0.5))
-    assert np.all(np.abs(xe) <= 1.0)  # clipped to the box, which can only shorten it
-    de = np.linalg.norm((xe - 0.99).reshape(64, -1), axis=1)
-    assert np.all(de <= 0.5 + 1e-5) and np.all(de < 0.5 - 1e-3)
-
-
 def test_noise_attack_has_the_budgets_norm_and_a_key_per_row():
     obs = jnp.zeros((6, 5, 4)).at[:, :, 0].set(0.3)
     eps = jnp.array([0.0, 0.01, 0.05, 0.1, 0.5, 1.0], jnp.float32)

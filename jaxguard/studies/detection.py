@@ -1,10 +1,12 @@
 """The paper's detection experiment (Table 1, Figure 2) and AUC against ε.
 
 One uniformly random step of each episode gives one sample, the hidden state z1 ‖ z2 of the
-observation the agent received (``docs/protocol.md``). The clean episodes are split by episode
-into training samples (the paper: 500) and test samples (the rest, 1000); a StandardScaler is
-fitted on the training samples only, and every detector on the scaled training samples
-(``jaxguard.detectors.fit_detectors``). Each detector then scores the clean test samples and
+observation the agent received (``docs/protocol.md``). The paper split one set of clean
+episodes into 500 training and 1000 test samples; here they come from disjoint seed streams
+(:mod:`jaxguard.seeds`): the training samples from the ``detector_fit`` stream's drives (the
+sweep's ``train_samples``), the clean test samples from the ``evaluation`` stream's (its
+``clean_episodes``). A StandardScaler is fitted on the training samples only, and every
+detector on the scaled training samples (``jaxguard.detectors.fit_detectors``). Each detector then scores the clean test samples and
 every attack's samples: higher score = more anomalous, so an attacked sample is the positive
 class of the AUC, the ROC curve and the TPR at a threshold set on the clean test scores.
 """
@@ -22,17 +24,6 @@ from jaxguard import detectors, figures, files, tables
 # ``{name: (scaler, fitted detector, ...)}``, as ``detectors.fit_detectors`` or
 # ``pipeline.fit_detectors`` return
 Fitted = dict[str, tuple]
-
-
-def split_clean(z_clean: np.ndarray, n_train: int = 500,
-                seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """``(train, test)`` samples from disjoint clean episodes (a seeded permutation of the
-    episodes); ``z_clean: (E, 2H)``, one sample per episode."""
-    z_clean = np.asarray(z_clean)
-    if not 0 < n_train < len(z_clean):
-        raise ValueError(f"n_train must lie in (0, {len(z_clean)}), got {n_train}")
-    order = np.random.default_rng(seed).permutation(len(z_clean))
-    return z_clean[order[:n_train]], z_clean[order[n_train:]]
 
 
 def score(fitted: Fitted, name: str, z: np.ndarray) -> np.ndarray:

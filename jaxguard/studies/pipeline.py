@@ -14,8 +14,8 @@ before its own work, and they live here once:
   :func:`fit_guards` is the three at once;
 * the breaking point ε50 (:func:`eps50`): the smallest budget of the grid whose rate exceeds
   50 %, strictly;
-* the Gaussian-noise control of the same norm as an attack (:func:`gaussian_noise` on a fixed
-  set of states, :func:`noise_attack` as an attack in the rollouts);
+* the Gaussian-noise control of the same norm as an attack (:func:`noise_attack` as an attack
+  in the rollouts, :func:`noise_in` in a threat model's geometry);
 * one log line helper (:func:`log`) and one validation style: a study's checks raise
   :class:`ConfigError` naming the field, the bad value and what is allowed, and a command line
   turns it into argparse's exit 2 naming the flag (:func:`cli_errors`).
@@ -402,20 +402,6 @@ def eps50_interpolated(curve: Mapping[float, np.ndarray], *, boot: int = 1000,
 
 
 # --------------------------------------------------------------------------- the noise control
-
-
-def gaussian_noise(key: jax.Array, obs, eps) -> jax.Array:
-    """The control on a fixed set of states ``obs (n, 5, 4)``: each row moved by Gaussian noise
-    of ℓ2 norm exactly ``eps`` (a scalar or ``(n,)``), then clipped to the box (which can only
-    shorten it), one ``key`` for the whole batch. A guard that flags these as often as attacked
-    states detects any change, not attacks."""
-    obs = jnp.asarray(obs, jnp.float32)
-    n = obs.shape[0]
-    flat = obs.reshape(n, -1)
-    d = jax.random.normal(key, flat.shape)
-    eps = jnp.broadcast_to(jnp.asarray(eps, jnp.float32), (n,))[:, None]
-    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12) * eps
-    return jnp.clip(flat + d, -1.0, 1.0).reshape(obs.shape)
 
 
 def noise_attack(model, obs, target, eps, keys):
