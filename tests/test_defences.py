@@ -166,7 +166,9 @@ def test_the_robust_perception_rows_drive_the_named_checkpoint():
     assert cfg.policy_source("robust_perception") == path
     assert cfg.policy_source("robust") == "robust"
     assert cfg.row("robust_perception_guard").guard == "consistency"
-    assert cfg.as_dict()["robust_perception_policy"] == path
+    # recorded relative to the repository (results travel), loaded from the path given
+    assert cfg.as_dict()["robust_perception_policy"] == \
+        "experiments/results/robust_perception/policy_s2.msgpack"
     assert "robust_perception_policy" not in cfg.identity()  # its runs carry its sha256
     assert "robust_perception_policy" not in defences.DefencesConfig().as_dict()
     pols = defences.load_policies(cfg)
