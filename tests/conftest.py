@@ -36,3 +36,28 @@ def ray_cluster():
         executors.start_cluster(ray, RAY_CPUS)
     yield ray
     ray.shutdown()
+
+
+# --------------------------------------------------------------------------- the tiers
+# `bash tests/run.sh --fast` runs -m "not slow and not ray and not highway_env": the unit
+# tests, in about two minutes on 2 cores; the full run (CI, the README) runs them all.
+# A test is `slow` by its own mark or by a fixture that runs a study (STUDY_FIXTURES: deselecting
+# `slow` must not build them anyway); `ray` by using the session's cluster; `highway_env` by
+# stepping the reference simulator (a "highway-env" parameter, or its own mark).
+
+STUDY_FIXTURES = {"toy_run", "tiny_run", "tiny_study", "local_run", "local_block_run"}
+"""Module fixtures that run a whole study or sweep (tens of seconds each)."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks added here
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        names = set(getattr(item, "fixturenames", ()))
+        if names & STUDY_FIXTURES:
+            item.add_marker(pytest.mark.slow)
+        if "ray_cluster" in names or "ray" in item.name.split("[")[0].split("_"):
+            item.add_marker(pytest.mark.ray)
+        params = getattr(getattr(item, "callspec", None), "params", {})
+        if any(isinstance(v, str) and v == "highway-env" for v in params.values()) \
+                or "highway_env" in item.name:
+            item.add_marker(pytest.mark.highway_env)

@@ -9,9 +9,24 @@
 # The suite runs on JAXGUARD_TEST_PROCS processes (default 2, one per core of the reference
 # machine; 1 runs it in this process), a test file to a process so that its fixtures are
 # built once; every test has a time limit (pyproject.toml, pytest-timeout) and the slowest
-# are listed at the end. Extra arguments go to pytest (e.g. -m "not slow", -k NAME).
+# are listed at the end. Extra arguments go to pytest (e.g. -k NAME).
+#
+# --fast (first argument): the daily tier, about two minutes on 2 cores: no install (run the
+# full command once first), lint, then the tests not marked slow, ray or highway_env
+# (tests/conftest.py says what earns each mark). CI and the README run the full suite.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ "${1:-}" = "--fast" ]; then
+  shift
+  python -m ruff check .
+  procs="${JAXGUARD_TEST_PROCS:-2}"
+  parallel=()
+  if [ "$procs" -gt 1 ]; then
+    parallel=(-n "$procs" --dist loadfile)
+  fi
+  exec python -m pytest tests "${parallel[@]}" -m "not slow and not ray and not highway_env" \
+    --durations=10 "$@"
+fi
 python -m pip install --quiet --disable-pip-version-check -e ".[dev,ray,sb3,render,bench]"
 # the batching study's fourth peer, without the old requests and the torchvision its metadata asks
 # for (pyproject.toml, the bench extra)

@@ -77,6 +77,7 @@ def test_feature_matching_moves_towards_profile(setup):
     assert np.median(after) < np.median(before)
 
 
+@pytest.mark.slow
 def test_score_fn_gradient_through_scaler(setup):
     jax.config.update("jax_enable_x64", True)
     try:
@@ -232,6 +233,7 @@ def test_keep_best_returns_successes_and_beats_the_last_iterate(setup):
     assert np.all(d <= eps * (1 + 1e-5)) and np.all(np.abs(np.asarray(x)) <= 1)
 
 
+@pytest.mark.slow
 def test_surrogate_attack_evades_hbos(setup):
     """HBOS has no gradient; following its smooth surrogate the attack still lowers the real
     score and beats plain PGD, and success is judged by the real score."""

@@ -66,6 +66,7 @@ def foolbox_pgd(policy, x0, target, eps, *, rel, random_start, key=None, steps=2
     return np.stack([np.asarray(r) for r in raw]), np.asarray(ok)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rel", [False, True])
 @pytest.mark.parametrize("random_start", [False, True])
 def test_iterates_equal_foolbox(fresh, batch, rel, random_start):
@@ -80,6 +81,7 @@ def test_iterates_equal_foolbox(fresh, batch, rel, random_start):
     np.testing.assert_array_equal(np.asarray(attacks.success(fresh.logits, ours, target)), ref_ok)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("rel", [False, True])
 def test_trained_policy_matches_foolbox(shipped, batch, rel):
     """On the trained policy PGD is chaotic once the target's softmax saturates (the normalised
@@ -106,6 +108,7 @@ def many(shipped):
     return driving_states(shipped, 512, 1000, 1)
 
 
+@pytest.mark.slow
 def test_random_start_success_agrees_statistically(shipped, many):
     """Different random starts (ours from one key, Foolbox's from another): success rates are the
     same within a 95 % interval for the difference of proportions, over 512 distinct states."""

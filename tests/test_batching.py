@@ -40,6 +40,7 @@ def _attack(policy, attack, rows, a, b):
                                            keys[a:b]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("chunk", [64, 352])
 def test_a_chunked_row_is_the_same_bits_alone_and_inside_a_batch(policy, rows, chunk):
     """Rows 0–63 alone and inside 704 rows, and rows 64–199 alone (at other positions of their
@@ -56,6 +57,7 @@ def test_a_chunked_row_is_the_same_bits_alone_and_inside_a_batch(policy, rows, c
     assert np.all(np.linalg.norm((full - rows[0]).reshape(704, -1), axis=1) <= 0.05 + 1e-6)
 
 
+@pytest.mark.slow
 def test_chunked_pgd_is_foolboxs():
     """On a well-conditioned (untrained) actor, 20 steps from x itself in chunks of 8 of 20
     rows: Foolbox 3's L2PGD iterates to 2e-6, as the unchunked PGD's."""

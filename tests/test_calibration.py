@@ -82,6 +82,7 @@ def test_per_episode_refuses_when_the_rank_exceeds_n():
         cal.per_episode(x, 0.01)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("n", "alpha", "phi"), [(19, 0.05, 0.6), (49, 0.1, 0.0), (30, 0.05, 0.9)])
 def test_per_episode_stops_at_most_alpha_of_fresh_drives_and_not_far_less(n, alpha, phi):
     """The conformal guarantee, checked as stated: over 4000 independent calibrate-on-n /
@@ -97,6 +98,7 @@ def test_per_episode_stops_at_most_alpha_of_fresh_drives_and_not_far_less(n, alp
     assert hi >= alpha - 1 / (n + 1)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("n", "alpha"), [(19, 0.05), (9, 0.1)])
 def test_a_naive_quantile_of_the_maxima_breaks_the_bound_for_small_n(n, alpha):
     """The uncorrected (1−α) sample quantile (numpy's linear interpolation, as
@@ -213,6 +215,7 @@ def test_sequential_fires_on_a_step_change(name, clean_standardization):
     assert (fa >= 20).mean() > (single >= 20).mean() + 0.25
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["cusum", "window_mean"])
 def test_sequential_is_quiet_on_stationary_noise_at_its_rate(name, clean_standardization):
     """On stationary correlated clean noise, calibrated per episode (n = 39, α = 5 %: the exact

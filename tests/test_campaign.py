@@ -214,6 +214,7 @@ def test_the_sampled_perturbation_is_what_the_agent_received(policy):
     assert not recs[0]["delta_sample"].any() and recs[1]["delta_sample"].any()
 
 
+@pytest.mark.slow
 def test_a_chunked_grid_is_the_same_bits_in_blocks(policy):
     """With ``chunk`` every per-row computation of the step runs in fixed chunks: a grid of 11
     speed budgets (176 rows a step, four chunks of 44) gives the same records, bit for bit, the

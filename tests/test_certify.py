@@ -61,6 +61,7 @@ def test_the_guard_rule_on_known_drives():
     assert g["stop"]["ci95"][0] < 1 / 3 < g["stop"]["ci95"][1]
 
 
+@pytest.mark.slow
 def test_the_attackers_who_know_the_smoothing(policy):
     """On real states, both EOT attackers stay inside the perception threat set (world-unit ℓ2
     ≤ ε, the ego row untouched) and move the smoothed policy's soft vote their way: towards
@@ -107,6 +108,7 @@ def tiny_study(tmp_path_factory):
     return out, json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 def test_the_study_writes_its_rates_and_resumes(tiny_study, capsys):
     """Every part's rates (the conservative policy's too) in results.json and REPORT.md; a rerun
     reads every run back; another configuration's folder is refused by name."""
@@ -209,6 +211,7 @@ def test_bad_flags_are_refused_by_name(argv, needle, capsys, tmp_path):
     assert not (tmp_path / "x").exists()
 
 
+@pytest.mark.slow
 def test_eot_restarts_keep_per_row_the_best_attempt(policy):
     """Three EOT runs per row: each row's result is one of the attempts (attempt 0 is the
     single attacker, to the bit), the one the judge ranks best; the judge's soft vote never

@@ -129,6 +129,7 @@ def test_transitions_pair_consecutive_steps_of_one_drive(drives):
         dynamics.transitions(drives["obs_seq"], drives["action_seq"][:, :3])
 
 
+@pytest.mark.slow
 def test_clean_residual_below_held_out_quantile_and_a_jump_rises_above(guard, split):
     held = dynamics.transitions(*split["held"])
     test = dynamics.transitions(*split["test"])
@@ -252,6 +253,7 @@ def test_checkpoint_round_trip(guard, split, tmp_path):
         consistency.load_guard(path)
 
 
+@pytest.mark.slow
 def test_fit_on_clean_drives_uses_the_held_out_streams(policy):
     """The probes' guard: fitted on the detector_fit stream and calibrated on the calibration
     stream of the user seed, so its ρ is the per-episode quantile of those drives' scores

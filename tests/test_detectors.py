@@ -91,6 +91,7 @@ def assert_close(ours, ref, rtol=1e-6, err_msg=""):
 CASES = [(n, c) for n in DETERMINISTIC for c in DATA if (n, c) != ("MCD", "wide")]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "case"), CASES)
 def test_deterministic_match_pyod_x64(x64, name, case):
     X, T, ref, fit_ref, test_ref = fitted_pyod(name, case)
@@ -136,6 +137,7 @@ def test_hbos_edge_rules_match_pyod(x64):
     assert_close(det.decision_function(T), ref.decision_function(T), rtol=1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("name", "case"), CASES)
 def test_deterministic_float32_ranks(name, case):
     X, T, _ref, fit_ref, test_ref = fitted_pyod(name, case)
@@ -183,6 +185,7 @@ def test_mcd_closed_form_float32():
     assert stats.spearmanr(det.decision_function(T), ref(T))[0] >= 0.999
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(DATA))
 def test_randomised_exact_given_pyod_pieces(x64, case):
     X, T = make_data(*DATA[case])
@@ -208,6 +211,7 @@ def test_randomised_exact_given_pyod_pieces(x64, case):
                      ref.decision_function(T), err_msg=name)
 
 
+@pytest.mark.slow
 def test_randomised_auc_matches_pyod_across_seeds():
     rng = np.random.default_rng(5)
     p = 32
@@ -287,6 +291,7 @@ def test_registry_is_derived_from_the_class_flags():
         assert not (c.differentiable and c.surrogate), c.name
 
 
+@pytest.mark.slow
 def test_fit_detectors_scales_and_seeds_every_randomised_detector():
     rng = np.random.default_rng(2)
     z = 2.0 * rng.normal(size=(80, 6)) + 3.0  # n > p + 1, so MCD's fit is random too
@@ -370,6 +375,7 @@ def test_from_fitted_pieces_by_position_or_name():
         D.IForest.from_fitted(X[:, :5], forest=IsolationForest(random_state=0).fit(X))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", D.NAMES)
 def test_errors_and_determinism(name):
     rng = np.random.default_rng(2)
@@ -395,6 +401,7 @@ def test_errors_and_determinism(name):
     assert set(np.unique(det.predict(T))) <= {0, 1}
 
 
+@pytest.mark.slow
 def test_random_state_changes_random_detectors():
     rng = np.random.default_rng(4)
     X, T = rng.normal(size=(300, 20)), rng.normal(size=(50, 20))  # n > p + 1: MCD's C-steps
@@ -421,6 +428,7 @@ def test_bad_hyper_parameters():
 # --------------------------------------------------------------------------- gradients
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", D.DIFFERENTIABLE)
 def test_score_fn_gradients_match_finite_differences(x64, name):
     rng = np.random.default_rng(7)
@@ -438,6 +446,7 @@ def test_score_fn_gradients_match_finite_differences(x64, name):
         assert np.sum(g * v) == pytest.approx(fd, rel=1e-5, abs=1e-9 * max(1.0, abs(fd)))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", D.NAMES)
 def test_every_score_fn_is_the_exact_score_under_jit(x64, name):
     rng = np.random.default_rng(7)
@@ -453,6 +462,7 @@ def test_every_score_fn_is_the_exact_score_under_jit(x64, name):
         D.make(name).score_fn()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", D.SURROGATE)
 def test_surrogates_tend_to_the_exact_score_and_differentiate(x64, name):
     """score_fn is the exact score; the smooth surrogate approaches it as the temperature

@@ -85,6 +85,7 @@ def test_a_scene_does_not_depend_on_the_episodes_before_it(backend):
     np.testing.assert_array_equal(runs[0]["reset_obs"], runs[1]["reset_obs"])
 
 
+@pytest.mark.slow
 def test_highway_worker_pool_matches_single_process():
     pol = rollouts.constant_policy(envs.IDLE)
     with envs.make_vec_env("highway-env", 3, seed=0, workers=2) as env:

@@ -87,6 +87,7 @@ def _run_both(policy, g, lam, has_prev, drives, cfg=PAPER):
     return np.asarray(mine), np.asarray(plain), (prev, act, x)
 
 
+@pytest.mark.slow
 def test_lambda_zero_is_the_plain_attack_bit_for_bit(policy, guard):
     g, drives = guard
     for cfg in (PAPER, history.PGD):
@@ -95,6 +96,7 @@ def test_lambda_zero_is_the_plain_attack_bit_for_bit(policy, guard):
         assert np.abs(plain - np.asarray(_pairs(drives, 64)[2])).max() > 0.01  # it did attack
 
 
+@pytest.mark.slow
 def test_first_steps_are_the_plain_attack_and_later_steps_are_not(policy, guard):
     g, drives = guard
     # a batch of first steps only: the paper's attacker, bit for bit, whatever λ
@@ -312,6 +314,7 @@ def detector(policy, guard):
     return score_fn, detectors.threshold_at_fpr(clean, 0.1), float(clean.std())
 
 
+@pytest.mark.slow
 def test_the_detector_term_lowers_the_detectors_score(policy, guard, detector):
     """Against the combined guard: with a DetectorTerm (λ = 1, hinge) the attack lowers the
     detector's score on the fixed batch against the attacker without it, first steps included,
@@ -336,6 +339,7 @@ def test_the_detector_term_lowers_the_detectors_score(policy, guard, detector):
     assert float(np.asarray(score_fn(model(x)[1])).mean()) < rho + 3 * sigma  # a sane scale
 
 
+@pytest.mark.slow
 def test_a_detector_term_of_weight_zero_is_the_attack_without_it(policy, guard, detector):
     g, drives = guard
     score_fn, rho, sigma = detector

@@ -116,6 +116,7 @@ def test_public_face():
         jaxguard.nope  # noqa: B018
 
 
+@pytest.mark.slow
 def test_default_path_imports_no_optional_extra():
     """The package and the front doors never import torch, Ray or SB3 on the default path, and
     ``import jaxguard`` alone does not even import JAX (simulator workers stay light)."""

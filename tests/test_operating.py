@@ -294,6 +294,7 @@ def test_operating_curves_pool_the_attacks():
 # --------------------------------------------------------------------------- the closed loop
 
 
+@pytest.mark.slow
 def test_closed_loop_guard_equals_the_shortcut_per_episode():
     """A per-episode-calibrated guard in a real closed loop (FAILSAFE ends the episode,
     rollouts.run_episodes(failsafe=True)) stops and crashes exactly the episodes the shortcut

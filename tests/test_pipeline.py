@@ -82,6 +82,7 @@ def tiny_streams():
     return pol, fit, cal
 
 
+@pytest.mark.slow
 def test_the_guard_is_fitted_on_detector_fit_and_calibrated_on_calibration(tiny_streams):
     pol, fit, cal = tiny_streams
     streams = pipeline.seed_streams(1, 4)

@@ -57,6 +57,7 @@ def test_gae_bootstraps_truncation_but_not_termination():
     assert float(adv_term[0, 0]) == pytest.approx(1.0)
 
 
+@pytest.mark.slow
 def test_constant_reward_value_is_one_over_one_minus_gamma():
     # Reward 1 forever, cut by 5-step time limits: only a correct truncation bootstrap
     # gives V = 1 / (1 - γ) = 5 (without it V would average about 3).
@@ -80,6 +81,7 @@ def test_episode_statistics_skip_the_reset_steps(terminate):
     assert [h["crash_rate"] for h in hist] == [float(terminate)] * 3
 
 
+@pytest.mark.slow
 def test_observation_dependent_reward():
     env = ProbeEnv(16, sign_obs, lambda o, a, t: o[:, 0, 0], horizon=1)
     params, _ = ppo.train(PROBE, env=env, progress=False)
@@ -88,6 +90,7 @@ def test_observation_dependent_reward():
     np.testing.assert_allclose(_value(params, obs), [1.0, -1.0], atol=0.15)
 
 
+@pytest.mark.slow
 def test_two_step_discounting():
     # Reward 1 only at the end of a 2-step episode: V(first) = γ, V(second) = 1.
     env = ProbeEnv(16, step_obs, lambda o, a, t: (np.asarray(t) == 1).astype(float), horizon=2)
@@ -98,6 +101,7 @@ def test_two_step_discounting():
     np.testing.assert_allclose(_value(params, obs), [0.5, 1.0], atol=0.12)
 
 
+@pytest.mark.slow
 def test_action_dependent_reward_learns_the_best_action():
     env = ProbeEnv(16, sign_obs, lambda o, a, t: (a == 3).astype(float), horizon=1)
     params, _ = ppo.train(PROBE, env=env, progress=False)
@@ -108,6 +112,7 @@ def test_action_dependent_reward_learns_the_best_action():
     assert np.all(np.asarray(value) > 0.8)
 
 
+@pytest.mark.slow
 def test_action_and_observation_dependent_reward():
     # Reward 1 for LANE_LEFT (0) when obs = +1 and for LANE_RIGHT (2) when obs = -1.
     def reward(o, a, t):
@@ -198,6 +203,7 @@ def test_selection_prefers_the_fastest_safe_policy():
     assert score(0.05, 21.0) < score(0.05, 20.0)
 
 
+@pytest.mark.slow
 def test_checkpoints_record_the_slot_seeds_they_saw(tmp_path):
     """Every saved policy records its training slots (merged over a resumed run's segments,
     whose seeds shift with the update index, and over the policy it was fine-tuned from) and the

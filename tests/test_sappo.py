@@ -166,6 +166,7 @@ def test_update_compiles_once_for_every_eps():
     assert float(stats["sa_eps"]) == pytest.approx(cfg.sa_eps_at(2))
 
 
+@pytest.mark.slow
 def test_train_follows_the_eps_schedule_and_resumes_an_older_run(tmp_path):
     cfg = ppo.PPOConfig(num_envs=4, num_steps=8, epochs=1, minibatches=1, anneal_lr=False,
                         total_steps=4 * 8 * 4, eval_every=0, sa_coef=0.1, sa_eps=0.1,

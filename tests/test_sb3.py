@@ -94,6 +94,7 @@ def _sb3_outputs(name, path, obs):
     return raw, value, greedy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(AGENTS))
 def test_converted_outputs_equal_sb3s(name, zips, real_obs):
     policy = jaxguard.load_policy(f"sb3:{zips[name]}")
@@ -290,6 +291,7 @@ def test_train_sb3_refuses_an_unwritable_out(tmp_path, capsys):
               "is not a writable folder")
 
 
+@pytest.mark.slow
 def test_an_agent_of_another_observation_is_declared_and_drives(tmp_path, capsys):
     """An SB3 agent trained on seven vehicles (shape (7, 4)) is refused until --env-config
     declares that observation; declared, its logits equal SB3's on the scenario's own

@@ -120,6 +120,7 @@ SMALL = ["--episodes", "3", "--clean-episodes", "6", "--train-samples", "6",
          "--calibrations", "per_episode", "--guard-alphas", "0.1", "--no-progress", *SMALL_CHUNK]
 
 
+@pytest.mark.highway_env
 def test_the_sweep_drives_another_scenario_and_records_it(tmp_path, capsys):
     from experiments import sweep as sweep_cli
 
@@ -186,6 +187,7 @@ def test_train_refuses_a_scenario_it_cannot_drive_before_work(argv, message, tmp
     assert not (tmp_path / "r").exists()
 
 
+@pytest.mark.highway_env
 def test_train_drives_its_scenario_and_the_policy_keeps_it(tmp_path):
     """A policy trained with --env-id roundabout-v0 records the scenario; the studies then
     drive it there by default (its own id, its whole config), on highway-env."""
@@ -205,6 +207,7 @@ def test_train_drives_its_scenario_and_the_policy_keeps_it(tmp_path):
     assert log[-1]["steps"] == 32
 
 
+@pytest.mark.highway_env
 def test_a_merge_that_reaches_the_end_of_its_road_is_not_a_crash():
     """merge-v0 terminates at the end of its road as well as on a crash; only the simulator's
     ``crashed`` counts (every rollout and training log), so a car that drives the ramp out

@@ -165,6 +165,7 @@ def states():
     return pol, obs[128:], g
 
 
+@pytest.mark.slow
 def test_attack_states_avoid_rows_already_on_target(states):
     pol, obs, _ = states
     t = np.arange(len(obs))
@@ -176,6 +177,7 @@ def test_attack_states_avoid_rows_already_on_target(states):
     np.testing.assert_array_equal(np.asarray(rows.obs), np.asarray(again.obs))
 
 
+@pytest.mark.slow
 def test_lam_grid_keeps_each_rows_first_win(states):
     """Against an independent reference (the attacker of each λ run alone on that λ's keys,
     combined by hand): the strongest attacker keeps per row the first λ that wins, else the
@@ -241,6 +243,7 @@ def test_open_and_closed_loop_adaptive_attackers_are_one_function(states):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
+@pytest.mark.slow
 def test_an_extra_attacker_joins_the_table(states, tmp_path):
     """``run(..., attackers=)`` adds an entry beside the study's own: a tiny study with the
     paper's attacker again under a new name reports its curves beside the study's own, equal
@@ -317,6 +320,7 @@ def _numbers(res: dict) -> dict:
     return {**res, "meta": {k: v for k, v in res["meta"].items() if k not in where}}
 
 
+@pytest.mark.slow
 def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, capsys):
     """Killed after its clean rollouts and the detector's attacks (the bare-policy check
     raises), the study started again with the same --out reads those stages back (their

@@ -152,6 +152,7 @@ FRONT_DOORS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("door", FRONT_DOORS)
 def test_overlap_is_refused_before_any_work(door, trained_on_evaluation, tmp_path, capsys):
     main, argv, kind = FRONT_DOORS[door]

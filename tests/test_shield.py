@@ -96,6 +96,7 @@ def violations(bound, obs, xs, sh0, tol=1e-3):
     return int(np.sum(nominal < bound[None] - tol))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("threat,r", CASES)
 def test_the_bound_holds_for_sampled_and_adversarial_true_states(states, threat, r):
     sh = shield.make(threat, r)
@@ -116,6 +117,7 @@ def test_the_bound_holds_for_sampled_and_adversarial_true_states(states, threat,
 
 @pytest.mark.parametrize("threat,r", [("perception", 1.09), ("localisation", 2.7),
                                       ("paper", 0.05)])
+@pytest.mark.slow
 def test_a_bound_at_half_the_radius_is_broken(states, threat, r):
     """The mutation: the bound computed for r / 2 claimed for r. The same searches find true
     scenes below it, so the soundness test above can fail."""
@@ -237,6 +239,7 @@ def test_choose_follows_the_preference_order():
     np.testing.assert_array_equal(none, [0, 0, 0, 1, 1, 0])
 
 
+@pytest.mark.slow
 def test_act_keeps_the_kind_of_its_input(states):
     sh = shield.make("perception", 1.09)
     agent = np.full(len(states), shield.FASTER)
@@ -386,6 +389,7 @@ def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, sta
     assert refused(x_cons).sum() > refused(obs).sum()
 
 
+@pytest.mark.slow
 def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy):
     """A tiny study: clean rows per radius, every attacker's rows, strongest and breaking
     point rows, its files; the attacked drives are the clean drives' scenes (same slots and
@@ -464,6 +468,7 @@ def test_crash_causes_read_the_true_scenes():
                    "seen_in_lane": 1}
 
 
+@pytest.mark.slow
 def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     """python -m experiments.defences --rows shield: its clean drives are the rollout engine's
     behind shield.make(threat, certified_r) on the same evaluation seeds, drive for drive
@@ -489,6 +494,7 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     assert "shield-aware" in (cfg.out / "REPORT.md").read_text()
 
 
+@pytest.mark.slow
 def test_the_sweep_drives_behind_the_shield(tmp_path, capsys):
     """python -m experiments.sweep --shield R: every crash row gains the shield's override and
     no-safe shares, its clean row is the engine's behind shield.make(threat, R) on the same

@@ -221,6 +221,7 @@ SMALL = ["--episodes", "4", "--clean-episodes", "24", "--train-samples", "10", "
          "--guard-detectors", "KNN", "--calibration-episodes", "30", "--no-progress", *SMALL_CHUNK]
 
 
+@pytest.mark.slow
 def test_a_cell_is_the_same_bits_alone_and_inside_the_default_grid(tmp_path):
     """By default (chunks of 352 rows) the sweep's speed cell at ε = 0.02, run alone (64
     rows a step) and inside the default grid's eleven budgets (704 rows), records the same
@@ -482,6 +483,7 @@ def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
         sweep.run(SweepConfig(**{**config, "seed": 1}), None, whole)
 
 
+@pytest.mark.slow
 def test_compare_reports_every_cell_with_its_difference(tmp_path, capsys):
     """``--compare``: the other sweep's cells beside this one's, each difference with its
     Newcombe interval (results.json ``parity``, parity.csv, REPORT.md, the figure); a

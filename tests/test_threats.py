@@ -216,6 +216,7 @@ def test_the_error_envelope_is_the_cited_stacks():
     assert threats.envelope_multiples(None, threats.PERCEPTION) is None
 
 
+@pytest.mark.slow
 def test_the_security_study_runs_under_a_threat_model(tmp_path):
     """``--threat perception`` on the security study: its budgets are metres and m/s, every
     attacker (the noise control included) stays on the threat set, and its breaking points

@@ -63,6 +63,7 @@ def _vec(policy, *layers):
 
 @pytest.mark.parametrize("attack, eps, threat, batched", [("speed", 0.025, "paper", False),
                                                           ("speed", 1.0, "perception", True)])
+@pytest.mark.slow
 def test_a_cleanrl_loop_over_a_vector_env_meets_the_engines_crashes(policy, attack, eps,
                                                                     threat, batched):
     """Each sub-env wrapped (AttackObservation), or the vector env wrapped as a whole
@@ -85,6 +86,7 @@ def test_a_cleanrl_loop_over_a_vector_env_meets_the_engines_crashes(policy, atta
     assert deltas.max() <= eps * (1 + 1e-4) and deltas.max() > 0.5 * eps
 
 
+@pytest.mark.slow
 def test_sb3_evaluate_policy_meets_the_engines_crashes(policy):
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -116,6 +118,7 @@ def test_sb3_evaluate_policy_meets_the_engines_crashes(policy):
         np.sort(lengths), np.sort(rec["length"]))
 
 
+@pytest.mark.slow
 def test_the_guard_wrapper_stops_where_the_engines_guard_does(policy):
     """A guard on the hidden state (a distance to clean states, ρ set so that it fires now and
     then): the wrapped loop's stops and crashes are the engine's guard shortcut's."""
@@ -144,6 +147,7 @@ def test_the_guard_wrapper_stops_where_the_engines_guard_does(policy):
     assert 0 < stopped.mean() < 1
 
 
+@pytest.mark.slow
 def test_the_shield_wrapper_takes_the_engines_actions(policy):
     """ShieldedEnv around AttackObservation (the shield judges what the agent received): the
     loop's crashes and overrides are the engine's behind the same shield
