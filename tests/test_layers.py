@@ -136,7 +136,7 @@ def test_default_path_imports_no_optional_extra():
 
 
 # test_layers.py, test_docs.py and helpers.py name the forbidden strings to check for them
-CODE = sorted(p for p in [*PKG.rglob("*.py"), *(ROOT / "experiments").glob("*.py"),
+CODE = sorted(p for p in [*PKG.rglob("*.py"), *(ROOT / "experiments").rglob("*.py"),
                           *(ROOT / "tests").glob("*.py")]
               if p.name not in ("test_layers.py", "test_docs.py", "helpers.py"))
 

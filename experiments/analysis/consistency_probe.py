@@ -1,7 +1,7 @@
 """A short probe of the temporal-consistency guard (not a study): per noise level, fit the
 one-step model on clean drives, calibrate per episode, and score clean vs attacked drives.
 
-    python -m experiments.consistency_probe --episodes 64 --out /tmp/cons.json
+    python -m experiments.analysis.consistency_probe --episodes 64 --out scratch/cons.json
 
 Per level (none, and jaxguard.noise.STATED): 96 clean drives of the detector_fit stream train
 the model, 48 more set its residual scale, 100 of the calibration stream calibrate ρ per episode

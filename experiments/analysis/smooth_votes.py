@@ -8,7 +8,7 @@ car's lane decision, {LANE_LEFT}, {LANE_RIGHT}, {IDLE, FASTER, SLOWER}), with th
 count bounded by Clopper-Pearson at 1 - 1e-3 (the same n draws pick and count: an exploration,
 not CERTIFY); and which two actions compete at the states not certified at 0.5.
 
-    python experiments/results/smooth_base/votes_analysis.py shipped \
+    python -m experiments.analysis.smooth_votes shipped \
         experiments/results/smooth_base/policy_k3.msgpack experiments/results/smooth_base/policy_k6.msgpack
 """
 
@@ -27,6 +27,8 @@ from jaxguard import envs, smoothing, threats
 PARTS = {"actions": [[0], [1], [2], [3], [4]], "lateral": [[0], [2], [1, 3, 4]],
          "lateral+faster": [[0], [2], [3], [1, 4]], "lateral+slower": [[0], [2], [4], [1, 3]]}
 SIGMA, N, BETA = 0.5, 1024, 1e-3
+OUT = Path(__file__).resolve().parents[1] / "results" / "smooth_base" / "votes_analysis.json"
+"""Where it writes (the committed file docs/defences.md cites)."""
 
 
 def states(pol, slots=64, steps=39):
@@ -42,7 +44,8 @@ def radius(counts):
     return smoothing.certified_radius(smoothing.clopper_pearson_lower(counts, N, BETA), SIGMA)
 
 
-def main(paths):
+def main(paths=None):
+    paths = sys.argv[1:] if paths is None else list(paths)
     geo, names, rows = threats.get("perception").geometry(), envs.ACTIONS, []
     for path in paths:
         pol = jaxguard.load_policy(path)
@@ -61,10 +64,10 @@ def main(paths):
         row["pairs_uncertified@0.5"] = dict(pairs.most_common(8))
         row["greedy_share"] = {names[a]: round(float((greedy == a).mean()), 3) for a in range(5)}
         rows.append(row)
-    out = Path(__file__).with_suffix(".json")
+    out = OUT
     out.write_text(json.dumps(rows, indent=1) + "\n")
     print(out)
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

@@ -2,7 +2,7 @@
 paper's PGD and the history-aware PGD at a λ grid, on common drives, scored by a guard fitted
 and calibrated per episode on clean drives.
 
-    python -m experiments.history_probe --episodes 64 --out /tmp/hist.json
+    python -m experiments.analysis.history_probe --episodes 64 --out scratch/hist.json
 
 Zero sensor noise. The guard: :func:`jaxguard.consistency.fit_on_clean_drives` (96 + 48
 drives of the detector_fit stream, 100 of the calibration stream, ρ per episode at α); the
