@@ -49,9 +49,18 @@ STUDY_FIXTURES = {"toy_run", "tiny_run", "tiny_study", "local_run", "local_block
 """Module fixtures that run a whole study or sweep (tens of seconds each)."""
 
 
-@pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks added here
-def pytest_collection_modifyitems(config, items):
+RAY_MODULES = ("test_executors.py", "test_security.py")
+"""The modules whose tests use the Ray cluster: one xdist group, so one worker starts one
+cluster for all of them (tests/run.sh runs ``--dist loadgroup``)."""
+
+
+@pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks added here, and before
+def pytest_collection_modifyitems(config, items):  # xdist reads the groups
     for item in items:
+        # a file to a worker (its module fixtures built once), the Ray modules together
+        module = item.nodeid.split("::")[0]
+        group = "ray" if module.rsplit("/", 1)[-1] in RAY_MODULES else module
+        item.add_marker(pytest.mark.xdist_group(group))
         names = set(getattr(item, "fixturenames", ()))
         if names & STUDY_FIXTURES:
             item.add_marker(pytest.mark.slow)

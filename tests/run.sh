@@ -8,8 +8,9 @@
 #
 # The suite runs on JAXGUARD_TEST_PROCS processes (default 2, one per core of the reference
 # machine; 1 runs it in this process), a test file to a process so that its fixtures are
-# built once; every test has a time limit (pyproject.toml, pytest-timeout) and the slowest
-# are listed at the end. Extra arguments go to pytest (e.g. -k NAME).
+# built once, the Ray modules to one process so that one cluster starts (tests/conftest.py);
+# every test has a time limit (pyproject.toml, pytest-timeout) and the slowest are listed at
+# the end. Extra arguments go to pytest (e.g. -k NAME).
 #
 # --fast (first argument): the daily tier, about two minutes on 2 cores: no install (run the
 # full command once first), lint, then the tests not marked slow, ray or highway_env
@@ -22,7 +23,7 @@ if [ "${1:-}" = "--fast" ]; then
   procs="${JAXGUARD_TEST_PROCS:-2}"
   parallel=()
   if [ "$procs" -gt 1 ]; then
-    parallel=(-n "$procs" --dist loadfile)
+    parallel=(-n "$procs" --dist loadgroup)
   fi
   exec python -m pytest tests "${parallel[@]}" -m "not slow and not ray and not highway_env" \
     --durations=10 "$@"
@@ -35,6 +36,6 @@ python -m ruff check .
 procs="${JAXGUARD_TEST_PROCS:-2}"
 parallel=()
 if [ "$procs" -gt 1 ]; then
-  parallel=(-n "$procs" --dist loadfile)
+  parallel=(-n "$procs" --dist loadgroup)
 fi
 python -m pytest tests "${parallel[@]}" --durations=15 "$@"
