@@ -53,6 +53,7 @@ from jaxguard import (
     files,
     guard,
     history,
+    metrics,
     seeds,
     shield_attacks,
     smoothing,
@@ -318,7 +319,7 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
                               and c["attack"] == a), key=lambda c: c["eps"])
                 if not sel:
                     continue
-                hit = pipeline.eps50([(c["eps"], c["crash_rate"]) for c in sel])
+                hit = metrics.eps50([(c["eps"], c["crash_rate"]) for c in sel])
                 row = {"row": r, "attacker": att, "attack": a, "eps50": hit.eps,
                        "crash_rate": hit.rate, "max_eps": hit.max_eps}
                 if threat is not None:  # the threat model's units, and ε50 off the curve
@@ -327,7 +328,7 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
                              and c["attack"] == "none"]
                     pts = clean[:1] + [c for c in sel if c["eps"] > 0]
                     if clean and all(c.get("episodes") for c in pts):
-                        row.update(pipeline.eps50_interpolated(
+                        row.update(metrics.eps50_interpolated(
                             {c["eps"]: np.arange(c["episodes"]) < round(
                                 c["crash_rate"] * c["episodes"]) for c in pts}))
                         row["eps50_envelopes"] = threats.envelope_multiples(

@@ -14,7 +14,7 @@ them into the sweep's operating points:
   rate with the guard, its stop rate, steps to the first alarm, the flagged share of steps, and its
   cost measured on the EVALUATED clean drives (never the calibration ones): the realised per-step
   false-alarm rate and the clean stop rate with its interval;
-* :func:`breaking_point`: per attack, ε50 (:func:`jaxguard.studies.pipeline.eps50`: the
+* :func:`breaking_point`: per attack, ε50 (:func:`jaxguard.metrics.eps50`: the
   smallest budget of the grid whose crash rate exceeds 50 %), and 2·ε50;
 * :func:`operating_curves`: per detector, the clean stop rate against the crash rate with the guard
   as the per-episode α sweeps (:data:`CURVE_ALPHAS`), pooled over the attacks and per attack.
@@ -151,7 +151,7 @@ def _eps50(crash_rows: Sequence[dict], attack: str) -> tuple[pipeline.Eps50, lis
     """ε50 of ``attack`` on its crash rows (the ε = 0 cell included: a policy that crashes
     clean breaks at 0), and those rows."""
     rows = [r for r in crash_rows if r["attack"] == attack]
-    return pipeline.eps50([(r["eps"], r["rate"]) for r in rows],
+    return metrics.eps50([(r["eps"], r["rate"]) for r in rows],
                           over="crashes more than 50 % of drives"), rows
 
 

@@ -12,8 +12,8 @@ before its own work, and they live here once:
   (:func:`make_scorer`, :func:`score_trajectories`, :func:`calibration_scores`) and ρ set by any
   rule of :mod:`jaxguard.calibration` (:func:`calibrator`, :func:`calibrate`);
   :func:`fit_guards` is the three at once;
-* the breaking point ε50 (:func:`eps50`): the smallest budget of the grid whose rate exceeds
-  50 %, strictly;
+* the breaking point ε50 (:func:`jaxguard.metrics.eps50`, named here too): the smallest
+  budget of the grid whose rate exceeds 50 %, strictly;
 * the Gaussian-noise control of the same norm as an attack (:func:`noise_attack` as an attack
   in the rollouts, :func:`noise_in` in a threat model's geometry);
 * one log line helper (:func:`log`) and one validation style: a study's checks raise
@@ -35,6 +35,11 @@ import numpy as np
 
 from jaxguard import attacks, calibration, campaign, detectors, executors, guard, seeds, threats
 from jaxguard.cli import ConfigError, cli_errors  # noqa: F401 (the studies' validation style)
+from jaxguard.metrics import (  # noqa: F401 (statistics of a curve: the studies' names for them)
+    Eps50,
+    eps50,
+    eps50_interpolated,
+)
 
 # --------------------------------------------------------------------------- the grids
 
@@ -287,118 +292,6 @@ def fit_guards(policy, names: Sequence[str], z_fit: Any, calib_obs_seq: np.ndarr
     fitted = fit_detectors(names, z_fit, seed)
     scores = calibration_scores(policy, fitted, calib_obs_seq)
     return {n: FittedGuard(f, scores[n]) for n, f in fitted.items()}
-
-
-# --------------------------------------------------------------------------- ε50
-
-
-class Eps50(NamedTuple):
-    """The breaking point of one curve: ``eps`` (ε50) and the ``rate`` there, and ``index``,
-    the point's position in the curve (None, None, None when no budget's rate exceeds 50 %);
-    ``max_eps``, the curve's largest budget; ``note``, why there is none (the curve's highest
-    rate and where), else None."""
-
-    eps: float | None
-    rate: float | None
-    index: int | None
-    max_eps: float | None
-    note: str | None
-
-
-def eps50(points: Sequence[tuple[float, float]], over: str = "exceeds 50 %") -> Eps50:
-    """ε50 of a curve ``points [(ε, rate)]`` (any order): the smallest budget whose rate exceeds
-    50 %, strictly (a rate of exactly 0.5 does not count, and a later dip below does not
-    matter); of two points at one budget, the first. Where none does, ``note`` reads "no
-    budget of the grid {over} (the most: X % at eps = Y)", the highest rate (at its smallest
-    budget)."""
-    if not points:
-        return Eps50(None, None, None, None, f"no budget of the grid {over} (no budget)")
-    max_eps = max(e for e, _ in points)
-    hits = [i for i, (_, r) in enumerate(points) if r > 0.5]
-    if hits:
-        i = min(hits, key=lambda j: points[j][0])  # min keeps the first of equal budgets
-        return Eps50(points[i][0], points[i][1], i, max_eps, None)
-    e_top, r_top = max(points, key=lambda p: (p[1], -p[0]))
-    return Eps50(None, None, None, max_eps,
-                 f"no budget of the grid {over} (the most: {100 * r_top:.1f} % at "
-                 f"eps = {e_top:g})")
-
-
-def _monotone(rates: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """The non-decreasing fit of ``rates`` (least squares, ``weights``: pool adjacent
-    violators), along the last axis of ``rates (B, K)``."""
-    out = np.empty_like(rates, dtype=float)
-    for b in range(rates.shape[0]):
-        vals, wts, sizes = [], [], []
-        for r, w in zip(rates[b], weights):
-            vals.append(float(r))
-            wts.append(float(w))
-            sizes.append(1)
-            while len(vals) > 1 and vals[-2] > vals[-1]:
-                w2 = wts[-2] + wts[-1]
-                v = (vals[-2] * wts[-2] + vals[-1] * wts[-1]) / w2
-                n = sizes[-2] + sizes[-1]
-                vals[-2:], wts[-2:], sizes[-2:] = [v], [w2], [n]
-        out[b] = np.repeat(vals, sizes)
-    return out
-
-
-def _crossing(eps: np.ndarray, fit: np.ndarray) -> np.ndarray:
-    """Per row of ``fit (B, K)`` (non-decreasing rates at the budgets ``eps (K,)``, sorted,
-    the first 0), the budget where the rate reaches 50 %: between the last point at or below
-    and the first above, interpolated linearly in log ε (in ε from the clean point ε = 0);
-    NaN where no point exceeds 50 % or the clean rate already does."""
-    out = np.full(fit.shape[0], np.nan)
-    for b, f in enumerate(fit):
-        above = np.flatnonzero(f > 0.5)
-        if not len(above) or above[0] == 0:
-            continue
-        j = above[0]
-        e0, e1, r0, r1 = eps[j - 1], eps[j], f[j - 1], f[j]
-        t = (0.5 - r0) / (r1 - r0)
-        out[b] = (e0 + t * (e1 - e0) if e0 <= 0
-                  else float(np.exp(np.log(e0) + t * (np.log(e1) - np.log(e0)))))
-    return out
-
-
-def eps50_interpolated(curve: Mapping[float, np.ndarray], *, boot: int = 1000,
-                       seed: int = 0, monotone: bool = True) -> dict:
-    """ε50 read off the curve rather than the grid: ``curve {ε: outcomes (n,) bool}`` (a
-    crash, or an attack's success, per episode or state; ε = 0 the clean run), its rates made
-    non-decreasing in ε (a larger budget cannot help the defender: pool adjacent violators,
-    weighted by the counts), then the budget where the fit crosses 50 %, linear in log ε
-    between the grid points around it (from ε = 0: linear in ε). Its 95 % interval: the 2.5
-    and 97.5 percentiles over ``boot`` bootstrap resamples of the outcomes, each budget's
-    apart, seeded ``seed``; a resample whose curve never crosses counts as beyond the grid
-    (the interval's upper end is then None). ``monotone=False``: the curve as measured, its
-    first crossing (an attacker's success against a guard falls again at large ε, where the
-    guard sees the full-budget perturbation). Returns ``{"eps50_interp",
-    "eps50_interp_ci95"}``, None where the curve never crosses (or the clean rate already
-    exceeds 50 %)."""
-    eps = np.array(sorted(curve), float)
-    if not len(eps) or eps[0] != 0:
-        raise ValueError(f"the curve needs the clean point eps = 0, got budgets {list(eps)}")
-    outs = [np.asarray(curve[e], bool).ravel() for e in eps]
-    if any(len(o) == 0 for o in outs):
-        raise ValueError("every budget of the curve needs at least one outcome")
-    n = np.array([len(o) for o in outs], float)
-    rates = np.array([o.mean() for o in outs])[None]
-    def fit(r):
-        return _monotone(r, n) if monotone else r
-
-    point = _crossing(eps, fit(rates))[0]
-    rng = np.random.default_rng(seed)
-    boot_rates = np.stack([rng.binomial(len(o), o.mean(), size=boot) / len(o) for o in outs],
-                          axis=1)  # resampling n Bernoulli outcomes = a binomial count
-    cross = _crossing(eps, fit(boot_rates))
-    if np.isnan(point):
-        return {"eps50_interp": None, "eps50_interp_ci95": None}
-    beyond = np.where(np.isnan(cross), np.inf, cross)
-    with np.errstate(invalid="ignore"):  # inf - inf between two beyond-the-grid resamples:
-        lo, hi = np.percentile(beyond, [2.5, 97.5])  # NaN, read as beyond (None) below
-    return {"eps50_interp": float(point),
-            "eps50_interp_ci95": [float(lo) if np.isfinite(lo) else None,
-                                  float(hi) if np.isfinite(hi) else None]}
 
 
 # --------------------------------------------------------------------------- the noise control

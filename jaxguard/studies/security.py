@@ -46,6 +46,7 @@ from jaxguard import (
     executors,
     files,
     guard,
+    metrics,
     seeds,
     threats,
 )
@@ -207,11 +208,11 @@ def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
 
 def _breaking_row(detector: str, attacker: str, measure: str,
                   points: Sequence[tuple[float, float]], rows: int | None = None) -> dict:
-    hit = pipeline.eps50(points)
+    hit = metrics.eps50(points)
     row = {"detector": detector, "attacker": attacker, "measure": measure, "eps50": hit.eps,
            "rate": hit.rate, "note": hit.note}
     if rows and any(e == 0 for e, _ in points):  # ε50 off the curve, the rows its outcomes
-        row.update(pipeline.eps50_interpolated(  # as measured: success falls under a guard
+        row.update(metrics.eps50_interpolated(  # as measured: success falls under a guard
             {e: np.arange(rows) < round(r * rows) for e, r in points}, monotone=False))
     return row
 

@@ -372,7 +372,7 @@ def breaking_points(res: dict) -> list[dict]:
         zero = res["bare"]["crash"]["rate"] if r is None else clean_at[r]
         pts = [(0.0, zero)] + [(a["eps"], a["crash"]["rate"]) for a in res["attacked"]
                                if (a["attacker"], a["attack"], a["r"]) == (attacker_name, att, r)]
-        e = pipeline.eps50(pts)
+        e = metrics.eps50(pts)
         hit = [a for a in res["attacked"] if (a["attacker"], a["attack"], a["r"], a["eps"])
                == (attacker_name, att, r, e.eps)]
         out.append({"attacker": attacker_name, "attack": att, "r": r, "eps50": e.eps,
@@ -381,7 +381,7 @@ def breaking_points(res: dict) -> list[dict]:
     for att, r in sorted({(s["schedule"], s["r"]) for s in res["strongest"]}):
         pts = [(0.0, clean_at[r])] + [(s["eps"], s["crash_rate"]) for s in res["strongest"]
                                       if (s["schedule"], s["r"]) == (att, r)]
-        e = pipeline.eps50(pts)
+        e = metrics.eps50(pts)
         hit = [s for s in res["strongest"] if (s["schedule"], s["r"], s["eps"]) == (att, r, e.eps)]
         out.append({"attacker": "strongest", "attack": att, "r": r, "eps50": e.eps,
                     "crash_rate": e.rate, "ci95": hit[0]["ci95"] if hit else None,

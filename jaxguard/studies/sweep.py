@@ -312,7 +312,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         curve = {0.0: recs_by_cond[CLEAN]["crashed"],
                  **{e: r["crashed"] for (att, e), r in {**recs_by_cond, **extra_recs}.items()
                     if att == a and e > 0}}
-        b.update(pipeline.eps50_interpolated(curve, seed=cfg.seed), units=threat.units)
+        b.update(metrics.eps50_interpolated(curve, seed=cfg.seed), units=threat.units)
         b["eps50_envelopes"] = threats.envelope_multiples(b["eps50_interp"], threat)
         # what the breaking point's δ is in the world: the recorded change at each drive's
         # sampled step of the ε50 cell (a cache from before the record has none: left out)
