@@ -294,6 +294,32 @@ def _robust_in_metres(doc):  # the median of the three seeds: m/s on highway-env
             statistics.median(p["eps50"]["speed"]["eps50"] for p in seeds))
 
 
+SHIELD_STRONGEST = "at ε = 1.09 its strongest attacker crashes 4.1 % (bare, PGD: 48.7 %)"
+SHIELD_1000 = (R + "shield_clean1000/results.json", R + "shield_pgd1000/results.json",
+               R + "shield_attackers1000/results.json", R + "shield_adaptive1000/results.json")
+
+
+def _shield_clean(d, r):
+    return next(c for c in d["clean"] if c["r"] == r)
+
+
+def _shield_strongest_at(ds, r, eps):
+    """The worst crash rate of any attacker behind radius ``r`` at budget ``eps``, over the
+    1000-drive folders, and the bare agent's under PGD's speed attack there."""
+    rows = [a for d in ds for a in d["attacked"] if a["eps"] == eps]
+    shielded = [a["crash"]["rate"] for a in rows if a["r"] == r]
+    bare = [a["crash"]["rate"] for a in rows if a["r"] is None and a["attack"] == "speed"]
+    return 100 * max(shielded), 100 * bare[0]
+
+
+def _shield_breaking(d):
+    """The strongest attacker's speed ε50 behind r_s = 1.09 and the grid budget below it."""
+    bp = next(b for b in d["breaking_point"] if b["attacker"] == "strongest"
+              and b["attack"] == "speed" and b["r"] == 1.09)
+    below = max(e for e in d["meta"]["config"]["eps"] if e < bp["eps50"])
+    return below, bp["eps50"]
+
+
 HEADLINE = [
     ("1000 episodes per cell", SWEEP, lambda d: d["meta"]["episodes"], "{} episodes per cell"),
     ("The speed attack crashes 50.7 % of drives at ε = 0.02", SWEEP,
@@ -367,13 +393,26 @@ HEADLINE = [
      "never crashes to {:g} m but stops {:.1f} % of clean drives"),
     ("robust training in metres: 25.1 m/s, ε50 1.33 m", R + "robust_perception/summary.json",
      _robust_in_metres, "in metres: {:.1f} m/s, ε50 {:.2f} m"),
+    ("within 1.09 (m, m/s) of what it saw", SHIELD_1000[0],
+     lambda d: d["clean"][2]["r"], "within {:g} (m, m/s)"),
+    ("clean crashes 4.6 → 1.5 % at 25.0 m/s", SHIELD_1000[0],
+     lambda d: (100 * d["bare"]["crash"]["rate"], 100 * _shield_clean(d, 1.09)["crash"]["rate"],
+                _shield_clean(d, 1.09)["mean_speed"]),
+     "clean crashes {:.1f} → {:.1f} % at {:.1f} m/s"),
+    (SHIELD_STRONGEST, SHIELD_1000[1:], lambda ds: _shield_strongest_at(ds, 1.09, 1.09),
+     "its strongest attacker crashes {:.1f} % (bare, PGD: {:.1f} %)"),
+    ("breaking point 2–2.5", R + "shield_adaptive/results.json", _shield_breaking,
+     "breaking point {:g}–{:g}"),
+    ("from 2 it drives at 22 m/s", SHIELD_1000[0],
+     lambda d: (_shield_clean(d, 2.0)["r"], _shield_clean(d, 2.0)["mean_speed"]),
+     "from {:g} it drives at {:.0f} m/s"),
     ("(paper grid, 100 drives a cell) the difference's 95 % interval holds 0 in 17 of 19 cells",
      R + "sweep_highway_env_paper/results.json",
      lambda d: (d["meta"]["episodes"], sum(r["holds_zero"] for r in d["parity"]),
                 len(d["parity"])),
      "(paper grid, {} drives a cell) the difference's 95 % interval holds 0 in {} of {} cells"),
 ]
-"""The README's headline numbers (the shield's bullet aside)."""
+"""The README's headline numbers."""
 
 HEADLINE_NOT_FROM_FILES = ("the paper's Table 1: ~1.00",)
 """Numbers of the headline bullets that are the paper's, no result of this project."""
@@ -614,10 +653,9 @@ _NUMBER = re.compile(r"(?<![\w.])\d+(?:\.\d+)?")
 
 
 def _headline_text() -> str:
-    """The README's 'Headline results' without its images, link targets and shield bullet."""
+    """The README's 'Headline results' without its images and link targets."""
     text = README.read_text(encoding="utf-8").split("## Headline results", 1)[1]
     text = text.split("\n## ", 1)[0]
-    text = "\n".join(b for b in re.split(r"\n(?=- )", text) if not b.startswith("- **A shield"))
     text = re.sub(r"!\[[^\]]*\]\([^)]*\)", "", text)
     return _squash(re.sub(r"\]\([^)]*\)", "]", text))
 
