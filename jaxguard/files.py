@@ -116,11 +116,16 @@ def portable(path: PathLike | str) -> str:
     return p.name
 
 
+SPEC_PREFIXES = ("sb3:", "torch:")
+"""``jaxguard.sb3.PREFIX`` and ``jaxguard.torch_agent.PREFIX`` (both import this module, so it
+spells them; tests/test_files.py checks they agree)."""
+
+
 def portable_spec(spec: str) -> str:
     """A policy spec (a name, a path, ``sb3:PATH``, ``torch:PATH``) with its path made
     :func:`portable`; a name such as ``shipped`` is kept."""
     s = str(spec)
-    for prefix in ("sb3:", "torch:"):
+    for prefix in SPEC_PREFIXES:
         if s.startswith(prefix):
             return prefix + portable(s[len(prefix):])
     return portable(s)

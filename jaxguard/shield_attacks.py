@@ -89,12 +89,18 @@ def adaptive_objective(shield: Shield, lam: float = 1.0) -> attacks.Objective:
     return objective
 
 
-def passes(shield: Shield, logits, x, target):
+def _target_margin(shield: Shield, x, target):
+    """``(R,)``: the target's exact worst-case margin at the shield's radius."""
+    return jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
+
+
+def passes(shield: Shield, logits, x, target, m_t=None):
     """``(R,) bool``: the agent takes the target and the shield lets it through at its radius
-    (the target's exact worst-case margin ≥ 0; one evaluation of the margins)."""
+    (the target's exact worst-case margin ``m_t`` ≥ 0; one evaluation of the margins when not
+    given)."""
     agent = jnp.argmax(logits, -1).astype(jnp.int32)
-    exact = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
-    return (agent == target) & (exact >= 0)
+    m_t = _target_margin(shield, x, target) if m_t is None else m_t
+    return (agent == target) & (m_t >= 0)
 
 
 def pass_judge(shield: Shield) -> attacks.Judge:
@@ -104,9 +110,8 @@ def pass_judge(shield: Shield) -> attacks.Judge:
 
     def judge(model, x, target):
         logits, _ = model(x)
-        m_t = jnp.take_along_axis(shield.margins_jax(x), target[:, None], 1)[:, 0]
-        agent = jnp.argmax(logits, -1).astype(jnp.int32)
-        return ((agent == target) & (m_t >= 0),
+        m_t = _target_margin(shield, x, target)
+        return (passes(shield, logits, x, target, m_t),
                 jax.nn.relu(-m_t) + jax.nn.relu(attacks.target_margin(logits, target)))
 
     return judge

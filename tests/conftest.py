@@ -40,7 +40,8 @@ def ray_cluster():
 
 # --------------------------------------------------------------------------- the tiers
 # `bash tests/run.sh --fast` runs -m "not slow and not ray and not highway_env": the unit
-# tests, in about two minutes on 2 cores; the full run (CI, the README) runs them all.
+# tests, in 1.5 minutes on 2 cores (3 from a fresh clone); the full run (CI, the README) runs
+# them all.
 # A test is `slow` by its own mark or by a fixture that runs a study (STUDY_FIXTURES: deselecting
 # `slow` must not build them anyway); `ray` by using the session's cluster; `highway_env` by
 # stepping the reference simulator (a "highway-env" parameter, or its own mark).
@@ -64,9 +65,8 @@ def pytest_collection_modifyitems(config, items):  # xdist reads the groups
         names = set(getattr(item, "fixturenames", ()))
         if names & STUDY_FIXTURES:
             item.add_marker(pytest.mark.slow)
-        if "ray_cluster" in names or "ray" in item.name.split("[")[0].split("_"):
+        if "ray_cluster" in names:
             item.add_marker(pytest.mark.ray)
         params = getattr(getattr(item, "callspec", None), "params", {})
-        if any(isinstance(v, str) and v == "highway-env" for v in params.values()) \
-                or "highway_env" in item.name:
+        if any(isinstance(v, str) and v == "highway-env" for v in params.values()):
             item.add_marker(pytest.mark.highway_env)

@@ -82,6 +82,7 @@ def test_sensor_noise_in_the_rollout(policy):
 # --------------------------------------------------------------------------- the noise model
 
 
+@pytest.mark.highway_env
 def test_noise_std_round_trips_through_highway_envs_normalisation():
     """The normalised std, mapped back through the range highway-env itself normalises by,
     is 1 m and 0.5 m/s; drawn noise has that std, leaves absent rows zero and stays in [−1, 1]."""

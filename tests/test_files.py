@@ -81,6 +81,9 @@ def test_portable_paths_name_no_machine_folder(tmp_path, monkeypatch):
     assert files.portable("/nowhere/else/best.msgpack") == "best.msgpack"
     assert files.portable("runs/r2/last.msgpack") == "runs/r2/last.msgpack"
     assert files.portable_spec("shipped") == "shipped"
+    from jaxguard import sb3, torch_agent
+
+    assert files.SPEC_PREFIXES == (sb3.PREFIX, torch_agent.PREFIX)
     assert files.portable_spec(f"sb3:{inside.with_suffix('.zip')}") == \
         "sb3:experiments/results/x/p.zip"
     d = files.portable_fields({"policy": str(inside), "init_from": "", "eps": 1.0})

@@ -89,6 +89,7 @@ def test_pgd_in_world_units_touches_only_what_it_may():
     assert rates[1] >= rates[0] and rates[1] > 0
 
 
+@pytest.mark.highway_env
 @pytest.mark.parametrize("env_id,lanes", [("highway-fast-v0", 3), ("highway-v0", 4)])
 def test_world_scale_is_highway_envs_own(env_id, lanes):
     """Move a vehicle in the simulator by 1 m along and across the road and speed it up by

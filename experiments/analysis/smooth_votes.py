@@ -64,9 +64,8 @@ def main(paths=None):
         row["pairs_uncertified@0.5"] = dict(pairs.most_common(8))
         row["greedy_share"] = {names[a]: round(float((greedy == a).mean()), 3) for a in range(5)}
         rows.append(row)
-    out = OUT
-    out.write_text(json.dumps(rows, indent=1) + "\n")
-    print(out)
+    OUT.write_text(json.dumps(rows, indent=1) + "\n")
+    print(OUT)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,10 @@ episodes into 500 training and 1000 test samples; here they come from disjoint s
 (:mod:`jaxguard.seeds`): the training samples from the ``detector_fit`` stream's drives (the
 sweep's ``train_samples``), the clean test samples from the ``evaluation`` stream's (its
 ``clean_episodes``). A StandardScaler is fitted on the training samples only, and every
-detector on the scaled training samples (``jaxguard.detectors.fit_detectors``). Each detector then scores the clean test samples and
-every attack's samples: higher score = more anomalous, so an attacked sample is the positive
-class of the AUC, the ROC curve and the TPR at a threshold set on the clean test scores.
+detector on the scaled training samples (``jaxguard.detectors.fit_detectors``). Each detector
+then scores the clean test samples and every attack's samples: higher score = more anomalous,
+so an attacked sample is the positive class of the AUC, the ROC curve and the TPR at a
+threshold set on the clean test scores.
 """
 
 from __future__ import annotations
