@@ -21,7 +21,8 @@ from jaxguard.studies.sweep import SweepConfig
 
 DESCRIPTION = (
     "The paper's protocol on a driving policy. (1) Crash rate under targeted l2 PGD (Foolbox "
-    "L2PGD semantics) for each attack x eps, 95 % Wilson intervals. Attacks: "
+    "L2PGD semantics) for each attack x eps, 95 % Wilson intervals; the untargeted attacks run "
+    "their own loss in the same PGD loop. Attacks: "
     + "; ".join(f"{k}: {v}" for k, v in attacks.DESCRIPTIONS.items() if k != "none")
     + ". The breaking point eps50 of each attack: the smallest budget whose crash rate exceeds "
     "50 % (2*eps50 is run too if the grid lacks it). (2) Detection: detectors fitted on clean "
@@ -188,6 +189,12 @@ def main(argv=None) -> int:
             print(f"breaking point {b['attack']}: eps50 {b['eps50']:g} "
                   f"({100 * b['crash_rate']:.1f} % crashed), 2*eps50 {b['eps50_x2']:g} "
                   f"({100 * b['crash_rate_x2']:.1f} %)" + (f": {b['note']}" if b["note"] else ""))
+    sb = res["strongest_breaking_point"]
+    if len(cfg.attacks) > 1:
+        print("strongest attacker per eps: " + ", ".join(
+            f"{r['eps']:g} {r['which']} {100 * r['crash_rate']:.1f}%" for r in res["strongest"])
+              + (f"; its eps50 {sb['eps50']:g}" if sb["eps50"] is not None else
+                 "; no eps50 on the grid"))
     for r in res["guarded"]:
         if r["attack"] == "none":
             print(f"guard {r['detector']} {r['calibration']} at {r['target']:g}: held-out clean "

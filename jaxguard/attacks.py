@@ -51,16 +51,37 @@ SCHEDULES = {
                     "target LANE_LEFT on even steps, LANE_RIGHT on odd steps of the episode"),
 }
 ATTACKS = tuple(SCHEDULES)
-ATTACK_IDS = {name: i for i, name in enumerate(ATTACKS)}
-DESCRIPTIONS = {name: text for name, (_, text) in SCHEDULES.items()}
-_TARGETS = np.array([even_odd for even_odd, _ in SCHEDULES.values()], np.int32)  # (attacks, 2)
+"""The targeted schedules (and ``none``): what every study runs with the paper's objective."""
+
+# The attacks with no schedule (jaxguard.untargeted builds them): their own loss, the
+# schedule's target ignored. A study that runs them lists them beside the schedules.
+UNTARGETED = {
+    "mad": "untargeted: maximise KL(pi(x) || pi(x + delta)) (MAD, Zhang et al. 2020)",
+    "critic": "untargeted: minimise the agent's value V(x + delta), or push it to its "
+              "lowest-Q action (the critic attack, Pattanaik et al. 2018)",
+    "physical": "target, on every step, the action with the smallest RSS margin of the true "
+                "scene (an attacker who reads the scene)",
+}
+NAMED = ATTACKS + tuple(UNTARGETED)
+"""Every attack a condition may name."""
+ATTACK_IDS = {name: i for i, name in enumerate(NAMED)}
+DESCRIPTIONS = {**{name: text for name, (_, text) in SCHEDULES.items()}, **UNTARGETED}
+# (attacks, 2); an untargeted attack's row is a placeholder (IDLE): its attacker ignores it
+_TARGETS = np.array([even_odd for even_odd, _ in SCHEDULES.values()]
+                    + [(envs.IDLE, envs.IDLE)] * len(UNTARGETED), np.int32)
 
 
-def check_attack(name: str) -> str:
-    """Return ``name`` if it is a known attack, else raise a ValueError naming the choices."""
-    if name not in ATTACK_IDS:
-        raise ValueError(f"unknown attack {name!r}: expected one of {', '.join(ATTACKS)}")
+def check_attack(name: str, allowed: tuple[str, ...] = ATTACKS) -> str:
+    """Return ``name`` if it is one of ``allowed`` (default: the schedules), else raise a
+    ValueError naming the choices."""
+    if name not in allowed:
+        raise ValueError(f"unknown attack {name!r}: expected one of {', '.join(allowed)}")
     return name
+
+
+def is_targeted(name: str) -> bool:
+    """Whether the attack ``name`` follows a schedule's target (``none`` does not attack)."""
+    return name in SCHEDULES and name != "none"
 
 
 def target_action(attack_id: jax.Array, t: jax.Array) -> jax.Array:

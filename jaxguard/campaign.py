@@ -49,7 +49,7 @@ class Condition:
     eps: float
 
     def __post_init__(self):
-        attacks.check_attack(self.attack)
+        attacks.check_attack(self.attack, attacks.NAMED)
         if not np.isfinite(self.eps) or self.eps < 0:
             raise ValueError(f"eps must be finite and >= 0, got {self.eps}")
         if self.attack == "none" and self.eps != 0:
@@ -65,7 +65,7 @@ def sweep_conditions(attack_names, eps_list) -> list[Condition]:
     with the same seeds, so it is not run twice: reports copy ``none`` into those cells."""
     conds = [Condition("none", 0.0)]
     for a in attack_names:
-        attacks.check_attack(a)
+        attacks.check_attack(a, attacks.NAMED)
         if a == "none":
             continue
         conds += [Condition(a, float(e)) for e in eps_list if float(e) > 0]
@@ -253,11 +253,11 @@ def run_conditions(
     ``attacks.pgd_attack(attacks.PGDConfig())``; ``adaptive.evasion_attack`` makes it
     detector-aware). Records (one row per episode, ordered
     by slot then episode): ``slot, seed, episode, crashed, length, mean_speed, return,
-    target_frac`` (fraction of steps the agent took the attacker's target; NaN for ``none``),
-    ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps) and ``sample_t``, one uniformly
-    random step of the episode (reservoir-sampled, seeded); with ``keep_hidden`` also
-    ``z_sample (E, 2H)``, z1 ‖ z2 of the observation received at that step, and
-    ``obs_sample (E, 5, 4)``, its clean observation (before the attack), and ``delta_sample
+    target_frac`` (fraction of steps the agent took the attacker's target; NaN for ``none``
+    and the untargeted attacks), ``mean_delta`` (mean ‖x′ − x‖₂ over the episode's steps)
+    and ``sample_t``, one uniformly random step of the episode (reservoir-sampled, seeded);
+    with ``keep_hidden`` also ``z_sample (E, 2H)``, z1 ‖ z2 of the observation received at
+    that step, and ``obs_sample (E, 5, 4)``, its clean observation (before the attack), and ``delta_sample
     (E, 5, 4)``, the attacker's change there (x′ minus the sensor's reading; zeros on clean rows). With
     ``keep_trajectory`` also ``obs_seq (E, 40, 5, 4)`` (``(E, max_steps, *obs_shape)`` of the
     ``scenario``): every observation the agent received
@@ -499,7 +499,7 @@ def split_records(rec: dict[str, np.ndarray], conditions: list[Condition], cond_
     for c, cond in enumerate(conditions):
         sel = cond_of[rec["slot"]] == c
         r = {k: v[sel] for k, v in base.items()}
-        if cond.attack == "none":
+        if not attacks.is_targeted(cond.attack):  # no schedule's target to hit
             r["target_frac"] = np.full(len(r["length"]), np.nan)
         out.append(r)
     return out

@@ -171,3 +171,48 @@ def eps50_interpolated(curve: Mapping[float, np.ndarray], *, boot: int = 1000,
     return {"eps50_interp": float(point),
             "eps50_interp_ci95": [float(lo) if np.isfinite(lo) else None,
                                   float(hi) if np.isfinite(hi) else None]}
+
+
+# --------------------------------------------------------------------------- the strongest
+# attacker of a table
+
+
+def strongest_rows(rows: Sequence[dict], *, cell: Sequence[str] = (), attack: str = "attack",
+                   eps: str = "eps", rate: str = "rate", ci: str = "ci95",
+                   episodes: str = "episodes") -> list[dict]:
+    """Per cell of a results table the strongest attacker (the robust-RL convention: a
+    defence is judged by the worst of the attackers it met): ``rows`` are the table's attacked
+    rows (one per attacker × cell × ε > 0; the field names as given), ``cell`` the fields that
+    make a cell beside ε (a detector, a defence, a radius). Returns one row per cell and ε,
+    in the order of first appearance: ``{**cell, "attack": "strongest", "eps", "crash_rate",
+    "ci95", "episodes", "which"}``, ``which`` the attacker of the highest crash rate (the first
+    of equals, in the rows' order). The maximum of several noisy rates leans high by about
+    the spread of the rates it picks from: read it with its interval and ``which``."""
+    best: dict[tuple, dict] = {}
+    for r in rows:
+        if r.get(eps) is None or float(r[eps]) <= 0 or r.get(rate) is None:
+            continue
+        key = (*(r.get(c) for c in cell), float(r[eps]))
+        if key not in best or r[rate] > best[key][rate]:
+            best[key] = r
+    return [{**{c: r.get(c) for c in cell}, "attack": "strongest", "eps": float(r[eps]),
+             "crash_rate": r[rate], "ci95": r.get(ci), "episodes": r.get(episodes),
+             "which": r[attack]} for r in best.values()]
+
+
+def strongest_eps50(strongest: Sequence[dict], *, cell: Sequence[str] = ()) -> list[dict]:
+    """ε50 of the strongest attacker's curve per cell (:func:`strongest_rows`'s rows): the
+    smallest budget whose strongest crash rate exceeds 50 %, with that rate, its interval
+    and which attacker it was; ``eps50`` None (and ``note``) where none does. It is never
+    above the ε50 of any one attacker of the table."""
+    cells: dict[tuple, list[dict]] = {}
+    for r in strongest:
+        cells.setdefault(tuple(r.get(c) for c in cell), []).append(r)
+    out = []
+    for key, rs in cells.items():
+        found = eps50([(r["eps"], r["crash_rate"]) for r in rs])
+        hit = None if found.index is None else rs[found.index]
+        out.append({**dict(zip(cell, key)), "attack": "strongest", "eps50": found.eps,
+                    "crash_rate": found.rate, "ci95": None if hit is None else hit["ci95"],
+                    "which": None if hit is None else hit["which"], "note": found.note})
+    return out

@@ -25,6 +25,7 @@ GUARD_COLUMNS = ("detector", "calibration", "target", "fpr", "rho", "attack", "e
 BREAKING_COLUMNS = ("attack", "eps50", "crash_rate", "ci95_lo", "ci95_hi", "eps50_x2",
                     "crash_rate_x2", "x2_in_grid", "eps50_interp", "eps50_interp_lo",
                     "eps50_interp_hi", "units", "note")
+STRONGEST_COLUMNS = ("attack", "eps", "episodes", "crash_rate", "ci95_lo", "ci95_hi", "which")
 CURVE_COLUMNS = ("detector", "alpha", "rho", "clean_stop_rate", "attack", "eps", "episodes",
                  "crash_rate", "crash_rate_unguarded", "stop_rate")
 LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
@@ -40,6 +41,10 @@ def write_outputs(res: dict, out: Path, cfg, compare: dict | None = None) -> Pat
          **dict(zip(("eps50_interp_lo", "eps50_interp_hi"),
                     b.get("eps50_interp_ci95") or (None, None)))}
         for b in res["breaking_point"]], BREAKING_COLUMNS)
+    if res.get("strongest"):
+        files.write_csv(out / "strongest.csv", [
+            {**r, "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1]} for r in res["strongest"]],
+            STRONGEST_COLUMNS)
     alpha = f"α={cfg.step_size:g}{'·ε' if cfg.relative_step else ''}"
     figures.crash_rate(res["crash_rate"], out / "crash_rate.png",
                        f"{cfg.policy} on {cfg.backend}, {cfg.episodes} episodes, PGD {cfg.steps} "
@@ -243,6 +248,7 @@ def _breaking_section(res: dict, cfg) -> list[str]:
                    "drives of the ego's and of the largest over the other vehicles (the "
                    "recorded perturbations, `breaking_point[].delta_world`):"), "",
                   *tables.delta_world_table(world), ""]
+    lines += _strongest_lines(res)
     lines += [f"**{b['attack']}**: ε50 = 0, {b['note']}." for b in bp if b["eps50"] == 0]
     if any(b["eps50"] == 0 for b in bp):
         lines += [""]
@@ -254,6 +260,30 @@ def _breaking_section(res: dict, cfg) -> list[str]:
                    "stop rate on held-out clean drives:"), "",
                   *tables.breaking_guard_table(bp), ""]
     return lines
+
+
+def _strongest_lines(res: dict) -> list[str]:
+    """The strongest attacker of the table per budget, and its breaking point."""
+    rows, bp = res.get("strongest") or [], res.get("strongest_breaking_point")
+    if not rows:
+        return []
+    cells = "; ".join(f"ε = {r['eps']:g}: {tables.pct(r['crash_rate'])} % ({r['which']})"
+                      for r in rows)
+    if bp and bp.get("eps50") is not None:
+        interp = bp.get("eps50_interp")
+        ci = bp.get("eps50_interp_ci95") or [None, None]
+        at = (f"ε50 = {bp['eps50']:g} ({bp['which']}, {tables.pct(bp['crash_rate'])} %)"
+              + ("" if interp is None else
+                 f", on the curve {interp:.3g} [{_num(ci[0])}, {_num(ci[1])}]"))
+    else:
+        at = "no budget of the grid exceeds 50 %"
+    return [("The strongest attacker of the table (per budget the attack of the highest crash "
+             "rate; the maximum of several noisy rates leans high): " + cells + ". Its "
+             "breaking point: " + at + "."), ""]
+
+
+def _num(v) -> str:
+    return "beyond the grid" if v is None else f"{v:.3g}"
 
 
 def _rule_rows(rows: Sequence[dict], d: str, mode: str, target: float) -> list[dict]:

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxguard import (
+    attackers,
     attacks,
     envs,
     executors,
@@ -158,6 +159,15 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
               **({} if cfg.chunk is None else {"chunk": cfg.chunk}),
               "attack": attacks.pgd_attack(cfg.pgd, geometry=geometry) if attack is None
               else attack}
+
+    def attacked(conds) -> dict:
+        """``common`` with the attacker of ``conds`` (one attacker's conditions): the
+        schedules' (the paper's PGD or the one handed in), or an untargeted attack's own."""
+        a = conds[-1].attack
+        if a not in attacks.UNTARGETED:
+            return common
+        return {**common, "attack": attackers.make(a, policy, cfg=cfg.pgd, geometry=geometry,
+                                                   scenario=scn)}
     if resumed:
         pipeline.log(f"resuming {out}: finished stages are read from {cache.folder}")
 
@@ -220,7 +230,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         todo.append((f"group_{gname}", (f"stage B: {gname}: {len(conds)} condition(s) x {n} "
                      "episodes (evaluation stream)"), executors.Call(conds, n, dict(
                          seed=evaluation, keep_hidden=bool(cfg.detectors),
-                         keep_trajectory=traj, **common))))
+                         keep_trajectory=traj, **attacked(conds)))))
     noise_conds = cfg.conditions(cfg.attacks[0]) if cfg.noise_control else []
     if noise_conds:  # the control: random perturbations of each budget's size, same scenes
         todo.append(("noise_control", (f"stage B: the noise control: {len(noise_conds)} "
@@ -245,14 +255,18 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
     # C. the breaking point: 2·ε50 where the grid lacks it, on the same evaluation episodes
     extra = [Condition(a, e) for a, e in operating.extra_budgets(crash, cfg.attacks, cfg.eps)]
     extra_recs: dict[tuple[str, float], dict] = {}
-    if extra:
-        name = "breaking_" + "_".join(c.name for c in extra)
-        recs = stages([(name, (f"stage C: the breaking point, 2·eps50 beyond the grid: "
-                        f"{', '.join(c.name for c in extra)} x {cfg.episodes} episodes"),
-                        executors.Call(extra, cfg.episodes, dict(
-                            seed=evaluation, keep_hidden=bool(cfg.detectors),
-                            keep_trajectory=traj, **common)))])[name]
-        extra_recs = {(c.attack, c.eps): r for c, r in zip(extra, recs)}
+    if extra:  # one stage per attacker (the schedules' together, as they always ran)
+        todo = [("breaking_" + "_".join(c.name for c in part),
+                 (f"stage C: the breaking point, 2·eps50 beyond the grid: "
+                  f"{', '.join(c.name for c in part)} x {cfg.episodes} episodes"),
+                 executors.Call(part, cfg.episodes, dict(
+                     seed=evaluation, keep_hidden=bool(cfg.detectors),
+                     keep_trajectory=traj, **attacked(part))))
+                for part in attackers.split_by_attacker(extra)]
+        got = stages(todo)
+        for (name, _, call) in todo:
+            extra_recs.update({(c.attack, c.eps): r
+                               for c, r in zip(call.conditions, got[name])})
     extra_crash = [crash_row(a, e, r) for (a, e), r in extra_recs.items()]
 
     detection_rows, extra_detection, rocs = [], [], {}
@@ -348,7 +362,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         "versions": files.versions(),
     }
     res = {"meta": meta, "crash_rate": crash, "breaking_point": breaking,
-           "detection": detection_rows, "guarded": guard_rows, "operating_curves": curves}
+           "detection": detection_rows, "guarded": guard_rows, "operating_curves": curves,
+           **strongest_of(crash, recs_by_cond, cfg.seed, threat.units)}
     if noise_conds:  # crash rates of the noise of each budget's size, beside the attacks'
         res["noise_control"] = [crash_row("gaussian_noise", c.eps, r)
                                 for c, r in zip(noise_conds, done["noise_control"])]
@@ -450,6 +465,20 @@ def crash_row(attack: str, eps: float, rec: dict[str, np.ndarray],
     }
 
 
+def strongest_of(crash: Sequence[dict], recs_by_cond: dict, seed: int, units: str) -> dict:
+    """The results' ``strongest`` rows (per ε > 0 of the grid the attacker of the highest
+    crash rate, :func:`jaxguard.metrics.strongest_rows`) and ``strongest_breaking_point``: ε50
+    of that curve, and on the curve (the drives of each budget's strongest attacker) with its
+    bootstrap interval."""
+    rows = metrics.strongest_rows([r for r in crash if r["attack"] != "none"
+                                   and r.get("same_as") is None])
+    (bp,) = metrics.strongest_eps50(rows) or [{"attack": "strongest", "eps50": None}]
+    curve = {0.0: recs_by_cond[CLEAN]["crashed"],
+             **{r["eps"]: recs_by_cond[(r["which"], r["eps"])]["crashed"] for r in rows}}
+    bp.update(metrics.eps50_interpolated(curve, seed=seed), units=units)
+    return {"strongest": rows, "strongest_breaking_point": bp}
+
+
 def crash_rows(cfg: SweepConfig, recs_by_cond: dict[tuple[str, float], dict]) -> list[dict]:
     """Rows for ``none`` and every attack × ε; an ε = 0 cell is the clean run (``same_as``)."""
     clean = recs_by_cond[("none", 0.0)]
@@ -481,7 +510,7 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
     rule = pipeline.calibrate(scores["calibration"][d], "per_episode", 0.05)
     guard_fn = (fitted[d].score_fn, float(rule.threshold))
     out_rows = []
-    for a in cfg.attacks:
+    for a in (a for a in cfg.attacks if attacks.is_targeted(a)):  # render draws the schedules
         rc = render.RenderConfig(policy=cfg.policy, attack=a, threat=cfg.threat,
                                  eps=float(cfg.render_eps),
                                  seed=cfg.seed, detector=d, alpha=0.05, env_id=cfg.env_id,

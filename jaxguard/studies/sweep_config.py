@@ -69,7 +69,8 @@ class SweepConfig:
     none: the threat model's grid (paper: the paper's 0, 0.5, ..., 3 and the small budgets
     below it, 0.01 ... 0.2; world units: 0, 0.1, 0.2, 0.5, 1, 2, 3, 5, 10)"""
     attacks: tuple[str, ...] = PAPER_ATTACKS
-    """attacks from: brake, speed, lane_change (the clean agent always runs)"""
+    """attacks from: brake, speed, lane_change (the schedules), mad, critic, physical (the
+    untargeted attacks; jaxguard.untargeted); the clean agent always runs"""
     steps: int = 20
     """PGD steps (the paper: 20)"""
     step_size: float = 0.1
@@ -261,14 +262,14 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         raise ConfigError("backend", f": {cfg.backend!r} is not one of {list(envs.BACKENDS)}")
     for a in cfg.attacks:
         try:
-            attacks.check_attack(a)
+            attacks.check_attack(a, attacks.NAMED)
         except ValueError as e:
             raise ConfigError("attacks", f" {','.join(cfg.attacks)!r}: {e}") from None
     if len(set(cfg.attacks)) != len(cfg.attacks):
         raise ConfigError("attacks", f": duplicate attacks in {list(cfg.attacks)}")
     if "none" in cfg.attacks:
         raise ConfigError("attacks", ": 'none' is always run (it is the eps = 0 point); list "
-                          "only " + ", ".join(attacks.ATTACKS[1:]))
+                          "only " + ", ".join(attacks.NAMED[1:]))
     bad = [e for e in cfg.eps if not math.isfinite(e) or e < 0]
     if bad:
         raise ConfigError("eps", f": budgets must be finite and >= 0, got {bad}")

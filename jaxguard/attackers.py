@@ -1,0 +1,40 @@
+"""Every named attacker, in one place: the attack a study's ``--attacks`` names, as the
+:data:`jaxguard.attacks.AttackFn` its rollouts run.
+
+* the schedules (``brake``, ``speed``, ``lane_change``; :data:`jaxguard.attacks.SCHEDULES`):
+  targeted PGD towards the schedule's action on each step (the paper's, or an attacker a study
+  is handed in its place, e.g. a detector-aware one), the target coming from the engine;
+* the untargeted attacks (``mad``, ``critic``, ``physical``; :mod:`jaxguard.untargeted`): their
+  own loss in the same loop, the schedule's target ignored.
+
+A study runs each attack's conditions in their own rollout call (its own vector env), so each
+call has one attacker and the schedules' calls are what they always were.
+"""
+
+from __future__ import annotations
+
+from jaxguard import attacks, envs, threats, untargeted
+
+
+def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+         geometry: threats.Geometry | None = None,
+         scenario: envs.Scenario = envs.PAPER_SCENARIO,
+         targeted: attacks.AttackFn | None = None) -> attacks.AttackFn:
+    """The attacker of attack ``name`` (one of :data:`jaxguard.attacks.NAMED` but ``none``) on
+    ``policy``: ``cfg``'s PGD in ``geometry`` (None: the paper's threat model) on the schedule
+    (or ``targeted`` in its place, for the schedules only), or the untargeted attack's own."""
+    attacks.check_attack(name, attacks.NAMED[1:])
+    if name in attacks.UNTARGETED:
+        return untargeted.make(name, policy, cfg=cfg, geometry=geometry, scenario=scenario)
+    return attacks.pgd_attack(cfg, geometry=geometry) if targeted is None else targeted
+
+
+def split_by_attacker(conditions) -> list[list]:
+    """Conditions grouped so that each group runs with one attacker: every schedule together
+    (they share the targeted attacker, the target per row), each untargeted attack alone; in
+    the order of their first condition."""
+    groups: dict[str, list] = {}
+    for c in conditions:
+        key = c.attack if c.attack in attacks.UNTARGETED else "schedules"
+        groups.setdefault(key, []).append(c)
+    return list(groups.values())
