@@ -5,7 +5,9 @@
   targeted PGD towards the schedule's action on each step (the paper's, or an attacker a study
   is handed in its place, e.g. a detector-aware one), the target coming from the engine;
 * the untargeted attacks (``mad``, ``critic``, ``physical``; :mod:`jaxguard.untargeted`): their
-  own loss in the same loop, the schedule's target ignored.
+  own loss in the same loop, the schedule's target ignored;
+* a learned adversary, ``learned:PATH`` (:mod:`jaxguard.adversary`): its policy's perturbation
+  of the true scene, at each row's ε.
 
 A study runs each attack's conditions in their own rollout call (its own vector env), so each
 call has one attacker and the schedules' calls are what they always were.
@@ -24,6 +26,10 @@ def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
     ``policy``: ``cfg``'s PGD in ``geometry`` (None: the paper's threat model) on the schedule
     (or ``targeted`` in its place, for the schedules only), or the untargeted attack's own."""
     attacks.check_attack(name, attacks.NAMED[1:])
+    if attacks.kind(name) == "learned":
+        from jaxguard import adversary  # flax checkpoints: only where one is named
+
+        return adversary.learned_attack(name[len(attacks.LEARNED):], geometry)
     if name in attacks.UNTARGETED:
         return untargeted.make(name, policy, cfg=cfg, geometry=geometry, scenario=scenario)
     return attacks.pgd_attack(cfg, geometry=geometry) if targeted is None else targeted
@@ -35,6 +41,18 @@ def split_by_attacker(conditions) -> list[list]:
     the order of their first condition."""
     groups: dict[str, list] = {}
     for c in conditions:
-        key = c.attack if c.attack in attacks.UNTARGETED else "schedules"
+        key = "schedules" if attacks.is_targeted(c.attack) else c.attack
         groups.setdefault(key, []).append(c)
     return list(groups.values())
+
+
+def check(name: str) -> str:
+    """``name`` if it is an attack a study can run (:data:`jaxguard.attacks.NAMED` but
+    ``none``; a ``learned:PATH`` whose checkpoint exists), else a ValueError or
+    FileNotFoundError saying what is wrong; no attacker is built."""
+    attacks.check_attack(name, attacks.NAMED[1:])
+    if attacks.kind(name) == "learned":
+        from jaxguard import adversary
+
+        adversary.check(name[len(attacks.LEARNED):])
+    return name

@@ -61,7 +61,11 @@ UNTARGETED = {
               "lowest-Q action (the critic attack, Pattanaik et al. 2018)",
     "physical": "target, on every step, the action with the smallest RSS margin of the true "
                 "scene (an attacker who reads the scene)",
+    "learned": "learned:PATH, a trained adversary that chooses the perturbation from the true "
+               "scene (ATLA's optimal attack; python -m experiments.train_adversary)",
 }
+LEARNED = "learned:"
+"""The prefix of a learned adversary's attack name: ``learned:PATH`` (its checkpoint)."""
 NAMED = ATTACKS + tuple(UNTARGETED)
 """Every attack a condition may name."""
 ATTACK_IDS = {name: i for i, name in enumerate(NAMED)}
@@ -72,11 +76,23 @@ _TARGETS = np.array([even_odd for even_odd, _ in SCHEDULES.values()]
 
 
 def check_attack(name: str, allowed: tuple[str, ...] = ATTACKS) -> str:
-    """Return ``name`` if it is one of ``allowed`` (default: the schedules), else raise a
-    ValueError naming the choices."""
-    if name not in allowed:
-        raise ValueError(f"unknown attack {name!r}: expected one of {', '.join(allowed)}")
+    """Return ``name`` if it is one of ``allowed`` (default: the schedules; ``learned`` in
+    ``allowed`` admits every ``learned:PATH``), else raise a ValueError naming the choices."""
+    if kind(name) not in allowed or name == "learned":
+        shown = ", ".join("learned:PATH" if a == "learned" else a for a in allowed)
+        raise ValueError(f"unknown attack {name!r}: expected one of {shown}")
     return name
+
+
+def kind(name: str) -> str:
+    """The attack's entry of :data:`NAMED`: ``learned`` for every ``learned:PATH``, else the
+    name itself."""
+    return "learned" if name.startswith(LEARNED) else name
+
+
+def attack_id(name: str) -> int:
+    """The engine's id of attack ``name`` (its target schedule's row)."""
+    return ATTACK_IDS[kind(name)]
 
 
 def is_targeted(name: str) -> bool:

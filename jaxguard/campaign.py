@@ -360,7 +360,7 @@ def run_conditions(
     slot_in = np.concatenate(ranges)
     slot_seeds = int(seed) + slot_in
     blocks = row_blocks(cond_of, slot_in, block)
-    attack_id = np.array([attacks.ATTACK_IDS[c.attack] for c in conditions], np.int32)[cond_of]
+    attack_id = np.array([attacks.attack_id(c.attack) for c in conditions], np.int32)[cond_of]
     eps = np.array([c.eps for c in conditions], np.float32)[cond_of]
     if not np.any(eps > 0):
         # no row of this call is attacked (the clean stages): a step without the attacker,

@@ -367,10 +367,14 @@ def make_optimizer(cfg: PPOConfig) -> optax.GradientTransformation:
     return optax.chain(optax.clip_by_global_norm(cfg.max_grad_norm), optax.adam(lr, eps=1e-5))
 
 
-def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
+def make_update(cfg: PPOConfig, tx: optax.GradientTransformation, loss=None):
     """Build ``update(params, opt_state, batch, last_value, key, sa_eps=0.0) -> (params,
     opt_state, stats)``: GAE, then ``cfg.epochs`` × ``cfg.minibatches`` clipped-PPO steps, as
     one pure function (the caller jits it).
+
+    ``loss``: another policy's loss in the same update, ``loss(params, minibatch) -> (loss,
+    stats)`` on the minibatch ``(obs, action, logp, advantage, return, valid)`` (a continuous
+    action's PPO, :mod:`jaxguard.adversary`); None: the driving agent's, below.
 
     With ``cfg.sa_coef > 0`` each step's loss is :func:`sa_ppo_loss` at ε_train = ``sa_eps``, an
     argument (not part of ``cfg``) so that a schedule of ε does not recompile; pass it as a
@@ -386,14 +390,16 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
                                batch.done, cfg.gamma, cfg.gae_lambda)
         n = cfg.batch_size
         flat = (
-            batch.obs.reshape(n, *envs.OBS_SHAPE),
-            batch.action.reshape(n),
+            batch.obs.reshape(n, *batch.obs.shape[2:]),
+            batch.action.reshape(n, *batch.action.shape[2:]),
             batch.logp.reshape(n),
             adv.reshape(n),
             ret.reshape(n),
             batch.valid.reshape(n),
         )
-        if cfg.noise:
+        if loss is not None:
+            grad_fn = jax.value_and_grad(loss, has_aux=True)
+        elif cfg.noise:
             reg_grad = jax.value_and_grad(regularised_loss, has_aux=True)
             grad_fn = lambda p, xs: reg_grad(p, xs[0], cfg, sa_eps, xs[1], xs[2])
         elif cfg.sa:
@@ -410,10 +416,10 @@ def make_update(cfg: PPOConfig, tx: optax.GradientTransformation):
                 lambda x: x[perm].reshape(cfg.minibatches, n // cfg.minibatches, *x.shape[1:]),
                 flat,
             )
-            if cfg.noise:
+            if loss is None and cfg.noise:
                 mbs = (mbs, jax.random.split(jax.random.fold_in(k, 1), cfg.minibatches),
                        jax.random.split(jax.random.fold_in(k, 2), cfg.minibatches))
-            elif cfg.sa:
+            elif loss is None and cfg.sa:
                 # the inner PGD's random starts come from a key folded off the epoch's, so the
                 # minibatch permutations are plain PPO's (same seed, same minibatches)
                 mbs = (mbs, jax.random.split(jax.random.fold_in(k, 1), cfg.minibatches))
@@ -668,7 +674,8 @@ _BUFFERS = (("obs", envs.OBS_SHAPE, np.float32), ("action", (), np.int32),
             ("terminated", (), np.float32), ("done", (), np.float32), ("valid", (), np.float32))
 
 
-def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int):
+def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int,
+            buffers=None):
     """``num_steps`` steps of every slot of ``env`` from ``obs``, sampling actions with
     ``step_fn(params, obs, key) -> (action, logp, value)``.
 
@@ -676,9 +683,11 @@ def rollout(env, book: episodes.Book, obs, params, key, step_fn, num_steps: int)
     (NEXT_STEP reset steps, which ``book`` tracks, get ``valid = 0`` and no reward or episode
     end), the next observation, the advanced key, and per step the episodes that finished then
     (the book's rows: ``return``, ``length``, ``crashed``: the env's ``info["crashed"]``, else
-    terminated)."""
+    terminated). ``buffers``: the fields' shapes and types (None: the driving agent's;
+    another observation or action: :mod:`jaxguard.adversary`'s)."""
     n = env.num_envs
-    buf = {f: np.zeros((num_steps, n, *shape), dtype) for f, shape, dtype in _BUFFERS}
+    buf = {f: np.zeros((num_steps, n, *shape), dtype)
+           for f, shape, dtype in (buffers or _BUFFERS)}
     finished = []
     for t in range(num_steps):
         key, k = jax.random.split(key)

@@ -47,6 +47,16 @@ per slot; docs/protocol.md, 'Seeds and episodes', has the measurements."""
 STREAMS = {"evaluation": 10_000_000, "detector_fit": 20_000_000, "calibration": 30_000_000}
 """The base of each named stream: user seed ``s`` starts it at ``base + s * SPAN``."""
 
+ADVERSARY_TRAIN = 50_000_000
+"""The first slot seed of a learned adversary's training scenes (:mod:`jaxguard.adversary`):
+apart from every stream a study evaluates on, so an adversary is judged on scenes it did not
+train on."""
+
+ADVERSARY_SELECT = 51_000_000
+"""The first slot seed of the drives that pick the strongest of a learned adversary's
+hyper-parameter scan (``python -m experiments.train_adversary --scan``): model selection,
+apart from training and from every evaluation stream."""
+
 TRAINING = ("policy_train", "policy_select")
 """The streams a policy's checkpoint records (its JSON keys: ``train_seeds``,
 ``select_seeds``)."""

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -93,8 +94,9 @@ class RunCache:
     # ---------------------------------------------------------------- paths and identity
 
     def path(self, name: str, suffix: str = ".npz") -> Path:
-        """The file of stage ``name``."""
-        return self.folder / f"{name}{suffix}"
+        """The file of stage ``name`` (a character a file name may not hold, such as the
+        ``/`` of a learned attacker's path, is written ``_``)."""
+        return self.folder / f"{_file_name(name)}{suffix}"
 
     def _stage_files(self) -> list[Path]:
         if not self.folder.is_dir():
@@ -188,7 +190,7 @@ class RunCache:
     # ---------------------------------------------------------------- units
 
     def _units_dir(self, name: str) -> Path:
-        return self.folder / f"{name}.units"
+        return self.folder / f"{_file_name(name)}.units"
 
     def units(self, name: str) -> dict[int, tuple[Records, dict[str, np.ndarray]]]:
         """The finished units of the unfinished stage ``name``, ``{u: (records, extra)}`` in
@@ -250,3 +252,9 @@ def run_stages(cache: RunCache | None, ex, policy, todo: Sequence[tuple[str, Any
                on_start=None if on_start is None else (lambda i: on_start(calls[i][0])),
                on_unit=save_unit, cached=cached)
     return {name: got[name] for name, _ in todo}, carried
+
+
+def _file_name(name: str) -> str:
+    """``name`` as one file name: every character but letters, digits and ``_.@+=-`` as
+    ``_`` (every stage name of the schedules is left as it is)."""
+    return re.sub(r"[^\w.@+=-]", "_", name)

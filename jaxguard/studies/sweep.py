@@ -164,7 +164,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         """``common`` with the attacker of ``conds`` (one attacker's conditions): the
         schedules' (the paper's PGD or the one handed in), or an untargeted attack's own."""
         a = conds[-1].attack
-        if a not in attacks.UNTARGETED:
+        if attacks.is_targeted(a):
             return common
         return {**common, "attack": attackers.make(a, policy, cfg=cfg.pgd, geometry=geometry,
                                                    scenario=scn)}

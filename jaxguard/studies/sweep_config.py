@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from jaxguard import attacks, calibration, detectors, envs, files, seeds, threats
+from jaxguard import attackers, attacks, calibration, detectors, envs, files, seeds, threats
 from jaxguard.campaign import Condition
 from jaxguard.studies import operating, pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -263,7 +263,9 @@ def validate(cfg: SweepConfig) -> SweepConfig:
     for a in cfg.attacks:
         try:
             attacks.check_attack(a, attacks.NAMED)
-        except ValueError as e:
+            if attacks.kind(a) == "learned":
+                attackers.check(a)
+        except (ValueError, FileNotFoundError) as e:
             raise ConfigError("attacks", f" {','.join(cfg.attacks)!r}: {e}") from None
     if len(set(cfg.attacks)) != len(cfg.attacks):
         raise ConfigError("attacks", f": duplicate attacks in {list(cfg.attacks)}")

@@ -1,0 +1,420 @@
+"""Learned adversaries: the SA-MDP "optimal attack" of ATLA (Zhang et al., ICLR 2021), trained
+with jaxguard's own PPO (:mod:`jaxguard.ppo`) on the batched envs.
+
+The adversary is a Gaussian policy that sees the true observation and chooses the perturbation:
+its action ``a ∈ R^(V·4)`` is squashed, ``tanh(a)``, scaled to the budget ε on the threat
+model's entries (in its units: metres and m/s under ``perception``), and projected onto its
+threat set (:func:`perturb`), the observation box last. The victim acts greedily on what it
+receives; the adversary's reward is ``− r_victim + crash_bonus · crashed`` (ATLA's − the
+victim's reward, with a crash bonus since a crash is what a driving attacker is judged by).
+Training is PPO's one update (:func:`jaxguard.ppo.make_update` with this policy's loss) on
+rollouts of the environment seen through the victim (:class:`VictimEnv`); the episodes'
+bookkeeping (NEXT_STEP resets, truncation) is PPO's.
+
+A trained adversary is saved as ``NAME.msgpack`` (flax serialization bytes) and ``NAME.json``
+(its training config, the victim's spec and sha256, the threat model and ε, the training slot
+seeds and the reward curve); :func:`load` returns it and :func:`learned_attack` makes it an
+:data:`jaxguard.attacks.AttackFn` that every study runs as it runs PGD (``learned:PATH``):
+the mean action, deterministic, at each row's ε.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import flax.linen as nn
+import flax.serialization
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxguard import envs, episodes, files, ppo, seeds, threats
+from jaxguard import policy as policy_lib
+from jaxguard import progress as progress_lib
+
+FORMAT = "jaxguard-adversary/1"
+LOG_STD_INIT = -0.5
+
+
+# --------------------------------------------------------------------------- the networks
+
+
+class GaussianActor(nn.Module):
+    """obs (..., D_in) -> (mean (..., D), log_std (D,)): a diagonal Gaussian policy, the
+    continuous-action head PPO needs (CleanRL's ``ppo_continuous_action``: a state-independent
+    log standard deviation)."""
+
+    dim: int
+    layers: tuple[int, ...] = (64, 64)
+
+    @nn.compact
+    def __call__(self, x):
+        init = nn.initializers.orthogonal
+        h = x
+        for width in self.layers:
+            h = nn.tanh(nn.Dense(width, kernel_init=init(np.sqrt(2)))(h))
+        mean = nn.Dense(self.dim, kernel_init=init(0.01))(h)
+        log_std = self.param("log_std", nn.initializers.constant(LOG_STD_INIT), (self.dim,))
+        return mean, log_std
+
+
+def gaussian_logp(a, mean, log_std):
+    """Per-row log-density of ``a (R, D)`` under N(mean, exp(log_std)²)."""
+    z = (a - mean) / jnp.exp(log_std)
+    return jnp.sum(-0.5 * z * z - log_std - 0.5 * math.log(2 * math.pi), axis=-1)
+
+
+def gaussian_entropy(log_std):
+    return jnp.sum(log_std + 0.5 * (1.0 + math.log(2 * math.pi)))
+
+
+# --------------------------------------------------------------------------- the perturbation
+
+
+def perturb(raw, obs, eps, geometry: threats.Geometry | None,
+            bounds: tuple[float, float] = (-1.0, 1.0)):
+    """The observation the victim receives: ``obs (R, V, 4)`` moved by ``tanh(raw) · ε``
+    (``raw (R, V·4)``, ``eps (R,)``) on the threat model's entries in its units, projected onto
+    its set of radius ε (the paper's: the normalised ℓ2 ball over every entry), then clipped
+    to the box. Every point of the set is reachable (the set lies inside the ε-box)."""
+    u = (jnp.tanh(raw) * eps[:, None]).reshape(obs.shape)
+    lo, hi = bounds
+    if geometry is None:
+        d = u.reshape(obs.shape[0], -1)
+        n = jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
+        d = d * jnp.minimum(1.0, eps[:, None] / jnp.maximum(n, 1e-12))
+        return jnp.clip(obs + d.reshape(obs.shape), lo, hi)
+    scale = jnp.asarray(geometry.scale, obs.dtype)
+    x = obs + u * geometry.entries(obs) / scale
+    return jnp.clip(threats.project(geometry, obs, x, eps), lo, hi)
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class AdversaryConfig:
+    """A learned adversary's training; each field is a flag of ``python -m
+    experiments.train_adversary``."""
+
+    victim: str = "shipped"
+    """the victim: shipped, robust, or a policy checkpoint (PATH.msgpack)"""
+    eps: float = 1.0
+    """the budget ε in the threat model's units (m and m/s under perception)"""
+    threat: str = "perception"
+    """threat model (jaxguard.threats): which entries the adversary moves, in what units"""
+    crash_bonus: float = 5.0
+    """reward on the step the victim crashes, on top of minus the victim's reward"""
+    total_steps: int = 1_000_000
+    """environment steps to train for (all slots together)"""
+    num_envs: int = 32
+    """parallel env slots"""
+    num_steps: int = 64
+    """rollout length per slot and update"""
+    epochs: int = 10
+    """passes over each batch"""
+    minibatches: int = 4
+    """minibatches per epoch"""
+    lr: float = 3e-4
+    """Adam learning rate (annealed linearly to 0)"""
+    gamma: float = 0.99
+    """discount factor"""
+    gae_lambda: float = 0.95
+    """λ of generalised advantage estimation"""
+    clip_eps: float = 0.2
+    """PPO ratio clip"""
+    ent_coef: float = 0.0
+    """entropy bonus weight"""
+    vf_coef: float = 0.5
+    """value loss weight"""
+    hidden: int = 64
+    """units per hidden layer of the adversary's actor and critic (two layers each)"""
+    seed: int = 0
+    """seed of the init, the action sampling and the training slots (slot seeds start at
+    seeds.ADVERSARY_TRAIN + seed · num_envs)"""
+    backend: str = "envpool"
+    """simulator backend to train on"""
+
+    def ppo(self) -> ppo.PPOConfig:
+        """The PPO hyper-parameters of the one update (:func:`jaxguard.ppo.make_update`)."""
+        return ppo.PPOConfig(backend=self.backend, total_steps=self.total_steps,
+                             num_envs=self.num_envs, num_steps=self.num_steps,
+                             epochs=self.epochs, minibatches=self.minibatches, lr=self.lr,
+                             gamma=self.gamma, gae_lambda=self.gae_lambda,
+                             clip_eps=self.clip_eps, ent_coef=self.ent_coef,
+                             vf_coef=self.vf_coef, hidden=self.hidden, seed=self.seed)
+
+    def validate(self) -> AdversaryConfig:
+        threats.get(self.threat)  # a ValueError naming the choices
+        if not (math.isfinite(self.eps) and self.eps > 0):
+            raise ValueError(f"eps must be finite and > 0, got {self.eps}")
+        if not (math.isfinite(self.crash_bonus) and self.crash_bonus >= 0):
+            raise ValueError(f"crash_bonus must be finite and >= 0, got {self.crash_bonus}")
+        self.ppo().validate()
+        return self
+
+    @property
+    def slot_seed(self) -> int:
+        return seeds.ADVERSARY_TRAIN + self.seed * self.num_envs
+
+
+def _nets(dim: int, hidden: int):
+    return GaussianActor(dim, (hidden, hidden)), policy_lib.Critic((hidden, hidden))
+
+
+def init_params(key, obs_dim: int, dim: int, hidden: int):
+    actor, critic = _nets(dim, hidden)
+    ka, kc = jax.random.split(key)
+    x = jnp.zeros((1, obs_dim), jnp.float32)
+    return {"actor": actor.init(ka, x)["params"], "critic": critic.init(kc, x)["params"]}
+
+
+def _heads(params, obs, dim, hidden):
+    actor, critic = _nets(dim, hidden)
+    x = policy_lib.flatten_obs(obs)
+    mean, log_std = actor.apply({"params": params["actor"]}, x)
+    return mean, log_std, critic.apply({"params": params["critic"]}, x)
+
+
+def gaussian_ppo_loss(params, mb, cfg: ppo.PPOConfig, dim: int):
+    """PPO's clipped surrogate, value loss and entropy bonus for the Gaussian adversary, on a
+    minibatch ``(obs, action, logp, adv, ret, valid)`` (:func:`jaxguard.ppo.ppo_loss`'s, with
+    a density in place of the categorical)."""
+    obs, action, old_logp, adv, ret, w = mb
+    mean, log_std, value = _heads(params, obs, dim, cfg.hidden)
+    logp = gaussian_logp(action, mean, log_std)
+    ratio = jnp.exp(logp - old_logp)
+    wmean = ppo._wmean
+    mu = wmean(adv, w)
+    adv = (adv - mu) / (jnp.sqrt(wmean((adv - mu) ** 2, w)) + 1e-8)
+    pg = -jnp.minimum(ratio * adv, jnp.clip(ratio, 1 - cfg.clip_eps, 1 + cfg.clip_eps) * adv)
+    v_loss = 0.5 * (value - ret) ** 2
+    ent = gaussian_entropy(log_std)
+    loss = wmean(pg, w) + cfg.vf_coef * wmean(v_loss, w) - cfg.ent_coef * ent
+    return loss, {"pg_loss": wmean(pg, w), "v_loss": wmean(v_loss, w), "entropy": ent,
+                  "approx_kl": wmean((ratio - 1) - (logp - old_logp), w),
+                  "std": jnp.mean(jnp.exp(log_std))}
+
+
+class VictimEnv:
+    """The environment as the adversary plays it: ``step(raw (N, D))`` perturbs the current
+    observation (:func:`perturb`), lets the victim act greedily on it, steps the driving env
+    and returns ``(obs, − r + crash_bonus · crashed, terminated, truncated, info)``; ``info``
+    keeps the victim's ``crashed`` and ``speed`` and adds its ``reward``. NEXT_STEP resets pass
+    through (their reward is 0)."""
+
+    def __init__(self, env: envs.VecEnv, victim, eps: float, geometry, crash_bonus: float):
+        self.env, self.num_envs = env, env.num_envs
+        self.seeds = getattr(env, "seeds", None)
+        self.crash_bonus = float(crash_bonus)
+        self._eps = jnp.full((env.num_envs,), float(eps), jnp.float32)
+        self._act = _victim_step(victim.actor, geometry)
+        self._victim_params = victim.params["actor"]
+        self._obs = None
+
+    def reset(self):
+        self._obs = self.env.reset()
+        return self._obs
+
+    def step(self, raw):
+        action = np.asarray(self._act(self._victim_params, jnp.asarray(self._obs),
+                                      jnp.asarray(raw), self._eps))
+        obs, reward, term, trunc, info = self.env.step(action)
+        crashed = np.asarray(info["crashed"], bool)
+        self._obs = obs
+        adv = -np.asarray(reward, np.float32) + self.crash_bonus * crashed
+        return obs, adv, term, trunc, {**info, "reward": reward}
+
+    def close(self):
+        self.env.close()
+
+
+@functools.lru_cache(maxsize=16)
+def _victim_step(actor, geometry):
+    def act(vparams, obs, raw, eps):
+        x = perturb(raw, obs, eps, geometry)
+        logits, _ = actor.apply({"params": vparams}, policy_lib.flatten_obs(x))
+        return jnp.argmax(logits, -1).astype(jnp.int32)
+
+    return jax.jit(act)
+
+
+def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
+          progress: bool = True, env=None) -> tuple[dict, list[dict]]:
+    """Train the adversary of ``cfg`` against ``victim`` (default: ``cfg.victim`` loaded);
+    returns ``(params, history)``, one history row per update (the adversary's mean episode
+    reward, the victim's crash rate over the last 200 training episodes, PPO's stats). With
+    ``out`` (``PATH`` without suffix or ``PATH.msgpack``) it saves the checkpoint at the end
+    (:func:`save`). ``env``: the driving env (default: ``cfg.num_envs`` slots of
+    ``cfg.backend`` from :attr:`AdversaryConfig.slot_seed`)."""
+    cfg.validate()
+    victim = policy_lib.load_policy(cfg.victim) if victim is None else victim
+    pcfg = cfg.ppo()
+    threat = threats.get(cfg.threat)
+    scn = victim.scenario()
+    geometry = threat.on(scn)
+    v, f = scn.obs_shape
+    dim = v * f
+    key = jax.random.PRNGKey(cfg.seed)
+    key, k_init = jax.random.split(key)
+    params = init_params(k_init, dim, dim, cfg.hidden)
+    tx = ppo.make_optimizer(pcfg)
+    opt_state = tx.init(params)
+    update = jax.jit(ppo.make_update(pcfg, tx, loss=functools.partial(
+        gaussian_ppo_loss, cfg=pcfg, dim=dim)))
+    step_fn = _sample_fn(dim, cfg.hidden)
+    value_fn = jax.jit(lambda p, o: _heads(p, o, dim, cfg.hidden)[2])
+    buffers = (("obs", scn.obs_shape, np.float32), ("action", (dim,), np.float32),
+               *ppo._BUFFERS[2:])
+    own = env is None
+    base = env or envs.make_vec_env(cfg.backend, cfg.num_envs, cfg.slot_seed, scenario=scn)
+    venv = VictimEnv(base, victim, cfg.eps, geometry, cfg.crash_bonus)
+    book = episodes.Book(venv.num_envs).track("return")
+    recent: list = []
+    history = []
+    t0 = time.time()
+    bar = progress_lib.bar(pcfg.num_updates * pcfg.batch_size, desc="adversary", unit="step",
+                           unit_scale=True, enabled=progress)
+    try:
+        obs = venv.reset()
+        for u in range(pcfg.num_updates):
+            buf, obs, key, finished = ppo.rollout(venv, book, obs, params, key, step_fn,
+                                                  pcfg.num_steps, buffers=buffers)
+            for rows in finished:
+                recent.extend(zip(rows["return"], rows["length"], rows["crashed"]))
+            recent = recent[-200:]
+            key, k = jax.random.split(key)
+            batch = ppo.Batch(**{name: jnp.asarray(buf[name]) for name in ppo.Batch._fields})
+            params, opt_state, stats = update(params, opt_state, batch, value_fn(params, obs), k)
+            row = {"update": u + 1, "steps": (u + 1) * pcfg.batch_size,
+                   "wall_s": round(time.time() - t0, 2),
+                   **{k_: float(x) for k_, x in stats.items()}}
+            if recent:
+                r = np.array(recent, np.float64)
+                row.update(adv_return=r[:, 0].mean(), ep_length=r[:, 1].mean(),
+                           victim_crash_rate=r[:, 2].mean())
+            history.append(row)
+            bar.update(pcfg.batch_size)
+            bar.set_postfix_str(f"victim crash {100 * row.get('victim_crash_rate', 0):.0f}% "
+                                f"len {row.get('ep_length', 0):.1f}", refresh=False)
+    finally:
+        bar.close()
+        if own:
+            venv.close()
+    if out is not None:
+        save(out, params, cfg, victim_sha256=policy_lib.policy_sha256(cfg.victim),
+             history=history,
+             train_seeds=seeds.to_json(seeds.from_seeds(np.asarray(base.seeds)))
+             if getattr(base, "seeds", None) is not None else None, dim=dim)
+    return params, history
+
+
+def _sample_fn(dim: int, hidden: int):
+    @jax.jit
+    def sample(params, obs, key):
+        mean, log_std, value = _heads(params, obs, dim, hidden)
+        a = mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+        return a, gaussian_logp(a, mean, log_std), value
+
+    return sample
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def checkpoint_paths(path) -> tuple[Path, Path]:
+    """``(PATH.msgpack, PATH.json)`` of ``PATH`` or ``PATH.msgpack`` (a dot in the name stays)."""
+    p = Path(path)
+    if p.suffix != ".msgpack":
+        p = p.with_name(p.name + ".msgpack")
+    return p, p.with_suffix(".json")
+
+
+def save(path, params, cfg: AdversaryConfig, *, victim_sha256: str | None, history,
+         train_seeds, dim: int) -> Path:
+    """The checkpoint: ``PATH.msgpack`` (flax bytes) and ``PATH.json`` (what made it)."""
+    mp, js = checkpoint_paths(path)
+    mp.parent.mkdir(parents=True, exist_ok=True)
+    tail = history[-1] if history else {}
+    meta = {"format": FORMAT, "kind": "optimal_attack", "dim": dim,
+            "config": files.portable_fields(dataclasses.asdict(cfg)),
+            "victim": files.portable_spec(cfg.victim), "victim_sha256": victim_sha256,
+            "threat": cfg.threat, "eps": cfg.eps, "train_seeds": train_seeds,
+            "trained_steps": tail.get("steps"), "wall_s": tail.get("wall_s"),
+            "final": {k: tail.get(k) for k in ("victim_crash_rate", "adv_return",
+                                               "ep_length")},
+            "curve": [{k: r.get(k) for k in ("steps", "victim_crash_rate", "adv_return",
+                                             "ep_length")} for r in history[::10]]}
+    files.atomic_write(mp, flax.serialization.to_bytes(params))
+    files.write_json(js, meta)
+    return mp
+
+
+@dataclass(frozen=True, eq=False)
+class Adversary:
+    """A trained adversary: its parameters and the JSON it was saved with."""
+
+    params: Any
+    meta: dict
+
+    @property
+    def hidden(self) -> int:
+        return int(self.meta["config"]["hidden"])
+
+    @property
+    def dim(self) -> int:
+        return int(self.meta["dim"])
+
+    def raw(self, obs):
+        """The mean action (R, D) on observations (R, V, 4): the deterministic attacker."""
+        return _heads(self.params, obs, self.dim, self.hidden)[0]
+
+
+def check(path) -> dict:
+    """The JSON of the adversary saved at ``path``; a FileNotFoundError or ValueError naming
+    what is wrong (no weights are read)."""
+    mp, js = checkpoint_paths(path)
+    if not mp.exists() or not js.exists():
+        raise FileNotFoundError(f"no adversary at {str(path)!r} (needs {mp.name} and "
+                                f"{js.name}; python -m experiments.train_adversary makes one)")
+    meta = json.loads(js.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{js} is not a jaxguard adversary (format {meta.get('format')!r}, "
+                         f"expected {FORMAT!r})")
+    return meta
+
+
+def load(path) -> Adversary:
+    """A saved adversary (never a pickle: flax bytes into the networks its JSON describes); a
+    FileNotFoundError or ValueError naming what is wrong."""
+    meta = check(path)
+    mp, _ = checkpoint_paths(path)
+    dim, hidden = int(meta["dim"]), int(meta["config"]["hidden"])
+    template = init_params(jax.random.PRNGKey(0), dim, dim, hidden)
+    params = flax.serialization.from_bytes(template, mp.read_bytes())
+    return Adversary(params, meta)
+
+
+@functools.lru_cache(maxsize=16)
+def _learned_attack(path: str, geometry):
+    adv = load(path)
+
+    def attack(model, obs, target, eps, keys):
+        return perturb(adv.raw(obs), obs, eps, geometry)
+
+    attack.adversary = adv
+    return attack
+
+
+def learned_attack(path, geometry: threats.Geometry | None = None):
+    """The adversary saved at ``path`` as an :data:`jaxguard.attacks.AttackFn`: its mean
+    action at each row's ε, in ``geometry`` (the threat model it was trained in, on the
+    study's road); the target and keys are ignored. Memoised per (path, geometry)."""
+    return _learned_attack(str(path), geometry)
