@@ -35,7 +35,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import envs, episodes, files, ppo, seeds, threats
+from jaxguard import attacks, envs, episodes, files, ppo, seeds, threats
 from jaxguard import policy as policy_lib
 from jaxguard import progress as progress_lib
 
@@ -96,6 +96,84 @@ def perturb(raw, obs, eps, geometry: threats.Geometry | None,
     return jnp.clip(threats.project(geometry, obs, x, eps), lo, hi)
 
 
+KINDS = ("optimal_attack", "pa_ad")
+"""ATLA's optimal attack (the policy's action is the perturbation) and PA-AD (the policy, the
+"director", picks a direction in the victim's policy space; PGD, the "actor", realises it)."""
+
+
+@dataclass(frozen=True)
+class Realiser:
+    """How an adversary's action becomes the observation the victim receives: ``kind`` (one
+    of :data:`KINDS`), the threat model's ``geometry`` and, for PA-AD, the actor's PGD
+    (``pgd``) and the weight ``c`` of its magnitude term. Hashable: one compiled step per
+    setting."""
+
+    kind: str = "optimal_attack"
+    geometry: threats.Geometry | None = None
+    pgd: attacks.PGDConfig = attacks.PGDConfig()
+    c: float = 1.0
+    actor: str = "ce"
+
+    def dim(self, obs_shape, num_actions: int) -> int:
+        """The adversary's action size: every entry of the observation, or one per action."""
+        return int(np.prod(obs_shape)) if self.kind == "optimal_attack" else int(num_actions)
+
+    def __call__(self, model, raw, obs, eps, keys):
+        """``x_adv (R, V, 4)`` for the adversary's actions ``raw (R, D)`` on the true ``obs``
+        at budgets ``eps (R,)``, the victim being ``model`` (:data:`jaxguard.attacks.Model`),
+        ``keys (R, 2)`` the PGD's random starts (PA-AD only)."""
+        if self.kind == "optimal_attack":
+            return perturb(raw, obs, eps, self.geometry)
+        loss = (pa_ad_loss(model, obs, raw, self.c) if self.actor == "cos"
+                else target_policy_loss(model, raw))
+        return attacks.pgd(loss, obs, eps, self.pgd.alpha(eps),
+                           steps=self.pgd.steps, bounds=self.pgd.bounds,
+                           noise=attacks.row_noise(keys, obs[0].size), geometry=self.geometry)
+
+
+def pa_ad_loss(model, x0, raw, c: float) -> attacks.LossFn:
+    """PA-AD's actor loss (Sun et al., ICLR 2022): minus ``cos(Δ, d) + c·‖Δ‖``, ``Δ`` the
+    change of the victim's policy from ``x0`` to ``x`` and ``d`` the director's direction,
+    its action ``raw (R, A)`` made a direction in the simplex's tangent space (its mean
+    removed). The policy change is measured in the simplex's natural coordinates, the centred
+    log-probabilities (``log π(x) − log π(x0)``, its mean removed), not in probabilities: a
+    trained agent's probabilities saturate, and their gradient with them (on 19 real scenes
+    at 1.5 m the probability form sent 11-26 % to FASTER when told to, this one as many as
+    the targeted CE). Success is not used."""
+    d = raw - jnp.mean(raw, axis=-1, keepdims=True)
+    d = d / jnp.maximum(jnp.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    l0 = jax.lax.stop_gradient(jax.nn.log_softmax(model(x0)[0], axis=-1))
+
+    def loss_fn(x):
+        dl = jax.nn.log_softmax(model(x)[0], axis=-1) - l0
+        dl = dl - jnp.mean(dl, axis=-1, keepdims=True)
+        n = jnp.sqrt(jnp.sum(dl * dl, axis=-1) + 1e-12)
+        return -(jnp.sum(dl * d, axis=-1) / n + c * n), jnp.zeros(x.shape[0], bool)
+
+    return loss_fn
+
+
+TARGET_SHARPNESS = 5.0
+"""PA-AD with the cross-entropy actor: the director's action ``raw`` is the target policy
+``softmax(5 · raw)``; at the Gaussian's initial spread (σ ≈ 0.6) it mostly picks one action,
+so the untrained director explores as a random schedule would."""
+
+
+def target_policy_loss(model, raw) -> attacks.LossFn:
+    """The cross-entropy actor: ``CE(q, π(x))`` with the director's target policy ``q =
+    softmax(5 · raw)`` (its direction in the simplex is ``q − π(x0)``); for a one-hot ``q``
+    the paper's targeted CE exactly. Success: the greedy action is q's most likely one."""
+    q = jax.nn.softmax(TARGET_SHARPNESS * raw, axis=-1)
+    aim = jnp.argmax(q, axis=-1)
+
+    def loss_fn(x):
+        logits = model(x)[0]
+        return (-jnp.sum(q * jax.nn.log_softmax(logits, axis=-1), axis=-1),
+                jnp.argmax(logits, axis=-1) == aim)
+
+    return loss_fn
+
+
 # --------------------------------------------------------------------------- training
 
 
@@ -110,8 +188,17 @@ class AdversaryConfig:
     """the budget ε in the threat model's units (m and m/s under perception)"""
     threat: str = "perception"
     """threat model (jaxguard.threats): which entries the adversary moves, in what units"""
+    kind: str = "optimal_attack"
+    """optimal_attack (ATLA: the policy outputs the perturbation) or pa_ad (PA-AD: the policy
+    picks a direction in the victim's action simplex, PGD realises it)"""
     crash_bonus: float = 5.0
     """reward on the step the victim crashes, on top of minus the victim's reward"""
+    pa_ad_actor: str = "ce"
+    """PA-AD's actor: ce (descend the cross-entropy of the director's target policy, its
+    direction q − π(x); measured the stronger here) or cos (the paper's cosine objective,
+    in the centred log-probabilities)"""
+    pa_ad_c: float = 1.0
+    """PA-AD with the cos actor: weight of its ‖Δ‖ term beside the cosine"""
     total_steps: int = 1_000_000
     """environment steps to train for (all slots together)"""
     num_envs: int = 32
@@ -153,12 +240,26 @@ class AdversaryConfig:
 
     def validate(self) -> AdversaryConfig:
         threats.get(self.threat)  # a ValueError naming the choices
+        if self.kind not in KINDS:
+            raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.pa_ad_actor not in ("ce", "cos"):
+            raise ValueError(f"pa_ad_actor must be ce or cos, got {self.pa_ad_actor!r}")
+        if not (math.isfinite(self.pa_ad_c) and self.pa_ad_c >= 0):
+            raise ValueError(f"pa_ad_c must be finite and >= 0, got {self.pa_ad_c}")
         if not (math.isfinite(self.eps) and self.eps > 0):
             raise ValueError(f"eps must be finite and > 0, got {self.eps}")
         if not (math.isfinite(self.crash_bonus) and self.crash_bonus >= 0):
             raise ValueError(f"crash_bonus must be finite and >= 0, got {self.crash_bonus}")
         self.ppo().validate()
         return self
+
+    def realiser(self, scenario: envs.Scenario) -> Realiser:
+        """The adversary's :class:`Realiser` on ``scenario``'s road; PA-AD's actor is the
+        sweep's PGD in the threat model (20 steps, α = 0.1, relative to ε in world units)."""
+        threat = threats.get(self.threat)
+        return Realiser(self.kind, threat.on(scenario),
+                        attacks.PGDConfig(relative_step=bool(threat.world)), float(self.pa_ad_c),
+                        self.pa_ad_actor)
 
     @property
     def slot_seed(self) -> int:
@@ -210,13 +311,16 @@ class VictimEnv:
     keeps the victim's ``crashed`` and ``speed`` and adds its ``reward``. NEXT_STEP resets pass
     through (their reward is 0)."""
 
-    def __init__(self, env: envs.VecEnv, victim, eps: float, geometry, crash_bonus: float):
+    def __init__(self, env: envs.VecEnv, victim, eps: float, realiser: Realiser,
+                 crash_bonus: float, seed: int = 0):
         self.env, self.num_envs = env, env.num_envs
         self.seeds = getattr(env, "seeds", None)
         self.crash_bonus = float(crash_bonus)
         self._eps = jnp.full((env.num_envs,), float(eps), jnp.float32)
-        self._act = _victim_step(victim.actor, geometry)
+        self._act = _victim_step(victim.actor, realiser)
         self._victim_params = victim.params["actor"]
+        self._key = jax.random.PRNGKey(seed)  # the PA-AD actor's random starts
+        self._t = 0
         self._obs = None
 
     def reset(self):
@@ -224,8 +328,10 @@ class VictimEnv:
         return self._obs
 
     def step(self, raw):
+        keys = jax.random.split(jax.random.fold_in(self._key, self._t), self.num_envs)
+        self._t += 1
         action = np.asarray(self._act(self._victim_params, jnp.asarray(self._obs),
-                                      jnp.asarray(raw), self._eps))
+                                      jnp.asarray(raw), self._eps, keys))
         obs, reward, term, trunc, info = self.env.step(action)
         crashed = np.asarray(info["crashed"], bool)
         self._obs = obs
@@ -237,10 +343,12 @@ class VictimEnv:
 
 
 @functools.lru_cache(maxsize=16)
-def _victim_step(actor, geometry):
-    def act(vparams, obs, raw, eps):
-        x = perturb(raw, obs, eps, geometry)
-        logits, _ = actor.apply({"params": vparams}, policy_lib.flatten_obs(x))
+def _victim_step(actor, realiser: Realiser):
+    def act(vparams, obs, raw, eps, keys):
+        def model(x):
+            return actor.apply({"params": vparams}, policy_lib.flatten_obs(x))
+
+        logits, _ = model(realiser(model, raw, obs, eps, keys))
         return jnp.argmax(logits, -1).astype(jnp.int32)
 
     return jax.jit(act)
@@ -257,14 +365,13 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
     cfg.validate()
     victim = policy_lib.load_policy(cfg.victim) if victim is None else victim
     pcfg = cfg.ppo()
-    threat = threats.get(cfg.threat)
     scn = victim.scenario()
-    geometry = threat.on(scn)
-    v, f = scn.obs_shape
-    dim = v * f
+    realiser = cfg.realiser(scn)
+    obs_dim = int(np.prod(scn.obs_shape))
+    dim = realiser.dim(scn.obs_shape, victim.actor.num_actions)
     key = jax.random.PRNGKey(cfg.seed)
     key, k_init = jax.random.split(key)
-    params = init_params(k_init, dim, dim, cfg.hidden)
+    params = init_params(k_init, obs_dim, dim, cfg.hidden)
     tx = ppo.make_optimizer(pcfg)
     opt_state = tx.init(params)
     update = jax.jit(ppo.make_update(pcfg, tx, loss=functools.partial(
@@ -275,7 +382,7 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
                *ppo._BUFFERS[2:])
     own = env is None
     base = env or envs.make_vec_env(cfg.backend, cfg.num_envs, cfg.slot_seed, scenario=scn)
-    venv = VictimEnv(base, victim, cfg.eps, geometry, cfg.crash_bonus)
+    venv = VictimEnv(base, victim, cfg.eps, realiser, cfg.crash_bonus, seed=cfg.seed)
     book = episodes.Book(venv.num_envs).track("return")
     recent: list = []
     history = []
@@ -301,6 +408,11 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
                 row.update(adv_return=r[:, 0].mean(), ep_length=r[:, 1].mean(),
                            victim_crash_rate=r[:, 2].mean())
             history.append(row)
+            if not progress and (u + 1) % max(1, pcfg.num_updates // 10) == 0:
+                # a line per tenth of the run where there is no bar (a log file)
+                print(f"adversary {row['steps']} steps, {row['wall_s']:.0f} s: victim crashes "
+                      f"{100 * row.get('victim_crash_rate', 0):.1f} % of the last "
+                      f"{len(recent)} training drives", flush=True)
             bar.update(pcfg.batch_size)
             bar.set_postfix_str(f"victim crash {100 * row.get('victim_crash_rate', 0):.0f}% "
                                 f"len {row.get('ep_length', 0):.1f}", refresh=False)
@@ -312,7 +424,7 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
         save(out, params, cfg, victim_sha256=policy_lib.policy_sha256(cfg.victim),
              history=history,
              train_seeds=seeds.to_json(seeds.from_seeds(np.asarray(base.seeds)))
-             if getattr(base, "seeds", None) is not None else None, dim=dim)
+             if getattr(base, "seeds", None) is not None else None, dim=dim, obs_dim=obs_dim)
     return params, history
 
 
@@ -338,12 +450,12 @@ def checkpoint_paths(path) -> tuple[Path, Path]:
 
 
 def save(path, params, cfg: AdversaryConfig, *, victim_sha256: str | None, history,
-         train_seeds, dim: int) -> Path:
+         train_seeds, dim: int, obs_dim: int) -> Path:
     """The checkpoint: ``PATH.msgpack`` (flax bytes) and ``PATH.json`` (what made it)."""
     mp, js = checkpoint_paths(path)
     mp.parent.mkdir(parents=True, exist_ok=True)
     tail = history[-1] if history else {}
-    meta = {"format": FORMAT, "kind": "optimal_attack", "dim": dim,
+    meta = {"format": FORMAT, "kind": cfg.kind, "dim": dim, "obs_dim": obs_dim,
             "config": files.portable_fields(dataclasses.asdict(cfg)),
             "victim": files.portable_spec(cfg.victim), "victim_sha256": victim_sha256,
             "threat": cfg.threat, "eps": cfg.eps, "train_seeds": train_seeds,
@@ -397,7 +509,7 @@ def load(path) -> Adversary:
     meta = check(path)
     mp, _ = checkpoint_paths(path)
     dim, hidden = int(meta["dim"]), int(meta["config"]["hidden"])
-    template = init_params(jax.random.PRNGKey(0), dim, dim, hidden)
+    template = init_params(jax.random.PRNGKey(0), int(meta.get("obs_dim", dim)), dim, hidden)
     params = flax.serialization.from_bytes(template, mp.read_bytes())
     return Adversary(params, meta)
 
@@ -405,9 +517,12 @@ def load(path) -> Adversary:
 @functools.lru_cache(maxsize=16)
 def _learned_attack(path: str, geometry):
     adv = load(path)
+    cfg = AdversaryConfig(**{k: v for k, v in adv.meta["config"].items()
+                             if k in AdversaryConfig.__dataclass_fields__})
+    realiser = dataclasses.replace(cfg.realiser(envs.PAPER_SCENARIO), geometry=geometry)
 
     def attack(model, obs, target, eps, keys):
-        return perturb(adv.raw(obs), obs, eps, geometry)
+        return realiser(model, adv.raw(obs), obs, eps, keys)
 
     attack.adversary = adv
     return attack
@@ -415,6 +530,7 @@ def _learned_attack(path: str, geometry):
 
 def learned_attack(path, geometry: threats.Geometry | None = None):
     """The adversary saved at ``path`` as an :data:`jaxguard.attacks.AttackFn`: its mean
-    action at each row's ε, in ``geometry`` (the threat model it was trained in, on the
-    study's road); the target and keys are ignored. Memoised per (path, geometry)."""
+    action at each row's ε, realised as in training (PA-AD: by PGD from the row's key), in
+    ``geometry`` (the study's threat model on its road); the target is ignored. Memoised
+    per (path, geometry)."""
     return _learned_attack(str(path), geometry)
