@@ -170,10 +170,11 @@ def main(argv=None) -> int:
     print(f"crash rate (%) on {cfg.backend}, {res['meta']['scenario']['id']}, {cfg.episodes} "
           "episodes per cell" + ("" if cfg.shield is None else
                                  f", behind the shield of radius {cfg.shield:g}"))
-    print(f"{'attack':<12} " + " ".join(f"{e:>6g}" for e in cfg.eps))
+    w = max(12, *map(len, cfg.attacks))
+    print(f"{'attack':<{w}} " + " ".join(f"{e:>6g}" for e in cfg.eps))
     for a in cfg.attacks:
         cells = [r for r in res["crash_rate"] if r["attack"] == a]
-        print(f"{a:<12} " + " ".join(f"{100 * r['rate']:5.1f}%" for r in cells))
+        print(f"{a:<{w}} " + " ".join(f"{100 * r['rate']:5.1f}%" for r in cells))
     if res["detection"]:
         print(f"AUC at eps {cfg.detect_eps:g}: " + ", ".join(
             f"{r['detector']}/{r['attack']} {r['auc']:.3f}" for r in res["detection"]

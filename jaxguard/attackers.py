@@ -7,7 +7,10 @@
 * the untargeted attacks (``mad``, ``critic``, ``physical``; :mod:`jaxguard.untargeted`): their
   own loss in the same loop, the schedule's target ignored;
 * a learned adversary, ``learned:PATH`` (:mod:`jaxguard.adversary`): its policy's perturbation
-  of the true scene, at each row's ε.
+  of the true scene, at each row's ε;
+* a strategically timed attack, ``timed:ATTACK:K`` (:mod:`jaxguard.timed`): ATTACK on at most K
+  steps of a drive, the victim's most decided ones; it reads the drive's history
+  (:func:`needs_history`).
 
 A study runs each attack's conditions in their own rollout call (its own vector env), so each
 call has one attacker and the schedules' calls are what they always were.
@@ -21,11 +24,20 @@ from jaxguard import attacks, envs, threats, untargeted
 def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
          geometry: threats.Geometry | None = None,
          scenario: envs.Scenario = envs.PAPER_SCENARIO,
-         targeted: attacks.AttackFn | None = None) -> attacks.AttackFn:
+         targeted: attacks.AttackFn | None = None, backend: str = "envpool"):
     """The attacker of attack ``name`` (one of :data:`jaxguard.attacks.NAMED` but ``none``) on
     ``policy``: ``cfg``'s PGD in ``geometry`` (None: the paper's threat model) on the schedule
-    (or ``targeted`` in its place, for the schedules only), or the untargeted attack's own."""
+    (or ``targeted`` in its place, for the schedules only), or the untargeted attack's own; a
+    timed one is a :data:`jaxguard.attacks.HistoryAttackFn` whose threshold is set on clean
+    drives of ``backend``."""
     attacks.check_attack(name, attacks.NAMED[1:])
+    if attacks.kind(name) == "timed":
+        from jaxguard import timed
+
+        inner, k = attacks.timed_parts(name)
+        return timed.timed_attack(
+            make(inner, policy, cfg=cfg, geometry=geometry, scenario=scenario,
+                 targeted=targeted), k, timed.threshold(policy, k, scenario, backend))
     if attacks.kind(name) == "learned":
         from jaxguard import adversary  # flax checkpoints: only where one is named
 
@@ -33,6 +45,11 @@ def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
     if name in attacks.UNTARGETED:
         return untargeted.make(name, policy, cfg=cfg, geometry=geometry, scenario=scenario)
     return attacks.pgd_attack(cfg, geometry=geometry) if targeted is None else targeted
+
+
+def needs_history(name: str) -> bool:
+    """Whether the attacker of ``name`` reads the drive's history (the rollouts' ``history``)."""
+    return attacks.kind(name) == "timed"
 
 
 def split_by_attacker(conditions) -> list[list]:

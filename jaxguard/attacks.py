@@ -62,7 +62,9 @@ UNTARGETED = {
     "physical": "target, on every step, the action with the smallest RSS margin of the true "
                 "scene (an attacker who reads the scene)",
     "learned": "learned:PATH, a trained adversary that chooses the perturbation from the true "
-               "scene (ATLA's optimal attack; python -m experiments.train_adversary)",
+               "scene (ATLA's optimal attack or PA-AD; python -m experiments.train_adversary)",
+    "timed": "timed:ATTACK:K, ATTACK on at most K steps of a drive, those where the victim's "
+             "preference max pi - min pi is strongest (Lin et al. 2017)",
 }
 LEARNED = "learned:"
 """The prefix of a learned adversary's attack name: ``learned:PATH`` (its checkpoint)."""
@@ -77,21 +79,49 @@ _TARGETS = np.array([even_odd for even_odd, _ in SCHEDULES.values()]
 
 def check_attack(name: str, allowed: tuple[str, ...] = ATTACKS) -> str:
     """Return ``name`` if it is one of ``allowed`` (default: the schedules; ``learned`` in
-    ``allowed`` admits every ``learned:PATH``), else raise a ValueError naming the choices."""
-    if kind(name) not in allowed or name == "learned":
-        shown = ", ".join("learned:PATH" if a == "learned" else a for a in allowed)
-        raise ValueError(f"unknown attack {name!r}: expected one of {shown}")
+    ``allowed`` admits every ``learned:PATH``, ``timed`` every well-formed
+    ``timed:ATTACK:K``), else raise a ValueError naming the choices."""
+    shown = {"learned": "learned:PATH", "timed": "timed:ATTACK:K"}
+    if kind(name) not in allowed or name in shown:
+        raise ValueError(f"unknown attack {name!r}: expected one of "
+                         f"{', '.join(shown.get(a, a) for a in allowed)}")
+    if kind(name) == "timed":
+        timed_parts(name)
     return name
 
 
 def kind(name: str) -> str:
-    """The attack's entry of :data:`NAMED`: ``learned`` for every ``learned:PATH``, else the
-    name itself."""
-    return "learned" if name.startswith(LEARNED) else name
+    """The attack's entry of :data:`NAMED`: ``learned`` for every ``learned:PATH``, ``timed``
+    for every ``timed:ATTACK:K``, else the name itself."""
+    if name.startswith(LEARNED):
+        return "learned"
+    return "timed" if name.startswith(TIMED) else name
+
+
+TIMED = "timed:"
+"""The prefix of a strategically timed attack's name: ``timed:ATTACK:K``."""
+
+
+def timed_parts(name: str) -> tuple[str, int]:
+    """``(ATTACK, K)`` of ``timed:ATTACK:K``: ATTACK a schedule or an untargeted attack (not a
+    learned or timed one), K a whole number of steps >= 1; a ValueError naming what is
+    wrong."""
+    parts = name.split(":")
+    if len(parts) != 3 or parts[0] != "timed":
+        raise ValueError(f"a timed attack is named timed:ATTACK:K (e.g. timed:speed:4), got "
+                         f"{name!r}")
+    inner, k = parts[1], parts[2]
+    check_attack(inner, tuple(a for a in NAMED[1:] if a not in ("learned", "timed")))
+    if not k.isdigit() or int(k) < 1:
+        raise ValueError(f"{name!r}: K must be a whole number of steps >= 1, got {k!r}")
+    return inner, int(k)
 
 
 def attack_id(name: str) -> int:
-    """The engine's id of attack ``name`` (its target schedule's row)."""
+    """The engine's id of attack ``name`` (its target schedule's row; a timed attack's is its
+    ATTACK's)."""
+    if kind(name) == "timed":
+        return ATTACK_IDS[timed_parts(name)[0]]
     return ATTACK_IDS[kind(name)]
 
 
@@ -349,6 +379,9 @@ class History(NamedTuple):
     """(R,) int32: the action the agent took on it."""
     has_prev: jax.Array
     """(R,) bool: the row's episode has a previous step."""
+    spent: jax.Array | None = None
+    """(R,) int32: how many earlier steps of the row's episode the attacker changed (a
+    strategically timed attacker's budget of steps, :mod:`jaxguard.timed`)."""
 
 
 # ``attack(model, obs, target, eps, keys, history) -> x_adv``: an :data:`AttackFn` that also

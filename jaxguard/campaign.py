@@ -281,7 +281,8 @@ def run_conditions(
     (e.g. :func:`jaxguard.history.history_attack`), and each row carries a
     :class:`jaxguard.attacks.History` from step to step: the observation the agent received at
     its previous step (after the attack and any ``sensor_noise``: what a consistency guard
-    sees), the action it took, and ``has_prev``, False at each episode's first step (``t`` 0).
+    sees), the action it took, ``has_prev``, False at each episode's first step (``t`` 0), and
+    ``spent``, how many of the episode's earlier steps the attacker changed.
     Off, the step is the one it always was (the same records, bit for bit).
 
     ``on_episodes(k)``, if given, is called whenever k recorded episodes have just ended (a
@@ -406,6 +407,7 @@ def run_conditions(
         # has_prev is False there anyway
         prev_obs = np.zeros((m, *scenario.obs_shape), np.float32)
         prev_action = np.zeros(m, np.int32)
+        spent = np.zeros(m, np.int32)  # the episode's attacked steps so far
     with envs.VecEnv(backend, m, slot_seeds, workers=workers, scenario=scenario) as env:
         obs = env.reset()
         step = 0
@@ -415,9 +417,10 @@ def run_conditions(
                 # t > 0 on a live step: the row's previous loop step was step t − 1 of this
                 # episode (t only moves on live steps and restarts at 0 after a reset step)
                 has_prev = (t > 0) & book.live
+                spent = np.where(t == 0, 0, spent).astype(np.int32)
                 hists = [attacks.History(jnp.asarray(prev_obs[rows]),
                                          jnp.asarray(prev_action[rows]),
-                                         jnp.asarray(has_prev[rows]))
+                                         jnp.asarray(has_prev[rows]), jnp.asarray(spent[rows]))
                          for rows, *_ in per_block]
                 outs = [step_fn(params, thr, jnp.asarray(obs[rows]), j_attack,
                                 jnp.asarray(t[rows], jnp.int32), j_eps, j_seeds, step, key, h)
@@ -432,6 +435,7 @@ def run_conditions(
             if history:
                 prev_obs = np.asarray(out["x_adv"], np.float32)
                 prev_action = action.astype(np.int32)
+                spent = spent + ((np.asarray(out["delta"]) > 0) & book.live)
             if keep_actions:
                 book.write("action_seq", action)
             for name in getattr(decision, "extras", ()):

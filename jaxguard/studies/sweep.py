@@ -164,10 +164,11 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         """``common`` with the attacker of ``conds`` (one attacker's conditions): the
         schedules' (the paper's PGD or the one handed in), or an untargeted attack's own."""
         a = conds[-1].attack
-        if attacks.is_targeted(a):
+        if a == "none" or attacks.is_targeted(a):
             return common
         return {**common, "attack": attackers.make(a, policy, cfg=cfg.pgd, geometry=geometry,
-                                                   scenario=scn)}
+                                                   scenario=scn, backend=cfg.backend),
+                **({"history": True} if attackers.needs_history(a) else {})}
     if resumed:
         pipeline.log(f"resuming {out}: finished stages are read from {cache.folder}")
 
