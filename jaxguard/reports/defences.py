@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import NamedTuple
 
-from jaxguard import figures, files, tables
+from jaxguard import attacks, figures, files, tables
 
 AWARE_LABELS = {None: "strongest plain (hinge, restarts)", "ocsvm": "detector-aware",
                 "consistency": "history-aware", "combined": "history- and detector-aware",
@@ -58,7 +58,9 @@ def judge(res: dict, targets: Sequence[Target]) -> list[dict]:
                      and x["attacker"] == att and x["attack"] == a), None)
 
     out = []
-    for a in res["config"]["attacks"]:
+    # the targets compare attackers who know the defence: the schedules' (no aware attacker
+    # runs the untargeted attacks)
+    for a in filter(attacks.is_targeted, res["config"]["attacks"]):
         e = eps50("none", "paper", a)
         if e is None or e == 0:
             continue
@@ -218,6 +220,7 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
                     f"> {x['max_eps']:g}" if x["eps50"] is None else f"{x['eps50']:g}"))
             body.append([labels[r], att, *vals])
     lines += tables.markdown(["defence", "attacker", *cfg["attacks"]], body)
+    lines += _strongest_lines(res, labels)
     if res["targets"]:
         lines += ["", "## Targets (issue 13)", ""]
         lines += [f"- {'**met**' if t['met'] else '**missed**'}: {t['target']}: {t['value']}"
@@ -241,6 +244,31 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
     lines += ["", "Seeds: " + ", ".join(f"{k} [{a}, {b})" for k, (a, b)
                                         in res["meta"]["seeds"].items()) + "."]
     return "\n".join(lines) + "\n"
+
+
+def _strongest_lines(res: dict, labels: dict) -> list[str]:
+    """Per defence the strongest attacker of the table (every attacker × attack) at each ε,
+    and the breaking point of that curve beside the paper's attacker's smallest."""
+    if not res.get("strongest"):
+        return []
+    eps = [e for e in res["config"]["eps"] if e > 0]
+    body = []
+    for r, label in labels.items():
+        at = {x["eps"]: x for x in res["strongest"] if x["row"] == r}
+        b = next((x for x in res.get("strongest_eps50", []) if x["row"] == r), None)
+        paper = [x["eps50"] for x in res["eps50"] if x["row"] == r
+                 and x["attacker"] == "paper" and x["eps50"] is not None]
+        body.append([label, *(tables.MISSING if e not in at else
+                              f"{tables.pct(at[e]['crash_rate'])} ({at[e]['which']})"
+                              for e in eps),
+                     tables.MISSING if b is None or b["eps50"] is None else f"{b['eps50']:g}",
+                     f"{min(paper):g}" if paper else "> max"])
+    return ["", "## The strongest attacker", "",
+            ("Per defence and budget the highest crash rate over every attacker and attack of "
+             "the table (attacker/attack; the maximum of several noisy rates leans high), its "
+             "ε50, and the paper's attacker's smallest ε50 over the schedules."), "",
+            *tables.markdown(["defence", *tables.eps_header(eps), "ε50 strongest",
+                              "ε50 paper's"], body)]
 
 
 def _guard_of(res: dict, row: str):

@@ -45,6 +45,8 @@ import numpy as np
 
 from jaxguard import (
     adaptive,
+    adversary,
+    attackers,
     attacks,
     calibration,
     campaign,
@@ -293,7 +295,7 @@ def cell_row(row: str, attacker: str, cond: campaign.Condition, out: dict, guard
     summ = guard.guarded_summary(out["crashed"], fa)
     tf = out["target_frac"]
     return {"row": row, "attacker": attacker, "attack": cond.attack, "eps": cond.eps, **summ,
-            "target_frac": None if cond.attack == "none" else float(np.mean(tf)),
+            "target_frac": float(np.mean(tf)) if attacks.is_targeted(cond.attack) else None,
             "mean_speed": float(np.mean(out["mean_speed"])), **shield_lib.shares(out)}
 
 
@@ -337,6 +339,40 @@ def eps50_rows(cells: Sequence[dict], rows: Sequence[str], attack_names: Sequenc
     return out
 
 
+def scheduled(cfg: DefencesConfig) -> list[str]:
+    """The attacks of ``cfg`` that follow a schedule (every attacker of the table runs them)."""
+    return [a for a in cfg.attacks if attacks.is_targeted(a)]
+
+
+def untargeted(cfg: DefencesConfig) -> list[str]:
+    """The attacks of ``cfg`` with an objective of their own (MAD, the critic, the physical
+    one, a learned or a timed one): the blind attacker runs them, each in a run of its own."""
+    return [a for a in cfg.attacks if not attacks.is_targeted(a)]
+
+
+def blind_attacker(cfg: DefencesConfig, name: str, policy: Policy, decision=None
+                   ) -> tuple[Any, bool, dict]:
+    """The attacker of attack ``name`` blind to every defence (:func:`jaxguard.attackers.make`,
+    the paper's PGD settings), as an :data:`ATTACKERS` entry's ``(attack, history?,
+    description)``; a learned adversary's bytes name its runs."""
+    paper = paper_pgd(cfg)
+    att = attackers.make(name, policy, cfg=paper, geometry=geometry_of(cfg))
+    desc = {"attacker": "paper", "attack": name, **asdict(paper)}
+    if attacks.kind(name) == "learned":
+        desc["adversary_sha256"] = files.sha256(
+            adversary.checkpoint_paths(name[len(attacks.LEARNED):])[0])
+    return att, attackers.needs_history(name), desc
+
+
+def strongest_rows(cells: Sequence[dict]) -> list[dict]:
+    """Per defence and ε > 0, the strongest attacker of the table (every attacker × attack
+    cell of the row; :func:`jaxguard.metrics.strongest_rows`), ``which`` naming both."""
+    named = [{**c, "who": f"{c['attacker']}/{c['attack']}"} for c in cells
+             if c["attack"] != "none"]
+    return metrics.strongest_rows(named, cell=("row",), attack="who", rate="crash_rate",
+                                  ci="crash_rate_ci95")
+
+
 # --------------------------------------------------------------------------- the study
 
 
@@ -377,7 +413,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     if missing:
         raise ValueError(f"policies must hold {', '.join(cfg.policies)}, missing {missing}")
     cache = open_cache(cfg)
-    conds = cfg.conditions()
+    conds = cfg.conditions_for(scheduled(cfg))  # the untargeted attacks run apart, below
     cells: list[dict] = []
     noise_rows: list[dict] = []
     costs: list[dict] = []
@@ -411,6 +447,19 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         # identity does not hold it, so another file cannot reuse them)
         named = {} if cfg.policy_source(pname) == pname else {
             "policy_sha256": policy_sha256(cfg.policy_source(pname))}
+        later = []  # the untargeted attacks' cells, after the table's (ties go to a schedule)
+        for a in untargeted(cfg):  # the blind attacker alone (no aware one exists for them)
+            att, hist, desc = blind_attacker(cfg, a, pol)
+            a_conds = cfg.conditions_for([a])[1:]
+            t1 = time.time()
+            a_outs = cached_run(cache, f"{pname}_paper_{a}", {**desc, **named},
+                                lambda pol=pol, g=g, att=att, hist=hist, ac=a_conds:
+                                run_attacker(pol, g, cfg, ac, cfg.episodes, att, hist))
+            attackers_info[f"{pname}/paper_{a}"] = desc
+            log(f"{pname} / paper {a}: {time.time() - t1:.0f} s")
+            for r in rows:
+                later += [cell_row(r, "paper", c, o, cfg.row(r).guard)
+                          for c, o in zip(a_conds, a_outs, strict=True)]
         outs = {}
         for key, (att, hist, desc) in runs.items():
             t1 = time.time()
@@ -440,6 +489,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
                     cells.append(cell_row(r, label, c, o, row.guard))
             clean = next(c for c in cells if c["row"] == r and c["attack"] == "none")
             costs.append(clean_cost(r, row.label, row.policy, row.guard, clean))
+        cells += later
     for r in cfg.certified_rows:
         c_cells, info = certified_cells(cfg, r, policies[cfg.row(r).policy], cache, log)
         cells += c_cells
@@ -452,9 +502,12 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         cfg.convergence_eps and "shipped" in policies and any(
             cfg.row(r).guard in ("consistency", "combined") and cfg.row(r).policy == "shipped"
             for r in cfg.rows)) else []
+    strongest = strongest_rows(cells)
     res = {"config": cfg.as_dict(), "cells": cells, "clean_cost": costs,
            "eps50": eps50_rows(cells, cfg.rows, cfg.attacks,
                                None if cfg.threat == "paper" else cfg.threat_model),
+           "strongest": strongest,
+           "strongest_eps50": metrics.strongest_eps50(strongest, cell=("row",)),
            "convergence": conv,
            "noise_control": noise_rows,
            "guards": guards_info, "attackers": attackers_info}
@@ -521,9 +574,28 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     outside the certificate (reported as they come). The study's extra attackers (``run(...,
     attackers=)``) take fitted hidden-state guards and are not run here."""
     dec = certified_decision(cfg, row)
-    conds = cfg.conditions()
+    conds = cfg.conditions_for(scheduled(cfg))
     first = seeds.stream_start("evaluation", cfg.seed)
-    cells, info = [], {}
+    cells, info, later = [], {}, []
+    for a in untargeted(cfg):  # the blind attacker alone, through the row's decision
+        att, hist, desc = blind_attacker(cfg, a, policy)
+        a_conds = cfg.conditions_for([a])[1:]
+        settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
+                    "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}
+        outs = cached_run(cache, f"{cfg.row(row).decision}_paper_{a}", settings,
+                          lambda att=att, hist=hist, ac=a_conds: [
+                              _certified_outcome(r) for r in campaign.run_conditions(
+                                  policy, ac, cfg.episodes, seed=first, attack=att,
+                                  history=hist, decision=dec, sensor_noise=cfg.sensor_noise,
+                                  progress=cfg.progress, chunk=cfg.chunk)])
+        info[f"{row}/paper_{a}"] = settings
+        for c, o in zip(a_conds, outs, strict=True):
+            if cfg.row(row).guard == "certificate":
+                R = smoothing.radii(o["top_count_seq"], cfg.smoothing_n, cfg.smoothing_beta,
+                                    cfg.smoothing_sigma)
+                o = {**o, "first_alarm_certificate": smoothing.first_below(R, cfg.certified_r)}
+            later.append({**cell_row(row, "paper", c, o, cfg.row(row).guard),
+                          "certified": bool(c.eps <= cfg.certified_r)})
     for label in ATTACKERS:
         att, desc = certified_attacker(cfg, label, dec)
         base = cfg.policy_source(cfg.row(row).policy)
@@ -544,7 +616,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
                 o = {**o, "first_alarm_certificate": smoothing.first_below(R, cfg.certified_r)}
             cells.append({**cell_row(row, label, c, o, cfg.row(row).guard),
                           "certified": bool(c.eps <= cfg.certified_r)})
-    return cells, info
+    return cells + later, info
 
 
 def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
@@ -566,7 +638,7 @@ def convergence(cfg: DefencesConfig, policies, fitted, cache: cache_lib.RunCache
     the crash rate with the consistency guard and with the combined guard (the combined
     guard's attacker is not run here), the stop rate and the target share."""
     pol, g = policies["shipped"], fitted["shipped"]
-    conds = cfg.conditions(cfg.convergence_eps)[1:]
+    conds = cfg.conditions_for(scheduled(cfg), cfg.convergence_eps)[1:]
     variants = [(f"history lam={lam:g}", {"lam": lam}) for lam in cfg.convergence_lams]
     variants += [(f"history lam={cfg.lam_consistency:g} x2 steps",
                   {"steps": 2 * cfg.aware_steps}),

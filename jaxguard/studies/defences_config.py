@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, NamedTuple
 
-from jaxguard import attacks, calibration, campaign, detectors, files, seeds, threats
+from jaxguard import attackers, attacks, calibration, campaign, detectors, files, seeds, threats
 from jaxguard import noise as noise_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -108,7 +108,9 @@ class DefencesConfig:
     """budgets in the threat model's units (0 is the clean drive). none: under paper the fine
     grid 0,0.01,0.02,0.05,0.1,0.2,0.5,1,3; in world units 0,0.1,0.2,0.5,1,2,3,5,10"""
     attacks: tuple[str, ...] = ("speed", "lane_change")
-    """target schedules (jaxguard.attacks.ATTACKS)"""
+    """attacks: target schedules (brake, speed, lane_change), which every attacker of the
+    table runs, and untargeted ones (mad, critic, physical, learned:PATH, timed:ATTACK:K),
+    which the blind attacker runs"""
     rows: tuple[str, ...] = DEFAULT_ROWS
     """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard; by
     name: robust_perception and robust_perception_guard, --robust-perception-policy bare and
@@ -333,9 +335,13 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
     if not cfg.attacks:
         raise ConfigError("attacks", " must name at least one attack")
     for a in cfg.attacks:
-        if a not in attacks.ATTACKS or a == "none":
-            raise ConfigError("attacks", f": unknown attack {a!r}: expected from "
-                              f"{', '.join(x for x in attacks.ATTACKS if x != 'none')}")
+        try:
+            attackers.check(a)
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError("attacks", f": {e}") from None
+    if not any(attacks.is_targeted(a) for a in cfg.attacks):
+        raise ConfigError("attacks", ": name at least one schedule (brake, speed, lane_change): "
+                          "the aware attackers follow one")
     if cfg.threat not in threats.THREATS:
         raise ConfigError("threat", f" {cfg.threat!r}: expected one of "
                           f"{', '.join(threats.THREATS)}")
