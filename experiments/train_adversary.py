@@ -35,7 +35,8 @@ def build_parser() -> argparse.ArgumentParser:
             "stream)."),
         formatter_class=cli.HelpFormatter)
     cli.add_dataclass_args(p, adversary.AdversaryConfig, backend=list(envs.BACKENDS),
-                           threat=list(threats.THREATS))
+                           threat=list(threats.THREATS), kind=list(adversary.KINDS),
+                           pa_ad_actor=["ce", "cos"])
     p.add_argument("--out", type=Path, required=True,
                    help="the checkpoint to write: OUT.msgpack and OUT.json")
     p.add_argument("--scan", nargs="*", default=[], metavar="FIELD=V1,V2",
@@ -72,9 +73,11 @@ def crash_rate(path: Path, cfg: adversary.AdversaryConfig, victim, episodes: int
     """The victim's crash rate under the adversary at ``path`` on the selection drives."""
     scn = victim.scenario()
     attack = adversary.learned_attack(str(path), threats.get(cfg.threat).on(scn))
+    dec = cfg.decision(scn)
     (rec,) = campaign.run_conditions(
         victim, [campaign.Condition(f"learned:{path}", cfg.eps)], episodes,
-        backend=cfg.backend, seed=seeds.ADVERSARY_SELECT, attack=attack, scenario=scn)
+        backend=cfg.backend, seed=seeds.ADVERSARY_SELECT, attack=attack, scenario=scn,
+        **({} if dec is None else {"decision": dec}))
     return float(np.mean(rec["crashed"]))
 
 

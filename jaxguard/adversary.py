@@ -184,6 +184,9 @@ class AdversaryConfig:
 
     victim: str = "shipped"
     """the victim: shipped, robust, or a policy checkpoint (PATH.msgpack)"""
+    shield: float | None = None
+    """the victim drives behind the action shield of this radius (jaxguard.shield, in the
+    threat model's units) and the adversary learns against the shielded agent; None: none"""
     eps: float = 1.0
     """the budget ε in the threat model's units (m and m/s under perception)"""
     threat: str = "perception"
@@ -242,6 +245,8 @@ class AdversaryConfig:
         threats.get(self.threat)  # a ValueError naming the choices
         if self.kind not in KINDS:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
+        if self.shield is not None and not (math.isfinite(self.shield) and self.shield >= 0):
+            raise ValueError(f"shield must be a radius >= 0 (or None), got {self.shield}")
         if self.pa_ad_actor not in ("ce", "cos"):
             raise ValueError(f"pa_ad_actor must be ce or cos, got {self.pa_ad_actor!r}")
         if not (math.isfinite(self.pa_ad_c) and self.pa_ad_c >= 0):
@@ -260,6 +265,15 @@ class AdversaryConfig:
         return Realiser(self.kind, threat.on(scenario),
                         attacks.PGDConfig(relative_step=bool(threat.world)), float(self.pa_ad_c),
                         self.pa_ad_actor)
+
+    def decision(self, scenario: envs.Scenario):
+        """How the victim acts on what it receives: None (greedily) or the shield of radius
+        :attr:`shield` on ``scenario``'s road (the rollout engine's ``decision``)."""
+        if self.shield is None:
+            return None
+        from jaxguard import shield as shield_lib
+
+        return shield_lib.make(self.threat, self.shield, scenario)
 
     @property
     def slot_seed(self) -> int:
@@ -312,12 +326,12 @@ class VictimEnv:
     through (their reward is 0)."""
 
     def __init__(self, env: envs.VecEnv, victim, eps: float, realiser: Realiser,
-                 crash_bonus: float, seed: int = 0):
+                 crash_bonus: float, seed: int = 0, decision=None):
         self.env, self.num_envs = env, env.num_envs
         self.seeds = getattr(env, "seeds", None)
         self.crash_bonus = float(crash_bonus)
         self._eps = jnp.full((env.num_envs,), float(eps), jnp.float32)
-        self._act = _victim_step(victim.actor, realiser)
+        self._act = _victim_step(victim.actor, realiser, decision)
         self._victim_params = victim.params["actor"]
         self._key = jax.random.PRNGKey(seed)  # the PA-AD actor's random starts
         self._t = 0
@@ -343,13 +357,15 @@ class VictimEnv:
 
 
 @functools.lru_cache(maxsize=16)
-def _victim_step(actor, realiser: Realiser):
+def _victim_step(actor, realiser: Realiser, decision=None):
     def act(vparams, obs, raw, eps, keys):
         def model(x):
             return actor.apply({"params": vparams}, policy_lib.flatten_obs(x))
 
-        logits, _ = model(realiser(model, raw, obs, eps, keys))
-        return jnp.argmax(logits, -1).astype(jnp.int32)
+        x = realiser(model, raw, obs, eps, keys)
+        if decision is not None:  # fold_in 3, as the rollout engine keys a decision
+            return decision(model, x, jax.vmap(lambda k: jax.random.fold_in(k, 3))(keys))[0]
+        return jnp.argmax(model(x)[0], -1).astype(jnp.int32)
 
     return jax.jit(act)
 
@@ -382,7 +398,8 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
                *ppo._BUFFERS[2:])
     own = env is None
     base = env or envs.make_vec_env(cfg.backend, cfg.num_envs, cfg.slot_seed, scenario=scn)
-    venv = VictimEnv(base, victim, cfg.eps, realiser, cfg.crash_bonus, seed=cfg.seed)
+    venv = VictimEnv(base, victim, cfg.eps, realiser, cfg.crash_bonus, seed=cfg.seed,
+                     decision=cfg.decision(scn))
     book = episodes.Book(venv.num_envs).track("return")
     recent: list = []
     history = []
@@ -490,8 +507,10 @@ class Adversary:
 
 
 def check(path) -> dict:
-    """The JSON of the adversary saved at ``path``; a FileNotFoundError or ValueError naming
-    what is wrong (no weights are read)."""
+    """The JSON of the adversary saved at ``path`` (of the first of a ``{eps}`` set); a
+    FileNotFoundError or ValueError naming what is wrong (no weights are read)."""
+    if EPS_FIELD in str(path):
+        return check(next(iter(expand(str(path)).values())))
     mp, js = checkpoint_paths(path)
     if not mp.exists() or not js.exists():
         raise FileNotFoundError(f"no adversary at {str(path)!r} (needs {mp.name} and "
@@ -528,9 +547,61 @@ def _learned_attack(path: str, geometry):
     return attack
 
 
+EPS_FIELD = "{eps}"
+"""In a learned attack's path, the budget an adversary was trained at: ``learned:DIR/adv_e{eps}
+.msgpack`` names one adversary per ε (:func:`learned_attack`)."""
+
+
 def learned_attack(path, geometry: threats.Geometry | None = None):
     """The adversary saved at ``path`` as an :data:`jaxguard.attacks.AttackFn`: its mean
     action at each row's ε, realised as in training (PA-AD: by PGD from the row's key), in
-    ``geometry`` (the study's threat model on its road); the target is ignored. Memoised
-    per (path, geometry)."""
+    ``geometry`` (the study's threat model on its road); the target is ignored. A path with
+    ``{eps}`` (:data:`EPS_FIELD`) names a set, one adversary per budget it was trained at:
+    each row is attacked by the one trained nearest its ε (in log ε). Memoised per (path,
+    geometry)."""
+    if EPS_FIELD in str(path):
+        return _learned_set(str(path), geometry)
     return _learned_attack(str(path), geometry)
+
+
+def expand(pattern: str) -> dict[float, Path]:
+    """``{ε: checkpoint}`` of the adversaries a ``{eps}`` path names (ε read from each one's
+    JSON); a FileNotFoundError where none exists."""
+    head, _, tail = str(pattern).partition(EPS_FIELD)
+    found = {}
+    for mp in sorted(Path(head).parent.glob(Path(head).name + "*" + tail)):
+        if mp.name.endswith(".msgpack") and "-scan" not in mp.name:
+            found[float(check(mp)["eps"])] = mp
+    if not found:
+        raise FileNotFoundError(f"no adversary matches {pattern!r} ({EPS_FIELD} stands for the "
+                                "budget; python -m experiments.train_adversary makes them)")
+    return found
+
+
+@functools.lru_cache(maxsize=16)
+def _learned_set(pattern: str, geometry):
+    members = expand(pattern)
+    budgets = jnp.log(jnp.asarray(sorted(members), jnp.float32))
+    parts = [_learned_attack(str(members[e]), geometry) for e in sorted(members)]
+
+    def attack(model, obs, target, eps, keys):
+        pick = jnp.argmin(jnp.abs(jnp.log(jnp.maximum(eps, 1e-12))[:, None] - budgets[None]),
+                          axis=1)
+        xs = jnp.stack([p(model, obs, target, eps, keys) for p in parts])
+        return xs[pick, jnp.arange(obs.shape[0])]
+
+    attack.members = {e: str(p) for e, p in members.items()}
+    return attack
+
+
+def digest(path) -> str:
+    """The sha256 of the adversary's weights (of every member of a ``{eps}`` set, in order
+    of ε): what names a study's cached runs of it."""
+    import hashlib
+
+    paths = list(expand(str(path)).values()) if EPS_FIELD in str(path) else [
+        checkpoint_paths(path)[0]]
+    h = hashlib.sha256()
+    for p in paths:
+        h.update(p.read_bytes())
+    return h.hexdigest()

@@ -165,10 +165,13 @@ def markdown(res: dict[str, Any], attackers: Sequence[str], budgets: Sequence[in
                    "is the open loop's `adaptive` at the λ shown (hinge loss, first success kept, "
                    f"{m['steps']} steps, {m['restarts']} restarts, restart 0 from the clean "
                    "observation)."), ""]
+        first = {}  # each guard's clean run (every run of it drives the same clean drives)
+        for r in res["closed_loop"]:
+            if r["attack"] == "none" and r["attacker"] == "plain":
+                first.setdefault(r["detector"], r)
         lines += tables.markdown(["guard", "clean drives stopped %", "ρ"], [
             [r["detector"], tables.pct_ci(r["clean_stop_rate"], r["clean_stop_ci95"]),
-             f"{r['rho']:.4g}"]
-            for r in res["closed_loop"] if r["attack"] == "none" and r["attacker"] == "plain"])
+             f"{r['rho']:.4g}"] for r in first.values()])
 
         def fmt(v, spec):
             return tables.MISSING if v is None else format(v, spec)
@@ -181,5 +184,15 @@ def markdown(res: dict[str, Any], attackers: Sequence[str], budgets: Sequence[in
               tables.pct_ci(r["crash_rate"], r["crash_rate_ci95"]), tables.pct(r["stop_rate"]),
               fmt(r["mean_steps_to_alarm"], ".1f"), fmt(r["target_frac"], ".2f")]
              for r in res["closed_loop"] if r["attack"] != "none"]), ""]
+    if res.get("strongest"):
+        lines += ["## The strongest attacker of the closed loop", "",
+                  ("Per guard and budget the highest crash rate with the guard over every "
+                   "attacker and attack of the closed loop (attacker/attack; the maximum of "
+                   "several noisy rates leans high), and the ε50 of that curve:"), ""]
+        eps50 = {b["detector"]: b for b in res.get("strongest_eps50", [])}
+        lines += tables.markdown(["guard", "ε", "crash (guard) %", "which", "ε50 strongest"], [
+            [r["detector"], f"{r['eps']:g}", tables.pct_ci(r["crash_rate"], r["ci95"]),
+             r["which"], tables.MISSING if eps50.get(r["detector"], {}).get("eps50") is None
+             else f"{eps50[r['detector']]['eps50']:g}"] for r in res["strongest"]]) + [""]
     return "\n".join(lines)
 

@@ -359,8 +359,7 @@ def blind_attacker(cfg: DefencesConfig, name: str, policy: Policy, decision=None
     att = attackers.make(name, policy, cfg=paper, geometry=geometry_of(cfg))
     desc = {"attacker": "paper", "attack": name, **asdict(paper)}
     if attacks.kind(name) == "learned":
-        desc["adversary_sha256"] = files.sha256(
-            adversary.checkpoint_paths(name[len(attacks.LEARNED):])[0])
+        desc["adversary_sha256"] = adversary.digest(name[len(attacks.LEARNED):])
     return att, attackers.needs_history(name), desc
 
 

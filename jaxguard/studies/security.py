@@ -41,6 +41,7 @@ import numpy as np
 
 from jaxguard import (
     adaptive,
+    attackers,
     attacks,
     campaign,
     executors,
@@ -161,9 +162,10 @@ def episode_guard(g: Guard, calib_scores: np.ndarray, alpha: float) -> Guard:
 
 
 def closed_loop_conditions(cfg: SecurityConfig) -> list[campaign.Condition]:
-    """The clean run, then every attack × ε of ``cfg.closed_loop_eps``."""
-    return pipeline.CLEAN + [campaign.Condition(a, float(e)) for a in cfg.attacks
-                    for e in cfg.closed_loop_eps]
+    """The clean run, then every schedule × ε of ``cfg.closed_loop_eps`` (the untargeted
+    attacks run apart, :func:`untargeted_calls`)."""
+    return pipeline.CLEAN + [campaign.Condition(a, float(e)) for a in cfg.scheduled
+                             for e in cfg.closed_loop_eps]
 
 
 def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig,
@@ -186,6 +188,26 @@ def closed_loop_calls(name: str, g: Guard, lam: float, cfg: SecurityConfig,
         for label, (attack, lam_used) in attackers.items()]
 
 
+def untargeted_calls(g: Guard, cfg: SecurityConfig, policy: Policy
+                     ) -> list[tuple[str, executors.Call]]:
+    """The guarded agent's runs under each untargeted attack of ``cfg`` (MAD, the critic, the
+    physical one, a learned or a timed one; :func:`jaxguard.attackers.make` with the paper's
+    PGD settings), blind to the guard, over the closed loop's episodes and budgets: ``[(attack,
+    call)]``."""
+    first = pipeline.seed_streams(cfg.seed)["evaluation"].first
+    threat = threats.get(cfg.threat)
+    monitors = {"guard": (g.score_fn, np.array([g.rho], np.float32))}
+    out = []
+    for a in (a for a in cfg.attacks if not attacks.is_targeted(a)):
+        att = attackers.make(a, policy, cfg=attacks.PGDConfig(relative_step=bool(threat.world)),
+                             geometry=geometry_of(cfg, policy), scenario=policy.scenario())
+        conds = pipeline.CLEAN + [campaign.Condition(a, float(e)) for e in cfg.closed_loop_eps]
+        out.append((a, executors.Call(conds, cfg.closed_loop_episodes, {
+            "seed": first, "attack": att, "monitors": monitors, **cfg.engine,
+            **({"history": True} if attackers.needs_history(a) else {})})))
+    return out
+
+
 def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
                      conds: Sequence[campaign.Condition], recs: Sequence[dict]) -> list[dict]:
     """Per condition of one closed-loop run, the crash rate without and with the guard (an
@@ -199,7 +221,8 @@ def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
              **guard.guarded_summary(r["crashed"], r["first_alarm"][:, 0, 0]),
              "clean_stop_rate": clean_stop["stop_rate"],
              "clean_stop_ci95": clean_stop["stop_rate_ci95"],
-             "target_frac": None if c.attack == "none" else float(np.mean(r["target_frac"]))}
+             "target_frac": float(np.mean(r["target_frac"])) if attacks.is_targeted(c.attack)
+             else None}
             for c, r in zip(conds, recs)]
 
 
@@ -337,7 +360,10 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
     profiles = adaptive.target_profiles(policy, clean.z_train, clean.obs_train)
     # the attacked states: one random step of each clean episode of the evaluation stream
     held = clean_states(eval_rec, 0, cfg.seed)
-    rows = attack_states(policy, held.obs_test, held.t_test, cfg.attacks, cfg.rows, cfg.seed)
+    # the open loop's success needs a target: the schedules' states only (the untargeted
+    # attacks join the closed loop)
+    rows = attack_states(policy, held.obs_test, held.t_test, cfg.scheduled, cfg.rows,
+                         cfg.seed)
     keys = attack_keys(cfg.seed, len(rows.attack))
     # feature matching aims each row at the nearest clean state whose action is its target
     z_ref = jnp.asarray(adaptive.nearest_profile(np.asarray(policy.hidden(rows.obs)),
@@ -381,6 +407,11 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
                          name, g, lam, cfg, geometry_of(cfg, policy))]
 
         names = [f"closed_loop_{name}_{label}" for name, _, label, *_ in runs]
+        for name in cfg.closed_loop_guards:  # each untargeted attack, blind to the guard
+            g = episode_guard(guards[name], calib[name], cfg.closed_loop_alpha)
+            for a, call in untargeted_calls(g, cfg, policy):
+                runs.append((name, g, "plain", None, call))
+                names.append(f"closed_loop_{name}_plain_{a}")
 
         def done(stage: str, line: dict) -> None:
             if log:
@@ -393,7 +424,12 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
         carried += more
         for n, (name, g, label, lam_used, call) in zip(names, runs):
             closed += closed_loop_rows(name, g, label, lam_used, call.conditions, recs[n])
+    strongest = metrics.strongest_rows(
+        [{**r, "who": f"{r['attacker']}/{r['attack']}"} for r in closed if r["attack"] != "none"],
+        cell=("detector",), attack="who", rate="crash_rate", ci="crash_rate_ci95")
     res = {"closed_loop": closed, "convergence": conv, "bare_policy_long": bare,
+           "strongest": strongest,
+           "strongest_eps50": metrics.strongest_eps50(strongest, cell=("detector",)),
            "meta": {"policy": files.portable_spec(cfg.policy), "detectors": list(cfg.detectors), "fpr": cfg.fpr,
                     "lams": list(cfg.lams), "steps": cfg.steps, "restarts": cfg.restarts,
                     "step_size": cfg.step_size, "relative_step": cfg.relative_step,

@@ -197,7 +197,7 @@ def detector_curves(policy: Policy, name: str, g: Guard, rows: AttackRows, z_ref
                 if label == "adaptive":
                     lam_wins += wins
             curves.extend(curve_rows(name, label, eps, reached, score, g.rho, rows,
-                                     cfg.attacks, extra))
+                                     cfg.scheduled, extra))
     return curves, lam_wins
 
 

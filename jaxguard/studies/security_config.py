@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
-from jaxguard import attacks, calibration, detectors, envs, files, threats
+from jaxguard import attackers, attacks, calibration, detectors, envs, files, threats
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -211,6 +211,12 @@ class SecurityConfig:
         return {"block": self.block, "chunk": self.chunk}
 
     @property
+    def scheduled(self) -> tuple[str, ...]:
+        """The attacks that follow a schedule: the open loop's (its success is the target
+        reached unseen); the others run in the closed loop only."""
+        return tuple(a for a in self.attacks if attacks.is_targeted(a))
+
+    @property
     def closed_loop_guards(self) -> tuple[str, ...]:
         """The guards of the closed-loop run ('all' = every detector attacked)."""
         return self.detectors if self.closed_loop_detectors == ("all",) else \
@@ -263,9 +269,12 @@ def validate(cfg: SecurityConfig) -> SecurityConfig:
         if a == "none":
             raise ConfigError("attacks", ": 'none' has no target")
         try:
-            attacks.check_attack(a)
-        except ValueError as e:
+            attackers.check(a)
+        except (ValueError, FileNotFoundError) as e:
             raise ConfigError("attacks", f": {e}") from None
+    if not any(attacks.is_targeted(a) for a in cfg.attacks):
+        raise ConfigError("attacks", ": name at least one schedule (brake, speed, lane_change): "
+                          "the open-loop attack states need a target")
     if not (math.isfinite(cfg.step_size) and cfg.step_size > 0):
         raise ConfigError("step_size", f" must be finite and > 0, got {cfg.step_size}")
     if any(not math.isfinite(lam) or lam < 0 for lam in nonempty("lams")):

@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# The learned adversaries of the strongest-enemy issue (jaxguard/adversary.py): PA-AD (a
+# director over the victim's action simplex, the PGD loop its actor) under the perception
+# threat model, 1M env-steps each on envpool, per victim and per budget of a small grid; the
+# victims: the shipped policy, the robust policy (SA-PPO), the robust policy in metres
+# (experiments/results/robust_perception/policy_s0) and the shipped policy behind the shield
+# of radius 1.09 m. ATLA's optimal attack against the shipped policy beside them. Every
+# checkpoint records its victim's sha256 and training seeds (the adversary_train stream) and
+# was kept on 200 drives of the adversary_select stream: no study's evaluation drives.
+# Usage: bash experiments/train_adversaries.sh [OUT_DIR]   (default experiments/results/adversaries)
+set -euo pipefail
+D=${1:-experiments/results/adversaries}
+RP=experiments/results/robust_perception/policy_s0.msgpack
+adv() { python -m experiments.train_adversary --no-progress --threat perception \
+        --total-steps 1000000 "$@"; }
+for e in 0.5 1 2; do
+    adv --kind pa_ad --victim shipped --eps "$e" --out "$D/paad_shipped_e$e"
+done
+for e in 1 2; do
+    adv --kind pa_ad --victim robust --eps "$e" --out "$D/paad_robust_e$e"
+    adv --kind pa_ad --victim "$RP" --eps "$e" --out "$D/paad_robust_perception_e$e"
+done
+for e in 1.09 2; do
+    adv --kind pa_ad --victim shipped --shield 1.09 --eps "$e" --out "$D/paad_shield1.09_e$e"
+done
+for e in 1 2; do
+    adv --kind optimal_attack --victim shipped --eps "$e" --out "$D/atla_shipped_e$e"
+done
