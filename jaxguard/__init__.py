@@ -27,14 +27,15 @@ __version__ = "0.1.0"
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats", "attacks", "episodes",
            "adaptive", "guard", "rollouts", "campaign", "consistency", "history", "executors",
-           "ppo", "sappo", "smoothing", "wrappers", "shield", "shield_attacks", "tables", "figures",
-           "reports", "studies")
-__all__ = ["MODULES", "Policy", "adaptive", "attacks", "calibration", "campaign", "cli",
+           "ppo", "sappo", "smoothing", "wrappers", "shield", "shield_attacks", "untargeted",
+           "timed", "adversary", "attackers", "tables", "figures", "reports", "studies")
+__all__ = ["MODULES", "Policy", "adaptive", "adversary", "attackers", "attacks", "calibration",
+           "campaign", "cli",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
            "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
            "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield", "shield_attacks",
            "smoothing", "studies", "tables",
-           "threats", "torch_agent", "wrappers"]
+           "threats", "timed", "torch_agent", "untargeted", "wrappers"]
 
 
 def load_policy(path=None):

@@ -110,7 +110,7 @@ class Realiser:
 
     kind: str = "optimal_attack"
     geometry: threats.Geometry | None = None
-    pgd: attacks.PGDConfig = attacks.PGDConfig()
+    pgd: attacks.PGDConfig = attacks.PAPER_PGD
     c: float = 1.0
     actor: str = "ce"
 

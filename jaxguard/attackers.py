@@ -21,7 +21,7 @@ from __future__ import annotations
 from jaxguard import attacks, envs, threats, untargeted
 
 
-def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PAPER_PGD,
          geometry: threats.Geometry | None = None,
          scenario: envs.Scenario = envs.PAPER_SCENARIO,
          targeted: attacks.AttackFn | None = None, backend: str = "envpool"):

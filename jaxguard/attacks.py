@@ -158,6 +158,10 @@ class PGDConfig:
         return step_sizes(eps, self.step_size, self.relative_step)
 
 
+PAPER_PGD = PGDConfig()
+"""The paper's attacker's settings (a default other modules' signatures can name)."""
+
+
 def step_sizes(eps: jax.Array, step_size, relative: bool) -> jax.Array:
     """PGD's step per row (R,): ``step_size · ε`` (Foolbox ``rel_stepsize``) or the absolute
     ``step_size`` (``abs_stepsize``, the paper's reading)."""

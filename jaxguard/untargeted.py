@@ -93,7 +93,7 @@ def _run(loss_fn, cfg: attacks.PGDConfig, geometry, obs, eps, keys):
 
 
 @functools.lru_cache(maxsize=64)
-def mad_attack(cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def mad_attack(cfg: attacks.PGDConfig = attacks.PAPER_PGD,
                geometry: threats.Geometry | None = None) -> attacks.AttackFn:
     """MAD as an :data:`~jaxguard.attacks.AttackFn` (module docstring); memoised per setting,
     so the engine's compiled step is reused."""
@@ -108,7 +108,7 @@ def mad_attack(cfg: attacks.PGDConfig = attacks.PGDConfig(),
 
 
 @functools.lru_cache(maxsize=64)
-def critic_attack(policy, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def critic_attack(policy, cfg: attacks.PGDConfig = attacks.PAPER_PGD,
                   geometry: threats.Geometry | None = None) -> attacks.AttackFn:
     """The critic attack on ``policy`` (a :class:`jaxguard.policy.Policy`): its value
     minimised where it has a critic, else, where its logits are Q-values, targeted PGD
@@ -133,7 +133,7 @@ def critic_attack(policy, cfg: attacks.PGDConfig = attacks.PGDConfig(),
 
 @functools.lru_cache(maxsize=64)
 def physical_attack(scenario: envs.Scenario = envs.PAPER_SCENARIO,
-                    cfg: attacks.PGDConfig = attacks.PGDConfig(),
+                    cfg: attacks.PGDConfig = attacks.PAPER_PGD,
                     geometry: threats.Geometry | None = None) -> attacks.AttackFn:
     """The physical attack on ``scenario``'s road (module docstring): targeted PGD towards the
     action with the smallest margin of the sensor's scene."""
@@ -146,7 +146,7 @@ def physical_attack(scenario: envs.Scenario = envs.PAPER_SCENARIO,
     return attack
 
 
-def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PGDConfig(),
+def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PAPER_PGD,
          geometry: threats.Geometry | None = None,
          scenario: envs.Scenario = envs.PAPER_SCENARIO) -> attacks.AttackFn:
     """The untargeted attack ``name`` (one of :data:`NAMES`) on ``policy``, in ``geometry``."""

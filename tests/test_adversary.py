@@ -4,7 +4,6 @@ where the victim crashes when pushed to FASTER, and its checkpoint round-trips a
 ``learned:PATH`` in the rollouts and the command line."""
 
 import json
-import sys
 
 import jax
 import jax.numpy as jnp
@@ -112,7 +111,7 @@ def test_ppo_trains_the_adversary_to_push_the_victim_where_it_crashes(victim, sc
 @pytest.fixture(scope="module")
 def saved(tmp_path_factory, victim):
     out = tmp_path_factory.mktemp("adv") / "shipped_e0.5"
-    params, hist = adversary.train(
+    params, _ = adversary.train(
         adversary.AdversaryConfig(eps=0.5, total_steps=1024, num_envs=8, num_steps=64,
                                   minibatches=2), out, victim=victim, progress=False)
     return out, params
@@ -216,7 +215,7 @@ def test_pa_ad_cross_entropy_actor_is_the_targeted_pgd_for_a_one_hot_director(vi
     n = len(scenes)
     obs, eps = jnp.asarray(scenes), jnp.full((n,), 1.5, jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(0), n)
-    model = lambda x: victim._actor(x)  # noqa: E731
+    model = lambda x: victim._actor(x)
     raw = jnp.tile(jax.nn.one_hot(envs.FASTER, 5) * 20.0, (n, 1))
     got = real(model, raw, obs, eps, keys)
     want = attacks.pgd_attack(real.pgd, geometry=geo)(

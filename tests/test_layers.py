@@ -25,7 +25,8 @@ LAYERS = {
         "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats"),
     1: ("attacks", "episodes", "shield"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo", "history", "smoothing", "wrappers", "shield_attacks"),
+        "sappo", "history", "smoothing", "wrappers", "shield_attacks", "untargeted", "timed",
+        "adversary", "attackers"),
     3: ("tables", "figures", "reports"),
     4: ("studies",),
 }

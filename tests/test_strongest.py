@@ -3,14 +3,13 @@ studies that report it: the sweep runs every named attack with its own attacker 
 schedules' numbers unchanged beside them), the defences study and the security study's closed
 loop add theirs; a learned set of adversaries picks, per row, the one trained nearest its ε."""
 
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxguard import adversary, attackers, attacks, campaign, envs, files, metrics, shield
+from jaxguard import adversary, attackers, envs, files, metrics, shield
 from jaxguard import policy as policy_lib
 from jaxguard.studies import defences, pipeline, security, sweep
 from jaxguard.studies.defences import DefencesConfig
@@ -53,14 +52,14 @@ def test_the_sweep_runs_each_attack_with_its_own_attacker_and_reports_the_strong
     of a sweep of speed alone; each untargeted group ran its own attacker (its drives differ),
     and the strongest rows are the per-ε maximum of the crash table."""
     policy = policy_lib.load_policy()
-    base = dict(episodes=16, clean_episodes=8, eps=(0.0, 1.0, 3.0), slots=8, detectors=(),
-                guard_detectors=(), threat="perception")
+    base = {"episodes": 16, "clean_episodes": 8, "eps": (0.0, 1.0, 3.0), "slots": 8,
+            "detectors": (), "guard_detectors": (), "threat": "perception"}
     many = ("speed", "mad", "physical", "timed:speed:3")
     res = sweep.run(SweepConfig(attacks=many, **base), policy, tmp_path / "many",
                     progress=False)
     sweep.run(SweepConfig(attacks=("speed",), **base), policy, tmp_path / "one",
               progress=False)
-    load = lambda d, g: files.load_records(tmp_path / d / "cache" / f"{g}.npz")[0]  # noqa
+    load = lambda d, g: files.load_records(tmp_path / d / "cache" / f"{g}.npz")[0]
     for a, b in zip(load("many", "group_speed"), load("one", "group_speed")):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
@@ -148,7 +147,7 @@ def test_a_learned_set_attacks_each_row_with_the_adversary_of_the_nearest_budget
     obs = jnp.asarray(rng.uniform(-0.2, 0.2, (4, 5, 4)), jnp.float32)
     eps = jnp.array([0.3, 0.9, 1.1, 5.0], jnp.float32)  # nearest in log ε: 0.5 0.5 2 2
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
-    model = lambda x: victim._actor(x)  # noqa: E731
+    model = lambda x: victim._actor(x)
     got = np.asarray(both(model, obs, None, eps, keys))
     want_lo = np.asarray(lo(model, obs, None, eps, keys))
     want_hi = np.asarray(hi(model, obs, None, eps, keys))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxguard import attackers, attacks, campaign, envs, seeds, timed
+from jaxguard import attackers, attacks, campaign, seeds, timed
 from jaxguard import policy as policy_lib
 
 

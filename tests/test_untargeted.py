@@ -10,7 +10,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxguard import attacks, envs, policy as policy_lib, shield, threats, untargeted
+from jaxguard import attacks, envs, shield, threats, untargeted
+from jaxguard import policy as policy_lib
 
 LONG = attacks.PGDConfig(steps=300, step_size=0.05, relative_step=True)  # converges on a smooth loss
 
@@ -132,7 +133,7 @@ def test_critic_attack_on_a_q_network_targets_the_lowest_q_action():
     rng = np.random.default_rng(4)
     obs = jnp.asarray(rng.uniform(-0.3, 0.3, (6, 5, 4)), jnp.float32)
     eps, keys = jnp.full((6,), 0.5, jnp.float32), _keys(6)
-    model = lambda x: pol._actor(x)  # noqa: E731
+    model = lambda x: pol._actor(x)
     got = untargeted.critic_attack(pol)(model, obs, None, eps, keys)
     aim = jnp.argmin(pol.logits(obs), -1).astype(jnp.int32)
     want = attacks.pgd_attack()(model, obs, aim, eps, keys)
@@ -145,7 +146,7 @@ def test_critic_attack_on_the_shipped_policy_lowers_its_value():
     scn_obs = np.zeros((16, 5, 4), np.float32)
     scn_obs[:, :, :] = rng.uniform(-0.2, 0.2, (16, 5, 4))
     obs = jnp.asarray(scn_obs)
-    model = lambda x: pol._actor(x)  # noqa: E731
+    model = lambda x: pol._actor(x)
     x = untargeted.critic_attack(pol)(model, obs, None, jnp.full((16,), 0.5, jnp.float32),
                                       _keys(16))
     assert float(jnp.mean(pol.value(x))) < float(jnp.mean(pol.value(obs))) - 0.1
@@ -176,7 +177,7 @@ def test_physical_attack_aims_at_the_smallest_margin_of_the_scene():
     assert m[1, aim[1]] == m[1].min() and aim[1] == envs.LANE_RIGHT
     assert np.all(m[2] == m[2, 0]) and aim[2] == envs.FASTER  # empty road: the tie
     pol = policy_lib.load_policy("shipped")
-    model = lambda x: pol._actor(x)  # noqa: E731
+    model = lambda x: pol._actor(x)
     o, eps, keys = jnp.asarray(obs), jnp.full((3,), 0.3, jnp.float32), _keys(3)
     got = untargeted.physical_attack()(model, o, None, eps, keys)
     want = attacks.pgd_attack()(model, o, jnp.asarray(aim), eps, keys)
