@@ -3,15 +3,17 @@
 # director over the victim's action simplex, the PGD loop its actor) under the perception
 # threat model, 1M env-steps each on envpool, per victim and per budget of a small grid; the
 # victims: the shipped policy, the robust policy (SA-PPO), the robust policy in metres
-# (experiments/results/robust_perception/policy_s0) and the shipped policy behind the shield
+# (experiments/results/robust_perception/policy_s2, the defences study's) and the shipped policy behind the shield
 # of radius 1.09 m. ATLA's optimal attack against the shipped policy beside them. Every
 # checkpoint records its victim's sha256 and training seeds (the adversary_train stream) and
 # was kept on 200 drives of the adversary_select stream: no study's evaluation drives.
 # Usage: bash experiments/train_adversaries.sh [OUT_DIR]   (default experiments/results/adversaries)
 set -euo pipefail
 D=${1:-experiments/results/adversaries}
-RP=experiments/results/robust_perception/policy_s0.msgpack
-adv() { python -m experiments.train_adversary --no-progress --threat perception \
+RP=experiments/results/robust_perception/policy_s2.msgpack
+# a checkpoint already there is kept (the script resumes where it stopped)
+adv() { local out="${*: -1}"; [ -f "$out.msgpack" ] && return 0
+        python -m experiments.train_adversary --no-progress --threat perception \
         --total-steps 1000000 "$@"; }
 for e in 0.5 1 2; do
     adv --kind pa_ad --victim shipped --eps "$e" --out "$D/paad_shipped_e$e"

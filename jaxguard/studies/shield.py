@@ -49,6 +49,7 @@ from jaxguard import (
     shield_attacks,
     threats,
 )
+from jaxguard import attackers as attackers_lib
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -81,7 +82,8 @@ class ShieldConfig:
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """attack schedules (jaxguard.attacks: brake, speed, lane_change)"""
     attackers: tuple[str, ...] = DEFAULT_ATTACKERS
-    """attackers (pgd, aware, conservatism, random, adaptive)"""
+    """attackers (pgd, aware, conservatism, random, adaptive, or learned:PATH: a trained
+    adversary, python -m experiments.train_adversary)"""
     steps: int = 20
     """PGD steps of every attacker"""
     lam: float = 1.0
@@ -165,10 +167,15 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     if bad or not cfg.attacks:
         raise ConfigError("attacks", f": {list(bad) or 'none'}: expected from "
                           f"{', '.join(a for a in attacks.ATTACKS if a != 'none')}")
-    bad = [a for a in cfg.attackers if a not in ATTACKERS]
+    bad = [a for a in cfg.attackers if a not in ATTACKERS and not is_learned(a)]
     if bad or not cfg.attackers:
         raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
-                          f"{', '.join(ATTACKERS)}")
+                          f"{', '.join(ATTACKERS)} or learned:PATH")
+    for a in filter(is_learned, cfg.attackers):
+        try:
+            attackers_lib.check(a)
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError("attackers", f": {e}") from None
     for name in ("steps", "draws", "episodes", "restarts"):
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
@@ -190,8 +197,18 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     return cfg
 
 
+def is_learned(name: str) -> bool:
+    """Whether attacker ``name`` is a learned adversary, ``learned:PATH``: it needs no schedule
+    (like the conservatism attacker it drives once per budget and counts for every attack)."""
+    return attacks.kind(name) == "learned"
+
+
 def attacker(name: str, cfg: ShieldConfig, sh: shield.Shield, geometry) -> attacks.AttackFn:
-    """The attack function of attacker ``name`` against shield ``sh`` (module docstring)."""
+    """The attack function of attacker ``name`` against shield ``sh`` (module docstring); a
+    learned adversary sees the true scene and perturbs it, blind to the shield unless it was
+    trained against it (``python -m experiments.train_adversary --shield R``)."""
+    if is_learned(name):
+        return attackers_lib.make(name, None, geometry=geometry)
     pgd = cfg.pgd()
     if name == "pgd":
         return attacks.pgd_attack(pgd, geometry=geometry)
@@ -314,7 +331,8 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
         if r == 0:
             continue  # no threat set to defend: the rule's own price, not attacked
         for name in cfg.attackers:
-            cs = cons_conds if name == "conservatism" else conds
+            alone = name == "conservatism" or is_learned(name)  # no schedule: once a budget
+            cs = cons_conds if alone else conds
             recs = stage(f"{name}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
                          f"condition(s) x {cfg.episodes} drives",
                          lambda name=name, sh=sh, cs=cs: campaign.run_conditions(
@@ -322,9 +340,9 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
                              attack=attacker(name, cfg, sh, geometry), **common))
             for c, a in zip(cs, recs):
                 attacked.append({"attacker": name,
-                                 "attack": "conservatism" if name == "conservatism"
-                                 else c.attack, "eps": c.eps, "r": r, **summary(a),
-                                 "target_frac": (None if name == "conservatism" else
+                                 "attack": name if alone else c.attack, "eps": c.eps, "r": r,
+                                 **summary(a),
+                                 "target_frac": (None if alone else
                                                  float(np.nanmean(a["target_frac"]))),
                                  "mean_delta": float(np.mean(a["mean_delta"]))})
     res = {
@@ -350,10 +368,13 @@ def strongest(res: dict) -> list[dict]:
     (the conservatism attacker counts for every attack) and which attacker it was."""
     rows = [a for a in res["attacked"] if a["r"] is not None]
     out = []
+    def any_attack(a):  # an attacker without a schedule counts for every attack
+        return a["attack"] == "conservatism" or is_learned(a["attack"])
+
     for (att, eps, r) in sorted({(a["attack"], a["eps"], a["r"]) for a in rows
-                                 if a["attack"] != "conservatism"}):
+                                 if not any_attack(a)}):
         cell = [a for a in rows if a["eps"] == eps and a["r"] == r
-                and a["attack"] in (att, "conservatism")]
+                and (a["attack"] == att or any_attack(a))]
         worst = max(cell, key=lambda a: a["crash"]["rate"])
         out.append({"attack": "strongest", "schedule": att, "eps": eps, "r": r,
                     "crash_rate": worst["crash"]["rate"], "ci95": worst["crash"]["ci95"],
