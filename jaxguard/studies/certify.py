@@ -298,8 +298,19 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
     }
     if conservative is not None:
         res["conservative"] = conservative
+    res["strongest"] = strongest(attacked)
     report.write_outputs(res, out)
     return res
+
+
+def strongest(attacked) -> list[dict]:
+    """Per certified radius and ε the strongest attacker of the table against the certified
+    guard (the highest crash rate with the guard over attacker × attack;
+    :func:`jaxguard.metrics.strongest_rows`), ``which`` naming both."""
+    rows = [{"who": f"{a['attacker']}/{a['attack']}", "eps": a["eps"], "r": a["guarded"]["r"],
+             "rate": a["guarded"]["crash"]["rate"], "ci95": a["guarded"]["crash"]["ci95"],
+             "episodes": a["episodes"]} for a in attacked if a.get("guarded")]
+    return metrics.strongest_rows(rows, cell=("r",), attack="who")
 
 
 def _steps_share(rec: dict, name: str) -> float:
