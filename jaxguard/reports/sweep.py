@@ -11,7 +11,7 @@ import json
 from collections.abc import Sequence
 from pathlib import Path
 
-from jaxguard import envs, figures, files, seeds, tables
+from jaxguard import attacks, envs, figures, files, seeds, tables
 
 PARITY_COLUMNS = ("attack", "eps", "episodes", "rate", "ci95_lo", "ci95_hi", "other_episodes",
                   "other_rate", "other_ci95_lo", "other_ci95_hi", "diff", "diff_ci95_lo",
@@ -128,7 +128,7 @@ def markdown(res: dict, cfg, compare: dict | None = None) -> str:
          "is the clean run."), "",
         *tables.crash_table(res["crash_rate"], attacks_, eps), "",
         *_noise_lines(res),
-        "![crash rate](crash_rate.png)", ""]
+        "![crash rate](crash_rate.png)", "", *_timed_lines(res)]
     if res.get("renders"):
         lines += [f"## What the attack does (ε = {res['renders'][0]['eps']:g}, rendered)", "",
                   ("The first episode of slot 0 of the evaluation stream on highway-env, driven "
@@ -259,6 +259,33 @@ def _breaking_section(res: dict, cfg) -> list[str]:
         lines += [("Each guard at ε50 and 2·ε50: crash rate % without → with the guard, and its "
                    "stop rate on held-out clean drives:"), "",
                   *tables.breaking_guard_table(bp), ""]
+    return lines
+
+
+def _timed_lines(res: dict) -> list[str]:
+    """The strategically timed attacks' crash rate against their budget of steps K, per
+    attack and ε, beside the attack on every step (K = all)."""
+    timed = {}
+    for r in res["crash_rate"]:
+        if attacks.kind(r["attack"]) == "timed" and r["same_as"] is None:
+            inner, k = attacks.timed_parts(r["attack"])
+            timed.setdefault(inner, {}).setdefault(r["eps"], {})[k] = r
+    if not timed:
+        return []
+    lines = ["## Strategically timed attacks: crash rate against K", "",
+             ("`timed:ATTACK:K` attacks at most K steps of a 40-step drive, where the victim's "
+              "preference max π − min π is strongest (Lin et al. 2017; docs/attacks.md); "
+              "crash rate % [95 %], the last column the attack on every step."), ""]
+    for inner, by_eps in timed.items():
+        ks = sorted({k for cell in by_eps.values() for k in cell})
+        full = {r["eps"]: r for r in res["crash_rate"] if r["attack"] == inner}
+        body = [[f"{e:g}", *(tables.MISSING if k not in cell else
+                             tables.pct_ci(cell[k]["rate"], cell[k]["ci95"]) for k in ks),
+                 tables.MISSING if e not in full else
+                 tables.pct_ci(full[e]["rate"], full[e]["ci95"])]
+                for e, cell in sorted(by_eps.items())]
+        lines += [f"**{inner}**", "",
+                  *tables.markdown(["ε", *(f"K = {k}" for k in ks), "every step"], body), ""]
     return lines
 
 

@@ -38,6 +38,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from jaxguard import attackers as attackers_lib
 from jaxguard import (
     attacks,
     campaign,
@@ -49,7 +50,6 @@ from jaxguard import (
     shield_attacks,
     threats,
 )
-from jaxguard import attackers as attackers_lib
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
