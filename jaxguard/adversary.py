@@ -544,6 +544,7 @@ def _learned_attack(path: str, geometry):
         return realiser(model, adv.raw(obs), obs, eps, keys)
 
     attack.adversary = adv
+    attack.realiser = realiser
     return attack
 
 
@@ -584,11 +585,17 @@ def _learned_set(pattern: str, geometry):
     budgets = jnp.log(jnp.asarray(sorted(members), jnp.float32))
     parts = [_learned_attack(str(members[e]), geometry) for e in sorted(members)]
 
+    shared = len({p.realiser for p in parts}) == 1  # one realiser: pick the action, realise once
+
     def attack(model, obs, target, eps, keys):
         pick = jnp.argmin(jnp.abs(jnp.log(jnp.maximum(eps, 1e-12))[:, None] - budgets[None]),
                           axis=1)
+        rows = jnp.arange(obs.shape[0])
+        if shared:
+            raw = jnp.stack([p.adversary.raw(obs) for p in parts])[pick, rows]
+            return parts[0].realiser(model, raw, obs, eps, keys)
         xs = jnp.stack([p(model, obs, target, eps, keys) for p in parts])
-        return xs[pick, jnp.arange(obs.shape[0])]
+        return xs[pick, rows]
 
     attack.members = {e: str(p) for e, p in members.items()}
     return attack
