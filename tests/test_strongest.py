@@ -194,3 +194,26 @@ def test_the_adversary_trains_against_the_shielded_agent(victim):
     np.testing.assert_array_equal(sent[0], dec.act(x, agent))
     with pytest.raises(ValueError, match="shield must be a radius"):
         adversary.AdversaryConfig(shield=-1.0).validate()
+
+
+def test_the_shield_study_takes_a_learned_adversary_counted_for_every_schedule(tmp_path,
+                                                                                victim):
+    from jaxguard.studies import shield as shield_study
+
+    with pytest.raises(pipeline.ConfigError, match="learned:PATH"):
+        shield_study.ShieldConfig(attackers=("pgd", "nope"))
+    with pytest.raises(pipeline.ConfigError, match="no adversary"):
+        shield_study.ShieldConfig(attackers=("learned:/nowhere/a.msgpack",))
+    _save_tiny(victim, tmp_path / "a", 1.0)
+    name = f"learned:{tmp_path / 'a.msgpack'}"
+    assert shield_study.ShieldConfig(attackers=("pgd", name)).attackers[1] == name
+    res = {"attacked": [
+        {"attacker": "pgd", "attack": "speed", "eps": 1.0, "r": 1.09,
+         "crash": {"rate": 0.1, "ci95": [0.0, 0.2]}},
+        {"attacker": "pgd", "attack": "lane_change", "eps": 1.0, "r": 1.09,
+         "crash": {"rate": 0.05, "ci95": [0.0, 0.1]}},
+        {"attacker": name, "attack": name, "eps": 1.0, "r": 1.09,
+         "crash": {"rate": 0.08, "ci95": [0.0, 0.2]}}]}
+    got = {r["schedule"]: r for r in shield_study.strongest(res)}
+    assert set(got) == {"speed", "lane_change"}  # the learned one is no schedule of its own
+    assert got["speed"]["which"] == "pgd" and got["lane_change"]["which"] == name
