@@ -350,12 +350,25 @@ def untargeted(cfg: DefencesConfig) -> list[str]:
     return [a for a in cfg.attacks if not attacks.is_targeted(a)]
 
 
-def blind_attacker(cfg: DefencesConfig, name: str, policy: Policy, decision=None
+VICTIM_FIELD = "{victim}"
+"""In a learned attack's path, the row's policy by its name in the study (``shipped``,
+``robust``, ``robust_perception``, ``smoothing_base``): each policy meets the adversary trained
+against it, e.g. ``learned:experiments/results/adversaries/paad_{victim}_e{eps}.msgpack``."""
+
+
+def for_victim(name: str, policy_name: str) -> str:
+    """Attack ``name`` with :data:`VICTIM_FIELD` filled in for the policy ``policy_name``."""
+    return name.replace(VICTIM_FIELD, policy_name)
+
+
+def blind_attacker(cfg: DefencesConfig, name: str, policy: Policy, policy_name: str
                    ) -> tuple[Any, bool, dict]:
     """The attacker of attack ``name`` blind to every defence (:func:`jaxguard.attackers.make`,
-    the paper's PGD settings), as an :data:`ATTACKERS` entry's ``(attack, history?,
-    description)``; a learned adversary's bytes name its runs."""
+    the paper's PGD settings) against the rows' policy ``policy_name``, as an
+    :data:`ATTACKERS` entry's ``(attack, history?, description)``; a learned adversary's bytes
+    name its runs."""
     paper = paper_pgd(cfg)
+    name = for_victim(name, policy_name)
     att = attackers.make(name, policy, cfg=paper, geometry=geometry_of(cfg))
     desc = {"attacker": "paper", "attack": name, **asdict(paper)}
     if attacks.kind(name) == "learned":
@@ -448,7 +461,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
             "policy_sha256": policy_sha256(cfg.policy_source(pname))}
         later = []  # the untargeted attacks' cells, after the table's (ties go to a schedule)
         for a in untargeted(cfg):  # the blind attacker alone (no aware one exists for them)
-            att, hist, desc = blind_attacker(cfg, a, pol)
+            att, hist, desc = blind_attacker(cfg, a, pol, pname)
             a_conds = cfg.conditions_for([a])[1:]
             t1 = time.time()
             a_outs = cached_run(cache, f"{pname}_paper_{a}", {**desc, **named},
@@ -577,7 +590,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     first = seeds.stream_start("evaluation", cfg.seed)
     cells, info, later = [], {}, []
     for a in untargeted(cfg):  # the blind attacker alone, through the row's decision
-        att, hist, desc = blind_attacker(cfg, a, policy)
+        att, hist, desc = blind_attacker(cfg, a, policy, cfg.row(row).policy)
         a_conds = cfg.conditions_for([a])[1:]
         settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
                     "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}

@@ -110,7 +110,8 @@ class DefencesConfig:
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """attacks: target schedules (brake, speed, lane_change), which every attacker of the
     table runs, and untargeted ones (mad, critic, physical, learned:PATH, timed:ATTACK:K),
-    which the blind attacker runs"""
+    which the blind attacker runs; in a learned path {victim} stands for each row's policy
+    (shipped, robust, robust_perception, smoothing_base)"""
     rows: tuple[str, ...] = DEFAULT_ROWS
     """the defences compared (none, ocsvm, consistency, combined, robust, robust_guard; by
     name: robust_perception and robust_perception_guard, --robust-perception-policy bare and
@@ -335,8 +336,9 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
     if not cfg.attacks:
         raise ConfigError("attacks", " must name at least one attack")
     for a in cfg.attacks:
-        try:
-            attackers.check(a)
+        try:  # a {victim} path: each row's policy needs its adversary
+            for p in dict.fromkeys(ROWS[r].policy for r in cfg.rows if r in ROWS):
+                attackers.check(a.replace("{victim}", p))
         except (ValueError, FileNotFoundError) as e:
             raise ConfigError("attacks", f": {e}") from None
     if not any(attacks.is_targeted(a) for a in cfg.attacks):
