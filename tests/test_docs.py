@@ -406,6 +406,14 @@ HEADLINE = [
     ("from 2 it drives at 22 m/s", SHIELD_1000[0],
      lambda d: (_shield_clean(d, 2.0)["r"], _shield_clean(d, 2.0)["mean_speed"]),
      "from {:g} it drives at {:.0f} m/s"),
+    ("agent at 1.09 m (the speed schedule's), SA-PPO at 1.41 m (schedules: 1.53)",
+     (R + "sweep_strongest_perception/results.json", R + "sweep_strongest_robust/results.json"),
+     lambda ds: (ds[0]["strongest_breaking_point"]["eps50_interp"],
+                 ds[1]["strongest_breaking_point"]["eps50_interp"],
+                 min(b["eps50_interp"] for b in ds[1]["breaking_point"]
+                     if b["attack"] in ("brake", "speed", "lane_change")
+                     and b.get("eps50_interp") is not None)),
+     "agent at {:.2f} m (the speed schedule's), SA-PPO at {:.2f} m (schedules: {:.2f})"),
     ("(paper grid, 100 drives a cell) the difference's 95 % interval holds 0 in 17 of 19 cells",
      R + "sweep_highway_env_paper/results.json",
      lambda d: (d["meta"]["episodes"], sum(r["holds_zero"] for r in d["parity"]),
