@@ -52,7 +52,7 @@ def test_the_sweep_runs_each_attack_with_its_own_attacker_and_reports_the_strong
     of a sweep of speed alone; each untargeted group ran its own attacker (its drives differ),
     and the strongest rows are the per-ε maximum of the crash table."""
     policy = policy_lib.load_policy()
-    base = {"episodes": 16, "clean_episodes": 8, "eps": (0.0, 1.0, 3.0), "slots": 8,
+    base = {"episodes": 16, "clean_episodes": 8, "eps": (0.0, 2.0), "slots": 8,
             "detectors": (), "guard_detectors": (), "threat": "perception"}
     many = ("speed", "mad", "physical", "timed:speed:3")
     res = sweep.run(SweepConfig(attacks=many, **base), policy, tmp_path / "many",

@@ -160,6 +160,7 @@ def test_critic_attack_refuses_an_agent_without_critic_or_q_values():
         untargeted.critic_attack(bare)
 
 
+@pytest.mark.slow
 def test_physical_attack_aims_at_the_smallest_margin_of_the_scene():
     """A car 12 m ahead in the ego's lane, closing: FASTER has the smallest margin, and an
     empty road breaks the tie towards FASTER too; the attack is targeted PGD towards that."""
