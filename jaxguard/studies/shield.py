@@ -368,13 +368,16 @@ def strongest(res: dict) -> list[dict]:
     (the conservatism attacker counts for every attack) and which attacker it was."""
     rows = [a for a in res["attacked"] if a["r"] is not None]
     out = []
+
     def any_attack(a):  # an attacker without a schedule counts for every attack
         return a["attack"] == "conservatism" or is_learned(a["attack"])
 
-    for (att, eps, r) in sorted({(a["attack"], a["eps"], a["r"]) for a in rows
-                                 if not any_attack(a)}):
+    cells = {(a["attack"], a["eps"], a["r"]) for a in rows if not any_attack(a)}
+    if not cells:  # only attackers without a schedule ran: one cell per (ε, r_s), "any"
+        cells = {("any", a["eps"], a["r"]) for a in rows}
+    for (att, eps, r) in sorted(cells):
         cell = [a for a in rows if a["eps"] == eps and a["r"] == r
-                and (a["attack"] == att or any_attack(a))]
+                and (a["attack"] == att or any_attack(a) or att == "any")]
         worst = max(cell, key=lambda a: a["crash"]["rate"])
         out.append({"attack": "strongest", "schedule": att, "eps": eps, "r": r,
                     "crash_rate": worst["crash"]["rate"], "ci95": worst["crash"]["ci95"],
