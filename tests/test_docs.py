@@ -436,7 +436,52 @@ SCENARIO_AGENTS = tuple(R + "scenario_agents/" + f for f in (
     "evaluate_roundabout-v0_ext.json", "sweep_roundabout-v0_ext_quick/results.json"))
 PARITY_POLICIES = ("slower", "idle", "random", "agent")
 
+LEARNED_SHIPPED = "learned:experiments/results/adversaries/paad_shipped_e{eps}.msgpack"
+STRONGEST = tuple(R + f"sweep_strongest_{n}/results.json"
+                  for n in ("perception", "robust", "robust_perception"))
+
+
+def _bp_interp(d, attack):
+    """ε50 on the curve of ``attack`` (``strongest``: the strongest attacker's)."""
+    if attack == "strongest":
+        return d["strongest_breaking_point"]["eps50_interp"]
+    return next(b for b in d["breaking_point"] if b["attack"] == attack)["eps50_interp"]
+
+
+def _cell(d, attack, eps):
+    return next(r for r in d["crash_rate"] if r["attack"] == attack and r["eps"] == eps)
+
+
 CITED = [
+    ("docs/strongest.md", "**1.09 m, ratio 1.00**", STRONGEST[0],
+     lambda d: (_bp_interp(d, "strongest"), _bp_interp(d, "strongest") / _bp_interp(d, "speed")),
+     "**{:.2f} m, ratio {:.2f}**"),
+    ("docs/strongest.md", "it breaks SA-PPO at 1.41 m, **0.92× the speed schedule's ε50**",
+     STRONGEST[1],
+     lambda d: (_bp_interp(d, "strongest"), _bp_interp(d, "strongest") / _bp_interp(d, "speed")),
+     "it breaks SA-PPO at {:.2f} m, **{:.2f}× the speed schedule's ε50**"),
+    ("docs/strongest.md", "from 1.40× (1.53 against 1.09 m, the schedules) to\n**1.29×**",
+     STRONGEST[:2],
+     lambda ds: (_bp_interp(ds[1], "speed") / _bp_interp(ds[0], "speed"),
+                 _bp_interp(ds[1], "speed"), _bp_interp(ds[0], "speed"),
+                 _bp_interp(ds[1], "strongest") / _bp_interp(ds[0], "strongest")),
+     "from {:.2f}× ({:.2f} against {:.2f} m, the schedules) to **{:.2f}×**"),
+    ("docs/strongest.md", "the\nstrongest attacker's ε50 is the schedule's, **ratio 0.99**", STRONGEST[2],
+     lambda d: _bp_interp(d, "strongest") / _bp_interp(d, "speed"),
+     "the strongest attacker's ε50 is the schedule's, **ratio {:.2f}**"),
+    ("docs/strongest.md", "(10.5 [8.7, 12.6] against 11.4 at 0.5 m, 42.9 [39.9, 46.0] against 43.0 at 1 m)",
+     STRONGEST[0],
+     lambda d: tuple(x for e in (0.5, 1.0) for x in (
+         100 * _cell(d, LEARNED_SHIPPED, e)["rate"], *(100 * v for v in
+                                                       _cell(d, LEARNED_SHIPPED, e)["ci95"]),
+         100 * _cell(d, "speed", e)["rate"])),
+     "({:.1f} [{:.1f}, {:.1f}] against {:.1f} at 0.5 m, {:.1f} [{:.1f}, {:.1f}] against {:.1f} "
+     "at 1 m)"),
+    ("docs/strongest.md", "the one trained against it crashes 2.2 % of the\ndrives",
+     R + "shield_learned1000/results.json",
+     lambda d: 100 * next(a for a in d["attacked"] if "shield1.09" in a["attacker"]
+                          and a["eps"] == 1.09)["crash"]["rate"],
+     "the one trained against it crashes {:.1f} % of the drives"),
     ("docs/results.md", "trips the guard on 65–100 % of states at ε = 1 and on 97–100 % at ε = 3",
      ADAPTIVE, lambda ds: tuple(_span(_curves(ds, "gaussian_noise", e, "alarm_rate"))
                                 for e in (1.0, 3.0)),
