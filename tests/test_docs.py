@@ -475,8 +475,8 @@ CITED = [
          100 * _cell(d, LEARNED_SHIPPED, e)["rate"], *(100 * v for v in
                                                        _cell(d, LEARNED_SHIPPED, e)["ci95"]),
          100 * _cell(d, "speed", e)["rate"])),
-     "({:.1f} [{:.1f}, {:.1f}] against {:.1f} at 0.5 m, {:.1f} [{:.1f}, {:.1f}] against {:.1f} "
-     "at 1 m)"),
+     ("({:.1f} [{:.1f}, {:.1f}] against {:.1f} at 0.5 m, {:.1f} [{:.1f}, {:.1f}] against {:.1f} "
+      "at 1 m)")),
     ("docs/strongest.md", "the one trained against it crashes 2.2 % of the\ndrives",
      R + "shield_learned1000/results.json",
      lambda d: 100 * next(a for a in d["attacked"] if "shield1.09" in a["attacker"]
