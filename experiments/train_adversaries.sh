@@ -4,7 +4,8 @@
 # threat model, 1M env-steps each on envpool, per victim and per budget of a small grid; the
 # victims: the shipped policy, the robust policy (SA-PPO), the robust policy in metres
 # (experiments/results/robust_perception/policy_s2, the defences study's) and the shipped policy behind the shield
-# of radius 1.09 m. ATLA's optimal attack against the shipped policy beside them. Every
+# of radius 1.09 m. ATLA's optimal attack against the shipped policy beside them, and a
+# hyper-parameter scan of PA-AD against the shipped policy at 1 m. Every
 # checkpoint records its victim's sha256 and training seeds (the adversary_train stream) and
 # was kept on 200 drives of the adversary_select stream: no study's evaluation drives.
 # Usage: bash experiments/train_adversaries.sh [OUT_DIR]   (default experiments/results/adversaries)
@@ -25,6 +26,10 @@ done
 for e in 1.09 2; do
     adv --kind pa_ad --victim shipped --shield 1.09 --eps "$e" --out "$D/paad_shield1.09_e$e"
 done
-for e in 1 2; do
-    adv --kind optimal_attack --victim shipped --eps "$e" --out "$D/atla_shipped_e$e"
-done
+# ATLA's optimal attack: in metres at 1 m (2M steps: it never finds the crash) and at the
+# paper's normalised 0.05, where it does
+adv --kind optimal_attack --victim shipped --eps 1 --total-steps 2000000 --out "$D/atla_shipped_e1"
+adv --kind optimal_attack --victim shipped --threat paper --eps 0.05 --out "$D/atla_shipped_paper_e0.05"
+# the hyper-parameter scan against the shipped policy at 1 m (the default config is the fifth)
+adv --kind pa_ad --victim shipped --eps 1 --scan lr=3e-4,1e-3 crash_bonus=0,20 \
+    --out "$D/scan_paad_shipped_e1"
