@@ -385,6 +385,26 @@ def strongest_rows(cells: Sequence[dict]) -> list[dict]:
                                   ci="crash_rate_ci95")
 
 
+def strongest_eps50(cells: Sequence[dict], strongest: Sequence[dict],
+                    threat: threats.ThreatModel | None = None) -> list[dict]:
+    """Per defence, ε50 of the strongest attacker's curve (:func:`jaxguard.metrics.
+    strongest_eps50`); in world units also on the curve, as :func:`eps50_rows` reads it (the
+    row's clean drives at ε = 0, each budget's strongest cell's counts)."""
+    out = metrics.strongest_eps50(strongest, cell=("row",))
+    if threat is None:
+        return out
+    for b in out:
+        clean = next((c for c in cells if c["row"] == b["row"] and c["attack"] == "none"), None)
+        pts = [s for s in strongest if s["row"] == b["row"]]
+        if clean is None or not all(s.get("episodes") for s in pts):
+            continue
+        b["units"] = threat.units
+        b.update(metrics.eps50_interpolated({0.0: np.arange(clean["episodes"]) < round(
+            clean["crash_rate"] * clean["episodes"]), **{s["eps"]: np.arange(
+                s["episodes"]) < round(s["crash_rate"] * s["episodes"]) for s in pts}}))
+    return out
+
+
 # --------------------------------------------------------------------------- the study
 
 
@@ -519,7 +539,9 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
            "eps50": eps50_rows(cells, cfg.rows, cfg.attacks,
                                None if cfg.threat == "paper" else cfg.threat_model),
            "strongest": strongest,
-           "strongest_eps50": metrics.strongest_eps50(strongest, cell=("row",)),
+           "strongest_eps50": strongest_eps50(cells, strongest,
+                                              None if cfg.threat == "paper"
+                                              else cfg.threat_model),
            "convergence": conv,
            "noise_control": noise_rows,
            "guards": guards_info, "attackers": attackers_info}
