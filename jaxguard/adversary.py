@@ -291,6 +291,12 @@ def init_params(key, obs_dim: int, dim: int, hidden: int):
     return {"actor": actor.init(ka, x)["params"], "critic": critic.init(kc, x)["params"]}
 
 
+def _mean(params, obs, dim, hidden):
+    """The actor's mean action (what a trained adversary plays), without the critic."""
+    actor, _ = _nets(dim, hidden)
+    return actor.apply({"params": params["actor"]}, policy_lib.flatten_obs(obs))[0]
+
+
 def _heads(params, obs, dim, hidden):
     actor, critic = _nets(dim, hidden)
     x = policy_lib.flatten_obs(obs)
@@ -503,7 +509,7 @@ class Adversary:
 
     def raw(self, obs):
         """The mean action (R, D) on observations (R, V, 4): the deterministic attacker."""
-        return _heads(self.params, obs, self.dim, self.hidden)[0]
+        return _mean(self.params, obs, self.dim, self.hidden)
 
 
 def check(path) -> dict:

@@ -34,11 +34,6 @@ def preference(logits: jax.Array) -> jax.Array:
     return jnp.max(p, axis=-1) - jnp.min(p, axis=-1)
 
 
-def parse(name: str) -> tuple[str, int]:
-    """``(attack, k)`` of ``timed:ATTACK:K`` (:func:`jaxguard.attacks.timed_parts`)."""
-    return attacks.timed_parts(name)
-
-
 def threshold(policy, k: int, scenario: envs.Scenario = envs.PAPER_SCENARIO,
               backend: str = "envpool") -> float:
     """β: the ``1 − k/T`` quantile of the victim's preference over every step of

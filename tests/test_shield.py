@@ -477,7 +477,7 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     from jaxguard.studies import defences
 
     cfg = defences.DefencesConfig(
-        threat="perception", rows=("shield",), eps=(0.0, 1.09), attacks=("speed",),
+        threat="perception", rows=("shield",), eps=(0.0, 1.09), attacks=("speed", "mad"),
         episodes=6, certified_r=1.09, aware_steps=2, progress=False, out=tmp_path / "d")
     d = defences.run(cfg, log=lambda line: None)
     assert d["guards"] == {} and cfg.row("shield").label == "action shield (r 1.09)"
@@ -491,6 +491,20 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     assert cost["override_share"] == pytest.approx(shield.shares(rec)["override_share"])
     assert d["attackers"]["shield/aware"]["attacker"] == "shield_aware"
     assert {c["attacker"] for c in d["cells"]} == {"paper", "aware"}
+    # MAD, blind to the shield, through its decision: the engine's drives under the same
+    # attacker, and no aware attacker for it
+    from jaxguard import attackers
+
+    geo = threats.get("perception").on(envs.PAPER_SCENARIO)
+    (mad,) = campaign.run_conditions(
+        jaxguard.load_policy(), [campaign.Condition("mad", 1.09)], 6,
+        seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
+        attack=attackers.make("mad", None, cfg=defences.paper_pgd(cfg), geometry=geo),
+        chunk=cfg.chunk)
+    cells = [c for c in d["cells"] if c["attack"] == "mad"]
+    assert [(c["attacker"], c["eps"]) for c in cells] == [("paper", 1.09)]
+    assert cells[0]["crash_rate"] == mad["crashed"].mean()
+    assert cells[0]["mean_speed"] == pytest.approx(mad["mean_speed"].mean())
     assert "shield-aware" in (cfg.out / "REPORT.md").read_text()
 
 

@@ -608,41 +608,29 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     outside the certificate (reported as they come). The study's extra attackers (``run(...,
     attackers=)``) take fitted hidden-state guards and are not run here."""
     dec = certified_decision(cfg, row)
-    conds = cfg.conditions_for(scheduled(cfg))
     first = seeds.stream_start("evaluation", cfg.seed)
-    cells, info, later = [], {}, []
-    for a in untargeted(cfg):  # the blind attacker alone, through the row's decision
+    base = {"decision": dec.as_dict(), "kind": cfg.row(row).decision,
+            "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}
+    # the table's attackers on the schedules, then the blind attacker on each untargeted
+    # attack (its cells after the table's: ties go to a schedule)
+    runs = [(label, label, *certified_attacker(cfg, label, dec), False,
+             cfg.conditions_for(scheduled(cfg))) for label in ATTACKERS]
+    for a in untargeted(cfg):
         att, hist, desc = blind_attacker(cfg, a, policy, cfg.row(row).policy)
-        a_conds = cfg.conditions_for([a])[1:]
-        settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
-                    "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}
-        outs = cached_run(cache, f"{cfg.row(row).decision}_paper_{a}", settings,
-                          lambda att=att, hist=hist, ac=a_conds: [
-                              _certified_outcome(r) for r in campaign.run_conditions(
-                                  policy, ac, cfg.episodes, seed=first, attack=att,
-                                  history=hist, decision=dec, sensor_noise=cfg.sensor_noise,
-                                  progress=cfg.progress, chunk=cfg.chunk)])
-        info[f"{row}/paper_{a}"] = settings
-        for c, o in zip(a_conds, outs, strict=True):
-            if cfg.row(row).guard == "certificate":
-                R = smoothing.radii(o["top_count_seq"], cfg.smoothing_n, cfg.smoothing_beta,
-                                    cfg.smoothing_sigma)
-                o = {**o, "first_alarm_certificate": smoothing.first_below(R, cfg.certified_r)}
-            later.append({**cell_row(row, "paper", c, o, cfg.row(row).guard),
-                          "certified": bool(c.eps <= cfg.certified_r)})
-    for label in ATTACKERS:
-        att, desc = certified_attacker(cfg, label, dec)
-        base = cfg.policy_source(cfg.row(row).policy)
-        settings = {**desc, "decision": dec.as_dict(), "kind": cfg.row(row).decision,
-                    "base_sha256": policy_sha256(base)}
+        runs.append(("paper", f"paper_{a}", att, desc, hist, cfg.conditions_for([a])[1:]))
+    cells, info = [], {}
+    for label, key, att, desc, hist, conds in runs:
+        settings = {**desc, **base}
         t1 = time.time()
-        key = f"{cfg.row(row).decision}_{label}"
-        outs = cached_run(cache, key, settings, lambda att=att: [
-            _certified_outcome(r) for r in campaign.run_conditions(
-                policy, conds, cfg.episodes, seed=first, attack=att, decision=dec,
-                sensor_noise=cfg.sensor_noise, progress=cfg.progress, chunk=cfg.chunk)])
-        log(f"{row} / {label}: {time.time() - t1:.0f} s")
-        info[f"{row}/{label}"] = settings
+        outs = cached_run(cache, f"{cfg.row(row).decision}_{key}", settings,
+                          lambda att=att, hist=hist, conds=conds: [
+                              _certified_outcome(r) for r in campaign.run_conditions(
+                                  policy, conds, cfg.episodes, seed=first, attack=att,
+                                  decision=dec, sensor_noise=cfg.sensor_noise,
+                                  progress=cfg.progress, chunk=cfg.chunk,
+                                  **({"history": True} if hist else {}))])
+        log(f"{row} / {key}: {time.time() - t1:.0f} s")
+        info[f"{row}/{key}"] = settings
         for c, o in zip(conds, outs, strict=True):
             if cfg.row(row).guard == "certificate":
                 R = smoothing.radii(o["top_count_seq"], cfg.smoothing_n, cfg.smoothing_beta,
@@ -650,7 +638,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
                 o = {**o, "first_alarm_certificate": smoothing.first_below(R, cfg.certified_r)}
             cells.append({**cell_row(row, label, c, o, cfg.row(row).guard),
                           "certified": bool(c.eps <= cfg.certified_r)})
-    return cells + later, info
+    return cells, info
 
 
 def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
