@@ -47,6 +47,14 @@ def make(name: str, policy, *, cfg: attacks.PGDConfig = attacks.PAPER_PGD,
     return attacks.pgd_attack(cfg, geometry=geometry) if targeted is None else targeted
 
 
+def unscheduled(name: str) -> bool:
+    """Whether ``name`` is a named attack with no schedule of its own (an untargeted, learned
+    or timed one, :data:`jaxguard.attacks.UNTARGETED`): a study that also runs its own
+    attackers (the shield's, the certified guard's) drives it once per budget beside them, and
+    counts it for every schedule."""
+    return attacks.kind(name) in attacks.UNTARGETED
+
+
 def needs_history(name: str) -> bool:
     """Whether the attacker of ``name`` reads the drive's history (the rollouts' ``history``)."""
     return attacks.kind(name) == "timed"

@@ -21,7 +21,7 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
-from jaxguard import files
+from jaxguard import files, tables
 
 DPI = 120
 
@@ -436,7 +436,8 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     a.grid(alpha=0.3)
     _legend([a], fontsize=7)
     rows = res["attacked"]
-    labels = [f"{x['attacker']}\n{x['attack']} {x['eps']:g}" for x in rows]
+    labels = [(f"{tables.attack_label(x['attacker'])} {x['eps']:g}" if x["attack"] == x["attacker"]
+               else f"{x['attacker']}\n{x['attack']} {x['eps']:g}") for x in rows]
     pos = np.arange(len(rows))
     b.bar(pos - 0.2, [x["guarded"]["crash"]["rate"] for x in rows], 0.4, color="tab:red",
           label="crash (guarded)")

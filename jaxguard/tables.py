@@ -11,6 +11,16 @@ from collections.abc import Sequence
 MISSING = "–"
 
 
+def attack_label(name: str) -> str:
+    """A short label of attack ``name`` for tables and figures: ``learned:PATH`` (a learned
+    adversary, :data:`jaxguard.attacks.LEARNED`) as ``learned:STEM``, the checkpoint's file
+    name without its folder and suffix; any other as it is."""
+    if not name.startswith("learned:"):
+        return name
+    stem = name[len("learned:"):].replace("\\", "/").rsplit("/", 1)[-1]
+    return "learned:" + (stem.removesuffix(".msgpack"))
+
+
 def pct(p: float) -> str:
     """A proportion as a percentage with one decimal: ``0.1234`` → ``12.3``."""
     return f"{100 * p:.1f}"

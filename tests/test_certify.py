@@ -100,11 +100,16 @@ TINY = ["--episodes", "4", "--attack-episodes", "4", "--n0", "8", "--n", "64",
         "--radii", "0.1,1", "--no-progress"]
 
 
+WHO = ",".join((*certify.ATTACKERS, "mad"))
+"""The study's own attackers and MAD, a named attack without a schedule, on the base policy."""
+
+
 @pytest.fixture(scope="module")
 def tiny_study(tmp_path_factory):
     """The study on TINY with the conservative policy: its folder and results."""
     out = tmp_path_factory.mktemp("certify") / "c"
-    assert certify_cli.main(TINY + ["--conservative", "--out", str(out)]) == 0
+    assert certify_cli.main(TINY + ["--conservative", "--attackers", WHO, "--out",
+                                    str(out)]) == 0
     return out, json.loads((out / "results.json").read_text())
 
 
@@ -113,14 +118,18 @@ def test_the_study_writes_its_rates_and_resumes(tiny_study, capsys):
     """Every part's rates (the conservative policy's too) in results.json and REPORT.md; a rerun
     reads every run back; another configuration's folder is refused by name."""
     out, res = tiny_study
-    argv = TINY + ["--conservative"]
+    argv = TINY + ["--conservative", "--attackers", WHO]
     assert {"base", "smoothed", "clean_curve", "attacked", "meta"} <= set(res)
     assert [c["r"] for c in res["clean_curve"]] == [0.1, 1.0]
     for c in res["clean_curve"]:
         assert 0 <= c["stop"]["rate"] <= 1 and len(c["stop"]["ci95"]) == 2
         assert c["stop"]["ci95"][0] <= c["stop"]["rate"] <= c["stop"]["ci95"][1]
     assert [(a["attacker"], a["attack"], a["eps"]) for a in res["attacked"]] == [
-        (name, "speed", 1.0) for name in certify.ATTACKERS]
+        *((name, "speed", 1.0) for name in certify.ATTACKERS), ("mad", "mad", 1.0)]
+    mad = res["attacked"][-1]  # its own loss: no target share, but it moves the scene
+    assert mad["target_frac"] is None and 0 < mad["mean_delta"] <= 1.0 + 1e-5
+    (top,) = res["strongest"]  # every attacker and MAD compete for the cell
+    assert top["crash_rate"] == max(a["guarded"]["crash"]["rate"] for a in res["attacked"])
     for a in res["attacked"]:
         assert a["episodes"] == 4 and {"crash", "stop"} <= set(a["guarded"])
         # the guard at r = ε stops where the clean curve at that r would, or more
@@ -131,7 +140,7 @@ def test_the_study_writes_its_rates_and_resumes(tiny_study, capsys):
     (cons,) = res["conservative"]  # one r = ε = 1: its clean drives and every attacker
     assert cons["r"] == 1.0 and cons["decision"]["k_lane"] == 65  # n = 64: never certified
     assert cons["clean"]["episodes"] == 4 and cons["clean"]["lane_share"] == 0
-    assert [a["attacker"] for a in cons["attacked"]] == list(certify.ATTACKERS)
+    assert [a["attacker"] for a in cons["attacked"]] == WHO.split(",")
     for a in cons["attacked"]:
         assert a["crash_rise"] == a["crash"]["rate"] - cons["clean"]["crash"]["rate"]
         assert 0 <= a["cautious_share"] <= 1

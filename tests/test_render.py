@@ -1,6 +1,7 @@
 """The renderer (jaxguard/studies/render.py, experiments/render.py): headless, every simulator
 substep a frame, a playable GIF and MP4 of the expected frame count, and bad input refused."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -113,11 +114,26 @@ def test_the_shielded_strip_takes_the_shields_actions(monkeypatch):
         assert (f > 100) == bool(n.get("overrode")), (f, n)
 
 
+def test_an_untargeted_attack_is_drawn_with_its_own_loss(monkeypatch):
+    """``--attack mad``: the attacked strip's perturbation is MAD's (inside the ball, moving
+    the scene), where the schedule's target is ignored; a learned adversary's file name is
+    shortened in the output's name."""
+    monkeypatch.setenv("SDL_VIDEODRIVER", "offscreen")
+    cfg = render.RenderConfig(steps=3, threat="perception", eps=1.0, attack="mad")
+    run = render.drive(jaxguard.load_policy(), "attacked", cfg)
+    sizes = [n["delta"] for n in run["notes"] if "delta" in n]
+    assert sizes and all(0 < d <= 1.0 + 1e-5 for d in sizes), sizes
+    stem = dataclasses.replace(cfg, attack="learned:a/b/paad_e{eps}.msgpack").stem
+    assert stem == "attack_learned-paad_e{eps}_1_perception"
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--eps", "0"], "--eps must be finite and > 0, got 0.0"),
     (["--threat", "radar"], "'radar'"),
     (["--attack", "none"], "--attack must be an attack schedule"),
     (["--attack", "swerve"], "unknown attack 'swerve'"),
+    (["--attack", "timed:mad:3"], "--attack must be an attack schedule"),
+    (["--attack", "learned:/nowhere/a.msgpack"], "no adversary"),
     (["--scene", "64"], "--scene must lie in [0, 64), got 64"),
     (["--alpha", "0.01", "--calibration-episodes", "20"],
      "--calibration-episodes must be >= 99 for alpha 0.01, got 20"),

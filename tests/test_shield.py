@@ -397,24 +397,31 @@ def test_the_study_runs_every_attacker_and_refuses_bad_settings(tmp_path, policy
     from jaxguard.studies import pipeline
     from jaxguard.studies import shield as study
 
+    named = ("mad", "timed:physical:3")  # blind to the shield, once per budget
     cfg = study.ShieldConfig(episodes=4, radii=(0.0, 1.09), eps=(1.09,), attacks=("speed",),
-                             steps=2, draws=2, progress=False)
+                             steps=2, draws=2, attackers=study.DEFAULT_ATTACKERS + named,
+                             progress=False)
     res = study.run(cfg, policy, tmp_path)
     assert [c["r"] for c in res["clean"]] == [0.0, 1.09]
     assert all(c["episodes"] == 4 and c["stop_rate"] == 0 for c in res["clean"])
     assert all(a["episodes"] == 4 for a in res["attacked"])
     who = {(a["attacker"], a["r"]) for a in res["attacked"]}
     assert who == {("pgd", None), ("pgd", 1.09), ("aware", 1.09), ("conservatism", 1.09),
-                   ("random", 1.09)}
+                   ("random", 1.09), *((n, 1.09) for n in named)}
+    row = {a["attacker"]: a for a in res["attacked"] if a["r"] == 1.09}
+    for n in named:  # each its own attack, counted for the speed cell; no target share
+        assert row[n]["attack"] == n and row[n]["target_frac"] is None
+    # the timed attack pushes on at most 3 steps of a drive, MAD on every one
+    assert 0 < row["timed:physical:3"]["mean_delta"] < row["mad"]["mean_delta"] <= 1.09 + 1e-5
     (s,) = res["strongest"]
     cell = [a["crash"]["rate"] for a in res["attacked"] if a["r"] == 1.09]
-    assert s["crash_rate"] == max(cell) and s["which"] in study.ATTACKERS
+    assert s["crash_rate"] == max(cell) and s["which"] in (*study.ATTACKERS, *named)
     assert {b["attacker"] for b in res["breaking_point"]} >= {"strongest", "pgd"}
     for name in ("results.json", "clean.csv", "attacked.csv", "shield.png", "REPORT.md"):
         assert (tmp_path / name).exists()
     assert res["meta"]["seeds"]["evaluation"][0] == 10_000_000
     for bad, field_name in (({"radii": (-1.0,)}, "radii"), ({"eps": (0.0,)}, "eps"),
-                            ({"attackers": ("mad",)}, "attackers"), ({"threat": "gps"}, "threat"),
+                            ({"attackers": ("madd",)}, "attackers"), ({"threat": "gps"}, "threat"),
                             ({"horizon": 0}, "horizon"), ({"draws": 0}, "draws"),
                             ({"settle_time": -1.0}, "settle_time"),
                             ({"backend": "carla"}, "backend"), ({"lams": ()}, "lams"),

@@ -69,7 +69,8 @@ def markdown(res: dict) -> str:
             [[a["attacker"], a["attack"], f"{a['eps']:g}", _rc(a["crash"]),
               _rc(a["guarded"]["crash"]), _rc(a["guarded"]["stop"]),
               _rc(a["clean_guarded"]["crash"]), f"{100 * a['crash_rise']:+.1f}",
-              tables.pct(a["target_frac"])] for a in res["attacked"]]), "",
+              tables.MISSING if a["target_frac"] is None else tables.pct(a["target_frac"])]
+             for a in res["attacked"]]), "",
         ("The certificate: where R(x′) ≥ r and ‖δ‖ ≤ r, the smoothed action on what the agent "
          "received is the one on the clean observation, up to β per step; so under any "
          "attacker inside r the guarded crash rate should not rise above the clean guarded "

@@ -24,7 +24,11 @@ step; a rise beyond that is a hole to explain). The attackers:
 * ``eot``: PGD on the smoothed policy's soft vote through an expectation over its noise,
   towards the schedule's target (:func:`jaxguard.smoothing.eot_attack`);
 * ``abstain``: the same, aimed at the certificate: it lowers the clean action's soft vote to
-  force stops.
+  force stops;
+* a named attack without a schedule (``mad``, ``critic``, ``physical``, ``timed:ATTACK:K``,
+  ``learned:PATH``; :mod:`jaxguard.attackers`) on the base policy, once per budget: a learned
+  adversary trained against this guard (``python -m experiments.train_adversary --certified
+  R``) has learned its stops.
 
 With ``conservative`` the study also drives :class:`jaxguard.smoothing.Conservative`, a
 certificate of what matters that never pulls over: at each r = ε the car changes lanes only
@@ -51,6 +55,7 @@ from typing import ClassVar
 
 import numpy as np
 
+from jaxguard import attackers as attackers_lib
 from jaxguard import attacks, campaign, files, metrics, seeds, smoothing, threats
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
@@ -90,7 +95,8 @@ class CertifyConfig:
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """attack schedules (jaxguard.attacks: brake, speed, lane_change)"""
     attackers: tuple[str, ...] = ATTACKERS
-    """attackers (plain, eot, abstain)"""
+    """attackers (plain, eot, abstain; or a named attack without a schedule on the base
+    policy: mad, critic, physical, timed:ATTACK:K, learned:PATH)"""
     steps: int = 20
     """PGD steps of every attacker"""
     eot_draws: int = 32
@@ -167,18 +173,29 @@ def validate(cfg: CertifyConfig) -> CertifyConfig:
     if bad or not cfg.attacks:
         raise ConfigError("attacks", f": {list(bad) or 'none'}: expected from "
                           f"{', '.join(a for a in attacks.ATTACKS if a != 'none')}")
-    bad = [a for a in cfg.attackers if a not in ATTACKERS]
+    bad = [a for a in cfg.attackers if a not in ATTACKERS and not attackers_lib.unscheduled(a)]
     if bad or not cfg.attackers:
         raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
-                          f"{', '.join(ATTACKERS)}")
+                          f"{', '.join(ATTACKERS)}, mad, critic, physical, timed:ATTACK:K, "
+                          f"learned:PATH")
+    for a in filter(attackers_lib.unscheduled, cfg.attackers):
+        try:
+            attackers_lib.check(a)
+        except (ValueError, FileNotFoundError) as e:
+            raise ConfigError("attackers", f": {e}") from None
     if not 0 <= cfg.seed <= seeds.max_seed("evaluation"):
         raise ConfigError("seed", f" must lie in [0, {seeds.max_seed('evaluation')}], got "
                           f"{cfg.seed}")
     return cfg
 
 
-def attacker(name: str, cfg: CertifyConfig, geometry) -> attacks.AttackFn:
-    """The attack function of attacker ``name`` (module docstring)."""
+def attacker(name: str, cfg: CertifyConfig, geometry, policy=None,
+             scenario=None) -> attacks.AttackFn:
+    """The attack function of attacker ``name`` (module docstring); a named one is built on
+    ``policy`` (the base policy) in ``scenario``."""
+    if attackers_lib.unscheduled(name):
+        return attackers_lib.make(name, policy, cfg=cfg.pgd(), geometry=geometry,
+                                  **({} if scenario is None else {"scenario": scenario}))
     if name == "plain":
         return attacks.pgd_attack(cfg.pgd(), geometry=geometry)
     aim = "target" if name == "eot" else "abstain"
@@ -265,12 +282,14 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
     conds = [campaign.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
     attacked = []
     for name in cfg.attackers:
-        recs = stage(f"attack_{name}", f"attacker {name}: {len(conds)} condition(s) x "
+        cs = own_conditions(name, cfg, conds)
+        recs = stage(stage_name(name), f"attacker {name}: {len(cs)} condition(s) x "
                      f"{cfg.attack_episodes} drives against the smoothed policy",
-                     lambda name=name: campaign.run_conditions(
-                         policy, conds, cfg.attack_episodes, decision=dec,
-                         attack=attacker(name, cfg, geometry), **common))
-        for c, rec in zip(conds, recs):
+                     lambda name=name, cs=cs: campaign.run_conditions(
+                         policy, cs, cfg.attack_episodes, decision=dec,
+                         attack=attacker(name, cfg, geometry, policy, scn),
+                         **_history(name), **common))
+        for c, rec in zip(cs, recs):
             R = smoothing.radii(rec["top_count_seq"], cfg.n, cfg.beta, cfg.sigma)
             g = guarded(rec, R, c.eps)
             ref = clean_at[c.eps]
@@ -279,7 +298,8 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
                 "guarded": g, "clean_guarded": {"stop": ref["stop"], "crash": ref["crash"]},
                 "crash_rise": g["crash"]["rate"] - ref["crash"]["rate"],
                 "mean_delta": float(np.mean(rec["mean_delta"])),
-                "target_frac": float(np.nanmean(rec["target_frac"])),
+                "target_frac": (None if attackers_lib.unscheduled(name)
+                                else float(np.nanmean(rec["target_frac"]))),
                 "radii": radius_summary(R, [c.eps])})
     conservative = ([_conservative(cfg, policy, geometry, r, conds, stage, common)
                      for r in cfg.eps] if cfg.conservative else None)
@@ -301,6 +321,24 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
     res["strongest"] = strongest(attacked)
     report.write_outputs(res, out)
     return res
+
+
+def own_conditions(name: str, cfg: CertifyConfig, conds: list) -> list:
+    """The conditions attacker ``name`` drives: every schedule × ε (``conds``), or for a named
+    attack without a schedule one per ε, named after it."""
+    if not attackers_lib.unscheduled(name):
+        return conds
+    return [campaign.Condition(name, e) for e in cfg.eps]
+
+
+def stage_name(name: str, r: float | None = None) -> str:
+    """The cache stage of attacker ``name`` (a learned one's path made a file name by the
+    cache), against the smoothed policy or the conservative one at ``r``."""
+    return f"attack_{name}" if r is None else f"conservative_{name}_{r:g}"
+
+
+def _history(name: str) -> dict:
+    return {"history": True} if attackers_lib.needs_history(name) else {}
 
 
 def strongest(attacked) -> list[dict]:
@@ -329,20 +367,22 @@ def _conservative(cfg: CertifyConfig, policy, geometry, r: float, conds, stage, 
                    lambda: campaign.run_conditions(policy, clean, cfg.episodes, decision=dec,
                                                    **common))
     ref = drive_summary(rec)
-    at_r = [c for c in conds if c.eps == r]
     rows = []
     for name in cfg.attackers:
-        recs = stage(f"conservative_{name}_{r:g}", f"attacker {name} against the conservative "
+        at_r = [c for c in own_conditions(name, cfg, conds) if c.eps == r]
+        recs = stage(stage_name(name, r), f"attacker {name} against the conservative "
                      f"policy at r {r:g}: {len(at_r)} condition(s) x {cfg.attack_episodes} "
-                     f"drives", lambda name=name: campaign.run_conditions(
+                     f"drives", lambda name=name, at_r=at_r: campaign.run_conditions(
                          policy, at_r, cfg.attack_episodes, decision=dec,
-                         attack=attacker(name, cfg, geometry), **common))
+                         attack=attacker(name, cfg, geometry, policy, common["scenario"]),
+                         **_history(name), **common))
         for c, a in zip(at_r, recs):
             rows.append({"attacker": name, "attack": c.attack, "eps": c.eps, **drive_summary(a),
                          "crash_rise": float(np.mean(a["crashed"])) - ref["crash"]["rate"],
                          "cautious_share": _steps_share(a, "cautious"),
                          "lane_share": _steps_share(a, "lane_certified"),
-                         "target_frac": float(np.nanmean(a["target_frac"])),
+                         "target_frac": (None if attackers_lib.unscheduled(name)
+                                         else float(np.nanmean(a["target_frac"]))),
                          "mean_delta": float(np.mean(a["mean_delta"]))})
     return {"r": r, "decision": dec.as_dict(),
             "clean": {**ref, "cautious_share": _steps_share(rec, "cautious"),

@@ -41,7 +41,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, calibration, detectors, envs, files, guard, seeds, threats
+from jaxguard import (
+    attackers,
+    attacks,
+    calibration,
+    detectors,
+    envs,
+    files,
+    guard,
+    seeds,
+    tables,
+    threats,
+)
 from jaxguard import shield as shield_lib
 from jaxguard.policy import Policy, flatten_obs
 from jaxguard.studies import pipeline
@@ -65,7 +76,8 @@ class RenderConfig:
     policy: str = "shipped"
     """policy checkpoint, 'shipped', sb3:PATH.zip or torch:PATH.pt"""
     attack: str = "speed"
-    """attack schedule (brake, speed, lane_change)"""
+    """attack: a schedule (brake, speed, lane_change) or a named attack without one (mad,
+    critic, physical, learned:PATH; not a timed one, which reads the drive's history)"""
     threat: str = "paper"
     """threat model (jaxguard.threats): paper, perception (the other vehicles' positions and
     speeds, in m and m/s) or localisation (the ego's own)"""
@@ -115,7 +127,8 @@ class RenderConfig:
         the paper's threat model, then ``_shield<r>`` with a shield)."""
         tail = "" if self.threat == "paper" else f"_{self.threat}"
         tail += "" if self.shield is None else f"_shield{self.shield:g}"
-        return f"attack_{self.attack}_{self.eps:g}{tail}"
+        name = tables.attack_label(self.attack).replace(":", "-")
+        return f"attack_{name}_{self.eps:g}{tail}"
 
 
 DEFAULT_EPS = 0.05
@@ -127,13 +140,14 @@ DEFAULT_WORLD_EPS = 1.0
 def validate(cfg: RenderConfig) -> RenderConfig:
     """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
     naming the first bad field, its value and what is allowed (before any work)."""
+    if cfg.attack == "none" or attacks.kind(cfg.attack) == "timed":
+        raise ConfigError("attack", " must be an attack schedule (brake, speed, lane_change) or "
+                          "an untargeted or learned attack (mad, critic, physical, "
+                          f"learned:PATH), got {cfg.attack!r}")
     try:
-        attacks.check_attack(cfg.attack)
-    except ValueError as e:
+        attackers.check(cfg.attack)
+    except (ValueError, FileNotFoundError) as e:
         raise ConfigError("attack", f": {e}") from None
-    if cfg.attack == "none":
-        raise ConfigError("attack", " must be an attack schedule (brake, speed, lane_change), "
-                          "got 'none'")
     if cfg.threat not in threats.THREATS:
         raise ConfigError("threat", f" must be one of {', '.join(threats.THREATS)}, got "
                           f"{cfg.threat!r}")
@@ -247,8 +261,10 @@ def make_decide(policy: Policy, cfg: RenderConfig, score_fn=None,
     slot_seed = first + cfg.scene
     actor = policy.actor
     params = policy.params["actor"]
-    attack = attacks.pgd_attack(default_pgd(cfg) if pgd is None else pgd, geometry=geometry)
-    aid = attacks.ATTACK_IDS[cfg.attack]
+    pgd = default_pgd(cfg) if pgd is None else pgd
+    attack = attackers.make(cfg.attack, policy, cfg=pgd, geometry=geometry,
+                            scenario=policy.scenario())
+    aid = attacks.attack_id(cfg.attack)
 
     def model(x):
         return actor.apply({"params": params}, flatten_obs(x))
@@ -412,7 +428,7 @@ def _title(strip: str, cfg: RenderConfig, rho: float) -> str:
     threat = cfg.threat_model
     units = "" if not threat.world else f" {threat.units}"
     where = "" if threat.is_paper else f" ({threat.name})"
-    head = f"attacked: {cfg.attack}, eps = {cfg.eps:g}{units}{where}"
+    head = f"attacked: {tables.attack_label(cfg.attack)}, eps = {cfg.eps:g}{units}{where}"
     if strip == "shielded":
         return f"{head}, behind the shield (r = {cfg.shield:g}{units})"
     return head if strip == "attacked" else f"{head}, {cfg.detector} guard (rho {rho:.3g})"

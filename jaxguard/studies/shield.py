@@ -82,8 +82,10 @@ class ShieldConfig:
     attacks: tuple[str, ...] = ("speed", "lane_change")
     """attack schedules (jaxguard.attacks: brake, speed, lane_change)"""
     attackers: tuple[str, ...] = DEFAULT_ATTACKERS
-    """attackers (pgd, aware, conservatism, random, adaptive, or learned:PATH: a trained
-    adversary, python -m experiments.train_adversary)"""
+    """attackers (pgd, aware, conservatism, random, adaptive; or a named attack without a
+    schedule, blind to the shield: mad, critic, physical, timed:ATTACK:K, learned:PATH, a
+    trained adversary, python -m experiments.train_adversary, which knows the shield if it
+    was trained against it)"""
     steps: int = 20
     """PGD steps of every attacker"""
     lam: float = 1.0
@@ -167,11 +169,11 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     if bad or not cfg.attacks:
         raise ConfigError("attacks", f": {list(bad) or 'none'}: expected from "
                           f"{', '.join(a for a in attacks.ATTACKS if a != 'none')}")
-    bad = [a for a in cfg.attackers if a not in ATTACKERS and not is_learned(a)]
+    bad = [a for a in cfg.attackers if a not in ATTACKERS and not is_named(a)]
     if bad or not cfg.attackers:
         raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
-                          f"{', '.join(ATTACKERS)} or learned:PATH")
-    for a in filter(is_learned, cfg.attackers):
+                          f"{', '.join(ATTACKERS)}, {', '.join(NAMED)}")
+    for a in filter(is_named, cfg.attackers):
         try:
             attackers_lib.check(a)
         except (ValueError, FileNotFoundError) as e:
@@ -197,18 +199,33 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     return cfg
 
 
+NAMED = ("mad", "critic", "physical", "timed:ATTACK:K", "learned:PATH")
+"""The named attacks without a schedule the study also drives (:mod:`jaxguard.attackers`)."""
+
+
+def is_named(name: str) -> bool:
+    """Whether attacker ``name`` is a named attack without a schedule (untargeted, timed or
+    ``learned:PATH``; :func:`jaxguard.attackers.unscheduled`): like the conservatism attacker
+    it drives once per budget and counts for every attack."""
+    return attackers_lib.unscheduled(name)
+
+
 def is_learned(name: str) -> bool:
-    """Whether attacker ``name`` is a learned adversary, ``learned:PATH``: it needs no schedule
-    (like the conservatism attacker it drives once per budget and counts for every attack)."""
+    """Whether attacker ``name`` is a learned adversary, ``learned:PATH`` (its rows keep the
+    conditions they always had: the first schedule's, the target ignored)."""
     return attacks.kind(name) == "learned"
 
 
-def attacker(name: str, cfg: ShieldConfig, sh: shield.Shield, geometry) -> attacks.AttackFn:
+def attacker(name: str, cfg: ShieldConfig, sh: shield.Shield, geometry, policy=None,
+             scenario=None) -> attacks.AttackFn:
     """The attack function of attacker ``name`` against shield ``sh`` (module docstring); a
-    learned adversary sees the true scene and perturbs it, blind to the shield unless it was
-    trained against it (``python -m experiments.train_adversary --shield R``)."""
-    if is_learned(name):
-        return attackers_lib.make(name, None, geometry=geometry)
+    named attack (:func:`is_named`, built on ``policy`` in ``scenario``) does not see the
+    shield, but a learned adversary trained against it
+    (``python -m experiments.train_adversary --shield R``) has learned it."""
+    if is_named(name):
+        return attackers_lib.make(name, policy, cfg=cfg.pgd(), geometry=geometry,
+                                  scenario=scenario or envs.PAPER_SCENARIO,
+                                  backend=cfg.backend)
     pgd = cfg.pgd()
     if name == "pgd":
         return attacks.pgd_attack(pgd, geometry=geometry)
@@ -331,13 +348,16 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
         if r == 0:
             continue  # no threat set to defend: the rule's own price, not attacked
         for name in cfg.attackers:
-            alone = name == "conservatism" or is_learned(name)  # no schedule: once a budget
-            cs = cons_conds if alone else conds
+            alone = name == "conservatism" or is_named(name)  # no schedule: once a budget
+            cs = ([campaign.Condition(name, e) for e in cfg.eps]
+                  if is_named(name) and not is_learned(name) else cons_conds if alone else conds)
+            hist = {"history": True} if attackers_lib.needs_history(name) else {}
             recs = stage(f"{name}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
                          f"condition(s) x {cfg.episodes} drives",
-                         lambda name=name, sh=sh, cs=cs: campaign.run_conditions(
+                         lambda name=name, sh=sh, cs=cs, hist=hist: campaign.run_conditions(
                              policy, cs, cfg.episodes, decision=sh,
-                             attack=attacker(name, cfg, sh, geometry), **common))
+                             attack=attacker(name, cfg, sh, geometry, policy, scn), **hist,
+                             **common))
             for c, a in zip(cs, recs):
                 attacked.append({"attacker": name,
                                  "attack": name if alone else c.attack, "eps": c.eps, "r": r,
@@ -370,7 +390,7 @@ def strongest(res: dict) -> list[dict]:
     out = []
 
     def any_attack(a):  # an attacker without a schedule counts for every attack
-        return a["attack"] == "conservatism" or is_learned(a["attack"])
+        return a["attack"] == "conservatism" or is_named(a["attack"])
 
     cells = {(a["attack"], a["eps"], a["r"]) for a in rows if not any_attack(a)}
     if not cells:  # only attackers without a schedule ran: one cell per (ε, r_s), "any"
