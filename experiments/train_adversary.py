@@ -32,7 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
             "env-steps/s on envpool (1M steps: about 2 minutes). --scan FIELD=V1,V2 ... trains "
             "one adversary per combination and keeps the strongest on --select-episodes "
             "drives of the adversary_select stream (model selection: never the evaluation "
-            "stream)."),
+            "stream). --shield R trains against the shielded agent, --certified-r R against "
+            "the smoothed policy behind the certified guard (a stop ends the drive and costs "
+            "the adversary the drive's remaining steps)."),
         formatter_class=cli.HelpFormatter)
     cli.add_dataclass_args(p, adversary.AdversaryConfig, backend=list(envs.BACKENDS),
                            threat=list(threats.THREATS), kind=list(adversary.KINDS),
@@ -70,7 +72,8 @@ def parse_scan(parser, items, base: adversary.AdversaryConfig) -> list[dict]:
 
 
 def crash_rate(path: Path, cfg: adversary.AdversaryConfig, victim, episodes: int) -> float:
-    """The victim's crash rate under the adversary at ``path`` on the selection drives."""
+    """The victim's crash rate under the adversary at ``path`` on the selection drives (behind
+    its defence: a drive the certified guard stopped did not crash)."""
     scn = victim.scenario()
     attack = adversary.learned_attack(str(path), threats.get(cfg.threat).on(scn))
     dec = cfg.decision(scn)
@@ -78,7 +81,7 @@ def crash_rate(path: Path, cfg: adversary.AdversaryConfig, victim, episodes: int
         victim, [campaign.Condition(f"learned:{path}", cfg.eps)], episodes,
         backend=cfg.backend, seed=seeds.ADVERSARY_SELECT, attack=attack, scenario=scn,
         **({} if dec is None else {"decision": dec}))
-    return float(np.mean(rec["crashed"]))
+    return float(np.mean(cfg.guarded_crashes(rec)))
 
 
 def main(argv=None) -> int:

@@ -11,6 +11,14 @@ Training is PPO's one update (:func:`jaxguard.ppo.make_update` with this policy'
 rollouts of the environment seen through the victim (:class:`VictimEnv`); the episodes'
 bookkeeping (NEXT_STEP resets, truncation) is PPO's.
 
+The victim may drive behind a defence the adversary then learns: the action shield
+(``shield``: each action checked against every scene the threat set allows) or the certified
+guard (``certified_r``: the smoothed policy, which pulls over at the first step whose
+certified radius is below r; :mod:`jaxguard.studies.certify`). A stop ends the drive there
+(:meth:`jaxguard.envs.VecEnv.reset_slots`, as the failsafe does) and costs the adversary what
+the victim's remaining steps could have earned at most (1 a step, highway-env's normalised
+reward), so that forcing a stop is never worth more to it than the drive it ends.
+
 A trained adversary is saved as ``NAME.msgpack`` (flax serialization bytes) and ``NAME.json``
 (its training config, the victim's spec and sha256, the threat model and ε, the training slot
 seeds and the reward curve); :func:`load` returns it and :func:`learned_attack` makes it an
@@ -187,6 +195,20 @@ class AdversaryConfig:
     shield: float | None = None
     """the victim drives behind the action shield of this radius (jaxguard.shield, in the
     threat model's units) and the adversary learns against the shielded agent; None: none"""
+    certified_r: float | None = None
+    """the victim is the smoothed policy behind the certified guard of this radius (in the
+    threat model's units; jaxguard.studies.certify): the drive ends as a stop at the first
+    step whose certified radius is below it; None: no guard"""
+    smoothing_sigma: float = 0.5
+    """with certified_r: the smoothing noise sigma (the threat model's units)"""
+    smoothing_n0: int = 64
+    """with certified_r: noise draws per step that pick the action"""
+    smoothing_n: int = 256
+    """with certified_r: noise draws per step that count it (the certify study's 1024 cost
+    four times the training time; fewer draws give a looser bound, so the guard trained
+    against stops a little more often than the one the study judges)"""
+    smoothing_beta: float = 0.001
+    """with certified_r: the certificate's failure probability per step"""
     eps: float = 1.0
     """the budget ε in the threat model's units (m and m/s under perception)"""
     threat: str = "perception"
@@ -247,6 +269,23 @@ class AdversaryConfig:
             raise ValueError(f"kind must be one of {', '.join(KINDS)}, got {self.kind!r}")
         if self.shield is not None and not (math.isfinite(self.shield) and self.shield >= 0):
             raise ValueError(f"shield must be a radius >= 0 (or None), got {self.shield}")
+        if self.certified_r is not None:
+            if self.shield is not None:
+                raise ValueError("shield and certified_r: the victim drives behind one "
+                                 "defence; give one of them")
+            if not (math.isfinite(self.certified_r) and self.certified_r > 0):
+                raise ValueError(f"certified_r must be a radius > 0 (or None), got "
+                                 f"{self.certified_r}")
+            if not (math.isfinite(self.smoothing_sigma) and self.smoothing_sigma > 0):
+                raise ValueError(f"smoothing_sigma must be finite and > 0, got "
+                                 f"{self.smoothing_sigma}")
+            for name in ("smoothing_n0", "smoothing_n"):
+                v = getattr(self, name)
+                if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                    raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            if not 0 < self.smoothing_beta < 1:
+                raise ValueError(f"smoothing_beta must lie in (0, 1), got "
+                                 f"{self.smoothing_beta}")
         if self.pa_ad_actor not in ("ce", "cos"):
             raise ValueError(f"pa_ad_actor must be ce or cos, got {self.pa_ad_actor!r}")
         if not (math.isfinite(self.pa_ad_c) and self.pa_ad_c >= 0):
@@ -267,13 +306,44 @@ class AdversaryConfig:
                         self.pa_ad_actor)
 
     def decision(self, scenario: envs.Scenario):
-        """How the victim acts on what it receives: None (greedily) or the shield of radius
-        :attr:`shield` on ``scenario``'s road (the rollout engine's ``decision``)."""
+        """How the victim acts on what it receives: None (greedily), the shield of radius
+        :attr:`shield` on ``scenario``'s road, or the smoothed policy of the certified guard
+        (the rollout engine's ``decision``)."""
+        if self.certified_r is not None:
+            from jaxguard import smoothing
+
+            return smoothing.Smoothed(self.smoothing_sigma, self.smoothing_n0,
+                                      self.smoothing_n,
+                                      threats.get(self.threat).on(scenario))
         if self.shield is None:
             return None
         from jaxguard import shield as shield_lib
 
         return shield_lib.make(self.threat, self.shield, scenario)
+
+    def stops(self, extras: dict) -> np.ndarray | None:
+        """``(N,)``: the rows the certified guard pulls over on this step, from the decision's
+        ``extras`` (its vote counts); None without the guard."""
+        if self.certified_r is None:
+            return None
+        from jaxguard import smoothing
+
+        R = smoothing.radii(np.asarray(extras["top_count"])[:, None], self.smoothing_n,
+                            self.smoothing_beta, self.smoothing_sigma)[:, 0]
+        return R < self.certified_r
+
+    def guarded_crashes(self, rec: dict) -> np.ndarray:
+        """Each recorded drive's crash as the victim's defence leaves it: with the certified
+        guard, a drive it stopped (its first step certified below r) did not crash; else the
+        drive's own."""
+        crashed = np.asarray(rec["crashed"], bool)
+        if self.certified_r is None:
+            return crashed
+        from jaxguard import smoothing
+
+        R = smoothing.radii(rec["top_count_seq"], self.smoothing_n, self.smoothing_beta,
+                            self.smoothing_sigma)
+        return crashed & (smoothing.first_below(R, self.certified_r) < 0)
 
     @property
     def slot_seed(self) -> int:
@@ -326,13 +396,18 @@ def gaussian_ppo_loss(params, mb, cfg: ppo.PPOConfig, dim: int):
 
 class VictimEnv:
     """The environment as the adversary plays it: ``step(raw (N, D))`` perturbs the current
-    observation (:func:`perturb`), lets the victim act greedily on it, steps the driving env
-    and returns ``(obs, − r + crash_bonus · crashed, terminated, truncated, info)``; ``info``
-    keeps the victim's ``crashed`` and ``speed`` and adds its ``reward``. NEXT_STEP resets pass
-    through (their reward is 0)."""
+    observation (:func:`perturb`), lets the victim act on it (greedily, or through
+    ``decision``), steps the driving env and returns ``(obs, − r + crash_bonus · crashed,
+    terminated, truncated, info)``; ``info`` keeps the victim's ``crashed`` and ``speed`` and
+    adds its ``reward`` and ``stopped``. NEXT_STEP resets pass through (their reward is 0).
+
+    ``stops(extras) -> (N,) bool`` (a guard that pulls over, read from the decision's extras;
+    :meth:`AdversaryConfig.stops`): a stopping row's drive ends before its step, as the
+    failsafe ends it (the step is void, the slot starts its next drive); the adversary's
+    episode terminates with reward − (the drive's remaining steps), not a crash."""
 
     def __init__(self, env: envs.VecEnv, victim, eps: float, realiser: Realiser,
-                 crash_bonus: float, seed: int = 0, decision=None):
+                 crash_bonus: float, seed: int = 0, decision=None, stops=None):
         self.env, self.num_envs = env, env.num_envs
         self.seeds = getattr(env, "seeds", None)
         self.crash_bonus = float(crash_bonus)
@@ -340,23 +415,45 @@ class VictimEnv:
         self._act = _victim_step(victim.actor, realiser, decision)
         self._victim_params = victim.params["actor"]
         self._key = jax.random.PRNGKey(seed)  # the PA-AD actor's random starts
+        self._stops = stops
+        self._max_steps = env.scenario.max_steps if stops is not None else None
         self._t = 0
         self._obs = None
+        self._driven = np.zeros(self.num_envs, np.int64)  # steps of each slot's drive
+        self._resetting = np.zeros(self.num_envs, bool)   # a NEXT_STEP reset step is next
 
     def reset(self):
         self._obs = self.env.reset()
+        self._driven[:] = 0
+        self._resetting[:] = False
         return self._obs
 
     def step(self, raw):
         keys = jax.random.split(jax.random.fold_in(self._key, self._t), self.num_envs)
         self._t += 1
-        action = np.asarray(self._act(self._victim_params, jnp.asarray(self._obs),
-                                      jnp.asarray(raw), self._eps, keys))
+        action, extras = self._act(self._victim_params, jnp.asarray(self._obs),
+                                   jnp.asarray(raw), self._eps, keys)
+        action = np.asarray(action)
+        stop = (np.zeros(self.num_envs, bool) if self._stops is None
+                else np.asarray(self._stops(extras), bool) & ~self._resetting)
         obs, reward, term, trunc, info = self.env.step(action)
-        crashed = np.asarray(info["crashed"], bool)
+        crashed = np.asarray(info["crashed"], bool) & ~stop
+        reward = np.where(stop, 0.0, np.asarray(reward, np.float32)).astype(np.float32)
+        adv = -reward + self.crash_bonus * crashed  # float64, as it always was
+        term = np.asarray(term, bool)
+        trunc = np.asarray(trunc, bool)
+        if stop.any():  # the guard pulled over before this step: it was void
+            obs = np.array(obs)
+            obs[stop] = self.env.reset_slots(stop)
+            adv[stop] = -np.maximum(self._max_steps - self._driven[stop], 0)
+            term, trunc = term | stop, trunc & ~stop
+        self._driven = np.where(self._resetting, 0, self._driven + 1)
+        ended = (term | trunc) & ~stop
+        self._driven[stop] = 0
+        self._resetting = ended
         self._obs = obs
-        adv = -np.asarray(reward, np.float32) + self.crash_bonus * crashed
-        return obs, adv, term, trunc, {**info, "reward": reward}
+        return obs, adv, term, trunc, {
+            **info, "crashed": crashed, "reward": reward, "stopped": stop}
 
     def close(self):
         self.env.close()
@@ -370,8 +467,8 @@ def _victim_step(actor, realiser: Realiser, decision=None):
 
         x = realiser(model, raw, obs, eps, keys)
         if decision is not None:  # fold_in 3, as the rollout engine keys a decision
-            return decision(model, x, jax.vmap(lambda k: jax.random.fold_in(k, 3))(keys))[0]
-        return jnp.argmax(model(x)[0], -1).astype(jnp.int32)
+            return decision(model, x, jax.vmap(lambda k: jax.random.fold_in(k, 3))(keys))[:2]
+        return jnp.argmax(model(x)[0], -1).astype(jnp.int32), {}
 
     return jax.jit(act)
 
@@ -405,7 +502,8 @@ def train(cfg: AdversaryConfig, out: str | Path | None = None, *, victim=None,
     own = env is None
     base = env or envs.make_vec_env(cfg.backend, cfg.num_envs, cfg.slot_seed, scenario=scn)
     venv = VictimEnv(base, victim, cfg.eps, realiser, cfg.crash_bonus, seed=cfg.seed,
-                     decision=cfg.decision(scn))
+                     decision=cfg.decision(scn),
+                     stops=None if cfg.certified_r is None else cfg.stops)
     book = episodes.Book(venv.num_envs).track("return")
     recent: list = []
     history = []

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxguard import adversary, attackers, envs, files, metrics, shield
+from jaxguard import adversary, attackers, envs, files, metrics, shield, smoothing
 from jaxguard import policy as policy_lib
 from jaxguard.studies import defences, pipeline, security, sweep
 from jaxguard.studies.defences import DefencesConfig
@@ -217,3 +217,58 @@ def test_the_shield_study_takes_a_learned_adversary_counted_for_every_schedule(t
     got = {r["schedule"]: r for r in shield_study.strongest(res)}
     assert set(got) == {"speed", "lane_change"}  # the learned one is no schedule of its own
     assert got["speed"]["which"] == "pgd" and got["lane_change"]["which"] == name
+
+
+def test_the_certified_guard_ends_the_adversarys_drive_as_a_stop(victim):
+    """Behind the certified guard a stopping row's step is void: its drive ends there (the
+    slot's next drive begins, as the failsafe's would), the adversary's episode terminates
+    with minus the drive's remaining steps and no crash; the other rows step as without the
+    guard; the guard's stops are the steps certified below r."""
+    cfg = adversary.AdversaryConfig(eps=1.0, certified_r=0.5, smoothing_n0=8, smoothing_n=64)
+    dec = cfg.decision(envs.PAPER_SCENARIO)
+    assert (dec.sigma, dec.n0, dec.n) == (0.5, 8, 64)
+    real = cfg.realiser(envs.PAPER_SCENARIO)
+    plan = {2: np.array([True, False, False, False]), 3: np.array([True, False, True, False])}
+    t = {"now": 0}
+
+    def stops(extras):
+        assert extras["top_count"].shape == (4,)
+        t["now"] += 1
+        return plan.get(t["now"] - 1, np.zeros(4, bool))
+
+    raw = np.random.default_rng(1).normal(0, 1, (4, 20)).astype(np.float32)
+    T = envs.PAPER_SCENARIO.max_steps
+    with envs.VecEnv("envpool", 4, 7) as guarded, envs.VecEnv("envpool", 4, 7) as bare, \
+            envs.VecEnv("envpool", 4, 7) as ref:
+        g = adversary.VictimEnv(guarded, victim, 1.0, real, 5.0, decision=dec, stops=stops)
+        b = adversary.VictimEnv(bare, victim, 1.0, real, 5.0, decision=dec)
+        g.reset(), b.reset()
+        ref.reset()
+        for step in range(4):
+            og, ag, tg, _, ig = g.step(raw)
+            ob, ab, *_ = b.step(raw)
+            stop = plan.get(step, np.zeros(4, bool))
+            np.testing.assert_array_equal(ig["stopped"], stop)
+            live = ~stop & (step < 2 or np.array([False, True, True, True]))
+            np.testing.assert_array_equal(og[live], ob[live])
+            np.testing.assert_array_equal(ag[live], ab[live])
+            assert tg[stop].all() and not ig["crashed"][stop].any()
+            if step == 2:  # row 0 stops after driving two steps; it starts its next drive
+                ref.step(np.full(4, envs.IDLE))
+                first = ref.reset_slots(np.array([True, False, False, False]))
+                np.testing.assert_array_equal(og[0], first[0])
+                assert ag[0] == -(T - 2)
+            if step == 3:  # row 0 stops again at its new drive's first step, row 2 at its 4th
+                assert ag[0] == -T and ag[2] == -(T - 3)
+    R = smoothing.radii(np.array([[64], [60], [40]]), 64, 0.001, 0.5)[:, 0]
+    np.testing.assert_array_equal(cfg.stops({"top_count": np.array([64, 60, 40])}), R < 0.5)
+    rec = {"crashed": np.array([1, 1, 0]), "top_count_seq": np.array(
+        [[64, 64, np.nan], [64, 30, 64], [64, 64, 64]], np.float64)}
+    np.testing.assert_array_equal(cfg.guarded_crashes(rec), [True, False, False])
+    assert adversary.AdversaryConfig().stops({}) is None
+    for bad, match in (({"certified_r": 0.0}, "certified_r must be a radius"),
+                       ({"certified_r": 1.0, "shield": 1.0}, "one defence"),
+                       ({"certified_r": 1.0, "smoothing_n": 0}, "smoothing_n must be"),
+                       ({"certified_r": 1.0, "smoothing_beta": 1.5}, "smoothing_beta")):
+        with pytest.raises(ValueError, match=match):
+            adversary.AdversaryConfig(**bad).validate()
