@@ -5,7 +5,8 @@
 # victims: the shipped policy, the robust policy (SA-PPO), the robust policy in metres
 # (experiments/results/robust_perception/policy_s2, the defences study's) and the shipped policy behind the shield
 # of radius 1.09 m. ATLA's optimal attack against the shipped policy beside them, and a
-# hyper-parameter scan of PA-AD against the shipped policy at 1 m. Every
+# hyper-parameter scan of PA-AD against each victim at 1 m (1.09 behind the shield), and PA-AD
+# against the certified guard (the smoothed policy that pulls over). Every
 # checkpoint records its victim's sha256 and training seeds (the adversary_train stream) and
 # was kept on 200 drives of the adversary_select stream: no study's evaluation drives.
 # Usage: bash experiments/train_adversaries.sh [OUT_DIR]   (default experiments/results/adversaries)
@@ -33,3 +34,17 @@ adv --kind optimal_attack --victim shipped --threat paper --eps 0.05 --out "$D/a
 # the hyper-parameter scan against the shipped policy at 1 m (the default config is the fifth)
 adv --kind pa_ad --victim shipped --eps 1 --scan lr=3e-4,1e-3 crash_bonus=0,20 \
     --out "$D/scan_paad_shipped_e1"
+# the other victims' scans: the default (its rerun is the committed checkpoint, byte for byte)
+# beside a crash bonus of 20
+adv --kind pa_ad --victim robust --eps 1 --scan crash_bonus=5,20 --out "$D/scan_paad_robust_e1"
+adv --kind pa_ad --victim "$RP" --eps 1 --scan crash_bonus=5,20 \
+    --out "$D/scan_paad_robust_perception_e1"
+adv --kind pa_ad --victim shipped --shield 1.09 --eps 1.09 --scan crash_bonus=5,20 \
+    --out "$D/scan_paad_shield1.09_e1.09"
+# the certified guard's (experiments/results/certify_k3: the noise-trained base policy_k3,
+# sigma 0.5) at r = eps: the victim pulls over where its certified radius falls below r;
+# 500k steps: each smoothed step costs 320 noise draws (n0 64, n 256; the study counts 1024)
+for e in 0.5 1.09; do
+    adv --kind pa_ad --victim experiments/results/smooth_base/policy_k3.msgpack \
+        --certified-r "$e" --eps "$e" --total-steps 500000 --out "$D/paad_certified_k3_e$e"
+done

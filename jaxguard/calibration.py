@@ -539,3 +539,53 @@ def clean_stop_rate(first_alarm: Any) -> tuple[float, tuple[float, float]]:
                          f"min {fa.min()}")
     k, n = int((fa >= 0).sum()), int(fa.size)
     return k / n, metrics.wilson_interval(k, n)
+
+
+# --------------------------------------------------------------------------- the rules by name
+# Every calibration mode a study or guard names, in one registry: a new rule is an entry here.
+
+SEQUENTIAL = {
+    "cusum": (cusum, rank_standardization),
+    "window_mean": (window_mean, rank_standardization),
+    "cusum_moments": (cusum, standardization),
+    "window_mean_moments": (window_mean, standardization),
+}
+"""The sequential calibration modes: (statistic, standardisation). Ranks by default (they work
+for every detector; see :data:`STANDARDIZE_EVERY`); ``*_moments`` standardise by μ and σ, which
+lets one step far beyond the clean range decide alone but never fires on a score whose ceiling
+lies within the drift of its clean mean."""
+CALIBRATIONS = ("per_step", "per_episode", *SEQUENTIAL)
+"""Every calibration mode: ``per_step`` (ρ at a per-step rate), ``per_episode``
+(split-conformal on the drives' maxima) and the sequential ones."""
+
+STANDARDIZE_EVERY = 4
+"""A sequential statistic standardises scores by the ranks of every 4th calibration drive's
+steps (:func:`rank_standardization`) and is calibrated on the others: a
+standardisation fitted on the calibration drives themselves would treat them slightly unlike a
+new drive (:func:`sequential`). Ranks, not μ and σ: a score with a ceiling
+close above its clean mean (ABOD's) never makes a moment-standardised CUSUM rise."""
+
+
+def calibrator(calib_scores: np.ndarray, mode: str) -> Callable[[float], Calibration]:
+    """The rule ``mode`` of :data:`CALIBRATIONS` on clean calibration trajectories
+    ``calib_scores (E, T)``, as a function of its target (the per-step rate for ``per_step``,
+    the chance α of stopping a clean drive otherwise) returning the
+    :class:`Calibration`. A sequential statistic is standardised here,
+    once for every target (on every :data:`STANDARDIZE_EVERY`-th drive, calibrated on the
+    others); a target the calibration set is too small for raises ValueError when asked."""
+    if mode == "per_step":
+        return lambda fpr: per_step(calib_scores, fpr)
+    if mode == "per_episode":
+        return lambda alpha: per_episode(calib_scores, alpha)
+    if mode in SEQUENTIAL:
+        statistic, standardize = SEQUENTIAL[mode]
+        std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
+        stat = statistic(standardize(calib_scores[std]))._replace(name=mode)
+        return lambda alpha: sequential(stat, calib_scores[~std], alpha)
+    raise ValueError(f"unknown calibration {mode!r}: expected one of {', '.join(CALIBRATIONS)}")
+
+
+def calibrate(calib_scores: np.ndarray, mode: str, target: float) -> Calibration:
+    """ρ of rule ``mode`` at ``target`` on clean calibration trajectories ``calib_scores (E,
+    T)`` (:func:`calibrator`)."""
+    return calibrator(calib_scores, mode)(target)

@@ -139,7 +139,7 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     g = Guards(fn, 1.0, cg, consistency.standardizations(s_std), {}, scorer)
     s_cal = g.scores(cal)
     sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
-    rules = {k: pipeline.calibrate(s_cal[k], "per_episode", cfg.alpha) for k in GUARDS}
+    rules = {k: calibration.calibrate(s_cal[k], "per_episode", cfg.alpha) for k in GUARDS}
     g = Guards(fn, sigma, cg, g.standardize, rules, scorer)
     info = {k: {"rho": r.threshold, "calibration_drives": r.samples} for k, r in rules.items()}
     info["detector_sigma"] = sigma

@@ -7,7 +7,7 @@ them into the sweep's operating points:
 
 * :func:`guard_rules`: each guard's thresholds, calibrated on held-out clean calibration drives
   (their every real step scored by :func:`jaxguard.studies.pipeline.score_trajectories`, each
-  rule set by :func:`jaxguard.studies.pipeline.calibrator`): ``per_step`` at per-step rates,
+  rule set by :func:`jaxguard.calibration.calibrator`): ``per_step`` at per-step rates,
   ``per_episode`` (split-conformal on the drives' maxima) and a sequential statistic at chances
   α of stopping a clean drive;
 * :func:`guarded_rows`: for every rule and every cell (the clean agent, each attack × ε), the crash
@@ -28,7 +28,6 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 
 from jaxguard import calibration, guard, metrics
-from jaxguard.studies import pipeline
 
 CURVE_ALPHAS = (0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.4, 0.5)
 """The per-episode α values of the operating curves: 0.5 % to 50 % of clean drives stopped
@@ -51,7 +50,7 @@ def guard_rules(calib_scores: np.ndarray, calibrations: Sequence[str],
     (``{calibration, target, reason}``), rather than reported at a rate it cannot have."""
     # every rule's calibrator first (a sequential statistic standardised once per mode), so
     # that an unknown mode is refused before any rule is set
-    at = {mode: pipeline.calibrator(calib_scores, mode) for mode in calibrations}
+    at = {mode: calibration.calibrator(calib_scores, mode) for mode in calibrations}
     todo = [(mode, t, at[mode]) for mode in calibrations
             for t in (fprs if mode == "per_step" else alphas)]
     rules, skipped = [], []
@@ -147,7 +146,7 @@ def guarded_rows(detector: str, rules: Sequence[calibration.Calibration],
 # --------------------------------------------------------------------------- breaking point
 
 
-def _eps50(crash_rows: Sequence[dict], attack: str) -> tuple[pipeline.Eps50, list[dict]]:
+def _eps50(crash_rows: Sequence[dict], attack: str) -> tuple[metrics.Eps50, list[dict]]:
     """ε50 of ``attack`` on its crash rows (the ε = 0 cell included: a policy that crashes
     clean breaks at 0), and those rows."""
     rows = [r for r in crash_rows if r["attack"] == attack]
@@ -227,7 +226,7 @@ def operating_curves(detector: str, calib_scores: np.ndarray, clean_scores: np.n
     rows = []
     for a in alphas:
         try:
-            rule = pipeline.calibrate(calib_scores, "per_episode", a)
+            rule = calibration.calibrate(calib_scores, "per_episode", a)
         except ValueError:
             continue
         fa_clean, _ = _alarms(clean_scores, rule)

@@ -218,52 +218,13 @@ def calibration_scores(policy, fitted: Mapping[str, FittedDetector], obs_seq: np
     return score_trajectories(scorer, list(fitted), obs_seq)
 
 
-SEQUENTIAL = {
-    "cusum": (calibration.cusum, calibration.rank_standardization),
-    "window_mean": (calibration.window_mean, calibration.rank_standardization),
-    "cusum_moments": (calibration.cusum, calibration.standardization),
-    "window_mean_moments": (calibration.window_mean, calibration.standardization),
-}
-"""The sequential calibration modes: (statistic, standardisation). Ranks by default (they work
-for every detector; see :data:`STANDARDIZE_EVERY`); ``*_moments`` standardise by μ and σ, which
-lets one step far beyond the clean range decide alone but never fires on a score whose ceiling
-lies within the drift of its clean mean."""
-CALIBRATIONS = ("per_step", "per_episode", *SEQUENTIAL)
-"""Every calibration mode: ``per_step`` (ρ at a per-step rate), ``per_episode``
-(split-conformal on the drives' maxima) and the sequential ones."""
-
-STANDARDIZE_EVERY = 4
-"""A sequential statistic standardises scores by the ranks of every 4th calibration drive's
-steps (``jaxguard.calibration.rank_standardization``) and is calibrated on the others: a
-standardisation fitted on the calibration drives themselves would treat them slightly unlike a
-new drive (``jaxguard.calibration.sequential``). Ranks, not μ and σ: a score with a ceiling
-close above its clean mean (ABOD's) never makes a moment-standardised CUSUM rise."""
-
-
-def calibrator(calib_scores: np.ndarray, mode: str
-               ) -> Callable[[float], calibration.Calibration]:
-    """The rule ``mode`` of :data:`CALIBRATIONS` on clean calibration trajectories
-    ``calib_scores (E, T)``, as a function of its target (the per-step rate for ``per_step``,
-    the chance α of stopping a clean drive otherwise) returning the
-    :class:`jaxguard.calibration.Calibration`. A sequential statistic is standardised here,
-    once for every target (on every :data:`STANDARDIZE_EVERY`-th drive, calibrated on the
-    others); a target the calibration set is too small for raises ValueError when asked."""
-    if mode == "per_step":
-        return lambda fpr: calibration.per_step(calib_scores, fpr)
-    if mode == "per_episode":
-        return lambda alpha: calibration.per_episode(calib_scores, alpha)
-    if mode in SEQUENTIAL:
-        statistic, standardize = SEQUENTIAL[mode]
-        std = np.arange(len(calib_scores)) % STANDARDIZE_EVERY == 0
-        stat = statistic(standardize(calib_scores[std]))._replace(name=mode)
-        return lambda alpha: calibration.sequential(stat, calib_scores[~std], alpha)
-    raise ValueError(f"unknown calibration {mode!r}: expected one of {', '.join(CALIBRATIONS)}")
-
-
-def calibrate(calib_scores: np.ndarray, mode: str, target: float) -> calibration.Calibration:
-    """ρ of rule ``mode`` at ``target`` on clean calibration trajectories ``calib_scores (E,
-    T)`` (:func:`calibrator`)."""
-    return calibrator(calib_scores, mode)(target)
+# The calibration rules' registry lives with the rules (jaxguard.calibration: a new rule is an
+# entry there); the studies' names for it stay.
+SEQUENTIAL = calibration.SEQUENTIAL
+CALIBRATIONS = calibration.CALIBRATIONS
+STANDARDIZE_EVERY = calibration.STANDARDIZE_EVERY
+calibrator = calibration.calibrator
+calibrate = calibration.calibrate
 
 
 class FittedGuard(NamedTuple):

@@ -43,6 +43,7 @@ from jaxguard import (
     adaptive,
     attackers,
     attacks,
+    calibration,
     campaign,
     executors,
     files,
@@ -145,7 +146,7 @@ def make_guard(scaler, detector, calib_scores: np.ndarray, fpr: float, surrogate
     ``temperature``."""
     sfn = guard.make_score_fn(scaler, detector)
     afn = guard.make_surrogate_fn(scaler, detector, temperature) if surrogate else None
-    rule = pipeline.calibrate(calib_scores, "per_step", fpr)
+    rule = calibration.calibrate(calib_scores, "per_step", fpr)
     sigma = float(np.nanstd(calib_scores)) or 1.0
     return Guard(sfn, rule.threshold, sigma, afn, rule)
 
@@ -154,7 +155,7 @@ def episode_guard(g: Guard, calib_scores: np.ndarray, alpha: float) -> Guard:
     """``g`` with ρ calibrated per episode (:func:`jaxguard.calibration.per_episode` on the
     maximum score of each clean calibration drive of ``calib_scores (E, T)``): the closed-loop
     guard, which stops a clean drive with probability ≤ ``alpha``. σ stays the per-step one."""
-    rule = pipeline.calibrate(calib_scores, "per_episode", alpha)
+    rule = calibration.calibrate(calib_scores, "per_episode", alpha)
     return g._replace(rho=rule.threshold, rule=rule)
 
 

@@ -48,6 +48,7 @@ import numpy as np
 from jaxguard import (
     attackers,
     attacks,
+    calibration,
     envs,
     executors,
     files,
@@ -508,7 +509,7 @@ def render_attacks(cfg: SweepConfig, policy, fitted: dict, scores: dict, out: Pa
     if not mp4:
         pipeline.log('render: GIFs only (MP4 needs pip install -e ".[render]")')
     d = cfg.guard_detectors[0]
-    rule = pipeline.calibrate(scores["calibration"][d], "per_episode", 0.05)
+    rule = calibration.calibrate(scores["calibration"][d], "per_episode", 0.05)
     guard_fn = (fitted[d].score_fn, float(rule.threshold))
     out_rows = []
     for a in (a for a in cfg.attacks if attacks.is_targeted(a)):  # render draws the schedules

@@ -287,10 +287,10 @@ def validate(cfg: SweepConfig) -> SweepConfig:
         if bad:
             raise ConfigError(name, f": rates must lie in (0, 1), got {bad}")
     pipeline.check_executor(cfg.executor, cfg.ray_address, cfg.workers, cfg.block, cfg.chunk)
-    bad = [c for c in cfg.calibrations if c not in pipeline.CALIBRATIONS]
+    bad = [c for c in cfg.calibrations if c not in calibration.CALIBRATIONS]
     if bad or len(set(cfg.calibrations)) != len(cfg.calibrations):
         raise ConfigError("calibrations", f": {','.join(cfg.calibrations)!r} must be distinct "
-                          f"modes from {', '.join(pipeline.CALIBRATIONS)}")
+                          f"modes from {', '.join(calibration.CALIBRATIONS)}")
     bad = [e for e in cfg.curve_eps if not math.isfinite(e) or e < 0]
     if bad:
         raise ConfigError("curve_eps", f": budgets must be finite and >= 0, got {bad}")
