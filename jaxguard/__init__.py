@@ -25,14 +25,15 @@ import importlib
 __version__ = "0.1.0"
 
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
-           "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats", "attacks", "episodes",
+           "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats", "pgd",
+           "combinators", "attacks", "episodes",
            "adaptive", "guard", "rollouts", "campaign", "consistency", "history", "executors",
            "ppo", "sappo", "smoothing", "wrappers", "shield", "shield_attacks", "untargeted",
            "timed", "adversary", "attackers", "tables", "figures", "reports", "studies")
 __all__ = ["MODULES", "Policy", "adaptive", "adversary", "attackers", "attacks", "calibration",
-           "campaign", "cli",
+           "campaign", "cli", "combinators",
            "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
-           "files", "guard", "history", "load_policy", "metrics", "noise", "policy", "ppo",
+           "files", "guard", "history", "load_policy", "metrics", "noise", "pgd", "policy", "ppo",
            "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield", "shield_attacks",
            "smoothing", "studies", "tables",
            "threats", "timed", "torch_agent", "untargeted", "wrappers"]

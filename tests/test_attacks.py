@@ -12,6 +12,7 @@ import pytest
 
 import jaxguard
 from jaxguard import attacks, envs, metrics
+from jaxguard import pgd as pgd_lib
 from jaxguard.attacks import pgd_l2, pgd_l2_rows
 from jaxguard.policy import Policy, init_params
 
@@ -207,8 +208,8 @@ def test_compiles_once_per_shape(shipped, batch, monkeypatch):
     obs, target = batch
     # the front end's compiled programs forgotten (not every cache of the process: the other
     # tests' programs stay), so that the loop below traces again
-    attacks._pgd_eps_list.clear_cache()
-    monkeypatch.setattr(attacks, "pgd", chex.assert_max_traces(attacks.pgd, n=1))
+    pgd_lib._pgd_eps_list.clear_cache()
+    monkeypatch.setattr(pgd_lib, "pgd", chex.assert_max_traces(pgd_lib.pgd, n=1))
     for seed in range(4):
         pgd_l2(shipped.logits, obs + 0.001 * seed, (target + seed) % 5, EPS * (1 + seed),
                step_size=0.1 + seed, key=jax.random.PRNGKey(seed))

@@ -23,7 +23,7 @@ PKG = ROOT / "jaxguard"
 LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
         "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats"),
-    1: ("attacks", "episodes", "shield"),
+    1: ("pgd", "combinators", "attacks", "episodes", "shield"),
     2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
         "sappo", "history", "smoothing", "wrappers", "shield_attacks", "untargeted", "timed",
         "adversary", "attackers"),
