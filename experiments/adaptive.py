@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxguard import cli, executors, files, seeds, threats
+from jaxguard import cli, executors, seeds, threats
 from jaxguard.studies import cache, pipeline, security
 
 
@@ -26,28 +26,18 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, security.SecurityConfig.quick(args.threat), argv)
-    with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
-        cfg = cli.dataclass_from_args(security.SecurityConfig, args)
-    import jaxguard
-
-    try:
-        policy = jaxguard.load_policy(cfg.policy)
-    except (FileNotFoundError, ValueError) as e:
-        parser.error(str(e))
+    threat = parser.parse_known_args(argv)[0].threat  # --quick's grid is the threat model's
+    cfg, _ = cli.config_from_argv(parser, security.SecurityConfig, argv,
+                                  security.SecurityConfig.quick(threat))
+    policy, _ = cli.policy_or_exit(parser, cfg.policy)
     try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
         ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)
     except executors.ExecutorError as e:
         parser.error(str(e))
     try:
-        try:
-            files.check_writable(cfg.out)
-        except OSError as e:
-            parser.error(f"--out: {e}")
-        res = security.run(cfg, policy, cfg.out, log=pipeline.log, executor=ex)
-    except (seeds.SeedError, cache.CacheMismatch) as e:  # both raised before any work
-        parser.error(str(e))
+        cli.writable_or_exit(parser, cfg.out, "--out:")
+        with cli.refused(parser, seeds.SeedError, cache.CacheMismatch):  # before any work
+            res = security.run(cfg, policy, cfg.out, log=pipeline.log, executor=ex)
     finally:
         ex.close()
     print(f"wrote {cfg.out}/REPORT.md in {res['meta']['wall_s']:.0f} s")

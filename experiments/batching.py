@@ -31,18 +31,15 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, batching.BatchingConfig.QUICK, argv)
+    cfg, args = cli.config_from_argv(parser, batching.BatchingConfig, argv,
+                                     batching.BatchingConfig.QUICK)
     with pipeline.cli_errors(parser):  # a bad field or a missing contender: exit 2, named
-        cfg = batching.validate(cli.dataclass_from_args(batching.BatchingConfig, args))
+        batching.validate(cfg)
         missing = batching.missing_contenders(cfg.contenders)
         if missing:
             raise pipeline.ConfigError("contenders", " not installed: " + "; ".join(
                 f"{n}: {how}" for n, how in missing.items()))
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
+    cli.writable_or_exit(parser, args.out)
     import jaxguard
     from jaxguard.policy import SHIPPED_POLICY
 

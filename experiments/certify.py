@@ -13,7 +13,7 @@ import argparse
 import inspect
 from pathlib import Path
 
-from jaxguard import cli, files, seeds, tables, threats
+from jaxguard import cli, seeds, tables, threats
 from jaxguard.studies import certify, pipeline
 from jaxguard.studies.cache import CacheMismatch
 
@@ -32,26 +32,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, certify.CertifyConfig.QUICK, argv)
-    with pipeline.cli_errors(parser):  # a bad field: exit 2, named
-        cfg = cli.dataclass_from_args(certify.CertifyConfig, args)
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
-    import jaxguard
-    from jaxguard.policy import policy_sha256
-
-    try:
-        policy = jaxguard.load_policy(cfg.policy)
-        sha = policy_sha256(cfg.policy)
-    except (FileNotFoundError, ValueError) as e:
-        parser.error(f"--policy: {e}")
-    try:
+    cfg, args = cli.config_from_argv(parser, certify.CertifyConfig, argv,
+                                     certify.CertifyConfig.QUICK)
+    cli.writable_or_exit(parser, args.out)
+    policy, sha = cli.policy_or_exit(parser, cfg.policy)
+    with cli.refused(parser, CacheMismatch, seeds.SeedOverlap):
         res = certify.run(cfg, policy, args.out, policy_sha256=sha)
-    except (CacheMismatch, seeds.SeedOverlap) as e:  # another config's folder, seeds trained on
-        parser.error(str(e))
     u = res["meta"]["units"]
     sm = res["smoothed"]
     print(f"base: crash {tables.pct(res['base']['crash']['rate'])} %, "

@@ -58,10 +58,7 @@ def main(argv=None) -> int:
         policies = defences.load_policies(cfg)
     except (FileNotFoundError, ValueError) as e:  # seeds.SeedError is a ValueError
         parser.error(str(e))
-    try:
-        files.check_writable(cfg.out)
-    except OSError as e:
-        parser.error(f"--out: {e}")
+    cli.writable_or_exit(parser, cfg.out, "--out:")
     with pipeline.cli_errors(parser):  # another configuration's folder: refused now, exit 2
         defences.open_cache(cfg)
     res = defences.run(cfg, policies, targets=TARGETS)

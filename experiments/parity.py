@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from jaxguard import cli, files, rollouts
+from jaxguard import cli, rollouts
 from jaxguard.studies import parity
 
 
@@ -29,10 +29,7 @@ def main(argv=None) -> int:
             rollouts.make_actor(cfg.policy)
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
-    try:
-        files.check_writable(cfg.out)
-    except OSError as e:
-        parser.error(f"--out: {e}")
+    cli.writable_or_exit(parser, cfg.out, "--out:")
     res = parity.run(cfg, cache_dir=cfg.out / "cache")
     print(parity.write_report(res, cfg.out).read_text())
     return 0

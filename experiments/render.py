@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from jaxguard import cli, files, threats
+from jaxguard import cli, threats
 from jaxguard.studies import pipeline, render
 
 DESCRIPTION = (
@@ -48,10 +48,7 @@ def main(argv=None) -> int:
         render.shield_of(cfg, render.scenario_of(cfg, policy))
     except (FileNotFoundError, ValueError) as e:
         parser.error(str(e))
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
+    cli.writable_or_exit(parser, args.out)
     res = render.run(cfg, policy, args.out, mp4=not args.no_mp4)
     lines = [f"{s['strip']}: {s['outcome']}" for s in res["strips"]]
     print(f"wrote {', '.join(res['files'])} to {args.out} ({res['frames']} frames at "

@@ -13,7 +13,7 @@ import argparse
 import inspect
 from pathlib import Path
 
-from jaxguard import cli, files, seeds, tables, threats
+from jaxguard import cli, seeds, tables, threats
 from jaxguard.studies import pipeline
 from jaxguard.studies import shield as study
 from jaxguard.studies.cache import CacheMismatch
@@ -33,31 +33,17 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, study.ShieldConfig.QUICK, argv)
-    with pipeline.cli_errors(parser):  # a bad field: exit 2, named
-        cfg = cli.dataclass_from_args(study.ShieldConfig, args)
-    try:
-        files.check_writable(args.out)
-    except OSError as e:
-        parser.error(f"--out {e}")
-    import jaxguard
+    cfg, args = cli.config_from_argv(parser, study.ShieldConfig, argv, study.ShieldConfig.QUICK)
+    cli.writable_or_exit(parser, args.out)
+    policy, sha = cli.policy_or_exit(parser, cfg.policy)
     from jaxguard import shield
-    from jaxguard.policy import policy_sha256
 
-    try:
-        policy = jaxguard.load_policy(cfg.policy)
-        sha = policy_sha256(cfg.policy)
-    except (FileNotFoundError, ValueError) as e:
-        parser.error(f"--policy: {e}")
     try:
         shield.road_of(policy.scenario())
     except ValueError as e:
         parser.error(f"--policy: {e}")
-    try:
+    with cli.refused(parser, CacheMismatch, seeds.SeedOverlap):
         res = study.run(cfg, policy, args.out, policy_sha256=sha)
-    except (CacheMismatch, seeds.SeedOverlap) as e:
-        parser.error(str(e))
     u = res["meta"]["units"]
     b = res["bare"]
     print(f"bare agent: crash {tables.pct(b['crash']['rate'])} %, {b['mean_speed']:.2f} m/s")

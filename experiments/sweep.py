@@ -15,7 +15,7 @@ import json
 import sys
 from pathlib import Path
 
-from jaxguard import attacks, cli, detectors, envs, executors, files, seeds, threats
+from jaxguard import attacks, cli, detectors, envs, executors, seeds, threats
 from jaxguard.studies import pipeline, sweep
 from jaxguard.studies.sweep import SweepConfig
 
@@ -157,10 +157,7 @@ def main(argv=None) -> int:
     except executors.ExecutorError as e:
         parser.error(str(e))
     try:
-        try:
-            files.check_writable(args.out)
-        except OSError as e:
-            parser.error(f"--out {e}")
+        cli.writable_or_exit(parser, args.out)
         res = sweep.run(cfg, policy, args.out, progress=not args.no_progress, compare=compare,
                         executor=ex)
     except (sweep.ConfigMismatch, seeds.SeedError) as e:  # both raised before any work

@@ -105,10 +105,7 @@ def main(argv=None) -> int:
         victim = load_policy(base.victim)
     except (FileNotFoundError, ValueError) as e:
         parser.error(f"--victim {e}")
-    try:
-        files.check_writable(args.out.parent if str(args.out.parent) else Path("."))
-    except OSError as e:
-        parser.error(f"--out {e}")
+    cli.writable_or_exit(parser, args.out.parent if str(args.out.parent) else Path("."))
     out_mp, out_js = adversary.checkpoint_paths(args.out)
     out = out_mp.with_name(out_mp.name[:-len(".msgpack")])
     tried = []

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from jaxguard import cli, envs, files, seeds
+from jaxguard import cli, envs, seeds
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -81,10 +81,7 @@ def main(argv=None) -> int:
         from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
     except ImportError:
         parser.error('training an SB3 agent needs the extra: pip install -e ".[sb3]"')
-    try:
-        files.check_writable(args.out.parent)
-    except OSError as e:
-        parser.error(f"--out {e}")
+    cli.writable_or_exit(parser, args.out.parent)
 
     vec = make_vec_env(make_env, n_envs=args.envs, seed=args.seed,
                        vec_env_cls=SubprocVecEnv if args.envs > 1 else DummyVecEnv,

@@ -210,6 +210,53 @@ def cli_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
         parser.error(str(e))
 
 
+# --------------------------------------------------------------------------- the front doors'
+# one skeleton: parse, check, load, refuse before work (each step exits 2 naming what is wrong)
+
+
+def config_from_argv(parser: argparse.ArgumentParser, cls, argv=None, quick: dict | None = None,
+                     **overrides):
+    """``(cfg, args)``: ``argv`` parsed, ``--quick``'s values applied where given (flags given
+    win, :func:`apply_quick`), and the config ``cls`` built from them; a bad field exits 2
+    naming its flag (:func:`cli_errors`)."""
+    args = parser.parse_args(argv)
+    if quick is not None:
+        apply_quick(parser, args, quick, argv)
+    with cli_errors(parser):
+        return dataclass_from_args(cls, args, **overrides), args
+
+
+def writable_or_exit(parser: argparse.ArgumentParser, out, flag: str = "--out") -> None:
+    """Exit 2 naming ``flag`` unless ``out`` can be written (nothing is left behind)."""
+    from jaxguard import files
+
+    try:
+        files.check_writable(out)
+    except OSError as e:
+        parser.error(f"{flag} {e}")
+
+
+def policy_or_exit(parser: argparse.ArgumentParser, spec: str, flag: str = "--policy"):
+    """``(policy, sha256)`` of the policy ``spec`` names (shipped, robust, a checkpoint,
+    sb3:PATH.zip, torch:PATH.pt); exit 2 naming ``flag`` if it cannot be read."""
+    from jaxguard.policy import load_policy, policy_sha256
+
+    try:
+        return load_policy(spec), policy_sha256(spec)
+    except (FileNotFoundError, ValueError) as e:
+        parser.error(f"{flag}: {e}")
+
+
+@contextlib.contextmanager
+def refused(parser: argparse.ArgumentParser, *errors: type[BaseException]) -> Iterator[None]:
+    """Inside the block any of ``errors`` (raised before any work: another configuration's
+    output folder, a policy trained on the evaluation seeds) exits 2 with its message."""
+    try:
+        yield
+    except errors as e:
+        parser.error(str(e))
+
+
 def given_flags(parser: argparse.ArgumentParser, argv=None) -> set[str]:
     """The destinations that the command line ``argv`` (default ``sys.argv[1:]``) sets
     explicitly, whatever their values: ``--episodes 1000`` counts even when 1000 is the
