@@ -31,9 +31,13 @@ CURVE_COLUMNS = ("detector", "alpha", "rho", "clean_stop_rate", "attack", "eps",
 LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
 
 
-def write_outputs(res: dict, out: Path, cfg, compare: dict | None = None) -> Path:
-    """The sweep's files in ``out`` but the detection experiment's: results.json, the CSVs,
-    the figures and REPORT.md (:func:`write`); returns REPORT.md's path."""
+def write_outputs(res: dict, out: Path, cfg, compare: dict | None = None,
+                  rocs: dict | None = None) -> Path:
+    """The sweep's files in ``out``: the detection experiment's (:func:`write_detection`, with
+    its ROC curves ``rocs``), results.json, the CSVs, the figures and REPORT.md
+    (:func:`write`); returns REPORT.md's path."""
+    if res["detection"] and rocs is not None:
+        write_detection(res["detection"], rocs, cfg.detect_eps, cfg.attacks, out)
     files.write_json(out / "results.json", res)
     files.write_csv(out / "crash_rate.csv", res["crash_rate"], CRASH_COLUMNS)
     files.write_csv(out / "breaking_point.csv", [
@@ -423,3 +427,29 @@ def _curves_section(res: dict, cfg) -> list[str]:
              f"at ε = {', '.join(f'{e:g}' for e in cfg.curve_budgets)}, pooled over the attacks "
              "and per attack (operating_curves.csv holds every point)."), "",
             "![operating curves](operating_curves.png)", ""]
+
+
+# --------------------------------------------------------------------------- the detection experiment's files
+
+
+def detection_csv_rows(rows: Sequence[dict]) -> list[dict]:
+    """Detection rows flattened for a CSV: ``tpr_at_fpr`` becomes ``tpr_at_fpr_{fpr}`` columns."""
+    return [{**{k: v for k, v in r.items() if k != "tpr_at_fpr"},
+             **{f"tpr_at_fpr_{k}": v for k, v in r["tpr_at_fpr"].items()}} for r in rows]
+
+
+def write_detection(rows: Sequence[dict], rocs: dict, eps: float, attacks: Sequence[str],
+                    out: Path) -> None:
+    """The detection experiment's files in ``out``: ``detection.csv`` (every row),
+    ``auc_table.md`` and ``auc_table.csv`` (Table 1 at ``eps``), ``roc.png`` (Figure 2 at
+    ``eps``) and ``auc_vs_eps.png``."""
+    flat = detection_csv_rows(rows)
+    files.write_csv(out / "detection.csv", flat, list(flat[0]))
+    files.atomic_write(out / "auc_table.md", "\n".join(tables.auc_table(rows, eps, attacks)) + "\n")
+    auc = {(r["detector"], r["attack"]): r["auc"] for r in rows if r["eps"] == eps}
+    dets = dict.fromkeys(r["detector"] for r in rows)
+    files.write_csv(out / "auc_table.csv",
+                    [{"detector": d, **{a: auc.get((d, a)) for a in attacks}} for d in dets],
+                    ("detector", *attacks))
+    figures.roc(rocs, eps, attacks, out / "roc.png")
+    figures.auc_vs_eps(rows, attacks, out / "auc_vs_eps.png")

@@ -15,12 +15,12 @@ threshold set on the clean test scores.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 from sklearn.metrics import roc_auc_score, roc_curve
 
-from jaxguard import detectors, figures, files, tables
+from jaxguard import detectors
+from jaxguard.reports import sweep as report
 
 # ``{name: (scaler, fitted detector, ...)}``, as ``detectors.fit_detectors`` or
 # ``pipeline.fit_detectors`` return
@@ -71,24 +71,7 @@ def evaluate(fitted: Fitted, z_test_clean: np.ndarray,
     return rows, rocs
 
 
-def detection_csv_rows(rows: Sequence[dict]) -> list[dict]:
-    """Detection rows flattened for a CSV: ``tpr_at_fpr`` becomes ``tpr_at_fpr_{fpr}`` columns."""
-    return [{**{k: v for k, v in r.items() if k != "tpr_at_fpr"},
-             **{f"tpr_at_fpr_{k}": v for k, v in r["tpr_at_fpr"].items()}} for r in rows]
-
-
-def write_outputs(rows: Sequence[dict], rocs: dict, eps: float, attacks: Sequence[str],
-                  out: Path) -> None:
-    """The detection experiment's files in ``out``: ``detection.csv`` (every row),
-    ``auc_table.md`` and ``auc_table.csv`` (Table 1 at ``eps``), ``roc.png`` (Figure 2 at
-    ``eps``) and ``auc_vs_eps.png``."""
-    flat = detection_csv_rows(rows)
-    files.write_csv(out / "detection.csv", flat, list(flat[0]))
-    files.atomic_write(out / "auc_table.md", "\n".join(tables.auc_table(rows, eps, attacks)) + "\n")
-    auc = {(r["detector"], r["attack"]): r["auc"] for r in rows if r["eps"] == eps}
-    dets = dict.fromkeys(r["detector"] for r in rows)
-    files.write_csv(out / "auc_table.csv",
-                    [{"detector": d, **{a: auc.get((d, a)) for a in attacks}} for d in dets],
-                    ("detector", *attacks))
-    figures.roc(rocs, eps, attacks, out / "roc.png")
-    figures.auc_vs_eps(rows, attacks, out / "auc_vs_eps.png")
+# The detection experiment's files are the sweep's report's (jaxguard.reports.sweep); the names
+# stay here.
+detection_csv_rows = report.detection_csv_rows
+write_outputs = report.write_detection

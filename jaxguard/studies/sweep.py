@@ -549,10 +549,8 @@ def parity_rows(crash: Sequence[dict], other: Sequence[dict]) -> list[dict]:
 
 def write_outputs(cfg: SweepConfig, res: dict, rocs: dict, out: Path,
                   compare: dict | None = None) -> None:
-    """Every file of a finished sweep into ``out``: the detection experiment's
-    (:func:`jaxguard.studies.detection.write_outputs`), then results.json, the CSVs, the
-    figures and REPORT.md (:func:`jaxguard.reports.sweep.write_outputs`)."""
-    if res["detection"]:
-        detection.write_outputs(res["detection"], rocs, cfg.detect_eps, cfg.attacks, out)
-    report.write_outputs(res, out, cfg, compare)
+    """Every file of a finished sweep into ``out``, by its report
+    (:func:`jaxguard.reports.sweep.write_outputs`: the detection experiment's files, then
+    results.json, the CSVs, the figures and REPORT.md)."""
+    report.write_outputs(res, out, cfg, compare, rocs)
 
