@@ -1,6 +1,6 @@
 """Executors (jaxguard/executors.py): the sweep gives the same records and the same results.json
-in this process and on a Ray cluster of 1, 2 or 3 workers, a worker killed mid-run changes
-nothing, and a missing extra or an unreachable cluster is refused before any work."""
+in this process and on a Ray cluster of 3 workers (every condition's slots in blocks), a worker
+killed mid-run changes nothing, and a missing extra or an unreachable cluster is refused before any work."""
 
 import json
 import subprocess
@@ -46,13 +46,6 @@ def _same_records(a, b):
                 np.testing.assert_array_equal(x[k], y[k], err_msg=f"{name}: {k}")
 
 
-@pytest.fixture(scope="module")
-def local_run(tmp_path_factory):
-    out = tmp_path_factory.mktemp("local") / "sw"
-    assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
-    return out
-
-
 # blocks of 2 of the 3 slots: each condition's slots {0, 1} and {2} are units of their own
 BLOCK = ["--block", "2"]
 
@@ -81,40 +74,35 @@ def last_first(ray, monkeypatch) -> list[int]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("workers", [1, 2, 3])
-def test_ray_gives_the_local_records(workers, local_run, local_block_run, tmp_path,
-                                     monkeypatch, ray_cluster):
-    """Bit for bit: every stage's records and results.json (where and how fast aside), with
-    the tasks' results arriving in the reverse of the order they were sent. With 2 workers one
-    task's worker is killed at its start (the FAULT_ONCE hook): Ray re-runs it, and the
-    records are still those of the local run, none lost or counted twice. With 3 workers every
-    condition's slots run in blocks (``--block 2``), each block a task of its own: the records
-    are those of the local run with the same blocks, made in one batch."""
+def test_ray_gives_the_local_records(local_block_run, tmp_path, monkeypatch, ray_cluster):
+    """Bit for bit: every stage's records and results.json (where and how fast aside), on a
+    cluster of 3 workers with every condition's slots in blocks (``--block 2``, each block a
+    task of its own), the tasks' results arriving in the reverse of the order they were sent,
+    and one task's worker killed at its start (the FAULT_ONCE hook): Ray re-runs it, and the
+    records are still those of the local run with the same blocks made in one batch, none lost
+    or counted twice. (One run holds all three: each Ray run costs its workers' start and
+    compilation; the unblocked Ray path is the security study's test.)"""
     marker = tmp_path / "killed-once"
-    if workers == 2:
-        monkeypatch.setenv(executors.FAULT_ONCE, str(marker))
+    monkeypatch.setenv(executors.FAULT_ONCE, str(marker))
     pending = last_first(ray_cluster, monkeypatch)
-    blocks = workers == 3
-    local = local_block_run if blocks else local_run
     out = tmp_path / "sw"
-    assert sweep_cli.main(SMALL + (BLOCK if blocks else []) + [
-        "--out", str(out), "--executor", "ray", "--workers", str(workers)]) == 0
-    assert marker.exists() == (workers == 2)
+    assert sweep_cli.main(SMALL + BLOCK + [
+        "--out", str(out), "--executor", "ray", "--workers", "3"]) == 0
+    assert marker.exists()  # a worker was killed, and its task re-run
     assert max(pending) > 1  # some results did come back out of order
-    _same_records(_records(local), _records(out))
-    assert _results(local) == _results(out)
+    _same_records(_records(local_block_run), _records(out))
+    assert _results(local_block_run) == _results(out)
     meta = json.loads((out / "results.json").read_text())["meta"]
-    assert meta["executor"]["name"] == "ray" and meta["executor"]["workers"] == workers
-    assert meta["config"].get("block") == (2 if blocks else None)
+    assert meta["executor"]["name"] == "ray" and meta["executor"]["workers"] == 3
+    assert meta["config"].get("block") == 2
     # per-worker throughput: every unit's episodes counted once, whoever ran it (the stages:
-    # A, A2, B per group, and C, the breaking point; with blocks, two units per condition)
+    # A, A2, B per group, and C, the breaking point; two units per condition)
     stages = {n: recs for n, (recs, _) in _records(out).items() if n != "scores.npz"}
     units = {n: sum(len(r["length"]) for r in recs) for n, recs in stages.items()}
     assert len(units) == 6 and units["calibration.npz"] == 20
     assert sum(w["episodes"] for w in meta["throughput"]) == sum(units.values())
     n_conditions = sum(len(recs) for recs in stages.values())
-    assert sum(w["tasks"] for w in meta["throughput"]) == (2 * n_conditions if blocks
-                                                           else len(units))
+    assert sum(w["tasks"] for w in meta["throughput"]) == 2 * n_conditions
 
 
 @pytest.mark.slow
