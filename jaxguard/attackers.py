@@ -55,6 +55,17 @@ def unscheduled(name: str) -> bool:
     return attacks.kind(name) in attacks.UNTARGETED
 
 
+def stage_key(name: str) -> str:
+    """What a study's cached stage of attack ``name`` is named by: the name, and for a learned
+    adversary its weights' sha256 too (``learned:PATH#<12 hex>``), so that a checkpoint
+    retrained under the same path runs again instead of being read back stale."""
+    if attacks.kind(name) != "learned":
+        return name
+    from jaxguard import adversary
+
+    return f"{name}#{adversary.digest(name[len(attacks.LEARNED):])[:12]}"
+
+
 def needs_history(name: str) -> bool:
     """Whether the attacker of ``name`` reads the drive's history (the rollouts' ``history``)."""
     return attacks.kind(name) == "timed"

@@ -172,6 +172,22 @@ def test_stage_files_of_a_learned_attack_are_one_file_name(tmp_path):
     assert c.path("breaking_speed@4_lane_change@4").name == "breaking_speed@4_lane_change@4.npz"
 
 
+def test_a_retrained_adversary_names_new_stages(saved, tmp_path):
+    """A study's cached stage of a learned adversary is named by its weights too: the same
+    checkpoint gives the same name, one retrained under the same path another (its stale
+    records are not read back); a schedule's stage keeps its name."""
+    (out, params), name = saved, f"learned:{tmp_path / 'a.msgpack'}"
+    for src, suffix in zip(adversary.checkpoint_paths(out), (".msgpack", ".json")):
+        (tmp_path / f"a{suffix}").write_bytes(src.read_bytes())
+    first = attackers.stage_key(name)
+    assert first.startswith(name + "#") and attackers.stage_key(name) == first
+    other = jax.tree_util.tree_map(lambda a: a + 1.0, params)
+    adversary.save(tmp_path / "a", other, adversary.AdversaryConfig(eps=0.5), victim_sha256=None,
+                   history=[], train_seeds=None, dim=20, obs_dim=20)
+    assert attackers.stage_key(name) != first
+    assert attackers.stage_key("speed") == "speed" and attackers.stage_key("mad") == "mad"
+
+
 def test_the_command_scans_and_keeps_the_strongest(tmp_path, monkeypatch, capsys):
     from experiments import train_adversary
 

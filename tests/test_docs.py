@@ -482,13 +482,13 @@ CITED = [
      lambda d: 100 * next(a for a in d["attacked"] if "shield1.09" in a["attacker"]
                           and a["eps"] == 1.09)["crash"]["rate"],
      "the one trained against it crashes {:.1f} % of the drives"),
-    ("docs/strongest.md", "| MAD, blind to the shield (`shield_untargeted1000/`) | 2.9 [2.0, 4.1] | "
-     "39.6 [36.6, 42.7] |", R + "shield_untargeted1000/results.json",
+    ("docs/strongest.md", ("| MAD, blind to the shield (`shield_untargeted1000/`) | 2.9 [2.0, 4.1] | "
+     "39.6 [36.6, 42.7] |"), R + "shield_untargeted1000/results.json",
      lambda d: tuple(x for e in (1.09, 2.0) for a in d["attacked"]
                      if a["attacker"] == "mad" and a["eps"] == e
                      for x in (100 * a["crash"]["rate"], *(100 * v for v in a["crash"]["ci95"]))),
-     "| MAD, blind to the shield (`shield_untargeted1000/`) | {:.1f} [{:.1f}, {:.1f}] | "
-     "{:.1f} [{:.1f}, {:.1f}] |"),
+     ("| MAD, blind to the shield (`shield_untargeted1000/`) | {:.1f} [{:.1f}, {:.1f}] | "
+     "{:.1f} [{:.1f}, {:.1f}] |")),
     ("docs/results.md", "trips the guard on 65–100 % of states at ε = 1 and on 97–100 % at ε = 3",
      ADAPTIVE, lambda ds: tuple(_span(_curves(ds, "gaussian_noise", e, "alarm_rate"))
                                 for e in (1.0, 3.0)),

@@ -332,9 +332,11 @@ def own_conditions(name: str, cfg: CertifyConfig, conds: list) -> list:
 
 
 def stage_name(name: str, r: float | None = None) -> str:
-    """The cache stage of attacker ``name`` (a learned one's path made a file name by the
-    cache), against the smoothed policy or the conservative one at ``r``."""
-    return f"attack_{name}" if r is None else f"conservative_{name}_{r:g}"
+    """The cache stage of attacker ``name`` (a learned one's path and weights' digest,
+    :func:`jaxguard.attackers.stage_key`, made a file name by the cache), against the smoothed
+    policy or the conservative one at ``r``."""
+    key = attackers_lib.stage_key(name)
+    return f"attack_{key}" if r is None else f"conservative_{key}_{r:g}"
 
 
 def _history(name: str) -> dict:

@@ -412,7 +412,7 @@ def _run(cfg: SecurityConfig, policy: Policy, out, log: pipeline.Log | None, ex,
             g = episode_guard(guards[name], calib[name], cfg.closed_loop_alpha)
             for a, call in untargeted_calls(g, cfg, policy):
                 runs.append((name, g, "plain", None, call))
-                names.append(f"closed_loop_{name}_plain_{a}")
+                names.append(f"closed_loop_{name}_plain_{attackers.stage_key(a)}")
 
         def done(stage: str, line: dict) -> None:
             if log:

@@ -352,7 +352,8 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
             cs = ([campaign.Condition(name, e) for e in cfg.eps]
                   if is_named(name) and not is_learned(name) else cons_conds if alone else conds)
             hist = {"history": True} if attackers_lib.needs_history(name) else {}
-            recs = stage(f"{name}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
+            key = attackers_lib.stage_key(name)  # a learned one's weights name it too
+            recs = stage(f"{key}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
                          f"condition(s) x {cfg.episodes} drives",
                          lambda name=name, sh=sh, cs=cs, hist=hist: campaign.run_conditions(
                              policy, cs, cfg.episodes, decision=sh,

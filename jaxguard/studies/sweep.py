@@ -229,7 +229,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
                                                      for a in cfg.attacks] if c]
     for gname, conds in groups:
         n = cfg.clean_episodes if gname == "none" else cfg.episodes
-        todo.append((f"group_{gname}", (f"stage B: {gname}: {len(conds)} condition(s) x {n} "
+        stage_of = f"group_{attackers.stage_key(gname)}"  # a learned one's weights name it too
+        todo.append((stage_of, (f"stage B: {gname}: {len(conds)} condition(s) x {n} "
                      "episodes (evaluation stream)"), executors.Call(conds, n, dict(
                          seed=evaluation, keep_hidden=bool(cfg.detectors),
                          keep_trajectory=traj, **attacked(conds)))))
@@ -250,7 +251,7 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
         (cal_rec,) = done["calibration"]
     recs_by_cond: dict[tuple[str, float], dict] = {}
     for gname, conds in groups:
-        for c, r in zip(conds, done[f"group_{gname}"]):
+        for c, r in zip(conds, done[f"group_{attackers.stage_key(gname)}"]):
             recs_by_cond[(c.attack, c.eps)] = r
     crash = crash_rows(cfg, recs_by_cond)
 
@@ -258,7 +259,8 @@ def _run(cfg, policy, out, ex, ident, streams, seed_meta, cache, attack, progres
     extra = [Condition(a, e) for a, e in operating.extra_budgets(crash, cfg.attacks, cfg.eps)]
     extra_recs: dict[tuple[str, float], dict] = {}
     if extra:  # one stage per attacker (the schedules' together, as they always ran)
-        todo = [("breaking_" + "_".join(c.name for c in part),
+        todo = [("breaking_" + "_".join(c.name.replace(c.attack, attackers.stage_key(c.attack), 1)
+                                        for c in part),
                  (f"stage C: the breaking point, 2·eps50 beyond the grid: "
                   f"{', '.join(c.name for c in part)} x {cfg.episodes} episodes"),
                  executors.Call(part, cfg.episodes, dict(
