@@ -42,9 +42,12 @@ adv --kind pa_ad --victim "$RP" --eps 1 --scan crash_bonus=5,20 \
 adv --kind pa_ad --victim shipped --shield 1.09 --eps 1.09 --scan crash_bonus=5,20 \
     --out "$D/scan_paad_shield1.09_e1.09"
 # the certified guard's (experiments/results/certify_k3: the noise-trained base policy_k3,
-# sigma 0.5) at r = eps: the victim pulls over where its certified radius falls below r;
-# 500k steps: each smoothed step costs 320 noise draws (n0 64, n 256; the study counts 1024)
-for e in 0.5 1.09; do
-    adv --kind pa_ad --victim experiments/results/smooth_base/policy_k3.msgpack \
-        --certified-r "$e" --eps "$e" --total-steps 500000 --out "$D/paad_certified_k3_e$e"
-done
+# sigma 0.5) at r = eps: the victim pulls over where its certified radius falls below r.
+# At 0.5, 500k steps, each smoothed step 320 noise draws (n0 64, n 256; the study counts 1024);
+# at 1.09 the study's n 1024 (with 256 draws no step certifies beyond 0.96: every drive would
+# stop at its first step, nothing to learn), 250k steps
+K3=experiments/results/smooth_base/policy_k3.msgpack
+adv --kind pa_ad --victim "$K3" --certified-r 0.5 --eps 0.5 --total-steps 500000 \
+    --out "$D/paad_certified_k3_e0.5"
+adv --kind pa_ad --victim "$K3" --certified-r 1.09 --eps 1.09 --smoothing-n 1024 \
+    --total-steps 250000 --out "$D/paad_certified_k3_e1.09"

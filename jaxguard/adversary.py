@@ -286,6 +286,15 @@ class AdversaryConfig:
             if not 0 < self.smoothing_beta < 1:
                 raise ValueError(f"smoothing_beta must lie in (0, 1), got "
                                  f"{self.smoothing_beta}")
+            from jaxguard import smoothing
+
+            top = float(smoothing.certified_radius(smoothing.clopper_pearson_lower(
+                self.smoothing_n, self.smoothing_n, self.smoothing_beta), self.smoothing_sigma))
+            if self.certified_r > top:  # every drive would stop at its first step
+                raise ValueError(
+                    f"certified_r {self.certified_r:g} is beyond the largest radius "
+                    f"{self.smoothing_n} draws can certify ({top:.3g}: sigma times the normal "
+                    f"quantile of the bound at n of n): raise smoothing_n or lower certified_r")
         if self.pa_ad_actor not in ("ce", "cos"):
             raise ValueError(f"pa_ad_actor must be ce or cos, got {self.pa_ad_actor!r}")
         if not (math.isfinite(self.pa_ad_c) and self.pa_ad_c >= 0):

@@ -269,6 +269,8 @@ def test_the_certified_guard_ends_the_adversarys_drive_as_a_stop(victim):
     for bad, match in (({"certified_r": 0.0}, "certified_r must be a radius"),
                        ({"certified_r": 1.0, "shield": 1.0}, "one defence"),
                        ({"certified_r": 1.0, "smoothing_n": 0}, "smoothing_n must be"),
-                       ({"certified_r": 1.0, "smoothing_beta": 1.5}, "smoothing_beta")):
+                       ({"certified_r": 1.0, "smoothing_beta": 1.5}, "smoothing_beta"),
+                       # 256 draws certify at most 0.966 (sigma 0.5): every drive would stop
+                       ({"certified_r": 1.09}, "beyond the largest radius 256 draws")):
         with pytest.raises(ValueError, match=match):
             adversary.AdversaryConfig(**bad).validate()
