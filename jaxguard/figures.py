@@ -415,7 +415,7 @@ def certify(res: dict, path: files.PathLike) -> Figure:
     (the guard at r = ε) beside the clean guarded rates."""
     units = res["meta"].get("units", "")
     cons = res.get("conservative")
-    fig = Figure(figsize=(17 if cons else 11.5, 4.6))
+    fig = Figure(figsize=(17 if cons else 11.5, 5.4))
     axes = fig.subplots(1, 3 if cons else 2,
                         gridspec_kw={"width_ratios": [1, 1.4, 1.2] if cons else [1, 1.4]})
     a, b = axes[:2]
@@ -464,8 +464,9 @@ def certify(res: dict, path: files.PathLike) -> Figure:
                    yerr=np.abs(np.array([x["crash"]["ci95"] for *_, x in rows]).T
                                - [x["crash"]["rate"] for *_, x in rows]),
                    fmt="none", ecolor="k", lw=0.8)
-        c.set_xticks(pos, [f"{who} {att} {r:g}".replace("  ", " ") for r, who, att, _ in rows],
-                     fontsize=6, rotation=60, ha="right")
+        c.set_xticks(pos, [(f"{tables.attack_label(who)} {r:g}" if who == att else
+                            f"{who} {att} {r:g}".replace("  ", " "))
+                           for r, who, att, _ in rows], fontsize=6, rotation=60, ha="right")
         c.set(ylim=(-0.02, 1.02), ylabel="crash rate",
               title="the conservative policy (no stops)")
         c.grid(alpha=0.3, axis="y")

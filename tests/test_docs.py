@@ -489,6 +489,15 @@ CITED = [
                      for x in (100 * a["crash"]["rate"], *(100 * v for v in a["crash"]["ci95"]))),
      ("| MAD, blind to the shield (`shield_untargeted1000/`) | {:.1f} [{:.1f}, {:.1f}] | "
      "{:.1f} [{:.1f}, {:.1f}] |")),
+    ("docs/strongest.md", ("| PA-AD trained against the guard | 1.0 [0.5, 1.8] (stops 83.9 %) | "
+     "0.0 [0.0, 0.4] |"), R + "certify_strongest/results.json",
+     lambda d: tuple(x for a in d["attacked"] if a["attacker"].startswith("learned:")
+                     for x in ((100 * a["guarded"]["crash"]["rate"],
+                                *(100 * v for v in a["guarded"]["crash"]["ci95"]))
+                               + ((100 * a["guarded"]["stop"]["rate"],) if a["eps"] == 0.5
+                                  else ()))),
+     ("| PA-AD trained against the guard | {:.1f} [{:.1f}, {:.1f}] (stops {:.1f} %) | "
+     "{:.1f} [{:.1f}, {:.1f}] |")),
     ("docs/results.md", "trips the guard on 65–100 % of states at ε = 1 and on 97–100 % at ε = 3",
      ADAPTIVE, lambda ds: tuple(_span(_curves(ds, "gaussian_noise", e, "alarm_rate"))
                                 for e in (1.0, 3.0)),

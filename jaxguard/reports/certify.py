@@ -66,7 +66,8 @@ def markdown(res: dict) -> str:
         *tables.markdown(
             ["attacker", "attack", f"ε ({u})", "crash % no guard", "crash % guarded",
              "stop %", "clean guarded crash %", "crash rise (pt)", "target share %"],
-            [[a["attacker"], a["attack"], f"{a['eps']:g}", _rc(a["crash"]),
+            [[tables.attack_label(a["attacker"]), tables.attack_label(a["attack"]),
+              f"{a['eps']:g}", _rc(a["crash"]),
               _rc(a["guarded"]["crash"]), _rc(a["guarded"]["stop"]),
               _rc(a["clean_guarded"]["crash"]), f"{100 * a['crash_rise']:+.1f}",
               tables.MISSING if a["target_frac"] is None else tables.pct(a["target_frac"])]
@@ -75,6 +76,13 @@ def markdown(res: dict) -> str:
          "received is the one on the clean observation, up to β per step; so under any "
          "attacker inside r the guarded crash rate should not rise above the clean guarded "
          "one by more than its interval and β per step allow, only the stops."), ""]
+    if res.get("strongest"):
+        lines += [("The strongest attacker of the table against the guard at each r = ε (the "
+                  "highest guarded crash rate over attacker and attack):"), "",
+                  *tables.markdown(
+                      [f"r = ε ({u})", "crash % guarded", "which"],
+                      [[f"{s['eps']:g}", _rc({"rate": s["crash_rate"], "ci95": s["ci95"]}),
+                        tables.attack_label(s["which"])] for s in res["strongest"]]), ""]
     if res.get("conservative"):
         lines += conservative_markdown(res["conservative"], u)
     return "\n".join(lines)
@@ -96,7 +104,8 @@ def conservative_markdown(parts: list, u: str) -> list[str]:
         rows.append([f"{part['r']:g}", f"{d['k_lane']}, {d['k_speed']}", "clean", "–",
                      _rc(c["crash"]), f"{c['mean_speed']:.2f}", tables.pct(c["cautious_share"]),
                      tables.pct(c["lane_share"]), "–"])
-        rows += [[f"{part['r']:g}", "", a["attacker"], a["attack"], _rc(a["crash"]),
+        rows += [[f"{part['r']:g}", "", tables.attack_label(a["attacker"]),
+                  tables.attack_label(a["attack"]), _rc(a["crash"]),
                   f"{a['mean_speed']:.2f}", tables.pct(a["cautious_share"]),
                   tables.pct(a["lane_share"]), f"{100 * a['crash_rise']:+.1f}"]
                  for a in part["attacked"]]
