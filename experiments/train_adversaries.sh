@@ -51,3 +51,6 @@ adv --kind pa_ad --victim "$K3" --certified-r 0.5 --eps 0.5 --total-steps 500000
     --out "$D/paad_certified_k3_e0.5"
 adv --kind pa_ad --victim "$K3" --certified-r 1.09 --eps 1.09 --smoothing-n 1024 \
     --total-steps 250000 --out "$D/paad_certified_k3_e1.09"
+# its scan at 0.5: a crash bonus of 20 beside the default (judged on the same selection drives)
+adv --kind pa_ad --victim "$K3" --certified-r 0.5 --eps 0.5 --total-steps 500000 \
+    --scan crash_bonus=20 --out "$D/scan_paad_certified_k3_e0.5"
