@@ -14,6 +14,7 @@ from jaxguard import attacks, campaign, envs, guard, load_policy, threats, wrapp
 from jaxguard.episodes import slot_quotas
 
 SEED, SLOTS, EPISODES = 4321, 4, 8
+LOOP_EPISODES = 5  # the CleanRL loops' drives (on highway-env, the slow simulator): 1-2 a slot
 
 
 @pytest.fixture(scope="module")
@@ -68,8 +69,8 @@ def test_a_cleanrl_loop_over_a_vector_env_meets_the_engines_crashes(policy, atta
                                                                     threat, batched):
     """Each sub-env wrapped (AttackObservation), or the vector env wrapped as a whole
     (AttackVector: one call for every sub-env's row)."""
-    rec = _engine(policy, attack, eps, threat)
-    quotas = slot_quotas(np.array([EPISODES]), SLOTS)[0]
+    rec = _engine(policy, attack, eps, threat, episodes=LOOP_EPISODES)
+    quotas = slot_quotas(np.array([LOOP_EPISODES]), SLOTS)[0]
     settings = {"policy": policy, "attack": attack, "eps": eps, "threat": threat,
                 "key_seed": SEED}
     if batched:
