@@ -26,9 +26,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    threat = parser.parse_known_args(argv)[0].threat  # --quick's grid is the threat model's
-    cfg, _ = cli.config_from_argv(parser, security.SecurityConfig, argv,
-                                  security.SecurityConfig.quick(threat))
+    cfg, _ = cli.config_from_argv(parser, security.SecurityConfig, argv,  # --quick's grid
+                                  lambda a: security.SecurityConfig.quick(a.threat))
     policy, _ = cli.policy_or_exit(parser, cfg.policy)
     try:  # Ray missing or a cluster that cannot be reached: exit 2 before any work or file
         ex = executors.make(cfg.executor, cfg.workers, cfg.ray_address)

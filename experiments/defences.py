@@ -47,13 +47,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv=None) -> int:
     cli.compilation_cache()
     parser = build_parser()
-    args = parser.parse_args(argv)
-    cli.apply_quick(parser, args, defences.DefencesConfig.quick(args.threat), argv)
     argv_list = sys.argv[1:] if argv is None else list(argv)
-    with pipeline.cli_errors(parser):  # the config checks itself: exit 2 naming the flag
-        cfg = cli.dataclass_from_args(defences.DefencesConfig, args,
-                                      extra={"command": "python -m experiments.defences "
-                                             + files.portable_command(argv_list)})
+    cfg, _ = cli.config_from_argv(  # the config checks itself: exit 2 naming the flag
+        parser, defences.DefencesConfig, argv, lambda a: defences.DefencesConfig.quick(a.threat),
+        extra={"command": "python -m experiments.defences " + files.portable_command(argv_list)})
     try:
         policies = defences.load_policies(cfg)
     except (FileNotFoundError, ValueError) as e:  # seeds.SeedError is a ValueError

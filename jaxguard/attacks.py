@@ -88,6 +88,10 @@ LEARNED = "learned:"
 """The prefix of a learned adversary's attack name: ``learned:PATH`` (its checkpoint)."""
 NAMED = ATTACKS + tuple(UNTARGETED)
 """Every attack a condition may name."""
+SHOWN = {"learned": "learned:PATH", "timed": "timed:ATTACK:K"}
+"""How an error message or ``--help`` writes the attacks named by a pattern."""
+UNTARGETED_SHOWN = tuple(SHOWN.get(a, a) for a in UNTARGETED)
+"""The attacks without a schedule as a message lists them (``mad``, ..., ``learned:PATH``)."""
 ATTACK_IDS = {name: i for i, name in enumerate(NAMED)}
 DESCRIPTIONS = {**{name: text for name, (_, text) in SCHEDULES.items()}, **UNTARGETED}
 # (attacks, 2); an untargeted attack's row is a placeholder (IDLE): its attacker ignores it
@@ -99,10 +103,9 @@ def check_attack(name: str, allowed: tuple[str, ...] = ATTACKS) -> str:
     """Return ``name`` if it is one of ``allowed`` (default: the schedules; ``learned`` in
     ``allowed`` admits every ``learned:PATH``, ``timed`` every well-formed
     ``timed:ATTACK:K``), else raise a ValueError naming the choices."""
-    shown = {"learned": "learned:PATH", "timed": "timed:ATTACK:K"}
-    if kind(name) not in allowed or name in shown:
+    if kind(name) not in allowed or name in SHOWN:
         raise ValueError(f"unknown attack {name!r}: expected one of "
-                         f"{', '.join(shown.get(a, a) for a in allowed)}")
+                         f"{', '.join(SHOWN.get(a, a) for a in allowed)}")
     if kind(name) == "timed":
         timed_parts(name)
     return name

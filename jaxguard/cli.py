@@ -214,14 +214,15 @@ def cli_errors(parser: argparse.ArgumentParser) -> Iterator[None]:
 # one skeleton: parse, check, load, refuse before work (each step exits 2 naming what is wrong)
 
 
-def config_from_argv(parser: argparse.ArgumentParser, cls, argv=None, quick: dict | None = None,
+def config_from_argv(parser: argparse.ArgumentParser, cls, argv=None, quick=None,
                      **overrides):
     """``(cfg, args)``: ``argv`` parsed, ``--quick``'s values applied where given (flags given
-    win, :func:`apply_quick`), and the config ``cls`` built from them; a bad field exits 2
+    win, :func:`apply_quick`; ``quick`` a dict, or a function of the parsed flags giving one,
+    e.g. a grid per threat model), and the config ``cls`` built from them; a bad field exits 2
     naming its flag (:func:`cli_errors`)."""
     args = parser.parse_args(argv)
     if quick is not None:
-        apply_quick(parser, args, quick, argv)
+        apply_quick(parser, args, quick(args) if callable(quick) else quick, argv)
     with cli_errors(parser):
         return dataclass_from_args(cls, args, **overrides), args
 

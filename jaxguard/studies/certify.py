@@ -176,8 +176,7 @@ def validate(cfg: CertifyConfig) -> CertifyConfig:
     bad = [a for a in cfg.attackers if a not in ATTACKERS and not attackers_lib.unscheduled(a)]
     if bad or not cfg.attackers:
         raise ConfigError("attackers", f": {list(bad) or 'none'}: expected from "
-                          f"{', '.join(ATTACKERS)}, mad, critic, physical, timed:ATTACK:K, "
-                          f"learned:PATH")
+                          f"{', '.join((*ATTACKERS, *attacks.UNTARGETED_SHOWN))}")
     for a in filter(attackers_lib.unscheduled, cfg.attackers):
         try:
             attackers_lib.check(a)

@@ -141,9 +141,10 @@ def validate(cfg: RenderConfig) -> RenderConfig:
     """``cfg`` if every value is allowed, else a :class:`~jaxguard.studies.pipeline.ConfigError`
     naming the first bad field, its value and what is allowed (before any work)."""
     if cfg.attack == "none" or attacks.kind(cfg.attack) == "timed":
+        drawable = [a for a in attacks.UNTARGETED_SHOWN if attacks.kind(a) != "timed"]
         raise ConfigError("attack", " must be an attack schedule (brake, speed, lane_change) or "
-                          "an untargeted or learned attack (mad, critic, physical, "
-                          f"learned:PATH), got {cfg.attack!r}")
+                          f"an untargeted or learned attack ({', '.join(drawable)}), got "
+                          f"{cfg.attack!r}")
     try:
         attackers.check(cfg.attack)
     except (ValueError, FileNotFoundError) as e:

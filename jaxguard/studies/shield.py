@@ -199,7 +199,7 @@ def validate(cfg: ShieldConfig) -> ShieldConfig:
     return cfg
 
 
-NAMED = ("mad", "critic", "physical", "timed:ATTACK:K", "learned:PATH")
+NAMED = attacks.UNTARGETED_SHOWN
 """The named attacks without a schedule the study also drives (:mod:`jaxguard.attackers`)."""
 
 
