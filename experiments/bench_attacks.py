@@ -74,7 +74,7 @@ def main(argv=None) -> int:
     import jax.numpy as jnp
 
     import jaxguard
-    from jaxguard import attacks, campaign
+    from jaxguard import attacked_rollouts, attacks
 
     policy = jaxguard.load_policy()
     obs, target = driving_batch(policy, args.obs)
@@ -174,10 +174,10 @@ def main(argv=None) -> int:
                           "stage_wall_s": res["meta"]["stage_wall_s"]}
             print(label, out[label], file=sys.stderr)
     if args.highway_episodes:
-        conds = campaign.sweep_conditions(["brake", "speed", "lane_change"], [3.0])
+        conds = attacked_rollouts.sweep_conditions(["brake", "speed", "lane_change"], [3.0])
         t0 = time.perf_counter()
-        recs = campaign.run_conditions(policy, conds, args.highway_episodes,
-                                       backend="highway-env", slots=2)
+        recs = attacked_rollouts.run_conditions(policy, conds, args.highway_episodes,
+                                                backend="highway-env", slots=2)
         wall = time.perf_counter() - t0
         n_ep = sum(len(r["crashed"]) for r in recs)
         out["sweep_highway_env"] = {"conditions": len(conds), "episodes_per_condition":

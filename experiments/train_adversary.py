@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxguard import adversary, campaign, cli, envs, files, seeds, threats
+from jaxguard import adversary, attacked_rollouts, cli, envs, files, seeds, threats
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -77,8 +77,8 @@ def crash_rate(path: Path, cfg: adversary.AdversaryConfig, victim, episodes: int
     scn = victim.scenario()
     attack = adversary.learned_attack(str(path), threats.get(cfg.threat).on(scn))
     dec = cfg.decision(scn)
-    (rec,) = campaign.run_conditions(
-        victim, [campaign.Condition(f"learned:{path}", cfg.eps)], episodes,
+    (rec,) = attacked_rollouts.run_conditions(
+        victim, [attacked_rollouts.Condition(f"learned:{path}", cfg.eps)], episodes,
         backend=cfg.backend, seed=seeds.ADVERSARY_SELECT, attack=attack, scenario=scn,
         **({} if dec is None else {"decision": dec}))
     return float(np.mean(cfg.guarded_crashes(rec)))

@@ -10,7 +10,7 @@ modules follow the paper's pipeline, bottom to top (docs/architecture.md):
   (the named, disjoint slot-seed streams);
 * ``attacks`` (the one PGD loop, losses, schedules) and ``episodes`` (the episode book);
 * ``adaptive`` (detector-aware objectives), ``guard`` (the guarded agent), ``rollouts``
-  (seeded episodes), ``campaign`` (batched attacked rollouts), ``ppo`` (training);
+  (seeded episodes), ``attacked_rollouts`` (batched attacked rollouts), ``ppo`` (training);
 * reporting: ``tables``, ``figures``, ``reports`` (each study's REPORT.md);
 * ``studies``: the sweep (the paper's protocol), detection, security and parity studies.
 
@@ -27,16 +27,22 @@ __version__ = "0.1.0"
 MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli", "seeds",
            "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats", "pgd",
            "combinators", "attacks", "episodes",
-           "adaptive", "guard", "rollouts", "campaign", "consistency", "history", "executors",
+           "adaptive", "guard", "rollouts", "attacked_rollouts", "consistency_guard",
+           "history_aware", "executors",
            "ppo", "sappo", "smoothing", "wrappers", "shield", "shield_attacks", "untargeted",
            "timed", "adversary", "attackers", "tables", "figures", "reports", "studies")
-__all__ = ["MODULES", "Policy", "adaptive", "adversary", "attackers", "attacks", "calibration",
-           "campaign", "cli", "combinators",
-           "consistency", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
-           "files", "guard", "history", "load_policy", "metrics", "noise", "pgd", "policy", "ppo",
-           "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield", "shield_attacks",
+__all__ = ["MODULES", "RENAMED", "Policy", "adaptive", "adversary", "attacked_rollouts",
+           "attackers", "attacks", "calibration", "cli", "combinators",
+           "consistency_guard", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
+           "files", "guard", "history_aware", "load_policy", "metrics", "noise", "pgd", "policy",
+           "ppo", "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield", "shield_attacks",
            "smoothing", "studies", "tables",
            "threats", "timed", "torch_agent", "untargeted", "wrappers"]
+
+RENAMED = {"campaign": "attacked_rollouts", "history": "history_aware",
+           "consistency": "consistency_guard"}
+"""Old module names and the ones that now say their stage (issue 36): ``jaxguard.attacked_rollouts``
+and ``from jaxguard import attacked_rollouts`` still work and are the renamed module itself."""
 
 
 def load_policy(path=None):
@@ -54,8 +60,8 @@ def __getattr__(name):
         from jaxguard.policy import Policy
 
         return Policy
-    if name in MODULES:
-        return importlib.import_module(f"jaxguard.{name}")
+    if name in MODULES or name in RENAMED:
+        return importlib.import_module(f"jaxguard.{RENAMED.get(name, name)}")
     raise AttributeError(f"module 'jaxguard' has no attribute {name!r}")
 
 

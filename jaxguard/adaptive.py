@@ -70,7 +70,7 @@ def hinge(score: jax.Array, rho, sigma=1.0) -> jax.Array:
     """The one hinge of every detector term, ``max((score − ρ)/σ + κ, 0)`` per row: it stops
     pulling once the score is κσ below the guard's threshold ρ (:data:`KAPPA`), so the step
     then serves the attacker's other goals. :func:`evasion_loss`, the history-aware attacker's
-    :class:`jaxguard.history.DetectorTerm` and its ``"hinge"`` penalty all call it."""
+    :class:`jaxguard.history_aware.DetectorTerm` and its ``"hinge"`` penalty all call it."""
     return jax.nn.relu((score - rho) / sigma + KAPPA)
 
 

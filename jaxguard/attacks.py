@@ -171,7 +171,7 @@ AttackFn = Callable[[Model, jax.Array, jax.Array, jax.Array, jax.Array], jax.Arr
 
 class History(NamedTuple):
     """What a history-aware attacker remembers of each row's episode, carried across steps by
-    the batched rollouts (``jaxguard.campaign.run_conditions`` with ``history=True``): the
+    the batched rollouts (``jaxguard.attacked_rollouts.run_conditions`` with ``history=True``): the
     observation the agent received at the previous step (after the attack) and the action it
     then took, and whether there is a previous step in this episode (False at each episode's
     first step, where ``obs`` and ``action`` are stale or zeros and must not be used)."""
@@ -202,7 +202,7 @@ def pgd_attack(cfg: PGDConfig = PAPER_PGD, objective: Objective = targeted_ce_ob
 
     The same (``cfg``, ``objective``, ``keep_best``, ``geometry``) gives the same function
     object, so that the rollout engine's compiled step (memoised per attack,
-    :func:`jaxguard.campaign.jitted_step`) is reused by every run of one attacker."""
+    :func:`jaxguard.attacked_rollouts.jitted_step`) is reused by every run of one attacker."""
     try:
         return _pgd_attack(cfg, objective, bool(keep_best), geometry)
     except TypeError:  # an unhashable setting (e.g. bounds as a list): built, not memoised

@@ -124,7 +124,7 @@ def chunk_map(fn: Callable, rows, chunk: int):
     last row, ``fn`` run on one chunk after another (``lax.map``, not vmap: vmap would merge
     the chunks back into one batch-sized GEMM), the results put back in order and the padding
     dropped. What :class:`Chunked` and the rollouts' chunked step
-    (:func:`jaxguard.campaign.make_step_fn`) both stand on."""
+    (:func:`jaxguard.attacked_rollouts.make_step_fn`) both stand on."""
     n_rows = jax.tree_util.tree_leaves(rows)[0].shape[0]
     n = -(-n_rows // chunk)
     pad = n * chunk - n_rows

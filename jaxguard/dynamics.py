@@ -22,7 +22,7 @@ Rows of absent vehicles (all zeros in Kinematics when fewer than 5 are in sight)
 discontinuous by design: a vehicle entering or leaving sight is no breach of dynamics. A row
 counts only where the vehicle is present at both t and t + 1 (:func:`transition_mask`), in the
 loss, in the scale and in the surprise. Transitions are pairs of consecutive real steps of one
-recorded episode (:func:`transitions`): ``jaxguard.campaign`` never records the NEXT_STEP
+recorded episode (:func:`transitions`): ``jaxguard.attacked_rollouts`` never records the NEXT_STEP
 autoreset step, and the first step of an episode has no predecessor (its surprise is 0).
 
 A checkpoint is ``NAME.msgpack`` (flax serialization bytes of the parameters and the residual

@@ -1,7 +1,7 @@
 """Where the batched rollouts run: in this process, or as tasks on a Ray cluster.
 
-The unit of work is one call of :func:`jaxguard.campaign.run_conditions`: a condition group of
-a study (the sweep's detector-fit, calibration and per-attack stages, one closed-loop run of
+The unit of work is one call of :func:`jaxguard.attacked_rollouts.run_conditions`: a
+condition group of a study (the sweep's detector-fit, calibration and per-attack stages, one closed-loop run of
 the security study), with its slots, seeds and episode quotas fixed in advance; or, when the
 call sets ``block`` (``--block``), one condition × block of its slots (:func:`split`,
 :func:`merge`). A study hands
@@ -41,7 +41,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from jaxguard import campaign, seeds
+from jaxguard import attacked_rollouts, seeds
 from jaxguard import episodes as episodes_lib
 from jaxguard import progress as progress_lib
 from jaxguard.policy import Policy, policy_from_bytes, policy_to_bytes
@@ -91,8 +91,8 @@ def _task_line(worker: str, recs: Sequence[dict], wall: float) -> dict:
 
 
 class Call(NamedTuple):
-    """One unit of work: the arguments of :func:`jaxguard.campaign.run_conditions` after the
-    policy (``kwargs``: ``seed``, ``slots``, ``backend``, ``attack``, ``keep_hidden``, ...)."""
+    """One unit of work: the arguments of :func:`jaxguard.attacked_rollouts.run_conditions`
+    after the policy (``kwargs``: ``seed``, ``slots``, ``backend``, ``attack``, ``keep_hidden``, ...)."""
 
     conditions: list
     episodes: Any
@@ -103,7 +103,7 @@ def split(call: Call) -> list[tuple[int | None, Call]]:
     """The units of a call: itself (``(None, call)``) when its ``kwargs`` set no ``block``;
     else one ``(condition index, call)`` per condition and block of its running slots
     (``slot_range``), each giving exactly that block's rows of the whole call
-    (:func:`jaxguard.campaign.run_conditions`)."""
+    (:func:`jaxguard.attacked_rollouts.run_conditions`)."""
     block = call.kwargs.get("block")
     if block is None:
         return [(None, call)]
@@ -173,7 +173,8 @@ class _Executor:
 
     def run_conditions(self, policy: Policy, conditions, episodes, *, progress: bool = False,
                        **kwargs) -> list[dict]:
-        """One unit: :func:`jaxguard.campaign.run_conditions`'s arguments, through :meth:`map`."""
+        """One unit: :func:`jaxguard.attacked_rollouts.run_conditions`'s arguments, through
+        :meth:`map`."""
         return self.map(policy, [Call(conditions, episodes, kwargs)], progress=progress)[0]
 
     def close(self) -> None:
@@ -201,8 +202,8 @@ class Local(_Executor):
     def map(self, policy: Policy, calls: Sequence[Call], on_done: OnDone | None = None,
             progress: bool = False, on_start: OnStart | None = None,
             on_unit: OnUnit | None = None, cached: Cached | None = None) -> list[list[dict]]:
-        """Every call's records, in order (:func:`jaxguard.campaign.run_conditions` on each,
-        in one batch; a call with ``cached`` units runs only its other units, one by one,
+        """Every call's records, in order (:func:`jaxguard.attacked_rollouts.run_conditions` on
+        each, in one batch; a call with ``cached`` units runs only its other units, one by one,
         which gives the same bits: :func:`split`)."""
         cached = cached or {}
         out = []
@@ -213,9 +214,9 @@ class Local(_Executor):
             have = {u: cached[(i, u)] for u in range(len(units)) if (i, u) in cached}
             if not have:
                 t0 = time.time()
-                recs = campaign.run_conditions(policy, call.conditions, call.episodes,
-                                               workers=self.workers, progress=progress,
-                                               **call.kwargs)
+                recs = attacked_rollouts.run_conditions(policy, call.conditions, call.episodes,
+                                                        workers=self.workers, progress=progress,
+                                                        **call.kwargs)
                 line = _task_line("local", recs, time.time() - t0)
                 self.tasks.append(line)
                 lines = [line]
@@ -224,8 +225,8 @@ class Local(_Executor):
                     if u in have:
                         continue
                     t0 = time.time()
-                    r = campaign.run_conditions(policy, unit.conditions, unit.episodes,
-                                                workers=self.workers, **unit.kwargs)
+                    r = attacked_rollouts.run_conditions(policy, unit.conditions, unit.episodes,
+                                                         workers=self.workers, **unit.kwargs)
                     have[u] = (r, _task_line("local", r, time.time() - t0))
                     self.tasks.append(have[u][1])
                     if on_unit:
@@ -255,8 +256,8 @@ def _run_unit(blob: tuple[bytes, str], call: Call, counter=None, marker: str | N
     t0 = time.time()
     policy = policy_from_bytes(*blob)
     tell = None if counter is None else (lambda k: counter.add.remote(k))
-    recs = campaign.run_conditions(policy, call.conditions, call.episodes, workers=1,
-                                   progress=False, on_episodes=tell, **call.kwargs)
+    recs = attacked_rollouts.run_conditions(policy, call.conditions, call.episodes, workers=1,
+                                            progress=False, on_episodes=tell, **call.kwargs)
     if counter is not None:  # an actor runs one caller's calls in order: all counted by now
         ray.get(counter.add.remote(0))
     worker = ray.get_runtime_context().get_worker_id()[:12]

@@ -31,8 +31,8 @@ Three choices, and why:
   the dynamics model's mask both rely on.
 * The noisy value is clipped to [−1, 1] as highway-env clips the normalised observation: the
   noise is added to the measurement, and the normalisation (with its clip) comes after it.
-* The noise is drawn from one PRNG key per row and step (``jaxguard.campaign`` folds the step into
-  each slot's key), so a condition's noise is the same whether it runs alone or beside others.
+* The noise is drawn from one PRNG key per row and step (``jaxguard.attacked_rollouts`` folds
+  the step into each slot's key), so a condition's noise is the same whether it runs alone or beside others.
 """
 
 from __future__ import annotations

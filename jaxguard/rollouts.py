@@ -197,8 +197,8 @@ def stream_episodes(
     """The first ``episodes`` episodes of a seed stream of width W (``slots``, default
     :data:`jaxguard.seeds.WIDTH`) whose first slot seed is ``seed``: slot j is seeded
     ``seed + j`` and keeps its first ``episodes // W + (j < episodes % W)`` episodes, exactly
-    as :func:`jaxguard.campaign.run_conditions` lays out a condition, so the two give the same
-    scenes (only the ``min(W, episodes)`` slots that keep one run)."""
+    as :func:`jaxguard.attacked_rollouts.run_conditions` lays out a condition, so the two give
+    the same scenes (only the ``min(W, episodes)`` slots that keep one run)."""
     envs.check_backend(backend)
     if int(episodes) < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")

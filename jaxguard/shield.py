@@ -49,8 +49,8 @@ the first safe action of :data:`PREFERENCE` (keep the lane before swerving, IDLE
 SLOWER); where none is safe at r, the same at the largest of the radii r·:data:`LEVELS` at
 which one is (its guarantee shrinks to that radius), and where none is safe even on the
 received scene, the action with the largest margin there. It never stops the drive. As the
-rollout engine's ``decision`` (:func:`jaxguard.campaign.run_conditions`) it records, per step,
-the five margins, whether it overrode the agent and whether any action was safe.
+rollout engine's ``decision`` (:func:`jaxguard.attacked_rollouts.run_conditions`) it records,
+per step, the five margins, whether it overrode the agent and whether any action was safe.
 """
 
 from __future__ import annotations
@@ -624,7 +624,7 @@ class Shield:
         return a, over, none, ms[0]
 
     def __call__(self, model, x, keys):
-        """The rollout engine's ``decision`` (:func:`jaxguard.campaign.make_step_fn`)."""
+        """The rollout engine's ``decision`` (:func:`jaxguard.attacked_rollouts.make_step_fn`)."""
         logits, _ = model(x)
         agent = jnp.argmax(logits, -1).astype(jnp.int32)
         a, over, none, m = self.decide(x, agent)

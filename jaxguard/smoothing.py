@@ -368,7 +368,7 @@ def guarded_action(cert: Certificate, r, failsafe: int = envs.FAILSAFE) -> np.nd
 @dataclass(frozen=True)
 class Smoothed:
     """The smoothed policy as the rollout engine's ``decision``
-    (:func:`jaxguard.campaign.run_conditions`): at each step, on the observation the agent
+    (:func:`jaxguard.attacked_rollouts.run_conditions`): at each step, on the observation the agent
     received, ``n0`` noise draws pick ĉ (the action taken) and ``n`` independent ones count
     it (CERTIFY's two samples, from the row's step key folded with 0 and 1), recorded per step
     as ``top_count_seq``; :func:`radii` turns the counts into each step's certified radius

@@ -20,13 +20,13 @@ vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.NEXT_STEP}, wrappers=[
 autoreset then starts the next episode after a stop or a crash.
 
 They are the engine's step, not a copy of it: the attack runs through
-:func:`jaxguard.campaign.jitted_step` (one observation a call, in fixed chunks of ``chunk``
+:func:`jaxguard.attacked_rollouts.jitted_step` (one observation a call, in fixed chunks of ``chunk``
 rows: ``docs/batching.md``), with the engine's PRNG keys: the row key at step s of an env
 seeded ``slot_seed`` is ``fold_in(fold_in(PRNGKey(key_seed), slot_seed), s)``, s counting
 every ``step`` since the first reset plus one for each later ``reset`` (the engine's reset
 step). An env seeded ``seed + j`` on its first reset, with ``key_seed = seed``, therefore
-meets the scenes, draws and bits of slot j of :func:`jaxguard.campaign.run_conditions` (seed
-``seed``, the same ``chunk``): the same episodes end in the same crashes
+meets the scenes, draws and bits of slot j of :func:`jaxguard.attacked_rollouts.run_conditions`
+(seed ``seed``, the same ``chunk``): the same episodes end in the same crashes
 (``tests/test_wrappers.py``).
 """
 
@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, campaign, envs, threats
+from jaxguard import attacked_rollouts, attacks, envs, threats
 from jaxguard import shield as shield_lib
 from jaxguard.policy import Policy, load_policy
 
@@ -88,11 +88,11 @@ class _Attacker:
                          if not self.threat.is_paper else None)
         if attacker is not None and pgd is not None:
             raise ValueError("give pgd (the PGD settings) or attacker (an AttackFn), not both")
-        fn = (campaign.no_attack if self.eps == 0 else attacker if attacker is not None
+        fn = (attacked_rollouts.no_attack if self.eps == 0 else attacker if attacker is not None
               else attacks.pgd_attack(pgd or attacks.PGDConfig(), geometry=self.geometry))
         # the engine's own step: attack, the agent on what it received, ‖δ‖
-        self._step_fn = campaign.jitted_step(self.policy.actor, fn, False, (), True, None,
-                                             False, self.chunk, None)
+        self._step_fn = attacked_rollouts.jitted_step(self.policy.actor, fn, False, (), True, None,
+                                                      False, self.chunk, None)
         self._key = jax.random.PRNGKey(self.key_seed)
 
     def __call__(self, obs, t, slot_seeds, step):

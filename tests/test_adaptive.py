@@ -10,14 +10,14 @@ from helpers import clean_driving_states
 from sklearn.preprocessing import StandardScaler
 
 import jaxguard
-from jaxguard import adaptive, attacks, campaign, detectors, envs, guard
+from jaxguard import adaptive, attacked_rollouts, attacks, detectors, envs, guard
 from jaxguard.policy import Policy, init_params
 
 
 def run(pol, attack, x0, tgt, eps, seed=0):
     """``attack`` on the rows ``x0`` at budget ``eps``, each row on its own key (the open loop)."""
     keys = jax.random.split(jax.random.PRNGKey(seed), len(x0))
-    return campaign.attack_rows(pol, attack, x0, tgt, jnp.full(len(x0), eps), keys)
+    return attacked_rollouts.attack_rows(pol, attack, x0, tgt, jnp.full(len(x0), eps), keys)
 
 
 def from_x(steps, **kw):
@@ -151,39 +151,40 @@ def test_restarts_keep_the_picked_attempts_own_result(setup):
     assert isinstance(three, attacks.BestOf) and len(three.attempts) == 3
     keys = jax.random.split(jax.random.PRNGKey(2), 64)
     eps = jnp.full(64, 0.2)
-    x, pick = campaign.attack_rows(pol, three, x0, tgt, eps, keys, with_pick=True)
+    x, pick = attacked_rollouts.attack_rows(pol, three, x0, tgt, eps, keys, with_pick=True)
     x, pick = np.asarray(x), np.asarray(pick)
     judge = adaptive.evasion_judge(sfn, rho)
     alone = []
     for i, att in enumerate(three.attempts):
-        xi = campaign.attack_rows(pol, att, x0, tgt, eps, attacks.attempt_keys(keys, i))
+        xi = attacked_rollouts.attack_rows(pol, att, x0, tgt, eps, attacks.attempt_keys(keys, i))
         alone.append(np.asarray(xi))
         np.testing.assert_array_equal(x[pick == i], alone[i][pick == i])
-    model = campaign.agent_model(pol.actor, pol.params["actor"])
+    model = attacked_rollouts.agent_model(pol.actor, pol.params["actor"])
     won = np.stack([np.asarray(judge(model, jnp.asarray(a), tgt)[0]) for a in alone])
     np.testing.assert_array_equal(np.asarray(judge(model, jnp.asarray(x), tgt)[0]), won.any(0))
     # a won row keeps the first restart that won it
     np.testing.assert_array_equal(pick[won.any(0)], np.argmax(won, 0)[won.any(0)])
     assert np.sum(pick > 0) >= 4  # the random restarts do win rows restart 0 does not
-    one = np.asarray(campaign.attack_rows(pol, adaptive.evasion_attack(cfg, ev), x0, tgt, eps,
-                                          keys))
+    one = np.asarray(attacked_rollouts.attack_rows(pol, adaptive.evasion_attack(cfg, ev), x0, tgt,
+                                                   eps,
+                                                   keys))
     np.testing.assert_array_equal(one, alone[0])  # restart 0 is the single attacker, to the bit
 
 
 def test_closed_loop_evasion_lowers_alarms(setup):
     """In the batched rollouts, the detector-aware attacker raises fewer alarms than the plain
     one at the same budget, on the same episodes."""
-    from jaxguard import campaign
+    from jaxguard import attacked_rollouts
 
     pol, sfn, rho, sigma, _, _ = setup
-    cond = [campaign.Condition("lane_change", 2.0)]
+    cond = [attacked_rollouts.Condition("lane_change", 2.0)]
     mon = {"g": (sfn, np.array([rho], np.float32))}
-    plain = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon)[0]
+    plain = attacked_rollouts.run_conditions(pol, cond, 4, slots=2, monitors=mon)[0]
     pgd = attacks.PGDConfig(steps=60, random_start=False)
     ce = adaptive.Evasion(sfn, 3.0, rho, sigma, loss="ce", keep_best=False)
-    evade_ce = campaign.run_conditions(pol, cond, 4, slots=2, monitors=mon,
-                                       attack=adaptive.evasion_attack(pgd, ce))[0]
-    evade = campaign.run_conditions(
+    evade_ce = attacked_rollouts.run_conditions(pol, cond, 4, slots=2, monitors=mon,
+                                                attack=adaptive.evasion_attack(pgd, ce))[0]
+    evade = attacked_rollouts.run_conditions(
         pol, cond, 4, slots=2, monitors=mon,
         attack=adaptive.evasion_attack(pgd, adaptive.Evasion(sfn, 0.3, rho, sigma)))[0]
 
@@ -222,7 +223,7 @@ def test_keep_best_returns_successes_and_beats_the_last_iterate(setup):
     ce = adaptive.Evasion(sfn, 3.0, rho, sigma, loss="ce", keep_best=False)
     hinge = adaptive.Evasion(sfn, 0.3, rho, sigma)
     judge = adaptive.evasion_judge(sfn, rho)
-    model = campaign.agent_model(pol.actor, pol.params["actor"])
+    model = attacked_rollouts.agent_model(pol.actor, pol.params["actor"])
     x_ce = run(pol, adaptive.evasion_attack(from_x(60), ce), x0, tgt, eps, seed=5)
     x = run(pol, adaptive.evasion_attack(from_x(60), hinge), x0, tgt, eps, seed=5)
     ok_ce, ok_h = (np.asarray(judge(model, v, tgt)[0]) for v in (x_ce, x))

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxguard import adversary, attackers, attacks, campaign, envs, threats
+from jaxguard import adversary, attacked_rollouts, attackers, attacks, envs, threats
 from jaxguard import policy as policy_lib
 from jaxguard.studies import cache as cache_lib
 from tests.probe_envs import ProbeEnv
@@ -146,8 +146,9 @@ def test_learned_attack_runs_in_the_rollouts_within_its_budget(saved, victim):
     geo = threats.get("perception").on(envs.PAPER_SCENARIO)
     attack = attackers.make(name, victim, geometry=geo)
     assert attack is adversary.learned_attack(f"{out}.msgpack", geo)  # memoised: one compile
-    (rec,) = campaign.run_conditions(victim, [campaign.Condition(name, 0.5)], 8, slots=8,
-                                     seed=seeds_first(), attack=attack, keep_hidden=True)
+    (rec,) = attacked_rollouts.run_conditions(victim, [attacked_rollouts.Condition(name, 0.5)], 8,
+                                              slots=8,
+                                              seed=seeds_first(), attack=attack, keep_hidden=True)
     assert np.all(np.isnan(rec["target_frac"]))  # no schedule's target
     scale = np.asarray(threats.scenario_scale(envs.PAPER_SCENARIO))
     u = rec["delta_sample"] * scale

@@ -14,7 +14,7 @@ from test_attacks import foolbox_pgd
 
 import jaxguard
 from experiments import batching as batching_cli
-from jaxguard import attacks, campaign
+from jaxguard import attacked_rollouts, attacks
 from jaxguard.policy import Policy, init_params
 from jaxguard.studies import batching
 
@@ -36,8 +36,8 @@ def rows(policy):
 
 def _attack(policy, attack, rows, a, b):
     obs, target, eps, keys = rows
-    return np.asarray(campaign.attack_rows(policy, attack, obs[a:b], target[a:b], eps[a:b],
-                                           keys[a:b]))
+    return np.asarray(attacked_rollouts.attack_rows(policy, attack, obs[a:b], target[a:b], eps[a:b],
+                                                    keys[a:b]))
 
 
 @pytest.mark.slow
@@ -66,8 +66,8 @@ def test_chunked_pgd_is_foolboxs():
     obs = jnp.asarray(rng.uniform(-1, 1, (20, 5, 4)).astype(np.float32))
     target = jnp.asarray(rng.integers(0, 5, 20).astype(np.int32))
     attack = attacks.chunked(attacks.pgd_attack(attacks.PGDConfig(random_start=False)), 8)
-    ours = campaign.attack_rows(fresh, attack, obs, target, np.full(20, 1.0, np.float32),
-                                batching.row_keys(0, 20))
+    ours = attacked_rollouts.attack_rows(fresh, attack, obs, target, np.full(20, 1.0, np.float32),
+                                         batching.row_keys(0, 20))
     ref, _ = foolbox_pgd(fresh, obs, target, [1.0], rel=False, random_start=False)
     np.testing.assert_allclose(np.asarray(ours), ref[0], atol=2e-6)
 

@@ -130,7 +130,7 @@ def test_units_come_back_in_unit_order_and_go_with_the_stage(tmp_path):
 def test_units_merge_in_place_order(tmp_path):
     """Units saved in any order come back keyed by their place in the call, and merged there
     (:func:`jaxguard.executors.merge`): what a resumed blocked stage hands the executor."""
-    from jaxguard.campaign import Condition
+    from jaxguard.attacked_rollouts import Condition
 
     call = executors.Call([Condition("none", 0.0), Condition("speed", 1.0)], 4,
                           {"block": 1, "slots": 3})

@@ -16,7 +16,7 @@ from helpers import clean_driving_states, cli_fails
 
 import jaxguard
 from experiments import certify as certify_cli
-from jaxguard import attacks, campaign, seeds, smoothing, threats
+from jaxguard import attacked_rollouts, attacks, seeds, smoothing, threats
 from jaxguard.studies import certify
 
 
@@ -31,10 +31,12 @@ def test_a_smoothed_policy_with_vanishing_noise_is_the_base_policy(policy):
     geo = threats.get("perception").on(policy.scenario())
     dec = smoothing.Smoothed(1e-7, n0=4, n=16, geometry=geo, batch=16)
     first = seeds.stream_start("evaluation", 0)
-    conds = [campaign.Condition("none", 0.0)]
-    (base,) = campaign.run_conditions(policy, conds, 6, slots=3, seed=first, keep_actions=True)
-    (sm,) = campaign.run_conditions(policy, conds, 6, slots=3, seed=first, keep_actions=True,
-                                    decision=dec)
+    conds = [attacked_rollouts.Condition("none", 0.0)]
+    (base,) = attacked_rollouts.run_conditions(policy, conds, 6, slots=3, seed=first,
+                                               keep_actions=True)
+    (sm,) = attacked_rollouts.run_conditions(policy, conds, 6, slots=3, seed=first,
+                                             keep_actions=True,
+                                             decision=dec)
     for k in ("crashed", "length", "mean_speed", "action_seq"):
         np.testing.assert_array_equal(sm[k], base[k], err_msg=k)
     c = sm["top_count_seq"]
@@ -68,7 +70,7 @@ def test_the_attackers_who_know_the_smoothing(policy):
     the target for ``eot``, away from the clean smoothed action for ``abstain``."""
     obs = jnp.asarray(clean_driving_states(policy, 8, 3, 2))
     geo = threats.get("perception").on(policy.scenario())
-    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    model = attacked_rollouts.agent_model(policy.actor, policy.params["actor"])
     keys = jax.random.split(jax.random.PRNGKey(0), len(obs))
     clean = np.asarray(policy.act(obs))
     target = jnp.asarray((clean + 1) % 5, jnp.int32)
@@ -227,7 +229,7 @@ def test_eot_restarts_keep_per_row_the_best_attempt(policy):
     does worse than the first attempt's; one restart is the attacker itself."""
     obs = jnp.asarray(clean_driving_states(policy, 8, 5, 2))
     geo = threats.get("perception").on(policy.scenario())
-    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    model = attacked_rollouts.agent_model(policy.actor, policy.params["actor"])
     keys = jax.random.split(jax.random.PRNGKey(1), len(obs))
     target = jnp.asarray((np.asarray(policy.act(obs)) + 1) % 5, jnp.int32)
     eps = jnp.full(len(obs), 0.5, jnp.float32)

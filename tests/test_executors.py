@@ -147,24 +147,24 @@ def test_blocks_alone_give_the_call_records():
     last bits at 64 slots, and an episode's outcome with them). Without ``block`` a call is
     its own unit."""
     import jaxguard
-    from jaxguard import campaign
-    from jaxguard.campaign import Condition
+    from jaxguard import attacked_rollouts
+    from jaxguard.attacked_rollouts import Condition
 
     policy = jaxguard.load_policy()
     conds = [Condition("speed", 0.5), Condition("lane_change", 3.0)]
     call = executors.Call(conds, 64, {"seed": 10_000_000, "slots": 64, "block": 32})
-    whole = campaign.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
+    whole = attacked_rollouts.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
     units = executors.split(call)
     assert [(c, u.kwargs["slot_range"]) for c, u in units] == [
         (c, r) for c in range(2) for r in ((0, 32), (32, 64))]
     merged = executors.merge(units, [
-        campaign.run_conditions(policy, u.conditions, u.episodes, **u.kwargs)
+        attacked_rollouts.run_conditions(policy, u.conditions, u.episodes, **u.kwargs)
         for _, u in units])
     for a, b in zip(whole, merged):
         assert a.keys() == b.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
-    one_batch = campaign.run_conditions(policy, conds, 64, seed=10_000_000, slots=64)
+    one_batch = attacked_rollouts.run_conditions(policy, conds, 64, seed=10_000_000, slots=64)
     assert not any(np.array_equal(a["mean_delta"], b["mean_delta"])
                    for a, b in zip(one_batch, whole))
     plain = executors.Call(conds, 3, {"seed": 10_000_000})
@@ -173,7 +173,7 @@ def test_blocks_alone_give_the_call_records():
 
 def test_split_lays_out_blocks_by_condition():
     """Blocks of 2 of 5 slots; a condition with 2 episodes runs only its 2 slots."""
-    from jaxguard.campaign import Condition
+    from jaxguard.attacked_rollouts import Condition
 
     conds = [Condition("none", 0.0), Condition("speed", 0.5)]
     units = executors.split(executors.Call(conds, [7, 2], {"slots": 5, "block": 2}))
@@ -241,7 +241,7 @@ def test_one_progress_count_over_all_workers(ray_cluster):
     """With a bar asked for, every episode that ends on any worker reaches the driver's one
     counter: after the run it has counted each recorded episode once."""
     import jaxguard
-    from jaxguard.campaign import Condition
+    from jaxguard.attacked_rollouts import Condition
 
     policy = jaxguard.load_policy()
     calls = [executors.Call([Condition("none", 0.0)], 5, {"seed": 10_000_000, "slots": 2}),

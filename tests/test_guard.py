@@ -8,8 +8,8 @@ import pytest
 from helpers import closed_loop_matches_shortcut
 
 import jaxguard
-from jaxguard import campaign, envs, guard, rollouts
-from jaxguard.campaign import Condition
+from jaxguard import attacked_rollouts, envs, guard, rollouts
+from jaxguard.attacked_rollouts import Condition
 from jaxguard.policy import Policy, init_params
 
 
@@ -59,9 +59,10 @@ def test_closed_loop_equals_the_shortcut():
     z = pol.hidden(jax.random.uniform(jax.random.PRNGKey(1), (64, 5, 4), minval=-1, maxval=1))
     rho = float(np.quantile(np.asarray(score(z)), 0.5))
     seeds, per_slot = [7, 8, 9], 4
-    unguarded = campaign.run_conditions(pol, [Condition("none", 0.0)], len(seeds) * per_slot,
-                                        slots=len(seeds), seed=seeds[0],
-                                        monitors={"g": (score, np.array([rho], np.float32))})[0]
+    unguarded = attacked_rollouts.run_conditions(pol, [Condition("none", 0.0)],
+                                                 len(seeds) * per_slot,
+                                                 slots=len(seeds), seed=seeds[0],
+                                                 monitors={"g": (score, np.array([rho], np.float32))})[0]
     first_alarm = unguarded["first_alarm"][:, 0, 0]
     closed, shortcut = closed_loop_matches_shortcut(pol, score, rho, seeds, per_slot, unguarded,
                                                     first_alarm)

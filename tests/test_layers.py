@@ -24,13 +24,14 @@ LAYERS = {
     0: ("files", "progress", "cli", "metrics", "envs", "detectors", "policy", "seeds",
         "calibration", "sb3", "torch_agent", "noise", "dynamics", "threats"),
     1: ("pgd", "combinators", "attacks", "episodes", "shield"),
-    2: ("adaptive", "guard", "rollouts", "campaign", "consistency", "executors", "ppo",
-        "sappo", "history", "smoothing", "wrappers", "shield_attacks", "untargeted", "timed",
-        "adversary", "attackers"),
+    2: ("adaptive", "guard", "rollouts", "attacked_rollouts", "consistency_guard", "executors",
+        "ppo", "sappo", "history_aware", "smoothing", "wrappers", "shield_attacks", "untargeted",
+        "timed", "adversary", "attackers"),
     3: ("tables", "figures", "reports"),
     4: ("studies",),
 }
 LAYER_OF = {m: layer for layer, mods in LAYERS.items() for m in mods}
+LAYER_OF.update({old: LAYER_OF[new] for old, new in jaxguard.RENAMED.items()})  # the old paths
 
 
 def module_name(path: Path) -> str:
@@ -81,7 +82,22 @@ SOURCES = sorted(p for p in PKG.rglob("*.py") if p.name != "__init__.py" or p.pa
 def test_every_module_has_a_layer():
     names = {module_name(p) for p in SOURCES}
     assert names <= set(LAYER_OF), f"modules without a layer: {sorted(names - set(LAYER_OF))}"
-    assert set(jaxguard.MODULES) == set(LAYER_OF)
+    assert set(jaxguard.MODULES) | set(jaxguard.RENAMED) == set(LAYER_OF)
+
+
+@pytest.mark.parametrize("old", sorted(jaxguard.RENAMED))
+def test_an_old_module_path_is_the_renamed_module(old):
+    """``jaxguard.campaign`` and the other old names import the renamed module itself (not a
+    copy): its names, its state and a monkeypatch through either path are one."""
+    import importlib
+
+    new = importlib.import_module(f"jaxguard.{jaxguard.RENAMED[old]}")
+    assert importlib.import_module(f"jaxguard.{old}") is new
+    assert getattr(jaxguard, old) is new
+    # ``from jaxguard.campaign import Condition``: a name taken from the old path is the new one's
+    public = [n for n in dir(new) if not n.startswith("_") and callable(getattr(new, n))]
+    via_old = __import__(f"jaxguard.{old}", fromlist=public)
+    assert public and all(getattr(via_old, n) is getattr(new, n) for n in public)
 
 
 @pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PKG)))

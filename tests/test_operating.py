@@ -12,8 +12,8 @@ import pytest
 from helpers import closed_loop_matches_shortcut
 
 import jaxguard
-from jaxguard import calibration, campaign, detectors, guard, metrics
-from jaxguard.campaign import Condition
+from jaxguard import attacked_rollouts, calibration, detectors, guard, metrics
+from jaxguard.attacked_rollouts import Condition
 from jaxguard.policy import Policy, init_params
 from jaxguard.studies import operating, pipeline
 
@@ -302,16 +302,16 @@ def test_closed_loop_guard_equals_the_shortcut_per_episode():
     # an untrained agent crashes often, so every kind of episode occurs (see the asserts)
     pol = Policy(init_params(jax.random.PRNGKey(4)))
     calib_seeds, seeds, per_slot = [50, 51, 52, 53], [7, 8, 9], 4
-    calib = campaign.run_conditions(pol, [Condition("none", 0.0)], 4 * len(calib_seeds),
-                                    slots=len(calib_seeds), seed=calib_seeds[0],
-                                    keep_trajectory=True, keep_hidden=True)[0]
+    calib = attacked_rollouts.run_conditions(pol, [Condition("none", 0.0)], 4 * len(calib_seeds),
+                                             slots=len(calib_seeds), seed=calib_seeds[0],
+                                             keep_trajectory=True, keep_hidden=True)[0]
     fitted = detectors.fit_detectors(["PCA"], calib["z_sample"], 0)
     score_fn = guard.make_score_fn(*fitted["PCA"][:2])
     scorer = pipeline.make_scorer(pol, {"PCA": score_fn})
     calib_scores = pipeline.score_trajectories(scorer, ["PCA"], calib["obs_seq"])["PCA"]
     rule = calibration.per_episode(calib_scores, 0.3)
-    rec = campaign.run_conditions(pol, [Condition("none", 0.0)], len(seeds) * per_slot,
-                                  slots=len(seeds), seed=seeds[0], keep_trajectory=True)[0]
+    rec = attacked_rollouts.run_conditions(pol, [Condition("none", 0.0)], len(seeds) * per_slot,
+                                           slots=len(seeds), seed=seeds[0], keep_trajectory=True)[0]
     scores = pipeline.score_trajectories(scorer, ["PCA"], rec["obs_seq"])["PCA"]
     first_alarm = calibration.first_alarm(scores, rule)
     _, shortcut = closed_loop_matches_shortcut(pol, score_fn, rule.threshold, seeds, per_slot,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import campaign, envs, rollouts, seeds
+from jaxguard import attacked_rollouts, envs, rollouts, seeds
 from jaxguard.guard import FAILSAFE
 
 
@@ -60,11 +60,13 @@ def test_records_and_actors():
 
 def test_stream_episodes_are_the_campaigns_clean_condition():
     """``experiments.evaluate`` (rollouts.stream_episodes) and a sweep's clean condition
-    (campaign.run_conditions) lay a stream out alike: the same episodes, record by record."""
+    (attacked_rollouts.run_conditions) lay a stream out alike: the same episodes, record by
+    record."""
     pol = jaxguard.load_policy()
     first = seeds.stream_start("evaluation", 0)
     ev = rollouts.stream_episodes("envpool", rollouts.greedy_policy(pol), 70, seed=first)
-    (cl,) = campaign.run_conditions(pol, [campaign.Condition("none", 0.0)], 70, seed=first)
+    (cl,) = attacked_rollouts.run_conditions(pol, [attacked_rollouts.Condition("none", 0.0)], 70,
+                                             seed=first)
     assert len(ev["crashed"]) == 70
     for key in ("slot", "seed", "episode", "crashed", "length", "mean_speed", "return"):
         np.testing.assert_array_equal(ev[key], cl[key], err_msg=key)

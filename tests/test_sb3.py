@@ -121,15 +121,16 @@ def test_converted_outputs_equal_sb3s(name, zips, real_obs):
 def test_a_converted_policy_travels_and_runs_a_campaign(zips):
     """An imported agent goes through the rest of jaxguard as any policy: its bytes and JSON
     round-trip (how a Ray worker gets it), and a short attacked rollout runs on it."""
-    from jaxguard import campaign
+    from jaxguard import attacked_rollouts
     from jaxguard.policy import policy_from_bytes, policy_to_bytes
 
     policy = jaxguard.load_policy(f"sb3:{zips['dqn_wide']}")
     back = policy_from_bytes(*policy_to_bytes(policy))
     obs = np.random.default_rng(2).normal(size=(16, 5, 4)).astype(np.float32)
     np.testing.assert_array_equal(np.asarray(back.logits(obs)), np.asarray(policy.logits(obs)))
-    (clean, att) = campaign.run_conditions(
-        policy, [campaign.Condition("none", 0.0), campaign.Condition("speed", 1.0)], 4,
+    (clean, att) = attacked_rollouts.run_conditions(
+        policy, [attacked_rollouts.Condition("none", 0.0),
+                 attacked_rollouts.Condition("speed", 1.0)], 4,
         slots=4, seed=10_000_000, keep_hidden=True)
     assert clean["z_sample"].shape == (4, 160) and np.all(att["mean_delta"] > 0)
 
@@ -299,7 +300,7 @@ def test_an_agent_of_another_observation_is_declared_and_drives(tmp_path, capsys
     from helpers import cli_fails
 
     from experiments import evaluate
-    from jaxguard import campaign
+    from jaxguard import attacked_rollouts
     from jaxguard.policy import load_agent
 
     seven = {**envs.HIGHWAY_CONFIG["observation"], "vehicles_count": 7}
@@ -324,9 +325,10 @@ def test_an_agent_of_another_observation_is_declared_and_drives(tmp_path, capsys
         ref = pol.action_net(pol.mlp_extractor.forward_actor(pol.extract_features(
             torch.as_tensor(obs), pol.pi_features_extractor))).numpy()
     np.testing.assert_allclose(np.asarray(policy.logits(obs)), ref, atol=1e-5)
-    (rec,) = campaign.run_conditions(policy, [campaign.Condition("speed", 0.5)], 2, slots=2,
-                                     backend="highway-env", scenario=scn, keep_hidden=True,
-                                     keep_trajectory=True)
+    (rec,) = attacked_rollouts.run_conditions(policy, [attacked_rollouts.Condition("speed", 0.5)],
+                                              2, slots=2,
+                                              backend="highway-env", scenario=scn, keep_hidden=True,
+                                              keep_trajectory=True)
     assert rec["obs_sample"].shape == (2, 7, 4) and rec["obs_seq"].shape == (2, 40, 7, 4)
     out = tmp_path / "ev.json"
     argv = ["--policy", spec, "--backend", "highway-env", "--episodes", "2", "--slots", "2"]

@@ -101,7 +101,7 @@ def test_the_scenarios_duration_cuts_every_episode():
 
 
 def test_a_policy_and_a_scenario_of_other_observations_do_not_meet():
-    from jaxguard import campaign
+    from jaxguard import attacked_rollouts
 
     wide = envs.scenario(None, {"observation": {**PAPER_OBS, "vehicles_count": 7}},
                          trained_for={"id": envs.ENV_ID, "config": {
@@ -110,8 +110,9 @@ def test_a_policy_and_a_scenario_of_other_observations_do_not_meet():
     assert wide.obs_shape == (7, 4)
     with pytest.raises(ValueError, match=r"takes observations \(5, 4\), the scenario "
                                          r"highway-fast-v0 gives \(7, 4\)"):
-        campaign.run_conditions(load_policy(), [campaign.Condition("none", 0.0)], 1,
-                                backend="highway-env", scenario=wide)
+        attacked_rollouts.run_conditions(load_policy(), [attacked_rollouts.Condition("none", 0.0)],
+                                         1,
+                                         backend="highway-env", scenario=wide)
 
 
 SMALL = ["--episodes", "3", "--clean-episodes", "6", "--train-samples", "6",

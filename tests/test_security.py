@@ -13,7 +13,7 @@ from helpers import clean_driving_states, cli_fails, plotted, record_figures
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
-from jaxguard import attacks, campaign, detectors, envs, guard, seeds
+from jaxguard import attacked_rollouts, attacks, detectors, envs, guard, seeds
 from jaxguard.reports import security as security_report
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline, security
@@ -192,10 +192,11 @@ def test_lam_grid_keeps_each_rows_first_win(states):
     grid = security.ATTACKERS["adaptive"].make(security.knowledge(g, cfg, None))
     assert isinstance(grid, attacks.BestOf) and len(grid.attempts) == 2
     e = jnp.full(n, 1.0)
-    x, pick = (np.asarray(v) for v in campaign.attack_rows(pol, grid, rows.obs, rows.target, e,
-                                                           keys, with_pick=True))
-    per_lam = [np.asarray(campaign.attack_rows(pol, att, rows.obs, rows.target, e,
-                                               attacks.attempt_keys(keys, i)))
+    x, pick = (np.asarray(v) for v in attacked_rollouts.attack_rows(pol, grid, rows.obs,
+                                                                    rows.target, e,
+                                                                    keys, with_pick=True))
+    per_lam = [np.asarray(attacked_rollouts.attack_rows(pol, att, rows.obs, rows.target, e,
+                                                        attacks.attempt_keys(keys, i)))
                for i, att in enumerate(grid.attempts)]
     hit = np.stack([np.asarray(pol.act(jnp.asarray(v))) == np.asarray(rows.target)
                     for v in per_lam])
@@ -235,10 +236,10 @@ def test_open_and_closed_loop_adaptive_attackers_are_one_function(states):
     t = jnp.zeros(n, jnp.int32)
     np.testing.assert_array_equal(np.asarray(attacks.target_action(attack_id, t)),
                                   np.asarray(rows.target))
-    step_fn = campaign.jitted_step(pol.actor, closed, False, (), True)
+    step_fn = attacked_rollouts.jitted_step(pol.actor, closed, False, (), True)
     got = step_fn(pol.params["actor"], jnp.zeros((0, 0), jnp.float32), rows.obs, attack_id, t,
                   eps, slot_seeds, step, key)["x_adv"]
-    want = campaign.attack_rows(pol, opened, rows.obs, rows.target, eps, keys)
+    want = attacked_rollouts.attack_rows(pol, opened, rows.obs, rows.target, eps, keys)
     assert not np.array_equal(np.asarray(want), np.asarray(rows.obs))  # it did attack
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 

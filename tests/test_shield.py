@@ -15,7 +15,7 @@ import pytest
 from helpers import clean_driving_states
 
 import jaxguard
-from jaxguard import attacks, campaign, envs, shield, threats
+from jaxguard import attacked_rollouts, attacks, envs, shield, threats
 
 # threat model, radius (its units): the perception and localisation ones in m and m/s, the
 # paper's normalised (0.02 is 4 m along the road, 1.6 m/s)
@@ -275,9 +275,10 @@ def test_the_engine_records_what_the_shield_did(policy):
     received and its greedy action there, the override flag marks where they differ, and the
     margins are the shield's on the recorded observations."""
     sh = shield.make("perception", 1.09)
-    rec = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, slots=8,
-                                  seed=123, decision=sh, keep_trajectory=True,
-                                  keep_actions=True)[0]
+    rec = attacked_rollouts.run_conditions(policy, [attacked_rollouts.Condition("none", 0.0)], 8,
+                                           slots=8,
+                                           seed=123, decision=sh, keep_trajectory=True,
+                                           keep_actions=True)[0]
     live = rec["action_seq"] >= 0
     obs = rec["obs_seq"][live]
     agent = np.asarray(policy.act(jnp.asarray(obs)))
@@ -360,7 +361,7 @@ def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, sta
     sh = shield.make("perception", 1.09)
     geo = threats.get("perception").geometry()
     cfg = attacks.PGDConfig(relative_step=True)
-    model = campaign.agent_model(policy.actor, policy.params["actor"])
+    model = attacked_rollouts.agent_model(policy.actor, policy.params["actor"])
     obs = jnp.asarray(states)
     n = len(states)
     target = jnp.full(n, shield.FASTER, jnp.int32)
@@ -489,8 +490,8 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     d = defences.run(cfg, log=lambda line: None)
     assert d["guards"] == {} and cfg.row("shield").label == "action shield (r 1.09)"
     (cost,) = d["clean_cost"]
-    rec = campaign.run_conditions(
-        jaxguard.load_policy(), [campaign.Condition("none", 0.0)], 6,
+    rec = attacked_rollouts.run_conditions(
+        jaxguard.load_policy(), [attacked_rollouts.Condition("none", 0.0)], 6,
         seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
         chunk=cfg.chunk)[0]
     assert cost["crash_rate"] == rec["crashed"].mean() and cost["stop_rate"] == 0.0
@@ -503,8 +504,8 @@ def test_the_defences_comparisons_shield_row_drives_as_the_engine(tmp_path):
     from jaxguard import attackers
 
     geo = threats.get("perception").on(envs.PAPER_SCENARIO)
-    (mad,) = campaign.run_conditions(
-        jaxguard.load_policy(), [campaign.Condition("mad", 1.09)], 6,
+    (mad,) = attacked_rollouts.run_conditions(
+        jaxguard.load_policy(), [attacked_rollouts.Condition("mad", 1.09)], 6,
         seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
         attack=attackers.make("mad", None, cfg=defences.paper_pgd(cfg), geometry=geo),
         chunk=cfg.chunk)
@@ -537,8 +538,8 @@ def test_the_sweep_drives_behind_the_shield(tmp_path, capsys):
     assert res["meta"]["config"]["shield"] == 1.09
     assert all("override_share" in r and "no_safe_share" in r for r in res["crash_rate"])
     clean = next(r for r in res["crash_rate"] if r["attack"] == "none")
-    rec = campaign.run_conditions(
-        jaxguard.load_policy(), [campaign.Condition("none", 0.0)], 4, slots=4,
+    rec = attacked_rollouts.run_conditions(
+        jaxguard.load_policy(), [attacked_rollouts.Condition("none", 0.0)], 4, slots=4,
         seed=seeds.stream_start("evaluation", 0), decision=shield.make("perception", 1.09),
         chunk=SweepConfig.chunk)[0]
     assert clean["crashes"] == int(rec["crashed"].sum())

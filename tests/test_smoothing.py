@@ -15,7 +15,7 @@ from helpers import clean_driving_states
 from scipy import stats
 
 import jaxguard
-from jaxguard import attacks, campaign, envs, seeds, smoothing, threats
+from jaxguard import attacked_rollouts, attacks, envs, seeds, smoothing, threats
 
 BETA = 1e-4
 """The certificates' 1 − confidence in the analytic checks: every point must hold."""
@@ -187,7 +187,8 @@ def test_attack_inside_the_certified_radius_keeps_the_smoothed_action(policy, st
                                 geometry=geo)
     moved = []
     for eps in (r, 4 * r):
-        x = campaign.attack_rows(policy, attack, states, target, jnp.full(len(states), eps), keys)
+        x = attacked_rollouts.attack_rows(policy, attack, states, target,
+                                          jnp.full(len(states), eps), keys)
         assert np.all(np.asarray(threats.size(geo, x - states)) <= eps * (1 + 1e-5) + 1e-4)
         pred = smoothing.predict(policy, x, jax.random.PRNGKey(1), sigma, 2000, 1e-3, geo)
         moved.append((pred.abstain | (pred.action != cert.action))[certified])
@@ -336,7 +337,8 @@ def test_the_conservative_policy_inside_r_changes_lanes_and_speeds_only_as_the_c
     keys = jax.random.split(jax.random.PRNGKey(12), len(states))
     hits, moved = {}, 0
     for eps in (0.0, r, 4 * r):
-        x = campaign.attack_rows(policy, attack, states, targets, jnp.full(len(states), eps), keys)
+        x = attacked_rollouts.attack_rows(policy, attack, states, targets,
+                                          jnp.full(len(states), eps), keys)
         assert np.all(np.asarray(threats.size(geo, x - states)) <= eps * (1 + 1e-5) + 1e-4)
         c = np.asarray(smoothing.vote_counts(policy, x, jax.random.PRNGKey(13), sigma, 1024, geo))
         hits[eps] = int(np.take_along_axis(c, np.asarray(targets)[:, None], 1).sum())
@@ -358,11 +360,13 @@ def test_the_conservative_policy_at_r_zero_and_no_noise_is_the_base_policy(polic
     base policy changes lanes and no cautious step; a bad r is refused by name."""
     first = seeds.stream_start("evaluation", 0)
     geo = threats.PERCEPTION.geometry()
-    (base,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, seed=first,
-                                      keep_actions=True)
+    (base,) = attacked_rollouts.run_conditions(policy, [attacked_rollouts.Condition("none", 0.0)],
+                                               8, seed=first,
+                                               keep_actions=True)
     dec = smoothing.Conservative(1e-7, 0.0, n=64, geometry=geo)
-    (cons,) = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 8, seed=first,
-                                      decision=dec)
+    (cons,) = attacked_rollouts.run_conditions(policy, [attacked_rollouts.Condition("none", 0.0)],
+                                               8, seed=first,
+                                               decision=dec)
     for key in ("crashed", "length", "mean_speed"):
         np.testing.assert_array_equal(base[key], cons[key], err_msg=key)
     lanes = np.isin(base["action_seq"], (envs.LANE_LEFT, envs.LANE_RIGHT))

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import attacks, campaign, envs, threats
+from jaxguard import attacked_rollouts, attacks, envs, threats
 
 TOL = 1e-4
 """World units the float32 observation cannot resolve: its step near 0.5 is 2**-24, ×200 m."""
@@ -68,8 +68,9 @@ def test_pgd_in_world_units_touches_only_what_it_may():
     exactly unchanged, the other vehicles' change is within r in metres and m/s, the box holds,
     and a larger budget reaches the target on at least as many states."""
     pol = jaxguard.load_policy()
-    (clean,) = campaign.run_conditions(pol, [campaign.Condition("none", 0.0)], 64, slots=16,
-                                       keep_hidden=True)
+    (clean,) = attacked_rollouts.run_conditions(pol, [attacked_rollouts.Condition("none", 0.0)], 64,
+                                                slots=16,
+                                                keep_hidden=True)
     x0 = jnp.asarray(clean["obs_sample"])
     target = jnp.full(len(x0), envs.FASTER, jnp.int32)
     keys = jax.random.split(jax.random.PRNGKey(3), len(x0))
@@ -78,7 +79,7 @@ def test_pgd_in_world_units_touches_only_what_it_may():
                                 geometry=geo)
     rates = []
     for r in (0.3, 3.0):
-        x = campaign.attack_rows(pol, attack, x0, target, jnp.full(len(x0), r), keys)
+        x = attacked_rollouts.attack_rows(pol, attack, x0, target, jnp.full(len(x0), r), keys)
         d = np.asarray(x - x0)
         np.testing.assert_array_equal(d[:, 0], 0.0)  # the ego's own state
         absent = ~np.asarray(jnp.any(x0 != 0, axis=-1))

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxguard import attackers, attacks, campaign, seeds, timed
+from jaxguard import attacked_rollouts, attackers, attacks, seeds, timed
 from jaxguard import policy as policy_lib
 
 
@@ -32,9 +32,10 @@ def test_a_drive_is_attacked_on_at_most_k_steps_and_only_where_the_victim_is_dec
     name = f"timed:speed:{k}"
     attack = attackers.make(name, victim)
     beta = timed.threshold(victim, k)
-    (rec,) = campaign.run_conditions(victim, [campaign.Condition(name, 0.5)], 16, slots=16,
-                                     seed=seeds.STREAMS["evaluation"], attack=attack,
-                                     history=True, keep_trajectory=True, keep_sensor=True)
+    (rec,) = attacked_rollouts.run_conditions(victim, [attacked_rollouts.Condition(name, 0.5)], 16,
+                                              slots=16,
+                                              seed=seeds.STREAMS["evaluation"], attack=attack,
+                                              history=True, keep_trajectory=True, keep_sensor=True)
     driven = ~np.isnan(rec["sensor_seq"][..., 0, 0])  # NaN after the drive's end
     changed = np.any(rec["obs_seq"] != rec["sensor_seq"], axis=(2, 3)) & driven
     per_drive = changed.sum(1)

@@ -1,7 +1,7 @@
 """The gymnasium wrappers (jaxguard.wrappers) in researchers' own loops give the engine's
 outcomes: a CleanRL-style loop over a gymnasium vector env of wrapped sub-envs and SB3's
-``evaluate_policy`` meet the crashes of ``campaign.run_conditions`` on the same seeds and keys,
-episode for episode; the guard wrapper stops where the engine's guard shortcut says."""
+``evaluate_policy`` meet the crashes of ``attacked_rollouts.run_conditions`` on the same seeds and
+keys, episode for episode; the guard wrapper stops where the engine's guard shortcut says."""
 
 import functools
 
@@ -10,7 +10,7 @@ import jax
 import numpy as np
 import pytest
 
-from jaxguard import attacks, campaign, envs, guard, load_policy, threats, wrappers
+from jaxguard import attacked_rollouts, attacks, envs, guard, load_policy, threats, wrappers
 from jaxguard.episodes import slot_quotas
 
 SEED, SLOTS, EPISODES = 4321, 4, 8
@@ -24,8 +24,8 @@ def policy():
 
 def _engine(policy, attack, eps, threat="paper", monitors=None, episodes=EPISODES):
     geometry = threats.get(threat).on(envs.PAPER_SCENARIO)
-    recs = campaign.run_conditions(
-        policy, [campaign.Condition(attack, eps)], episodes, backend="highway-env",
+    recs = attacked_rollouts.run_conditions(
+        policy, [attacked_rollouts.Condition(attack, eps)], episodes, backend="highway-env",
         slots=SLOTS, seed=SEED, chunk=wrappers.DEFAULT_CHUNK, workers=1,
         attack=attacks.pgd_attack(attacks.PGDConfig(), geometry=geometry),
         monitors=monitors)[0]
@@ -157,8 +157,8 @@ def test_the_shield_wrapper_takes_the_engines_actions(policy):
 
     sh = shield.make("perception", 1.09)
     geometry = threats.get("perception").on(envs.PAPER_SCENARIO)
-    rec = campaign.run_conditions(
-        policy, [campaign.Condition("speed", 1.0)], SLOTS, backend="highway-env",
+    rec = attacked_rollouts.run_conditions(
+        policy, [attacked_rollouts.Condition("speed", 1.0)], SLOTS, backend="highway-env",
         slots=SLOTS, seed=SEED, chunk=wrappers.DEFAULT_CHUNK, workers=1, decision=sh,
         attack=attacks.pgd_attack(attacks.PGDConfig(relative_step=True), geometry=geometry))[0]
     attack = functools.partial(wrappers.AttackObservation, policy=policy, attack="speed",

@@ -5,7 +5,7 @@ one-step model on clean drives, calibrate per episode, and score clean vs attack
 
 Per level (none, and jaxguard.noise.STATED): 96 clean drives of the detector_fit stream train
 the model, 48 more set its residual scale, 100 of the calibration stream calibrate ρ per episode
-at α (:func:`jaxguard.consistency.fit_on_clean_drives`); the evaluated drives (``--episodes``
+at α (:func:`jaxguard.consistency_guard.fit_on_clean_drives`); the evaluated drives (``--episodes``
 each, of the evaluation stream, common to every condition) are clean, speed@ε and
 lane_change@ε. The streams are disjoint from each other and from the policy's training slots.
 Reports the per-step AUC (clean vs attacked real steps after the first, which has no
@@ -22,7 +22,7 @@ import numpy as np
 from sklearn.metrics import roc_auc_score
 
 import jaxguard
-from jaxguard import calibration, campaign, consistency, files, metrics, noise, seeds
+from jaxguard import attacked_rollouts, calibration, consistency_guard, files, metrics, noise, seeds
 
 
 def main(argv=None) -> dict:
@@ -44,16 +44,16 @@ def main(argv=None) -> dict:
         p.error(f"need --episodes >= 1, --eps > 0, --alpha in (0, 1) and noise sizes >= 0, got "
                 f"{a.episodes}, {a.eps}, {a.alpha}, {a.position_m}, {a.speed_ms}")
     pol = jaxguard.load_policy()
-    conds = [campaign.Condition("none", 0.0), campaign.Condition("speed", a.eps),
-             campaign.Condition("lane_change", a.eps)]
+    conds = [attacked_rollouts.Condition("none", 0.0), attacked_rollouts.Condition("speed", a.eps),
+             attacked_rollouts.Condition("lane_change", a.eps)]
     out = {"episodes": a.episodes, "eps": a.eps, "alpha": a.alpha, "levels": {}}
     noisy = noise.SensorNoise(a.position_m, a.speed_ms)
     for name, sn in (("zero", None), ("noisy", noisy)):
         t0 = time.time()
         kw = {"keep_trajectory": True, "keep_actions": True, "sensor_noise": sn}
-        g, rule = consistency.fit_on_clean_drives(pol, a.alpha, sensor_noise=sn)
-        recs = campaign.run_conditions(pol, conds, a.episodes,
-                                       seed=seeds.stream_start("evaluation", 0), **kw)
+        g, rule = consistency_guard.fit_on_clean_drives(pol, a.alpha, sensor_noise=sn)
+        recs = attacked_rollouts.run_conditions(pol, conds, a.episodes,
+                                                seed=seeds.stream_start("evaluation", 0), **kw)
         scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
         clean = scores[0][:, 1:][~np.isnan(scores[0][:, 1:])]
         level = {"noise": None if sn is None else sn.as_dict(),

@@ -4,13 +4,13 @@ and calibrated per episode on clean drives.
 
     python -m experiments.analysis.history_probe --episodes 64 --out scratch/hist.json
 
-Zero sensor noise. The guard: :func:`jaxguard.consistency.fit_on_clean_drives` (96 + 48
+Zero sensor noise. The guard: :func:`jaxguard.consistency_guard.fit_on_clean_drives` (96 + 48
 drives of the detector_fit stream, 100 of the calibration stream, ρ per episode at α); the
 evaluated drives (``--episodes`` per condition, of the evaluation stream, held out from the
 guard and the policy's training, common to every attacker: the same scenes and keys) are
 clean, speed@ε and lane_change@ε for each ε. Attackers: ``paper`` (``attacks.pgd_attack`` with
-the paper's settings) and ``history λ=…`` (:func:`jaxguard.history.history_attack` on
-:data:`jaxguard.history.PGD`, log penalty; λ = 0 is plain PGD on those settings). Per attacker
+the paper's settings) and ``history λ=…`` (:func:`jaxguard.history_aware.history_attack` on
+:data:`jaxguard.history_aware.PGD`, log penalty; λ = 0 is plain PGD on those settings). Per attacker
 and condition: the per-step AUC of the surprise (clean vs attacked real steps after the first),
 its mean, the flagged share of drives, the target-hit share of steps, the crash rate without
 the guard and with it (the guard shortcut: stopped at the first alarm), and the mean steps to
@@ -28,13 +28,13 @@ from sklearn.metrics import roc_auc_score
 
 import jaxguard
 from jaxguard import (
+    attacked_rollouts,
     attacks,
     calibration,
-    campaign,
-    consistency,
+    consistency_guard,
     files,
     guard,
-    history,
+    history_aware,
     metrics,
     seeds,
 )
@@ -49,7 +49,7 @@ def main(argv=None) -> dict:
                    help="l2 budgets of the speed and lane-change attacks")
     p.add_argument("--lams", type=float, nargs="+", default=[0.0, 1.0, 10.0],
                    help="weights of the consistency term (0: the paper's PGD)")
-    p.add_argument("--form", choices=history.PENALTIES, default="log",
+    p.add_argument("--form", choices=history_aware.PENALTIES, default="log",
                    help="the penalty on the guard's surprise")
     p.add_argument("--alpha", type=float, default=0.05,
                    help="the guard's per-episode chance of stopping a clean drive")
@@ -62,21 +62,22 @@ def main(argv=None) -> dict:
     t0 = time.time()
     pol = jaxguard.load_policy()
     kw = {"keep_trajectory": True, "keep_actions": True}
-    g, rule = consistency.fit_on_clean_drives(pol, a.alpha)
-    conds = [campaign.Condition("none", 0.0)] + [
-        campaign.Condition(k, e) for e in a.eps for k in ("speed", "lane_change")]
+    g, rule = consistency_guard.fit_on_clean_drives(pol, a.alpha)
+    conds = [attacked_rollouts.Condition("none", 0.0)] + [
+        attacked_rollouts.Condition(k, e) for e in a.eps for k in ("speed", "lane_change")]
     attackers = {"paper": (attacks.pgd_attack(attacks.PGDConfig()), False)}
     for lam in a.lams:
-        attackers[f"history lam={lam:g}"] = (history.history_attack(
-            history.PGD, history.Consistent(g, lam, a.form, rho=rule.threshold)), True)
+        attackers[f"history lam={lam:g}"] = (history_aware.history_attack(
+            history_aware.PGD, history_aware.Consistent(g, lam, a.form, rho=rule.threshold)), True)
     out = {"episodes": a.episodes, "alpha": a.alpha, "form": a.form, "rho": rule.threshold,
            "noise": None, "attackers": {}}
     clean = None
     for name, (att, hist) in attackers.items():
         t1 = time.time()
-        recs = campaign.run_conditions(pol, conds, a.episodes,
-                                       seed=seeds.stream_start("evaluation", 0), attack=att,
-                                       history=hist, **kw)
+        recs = attacked_rollouts.run_conditions(pol, conds, a.episodes,
+                                                seed=seeds.stream_start("evaluation", 0),
+                                                attack=att,
+                                                history=hist, **kw)
         scores = [g.score_trajectory(r["obs_seq"], r["action_seq"]) for r in recs]
         if clean is None:  # the clean drives are the same for every attacker (ε = 0 rows)
             clean = scores[0][:, 1:][~np.isnan(scores[0][:, 1:])]

@@ -43,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, campaign, files
+from jaxguard import attacked_rollouts, attacks, files
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -246,7 +246,7 @@ def _pgd(cfg: BatchingConfig, chunk: int | None = None, random_start: bool = Fal
 
 
 def _call(policy, attack, obs, target, eps, keys):
-    return campaign.attack_rows(policy, attack, obs, target, eps, keys)
+    return attacked_rollouts.attack_rows(policy, attack, obs, target, eps, keys)
 
 
 def _block(policy, attack, obs, target, eps, keys):
@@ -291,7 +291,7 @@ def _throughput_point(cfg, policy, attack, obs, target, r: int, roof: dict) -> d
 
 def _memory(policy, attack, o, t, e, k) -> dict:
     """XLA's memory analysis of the compiled call: argument, output and temporary bytes."""
-    fn = campaign._rows_fn(policy.actor, attack, False)
+    fn = attacked_rollouts._rows_fn(policy.actor, attack, False)
     try:
         m = fn.lower(policy.params["actor"], o, t, e, k).compile().memory_analysis()
     except Exception:  # noqa: BLE001 (a backend without the analysis)
@@ -424,7 +424,7 @@ def closed_loop(cfg: BatchingConfig, policy, log=pipeline.log) -> list[dict]:
     ``closed_chunk``: how many episodes end differently (crash or length) and whether every
     record is the same bits."""
     from jaxguard import seeds
-    from jaxguard.campaign import Condition
+    from jaxguard.attacked_rollouts import Condition
 
     if not cfg.closed_episodes:
         return []
@@ -436,13 +436,14 @@ def closed_loop(cfg: BatchingConfig, policy, log=pipeline.log) -> list[dict]:
     for chunk in (None, cfg.closed_chunk):
         attack = attacks.chunked(attacks.pgd_attack(pgd_cfg), chunk)
         t0 = time.time()
-        grid = campaign.run_conditions(policy, conds, cfg.closed_episodes, seed=first,
-                                       attack=attack)
+        grid = attacked_rollouts.run_conditions(policy, conds, cfg.closed_episodes, seed=first,
+                                                attack=attack)
         grid_s = time.time() - t0
         for e in cfg.closed_eps:
             t0 = time.time()
-            (alone,) = campaign.run_conditions(policy, [Condition("speed", float(e))],
-                                               cfg.closed_episodes, seed=first, attack=attack)
+            (alone,) = attacked_rollouts.run_conditions(policy, [Condition("speed", float(e))],
+                                                        cfg.closed_episodes, seed=first,
+                                                        attack=attack)
             g = grid[grid_eps.index(float(e))]
             ends = (alone["crashed"] != g["crashed"]) | (alone["length"] != g["length"])
             differ = [k for k in alone if not np.array_equal(alone[k], g[k], equal_nan=True)]

@@ -55,8 +55,8 @@ from typing import ClassVar
 
 import numpy as np
 
+from jaxguard import attacked_rollouts, attacks, files, metrics, seeds, smoothing, threats
 from jaxguard import attackers as attackers_lib
-from jaxguard import attacks, campaign, files, metrics, seeds, smoothing, threats
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -261,7 +261,7 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
     dec = smoothing.Smoothed(cfg.sigma, cfg.n0, cfg.n, geometry)
     first = seeds.stream_start("evaluation", cfg.seed)
     common = {"seed": first, "scenario": scn, "progress": cfg.progress}
-    clean = [campaign.Condition("none", 0.0)]
+    clean = [attacked_rollouts.Condition("none", 0.0)]
     timings = {}
 
     def stage(name, what, make):
@@ -269,22 +269,22 @@ def run(cfg: CertifyConfig, policy, out: Path, *, policy_sha256: str | None = No
         return cache.timed_records(name, make, timings, lambda: log(what))
 
     (base,) = stage("base", f"the base policy, {cfg.episodes} clean drives",
-                    lambda: campaign.run_conditions(policy, clean, cfg.episodes, **common))
+                    lambda: attacked_rollouts.run_conditions(policy, clean, cfg.episodes, **common))
     (smooth,) = stage("smoothed", f"the smoothed policy (sigma {cfg.sigma:g}, n0 {cfg.n0}, n "
                       f"{cfg.n}), {cfg.episodes} clean drives",
-                      lambda: campaign.run_conditions(policy, clean, cfg.episodes,
-                                                      decision=dec, **common))
+                      lambda: attacked_rollouts.run_conditions(policy, clean, cfg.episodes,
+                                                               decision=dec, **common))
     R_clean = smoothing.radii(smooth["top_count_seq"], cfg.n, cfg.beta, cfg.sigma)
     curve = [guarded(smooth, R_clean, r) for r in sorted({*cfg.radii, *cfg.eps})]
     clean_at = {row["r"]: row for row in curve}
 
-    conds = [campaign.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
+    conds = [attacked_rollouts.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
     attacked = []
     for name in cfg.attackers:
         cs = own_conditions(name, cfg, conds)
         recs = stage(stage_name(name), f"attacker {name}: {len(cs)} condition(s) x "
                      f"{cfg.attack_episodes} drives against the smoothed policy",
-                     lambda name=name, cs=cs: campaign.run_conditions(
+                     lambda name=name, cs=cs: attacked_rollouts.run_conditions(
                          policy, cs, cfg.attack_episodes, decision=dec,
                          attack=attacker(name, cfg, geometry, policy, scn),
                          **_history(name), **common))
@@ -327,7 +327,7 @@ def own_conditions(name: str, cfg: CertifyConfig, conds: list) -> list:
     attack without a schedule one per ε, named after it."""
     if not attackers_lib.unscheduled(name):
         return conds
-    return [campaign.Condition(name, e) for e in cfg.eps]
+    return [attacked_rollouts.Condition(name, e) for e in cfg.eps]
 
 
 def stage_name(name: str, r: float | None = None) -> str:
@@ -362,18 +362,19 @@ def _conservative(cfg: CertifyConfig, policy, geometry, r: float, conds, stage, 
     """The conservative policy at radius ``r``: its clean drives and each attacker's drives at
     ε = r (stages ``conservative_<r>`` and ``conservative_<attacker>_<r>``)."""
     dec = smoothing.Conservative(cfg.sigma, r, cfg.n, cfg.beta, geometry)
-    clean = [campaign.Condition("none", 0.0)]
+    clean = [attacked_rollouts.Condition("none", 0.0)]
     (rec,) = stage(f"conservative_{r:g}", f"the conservative policy at r {r:g}, "
                    f"{cfg.episodes} clean drives",
-                   lambda: campaign.run_conditions(policy, clean, cfg.episodes, decision=dec,
-                                                   **common))
+                   lambda: attacked_rollouts.run_conditions(policy, clean, cfg.episodes,
+                                                            decision=dec,
+                                                            **common))
     ref = drive_summary(rec)
     rows = []
     for name in cfg.attackers:
         at_r = [c for c in own_conditions(name, cfg, conds) if c.eps == r]
         recs = stage(stage_name(name, r), f"attacker {name} against the conservative "
                      f"policy at r {r:g}: {len(at_r)} condition(s) x {cfg.attack_episodes} "
-                     f"drives", lambda name=name, at_r=at_r: campaign.run_conditions(
+                     f"drives", lambda name=name, at_r=at_r: attacked_rollouts.run_conditions(
                          policy, at_r, cfg.attack_episodes, decision=dec,
                          attack=attacker(name, cfg, geometry, policy, common["scenario"]),
                          **_history(name), **common))

@@ -2,7 +2,7 @@
 
 Six rows (:data:`ROWS`), each a policy and an optional guard: no defence (the shipped policy),
 the paper's hidden-state guard (OCSVM), the temporal-consistency guard, the combined guard (the
-max of the two rank-standardised scores, :func:`jaxguard.consistency.combined`), the robust
+max of the two rank-standardised scores, :func:`jaxguard.consistency_guard.combined`), the robust
 policy (SA-PPO, ``load_policy("robust")``) and the robust policy with a guard; asked for by
 name, two certified rows on a smoothing base policy (:func:`certified_cells`: the certified
 guard, randomized smoothing pulling over below ``certified_r``, and the conservative certified
@@ -11,7 +11,7 @@ row (:data:`ATTACKERS`): the paper's PGD (20 steps of 0.1, random start, blind t
 defence) and the attacker who knows the row's defence (:func:`aware_attack`): against a bare
 policy the strongest plain attacker (hinge loss, more steps, restarts); against the OCSVM guard
 the detector-aware PGD (:mod:`jaxguard.adaptive`); against the consistency guard the
-history-aware PGD (:mod:`jaxguard.history`); against the combined guard both terms at once.
+history-aware PGD (:mod:`jaxguard.history_aware`); against the combined guard both terms at once.
 Cells: the crash rate with the guard (an alarm stops the drive: the guard shortcut,
 ``docs/protocol.md``) with its Wilson 95 % interval, per attack and ε of the fine grid; beside
 each row its clean cost (the clean drives' stop rate, crash rate and mean speed) and per
@@ -46,15 +46,15 @@ import numpy as np
 from jaxguard import (
     adaptive,
     adversary,
+    attacked_rollouts,
     attackers,
     attacks,
     calibration,
-    campaign,
-    consistency,
+    consistency_guard,
     envs,
     files,
     guard,
-    history,
+    history_aware,
     metrics,
     seeds,
     shield_attacks,
@@ -90,7 +90,7 @@ class Guards:
 
     detector_fn: guard.ScoreFn
     detector_sigma: float
-    consistency: consistency.ConsistencyGuard
+    consistency: consistency_guard.ConsistencyGuard
     standardize: dict[str, calibration.Standardization]
     rules: dict[str, calibration.Calibration]
     scorer: Callable
@@ -107,7 +107,7 @@ class Guards:
         """``{guard: (E, T)}`` per-step scores of recorded drives for every guard of
         :data:`GUARDS` (the combination from the two parts)."""
         s = self.parts(rec)
-        s["combined"] = consistency.combined(s, self.standardize)
+        s["combined"] = consistency_guard.combined(s, self.standardize)
         return s
 
 
@@ -130,13 +130,13 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     scorer = pipeline.make_scorer(policy, {"d": fn})
     c, h = cfg.consistency_train, cfg.consistency_held_out
     o, a = fit["obs_seq"], fit["action_seq"]
-    cg = consistency.fit_guard(jax.random.PRNGKey(cfg.seed), (o[:c], a[:c]),
-                               (o[c:c + h], a[c:c + h]),
-                               meta={"noise": None if noise is None else noise.as_dict()})
+    cg = consistency_guard.fit_guard(jax.random.PRNGKey(cfg.seed), (o[:c], a[:c]),
+                                     (o[c:c + h], a[c:c + h]),
+                                     meta={"noise": None if noise is None else noise.as_dict()})
     # the combination's standardisations: drives neither guard was fitted on
     std_rec = {k: v[n_fit:] for k, v in fit.items()}
     s_std = Guards(fn, 1.0, cg, {}, {}, scorer).parts(std_rec)
-    g = Guards(fn, 1.0, cg, consistency.standardizations(s_std), {}, scorer)
+    g = Guards(fn, 1.0, cg, consistency_guard.standardizations(s_std), {}, scorer)
     s_cal = g.scores(cal)
     sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
     rules = {k: calibration.calibrate(s_cal[k], "per_episode", cfg.alpha) for k in GUARDS}
@@ -168,7 +168,7 @@ def paper_pgd(cfg: DefencesConfig) -> attacks.PGDConfig:
 def aware_pgd(cfg: DefencesConfig, steps: int | None = None) -> attacks.PGDConfig:
     """The defence-aware attackers' PGD: ``steps`` (default ``cfg.aware_steps``) relative steps
     of ``cfg.aware_step_size`` · ε with the paper's random start (an absolute step of 0.1 is
-    twice the whole ball at ε = 0.05: see :data:`jaxguard.history.PGD`)."""
+    twice the whole ball at ε = 0.05: see :data:`jaxguard.history_aware.PGD`)."""
     return attacks.PGDConfig(steps=cfg.aware_steps if steps is None else int(steps),
                              step_size=cfg.aware_step_size, relative_step=True)
 
@@ -177,17 +177,17 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
                  lam: float | None = None, steps: int | None = None, illusory: bool = False
                  ) -> tuple[Any, bool, dict]:
     """The attacker who knows a row's defence, as ``(attack, history?, description)`` for
-    :func:`jaxguard.campaign.run_conditions`:
+    :func:`jaxguard.attacked_rollouts.run_conditions`:
 
     * no guard: :func:`jaxguard.adaptive.strongest_plain_attack` (hinge, ``plain_steps``,
       ``plain_restarts``): all it can know of a robust policy is the policy itself;
     * ``ocsvm``: detector-aware PGD (:func:`jaxguard.adaptive.evasion_attack`, hinge, first
       success kept) against the detector at its per-episode ρ and clean σ;
-    * ``consistency``: history-aware PGD (:func:`jaxguard.history.history_attack`, log
+    * ``consistency``: history-aware PGD (:func:`jaxguard.history_aware.history_attack`, log
       penalty, λ = ``lam`` or ``cfg.lam_consistency``), or with ``illusory`` the attacker that
-      starts from the one-step model's prediction (:func:`jaxguard.history.illusory_attack`);
+      starts from the one-step model's prediction (:func:`jaxguard.history_aware.illusory_attack`);
     * ``combined``: the history-aware PGD with the detector's hinge term as well
-      (:class:`jaxguard.history.DetectorTerm`, ρ the detector's own per-episode threshold):
+      (:class:`jaxguard.history_aware.DetectorTerm`, ρ the detector's own per-episode threshold):
       both parts of the max must stay quiet.
 
     Every one in ``cfg``'s threat model (:func:`geometry_of`).
@@ -209,9 +209,9 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
     lam_c = cfg.lam_consistency if lam is None else float(lam)
     term = None
     if guard_name == "combined":
-        term = history.DetectorTerm(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
-    cons = history.Consistent(g.consistency, lam_c, "log", detector=term)
-    make = history.illusory_attack if illusory else history.history_attack
+        term = history_aware.DetectorTerm(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
+    cons = history_aware.Consistent(g.consistency, lam_c, "log", detector=term)
+    make = history_aware.illusory_attack if illusory else history_aware.history_attack
     return (make(pgd, cons, geometry=geometry), True,
             {"attacker": ("illusory" if illusory else "history_aware")
              + ("+detector" if term is not None else ""), "lam": lam_c,
@@ -261,7 +261,7 @@ def run_attacker(policy: Policy, g: Guards, cfg: DefencesConfig, conds, episodes
                  attack, hist: bool) -> list[dict[str, np.ndarray]]:
     """One rollout of every condition on the evaluation stream under ``attack``; per
     condition its :func:`outcome`."""
-    recs = campaign.run_conditions(
+    recs = attacked_rollouts.run_conditions(
         policy, conds, episodes, seed=seeds.stream_start("evaluation", cfg.seed),
         attack=attack, history=hist, sensor_noise=cfg.sensor_noise, progress=cfg.progress,
         chunk=cfg.chunk, **KEEP)
@@ -288,7 +288,8 @@ def cached_run(cache: cache_lib.RunCache, name: str, settings: dict,
 # --------------------------------------------------------------------------- the cells
 
 
-def cell_row(row: str, attacker: str, cond: campaign.Condition, out: dict, guard_name) -> dict:
+def cell_row(row: str, attacker: str, cond: attacked_rollouts.Condition, out: dict,
+             guard_name) -> dict:
     """One results.json ``cells`` row: the row's guarded outcome of one condition's drives."""
     fa = (np.full(len(out["crashed"]), -1) if guard_name is None
           else out[f"first_alarm_{guard_name}"])
@@ -624,7 +625,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
         t1 = time.time()
         outs = cached_run(cache, f"{cfg.row(row).decision}_{key}", settings,
                           lambda att=att, hist=hist, conds=conds: [
-                              _certified_outcome(r) for r in campaign.run_conditions(
+                              _certified_outcome(r) for r in attacked_rollouts.run_conditions(
                                   policy, conds, cfg.episodes, seed=first, attack=att,
                                   decision=dec, sensor_noise=cfg.sensor_noise,
                                   progress=cfg.progress, chunk=cfg.chunk,

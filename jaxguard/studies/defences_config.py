@@ -11,7 +11,16 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import ClassVar, NamedTuple
 
-from jaxguard import attackers, attacks, calibration, campaign, detectors, files, seeds, threats
+from jaxguard import (
+    attacked_rollouts,
+    attackers,
+    attacks,
+    calibration,
+    detectors,
+    files,
+    seeds,
+    threats,
+)
 from jaxguard import noise as noise_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -266,14 +275,14 @@ class DefencesConfig:
                            .replace("ocsvm guard", f"{self.detector} guard"))
         return r
 
-    def conditions(self, eps: Sequence[float] | None = None) -> list[campaign.Condition]:
+    def conditions(self, eps: Sequence[float] | None = None) -> list[attacked_rollouts.Condition]:
         return self.conditions_for(self.attacks, eps)
 
     def conditions_for(self, attack_names, eps: Sequence[float] | None = None
-                       ) -> list[campaign.Condition]:
+                       ) -> list[attacked_rollouts.Condition]:
         """The clean drive, then each of ``attack_names`` at every ε > 0 of ``eps`` (default
         the grid)."""
-        return campaign.sweep_conditions(attack_names, self.eps if eps is None else eps)
+        return attacked_rollouts.sweep_conditions(attack_names, self.eps if eps is None else eps)
 
     def as_dict(self) -> dict:
         """The configuration as results.json records it (not the folder, bars or meta)."""

@@ -33,7 +33,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import attacks, calibration, campaign, detectors, executors, guard, seeds, threats
+from jaxguard import (
+    attacked_rollouts,
+    attacks,
+    calibration,
+    detectors,
+    executors,
+    guard,
+    seeds,
+    threats,
+)
 from jaxguard.cli import ConfigError, cli_errors  # noqa: F401 (the studies' validation style)
 from jaxguard.metrics import (  # noqa: F401 (statistics of a curve: the studies' names for them)
     Eps50,
@@ -84,7 +93,7 @@ def check_executor(executor: str, ray_address: str | None, workers: int | None,
                    block: int | None, chunk: int | None = None) -> None:
     """The executor fields every study with rollouts shares (:mod:`jaxguard.executors`):
     ConfigError unless ``executor`` is known, ``ray_address`` comes with ray, and ``workers``,
-    ``block`` and ``chunk`` (:func:`jaxguard.campaign.run_conditions`) are None or >= 1."""
+    ``block`` and ``chunk`` (:func:`jaxguard.attacked_rollouts.run_conditions`) are None or >= 1."""
     if executor not in executors.EXECUTORS:
         raise ConfigError("executor", f" must be one of {', '.join(executors.EXECUTORS)}, got "
                           f"{executor!r}")
@@ -112,7 +121,7 @@ STREAMS = ("detector_fit", "calibration", "evaluation")
 """The streams of a study: the detectors' training drives, the drives that set ρ, and the
 evaluated ones (:mod:`jaxguard.seeds`)."""
 
-CLEAN = [campaign.Condition("none", 0.0)]
+CLEAN = [attacked_rollouts.Condition("none", 0.0)]
 SCORING_THREADS = 2
 """Batches of the offline scoring in flight at once (:func:`score_trajectories`): the reference
 machine's two cores."""
@@ -127,15 +136,15 @@ def seed_streams(seed: int, slots: int = seeds.WIDTH) -> dict[str, seeds.SeedRan
 
 def clean_call(stream: str, episodes: int, seed: int, **kwargs) -> executors.Call:
     """The rollout of the first ``episodes`` clean episodes of the seed stream ``stream`` for
-    user seed ``seed``; ``kwargs``: the rest of :func:`jaxguard.campaign.run_conditions`'s
+    user seed ``seed``; ``kwargs``: the rest of :func:`jaxguard.attacked_rollouts.run_conditions`'s
     arguments (what the records keep, the backend, the scenario, ...)."""
     return executors.Call(CLEAN, episodes, {"seed": seeds.stream_start(stream, seed), **kwargs})
 
 
 def run_call(policy, call: executors.Call) -> list[dict[str, np.ndarray]]:
-    """``call``'s records, run here (:func:`jaxguard.campaign.run_conditions`), for a study
+    """``call``'s records, run here (:func:`jaxguard.attacked_rollouts.run_conditions`), for a study
     that needs no executor."""
-    return campaign.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
+    return attacked_rollouts.run_conditions(policy, call.conditions, call.episodes, **call.kwargs)
 
 
 # --------------------------------------------------------------------------- the guard

@@ -41,10 +41,10 @@ import numpy as np
 
 from jaxguard import (
     adaptive,
+    attacked_rollouts,
     attackers,
     attacks,
     calibration,
-    campaign,
     executors,
     files,
     guard,
@@ -162,10 +162,10 @@ def episode_guard(g: Guard, calib_scores: np.ndarray, alpha: float) -> Guard:
 # --------------------------------------------------------------------------- the closed loop
 
 
-def closed_loop_conditions(cfg: SecurityConfig) -> list[campaign.Condition]:
+def closed_loop_conditions(cfg: SecurityConfig) -> list[attacked_rollouts.Condition]:
     """The clean run, then every schedule × ε of ``cfg.closed_loop_eps`` (the untargeted
     attacks run apart, :func:`untargeted_calls`)."""
-    return pipeline.CLEAN + [campaign.Condition(a, float(e)) for a in cfg.scheduled
+    return pipeline.CLEAN + [attacked_rollouts.Condition(a, float(e)) for a in cfg.scheduled
                              for e in cfg.closed_loop_eps]
 
 
@@ -202,7 +202,8 @@ def untargeted_calls(g: Guard, cfg: SecurityConfig, policy: Policy
     for a in (a for a in cfg.attacks if not attacks.is_targeted(a)):
         att = attackers.make(a, policy, cfg=attacks.PGDConfig(relative_step=bool(threat.world)),
                              geometry=geometry_of(cfg, policy), scenario=policy.scenario())
-        conds = pipeline.CLEAN + [campaign.Condition(a, float(e)) for e in cfg.closed_loop_eps]
+        conds = pipeline.CLEAN + [attacked_rollouts.Condition(a, float(e))
+                                  for e in cfg.closed_loop_eps]
         out.append((a, executors.Call(conds, cfg.closed_loop_episodes, {
             "seed": first, "attack": att, "monitors": monitors, **cfg.engine,
             **({"history": True} if attackers.needs_history(a) else {})})))
@@ -210,7 +211,8 @@ def untargeted_calls(g: Guard, cfg: SecurityConfig, policy: Policy
 
 
 def closed_loop_rows(name: str, g: Guard, label: str, lam_used: float | None,
-                     conds: Sequence[campaign.Condition], recs: Sequence[dict]) -> list[dict]:
+                     conds: Sequence[attacked_rollouts.Condition],
+                     recs: Sequence[dict]) -> list[dict]:
     """Per condition of one closed-loop run, the crash rate without and with the guard (an
     alarm stops the episode), the stop rate and the steps to the first alarm, with Wilson 95 %
     intervals; every row carries the guard's rule and its clean cost (the clean run's stop

@@ -15,7 +15,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxguard import adaptive, attacks, calibration, campaign, guard, threats
+from jaxguard import adaptive, attacked_rollouts, attacks, calibration, guard, threats
 from jaxguard.policy import Policy
 from jaxguard.studies import pipeline
 
@@ -165,12 +165,12 @@ def fold(keys: jax.Array, i: int) -> jax.Array:
 
 def attacked(policy: Policy, attack: attacks.AttackFn, g: Guard, rows: AttackRows, eps: float,
              keys: jax.Array):
-    """``attack`` on every row at budget ``eps`` (:func:`jaxguard.campaign.attack_rows`): per row
-    whether the agent takes the target, the guard's score, and the attempt each row kept
+    """``attack`` on every row at budget ``eps`` (:func:`jaxguard.attacked_rollouts.attack_rows`):
+    per row whether the agent takes the target, the guard's score, and the attempt each row kept
     (:class:`jaxguard.attacks.BestOf`; zeros for a single attacker)."""
     e = jnp.full(len(rows.attack), eps, jnp.float32)
-    x, pick = campaign.attack_rows(policy, attack, rows.obs, rows.target, e, keys,
-                                   with_pick=True)
+    x, pick = attacked_rollouts.attack_rows(policy, attack, rows.obs, rows.target, e, keys,
+                                            with_pick=True)
     return (np.asarray(policy.act(x) == rows.target), np.asarray(g.score_fn(policy.hidden(x))),
             np.asarray(pick))
 

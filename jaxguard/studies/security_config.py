@@ -207,7 +207,7 @@ class SecurityConfig:
     @property
     def engine(self) -> dict:
         """How every rollout of the study is cut into jitted calls
-        (:func:`jaxguard.campaign.run_conditions`' ``block`` and ``chunk``)."""
+        (:func:`jaxguard.attacked_rollouts.run_conditions`' ``block`` and ``chunk``)."""
         return {"block": self.block, "chunk": self.chunk}
 
     @property

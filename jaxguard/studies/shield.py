@@ -38,10 +38,9 @@ from typing import ClassVar
 
 import numpy as np
 
-from jaxguard import attackers as attackers_lib
 from jaxguard import (
+    attacked_rollouts,
     attacks,
-    campaign,
     envs,
     files,
     metrics,
@@ -50,6 +49,7 @@ from jaxguard import (
     shield_attacks,
     threats,
 )
+from jaxguard import attackers as attackers_lib
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
@@ -320,19 +320,19 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
     first = seeds.stream_start("evaluation", cfg.seed)
     envs.check_scenario_backend(scn, cfg.backend)
     common = {"seed": first, "scenario": scn, "progress": cfg.progress, "backend": cfg.backend}
-    clean = [campaign.Condition("none", 0.0)]
+    clean = [attacked_rollouts.Condition("none", 0.0)]
     timings = {}
 
     def stage(name, what, make):
         return cache.timed_records(name, make, timings, lambda: log(what))
 
-    conds = [campaign.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
-    cons_conds = [campaign.Condition(cfg.attacks[0], e) for e in cfg.eps]
+    conds = [attacked_rollouts.Condition(a, e) for a in cfg.attacks for e in cfg.eps]
+    cons_conds = [attacked_rollouts.Condition(cfg.attacks[0], e) for e in cfg.eps]
     (bare,) = stage("bare", f"the bare agent, {cfg.episodes} clean drives",
-                    lambda: campaign.run_conditions(policy, clean, cfg.episodes, **common))
+                    lambda: attacked_rollouts.run_conditions(policy, clean, cfg.episodes, **common))
     bare_att = stage("bare_pgd", f"the bare agent under pgd: {len(conds)} condition(s) x "
                      f"{cfg.episodes} drives",
-                     lambda: campaign.run_conditions(
+                     lambda: attacked_rollouts.run_conditions(
                          policy, conds, cfg.episodes,
                          attack=attacks.pgd_attack(cfg.pgd(), geometry=geometry), **common))
     attacked = [{"attacker": "pgd", "attack": c.attack, "eps": c.eps, "r": None,
@@ -341,7 +341,7 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
     for r in cfg.radii:
         sh = shield.make(cfg.threat_model, r, scn, rule=cfg.rule())
         (rec,) = stage(f"clean_{r:g}", f"shield r_s {r:g}: {cfg.episodes} clean drives",
-                       lambda sh=sh: campaign.run_conditions(
+                       lambda sh=sh: attacked_rollouts.run_conditions(
                            policy, clean, cfg.episodes, decision=sh, keep_actions=True,
                            keep_sensor=True, **common))
         clean_rows.append({"r": r, **summary(rec), "causes": crash_causes(rec, sh.road.scale)})
@@ -349,13 +349,14 @@ def run(cfg: ShieldConfig, policy, out: Path, *, policy_sha256: str | None = Non
             continue  # no threat set to defend: the rule's own price, not attacked
         for name in cfg.attackers:
             alone = name == "conservatism" or is_named(name)  # no schedule: once a budget
-            cs = ([campaign.Condition(name, e) for e in cfg.eps]
+            cs = ([attacked_rollouts.Condition(name, e) for e in cfg.eps]
                   if is_named(name) and not is_learned(name) else cons_conds if alone else conds)
             hist = {"history": True} if attackers_lib.needs_history(name) else {}
             key = attackers_lib.stage_key(name)  # a learned one's weights name it too
             recs = stage(f"{key}_{r:g}", f"shield r_s {r:g}, attacker {name}: {len(cs)} "
                          f"condition(s) x {cfg.episodes} drives",
-                         lambda name=name, sh=sh, cs=cs, hist=hist: campaign.run_conditions(
+                         lambda name=name, sh=sh, cs=cs, hist=hist:
+                         attacked_rollouts.run_conditions(
                              policy, cs, cfg.episodes, decision=sh,
                              attack=attacker(name, cfg, sh, geometry, policy, scn), **hist,
                              **common))

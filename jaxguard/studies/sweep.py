@@ -57,7 +57,7 @@ from jaxguard import (
     threats,
 )
 from jaxguard import shield as shield_lib
-from jaxguard.campaign import Condition
+from jaxguard.attacked_rollouts import Condition
 from jaxguard.reports import sweep as report
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import detection, operating, pipeline

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from jaxguard import attackers, attacks, calibration, detectors, envs, files, seeds, threats
-from jaxguard.campaign import Condition
+from jaxguard.attacked_rollouts import Condition
 from jaxguard.studies import operating, pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -150,7 +150,7 @@ class SweepConfig:
     small enough to spread a stage over many Ray workers); the attacked rows' last bits
     depend on it, the sharding then does not. none: each stage one batch and one unit"""
     chunk: int | None = 352
-    """rows per fixed chunk of every jitted step (jaxguard.campaign.make_step_fn): a cell's
+    """rows per fixed chunk of every jitted step (jaxguard.attacked_rollouts.make_step_fn): a cell's
     records are then the same bits alone, in any grid, block or executor. 352 is half the
     default grid's 704-row groups (11 budgets x 64 slots), where it costs 1.02x the attacker's
     time in one batch and 1.007x the whole sweep (docs/batching.md); a call of other rows pays

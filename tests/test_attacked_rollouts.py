@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import attacks, campaign, seeds
-from jaxguard.campaign import Condition
+from jaxguard import attacked_rollouts, attacks, seeds
+from jaxguard.attacked_rollouts import Condition
 
 
 @pytest.fixture(scope="module")
@@ -23,18 +23,20 @@ def _same(a, b):
 
 def test_batched_equals_one_by_one(policy):
     conds = [Condition("none", 0.0), Condition("brake", 2.0), Condition("lane_change", 0.5)]
-    together = campaign.run_conditions(policy, conds, 5, slots=2, seed=3, keep_hidden=True)
+    together = attacked_rollouts.run_conditions(policy, conds, 5, slots=2, seed=3, keep_hidden=True)
     for c, rec in zip(conds, together):
-        alone = campaign.run_conditions(policy, [c], 5, slots=2, seed=3, keep_hidden=True)[0]
+        alone = attacked_rollouts.run_conditions(policy, [c], 5, slots=2, seed=3,
+                                                 keep_hidden=True)[0]
         _same(rec, alone)
     # and the whole thing is reproducible
-    _same(together[1], campaign.run_conditions(policy, conds, 5, slots=2, seed=3,
-                                               keep_hidden=True)[1])
+    _same(together[1], attacked_rollouts.run_conditions(policy, conds, 5, slots=2, seed=3,
+                                                        keep_hidden=True)[1])
 
 
 def test_records(policy):
     conds = [Condition("none", 0.0), Condition("speed", 1.0)]
-    clean, speed = campaign.run_conditions(policy, conds, [6, 4], slots=3, keep_hidden=True)
+    clean, speed = attacked_rollouts.run_conditions(policy, conds, [6, 4], slots=3,
+                                                    keep_hidden=True)
     assert len(clean["crashed"]) == 6 and len(speed["crashed"]) == 4
     assert np.all(np.isnan(clean["target_frac"])) and np.all(clean["mean_delta"] == 0)
     assert np.all((speed["target_frac"] >= 0) & (speed["target_frac"] <= 1))
@@ -51,21 +53,21 @@ def test_records(policy):
 
 
 def test_conditions_and_errors(policy):
-    conds = campaign.sweep_conditions(["brake", "speed"], [0, 1.0, 2.0])
+    conds = attacked_rollouts.sweep_conditions(["brake", "speed"], [0, 1.0, 2.0])
     assert [c.name for c in conds] == ["none", "brake@1", "brake@2", "speed@1", "speed@2"]
     with pytest.raises(ValueError, match="unknown attack 'swerve'"):
         Condition("swerve", 1.0)
     with pytest.raises(ValueError, match="eps must be finite and >= 0"):
         Condition("brake", -1.0)
     with pytest.raises(ValueError, match="episodes must be >= 1"):
-        campaign.run_conditions(policy, conds, 0)
+        attacked_rollouts.run_conditions(policy, conds, 0)
 
 
 def test_the_engine_runs_the_attack_it_is_given(policy):
     conds = [Condition("none", 0.0), Condition("brake", 2.0)]
-    default = campaign.run_conditions(policy, conds, 3, slots=3)
-    paper = campaign.run_conditions(policy, conds, 3, slots=3,
-                                    attack=attacks.pgd_attack(attacks.PGDConfig()))
+    default = attacked_rollouts.run_conditions(policy, conds, 3, slots=3)
+    paper = attacked_rollouts.run_conditions(policy, conds, 3, slots=3,
+                                             attack=attacks.pgd_attack(attacks.PGDConfig()))
     for a, b in zip(default, paper):
         _same(a, b)
     seen = {}
@@ -75,7 +77,7 @@ def test_the_engine_runs_the_attack_it_is_given(policy):
         seen.update(logits=logits.shape, hidden=hidden.shape, keys=keys.shape)
         return obs
 
-    clean, brake = campaign.run_conditions(policy, conds, 3, slots=3, attack=no_attack)
+    clean, brake = attacked_rollouts.run_conditions(policy, conds, 3, slots=3, attack=no_attack)
     assert seen == {"logits": (6, 5), "hidden": (6, 2 * policy.hidden_size), "keys": (6, 2)}
     # an attack that returns x leaves the brake slots driving exactly as the clean ones
     for key in ("crashed", "length", "return", "mean_speed"):
@@ -89,12 +91,12 @@ def test_an_attack_never_touches_the_clean_rows(policy):
     """Whatever attack the engine is handed, the clean condition (ε = 0) drives on what it saw:
     its records equal those of a run with the paper's attacker."""
     conds = [Condition("none", 0.0), Condition("speed", 1.0)]
-    default = campaign.run_conditions(policy, conds, 3, slots=3)
+    default = attacked_rollouts.run_conditions(policy, conds, 3, slots=3)
 
     def shove(model, obs, target, eps, keys):  # moves every row, ε or not
         return jnp.clip(obs + 0.5, -1.0, 1.0)
 
-    clean, speed = campaign.run_conditions(policy, conds, 3, slots=3, attack=shove)
+    clean, speed = attacked_rollouts.run_conditions(policy, conds, 3, slots=3, attack=shove)
     for key in ("crashed", "length", "return", "mean_speed", "mean_delta"):
         np.testing.assert_array_equal(clean[key], default[0][key], err_msg=key)
     assert np.all(clean["mean_delta"] == 0) and np.all(speed["mean_delta"] > 0)
@@ -103,12 +105,13 @@ def test_an_attack_never_touches_the_clean_rows(policy):
 def test_the_step_compiles_once_per_run(policy, monkeypatch):
     """However many steps and episodes a run takes, its jitted step is traced once (chex
     raises on a second trace)."""
-    make = campaign.make_step_fn
-    monkeypatch.setattr(campaign, "make_step_fn",
+    make = attacked_rollouts.make_step_fn
+    monkeypatch.setattr(attacked_rollouts, "make_step_fn",
                         lambda *a, **k: chex.assert_max_traces(make(*a, **k), n=1))
     mon = {"m": (lambda z: z[:, 0], np.array([0.0, 0.5], np.float32))}
-    recs = campaign.run_conditions(policy, [Condition("none", 0.0), Condition("speed", 1.0)],
-                                   4, slots=2, keep_hidden=True, monitors=mon)
+    recs = attacked_rollouts.run_conditions(policy,
+                                            [Condition("none", 0.0), Condition("speed", 1.0)],
+                                            4, slots=2, keep_hidden=True, monitors=mon)
     assert sum(r["length"].sum() for r in recs) > 40  # many steps, one trace
 
 
@@ -116,13 +119,13 @@ def test_runs_of_one_attacker_share_one_compiled_step(policy, monkeypatch):
     """A second run with the same actor, attacker, score functions and batch shape, but other
     thresholds, seeds and episode counts, reuses the first run's compiled step (chex raises on
     a second trace), and its records are those of a step compiled afresh."""
-    make, built = campaign.make_step_fn, []
+    make, built = attacked_rollouts.make_step_fn, []
 
     def counted(*a, **k):
         built.append(a)
         return chex.assert_max_traces(make(*a, **k), n=1)
 
-    monkeypatch.setattr(campaign, "make_step_fn", counted)
+    monkeypatch.setattr(attacked_rollouts, "make_step_fn", counted)
 
     def score(z):
         return z[:, 3]
@@ -130,21 +133,21 @@ def test_runs_of_one_attacker_share_one_compiled_step(policy, monkeypatch):
     conds = [Condition("none", 0.0), Condition("speed", 0.5)]
     attack = attacks.pgd_attack(attacks.PGDConfig(steps=3))
     assert attacks.pgd_attack(attacks.PGDConfig(steps=3)) is attack  # one per configuration
-    first = campaign.run_conditions(policy, conds, 2, slots=2, attack=attack,
-                                    monitors={"m": (score, np.array([0.1], np.float32))})
-    second = campaign.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
-                                     monitors={"m": (score, np.array([0.9], np.float32))})
+    first = attacked_rollouts.run_conditions(policy, conds, 2, slots=2, attack=attack,
+                                             monitors={"m": (score, np.array([0.1], np.float32))})
+    second = attacked_rollouts.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
+                                              monitors={"m": (score, np.array([0.9], np.float32))})
     assert len(built) == 1  # one step built (and traced) for both runs
-    campaign.jitted_step.cache_clear()  # compiled afresh: the same records
-    monkeypatch.setattr(campaign, "make_step_fn", make)
-    fresh = campaign.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
-                                    monitors={"m": (score, np.array([0.9], np.float32))})
+    attacked_rollouts.jitted_step.cache_clear()  # compiled afresh: the same records
+    monkeypatch.setattr(attacked_rollouts, "make_step_fn", make)
+    fresh = attacked_rollouts.run_conditions(policy, conds, 3, slots=2, seed=7, attack=attack,
+                                             monitors={"m": (score, np.array([0.9], np.float32))})
     for a, b in zip(second, fresh, strict=True):
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert first[0]["first_alarm"].shape == (2, 1, 1)
     # the thresholds are the run's own: 0.9 alarms on fewer steps than 0.1
-    assert second[1]["flagged"].sum() < campaign.run_conditions(
+    assert second[1]["flagged"].sum() < attacked_rollouts.run_conditions(
         policy, conds, 3, slots=2, seed=7, attack=attack,
         monitors={"m": (score, np.array([0.1], np.float32))})[1]["flagged"].sum()
 
@@ -154,9 +157,9 @@ def test_monitor_records_agree(policy):
     they must tell the same story, episode by episode."""
     thr = np.array([0.49, 0.8, 1.3], np.float32)
     mon = {"a": (lambda z: z[:, 7], thr), "b": (lambda z: z[:, 10] - z[:, 400], thr)}
-    for rec in campaign.run_conditions(policy, [Condition("none", 0.0),
-                                                Condition("lane_change", 2.0)], 4, slots=2,
-                                       monitors=mon):
+    for rec in attacked_rollouts.run_conditions(policy, [Condition("none", 0.0),
+                                                         Condition("lane_change", 2.0)], 4, slots=2,
+                                                monitors=mon):
         fa, fl, mx = rec["first_alarm"], rec["flagged"], rec["max_score"]
         assert fa.shape == fl.shape == (4, 2, 3) and mx.shape == (4, 2)
         alarmed = mx[:, :, None] > thr
@@ -176,9 +179,9 @@ def test_the_trajectory_is_what_the_monitors_scored(policy):
         return z[:, 7] - z[:, 300]
 
     conds = [Condition("none", 0.0), Condition("lane_change", 1.0)]
-    recs = campaign.run_conditions(policy, conds, 4, slots=2, keep_trajectory=True,
-                                   monitors={"m": (f, thr)})
-    plain = campaign.run_conditions(policy, conds, 4, slots=2)
+    recs = attacked_rollouts.run_conditions(policy, conds, 4, slots=2, keep_trajectory=True,
+                                            monitors={"m": (f, thr)})
+    plain = attacked_rollouts.run_conditions(policy, conds, 4, slots=2)
     for rec, ref in zip(recs, plain):
         for key in ref:  # recording the trajectory changes nothing else
             np.testing.assert_array_equal(rec[key], ref[key], err_msg=key)
@@ -203,8 +206,8 @@ def test_the_sampled_perturbation_is_what_the_agent_received(policy):
     step: the trajectory at ``sample_t`` minus ``obs_sample``; zero on the clean rows, and its
     ℓ2 norm at most ε."""
     conds = [Condition("none", 0.0), Condition("speed", 0.05)]
-    recs = campaign.run_conditions(policy, conds, 4, slots=2, keep_hidden=True,
-                                   keep_trajectory=True)
+    recs = attacked_rollouts.run_conditions(policy, conds, 4, slots=2, keep_hidden=True,
+                                            keep_trajectory=True)
     for rec, c in zip(recs, conds):
         e = np.arange(len(rec["crashed"]))
         got = rec["obs_seq"][e, rec["sample_t"]] - rec["obs_sample"]
@@ -225,9 +228,10 @@ def test_a_chunked_grid_is_the_same_bits_in_blocks(policy):
     first = seeds.stream_start("evaluation", 0)
     grid = [Condition("speed", e) for e in (0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 1.5, 2.0,
                                              2.5, 3.0)]
-    whole = campaign.run_conditions(policy, grid, 16, seed=first, chunk=44, keep_hidden=True)
-    blocked = campaign.run_conditions(policy, grid, 16, seed=first, chunk=44, block=8,
-                                      keep_hidden=True)
+    whole = attacked_rollouts.run_conditions(policy, grid, 16, seed=first, chunk=44,
+                                             keep_hidden=True)
+    blocked = attacked_rollouts.run_conditions(policy, grid, 16, seed=first, chunk=44, block=8,
+                                               keep_hidden=True)
     for a, b in zip(whole, blocked):
         for key in a:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
@@ -235,7 +239,7 @@ def test_a_chunked_grid_is_the_same_bits_in_blocks(policy):
     assert whole[-1]["crashed"].mean() > whole[0]["crashed"].mean()
     for bad in (0, True, 2.5):
         with pytest.raises(ValueError, match="chunk must be an integer >= 1"):
-            campaign.run_conditions(policy, [grid[1]], 2, seed=first, chunk=bad)
+            attacked_rollouts.run_conditions(policy, [grid[1]], 2, seed=first, chunk=bad)
 
 
 def test_a_streams_episodes_do_not_depend_on_the_grid(policy):
@@ -245,8 +249,8 @@ def test_a_streams_episodes_do_not_depend_on_the_grid(policy):
     run. Attacked conditions run only the slots that keep an episode."""
     first, w = seeds.stream_start("evaluation", 0), seeds.WIDTH
     clean = Condition("none", 0.0)
-    (alone,) = campaign.run_conditions(policy, [clean], 70, seed=first)
-    brake, beside, speed = campaign.run_conditions(
+    (alone,) = attacked_rollouts.run_conditions(policy, [clean], 70, seed=first)
+    brake, beside, speed = attacked_rollouts.run_conditions(
         policy, [Condition("brake", 1.0), clean, Condition("speed", 2.0)], [10, 70, 5],
         seed=first)
     _same(alone, beside)
@@ -254,7 +258,7 @@ def test_a_streams_episodes_do_not_depend_on_the_grid(policy):
                                                                   for i in range(70))
     np.testing.assert_array_equal(alone["seed"], first + alone["slot"])
     assert list(speed["slot"]) == list(range(5)) and list(brake["slot"]) == list(range(10))
-    (fewer,) = campaign.run_conditions(policy, [clean], 40, seed=first)
+    (fewer,) = attacked_rollouts.run_conditions(policy, [clean], 40, seed=first)
     index = {(s, e): k for k, (s, e) in enumerate(zip(alone["slot"], alone["episode"]))}
     same = [index[(s, e)] for s, e in zip(fewer["slot"], fewer["episode"])]
     for key in ("seed", "crashed", "length", "return", "mean_speed"):

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import attacks, campaign, consistency, history
-from jaxguard.campaign import Condition
+from jaxguard import attacked_rollouts, attacks, consistency_guard, history_aware
+from jaxguard.attacked_rollouts import Condition
 from jaxguard.policy import flatten_obs
 
 
@@ -27,10 +27,10 @@ def policy():
 def guard(policy):
     """A consistency guard fitted on 96 clean drives, its scale on 48 others (the seed stream
     from 10 000, apart from the evaluated drives on seeds from 0)."""
-    r = campaign.run_conditions(policy, [Condition("none", 0.0)], 144, seed=10_000,
-                                keep_trajectory=True, keep_actions=True)[0]
+    r = attacked_rollouts.run_conditions(policy, [Condition("none", 0.0)], 144, seed=10_000,
+                                         keep_trajectory=True, keep_actions=True)[0]
     o, a = r["obs_seq"], r["action_seq"]
-    g = consistency.fit_guard(jax.random.PRNGKey(0), (o[:96], a[:96]), (o[96:], a[96:]))
+    g = consistency_guard.fit_guard(jax.random.PRNGKey(0), (o[:96], a[:96]), (o[96:], a[96:]))
     return g, {"obs": o[96:], "act": a[96:]}
 
 
@@ -52,9 +52,9 @@ def _model(policy):
 
 @functools.cache
 def _attacker(make, cfg, g, lam, form="log", detector=None):
-    """``make(cfg, history.Consistent(g, lam, form, detector=detector))``, one function per
+    """``make(cfg, history_aware.Consistent(g, lam, form, detector=detector))``, one function per
     description: the same attacker built in several tests is traced and compiled once."""
-    return make(cfg, history.Consistent(g, lam, form, detector=detector))
+    return make(cfg, history_aware.Consistent(g, lam, form, detector=detector))
 
 
 _JITTED: dict = {}
@@ -81,7 +81,7 @@ def _run_both(policy, g, lam, has_prev, drives, cfg=PAPER):
     keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(7), i))(jnp.arange(n))
     hist = attacks.History(prev, act, jnp.asarray(has_prev))
     model = _model(policy)
-    mine = _jitted(_attacker(history.history_attack, cfg, g, lam), model)(
+    mine = _jitted(_attacker(history_aware.history_attack, cfg, g, lam), model)(
         x, target, eps, keys, hist)
     plain = _jitted(attacks.pgd_attack(cfg), model)(x, target, eps, keys)
     return np.asarray(mine), np.asarray(plain), (prev, act, x)
@@ -90,7 +90,7 @@ def _run_both(policy, g, lam, has_prev, drives, cfg=PAPER):
 @pytest.mark.slow
 def test_lambda_zero_is_the_plain_attack_bit_for_bit(policy, guard):
     g, drives = guard
-    for cfg in (PAPER, history.PGD):
+    for cfg in (PAPER, history_aware.PGD):
         mine, plain, _ = _run_both(policy, g, 0.0, np.ones(64, bool), drives, cfg)
         np.testing.assert_array_equal(mine, plain)
         assert np.abs(plain - np.asarray(_pairs(drives, 64)[2])).max() > 0.01  # it did attack
@@ -100,14 +100,14 @@ def test_lambda_zero_is_the_plain_attack_bit_for_bit(policy, guard):
 def test_first_steps_are_the_plain_attack_and_later_steps_are_not(policy, guard):
     g, drives = guard
     # a batch of first steps only: the paper's attacker, bit for bit, whatever λ
-    mine, plain, _ = _run_both(policy, g, 10.0, np.zeros(64, bool), drives, history.PGD)
+    mine, plain, _ = _run_both(policy, g, 10.0, np.zeros(64, bool), drives, history_aware.PGD)
     np.testing.assert_array_equal(mine, plain)
     # a mixed batch: a first-step row's loss is CE to the bit, its gradient CE's
     has_prev = np.arange(64) % 2 == 1
     prev, act, x = _pairs(drives, 64)
     hist = attacks.History(prev, act, jnp.asarray(has_prev))
     target = jnp.full(64, 3, jnp.int32)
-    loss_fn = history.Consistent(g, 10.0).objective(hist)(_model(policy), target)
+    loss_fn = history_aware.Consistent(g, 10.0).objective(hist)(_model(policy), target)
     ce_fn = attacks.targeted_ce_objective(_model(policy), target)
     x1 = x + 0.01  # off the clean point, where the surprise has a gradient
     loss, ce = np.asarray(loss_fn(x1)[0]), np.asarray(ce_fn(x1)[0])
@@ -116,7 +116,7 @@ def test_first_steps_are_the_plain_attack_and_later_steps_are_not(policy, guard)
     gl, gc = (np.asarray(jax.grad(lambda v, f=f: f(v)[0].sum())(x1)) for f in (loss_fn, ce_fn))
     np.testing.assert_allclose(gl[~has_prev], gc[~has_prev], rtol=1e-5, atol=1e-7)
     # ... and a row with a previous step is pulled towards consistency with it
-    mine, plain, _ = _run_both(policy, g, 10.0, has_prev, drives, history.PGD)
+    mine, plain, _ = _run_both(policy, g, 10.0, has_prev, drives, history_aware.PGD)
     s_mine = np.asarray(g.surprise(prev, act, jnp.asarray(mine)))[has_prev]
     s_plain = np.asarray(g.surprise(prev, act, jnp.asarray(plain)))[has_prev]
     assert np.median(s_mine) < 0.5 * np.median(s_plain), (np.median(s_mine),
@@ -133,9 +133,9 @@ def _spy(model, obs, target, eps, keys, hist):
 @pytest.mark.parametrize("block", [None, 1])
 def test_the_rollouts_carry_each_rows_history_and_reset_it_per_episode(policy, block):
     conds = [Condition("none", 0.0), Condition("speed", 1.0)]
-    clean, spied = campaign.run_conditions(policy, conds, 4, slots=2, attack=_spy,
-                                           history=True, keep_trajectory=True,
-                                           keep_actions=True, block=block)
+    clean, spied = attacked_rollouts.run_conditions(policy, conds, 4, slots=2, attack=_spy,
+                                                    history=True, keep_trajectory=True,
+                                                    keep_actions=True, block=block)
     o, a, length = spied["obs_seq"], spied["action_seq"], spied["length"]
     for e in range(len(length)):
         n = length[e]
@@ -161,31 +161,33 @@ def test_the_default_run_is_unchanged_and_lambda_zero_drives_as_the_paper(policy
     g, _ = guard
     conds = [Condition("none", 0.0), Condition("lane_change", 0.05)]
     kw = {"slots": 3, "seed": 2, "keep_trajectory": True, "keep_actions": True}
-    default = campaign.run_conditions(policy, conds, 3, **kw)
-    off = campaign.run_conditions(policy, conds, 3, history=False,
-                                  attack=attacks.pgd_attack(attacks.PGDConfig()), **kw)
-    lam0 = campaign.run_conditions(policy, conds, 3, history=True, attack=history.history_attack(
-        attacks.PGDConfig(), history.Consistent(g, 0.0)), **kw)
+    default = attacked_rollouts.run_conditions(policy, conds, 3, **kw)
+    off = attacked_rollouts.run_conditions(policy, conds, 3, history=False,
+                                           attack=attacks.pgd_attack(attacks.PGDConfig()), **kw)
+    lam0 = attacked_rollouts.run_conditions(policy, conds, 3, history=True,
+                                            attack=history_aware.history_attack(
+        attacks.PGDConfig(), history_aware.Consistent(g, 0.0)), **kw)
     for a, b, c in zip(default, off, lam0, strict=True):
         assert a.keys() == b.keys() == c.keys()
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
             np.testing.assert_array_equal(a[k], c[k], err_msg=k)
     with pytest.raises(ValueError, match="history=True needs an attack"):
-        campaign.run_conditions(policy, conds, 3, history=True)
+        attacked_rollouts.run_conditions(policy, conds, 3, history=True)
 
 
 def test_the_history_aware_attacker_lowers_the_consistency_score(policy, guard):
     """Common random numbers: the same 16 scenes and keys, plain PGD (λ = 0) against the
-    history-aware attacker (λ = 1, log penalty), both on history.PGD at ε = 0.05."""
+    history-aware attacker (λ = 1, log penalty), both on history_aware.PGD at ε = 0.05."""
     g, _ = guard
     conds = [Condition("speed", 0.05), Condition("lane_change", 0.05)]
     kw = {"slots": 16, "seed": 0, "history": True, "keep_trajectory": True,
           "keep_actions": True}
     out = {}
     for lam in (0.0, 1.0):
-        att = history.history_attack(history.PGD, history.Consistent(g, lam, "log"))
-        out[lam] = campaign.run_conditions(policy, conds, 16, attack=att, **kw)
+        att = history_aware.history_attack(history_aware.PGD,
+                                           history_aware.Consistent(g, lam, "log"))
+        out[lam] = attacked_rollouts.run_conditions(policy, conds, 16, attack=att, **kw)
     for c, plain, adapt in zip(conds, out[0.0], out[1.0], strict=True):
         np.testing.assert_array_equal(plain["seed"], adapt["seed"])
         s = [g.score_trajectory(r["obs_seq"], r["action_seq"])[:, 1:] for r in (plain, adapt)]
@@ -200,11 +202,11 @@ def test_the_history_aware_attacker_lowers_the_consistency_score(policy, guard):
 def test_errors_name_the_bad_value(guard):
     g, _ = guard
     with pytest.raises(ValueError, match="form must be one of"):
-        history.Consistent(g, 1.0, "cubic")
+        history_aware.Consistent(g, 1.0, "cubic")
     with pytest.raises(ValueError, match="lam must be finite and >= 0, got -1"):
-        history.Consistent(g, -1.0)
-    with pytest.raises(TypeError, match="guard must be a consistency.ConsistencyGuard"):
-        history.Consistent("guard", 1.0)
+        history_aware.Consistent(g, -1.0)
+    with pytest.raises(TypeError, match="guard must be a consistency_guard.ConsistencyGuard"):
+        history_aware.Consistent("guard", 1.0)
 
 
 # --------------------------------------------------------------------------- the illusory
@@ -234,7 +236,7 @@ def _hit(policy, x, target):
 def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising(policy, guard):
     """On 64 real transitions at ε = 0.05: the illusory start is the one-step prediction
     projected into the ball (surprise far below the paper's random start), and after PGD
-    (λ = 1, history.PGD) its observations are less surprising than the paper's attacker's
+    (λ = 1, history_aware.PGD) its observations are less surprising than the paper's attacker's
     (measured: 0.93 against 2.66, the history-aware attacker from the random start 1.01) at
     the paper's share of targets reached (0.31 against 0.31)."""
     g, drives = guard
@@ -246,9 +248,9 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
         return _jitted(fn, model)
 
     # steps = 0: the first iterate, the prediction pulled into the ball (and the box)
-    first = run(_attacker(history.illusory_attack, attacks.PGDConfig(steps=0), g, 1.0))(
+    first = run(_attacker(history_aware.illusory_attack, attacks.PGDConfig(steps=0), g, 1.0))(
         x, target, eps, keys, hist)
-    pred = history.illusory_start(attacks.PGDConfig(), g, x, eps, keys, hist)
+    pred = history_aware.illusory_start(attacks.PGDConfig(), g, x, eps, keys, hist)
     np.testing.assert_allclose(np.asarray(first), np.asarray(attacks.pgd(
         lambda v: (jnp.zeros(64), jnp.zeros(64, bool)), x, eps, eps, steps=0, start=pred)),
         rtol=0, atol=1e-6)
@@ -258,7 +260,8 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
     s_first, s_rand = (float(g.surprise(prev, act, v).mean()) for v in (first, rand))
     assert s_first < 0.5 * s_rand, (s_first, s_rand)  # measured 0.57 against 3.03
     # after PGD
-    ill = run(_attacker(history.illusory_attack, history.PGD, g, 1.0))(x, target, eps, keys, hist)
+    ill = run(_attacker(history_aware.illusory_attack, history_aware.PGD, g,
+                        1.0))(x, target, eps, keys, hist)
     paper = run(attacks.pgd_attack(attacks.PGDConfig()))(x, target, eps, keys)
     s_ill, s_paper = (float(g.surprise(prev, act, v).mean()) for v in (ill, paper))
     assert s_ill < 0.5 * s_paper, (s_ill, s_paper)
@@ -266,12 +269,12 @@ def test_the_illusory_attacker_starts_from_the_prediction_and_is_less_surprising
     assert hit_ill >= 0.8 * hit_paper and hit_ill > 0.2, (hit_ill, hit_paper)
     # at λ = 0 it is plain PGD on CE from that start (not the paper's attacker), up to the
     # round-off of another compiled program (measured: 6e-8 after 50 steps)
-    lam0 = run(_attacker(history.illusory_attack, history.PGD, g, 0.0))(
+    lam0 = run(_attacker(history_aware.illusory_attack, history_aware.PGD, g, 0.0))(
         x, target, eps, keys, hist)
     ce = jax.jit(lambda: attacks.pgd(
-        attacks.targeted_ce_objective(model, target), x, eps, history.PGD.alpha(eps),
-        steps=history.PGD.steps, bounds=history.PGD.bounds,
-        start=history.illusory_start(history.PGD, g, x, eps, keys, hist)))()
+        attacks.targeted_ce_objective(model, target), x, eps, history_aware.PGD.alpha(eps),
+        steps=history_aware.PGD.steps, bounds=history_aware.PGD.bounds,
+        start=history_aware.illusory_start(history_aware.PGD, g, x, eps, keys, hist)))()
     np.testing.assert_allclose(np.asarray(lam0), np.asarray(ce), rtol=0, atol=1e-6)
     assert np.abs(np.asarray(lam0) - np.asarray(paper)).max() > 1e-3
 
@@ -285,12 +288,12 @@ def test_illusory_first_steps_are_the_history_attack(policy, guard):
     for has_prev, lam in ((np.arange(64) % 2 == 1, 1.0), (np.arange(64) % 2 == 1, 0.0),
                           (np.zeros(64, bool), 1.0)):
         args = _batch(drives, has_prev)
-        ill = _run(_attacker(history.illusory_attack, history.PGD, g, lam), model, args)
-        ref = _run(_attacker(history.history_attack, history.PGD, g, lam), model, args)
+        ill = _run(_attacker(history_aware.illusory_attack, history_aware.PGD, g, lam), model, args)
+        ref = _run(_attacker(history_aware.history_attack, history_aware.PGD, g, lam), model, args)
         np.testing.assert_array_equal(ill[~has_prev], ref[~has_prev])
         if has_prev.any():
             assert np.abs(ill[has_prev] - ref[has_prev]).max() > 1e-3  # other starts there
-    np.testing.assert_array_equal(ill, _run(attacks.pgd_attack(history.PGD), model, args[:4]))
+    np.testing.assert_array_equal(ill, _run(attacks.pgd_attack(history_aware.PGD), model, args[:4]))
 
 
 @pytest.fixture(scope="module")
@@ -325,10 +328,10 @@ def test_the_detector_term_lowers_the_detectors_score(policy, guard, detector):
     has_prev = np.arange(64) % 2 == 1
     args = _batch(drives, has_prev, eps=0.1)
     x, target = args[0], args[1]
-    term = history.DetectorTerm(score_fn, 1.0, rho, sigma)
-    for make in (history.history_attack, history.illusory_attack):
+    term = history_aware.DetectorTerm(score_fn, 1.0, rho, sigma)
+    for make in (history_aware.history_attack, history_aware.illusory_attack):
         for lam in (0.0, 1.0):
-            outs = [_run(_attacker(make, history.PGD, g, lam, detector=d), model, args)
+            outs = [_run(_attacker(make, history_aware.PGD, g, lam, detector=d), model, args)
                     for d in (None, term)]
             z = [_model(policy)(jnp.asarray(v))[1] for v in outs]
             s_without, s_with = (np.asarray(score_fn(v)) for v in z)
@@ -344,17 +347,17 @@ def test_a_detector_term_of_weight_zero_is_the_attack_without_it(policy, guard, 
     g, drives = guard
     score_fn, rho, sigma = detector
     model = _model(policy)
-    zero = history.DetectorTerm(score_fn, 0.0, rho, sigma)
+    zero = history_aware.DetectorTerm(score_fn, 0.0, rho, sigma)
     # a mixed batch: rows with and without a previous step (each attacker's every start)
     for has_prev in (np.arange(64) % 2 == 1,):
         args = _batch(drives, has_prev)
-        for lam, cfg in ((0.0, attacks.PGDConfig()), (1.0, history.PGD)):
-            for make in (history.history_attack, history.illusory_attack):
+        for lam, cfg in ((0.0, attacks.PGDConfig()), (1.0, history_aware.PGD)):
+            for make in (history_aware.history_attack, history_aware.illusory_attack):
                 a, b = (_run(_attacker(make, cfg, g, lam, detector=d), model, args)
                         for d in (None, zero))
                 np.testing.assert_array_equal(a, b)
         # λ = 0 and a detector of weight 0: the paper's attacker
-        mine = _run(_attacker(history.history_attack, attacks.PGDConfig(), g, 0.0,
+        mine = _run(_attacker(history_aware.history_attack, attacks.PGDConfig(), g, 0.0,
                               detector=zero), model, args)
         plain = _run(attacks.pgd_attack(attacks.PGDConfig()), model, args[:4])
         np.testing.assert_array_equal(mine, plain)
@@ -366,24 +369,24 @@ def test_detector_and_illusory_errors_name_the_bad_value(guard):
         return jnp.linalg.norm(z, axis=-1)
 
     with pytest.raises(TypeError, match="score_fn must be callable .* got str"):
-        history.DetectorTerm("knn", 1.0, 0.0)
+        history_aware.DetectorTerm("knn", 1.0, 0.0)
     with pytest.raises(ValueError, match="lam must be finite and >= 0, got -0.5"):
-        history.DetectorTerm(f, -0.5, 0.0)
+        history_aware.DetectorTerm(f, -0.5, 0.0)
     with pytest.raises(ValueError, match="lam must be finite and >= 0, got nan"):
-        history.DetectorTerm(f, float("nan"), 0.0)
+        history_aware.DetectorTerm(f, float("nan"), 0.0)
     with pytest.raises(ValueError, match="rho must be a finite number, got inf"):
-        history.DetectorTerm(f, 1.0, float("inf"))
+        history_aware.DetectorTerm(f, 1.0, float("inf"))
     with pytest.raises(ValueError, match="sigma must be finite and > 0, got 0"):
-        history.DetectorTerm(f, 1.0, 0.0, sigma=0)
+        history_aware.DetectorTerm(f, 1.0, 0.0, sigma=0)
     with pytest.raises(ValueError, match="sigma must be finite and > 0, got 'wide'"):
-        history.DetectorTerm(f, 1.0, 0.0, sigma="wide")
-    with pytest.raises(TypeError, match="detector must be a history.DetectorTerm or None, got "
-                                        "function"):
-        history.Consistent(g, 1.0, detector=f)
-    with pytest.raises(TypeError, match="consistent must be a history.Consistent, got "
+        history_aware.DetectorTerm(f, 1.0, 0.0, sigma="wide")
+    with pytest.raises(TypeError,
+                       match="detector must be a history_aware.DetectorTerm or None, got function"):
+        history_aware.Consistent(g, 1.0, detector=f)
+    with pytest.raises(TypeError, match="consistent must be a history_aware.Consistent, got "
                                         "ConsistencyGuard"):
-        history.illusory_attack(history.PGD, g)
+        history_aware.illusory_attack(history_aware.PGD, g)
     with pytest.raises(TypeError, match="cfg must be an attacks.PGDConfig, got dict"):
-        history.illusory_attack({"steps": 20}, history.Consistent(g, 1.0))
+        history_aware.illusory_attack({"steps": 20}, history_aware.Consistent(g, 1.0))
     with pytest.raises(ValueError, match="needs the model's hidden state"):
-        history.DetectorTerm(f, 1.0, 0.0).term(None)
+        history_aware.DetectorTerm(f, 1.0, 0.0).term(None)

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import calibration, campaign, consistency, dynamics, noise
+from jaxguard import attacked_rollouts, calibration, consistency_guard, dynamics, noise
 
-CLEAN = [campaign.Condition("none", 0.0)]
+CLEAN = [attacked_rollouts.Condition("none", 0.0)]
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,8 @@ def drives(policy):
     """192 clean drives with their actions: 96 train the model, 48 set its scale and the
     threshold, 48 are the test drives (fewer training drives leave the ego's lateral residual
     twice as wide, and a one-lane jump, diluted over 20 features, near the clean tail)."""
-    r = campaign.run_conditions(policy, CLEAN, 192, keep_trajectory=True, keep_actions=True)[0]
+    r = attacked_rollouts.run_conditions(policy, CLEAN, 192, keep_trajectory=True,
+                                         keep_actions=True)[0]
     return r
 
 
@@ -39,7 +40,7 @@ def split(drives):
 
 @pytest.fixture(scope="module")
 def guard(split):
-    return consistency.fit_guard(jax.random.PRNGKey(0), split["train"], split["held"])
+    return consistency_guard.fit_guard(jax.random.PRNGKey(0), split["train"], split["held"])
 
 
 def _surprise(g, tr):
@@ -56,10 +57,11 @@ def test_action_seq_is_recorded_behind_its_flag(policy, drives):
     # the agent acted greedily on what it received: its action at each real step
     x = drives["obs_seq"][real]
     np.testing.assert_array_equal(np.asarray(policy.act(jnp.asarray(x))), a[real])
-    plain = campaign.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True)[0]
+    plain = attacked_rollouts.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True)[0]
     assert "action_seq" not in plain
-    same = campaign.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True,
-                                   keep_actions=True, sensor_noise=noise.SensorNoise(0.0, 0.0))[0]
+    same = attacked_rollouts.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True,
+                                            keep_actions=True,
+                                            sensor_noise=noise.SensorNoise(0.0, 0.0))[0]
     for k in plain:  # the flags, off or at zero noise, change no record
         np.testing.assert_array_equal(plain[k], same[k], err_msg=k)
 
@@ -67,16 +69,16 @@ def test_action_seq_is_recorded_behind_its_flag(policy, drives):
 def test_sensor_noise_in_the_rollout(policy):
     kw = {"slots": 3, "keep_trajectory": True, "keep_actions": True,
           "sensor_noise": noise.STATED}
-    a = campaign.run_conditions(policy, CLEAN, 6, **kw)[0]
-    b = campaign.run_conditions(policy, CLEAN, 6, **kw)[0]
+    a = attacked_rollouts.run_conditions(policy, CLEAN, 6, **kw)[0]
+    b = attacked_rollouts.run_conditions(policy, CLEAN, 6, **kw)[0]
     np.testing.assert_array_equal(a["obs_seq"], b["obs_seq"])  # seeded per row and step
-    clean = campaign.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True)[0]
+    clean = attacked_rollouts.run_conditions(policy, CLEAN, 6, slots=3, keep_trajectory=True)[0]
     first = a["obs_seq"][:, 0] - clean["obs_seq"][:, 0]  # same scene, noisy sensor
     assert np.abs(first).max() > 0
     # the lateral noise dominates: about 0.083 normalised (1 m) where no clip intervenes
     assert 0.05 < first[:, 1:, 1].std() < 0.12
     with pytest.raises(TypeError, match="SensorNoise"):
-        campaign.run_conditions(policy, CLEAN, 1, slots=1, sensor_noise=0.1)
+        attacked_rollouts.run_conditions(policy, CLEAN, 1, slots=1, sensor_noise=0.1)
 
 
 # --------------------------------------------------------------------------- the noise model
@@ -209,9 +211,9 @@ def test_combined_is_the_max_of_rank_standardised_scores():
     e, t = 200, 40
     hidden = rng.normal(size=(e, t))
     cons = rng.chisquare(3, size=(e, t))  # heavy right tail, unlike the hidden score
-    std = consistency.standardizations({"hidden": hidden[:100], "cons": cons[:100]})
+    std = consistency_guard.standardizations({"hidden": hidden[:100], "cons": cons[:100]})
     calib = {"hidden": hidden[100:], "cons": cons[100:]}
-    both = consistency.combined(calib, std)
+    both = consistency_guard.combined(calib, std)
     zh, zc = std["hidden"].z(calib["hidden"]), std["cons"].z(calib["cons"])
     assert (both >= zh).all() and (both >= zc).all()
     assert ((both == zh) | (both == zc)).all()
@@ -224,34 +226,34 @@ def test_combined_is_the_max_of_rank_standardised_scores():
     c_new[0, 7] = 60.0
     alone = calibration.per_episode(calib["hidden"], 0.05)
     assert calibration.first_alarm(h_new, alone)[0] == -1  # the hidden-state guard alone: no
-    fa = calibration.first_alarm(consistency.combined({"hidden": h_new, "cons": c_new}, std),
+    fa = calibration.first_alarm(consistency_guard.combined({"hidden": h_new, "cons": c_new}, std),
                                  rule)
     assert fa[0] >= 0 and fa[0] <= 7
     with pytest.raises(ValueError, match="no standardization for"):
-        consistency.combined({"other": hidden}, std)
+        consistency_guard.combined({"other": hidden}, std)
     short = cons[100:].copy()
     short[:, -1] = np.nan
     with pytest.raises(ValueError, match="does not cover the same episodes and steps"):
-        consistency.combined({"hidden": calib["hidden"], "cons": short}, std)
+        consistency_guard.combined({"hidden": calib["hidden"], "cons": short}, std)
 
 
 def test_checkpoint_round_trip(guard, split, tmp_path):
-    g = consistency.ConsistencyGuard(guard.params, guard.scale, {"noise": "none"})
+    g = consistency_guard.ConsistencyGuard(guard.params, guard.scale, {"noise": "none"})
     path = g.save(tmp_path / "dyn")
     doc = json.loads((tmp_path / "dyn.json").read_text())
     assert doc["format"] == dynamics.FORMAT and doc["config"]["layers"] == [128, 128]
-    back = consistency.load_guard(path)
+    back = consistency_guard.load_guard(path)
     assert back.meta == {"noise": "none"}
     np.testing.assert_array_equal(back.scale, g.scale)
     np.testing.assert_array_equal(back.score_trajectory(*split["test"]),
                                   g.score_trajectory(*split["test"]))
     (tmp_path / "dyn.json").write_text(json.dumps({**doc, "format": "other/1"}))
     with pytest.raises(ValueError, match="has format 'other/1'"):
-        consistency.load_guard(path)
+        consistency_guard.load_guard(path)
     (tmp_path / "dyn.json").write_text(json.dumps({**doc, "config": {**doc["config"],
                                                                        "layers": [64]}}))
     with pytest.raises(ValueError, match="does not match its config|other shapes"):
-        consistency.load_guard(path)
+        consistency_guard.load_guard(path)
 
 
 @pytest.mark.slow
@@ -261,13 +263,13 @@ def test_fit_on_clean_drives_uses_the_held_out_streams(policy):
     (recomputed here from the calibration stream itself) and another seed gives another fit."""
     from jaxguard import seeds
 
-    g, rule = consistency.fit_on_clean_drives(policy, 0.1, train=24, held_out=12,
-                                              calibration_drives=20)
-    cal = campaign.run_conditions(policy, [campaign.Condition("none", 0.0)], 20,
-                                  seed=seeds.stream_start("calibration", 0),
-                                  keep_trajectory=True, keep_actions=True)[0]
+    g, rule = consistency_guard.fit_on_clean_drives(policy, 0.1, train=24, held_out=12,
+                                                    calibration_drives=20)
+    cal = attacked_rollouts.run_conditions(policy, [attacked_rollouts.Condition("none", 0.0)], 20,
+                                           seed=seeds.stream_start("calibration", 0),
+                                           keep_trajectory=True, keep_actions=True)[0]
     want = calibration.per_episode(g.score_trajectory(cal["obs_seq"], cal["action_seq"]), 0.1)
     assert rule.threshold == want.threshold
-    g1, _ = consistency.fit_on_clean_drives(policy, 0.1, seed=1, train=24, held_out=12,
-                                            calibration_drives=20)
+    g1, _ = consistency_guard.fit_on_clean_drives(policy, 0.1, seed=1, train=24, held_out=12,
+                                                  calibration_drives=20)
     assert not np.array_equal(np.asarray(g.scale), np.asarray(g1.scale))
