@@ -20,6 +20,7 @@ from jaxguard import adaptive, attacks, files
 from jaxguard.policy import flatten_obs
 from jaxguard.reports import defences as report
 from jaxguard.studies import defences
+from jaxguard.studies import defences_config as dc
 from tests.helpers import clean_driving_states, cli_fails, plotted, record_figures
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -154,6 +155,60 @@ def test_a_study_without_targets_reports_none():
 def test_bad_configs_are_refused_by_name(kw, needle):
     with pytest.raises(ValueError, match=needle):
         defences.DefencesConfig(**kw)
+
+
+class _Cap:
+    """A decision for the registry's tests: the greedy action, IDLE in place of FASTER."""
+
+    extras = ()
+
+    def __call__(self, model, x, keys):
+        a = jnp.argmax(model(x)[0], axis=-1).astype(jnp.int32)
+        return jnp.where(a == 3, 1, a), {}
+
+    def as_dict(self):
+        return {"kind": "cap"}
+
+
+def test_a_registered_defence_is_a_row_with_its_decision_and_attacker():
+    """One entry adds a defence: the study takes it by name, builds its decision from the
+    configuration and its aware attacker (plain PGD when the entry has none); removed, it is
+    refused again. The built-in decisions keep the attackers they had (EOT, shield-aware)."""
+    cap = _Cap()
+    with pytest.raises(ValueError, match="decision 'cap' is not registered"):
+        dc.register("cap", dc.Row("shipped", None, "cap", "cap"))
+    with pytest.raises(ValueError, match="policy 'mine' is not one of"):
+        dc.register("cap", dc.Row("mine", None, "cap", "cap"), dc.DecisionDefence(lambda c, g: cap))
+    with pytest.raises(ValueError, match="guard 'knn' is not one of"):
+        dc.register("cap", dc.Row("shipped", "knn", "cap"))
+    with pytest.raises(ValueError, match="needs a name of its own.*'shield'"):
+        dc.register("cap", dc.Row("shipped", None, "cap", "shield"),
+                    dc.DecisionDefence(lambda c, g: cap))
+    with pytest.raises(ValueError, match="defence 'shield' already exists"):
+        dc.register("shield", dc.Row("shipped", None, "cap"))
+    assert "cap" not in dc.ROWS and "cap" not in dc.DECISIONS  # nothing half-registered
+    dc.register("cap", dc.Row("shipped", None, "cap", "cap"), dc.DecisionDefence(lambda c, g: cap))
+    try:
+        cfg = defences.DefencesConfig(rows=("none", "cap", "shield"), threat="perception",
+                                      eps=(0.0, 1.0))
+        assert cfg.certified_rows == ("cap", "shield")
+        assert defences.certified_decision(cfg, "cap") is cap
+        att, desc = defences.certified_attacker(cfg, "aware", cap, "cap")
+        assert callable(att)
+        assert desc["attacker"] == "aware_pgd" and desc["steps"] == cfg.aware_steps
+        sh = defences.certified_decision(cfg, "shield")
+        assert defences.certified_attacker(cfg, "aware", sh, "shield")[1]["attacker"] == \
+            "shield_aware" == defences.certified_attacker(cfg, "aware", sh)[1]["attacker"]
+        smoothed = defences.DefencesConfig(rows=("certified",), eps=(0.0, 1.0))
+        dec = defences.certified_decision(smoothed, "certified")
+        assert defences.certified_attacker(smoothed, "aware", dec, "smoothed")[1] == \
+            defences.certified_attacker(smoothed, "aware", dec)[1]
+        assert defences.certified_attacker(smoothed, "aware", dec)[1]["attacker"] == "eot"
+    finally:
+        dc.unregister("cap")
+    assert "cap" not in dc.ROWS and "cap" not in dc.DECISIONS
+    with pytest.raises(ValueError, match="unknown defence 'cap'"):
+        defences.DefencesConfig(rows=("none", "cap"))
 
 
 def test_the_robust_perception_rows_drive_the_named_checkpoint():

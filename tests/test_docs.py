@@ -45,6 +45,7 @@ def test_extending_runs(monkeypatch, tmp_path):
     monkeypatch.chdir(tmp_path)  # anything a block writes lands in a scratch folder
     namespace: dict = {"__name__": "docs_extending"}
     from jaxguard import detectors
+    from jaxguard.studies import defences_config
 
     before = set(detectors._REGISTRY)
     try:
@@ -56,9 +57,11 @@ def test_extending_runs(monkeypatch, tmp_path):
             except Exception as e:  # name the block that failed, keep the traceback
                 raise AssertionError(f"docs/extending.md python block {i + 1} failed: {e!r}"
                                      ) from e
-    finally:  # the tutorial's toy detector must not leak into later tests
+    finally:  # the tutorial's toy detector and defence must not leak into later tests
         for name in set(detectors._REGISTRY) - before:
             detectors.unregister(name)
+        for name in set(defences_config.ROWS) - set(defences_config.BUILT_IN_ROWS):
+            defences_config.unregister(name)
 
 
 def test_readme_is_short_and_has_the_two_commands():

@@ -166,7 +166,7 @@ def markdown(res: dict, attackers: Sequence[str]) -> str:
         lines += ["", f"## Crash rate with the defence: {_attacker_words(att)}", ""]
         if att == "aware":
             lines += ["Each row's attacker: " + "; ".join(
-                f"{labels[r]}: {AWARE_LABELS[_aware_of(res, r)]}" for r in rows) + ".", ""]
+                f"{labels[r]}: {_aware_words(res, r)}" for r in rows) + ".", ""]
         for a in cfg["attacks"]:
             lines += [f"**{a}**, crash rate % [95 %]", ""]
             body = []
@@ -296,6 +296,15 @@ def _aware_of(res: dict, row: str):
     else its guard."""
     c = next(c for c in res["clean_cost"] if c["row"] == row)
     return c.get("decision") or c["guard"]
+
+
+def _aware_words(res: dict, row: str) -> str:
+    """The row's aware attacker in the report's words: :data:`AWARE_LABELS`, else (a
+    registered defence's) the attacker its runs recorded."""
+    key = _aware_of(res, row)
+    if key in AWARE_LABELS:
+        return AWARE_LABELS[key]
+    return res.get("attackers", {}).get(f"{row}/aware", {}).get("attacker", str(key))
 
 
 def _attacker_words(att: str) -> str:

@@ -57,7 +57,6 @@ from jaxguard import (
     history_aware,
     metrics,
     seeds,
-    shield_attacks,
     smoothing,
     threats,
 )
@@ -529,7 +528,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         attackers_info.update(info)
         clean = next(c for c in c_cells if c["attack"] == "none")
         row = cfg.row(r)
-        costs.append({**clean_cost(r, row.label, cfg.smoothing_base, row.guard, clean),
+        costs.append({**clean_cost(r, row.label, cfg.policy_source(row.policy), row.guard,
+                                   clean),
                       "decision": row.decision})
     conv = convergence(cfg, policies, fitted, cache, log) if (
         cfg.convergence_eps and "shipped" in policies and any(
@@ -567,36 +567,31 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
 
 
 def certified_decision(cfg: DefencesConfig, row: str):
-    """The rollout engine's decision of certified row ``row`` (:data:`DECISIONS`)."""
-    geometry = geometry_of(cfg)
-    if cfg.row(row).decision == "shield":
-        return shield_lib.make(cfg.threat_model, cfg.certified_r)
-    if cfg.row(row).decision == "smoothed":
-        return smoothing.Smoothed(cfg.smoothing_sigma, cfg.smoothing_n0, cfg.smoothing_n,
-                                  geometry)
-    return smoothing.Conservative(cfg.smoothing_sigma, cfg.certified_r, cfg.smoothing_n,
-                                  cfg.smoothing_beta, geometry)
+    """The rollout engine's decision of decision row ``row``: its :data:`DECISIONS` entry's."""
+    return DECISIONS[cfg.row(row).decision].make(cfg, geometry_of(cfg))
 
 
-def certified_attacker(cfg: DefencesConfig, label: str, dec=None) -> tuple[Any, dict]:
-    """The certified rows' attackers, as ``(attack, description)``: ``paper``, the paper's
-    PGD on the base policy (blind to the smoothing); ``aware``, PGD through an expectation over
-    ``eot_draws`` draws of the smoothing noise towards the schedule's target
-    (:func:`jaxguard.smoothing.eot_attack`), with the aware attackers' steps; against the
-    shield (``dec`` a :class:`jaxguard.shield.Shield`), the shield-aware attacker
-    (:func:`jaxguard.shield_attacks.aware_attack`: the target's worst-case margin raised on a
-    smooth surrogate, weight 1)."""
+def certified_attacker(cfg: DefencesConfig, label: str, dec=None, kind: str | None = None
+                       ) -> tuple[Any, dict]:
+    """The decision rows' attackers, as ``(attack, description)``: ``paper``, the paper's
+    PGD on the base policy (blind to the decision); ``aware``, the attacker of the row's
+    :data:`DECISIONS` entry ``kind`` with the aware attackers' steps: against the smoothing,
+    PGD through an expectation over ``eot_draws`` draws of its noise towards the schedule's
+    target (:func:`jaxguard.smoothing.eot_attack`); against the shield
+    (:func:`jaxguard.shield_attacks.aware_attack`), the target's worst-case margin raised on a
+    smooth surrogate, weight 1; an entry without one, plain PGD with those settings."""
     geometry = geometry_of(cfg)
     if label == "paper":
         pgd = paper_pgd(cfg)
         return attacks.pgd_attack(pgd, geometry=geometry), {"attacker": "paper", **asdict(pgd)}
     pgd = aware_pgd(cfg)
-    if isinstance(dec, shield_lib.Shield):
-        return (shield_attacks.aware_attack(dec, pgd, 1.0, geometry),
-                {"attacker": "shield_aware", "lam": 1.0, "smooth": shield_attacks.SMOOTH,
-                 **asdict(pgd)})
-    return (smoothing.eot_attack(pgd, cfg.smoothing_sigma, cfg.eot_draws, geometry, "target"),
-            {"attacker": "eot", "draws": cfg.eot_draws, **asdict(pgd)})
+    if kind is None:  # as before the registry: by the decision's type
+        kind = "shield" if isinstance(dec, shield_lib.Shield) else "smoothed"
+    aware = DECISIONS[kind].aware
+    if aware is None:
+        return attacks.pgd_attack(pgd, geometry=geometry), {"attacker": "aware_pgd",
+                                                            **asdict(pgd)}
+    return aware(cfg, dec, pgd, geometry)
 
 
 def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
@@ -614,7 +609,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
             "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}
     # the table's attackers on the schedules, then the blind attacker on each untargeted
     # attack (its cells after the table's: ties go to a schedule)
-    runs = [(label, label, *certified_attacker(cfg, label, dec), False,
+    runs = [(label, label, *certified_attacker(cfg, label, dec, cfg.row(row).decision), False,
              cfg.conditions_for(scheduled(cfg))) for label in ATTACKERS]
     for a in untargeted(cfg):
         att, hist, desc = blind_attacker(cfg, a, policy, cfg.row(row).policy)

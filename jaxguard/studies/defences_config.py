@@ -6,10 +6,10 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import ClassVar, NamedTuple
+from typing import Any, ClassVar, NamedTuple
 
 from jaxguard import (
     attacked_rollouts,
@@ -19,9 +19,12 @@ from jaxguard import (
     detectors,
     files,
     seeds,
+    shield_attacks,
+    smoothing,
     threats,
 )
 from jaxguard import noise as noise_lib
+from jaxguard import shield as shield_lib
 from jaxguard.studies import pipeline
 from jaxguard.studies.pipeline import ConfigError
 
@@ -35,8 +38,8 @@ class Row(NamedTuple):
     """One defence: the policy it drives (``shipped``, ``robust``, ``robust_perception`` or
     ``smoothing_base``: the configuration's ``robust_perception_policy`` and
     ``smoothing_base``), its guard (one of :data:`GUARDS`, ``"certificate"``,
-    or None), its label in reports, and its decision (None: the policy's greedy action;
-    ``"smoothed"`` or ``"conservative"``: :data:`DECISIONS`)."""
+    or None), its label in reports, and its decision (None: the policy's greedy action; else
+    the name of its :data:`DECISIONS` entry)."""
 
     policy: str
     guard: str | None
@@ -44,13 +47,58 @@ class Row(NamedTuple):
     decision: str | None = None
 
 
-DECISIONS = ("smoothed", "conservative", "shield")
-"""The certified rows' decisions (:mod:`jaxguard.smoothing`): ``smoothed``, the smoothed
-policy with the abstaining guard (``"certificate"``: pull over at the first step certified
-below ``certified_r``); ``conservative``, the certificate of what matters that never pulls
-over (:class:`jaxguard.smoothing.Conservative` at ``certified_r``); ``shield``, the action
-shield of radius ``certified_r`` on the shipped policy (:mod:`jaxguard.shield`: each action
-checked against every scene within r of what was received)."""
+class DecisionDefence(NamedTuple):
+    """A defence that decides the agent's action on every step: the rollout engine's
+    ``decision`` (:func:`jaxguard.attacked_rollouts.run_conditions`: hashable, ``decision(model,
+    x, keys) -> (action (R,), extras {name: (R,)})``, its ``extras`` names and ``as_dict()``),
+    built from the study's configuration, and the attacker who knows it.
+
+    ``make(cfg, geometry) -> decision`` (the threat model's geometry on the study's road, None
+    for the paper's); ``aware(cfg, decision, pgd, geometry) -> (AttackFn, description)``
+    with the aware attackers' :class:`~jaxguard.attacks.PGDConfig` and the threat model's
+    geometry (None: plain PGD towards the schedule's target with those settings, described as
+    ``aware_pgd``). The description names the cached runs."""
+
+    make: Callable[[Any, Any], Any]
+    aware: Callable[[Any, Any, attacks.PGDConfig, Any], tuple[Any, dict]] | None = None
+
+
+def _smoothed(cfg, geometry):
+    return smoothing.Smoothed(cfg.smoothing_sigma, cfg.smoothing_n0, cfg.smoothing_n, geometry)
+
+
+def _conservative(cfg, geometry):
+    return smoothing.Conservative(cfg.smoothing_sigma, cfg.certified_r, cfg.smoothing_n,
+                                  cfg.smoothing_beta, geometry)
+
+
+def _eot(cfg, dec, pgd, geometry):
+    """PGD through an expectation over ``eot_draws`` draws of the smoothing noise."""
+    return (smoothing.eot_attack(pgd, cfg.smoothing_sigma, cfg.eot_draws, geometry, "target"),
+            {"attacker": "eot", "draws": cfg.eot_draws, **asdict(pgd)})
+
+
+def _shield_aware(cfg, dec, pgd, geometry):
+    """The target's worst-case margin raised on a smooth surrogate, weight 1."""
+    return (shield_attacks.aware_attack(dec, pgd, 1.0, geometry),
+            {"attacker": "shield_aware", "lam": 1.0, "smooth": shield_attacks.SMOOTH,
+             **asdict(pgd)})
+
+
+DECISIONS: dict[str, DecisionDefence] = {
+    "smoothed": DecisionDefence(_smoothed, _eot),
+    "conservative": DecisionDefence(_conservative, _eot),
+    "shield": DecisionDefence(lambda cfg, geometry: shield_lib.make(cfg.threat_model,
+                                                                    cfg.certified_r),
+                              _shield_aware),
+}
+"""The defences that decide the action, by the name a :class:`Row`'s ``decision`` gives
+(:mod:`jaxguard.smoothing`): ``smoothed``, the smoothed policy with the abstaining guard
+(``"certificate"``: pull over at the first step certified below ``certified_r``);
+``conservative``, the certificate of what matters that never pulls over
+(:class:`jaxguard.smoothing.Conservative` at ``certified_r``); ``shield``, the action shield of
+radius ``certified_r`` on the shipped policy (:mod:`jaxguard.shield`: each action checked
+against every scene within r of what was received). :func:`register` adds one."""
 
 
 ROWS = {
@@ -73,6 +121,54 @@ ROWS = {
 DEFAULT_ROWS = ("none", "ocsvm", "consistency", "combined", "robust", "robust_guard")
 """The rows of the default study (the certified rows drive the smoothed policy at about a
 thousand forward passes a step: asked for by name, ``--rows ...,certified,conservative``)."""
+
+POLICIES = ("shipped", "robust", "robust_perception", "smoothing_base")
+"""The policies a row may drive (:meth:`DefencesConfig.policy_source` says which checkpoint)."""
+
+
+def register(name: str, row: Row, decision: DecisionDefence | None = None) -> Row:
+    """Adds defence ``name`` to :data:`ROWS` (``--rows NAME``, ``DefencesConfig(rows=...)``),
+    and with ``decision`` its entry of :data:`DECISIONS` under ``row.decision``: a new defence
+    is its module (the decision or the guard) plus this entry (docs/extending.md). Refused by
+    name: a name already taken, a policy outside :data:`POLICIES`, a guard outside
+    :data:`GUARDS` (or ``"certificate"``), a decision neither given nor registered."""
+    if not isinstance(name, str) or not name or "," in name:
+        raise ValueError(f"a defence's name must be a non-empty string without commas, got "
+                         f"{name!r}")
+    if name in ROWS:
+        raise ValueError(f"defence {name!r} already exists: {', '.join(ROWS)}")
+    if not isinstance(row, Row):
+        raise TypeError(f"row must be a defences_config.Row, got {type(row).__name__}")
+    if row.policy not in POLICIES:
+        raise ValueError(f"row {name!r}: policy {row.policy!r} is not one of "
+                         f"{', '.join(POLICIES)}")
+    if row.guard not in (*GUARDS, "certificate", None):
+        raise ValueError(f"row {name!r}: guard {row.guard!r} is not one of "
+                         f"{', '.join(GUARDS)}, 'certificate' or None")
+    if decision is not None:
+        if not isinstance(decision, DecisionDefence):
+            raise TypeError("decision must be a defences_config.DecisionDefence, got "
+                            f"{type(decision).__name__}")
+        if row.decision is None or row.decision in DECISIONS:
+            raise ValueError(f"row {name!r}: a new decision needs a name of its own in "
+                             f"row.decision, got {row.decision!r} (taken: {', '.join(DECISIONS)})")
+        DECISIONS[row.decision] = decision
+    elif row.decision is not None and row.decision not in DECISIONS:
+        raise ValueError(f"row {name!r}: decision {row.decision!r} is not registered "
+                         f"({', '.join(DECISIONS)}): pass decision=DecisionDefence(...)")
+    ROWS[name] = row
+    return row
+
+
+def unregister(name: str) -> None:
+    """Removes defence ``name`` (and its decision, when no other row uses it)."""
+    row = ROWS.pop(name)
+    if row.decision is not None and row.decision not in BUILT_IN_DECISIONS and not any(
+            r.decision == row.decision for r in ROWS.values()):
+        DECISIONS.pop(row.decision)
+
+
+BUILT_IN_ROWS, BUILT_IN_DECISIONS = tuple(ROWS), tuple(DECISIONS)
 
 SMOOTHING_FIELDS = ("smoothing_base", "certified_r", "smoothing_sigma", "smoothing_n0",
                     "smoothing_n", "smoothing_beta", "eot_draws")
@@ -250,7 +346,7 @@ class DefencesConfig:
 
     @property
     def certified_rows(self) -> tuple[str, ...]:
-        """The rows that drive a smoothed decision (:data:`DECISIONS`)."""
+        """The rows whose action a decision takes (:data:`DECISIONS`)."""
         return tuple(r for r in self.rows if self.row(r).decision is not None)
 
     def row(self, name: str) -> Row:
