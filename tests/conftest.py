@@ -55,8 +55,25 @@ RAY_MODULES = ("test_executors.py", "test_security.py")
 cluster for all of them (tests/run.sh runs ``--dist loadgroup``)."""
 
 
+def _ray_users_together(items):
+    """The cluster's users one after another, so that it starts once: the first Ray module's at
+    its end, the next one's at its start (each module's tests stay together, so its module
+    fixtures are built once)."""
+    def key(item):
+        module = item.nodeid.split("::")[0].rsplit("/", 1)[-1]
+        if module not in RAY_MODULES:
+            return 0
+        uses = "ray_cluster" in getattr(item, "fixturenames", ())
+        return (1 if uses else 0) if module == RAY_MODULES[0] else (0 if uses else 1)
+    by_module: dict[str, list] = {}
+    for item in items:
+        by_module.setdefault(item.nodeid.split("::")[0], []).append(item)
+    items[:] = [i for group in by_module.values() for i in sorted(group, key=key)]
+
+
 @pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks added here, and before
 def pytest_collection_modifyitems(config, items):  # xdist reads the groups
+    _ray_users_together(items)
     for item in items:
         # a file to a worker (its module fixtures built once), the Ray modules together
         module = item.nodeid.split("::")[0]

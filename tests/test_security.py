@@ -338,7 +338,7 @@ def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, 
     def made_again(*args, **kwargs):
         raise AssertionError("a finished stage was made again")
 
-    run_conditions = executors.campaign.run_conditions
+    run_conditions = executors.attacked_rollouts.run_conditions
 
     def closed_loop_only(policy, conditions, episodes, **kwargs):
         if "monitors" not in kwargs:  # a clean rollout: its stage is cached
@@ -355,7 +355,7 @@ def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, 
     with monkeypatch.context() as mp:
         for name in ("detector_curves", "convergence"):
             mp.setattr(security, name, made_again)
-        mp.setattr(executors.campaign, "run_conditions", closed_loop_only)
+        mp.setattr(executors.attacked_rollouts, "run_conditions", closed_loop_only)
         assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
     assert "resuming" in capsys.readouterr().err
     res = json.loads((out / "results.json").read_text())
@@ -368,7 +368,7 @@ def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, 
     with monkeypatch.context() as mp:
         for name in ("detector_curves", "convergence", "bare_policy_check"):
             mp.setattr(security, name, made_again)
-        mp.setattr(executors.campaign, "run_conditions", made_again)
+        mp.setattr(executors.attacked_rollouts, "run_conditions", made_again)
         assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cache").iterdir()} == cached
     assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
