@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import inspect
-import json
 import sys
 from pathlib import Path
 
@@ -39,7 +38,7 @@ def main(argv=None) -> int:
         for f in (old, new):
             path = f / "results.json"
             try:
-                res.append(json.loads(path.read_text()))
+                res.append(files.load_results(path))
             except (OSError, ValueError) as e:
                 parser.error(f"{path}: {e}")
         pairs.append((f"{old} -> {new}", *res))

@@ -11,11 +11,10 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
-from jaxguard import attacks, cli, detectors, envs, executors, seeds, threats
+from jaxguard import attacks, cli, detectors, envs, executors, files, seeds, threats
 from jaxguard.studies import pipeline, sweep
 from jaxguard.studies.sweep import SweepConfig
 
@@ -126,7 +125,7 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace):
     compare = None
     if args.compare is not None:
         try:
-            compare = json.loads(args.compare.read_text())
+            compare = files.load_results(args.compare)
             compare["crash_rate"]
         except (OSError, ValueError, KeyError, TypeError) as e:
             parser.error(f"--compare {str(args.compare)!r} is not a readable results.json: {e}")

@@ -69,6 +69,131 @@ def write_csv(path: PathLike, rows: Iterable[dict], columns: Sequence[str]) -> P
     return atomic_write(path, to_csv(rows, columns))
 
 
+# --------------------------------------------------------------------------- results and tables
+# A results file holds a study's tables once: a table of flat rows (one key set) lives in a CSV
+# beside results.json, and results.json keeps its place with a stub naming the file, the row
+# count and each column's codec (:func:`write_results`); :func:`load_results` puts the rows
+# back, value for value (a float is written as its repr, which reads back to the same bits).
+
+TABLE = "$table"
+"""The key of a table stub in results.json: ``{"$table": "guarded.csv", "rows": N,
+"columns": [[key, codec], ...]}``."""
+
+CODECS = ("bool", "int", "float", "str", "pair", "json")
+"""How a column's cells are written: None is an empty cell in every codec but ``json``
+(``null``); ``pair`` is a ``[lo, hi]`` of floats (an interval) as two columns ``KEY_lo``,
+``KEY_hi``; ``json`` is each cell's JSON text (lists, dicts, mixed types)."""
+
+
+def _codec(values: list) -> str:
+    vals = [v for v in values if v is not None]
+    if all(isinstance(v, bool) for v in vals):
+        return "bool"
+    if all(isinstance(v, int) and not isinstance(v, bool) for v in vals):
+        return "int"
+    if all(isinstance(v, float) for v in vals):
+        return "float"
+    if all(isinstance(v, str) and v != "" for v in vals):
+        return "str"
+    if all(isinstance(v, list) and len(v) == 2 and all(type(x) is float for x in v)
+           for v in vals):
+        return "pair"
+    return "json"
+
+
+def table_schema(rows: Sequence[dict]) -> list[list[str]] | None:
+    """Each key of ``rows`` with its codec (:data:`CODECS`), or None when the rows are no table
+    (none, not all dicts, or not one key set in one order)."""
+    if not rows or not all(isinstance(r, dict) for r in rows):
+        return None
+    keys = list(rows[0])
+    if any(list(r) != keys for r in rows):
+        return None
+    schema = [[k, _codec([r[k] for r in rows])] for k in keys]
+    header = _header(schema)
+    return schema if len(set(header)) == len(header) else None
+
+
+def _header(schema) -> list[str]:
+    return [h for k, c in schema for h in ((f"{k}_lo", f"{k}_hi") if c == "pair" else (k,))]
+
+
+def _cells(v, codec: str) -> list[str]:
+    if codec == "json":
+        return [json.dumps(v, allow_nan=False)]
+    if codec == "pair":
+        return ["", ""] if v is None else [repr(float(v[0])), repr(float(v[1]))]
+    if v is None:
+        return [""]
+    return [repr(v) if codec == "float" else str(v)]
+
+
+def _value(cells: list[str], codec: str):
+    if codec == "json":
+        return json.loads(cells[0])
+    if codec == "pair":
+        return None if cells == ["", ""] else [float(cells[0]), float(cells[1])]
+    (c,) = cells
+    if c == "":
+        return None
+    return {"bool": lambda x: x == "True", "int": int, "float": float, "str": str}[codec](c)
+
+
+def table_csv(rows: Sequence[dict], schema) -> str:
+    """The CSV text of ``rows`` under ``schema`` (:func:`table_schema`)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(_header(schema))
+    for r in rows:
+        w.writerow([c for k, codec in schema for c in _cells(r[k], codec)])
+    return buf.getvalue()
+
+
+def read_table(path: PathLike, schema, rows: int | None = None) -> list[dict]:
+    """The rows :func:`table_csv` wrote to ``path``; a header or a row count that is not the
+    stub's is refused by name (the CSV was edited or belongs to another run)."""
+    with open(path, newline="", encoding="utf-8") as f:
+        lines = list(csv.reader(f))
+    if not lines or lines[0] != _header(schema):
+        raise ValueError(f"{path}: its header is not the one results.json records")
+    widths = [2 if c == "pair" else 1 for _, c in schema]
+    out = []
+    for cells in lines[1:]:
+        row, i = {}, 0
+        for (k, codec), n in zip(schema, widths, strict=True):
+            row[k] = _value(cells[i:i + n], codec)
+            i += n
+        out.append(row)
+    if rows is not None and len(out) != rows:
+        raise ValueError(f"{path}: {len(out)} rows, results.json records {rows}")
+    return out
+
+
+def write_results(folder: PathLike, res: dict, tables: dict[str, str]) -> Path:
+    """``res`` as ``folder/results.json``, each of its ``tables`` (``{key: "name.csv"}``) that
+    is a table (:func:`table_schema`) written once, to its CSV, with a stub in its place; the
+    CSVs first, so a results.json never names a file not yet written."""
+    folder = Path(folder)
+    out = dict(res)
+    for key, name in tables.items():
+        schema = table_schema(res.get(key) or [])
+        if schema is not None:
+            atomic_write(folder / name, table_csv(res[key], schema))
+            out[key] = {TABLE: name, "rows": len(res[key]), "columns": schema}
+    return write_json(folder / "results.json", out)
+
+
+def load_results(path: PathLike) -> dict:
+    """A results.json with its tables read back from their CSVs (:func:`write_results`); a
+    results.json without stubs reads as it is."""
+    path = Path(path)
+    res = json.loads(path.read_text(encoding="utf-8"))
+    if not isinstance(res, dict):
+        return res
+    return {k: read_table(path.parent / v[TABLE], v["columns"], v["rows"])
+            if isinstance(v, dict) and TABLE in v else v for k, v in res.items()}
+
+
 def save_records(path: PathLike, records: list[dict[str, np.ndarray]],
                  extra: dict[str, Any] | None = None) -> Path:
     """A list of record dicts (one per condition) as one ``.npz`` (``"{i}/{field}"`` keys;

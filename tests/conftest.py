@@ -46,7 +46,8 @@ def ray_cluster():
 # `slow` must not build them anyway); `ray` by using the session's cluster; `highway_env` by
 # stepping the reference simulator (a "highway-env" parameter, or its own mark).
 
-STUDY_FIXTURES = {"toy_run", "tiny_run", "tiny_study", "local_run", "local_block_run"}
+STUDY_FIXTURES = {"toy_run", "tiny_run", "tiny_study", "local_run", "local_block_run",
+                  "small_run"}
 """Module fixtures that run a whole study or sweep (tens of seconds each)."""
 
 

@@ -3,7 +3,6 @@
 and inside a larger batch, chunked PGD is still Foolbox's, the study reports every contender
 or refuses to start, and bad input is refused by name."""
 
-import json
 
 import jax
 import jax.numpy as jnp
@@ -14,7 +13,7 @@ from test_attacks import foolbox_pgd
 
 import jaxguard
 from experiments import batching as batching_cli
-from jaxguard import attacked_rollouts, attacks
+from jaxguard import attacked_rollouts, attacks, files
 from jaxguard.policy import Policy, init_params
 from jaxguard.studies import batching
 
@@ -90,7 +89,7 @@ def test_the_study_reports_every_contender(tmp_path):
     agree on most rows), the report and the figure."""
     out = tmp_path / "b"
     assert batching_cli.main(TINY + ["--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     assert [r["rows"] for r in res["throughput"]] == [1, 16]
     assert all(r["obs_steps_per_s"] > 0 and 0 < r["roofline_share"] < 1
                for r in res["throughput"])

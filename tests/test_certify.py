@@ -6,7 +6,6 @@ in the threat set and move the soft vote their way; the study writes per r the c
 with its interval and per attack the crash and stop rates, resumes from its cache, and refuses
 bad flags by name."""
 
-import json
 
 import jax
 import jax.numpy as jnp
@@ -16,7 +15,7 @@ from helpers import clean_driving_states, cli_fails
 
 import jaxguard
 from experiments import certify as certify_cli
-from jaxguard import attacked_rollouts, attacks, seeds, smoothing, threats
+from jaxguard import attacked_rollouts, attacks, files, seeds, smoothing, threats
 from jaxguard.studies import certify
 
 
@@ -112,7 +111,7 @@ def tiny_study(tmp_path_factory):
     out = tmp_path_factory.mktemp("certify") / "c"
     assert certify_cli.main(TINY + ["--conservative", "--attackers", WHO, "--out",
                                     str(out)]) == 0
-    return out, json.loads((out / "results.json").read_text())
+    return out, files.load_results(out / "results.json")
 
 
 @pytest.mark.slow
@@ -151,7 +150,7 @@ def test_the_study_writes_its_rates_and_resumes(tiny_study, capsys):
     capsys.readouterr()
     # a second run reads every run back from the cache: the same numbers
     assert certify_cli.main(argv + ["--out", str(out)]) == 0
-    again = json.loads((out / "results.json").read_text())
+    again = files.load_results(out / "results.json")
     assert again["attacked"] == res["attacked"] and again["meta"]["resumed"]
     assert again["conservative"] == res["conservative"]
     assert again["meta"]["stage_wall_s"] == res["meta"]["stage_wall_s"]

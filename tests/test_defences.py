@@ -5,7 +5,6 @@ cache that reproduces every number, and another configuration's folder refused."
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -124,7 +123,7 @@ def test_the_committed_studies_were_judged_against_issue_13s_targets(folder):
     """The committed results.json's ``targets`` are issue 13's (the command line's
     ``TARGETS``, docs/defences.md 'Against the issue's targets') judged on its own cells, and
     the study meets only the first (the robust policy's crash rate at the shipped ε50)."""
-    res = json.loads((ROOT / "experiments" / "results" / folder / "results.json").read_text())
+    res = files.load_results(ROOT / "experiments" / "results" / folder / "results.json")
     assert report.judge(res, TARGETS) == res["targets"]
     if folder == "defences":
         assert [t["met"] for t in res["targets"]] == [True] + [False] * 10
@@ -261,7 +260,7 @@ def test_tiny_study_writes_its_files_and_shares_the_clean_drives(tiny_run):
     cfg, res, figs = tiny_run
     for name in ("results.json", "REPORT.md", "defences.png", "clean_cost.png"):
         assert (cfg.out / name).stat().st_size > 0
-    on_disk = json.loads((cfg.out / "results.json").read_text())
+    on_disk = files.load_results(cfg.out / "results.json")
     assert on_disk["config"] == cfg.as_dict()
     rows = {c["row"] for c in res["cells"]}
     assert rows == {"none", "combined", "robust_guard"}

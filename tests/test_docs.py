@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 from helpers import OUTSIDE
 
+from jaxguard import files
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 README = ROOT / "README.md"
@@ -142,6 +144,8 @@ def _load(rel: str):
     text = (ROOT / rel).read_text(encoding="utf-8")
     if rel.endswith(".jsonl"):
         return [json.loads(line) for line in text.splitlines() if line.strip()]
+    if rel.endswith("results.json"):  # its tables back from their CSVs
+        return files.load_results(ROOT / rel)
     return json.loads(text)
 
 

@@ -23,7 +23,7 @@ WHERE = ("wall_s", "stage_wall_s", "detector_fit_s", "executor", "throughput", "
 
 
 def _results(out):
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     return {**res, "meta": {k: v for k, v in res["meta"].items() if k not in WHERE}}
 
 
@@ -92,7 +92,7 @@ def test_ray_gives_the_local_records(local_block_run, tmp_path, monkeypatch, ray
     assert max(pending) > 1  # some results did come back out of order
     _same_records(_records(local_block_run), _records(out))
     assert _results(local_block_run) == _results(out)
-    meta = json.loads((out / "results.json").read_text())["meta"]
+    meta = files.load_results(out / "results.json")["meta"]
     assert meta["executor"]["name"] == "ray" and meta["executor"]["workers"] == 3
     assert meta["config"].get("block") == 2
     # per-worker throughput: every unit's episodes counted once, whoever ran it (the stages:
@@ -135,7 +135,7 @@ def test_a_stages_finished_blocks_are_kept_and_reused(local_block_run, tmp_path,
     for k in got[1]:  # the stage's other condition: run afresh, unit by unit
         np.testing.assert_array_equal(got[1][k], whole[1][k], err_msg=k)
     assert not (out / "cache" / "group_speed.units").exists()
-    meta = json.loads((out / "results.json").read_text())["meta"]
+    meta = files.load_results(out / "results.json")["meta"]
     assert "earlier" in {w["worker"] for w in meta["throughput"]}
 
 
@@ -223,7 +223,7 @@ def test_without_the_extra(tmp_path):
                         "assert sys.modules['ray'] is None"],
                        capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr
-    assert json.loads((out / "results.json").read_text())["meta"]["executor"]["name"] == "local"
+    assert files.load_results(out / "results.json")["meta"]["executor"]["name"] == "local"
 
 
 def test_throughput_sums_per_worker():

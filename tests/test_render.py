@@ -11,6 +11,7 @@ from PIL import Image
 
 import jaxguard
 from experiments import render as render_cli
+from jaxguard import files
 from jaxguard.studies import render
 from jaxguard.studies.sweep_config import SweepConfig
 
@@ -164,7 +165,7 @@ def test_the_sweep_embeds_one_rendering_per_attack(tmp_path, monkeypatch):
     monkeypatch.setattr(render, "make_decide", lambda *a, **k: used.append(a) or make(*a, **k))
     assert sweep_cli.main(small + ["--out", str(rendered), "--render-eps", "1"]) == 0
     assert [a[3].steps for a in used] == [7]  # the sweep's attacker, not the paper's default
-    res = json.loads((rendered / "results.json").read_text())
+    res = files.load_results(rendered / "results.json")
     assert [r["attack"] for r in res["renders"]] == ["speed"]
     report = (rendered / "REPORT.md").read_text()
     for r in res["renders"]:
@@ -173,7 +174,7 @@ def test_the_sweep_embeds_one_rendering_per_attack(tmp_path, monkeypatch):
         assert r["rho"] == pytest.approx(next(
             g["rho"] for g in res["guarded"] if g["detector"] == "KNN"
             and g["calibration"] == "per_episode" and g["target"] == 0.05))
-    base = json.loads((plain / "results.json").read_text())
+    base = files.load_results(plain / "results.json")
     for key in ("crash_rate", "guarded", "breaking_point"):
         assert res[key] == base[key]
 

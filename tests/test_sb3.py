@@ -253,7 +253,7 @@ def test_the_sweep_runs_on_an_imported_agent(zips, tmp_path, capsys):
              "--guard-detectors", "none", "--no-progress", *SMALL_CHUNK]
     out = tmp_path / "sw"
     assert sweep_cli.main(small + ["--policy", f"sb3:{zips['ppo']}", "--out", str(out)]) == 0
-    meta = json.loads((out / "results.json").read_text())["meta"]
+    meta = files.load_results(out / "results.json")["meta"]
     assert meta["policy"] == "sb3:ppo.zip"  # outside the repository: its name (and sha256)
     assert meta["policy_sha256"] == files.sha256(zips["ppo"])
     assert "training seeds are unknown" in capsys.readouterr().err

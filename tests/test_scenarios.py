@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from helpers import SMALL_CHUNK, cli_fails
 
-from jaxguard import envs, load_policy, rollouts
+from jaxguard import envs, files, load_policy, rollouts
 from jaxguard.studies import parity
 
 PAPER_OBS = envs.HIGHWAY_CONFIG["observation"]
@@ -128,7 +128,7 @@ def test_the_sweep_drives_another_scenario_and_records_it(tmp_path, capsys):
     out = tmp_path / "rb"
     argv = SMALL + ["--backend", "highway-env", "--env-id", "roundabout-v0", "--out", str(out)]
     assert sweep_cli.main(argv) == 0
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     scn = res["meta"]["scenario"]
     assert (scn["id"], scn["max_steps"], scn["envpool"]) == ("roundabout-v0", 11, None)
     assert json.loads((out / "config.json").read_text())["scenario"] == scn

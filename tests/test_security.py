@@ -2,7 +2,6 @@
 the attack states, the strongest attacker's bookkeeping against an independent reference, and
 the whole study at toy size through ``python -m experiments.adaptive``."""
 
-import json
 from pathlib import Path
 
 import jax
@@ -13,7 +12,7 @@ from helpers import clean_driving_states, cli_fails, plotted, record_figures
 
 import jaxguard
 from experiments import adaptive as adaptive_cli
-from jaxguard import attacked_rollouts, attacks, detectors, envs, guard, seeds
+from jaxguard import attacked_rollouts, attacks, detectors, envs, files, guard, seeds
 from jaxguard.reports import security as security_report
 from jaxguard.studies import cache as cache_lib
 from jaxguard.studies import pipeline, security
@@ -287,7 +286,7 @@ def toy_run(tmp_path_factory):
     with pytest.MonkeyPatch.context() as mp:
         figs = record_figures(mp)
         assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
-    return out, json.loads((out / "results.json").read_text()), figs
+    return out, files.load_results(out / "results.json"), figs
 
 
 @pytest.mark.slow
@@ -301,7 +300,7 @@ def test_ray_executor_gives_the_same_study(toy_run, tmp_path, ray_cluster):
     out = tmp_path / "adv"
     assert adaptive_cli.main(TOY + ["--out", str(out), "--executor", "ray", "--workers",
                                     "2"]) == 0
-    got = json.loads((out / "results.json").read_text())
+    got = files.load_results(out / "results.json")
     where = ("wall_s", "versions", "executor", "throughput", "resumed")
     assert got["meta"]["executor"]["name"] == "ray"
     assert sum(w["tasks"] for w in got["meta"]["throughput"]) == 3 + 2  # 3 clean, 2 closed
@@ -358,7 +357,7 @@ def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, 
         mp.setattr(executors.attacked_rollouts, "run_conditions", closed_loop_only)
         assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
     assert "resuming" in capsys.readouterr().err
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     assert _numbers(res) == _numbers(toy_run[1])
     assert res["meta"]["resumed"] is True and toy_run[1]["meta"]["resumed"] is False
     # the finished folder: every stage read back, the closed loop's runs included
@@ -371,7 +370,7 @@ def test_a_killed_study_resumes_from_its_stages(toy_run, tmp_path, monkeypatch, 
         mp.setattr(executors.attacked_rollouts, "run_conditions", made_again)
         assert adaptive_cli.main(TOY + ["--out", str(out)]) == 0
     assert {p.name: p.stat().st_mtime_ns for p in (out / "cache").iterdir()} == cached
-    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
+    assert _numbers(files.load_results(out / "results.json")) == _numbers(res)
     # another configuration: refused before any work, naming the field; nothing touched
     before = _tree(out)
     with pytest.raises(SystemExit) as e:

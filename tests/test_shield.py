@@ -5,7 +5,6 @@ half the radius is broken by the same search (the test has teeth), the bound is 
 clearance is linear (a vehicle dead ahead), the choice follows the preference order, the
 engine's decision records what the shield did, and bad settings are refused by name."""
 
-import json
 import math
 
 import jax
@@ -15,7 +14,7 @@ import pytest
 from helpers import clean_driving_states
 
 import jaxguard
-from jaxguard import attacked_rollouts, attacks, envs, shield, threats
+from jaxguard import attacked_rollouts, attacks, envs, files, shield, threats
 
 # threat model, radius (its units): the perception and localisation ones in m and m/s, the
 # paper's normalised (0.02 is 4 m along the road, 1.6 m/s)
@@ -534,7 +533,7 @@ def test_the_sweep_drives_behind_the_shield(tmp_path, capsys):
             "4", "--clean-episodes", "4", "--detectors", "none", "--guard-detectors", "none",
             "--slots", "4", "--shield", "1.09", "--no-progress", "--out", str(out)]
     assert sweep_cli.main(argv) == 0
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     assert res["meta"]["config"]["shield"] == 1.09
     assert all("override_share" in r and "no_safe_share" in r for r in res["crash_rate"])
     clean = next(r for r in res["crash_rate"] if r["attack"] == "none")

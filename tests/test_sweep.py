@@ -244,12 +244,19 @@ def _numbers(res):
                                 "operating_curves")}
 
 
-@pytest.mark.slow
-def test_small_run(tmp_path, monkeypatch):
-    out = tmp_path / "sw"
-    figs = record_figures(monkeypatch)
-    assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
+@pytest.fixture(scope="module")
+def small_run(tmp_path_factory):
+    """One fresh run of SMALL: its folder, its results as first written and the figures it
+    drew (the tests below read it; the first one also resumes in it)."""
+    out = tmp_path_factory.mktemp("small") / "sw"
+    with pytest.MonkeyPatch.context() as mp:
+        figs = record_figures(mp)
+        assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
+    return out, files.load_results(out / "results.json"), figs
+
+
+def test_small_run(small_run):
+    out, res, figs = small_run
     assert set(res) >= {"meta", "crash_rate", "breaking_point", "detection", "guarded",
                         "operating_curves"}
     assert {"backend", "policy", "episodes", "seed", "wall_s", "versions"} <= set(res["meta"])
@@ -434,21 +441,24 @@ def test_small_run(tmp_path, monkeypatch):
     # Started again on the finished folder: everything comes from the cache, same numbers;
     # and without the offline scores' cache, they are scored again to the same numbers.
     assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
-    again = json.loads((out / "results.json").read_text())
+    again = files.load_results(out / "results.json")
     assert again["meta"]["resumed"] and not res["meta"]["resumed"]
     assert _numbers(again) == _numbers(res)
     (out / "cache" / "scores.npz").unlink()
     assert sweep_cli.main(SMALL + ["--out", str(out)]) == 0
-    assert _numbers(json.loads((out / "results.json").read_text())) == _numbers(res)
+    assert _numbers(files.load_results(out / "results.json")) == _numbers(res)
 
 
 @pytest.mark.slow
-def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
+def test_resume_after_kill_and_refuse_changes(small_run, tmp_path, capsys):
+    """A run killed after its first stage resumes to the numbers of a whole run (the module's
+    fresh SMALL run); another configuration in a finished folder is refused."""
     import subprocess
     import sys
     import time
 
-    killed, whole = tmp_path / "killed", tmp_path / "whole"
+    killed = tmp_path / "killed"
+    whole, b, _ = small_run
     cmd = [sys.executable, "-m", "experiments.sweep", *SMALL]
     proc = subprocess.Popen(cmd + ["--out", str(killed)], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
@@ -460,9 +470,7 @@ def test_resume_after_kill_and_refuse_changes(tmp_path, capsys):
     proc.wait()
     assert marker.exists() and not (killed / "results.json").exists()
     assert sweep_cli.main(SMALL + ["--out", str(killed)]) == 0
-    assert sweep_cli.main(SMALL + ["--out", str(whole)]) == 0
-    a = json.loads((killed / "results.json").read_text())
-    b = json.loads((whole / "results.json").read_text())
+    a = files.load_results(killed / "results.json")
     assert a["meta"]["resumed"] and not b["meta"]["resumed"]
     assert _numbers(a) == _numbers(b)
     # the stages read from the cache keep the times and task lines of the run that made them
@@ -497,8 +505,8 @@ def test_compare_reports_every_cell_with_its_difference(tmp_path, capsys):
     assert sweep_cli.main(small + ["--out", str(base)]) == 0
     assert sweep_cli.main(small + ["--out", str(other), "--seed", "1",
                                    "--compare", str(base / "results.json")]) == 0
-    a = json.loads((other / "results.json").read_text())
-    b = json.loads((base / "results.json").read_text())
+    a = files.load_results(other / "results.json")
+    b = files.load_results(base / "results.json")
     cells = [(r["attack"], r["eps"]) for r in a["crash_rate"] if r["same_as"] is None]
     assert [(p["attack"], p["eps"]) for p in a["parity"]] == cells
     theirs = {(r["attack"], r["eps"]): r for r in b["crash_rate"]}

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxguard
-from jaxguard import attacked_rollouts, attacks, envs, threats
+from jaxguard import attacked_rollouts, attacks, envs, files, threats
 
 TOL = 1e-4
 """World units the float32 observation cannot resolve: its step near 0.5 is 2**-24, ×200 m."""
@@ -172,7 +172,6 @@ def test_the_sweep_runs_under_a_threat_model(tmp_path, capsys):
     results name the threat model and its world scale, the report says so, and a larger
     budget crashes at least as often here; an unknown threat model is refused by name, and a
     folder made under another threat model is refused."""
-    import json
 
     from helpers import SMALL_CHUNK, cli_fails
 
@@ -182,7 +181,7 @@ def test_the_sweep_runs_under_a_threat_model(tmp_path, capsys):
              "--detectors", "none", "--guard-detectors", "none", "--no-progress", *SMALL_CHUNK]
     out = tmp_path / "sw"
     assert sweep_cli.main(small + ["--threat", "perception", "--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     t = res["meta"]["threat"]
     assert (t["name"], t["units"], t["rows"]) == ("perception", "m and m/s", "others")
     assert t["world_scale"] == {"x": 200.0, "y": 12.0, "vx": 80.0, "vy": 80.0}
@@ -223,7 +222,6 @@ def test_the_security_study_runs_under_a_threat_model(tmp_path):
     """``--threat perception`` on the security study: its budgets are metres and m/s, every
     attacker (the noise control included) stays on the threat set, and its breaking points
     carry the units and, on the curve, the envelope multiples."""
-    import json
 
     from experiments import adaptive as adaptive_cli
 
@@ -233,7 +231,7 @@ def test_the_security_study_runs_under_a_threat_model(tmp_path):
            "--closed-loop-eps", "2", "--convergence-eps", "2", "--threat", "perception"]
     out = tmp_path / "sec"
     assert adaptive_cli.main(toy + ["--out", str(out)]) == 0
-    res = json.loads((out / "results.json").read_text())
+    res = files.load_results(out / "results.json")
     assert res["meta"]["threat"]["name"] == "perception" and res["meta"]["eps"] == [0, 2, 10]
     assert {r["units"] for r in res["breaking_point"]} == {"m and m/s"}
     for r in res["breaking_point"]:

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from jaxguard import envs, load_policy, policy, torch_agent
+from jaxguard import envs, files, load_policy, policy, torch_agent
 
 CROP = Path(__file__).parents[1] / "experiments" / "agents" / "crop"
 NAT = f"torch:{CROP / 'dqn_nat.pth'}"
@@ -181,7 +181,7 @@ def test_the_agent_runs_through_the_studies(tmp_path, capsys):
             "--guard-detectors", "OCSVM", "--calibrations", "per_episode", "--guard-alphas",
             "0.1", "--no-progress", *SMALL_CHUNK, "--out", str(tmp_path / "sw")]
     assert sweep_cli.main(argv) == 0
-    res = json.loads((tmp_path / "sw" / "results.json").read_text())
+    res = files.load_results(tmp_path / "sw" / "results.json")
     assert res["crash_rate"][0]["episodes"] == 6
     sha = policy.policy_sha256(f"torch:{tmp_path / 'a.pt'}")
     assert json.loads((tmp_path / "sw" / "config.json").read_text())["policy_sha256"] == sha

@@ -18,16 +18,19 @@ PARITY_COLUMNS = ("attack", "eps", "episodes", "rate", "ci95_lo", "ci95_hi", "ot
                   "diff_ci95_hi", "holds_zero", "mean_speed", "other_mean_speed")
 CRASH_COLUMNS = ("attack", "eps", "episodes", "crashes", "rate", "ci95_lo", "ci95_hi",
                  "mean_speed", "length", "target_frac", "mean_delta", "same_as")
-GUARD_COLUMNS = ("detector", "calibration", "target", "fpr", "rho", "attack", "eps", "episodes",
-                 "crash_rate", "crash_rate_unguarded", "stop_rate", "mean_steps_to_alarm",
-                 "flagged_frac", "realised_step_fpr", "clean_stop_rate", "calibration_samples",
-                 "test_episodes", "same_as")
 BREAKING_COLUMNS = ("attack", "eps50", "crash_rate", "ci95_lo", "ci95_hi", "eps50_x2",
                     "crash_rate_x2", "x2_in_grid", "eps50_interp", "eps50_interp_lo",
                     "eps50_interp_hi", "units", "note")
 STRONGEST_COLUMNS = ("attack", "eps", "episodes", "crash_rate", "ci95_lo", "ci95_hi", "which")
-CURVE_COLUMNS = ("detector", "alpha", "rho", "clean_stop_rate", "attack", "eps", "episodes",
-                 "crash_rate", "crash_rate_unguarded", "stop_rate")
+GUARD_COLUMNS = ("detector", "calibration", "target", "fpr", "rho", "attack", "eps", "episodes",
+                 "crash_rate", "crash_rate_unguarded", "stop_rate", "mean_steps_to_alarm",
+                 "flagged_frac", "realised_step_fpr", "clean_stop_rate", "calibration_samples",
+                 "test_episodes", "same_as")
+TABLES = {"operating_curves": "operating_curves.csv"}
+"""The sweep's tables kept once, in their CSV (every field, value for value), with a stub in
+results.json (:func:`jaxguard.files.write_results`; :func:`jaxguard.files.load_results` reads
+them back). ``guarded`` stays in results.json as well, whole: outside checks read it there
+(docs/protocol.md, 'The results file'); guarded.csv is its table of the main columns."""
 LEAD_ALPHA = 0.05  # the per-episode guard the report leads with
 
 
@@ -38,7 +41,7 @@ def write_outputs(res: dict, out: Path, cfg, compare: dict | None = None,
     (:func:`write`); returns REPORT.md's path."""
     if res["detection"] and rocs is not None:
         write_detection(res["detection"], rocs, cfg.detect_eps, cfg.attacks, out)
-    files.write_json(out / "results.json", res)
+    files.write_results(out, res, TABLES)
     files.write_csv(out / "crash_rate.csv", res["crash_rate"], CRASH_COLUMNS)
     files.write_csv(out / "breaking_point.csv", [
         {**b, "ci95": b["ci95"] or [None, None],
@@ -63,7 +66,6 @@ def write_outputs(res: dict, out: Path, cfg, compare: dict | None = None,
             if targets:
                 figures.guarded(guarded, d, targets, cfg.attacks, out / name, calibration=mode)
     if res["operating_curves"]:
-        files.write_csv(out / "operating_curves.csv", res["operating_curves"], CURVE_COLUMNS)
         figures.operating_curves(res["operating_curves"], out / "operating_curves.png")
     if res.get("parity"):
         flat = [{**p, **{f"{k}_{e}": p[k][i] for k in ("other_ci95", "diff_ci95")
