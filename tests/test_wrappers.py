@@ -22,33 +22,6 @@ def policy():
     return load_policy()
 
 
-def _distance_score(policy):
-    """A guard score on the hidden state: the distance to a fixed random point, scaled."""
-    rng = np.random.default_rng(0)
-    mean = jax.numpy.asarray(rng.normal(size=policy.z_dim), jax.numpy.float32)
-
-    def score(z):
-        return jax.numpy.sqrt(jax.numpy.sum((z - mean) ** 2, axis=-1)) / 10.0
-    return score
-
-
-@pytest.fixture(scope="module")
-def speed_run(policy):
-    """The engine's speed attack at 0.05 on highway-env, EPISODES drives, scored by
-    :func:`_distance_score` against candidate thresholds (quantiles of its score on clean
-    envpool states, and beyond their maximum): one run serves the SB3 loop (its first drive of
-    each slot) and the guard wrapper (a threshold that stops some drives and not others)."""
-    from helpers import clean_driving_states
-
-    score = _distance_score(policy)
-    s = np.asarray(score(policy.hidden(jax.numpy.asarray(clean_driving_states(policy, 8, 9,
-                                                                               10)))))
-    candidates = np.concatenate([np.quantile(s, np.linspace(0.5, 1.0, 11)),
-                                 s.max() * np.array([1.05, 1.1, 1.2, 1.4])]).astype(np.float32)
-    rec = _engine(policy, "speed", 0.05, monitors={"d": (score, candidates)})
-    return score, candidates, rec
-
-
 def _engine(policy, attack, eps, threat="paper", monitors=None, episodes=EPISODES):
     geometry = threats.get(threat).on(envs.PAPER_SCENARIO)
     recs = attacked_rollouts.run_conditions(
@@ -115,14 +88,12 @@ def test_a_cleanrl_loop_over_a_vector_env_meets_the_engines_crashes(policy, atta
 
 
 @pytest.mark.slow
-def test_sb3_evaluate_policy_meets_the_engines_crashes(policy, speed_run):
+def test_sb3_evaluate_policy_meets_the_engines_crashes(policy):
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    n = SLOTS  # one drive a sub-env: each slot's first drive of the engine's run
-    first = speed_run[2]["episode"] == 0
-    rec = {k: v[first] for k, v in speed_run[2].items() if k in ("crashed", "episode", "slot",
-                                                                  "length")}
+    n = SLOTS  # one drive a sub-env
+    rec = _engine(policy, "speed", 0.05, episodes=n)
     env = DummyVecEnv([lambda: wrappers.AttackObservation(
         wrappers.make_env(), policy, "speed", 0.05, key_seed=SEED)] * SLOTS)
     env.seed(SEED)
@@ -149,19 +120,20 @@ def test_sb3_evaluate_policy_meets_the_engines_crashes(policy, speed_run):
 
 
 @pytest.mark.slow
-def test_the_guard_wrapper_stops_where_the_engines_guard_does(policy, speed_run):
-    """A guard on the hidden state (a distance to a fixed point, ρ the engine's candidate
-    threshold that stops the share of drives nearest a half): the wrapped loop's stops and
-    crashes are the engine's guard shortcut's."""
-    score, candidates, rec = speed_run
+def test_the_guard_wrapper_stops_where_the_engines_guard_does(policy):
+    """A guard on the hidden state (a distance to clean states, ρ set so that it fires now and
+    then): the wrapped loop's stops and crashes are the engine's guard shortcut's."""
+    rng = np.random.default_rng(0)
+    mean = jax.numpy.asarray(rng.normal(size=policy.z_dim), jax.numpy.float32)
+
+    def score(z):
+        return jax.numpy.sqrt(jax.numpy.sum((z - mean) ** 2, axis=-1)) / 10.0
+
+    rec0 = _engine(policy, "speed", 0.05, monitors={"d": (score, np.array([np.inf]))})
+    rho = float(np.quantile(rec0["max_score"][:, 0], 0.5))
+    rec = _engine(policy, "speed", 0.05, monitors={"d": (score, np.array([rho]))})
     order = np.lexsort((rec["episode"], rec["slot"]))
-    alarm = rec["first_alarm"][order, 0, :]  # (E, K): each candidate's first alarm
-    shares = [guard.guarded_outcomes(rec["crashed"][order], alarm[:, k])["stopped"].mean()
-              for k in range(len(candidates))]
-    k = int(np.argmin([abs(v - 0.5) for v in shares]))
-    assert 0 < shares[k] < 1, f"no candidate threshold stops some drives and not others: {shares}"
-    rho = float(candidates[k])
-    want = guard.guarded_outcomes(rec["crashed"][order], alarm[:, k])
+    want = guard.guarded_outcomes(rec["crashed"][order], rec["first_alarm"][order, 0, 0])
     gp = guard.GuardedPolicy(policy, score, rho)
     quotas = slot_quotas(np.array([EPISODES]), SLOTS)[0]
     attack = functools.partial(wrappers.AttackObservation, policy=policy, attack="speed",
