@@ -56,6 +56,22 @@ RAY_MODULES = ("test_executors.py", "test_security.py")
 cluster for all of them (tests/run.sh runs ``--dist loadgroup``)."""
 
 
+LONGEST = ("test_wrappers.py", *RAY_MODULES, "test_shield.py", "test_envs.py", "test_sweep.py",
+           "test_attacks.py", "test_scenarios.py", "test_strongest.py", "test_parity.py",
+           "test_render.py", "test_certify.py", "test_defences.py", "test_docs.py")
+"""The modules that take longest on 2 cores (a full run's durations, session 21), handed to the
+workers first: xdist deals a group to whichever worker is free, in collection order, so a long
+module collected last (test_wrappers.py, alphabetically) would leave one worker alone with it
+for the run's last minute and the other idle. The rest follow in alphabetical order; the order
+changes no test's outcome, only which worker runs it when."""
+
+
+def _longest_first(items):
+    rank = {m: i for i, m in enumerate(LONGEST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0].rsplit("/", 1)[-1],
+                                         len(LONGEST)))  # stable: a module's own order stays
+
+
 def _ray_users_together(items):
     """The cluster's users one after another, so that it starts once: the first Ray module's at
     its end, the next one's at its start (each module's tests stay together, so its module
@@ -75,6 +91,7 @@ def _ray_users_together(items):
 @pytest.hookimpl(tryfirst=True)  # before -m deselects by the marks added here, and before
 def pytest_collection_modifyitems(config, items):  # xdist reads the groups
     _ray_users_together(items)
+    _longest_first(items)
     for item in items:
         # a file to a worker (its module fixtures built once), the Ray modules together
         module = item.nodeid.split("::")[0]
