@@ -60,10 +60,11 @@ LONGEST = ("test_wrappers.py", *RAY_MODULES, "test_shield.py", "test_envs.py", "
            "test_attacks.py", "test_scenarios.py", "test_strongest.py", "test_parity.py",
            "test_render.py", "test_certify.py", "test_defences.py", "test_docs.py")
 """The modules that take longest on 2 cores (a full run's durations, session 21), handed to the
-workers first: xdist deals a group to whichever worker is free, in collection order, so a long
-module collected last (test_wrappers.py, alphabetically) would leave one worker alone with it
-for the run's last minute and the other idle. The rest follow in alphabetical order; the order
-changes no test's outcome, only which worker runs it when."""
+workers first: xdist deals a group to whichever worker is free, in collection order (tests/run.sh
+passes ``--no-loadscope-reorder``: xdist's own order, most tests first, sent test_wrappers.py's
+six long tests last and left one worker alone with them for the run's last minutes). The rest
+follow in alphabetical order; the order changes no test's outcome, only which worker runs it
+when."""
 
 
 def _longest_first(items):

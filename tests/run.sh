@@ -10,7 +10,8 @@
 # machine; 1 runs it in this process), a test file to a process so that its fixtures are
 # built once, the Ray modules to one process so that one cluster starts (tests/conftest.py);
 # every test has a time limit (pyproject.toml, pytest-timeout) and the slowest are listed at
-# the end. Extra arguments go to pytest (e.g. -k NAME).
+# the end; the longest modules go first (tests/conftest.py, LONGEST). Extra arguments go to
+# pytest (e.g. -k NAME).
 #
 # --fast (first argument): the daily tier, 1.5 min on 2 cores (3 from a fresh clone, whose
 # compilation cache is cold): no install (run the full command once first), lint, then the
@@ -24,7 +25,7 @@ if [ "${1:-}" = "--fast" ]; then
   procs="${JAXGUARD_TEST_PROCS:-2}"
   parallel=()
   if [ "$procs" -gt 1 ]; then
-    parallel=(-n "$procs" --dist loadgroup)
+    parallel=(-n "$procs" --dist loadgroup --no-loadscope-reorder)
   fi
   exec python -m pytest tests "${parallel[@]}" -m "not slow and not ray and not highway_env" \
     --durations=10 "$@"
@@ -37,6 +38,6 @@ python -m ruff check .
 procs="${JAXGUARD_TEST_PROCS:-2}"
 parallel=()
 if [ "$procs" -gt 1 ]; then
-  parallel=(-n "$procs" --dist loadgroup)
+  parallel=(-n "$procs" --dist loadgroup --no-loadscope-reorder)
 fi
 python -m pytest tests "${parallel[@]}" --durations=15 "$@"
