@@ -190,24 +190,53 @@ def test_a_registered_defence_is_a_row_with_its_decision_and_attacker():
     try:
         cfg = defences.DefencesConfig(rows=("none", "cap", "shield"), threat="perception",
                                       eps=(0.0, 1.0))
-        assert cfg.certified_rows == ("cap", "shield")
-        assert defences.certified_decision(cfg, "cap") is cap
-        att, desc = defences.certified_attacker(cfg, "aware", cap, "cap")
+        assert cfg.decision_rows == ("cap", "shield")
+        assert defences.decision_of(cfg, "cap") is cap
+        att, desc = defences.decision_attacker(cfg, "aware", cap, "cap")
         assert callable(att)
         assert desc["attacker"] == "aware_pgd" and desc["steps"] == cfg.aware_steps
-        sh = defences.certified_decision(cfg, "shield")
-        assert defences.certified_attacker(cfg, "aware", sh, "shield")[1]["attacker"] == \
-            "shield_aware" == defences.certified_attacker(cfg, "aware", sh)[1]["attacker"]
+        sh = defences.decision_of(cfg, "shield")
+        assert defences.decision_attacker(cfg, "aware", sh, "shield")[1]["attacker"] == \
+            "shield_aware" == defences.decision_attacker(cfg, "aware", sh)[1]["attacker"]
         smoothed = defences.DefencesConfig(rows=("certified",), eps=(0.0, 1.0))
-        dec = defences.certified_decision(smoothed, "certified")
-        assert defences.certified_attacker(smoothed, "aware", dec, "smoothed")[1] == \
-            defences.certified_attacker(smoothed, "aware", dec)[1]
-        assert defences.certified_attacker(smoothed, "aware", dec)[1]["attacker"] == "eot"
+        dec = defences.decision_of(smoothed, "certified")
+        assert defences.decision_attacker(smoothed, "aware", dec, "smoothed")[1] == \
+            defences.decision_attacker(smoothed, "aware", dec)[1]
+        assert defences.decision_attacker(smoothed, "aware", dec)[1]["attacker"] == "eot"
     finally:
         dc.unregister("cap")
     assert "cap" not in dc.ROWS and "cap" not in dc.DECISIONS
+    # the names of the days when only the certified rows decided still work
+    assert (defences.certified_decision, defences.certified_attacker, defences.certified_cells
+            ) == (defences.decision_of, defences.decision_attacker, defences.decision_cells)
+    assert dc.DefencesConfig.certified_rows is dc.DefencesConfig.decision_rows
     with pytest.raises(ValueError, match="unknown defence 'cap'"):
         defences.DefencesConfig(rows=("none", "cap"))
+
+
+def test_a_registered_watching_guard_is_a_row_and_a_guard_of_the_study():
+    """A watching guard joins by one entry: its row validates, the robust rows may carry it,
+    its name is refused when taken or when no entry is given; removed, it is gone. (Its score,
+    rule and aware attacker through a whole study: docs/extending.md, run by test_docs.)"""
+    w = dc.WatchingGuard(lambda g, parts: parts["ocsvm"])
+    with pytest.raises(ValueError, match="guard 'louder' is not one of.*WatchingGuard"):
+        dc.register("louder", dc.Row("shipped", "louder", "louder guard"))
+    with pytest.raises(ValueError, match="needs a name of its own.*'combined'"):
+        dc.register("louder", dc.Row("shipped", "combined", "louder guard"), guard=w)
+    with pytest.raises(TypeError, match="guard must be a defences_config.WatchingGuard"):
+        dc.register("louder", dc.Row("shipped", "louder", "louder guard"), guard=len)
+    assert "louder" not in dc.ROWS and "louder" not in dc.WATCHERS
+    dc.register("louder", dc.Row("shipped", "louder", "louder guard"), guard=w)
+    try:
+        assert dc.WATCHERS["louder"] is w
+        cfg = defences.DefencesConfig(rows=("none", "louder", "robust_guard"),
+                                      robust_guard="louder")
+        assert cfg.row("robust_guard").guard == "louder" and not cfg.decision_rows
+    finally:
+        dc.unregister("louder")
+    assert "louder" not in dc.WATCHERS
+    with pytest.raises(ValueError, match="robust_guard must be one of"):
+        defences.DefencesConfig(robust_guard="louder")
 
 
 def test_the_robust_perception_rows_drive_the_named_checkpoint():

@@ -304,7 +304,12 @@ def _aware_words(res: dict, row: str) -> str:
     key = _aware_of(res, row)
     if key in AWARE_LABELS:
         return AWARE_LABELS[key]
-    return res.get("attackers", {}).get(f"{row}/aware", {}).get("attacker", str(key))
+    c = next(c for c in res["clean_cost"] if c["row"] == row)
+    recorded = res.get("attackers", {})
+    for name in (f"{row}/aware", f"{c.get('policy')}/aware_{key}"):  # a decision's, a guard's
+        if name in recorded:
+            return recorded[name].get("attacker", str(key))
+    return str(key)
 
 
 def _attacker_words(att: str) -> str:

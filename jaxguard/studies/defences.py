@@ -4,7 +4,7 @@ Six rows (:data:`ROWS`), each a policy and an optional guard: no defence (the sh
 the paper's hidden-state guard (OCSVM), the temporal-consistency guard, the combined guard (the
 max of the two rank-standardised scores, :func:`jaxguard.consistency_guard.combined`), the robust
 policy (SA-PPO, ``load_policy("robust")``) and the robust policy with a guard; asked for by
-name, two certified rows on a smoothing base policy (:func:`certified_cells`: the certified
+name, two certified rows on a smoothing base policy (:func:`decision_cells`: the certified
 guard, randomized smoothing pulling over below ``certified_r``, and the conservative certified
 policy, :mod:`jaxguard.smoothing`). Two attackers per
 row (:data:`ATTACKERS`): the paper's PGD (20 steps of 0.1, random start, blind to every
@@ -72,6 +72,7 @@ from jaxguard.studies.defences_config import (  # noqa: F401 (the study's names)
     GUARDS,
     ROWS,
     SMOOTHING_FIELDS,
+    WATCHERS,
     DefencesConfig,
     Row,
     _differentiable,
@@ -104,9 +105,12 @@ class Guards:
 
     def scores(self, rec: dict) -> dict[str, np.ndarray]:
         """``{guard: (E, T)}`` per-step scores of recorded drives for every guard of
-        :data:`GUARDS` (the combination from the two parts)."""
+        :data:`GUARDS` (the combination from the two parts) and of :data:`WATCHERS`."""
         s = self.parts(rec)
+        parts = dict(s)
         s["combined"] = consistency_guard.combined(s, self.standardize)
+        for name, w in WATCHERS.items():
+            s[name] = np.asarray(w.score(self, parts), np.float64)
         return s
 
 
@@ -138,7 +142,8 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     g = Guards(fn, 1.0, cg, consistency_guard.standardizations(s_std), {}, scorer)
     s_cal = g.scores(cal)
     sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
-    rules = {k: calibration.calibrate(s_cal[k], "per_episode", cfg.alpha) for k in GUARDS}
+    rules = {k: calibration.calibrate(s_cal[k], "per_episode", cfg.alpha)
+             for k in (*GUARDS, *WATCHERS)}
     g = Guards(fn, sigma, cg, g.standardize, rules, scorer)
     info = {k: {"rho": r.threshold, "calibration_drives": r.samples} for k, r in rules.items()}
     info["detector_sigma"] = sigma
@@ -200,6 +205,8 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
                                                 geometry=geometry), False,
                 {"attacker": "strongest_plain", **asdict(plain), "restarts": cfg.plain_restarts,
                  "first": asdict(first)})
+    if guard_name in WATCHERS and WATCHERS[guard_name].aware is not None:
+        return WATCHERS[guard_name].aware(cfg, g, pgd, geometry)
     rho_d = g.rules["ocsvm"].threshold
     if guard_name == "ocsvm":
         ev = adaptive.Evasion(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
@@ -207,7 +214,7 @@ def aware_attack(cfg: DefencesConfig, guard_name: str | None, g: Guards, *,
                 {"attacker": "detector_aware", "lam": cfg.lam_detector, **asdict(pgd)})
     lam_c = cfg.lam_consistency if lam is None else float(lam)
     term = None
-    if guard_name == "combined":
+    if guard_name == "combined" or guard_name in WATCHERS:  # a watcher's default: both parts
         term = history_aware.DetectorTerm(g.detector_fn, cfg.lam_detector, rho_d, g.detector_sigma)
     cons = history_aware.Consistent(g.consistency, lam_c, "log", detector=term)
     make = history_aware.illusory_attack if illusory else history_aware.history_attack
@@ -251,7 +258,7 @@ def outcome(rec: dict, scores: dict[str, np.ndarray], g: Guards) -> dict[str, np
     """What the cache keeps of one condition's drives: the outcome (crashed, length, mean
     speed, target share) and each guard's first alarm under its per-episode rule."""
     out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
-    for name in GUARDS:
+    for name in (*GUARDS, *WATCHERS):
         out[f"first_alarm_{name}"] = calibration.first_alarm(scores[name], g.rules[name])
     return out
 
@@ -455,7 +462,7 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     for pname in cfg.policies:
         pol = policies[pname]
         rows = [r for r in cfg.rows if cfg.row(r).policy == pname and not cfg.row(r).decision]
-        if not rows:  # the certified rows' base: no hidden-state guards (certified_cells)
+        if not rows:  # the certified rows' base: no hidden-state guards (decision_cells)
             continue
         g, info = fit_guards(pol, pname, cfg, log)
         fitted[pname] = g
@@ -479,6 +486,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
         # identity does not hold it, so another file cannot reuse them)
         named = {} if cfg.policy_source(pname) == pname else {
             "policy_sha256": policy_sha256(cfg.policy_source(pname))}
+        if WATCHERS:  # their first alarms are in the runs' records: runs without them differ
+            named["watchers"] = sorted(WATCHERS)
         later = []  # the untargeted attacks' cells, after the table's (ties go to a schedule)
         for a in untargeted(cfg):  # the blind attacker alone (no aware one exists for them)
             att, hist, desc = blind_attacker(cfg, a, pol, pname)
@@ -522,8 +531,8 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
             clean = next(c for c in cells if c["row"] == r and c["attack"] == "none")
             costs.append(clean_cost(r, row.label, row.policy, row.guard, clean))
         cells += later
-    for r in cfg.certified_rows:
-        c_cells, info = certified_cells(cfg, r, policies[cfg.row(r).policy], cache, log)
+    for r in cfg.decision_rows:
+        c_cells, info = decision_cells(cfg, r, policies[cfg.row(r).policy], cache, log)
         cells += c_cells
         attackers_info.update(info)
         clean = next(c for c in c_cells if c["attack"] == "none")
@@ -563,15 +572,15 @@ def run(cfg: DefencesConfig, policies: dict[str, Policy] | None = None, *,
     return res
 
 
-# --------------------------------------------------------------------------- the certified rows
+# --------------------------------------------------------------------------- the deciding rows
 
 
-def certified_decision(cfg: DefencesConfig, row: str):
+def decision_of(cfg: DefencesConfig, row: str):
     """The rollout engine's decision of decision row ``row``: its :data:`DECISIONS` entry's."""
     return DECISIONS[cfg.row(row).decision].make(cfg, geometry_of(cfg))
 
 
-def certified_attacker(cfg: DefencesConfig, label: str, dec=None, kind: str | None = None
+def decision_attacker(cfg: DefencesConfig, label: str, dec=None, kind: str | None = None
                        ) -> tuple[Any, dict]:
     """The decision rows' attackers, as ``(attack, description)``: ``paper``, the paper's
     PGD on the base policy (blind to the decision); ``aware``, the attacker of the row's
@@ -594,7 +603,7 @@ def certified_attacker(cfg: DefencesConfig, label: str, dec=None, kind: str | No
     return aware(cfg, dec, pgd, geometry)
 
 
-def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
+def decision_cells(cfg: DefencesConfig, row: str, policy: Policy,
                     cache: cache_lib.RunCache, log) -> tuple[list[dict], dict]:
     """The cells of certified row ``row`` under the paper's and the aware attacker, and the
     runs' descriptions. The smoothed policy's runs keep every step's vote count, so the
@@ -603,13 +612,13 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     decision depends on r, its runs are named by it. Beyond ``certified_r`` the budgets are
     outside the certificate (reported as they come). The study's extra attackers (``run(...,
     attackers=)``) take fitted hidden-state guards and are not run here."""
-    dec = certified_decision(cfg, row)
+    dec = decision_of(cfg, row)
     first = seeds.stream_start("evaluation", cfg.seed)
     base = {"decision": dec.as_dict(), "kind": cfg.row(row).decision,
             "base_sha256": policy_sha256(cfg.policy_source(cfg.row(row).policy))}
     # the table's attackers on the schedules, then the blind attacker on each untargeted
     # attack (its cells after the table's: ties go to a schedule)
-    runs = [(label, label, *certified_attacker(cfg, label, dec, cfg.row(row).decision), False,
+    runs = [(label, label, *decision_attacker(cfg, label, dec, cfg.row(row).decision), False,
              cfg.conditions_for(scheduled(cfg))) for label in ATTACKERS]
     for a in untargeted(cfg):
         att, hist, desc = blind_attacker(cfg, a, policy, cfg.row(row).policy)
@@ -620,7 +629,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
         t1 = time.time()
         outs = cached_run(cache, f"{cfg.row(row).decision}_{key}", settings,
                           lambda att=att, hist=hist, conds=conds: [
-                              _certified_outcome(r) for r in attacked_rollouts.run_conditions(
+                              _decision_outcome(r) for r in attacked_rollouts.run_conditions(
                                   policy, conds, cfg.episodes, seed=first, attack=att,
                                   decision=dec, sensor_noise=cfg.sensor_noise,
                                   progress=cfg.progress, chunk=cfg.chunk,
@@ -637,7 +646,7 @@ def certified_cells(cfg: DefencesConfig, row: str, policy: Policy,
     return cells, info
 
 
-def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
+def _decision_outcome(rec: dict) -> dict[str, np.ndarray]:
     """What the cache keeps of a certified row's drives: the outcome and, for the smoothed
     policy, every step's vote count (the guard at any r offline)."""
     out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
@@ -645,6 +654,11 @@ def _certified_outcome(rec: dict) -> dict[str, np.ndarray]:
         if k in rec:
             out[k] = np.asarray(rec[k])
     return out
+
+
+# the names these had when only the certified rows decided (issue 36 renamed them)
+certified_decision, certified_attacker, certified_cells = decision_of, decision_attacker, \
+    decision_cells
 
 
 def convergence(cfg: DefencesConfig, policies, fitted, cache: cache_lib.RunCache, log

@@ -34,6 +34,25 @@ default, whichever ``detector`` names otherwise), the temporal-consistency guard
 combination."""
 
 
+class WatchingGuard(NamedTuple):
+    """A guard that watches the drive and pulls over at its first alarm, beside
+    :data:`GUARDS`: its per-step score of recorded drives, ``score(guards, parts) -> (E, T)``
+    (NaN after each end), from what the study fitted for the row's policy (``guards``: the
+    :class:`jaxguard.studies.defences.Guards`, its detector, consistency guard and
+    standardisations; ``parts``: the detector's and the consistency guard's scores of those
+    drives, ``{"ocsvm", "consistency": (E, T)}``), calibrated per episode at ``alpha`` as every
+    guard of the study is; and the attacker who knows it,
+    ``aware(cfg, guards, pgd, geometry) -> (AttackFn, history?, description)`` (None: the
+    combined guard's attacker, who keeps both parts quiet)."""
+
+    score: Callable[[Any, dict], Any]
+    aware: Callable[[Any, Any, attacks.PGDConfig, Any], tuple[Any, bool, dict]] | None = None
+
+
+WATCHERS: dict[str, WatchingGuard] = {}
+"""The registered watching guards (:func:`register`); the built-in ones are :data:`GUARDS`."""
+
+
 class Row(NamedTuple):
     """One defence: the policy it drives (``shipped``, ``robust``, ``robust_perception`` or
     ``smoothing_base``: the configuration's ``robust_perception_policy`` and
@@ -126,12 +145,14 @@ POLICIES = ("shipped", "robust", "robust_perception", "smoothing_base")
 """The policies a row may drive (:meth:`DefencesConfig.policy_source` says which checkpoint)."""
 
 
-def register(name: str, row: Row, decision: DecisionDefence | None = None) -> Row:
+def register(name: str, row: Row, decision: DecisionDefence | None = None,
+             guard: WatchingGuard | None = None) -> Row:
     """Adds defence ``name`` to :data:`ROWS` (``--rows NAME``, ``DefencesConfig(rows=...)``),
-    and with ``decision`` its entry of :data:`DECISIONS` under ``row.decision``: a new defence
-    is its module (the decision or the guard) plus this entry (docs/extending.md). Refused by
-    name: a name already taken, a policy outside :data:`POLICIES`, a guard outside
-    :data:`GUARDS` (or ``"certificate"``), a decision neither given nor registered."""
+    with ``decision`` its entry of :data:`DECISIONS` under ``row.decision`` and with ``guard``
+    its entry of :data:`WATCHERS` under ``row.guard``: a new defence is its module (the
+    decision or the guard's score) plus this entry (docs/extending.md). Refused by name: a
+    name already taken, a policy outside :data:`POLICIES`, a guard or decision neither given
+    nor registered, a new one under a name already taken."""
     if not isinstance(name, str) or not name or "," in name:
         raise ValueError(f"a defence's name must be a non-empty string without commas, got "
                          f"{name!r}")
@@ -142,9 +163,17 @@ def register(name: str, row: Row, decision: DecisionDefence | None = None) -> Ro
     if row.policy not in POLICIES:
         raise ValueError(f"row {name!r}: policy {row.policy!r} is not one of "
                          f"{', '.join(POLICIES)}")
-    if row.guard not in (*GUARDS, "certificate", None):
+    if guard is not None:
+        if not isinstance(guard, WatchingGuard):
+            raise TypeError("guard must be a defences_config.WatchingGuard, got "
+                            f"{type(guard).__name__}")
+        if not isinstance(row.guard, str) or row.guard in (*GUARDS, *WATCHERS, "certificate"):
+            raise ValueError(f"row {name!r}: a new guard needs a name of its own in row.guard, "
+                             f"got {row.guard!r} (taken: {', '.join((*GUARDS, *WATCHERS))})")
+    elif row.guard not in (*GUARDS, *WATCHERS, "certificate", None):
         raise ValueError(f"row {name!r}: guard {row.guard!r} is not one of "
-                         f"{', '.join(GUARDS)}, 'certificate' or None")
+                         f"{', '.join((*GUARDS, *WATCHERS))}, 'certificate' or None: pass "
+                         "guard=WatchingGuard(...)")
     if decision is not None:
         if not isinstance(decision, DecisionDefence):
             raise TypeError("decision must be a defences_config.DecisionDefence, got "
@@ -156,6 +185,8 @@ def register(name: str, row: Row, decision: DecisionDefence | None = None) -> Ro
     elif row.decision is not None and row.decision not in DECISIONS:
         raise ValueError(f"row {name!r}: decision {row.decision!r} is not registered "
                          f"({', '.join(DECISIONS)}): pass decision=DecisionDefence(...)")
+    if guard is not None:
+        WATCHERS[row.guard] = guard
     ROWS[name] = row
     return row
 
@@ -166,6 +197,8 @@ def unregister(name: str) -> None:
     if row.decision is not None and row.decision not in BUILT_IN_DECISIONS and not any(
             r.decision == row.decision for r in ROWS.values()):
         DECISIONS.pop(row.decision)
+    if row.guard in WATCHERS and not any(r.guard == row.guard for r in ROWS.values()):
+        WATCHERS.pop(row.guard)
 
 
 BUILT_IN_ROWS, BUILT_IN_DECISIONS = tuple(ROWS), tuple(DECISIONS)
@@ -345,9 +378,11 @@ class DefencesConfig:
                 "robust_perception": self.robust_perception_policy}.get(name, name)
 
     @property
-    def certified_rows(self) -> tuple[str, ...]:
+    def decision_rows(self) -> tuple[str, ...]:
         """The rows whose action a decision takes (:data:`DECISIONS`)."""
         return tuple(r for r in self.rows if self.row(r).decision is not None)
+
+    certified_rows = decision_rows  # its name when only the certified rows decided
 
     def row(self, name: str) -> Row:
         """Row ``name`` of :data:`ROWS` as this configuration builds it: the robust row's guard
@@ -389,7 +424,7 @@ class DefencesConfig:
             d.pop("threat")
         if d["chunk"] is None:  # as before chunking: the same
             d.pop("chunk")
-        if not self.certified_rows:  # as before the certified rows: the same
+        if not self.decision_rows:  # as before the certified rows: the same
             for k in SMOOTHING_FIELDS:
                 d.pop(k)
         if not d["robust_perception_policy"]:  # as before that row: the same
@@ -457,8 +492,8 @@ def validate(cfg: DefencesConfig) -> DefencesConfig:
     for r in cfg.rows:
         if r not in ROWS:
             raise ConfigError("rows", f": unknown defence {r!r}: expected from {', '.join(ROWS)}")
-    if cfg.robust_guard not in GUARDS:
-        raise ConfigError("robust_guard", f" must be one of {', '.join(GUARDS)}, got "
+    if cfg.robust_guard not in (*GUARDS, *WATCHERS):
+        raise ConfigError("robust_guard", f" must be one of {', '.join((*GUARDS, *WATCHERS))}, got "
                           f"{cfg.robust_guard!r}")
     if not _differentiable(cfg.detector):
         raise ConfigError("detector", " must have a differentiable score (the aware attacker "
@@ -517,7 +552,7 @@ def _validate_smoothing(cfg: DefencesConfig) -> None:
             raise ConfigError(name, f" must be an integer >= 1, got {v!r}")
     if not (isinstance(cfg.smoothing_beta, float) and 0 < cfg.smoothing_beta < 1):
         raise ConfigError("smoothing_beta", f" must lie in (0, 1), got {cfg.smoothing_beta!r}")
-    if any(cfg.row(r).decision != "shield" for r in cfg.certified_rows) and \
+    if any(cfg.row(r).decision != "shield" for r in cfg.decision_rows) and \
             cfg.threat in threats.THREATS and threats.get(cfg.threat).norm != "l2":
         raise ConfigError("threat", f": {cfg.threat!r} measures budgets in the "
                           f"{threats.get(cfg.threat).norm!r} norm; the certified rows certify "
