@@ -32,17 +32,17 @@ MODULES = ("envs", "policy", "detectors", "metrics", "files", "progress", "cli",
            "ppo", "sappo", "smoothing", "wrappers", "shield", "shield_attacks", "untargeted",
            "timed", "adversary", "attackers", "tables", "figures", "reports", "studies")
 __all__ = ["MODULES", "RENAMED", "Policy", "adaptive", "adversary", "attacked_rollouts",
-           "attackers", "attacks", "calibration", "cli", "combinators",
-           "consistency_guard", "detectors", "dynamics", "envs", "episodes", "executors", "figures",
-           "files", "guard", "history_aware", "load_policy", "metrics", "noise", "pgd", "policy",
-           "ppo", "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield", "shield_attacks",
-           "smoothing", "studies", "tables",
-           "threats", "timed", "torch_agent", "untargeted", "wrappers"]
+           "attackers", "attacks", "calibration", "cli", "combinators", "consistency_guard",
+           "detectors", "dynamics", "envs", "episodes", "executors", "figures", "files", "guard",
+           "history_aware", "load_policy", "metrics", "noise", "pgd", "policy", "ppo",
+           "progress", "reports", "rollouts", "sappo", "sb3", "seeds", "shield",
+           "shield_attacks", "smoothing", "studies", "tables", "threats", "timed", "torch_agent",
+           "untargeted", "wrappers"]
 
 RENAMED = {"campaign": "attacked_rollouts", "history": "history_aware",
            "consistency": "consistency_guard"}
-"""Old module names and the ones that now say their stage (issue 36): ``jaxguard.attacked_rollouts``
-and ``from jaxguard import attacked_rollouts`` still work and are the renamed module itself."""
+"""Old module names and the ones that now say their stage (issue 36): ``jaxguard.campaign``
+and ``from jaxguard import campaign`` still work and are the renamed module itself."""
 
 
 def load_policy(path=None):

@@ -1,6 +1,6 @@
 """The old name of :mod:`jaxguard.consistency_guard` (renamed in issue 36 for the stage it is). This
-path stays importable and is that very module object, so ``from jaxguard.consistency_guard import X``,
-``jaxguard.consistency_guard.X`` and a monkeypatch through either name all reach one module."""
+path stays importable and is that very module object, so ``from jaxguard.consistency import X``,
+``jaxguard.consistency.X`` and a monkeypatch through either name all reach one module."""
 
 import sys
 

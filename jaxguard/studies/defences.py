@@ -605,8 +605,8 @@ def decision_attacker(cfg: DefencesConfig, label: str, dec=None, kind: str | Non
 
 def decision_cells(cfg: DefencesConfig, row: str, policy: Policy,
                     cache: cache_lib.RunCache, log) -> tuple[list[dict], dict]:
-    """The cells of certified row ``row`` under the paper's and the aware attacker, and the
-    runs' descriptions. The smoothed policy's runs keep every step's vote count, so the
+    """The cells of decision row ``row`` (a certified row, the shield or a registered
+    decision) under the paper's and the aware attacker, and the runs' descriptions. The smoothed policy's runs keep every step's vote count, so the
     certified guard is judged at ``certified_r`` offline (its first alarm: the first step
     certified below r, :func:`jaxguard.smoothing.first_below`); the conservative policy's
     decision depends on r, its runs are named by it. Beyond ``certified_r`` the budgets are
@@ -647,7 +647,7 @@ def decision_cells(cfg: DefencesConfig, row: str, policy: Policy,
 
 
 def _decision_outcome(rec: dict) -> dict[str, np.ndarray]:
-    """What the cache keeps of a certified row's drives: the outcome and, for the smoothed
+    """What the cache keeps of a decision row's drives: the outcome and, for the smoothed
     policy, every step's vote count (the guard at any r offline)."""
     out = {k: np.asarray(rec[k]) for k in ("crashed", "length", "mean_speed", "target_frac")}
     for k in ("top_count_seq", "overrode_seq", "no_safe_seq"):  # smoothed; the shield's
