@@ -655,14 +655,13 @@ class Shield:
 def shares(rec: dict) -> dict:
     """Of a run behind a shield (the engine's records ``overrode_seq`` and ``no_safe_seq``):
     the shares of all driven steps where it overrode the agent and where no action was safe
-    at its radius; of a run without one, nothing (``{}``)."""
-    if "overrode_seq" not in rec:
-        return {}
+    at its radius; of a run without one, nothing (``{}``). Each share is there when its own
+    record is (another deciding defence may name an extra ``overrode`` alone)."""
     out = {}
-    for name in ("override", "no_safe"):
-        v = np.asarray(rec["overrode_seq" if name == "override" else "no_safe_seq"],
-                       np.float64)
-        out[f"{name}_share"] = float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
+    for name, key in (("override", "overrode_seq"), ("no_safe", "no_safe_seq")):
+        if key in rec:
+            v = np.asarray(rec[key], np.float64)
+            out[f"{name}_share"] = float(np.nanmean(v)) if np.isfinite(v).any() else 0.0
     return out
 
 

@@ -239,6 +239,41 @@ def test_a_registered_watching_guard_is_a_row_and_a_guard_of_the_study():
         defences.DefencesConfig(robust_guard="louder")
 
 
+def test_a_watching_guard_with_a_model_of_its_own_is_fitted_once_with_its_own_key():
+    """``fit`` is called on the drives it is given with a key from the seed and the guard's
+    name (the same seed, the same key; another name, another key); its model's score gets NaN
+    after each drive's end, and a guard with neither a score nor a fit is refused."""
+    with pytest.raises(ValueError, match="needs a score, a fit, or both"):
+        dc.register("empty", dc.Row("shipped", "empty", "empty guard"), guard=dc.WatchingGuard())
+    assert "empty" not in dc.ROWS and "empty" not in dc.WATCHERS
+    seen = []
+
+    def fit(cfg, drives, key):
+        seen.append((cfg.seed, drives["length"].tolist(), np.asarray(key)))
+        return lambda rec: np.ones(rec["obs_seq"].shape[:2])
+
+    drives = {"obs_seq": np.zeros((2, 4, 5, 4)), "length": np.array([4, 2])}
+    for name in ("mine", "yours"):
+        dc.register(name, dc.Row("shipped", name, f"{name} guard"), guard=dc.WatchingGuard(fit=fit))
+    try:
+        models = defences.fit_models(defences.DefencesConfig(seed=3), drives)
+        defences.fit_models(defences.DefencesConfig(seed=3), drives)  # again: the same keys
+        assert sorted(models) == ["mine", "yours"] and len(seen) == 4
+        assert all(s[:2] == (3, [4, 2]) for s in seen)
+        keys = {name: k for name, (_, _, k) in zip(["mine", "yours", "mine", "yours"], seen)}
+        assert np.array_equal(seen[0][2], seen[2][2])  # same seed and name: same key
+        assert not np.array_equal(keys["mine"], keys["yours"])
+        other = defences.fit_models(defences.DefencesConfig(seed=4), drives)
+        assert sorted(other) == ["mine", "yours"]
+        assert not np.array_equal(seen[4][2], seen[0][2])  # another seed: another key
+        score = defences.after_end_nan(models["mine"](drives), drives["length"])
+        assert np.array_equal(np.isnan(score), [[False] * 4, [False, False, True, True]])
+    finally:
+        dc.unregister("mine")
+        dc.unregister("yours")
+    assert not defences.fit_models(defences.DefencesConfig(), drives)  # none registered
+
+
 def test_the_robust_perception_rows_drive_the_named_checkpoint():
     """The rows of a robust policy given by path: its own policy name, loaded from that file,
     guarded by --robust-guard; a configuration without them records nothing of it."""

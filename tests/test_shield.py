@@ -564,3 +564,13 @@ def test_the_cost_benchmark_refuses_bad_settings_before_work(argv, needle, tmp_p
     out = tmp_path / "b.json"
     cli_fails(bench_shield.main, argv + ["--out", str(out)], capsys, needle)
     assert not out.exists()
+
+
+def test_each_share_comes_from_its_own_record():
+    """A deciding defence may record an ``overrode`` extra without ``no_safe``: its override
+    share alone, no KeyError; a run behind no shield has none."""
+    over = np.array([[1.0, 0.0, np.nan], [1.0, 1.0, 0.0]])
+    assert shield.shares({"overrode_seq": over}) == {"override_share": pytest.approx(0.6)}
+    assert shield.shares({"overrode_seq": over, "no_safe_seq": np.zeros((2, 3))}) == {
+        "override_share": pytest.approx(0.6), "no_safe_share": 0.0}
+    assert shield.shares({"crashed": np.zeros(2)}) == {}

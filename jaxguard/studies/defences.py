@@ -35,8 +35,9 @@ from __future__ import annotations
 import hashlib
 import json
 import time
+import zlib
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -94,24 +95,47 @@ class Guards:
     standardize: dict[str, calibration.Standardization]
     rules: dict[str, calibration.Calibration]
     scorer: Callable
+    models: dict[str, Callable] = field(default_factory=dict)
 
     def parts(self, rec: dict) -> dict[str, np.ndarray]:
         """``{"ocsvm", "consistency": (E, T)}``: the two component scores of recorded drives
-        (``obs_seq``, ``action_seq``), NaN after each end."""
+        (``obs_seq``, ``action_seq``), NaN after each end, and each watching guard's own model's
+        (:attr:`models`, fitted by its ``fit``)."""
         d = pipeline.score_trajectories(self.scorer, ["d"], rec["obs_seq"])["d"]
-        return {"ocsvm": d.astype(np.float64),
-                "consistency": self.consistency.score_trajectory(rec["obs_seq"],
-                                                                 rec["action_seq"])}
+        out = {"ocsvm": d.astype(np.float64),
+               "consistency": self.consistency.score_trajectory(rec["obs_seq"],
+                                                                rec["action_seq"])}
+        for name, model in self.models.items():
+            out[name] = after_end_nan(np.asarray(model(rec), np.float64), rec["length"])
+        return out
 
     def scores(self, rec: dict) -> dict[str, np.ndarray]:
         """``{guard: (E, T)}`` per-step scores of recorded drives for every guard of
         :data:`GUARDS` (the combination from the two parts) and of :data:`WATCHERS`."""
         s = self.parts(rec)
         parts = dict(s)
-        s["combined"] = consistency_guard.combined(s, self.standardize)
+        s["combined"] = consistency_guard.combined({k: s[k] for k in ("ocsvm", "consistency")},
+                                                   self.standardize)
         for name, w in WATCHERS.items():
-            s[name] = np.asarray(w.score(self, parts), np.float64)
+            s[name] = parts[name] if w.score is None else \
+                np.asarray(w.score(self, parts), np.float64)
         return s
+
+
+def after_end_nan(score: np.ndarray, length) -> np.ndarray:
+    """``score`` (E, T) with NaN after each drive's end (``length`` steps), as every guard's
+    score is: a model of a guard's own need not know where the drives ended."""
+    ended = np.arange(score.shape[1])[None, :] >= np.asarray(length)[:, None]
+    return np.where(ended, np.nan, score)
+
+
+def fit_models(cfg: DefencesConfig, drives: dict) -> dict[str, Callable]:
+    """The models of the watching guards that fit one (:class:`WatchingGuard`'s ``fit``), on
+    the clean ``drives`` that fitted the policy's detector and consistency guard; each with a
+    key of its own, from the study's seed and the guard's name."""
+    root = jax.random.PRNGKey(cfg.seed)
+    return {name: w.fit(cfg, drives, jax.random.fold_in(root, zlib.crc32(name.encode())))
+            for name, w in WATCHERS.items() if w.fit is not None}
 
 
 KEEP = {"keep_trajectory": True, "keep_actions": True}
@@ -136,15 +160,16 @@ def fit_guards(policy: Policy, name: str, cfg: DefencesConfig, log) -> tuple[Gua
     cg = consistency_guard.fit_guard(jax.random.PRNGKey(cfg.seed), (o[:c], a[:c]),
                                      (o[c:c + h], a[c:c + h]),
                                      meta={"noise": None if noise is None else noise.as_dict()})
+    models = fit_models(cfg, {k: v[:n_fit] for k, v in fit.items()})
     # the combination's standardisations: drives neither guard was fitted on
     std_rec = {k: v[n_fit:] for k, v in fit.items()}
-    s_std = Guards(fn, 1.0, cg, {}, {}, scorer).parts(std_rec)
-    g = Guards(fn, 1.0, cg, consistency_guard.standardizations(s_std), {}, scorer)
+    s_std = Guards(fn, 1.0, cg, {}, {}, scorer, models).parts(std_rec)
+    g = Guards(fn, 1.0, cg, consistency_guard.standardizations(s_std), {}, scorer, models)
     s_cal = g.scores(cal)
     sigma = float(np.nanstd(s_cal["ocsvm"])) or 1.0
     rules = {k: calibration.calibrate(s_cal[k], "per_episode", cfg.alpha)
              for k in (*GUARDS, *WATCHERS)}
-    g = Guards(fn, sigma, cg, g.standardize, rules, scorer)
+    g = Guards(fn, sigma, cg, g.standardize, rules, scorer, models)
     info = {k: {"rho": r.threshold, "calibration_drives": r.samples} for k, r in rules.items()}
     info["detector_sigma"] = sigma
     info["clean_crash_rate_fit"] = float(np.mean(fit["crashed"]))

@@ -39,14 +39,24 @@ class WatchingGuard(NamedTuple):
     :data:`GUARDS`: its per-step score of recorded drives, ``score(guards, parts) -> (E, T)``
     (NaN after each end), from what the study fitted for the row's policy (``guards``: the
     :class:`jaxguard.studies.defences.Guards`, its detector, consistency guard and
-    standardisations; ``parts``: the detector's and the consistency guard's scores of those
-    drives, ``{"ocsvm", "consistency": (E, T)}``), calibrated per episode at ``alpha`` as every
-    guard of the study is; and the attacker who knows it,
-    ``aware(cfg, guards, pgd, geometry) -> (AttackFn, history?, description)`` (None: the
-    combined guard's attacker, who keeps both parts quiet)."""
+    standardisations; ``parts``: the scores of those drives by what was fitted,
+    ``{"ocsvm", "consistency": (E, T)}`` and, for every watching guard with a model of its
+    own, its model's), calibrated per episode at ``alpha`` as every guard of the study is; and
+    the attacker who knows it, ``aware(cfg, guards, pgd, geometry) -> (AttackFn, history?,
+    description)`` (None: the combined guard's attacker, who keeps both parts quiet).
 
-    score: Callable[[Any, dict], Any]
+    A guard with a model of its own (an autoencoder of the observations, say) gives ``fit(cfg,
+    drives, key) -> model``: the study calls it once per policy on the clean drives that fitted
+    its detector and consistency guard (``drives``: their records, ``obs_seq`` (E, T, 5, 4),
+    ``action_seq`` (E, T), ``length`` (E,), ``z_sample``, the hidden states), with a key of its
+    own (the study's seed and the guard's name), and keeps the ``model`` in
+    ``guards.models[name]``; ``model(drives) -> (E, T)`` scores recorded drives, ``parts[name]``
+    is that score, and ``score`` (None: ``parts[name]`` itself) may combine it with the
+    others."""
+
+    score: Callable[[Any, dict], Any] | None = None
     aware: Callable[[Any, Any, attacks.PGDConfig, Any], tuple[Any, bool, dict]] | None = None
+    fit: Callable[[Any, dict, Any], Callable[[dict], Any]] | None = None
 
 
 WATCHERS: dict[str, WatchingGuard] = {}
@@ -167,6 +177,8 @@ def register(name: str, row: Row, decision: DecisionDefence | None = None,
         if not isinstance(guard, WatchingGuard):
             raise TypeError("guard must be a defences_config.WatchingGuard, got "
                             f"{type(guard).__name__}")
+        if guard.score is None and guard.fit is None:
+            raise ValueError(f"row {name!r}: a WatchingGuard needs a score, a fit, or both")
         if not isinstance(row.guard, str) or row.guard in (*GUARDS, *WATCHERS, "certificate"):
             raise ValueError(f"row {name!r}: a new guard needs a name of its own in row.guard, "
                              f"got {row.guard!r} (taken: {', '.join((*GUARDS, *WATCHERS))})")
