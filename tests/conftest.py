@@ -15,7 +15,15 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(ROOT / ".cache" / "xla"))
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.2")
+# every program, the small ones too: most of the suite's five thousand programs compile in
+# under 0.2 s, and recompiling them was half a warm run (test_detectors.py: 87 s warm at a
+# 0.2 s floor, 48 s with none; a cold run is as fast either way)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+
+# JAXGUARD_COMPILE_REPORT=FOLDER: each test's tracing, lowering and compiling seconds
+# (tests/compile_report.py, which prints them)
+if os.environ.get("JAXGUARD_COMPILE_REPORT"):
+    pytest_plugins = ["compile_report"]
 
 # The Ray cluster's CPUs: as many as the executor tests' largest worker count, so that every
 # test's tasks can run side by side on one cluster started once.

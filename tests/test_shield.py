@@ -244,10 +244,12 @@ def test_act_keeps_the_kind_of_its_input(states):
     agent = np.full(len(states), shield.FASTER)
     out_np = sh.act(states, agent)
     assert isinstance(out_np, np.ndarray) and out_np.dtype == np.int32
-    out_jax = sh.act(jnp.asarray(states), jnp.asarray(agent))
+    # JAX in, JAX out, traceable (under jit: one program where op-by-op dispatch compiles
+    # two hundred small ones)
+    out_jax = jax.jit(sh.act)(jnp.asarray(states), jnp.asarray(agent))
     assert isinstance(out_jax, jax.Array)
     np.testing.assert_array_equal(out_np, np.asarray(out_jax))
-    assert isinstance(sh.margins(jnp.asarray(states)), jax.Array)
+    assert isinstance(jax.jit(sh.margins)(jnp.asarray(states)), jax.Array)
     # it overrides FASTER somewhere in these scenes, only where FASTER is unsafe, always
     # where another action is safe, and otherwise for a larger margin
     m = sh.margins(states)

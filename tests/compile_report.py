@@ -1,0 +1,86 @@
+"""Where a run's time goes to JAX: the seconds spent tracing, lowering and compiling, per test.
+
+Opt-in (tests/conftest.py loads it when ``JAXGUARD_COMPILE_REPORT`` names a folder): each
+process writes ``<folder>/<worker>.json``, ``{"jax": {test: {trace, lower, compile, load and
+their counts}}, "wall": {test: seconds}}``. ``python tests/compile_report.py FOLDER`` prints
+the modules by wall time beside their compile time. A cold-cache run of the whole suite is
+what shows which tests compile most (the programs of subprocesses are not counted)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+EVENTS = {"/jax/core/compile/jaxpr_trace_duration": "trace",
+          "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+          "/jax/core/compile/backend_compile_duration": "compile",
+          "/jax/compilation_cache/cache_retrieval_time_sec": "load"}
+
+_current = ["<collection>"]
+_jax: dict = defaultdict(lambda: defaultdict(float))
+_wall: dict = {}
+
+
+def _listen(event, duration, **_):
+    tag = EVENTS.get(event)
+    if tag:
+        _jax[_current[0]][tag] += duration
+        _jax[_current[0]][tag + "_n"] += 1
+
+
+def pytest_configure(config):
+    import jax.monitoring
+
+    jax.monitoring.register_event_duration_secs_listener(_listen)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _current[0] = item.nodeid  # its fixtures' set-up and tear-down included
+    start = time.monotonic()
+    yield
+    _wall[item.nodeid] = time.monotonic() - start
+    _current[0] = "<between tests>"
+
+
+def pytest_sessionfinish(session):
+    if not _wall:  # the xdist controller runs no test
+        return
+    out = Path(os.environ["JAXGUARD_COMPILE_REPORT"])
+    out.mkdir(parents=True, exist_ok=True)
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+    (out / f"{worker}.json").write_text(json.dumps({"jax": _jax, "wall": _wall}))
+
+
+def summary(folder: Path) -> list[tuple]:
+    """``(module, wall s, trace s, lower s, compile s, programs compiled)``, slowest first."""
+    mods: dict = defaultdict(lambda: defaultdict(float))
+    for f in sorted(folder.glob("*.json")):
+        d = json.loads(f.read_text())
+        for test, v in d["jax"].items():
+            for k, x in v.items():
+                mods[test.split("::")[0]][k] += x
+        for test, w in d["wall"].items():
+            mods[test.split("::")[0]]["wall"] += w
+    rows = [(m, c["wall"], c["trace"], c["lower"], c["compile"], int(c["compile_n"]))
+            for m, c in mods.items()]
+    return sorted(rows, key=lambda r: -r[1])
+
+
+if __name__ == "__main__":
+    if len(sys.argv) != 2 or not Path(sys.argv[1]).is_dir():
+        sys.exit("usage: python tests/compile_report.py FOLDER (written by a run with "
+                 "JAXGUARD_COMPILE_REPORT=FOLDER)")
+    rows = summary(Path(sys.argv[1]))
+    print(f"{'module':40s} {'wall s':>8s} {'trace':>7s} {'lower':>7s} {'compile':>8s} "
+          f"{'programs':>8s}")
+    for m, *v in rows:
+        print(f"{m:40s} {v[0]:8.1f} {v[1]:7.1f} {v[2]:7.1f} {v[3]:8.1f} {v[4]:8d}")
+    tot = [sum(r[i] for r in rows) for i in range(1, 6)]
+    print(f"{'all':40s} {tot[0]:8.1f} {tot[1]:7.1f} {tot[2]:7.1f} {tot[3]:8.1f} {int(tot[4]):8d}")
