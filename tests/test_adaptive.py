@@ -86,9 +86,9 @@ def test_score_fn_gradient_through_scaler(setup):
         scaler = StandardScaler().fit(z[:48])
         for name in ("KNN", "PCA", "OCSVM"):
             det = detectors.make(name).fit(scaler.transform(z[:48]))
-            f = guard.make_score_fn(scaler, det)
+            f = jax.jit(guard.make_score_fn(scaler, det))  # one program each, not op by op
             zq = jnp.asarray(z[48:50], jnp.float64)
-            g = np.asarray(jax.grad(lambda q, f=f: jnp.sum(f(q).astype(jnp.float64)))(zq))
+            g = np.asarray(jax.jit(jax.grad(lambda q, f=f: jnp.sum(f(q).astype(jnp.float64))))(zq))
             h = 1e-4
             for j in (0, 7, 300):
                 e = np.zeros_like(z[48:50])

@@ -437,7 +437,8 @@ def test_score_fn_gradients_match_finite_differences(x64, name):
     det = D.make(name).fit(X)
     f = det.score_fn()
     np.testing.assert_allclose(np.asarray(jax.jit(f)(jnp.asarray(T))), det.decision_function(T), rtol=1e-12)
-    g = np.asarray(jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T)))
+    # under jit: one program (op by op, the backward pass compiles dozens of small ones)
+    g = np.asarray(jax.jit(jax.grad(lambda x: jnp.sum(f(x))))(jnp.asarray(T)))
     assert np.isfinite(g).all() and np.abs(g).max() > 0
     h = 1e-6
     for _ in range(3):
@@ -456,7 +457,7 @@ def test_every_score_fn_is_the_exact_score_under_jit(x64, name):
     np.testing.assert_allclose(np.asarray(jax.jit(f)(jnp.asarray(T))), det.decision_function(T),
                                rtol=1e-12, atol=1e-12)
     if not det.differentiable:  # piecewise constant: traceable, but no gradient to follow
-        g = jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T))
+        g = jax.jit(jax.grad(lambda x: jnp.sum(f(x))))(jnp.asarray(T))
         assert not np.any(np.asarray(g))
     with pytest.raises(NotFittedError):
         D.make(name).score_fn()
@@ -477,14 +478,15 @@ def test_surrogates_tend_to_the_exact_score_and_differentiate(x64, name):
     inside = np.all((T > X.min(0)) & (T < X.max(0)), axis=1)  # HBOS's tolerance band aside
     errs = []
     for temp in (0.3, 0.03, 0.003):
-        s = np.asarray(det.surrogate_fn(temp)(jnp.asarray(T)))
+        s = np.asarray(jax.jit(det.surrogate_fn(temp))(jnp.asarray(T)))
         errs.append(np.median(np.abs(s - exact)[inside]))
         if temp == 0.003:
             assert stats.spearmanr(s, exact)[0] > 0.99
     assert errs[0] > errs[1] > errs[2]
     assert errs[2] < 0.02 * np.std(exact)
-    f = det.surrogate_fn(0.1)
-    g = np.asarray(jax.grad(lambda x: jnp.sum(f(x)))(jnp.asarray(T)))
+    f = jax.jit(det.surrogate_fn(0.1))
+    # under jit: one program (op by op, the backward pass compiles dozens of small ones)
+    g = np.asarray(jax.jit(jax.grad(lambda x: jnp.sum(f(x))))(jnp.asarray(T)))
     assert np.isfinite(g).all() and np.abs(g).max() > 0
     h = 1e-6
     for _ in range(3):

@@ -66,25 +66,41 @@ def true_states(obs, threat, r, n, seed):
     return np.stack(out)
 
 
+_WORST: dict = {}
+
+
+def _worst_program(threat, steps, rule):
+    """One compiled search per threat model, steps and rule, whatever the action and radius
+    (both are arguments: five actions and four radii share it)."""
+    key = (threat, steps, rule)
+    if key not in _WORST:
+        sh0 = shield.make(threat, 0.0, rule=rule)
+        geo = _geometry(threat)
+
+        def run(x0, present, eps, noise, action):
+            def loss_fn(x):
+                x = x.reshape(x0.shape)
+                x = x0 + (x - x0) * present  # absent rows stay absent
+                m = jnp.take(sh0.margins_jax(x), action, axis=1)
+                return m, jnp.zeros(m.shape, bool)
+
+            return attacks.pgd(loss_fn, x0, eps, eps / 8, steps=steps, noise=noise,
+                               geometry=geo)
+
+        _WORST[key] = jax.jit(run)
+    return _WORST[key]
+
+
 def worst_found(obs, threat, r, action, steps=40, seed=0, random_start=True, rule=None):
     """The true scenes PGD finds, inside the set, with the smallest margin of ``action``
     (the exact margin's subgradient, from random starts or the received scene; steps of
     r/8)."""
-    sh0 = shield.make(threat, 0.0, rule=rule)
-    geo = _geometry(threat)
     present = jnp.asarray(np.any(obs != 0, axis=-1, keepdims=True), jnp.float32)
     x0 = jnp.asarray(obs)
-
-    def loss_fn(x):
-        x = x.reshape(x0.shape)
-        x = x0 + (x - x0) * present  # absent rows stay absent
-        m = sh0.margins_jax(x)[:, action]
-        return m, jnp.zeros(m.shape, bool)
-
     noise = attacks.row_noise(jax.random.split(jax.random.PRNGKey(seed), len(obs)),
                               obs[0].size) if random_start else None
     eps = jnp.full(len(obs), r, jnp.float32)
-    x = attacks.pgd(loss_fn, x0, eps, eps / 8, steps=steps, noise=noise, geometry=geo)
+    x = _worst_program(threat, steps, rule)(x0, present, eps, noise, jnp.int32(action))
     x = np.asarray(x).reshape(obs.shape)
     return np.clip(obs + (x - obs) * np.asarray(present), -1, 1).astype(np.float32)
 
@@ -369,25 +385,36 @@ def test_the_attackers_who_know_the_shield_beat_the_one_who_does_not(policy, sta
     eps = jnp.full(n, 1.09, jnp.float32)
     keys = jax.random.split(jax.random.PRNGKey(3), n)
 
-    def taken(x):
+    # each step under jit: one program apiece (op by op, each compiles dozens of small ones)
+    @jax.jit
+    def decided(x):
         agent = jnp.argmax(model(x)[0], -1).astype(jnp.int32)
-        return np.asarray(sh.decide(x, agent)[0]), np.asarray(agent)
+        action, _, _, margins = sh.decide(x, agent)
+        return action, agent, margins
 
-    plain = taken(attacks.pgd_attack(cfg, geometry=geo)(model, obs, target, eps, keys))[0]
-    x_aware = aware_attack(sh, cfg, 1.0, geo)(model, obs, target, eps, keys)
+    def taken(x):
+        action, agent, _ = decided(x)
+        return np.asarray(action), np.asarray(agent)
+
+    def run(attack):
+        return jax.jit(lambda o: attack(model, o, target, eps, keys))(obs)
+
+    plain = taken(run(attacks.pgd_attack(cfg, geometry=geo)))[0]
+    x_aware = run(aware_attack(sh, cfg, 1.0, geo))
     aware, agent = taken(x_aware)
-    won = (agent == shield.FASTER) & (np.asarray(sh.margins(x_aware))[:, shield.FASTER] >= 0)
+    won = (agent == shield.FASTER) & (np.asarray(decided(x_aware)[2])[:, shield.FASTER] >= 0)
     assert np.all(aware[won] == shield.FASTER)
     assert (aware == shield.FASTER).sum() > (plain == shield.FASTER).sum()
-    x_adaptive = adaptive_attack(sh, cfg, (0.3, 1.0, 3.0), 2, geo)(model, obs, target, eps, keys)
-    passed = lambda x: np.asarray(pass_judge(sh)(model, x, target)[0])
+    x_adaptive = run(adaptive_attack(sh, cfg, (0.3, 1.0, 3.0), 2, geo))
+    judge = jax.jit(lambda x: pass_judge(sh)(model, x, target)[0])
+    passed = lambda x: np.asarray(judge(x))
     assert passed(x_adaptive).sum() > passed(x_aware).sum()
     adaptive_taken, _ = taken(x_adaptive)
     assert np.all(adaptive_taken[passed(x_adaptive)] == shield.FASTER)
     assert np.all(np.asarray(threats.size(geo, x_adaptive - obs)) <= 1.09 * (1 + 1e-4))
-    x_cons = conservatism_attack(sh, cfg, geo)(model, obs, target, eps, keys)
+    x_cons = run(conservatism_attack(sh, cfg, geo))
     refused = lambda x: (taken(x)[0] != taken(x)[1]) | np.asarray(
-        ~np.any(np.asarray(sh.margins(x)) >= 0, 1))
+        ~np.any(np.asarray(decided(x)[2]) >= 0, 1))
     assert refused(x_cons).sum() > refused(obs).sum()
 
 
