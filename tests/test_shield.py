@@ -5,6 +5,7 @@ half the radius is broken by the same search (the test has teeth), the bound is 
 clearance is linear (a vehicle dead ahead), the choice follows the preference order, the
 engine's decision records what the shield did, and bad settings are refused by name."""
 
+import functools
 import math
 
 import jax
@@ -66,29 +67,23 @@ def true_states(obs, threat, r, n, seed):
     return np.stack(out)
 
 
-_WORST: dict = {}
-
-
+@functools.cache
 def _worst_program(threat, steps, rule):
     """One compiled search per threat model, steps and rule, whatever the action and radius
     (both are arguments: five actions and four radii share it)."""
-    key = (threat, steps, rule)
-    if key not in _WORST:
-        sh0 = shield.make(threat, 0.0, rule=rule)
-        geo = _geometry(threat)
+    sh0 = shield.make(threat, 0.0, rule=rule)
+    geo = _geometry(threat)
 
-        def run(x0, present, eps, noise, action):
-            def loss_fn(x):
-                x = x.reshape(x0.shape)
-                x = x0 + (x - x0) * present  # absent rows stay absent
-                m = jnp.take(sh0.margins_jax(x), action, axis=1)
-                return m, jnp.zeros(m.shape, bool)
+    def run(x0, present, eps, noise, action):
+        def loss_fn(x):
+            x = x.reshape(x0.shape)
+            x = x0 + (x - x0) * present  # absent rows stay absent
+            m = jnp.take(sh0.margins_jax(x), action, axis=1)
+            return m, jnp.zeros(m.shape, bool)
 
-            return attacks.pgd(loss_fn, x0, eps, eps / 8, steps=steps, noise=noise,
-                               geometry=geo)
+        return attacks.pgd(loss_fn, x0, eps, eps / 8, steps=steps, noise=noise, geometry=geo)
 
-        _WORST[key] = jax.jit(run)
-    return _WORST[key]
+    return jax.jit(run)
 
 
 def worst_found(obs, threat, r, action, steps=40, seed=0, random_start=True, rule=None):
