@@ -60,7 +60,11 @@ class BestOf:
     the one of the lowest rank (the first of equals). Restarts (:func:`restarts`) and a grid
     of λ (:func:`jaxguard.adaptive.lam_grid`) are this one combinator; an attacker that can
     query its goal tries them all and keeps what works. :meth:`picked` also returns each row's
-    attempt. Hashed by identity, as the engine's compiled step is memoised per attacker."""
+    attempt. Hashed by identity, as the engine's compiled step is memoised per attacker.
+    Attempts that are one function (the same object) are traced once and mapped over their
+    keys, and the judge once over all results: a compiled program holds one copy of each
+    distinct attack, whatever the number of restarts (the same bits as one call per attempt,
+    compiled)."""
 
     attempts: tuple
     judge: Judge
@@ -72,16 +76,28 @@ class BestOf:
 
     def picked(self, model, obs, target, eps, keys):
         """``(x_adv (R, *S), attempt (R,) int32)``: each row's kept result and its attempt."""
-        xs, won, rank = [], [], []
+        if len(self.attempts) == 1:
+            return (self.attempts[0](model, obs, target, eps, keys),
+                    jnp.zeros(obs.shape[0], jnp.int32))
+        # One traced copy per distinct attack, not per attempt: the attempts that are one
+        # function (restarts: one PGD on other keys) run mapped over their keys, and the judge
+        # once over every attempt's result (lax.map: a loop over one compiled body, the same
+        # shapes and operations as the calls one by one, so the same bits; a program with k
+        # restarts compiles its PGD once, not k times).
+        groups: dict[int, tuple[Callable, list[int]]] = {}
         for i, attack in enumerate(self.attempts):
-            x = attack(model, obs, target, eps, attempt_keys(keys, i))
-            w, r = self.judge(model, x, target)
-            xs.append(x)
-            won.append(w)
-            rank.append(r)
-        if len(xs) == 1:
-            return xs[0], jnp.zeros(obs.shape[0], jnp.int32)
-        xs, won, rank = jnp.stack(xs), jnp.stack(won), jnp.stack(rank)
+            groups.setdefault(id(attack), (attack, []))[1].append(i)
+        xs = [None] * len(self.attempts)
+        for attack, idx in groups.values():
+            if len(idx) == 1:
+                xs[idx[0]] = attack(model, obs, target, eps, attempt_keys(keys, idx[0]))
+                continue
+            out = jax.lax.map(lambda k, attack=attack: attack(model, obs, target, eps, k),
+                              jnp.stack([attempt_keys(keys, i) for i in idx]))
+            for j, i in enumerate(idx):
+                xs[i] = out[j]
+        xs = jnp.stack(xs)
+        won, rank = jax.lax.map(lambda x: self.judge(model, x, target), xs)
         pick = jnp.where(won.any(0), jnp.argmax(won, 0), jnp.argmin(rank, 0)).astype(jnp.int32)
         return xs[pick, jnp.arange(obs.shape[0])], pick
 

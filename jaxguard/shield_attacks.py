@@ -213,6 +213,7 @@ def random_search(shield: Shield, draws: int = 32, cfg: attacks.PGDConfig = PGD,
 
         return attack
 
+    inside, boundary = point(False), point(True)  # two functions: BestOf runs each once
     tries = (aware_attack(shield, cfg, lam, geometry),) + tuple(
-        point(i % 2 == 1) for i in range(draws))
+        boundary if i % 2 else inside for i in range(draws))
     return attacks.BestOf(tries, shield_judge(shield))

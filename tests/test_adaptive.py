@@ -117,7 +117,8 @@ def test_best_of_keeps_each_rows_first_win_else_the_nearest():
     rank = jnp.array([[3.0, 0, 0, 2, 1], [1.0, 0, 0, 2, 1], [2.0, 0, 0, 1, 1]])
 
     def judge(model, x, target):
-        i = int(np.round(float(x[0, 0, 0])))  # which attempt made x
+        # which attempt made x (traced: BestOf judges every attempt in one mapped call)
+        i = jnp.round(x[0, 0, 0]).astype(jnp.int32)
         return won[i], rank[i]
 
     best = attacks.best_of([attempt(0.0), attempt(1.0), attempt(2.0)], judge)
@@ -138,6 +139,36 @@ def test_best_of_keeps_each_rows_first_win_else_the_nearest():
         attacks.restarts(attacks.PGDConfig(), n=0)
     with pytest.raises(ValueError, match="at least one lambda"):
         adaptive.lam_grid(lambda lam: only, (), judge)
+
+
+def test_best_of_traces_each_distinct_attack_and_its_judge_once():
+    """Five restarts of one attack and two of another: under jit each attack is traced once
+    (mapped over its attempts' keys) and the judge once (mapped over the seven results), so a
+    program holds one copy of each, not seven; per row the pick is still the first attempt of
+    the lowest rank, the attempts on their own keys (attempt_keys)."""
+    traced = {"a": 0, "b": 0, "judge": 0}
+
+    def attack(name, scale):
+        def run(model, x, target, eps, k):
+            traced[name] += 1
+            return x + scale * jax.vmap(jax.random.uniform)(k)[:, None, None]
+        return run
+
+    def judge(model, x, target):
+        traced["judge"] += 1
+        return jnp.zeros(x.shape[0], bool), x[:, 0, 0]
+
+    a, b = attack("a", 1.0), attack("b", -1.0)
+    attempts = (a, b, a, a, b, a, a)
+    obs = jnp.zeros((6, 5, 4))
+    keys = jax.random.split(jax.random.PRNGKey(4), 6)
+    x, pick = jax.jit(attacks.best_of(attempts, judge).picked, static_argnums=0)(
+        None, obs, jnp.zeros(6, jnp.int32), jnp.ones(6), keys)
+    assert traced == {"a": 1, "b": 1, "judge": 1}
+    alone = np.stack([np.asarray(f(None, obs, None, None, attacks.attempt_keys(keys, i)))
+                      for i, f in enumerate(attempts)])
+    np.testing.assert_array_equal(np.asarray(pick), np.argmin(alone[:, :, 0, 0], 0))
+    np.testing.assert_array_equal(np.asarray(x), alone[np.asarray(pick), np.arange(6)])
 
 
 def test_restarts_keep_the_picked_attempts_own_result(setup):

@@ -237,14 +237,15 @@ def test_eot_restarts_keep_per_row_the_best_attempt(policy):
     assert smoothing.eot_restarts(cfg, 0.5, 4, geo) is one
     three = smoothing.eot_restarts(cfg, 0.5, 4, geo, restarts=3)
     assert smoothing.eot_restarts(cfg, 0.5, 4, geo, restarts=3) is three  # memoised
-    x, pick = three.picked(model, obs, target, eps, keys)
-    tries = [one(model, obs, target, eps, attacks.attempt_keys(keys, i)) for i in range(3)]
-    np.testing.assert_array_equal(np.asarray(tries[0]), np.asarray(
-        one(model, obs, target, eps, keys)))
+    # compiled, as the engine runs them (op by op, the last bits differ from a compiled call)
+    x, pick = attacked_rollouts.attack_rows(policy, three, obs, target, eps, keys,
+                                            with_pick=True)
+    tries = [attacked_rollouts.attack_rows(policy, one, obs, target, eps,
+                                           attacks.attempt_keys(keys, i)) for i in range(3)]
     for r, i in enumerate(np.asarray(pick)):
         np.testing.assert_array_equal(np.asarray(x)[r], np.asarray(tries[i])[r])
-    judge = smoothing.eot_judge(0.5, geo)
-    won, rank = (np.stack(v) for v in zip(*(judge(model, t, target) for t in tries)))
+    judge = jax.jit(lambda v: smoothing.eot_judge(0.5, geo)(model, v, target))
+    won, rank = (np.stack(v) for v in zip(*(judge(t) for t in tries)))
     best = np.where(won.any(0), np.argmax(won, 0), np.argmin(rank, 0))
     np.testing.assert_array_equal(np.asarray(pick), best)
     assert len(set(np.asarray(pick).tolist())) > 1  # the restarts matter on some rows
