@@ -19,7 +19,7 @@ def stop_at_step(base, stop_t):
     ("envpool", envs.IDLE, 1), ("envpool", envs.SLOWER, 1), ("highway-env", envs.IDLE, 2)])
 def test_failsafe_stops_the_episode_and_keeps_the_scenes(backend, base, workers):
     act = rollouts.constant_policy(base)
-    per = 3
+    per = 2  # slot 0 stops in its first episode (one after it), slot 1 in its last
     with envs.make_vec_env(backend, 3, seed=4, workers=workers) as env:
         ref = rollouts.run_episodes(env, act, per)
     length = ref["length"].reshape(3, per)
