@@ -48,7 +48,7 @@ def ray_cluster():
 
 # --------------------------------------------------------------------------- the tiers
 # `bash tests/run.sh --fast` runs -m "not slow and not ray and not highway_env": the unit
-# tests, in 1 m 45 s on 2 cores (4 min from a fresh clone); the full run (CI, the README) runs
+# tests, in 1 m 37 s on 2 cores (3 m 45 s from a fresh clone); the full run (CI, the README) runs
 # them all.
 # A test is `slow` by its own mark or by a fixture that runs a study (STUDY_FIXTURES: deselecting
 # `slow` must not build them anyway); `ray` by using the session's cluster; `highway_env` by

@@ -13,7 +13,7 @@
 # the end; the longest modules go first (tests/conftest.py, LONGEST). Extra arguments go to
 # pytest (e.g. -k NAME).
 #
-# --fast (first argument): the daily tier, 1 m 45 s on 2 cores (4 min from a fresh clone, whose
+# --fast (first argument): the daily tier, 1 m 37 s on 2 cores (3 m 45 s from a fresh clone, whose
 # compilation cache is cold): no install (run the full command once first), lint, then the
 # tests not marked slow, ray or highway_env (tests/conftest.py says what earns each mark).
 # CI and the README run the full suite.
