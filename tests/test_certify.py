@@ -242,6 +242,8 @@ def test_eot_restarts_keep_per_row_the_best_attempt(policy):
                                             with_pick=True)
     tries = [attacked_rollouts.attack_rows(policy, one, obs, target, eps,
                                            attacks.attempt_keys(keys, i)) for i in range(3)]
+    np.testing.assert_array_equal(np.asarray(tries[0]), np.asarray(
+        attacked_rollouts.attack_rows(policy, one, obs, target, eps, keys)))
     for r, i in enumerate(np.asarray(pick)):
         np.testing.assert_array_equal(np.asarray(x)[r], np.asarray(tries[i])[r])
     judge = jax.jit(lambda v: smoothing.eot_judge(0.5, geo)(model, v, target))
